@@ -1,0 +1,40 @@
+# Deep4D for Blender: environment, demo, tests and the extension zips.
+#   make demo       the main job: synthetic capture -> .blend with the character -> Cycles frame in out/demo/
+#   make test       the whole test suite, headless, with Blender as a Python module (bpy)
+#   make extension  dist/deep4d-<version>-<platform>.zip, one per platform, built by Blender's own builder
+# Each target first makes .venv (Python 3.11) from requirements-dev.txt if it is missing or out of date.
+
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.deep4d-installed
+BLENDER_EXT = $(shell $(PY) -c "import bpy, pathlib; print(next(pathlib.Path(bpy.__file__).parent.glob('*/scripts/addons_core/bl_pkg/cli/blender_ext.py')))")
+
+.PHONY: demo test extension wheels venv clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements-dev.txt
+	@$(PYTHON) -c "import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else 'Python 3.11 is needed (bpy 5.0 is built for it); set PYTHON=/path/to/python3.11')"
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements-dev.txt
+	@touch $(STAMP)
+
+wheels: $(STAMP)
+	$(PY) tools/fetch_wheels.py
+
+demo: $(STAMP)
+	$(PY) scripts/demo.py
+
+test: $(STAMP) wheels
+	$(PY) -m pytest
+
+extension: $(STAMP) wheels
+	$(PY) $(BLENDER_EXT) validate .
+	@mkdir -p dist
+	$(PY) $(BLENDER_EXT) build --source-dir . --output-dir dist --split-platforms
+	@ls -l dist/*.zip
+
+clean:
+	rm -rf dist out .pytest_cache

@@ -1,0 +1,125 @@
+"""Blender glue: build the character object of a capture and write frames into it.
+
+The engine reads the capture (arrays); this module turns arrays into datablocks with numpy and
+``foreach_set`` (no per-vertex Python), as glTF-Blender-IO's mesh importer does.
+"""
+from __future__ import annotations
+
+import os
+
+import bpy
+import numpy as np
+
+from .deep4d_addon.capture import Capture
+from .deep4d_addon.errors import Deep4DError
+
+
+def store_path(path: str) -> str:
+    """A path as stored in the .blend: relative to the saved .blend where possible (``//…``)."""
+    path = os.path.abspath(path)
+    if bpy.data.filepath:
+        try:
+            return bpy.path.relpath(path)
+        except ValueError:  # another drive on Windows
+            return path
+    return path
+
+
+def resolve_path(stored: str) -> str:
+    return os.path.normpath(bpy.path.abspath(stored)) if stored else ""
+
+
+def build_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None) -> bpy.types.Mesh:
+    """A triangle mesh from arrays: vertices (V, 3), faces (F, 3), uv (F, 3, 2) per corner or None."""
+    V, F = len(vertices), len(faces)
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(V)
+    mesh.loops.add(3 * F)
+    mesh.polygons.add(F)
+    mesh.vertices.foreach_set("co", np.ascontiguousarray(vertices, dtype=np.float32).ravel())
+    mesh.loops.foreach_set("vertex_index", np.ascontiguousarray(faces, dtype=np.int32).ravel())
+    mesh.polygons.foreach_set("loop_start", np.arange(0, 3 * F, 3, dtype=np.int32))
+    mesh.polygons.foreach_set("use_smooth", np.ones(F, dtype=bool))
+    if uv is not None:
+        layer = mesh.uv_layers.new(name="UVMap")
+        layer.data.foreach_set("uv", np.ascontiguousarray(uv, dtype=np.float32).ravel())
+    mesh.update()
+    if mesh.validate(verbose=False):
+        bpy.data.meshes.remove(mesh)
+        raise Deep4DError(f"{name}: the capture's triangles do not form a valid mesh")
+    return mesh
+
+
+def build_material(name: str, image: bpy.types.Image | None) -> bpy.types.Material:
+    """Principled BSDF whose base colour is the per-frame texture image."""
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    nodes = mat.node_tree.nodes
+    bsdf = next((n for n in nodes if n.type == 'BSDF_PRINCIPLED'), None)
+    if bsdf is None:
+        bsdf = nodes.new("ShaderNodeBsdfPrincipled")
+    bsdf.inputs["Roughness"].default_value = 0.8
+    if image is not None:
+        tex = nodes.new("ShaderNodeTexImage")
+        tex.name = tex.label = "Deep4D Texture"
+        tex.image = image
+        tex.interpolation = 'Linear'
+        tex.location = (bsdf.location.x - 400, bsdf.location.y)
+        mat.node_tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    return mat
+
+
+def build_character(context, capture_dir: str, *, name: str | None = None) -> bpy.types.Object:
+    """Create the character object of a capture folder in the active collection and make it active.
+
+    The capture is opened and checked first; if anything fails, every datablock made so far is removed, so
+    a failed import leaves the scene as it was.
+    """
+    cap = Capture.open(capture_dir)
+    first = cap.sequences[0]
+    verts0 = np.asarray(cap.vertices(first.name)[0])
+    name = name or os.path.basename(os.path.normpath(capture_dir)) or "Deep4D"
+    made = []
+    try:
+        mesh = build_mesh(name, verts0, cap.faces, cap.uv)
+        made.append((bpy.data.meshes, mesh))
+        image = None
+        if cap.has_textures:
+            w, h = cap.texture_size
+            image = bpy.data.images.new(f"{name} texture", w, h, alpha=False)
+            made.append((bpy.data.images, image))
+            image.colorspace_settings.name = 'sRGB'
+        mat = build_material(f"{name} material", image)
+        made.append((bpy.data.materials, mat))
+        mesh.materials.append(mat)
+        obj = bpy.data.objects.new(name, mesh)
+        made.append((bpy.data.objects, obj))
+        s = obj.deep4d
+        s.is_character = True
+        s.capture_dir = store_path(capture_dir)
+        s.num_vertices = len(verts0)
+        for seq in cap.sequences:
+            item = s.sequences.add()
+            item.name = seq.name
+            item.frames = seq.frames
+        s.sequence = first.name
+        s.frame_start = context.scene.frame_start
+        s.texture = image
+        s.playback = 'CAPTURE'
+        # A self-describing .blend for other tools: the capture's facts as plain ID properties too.
+        obj["deep4d_joint_names"] = ",".join(cap.joint_names)
+        obj["deep4d_fps"] = cap.fps
+        context.collection.objects.link(obj)
+    except BaseException:
+        for coll, block in reversed(made):
+            coll.remove(block)
+        raise
+    for o in context.view_layer.objects.selected:
+        o.select_set(False)
+    obj.select_set(True)
+    context.view_layer.objects.active = obj
+    # Frame handlers write mesh and image data while the render thread reads them.
+    context.scene.render.use_lock_interface = True
+    from . import handlers
+    handlers.refresh_object(context.scene, obj)
+    return obj

@@ -1,0 +1,110 @@
+"""The command line of the engine, ``python -m deep4d_addon COMMAND …``.
+
+Commands print their result as JSON on stdout and progress on stderr (``--json-progress`` puts progress on
+stdout as JSON lines instead, for programs).  Bad input exits with status 2 and one line on stderr that
+says what is wrong and where; no traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from . import __version__
+from .errors import Deep4DError
+from .progress import ConsoleProgress, JsonProgress
+
+EXIT_BAD_INPUT = 2
+
+
+def _progress(args):
+    return JsonProgress() if getattr(args, "json_progress", False) else ConsoleProgress()
+
+
+def cmd_import(args) -> dict:
+    from . import importers
+    return importers.import_source(
+        args.source_dir, args.capture_dir, skeleton=args.skeleton, texture_dir=args.texture_dir, name=args.name,
+        append=args.append, overwrite=args.overwrite, up_axis=args.up, scale=args.scale, fps=args.fps,
+        landmarks=args.landmarks, progress=_progress(args))
+
+
+def cmd_synth(args) -> dict:
+    from . import synth
+    return synth.generate(args.out, preset=args.preset, seed=args.seed, bvh_files=args.bvh or None,
+                          overwrite=args.overwrite, progress=_progress(args))
+
+
+def cmd_inspect(args) -> dict:
+    from .capture import Capture
+    return Capture.open(args.capture).summary()
+
+
+def cmd_validate(args) -> dict:
+    from .capture import Capture
+    cap = Capture.open(args.capture)
+    cap.validate(decode_textures=args.decode, progress=_progress(args))
+    return {"capture": str(cap.root), "valid": True, "frames": cap.total_frames}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m deep4d_addon",
+                                description="Deep4D engine: import captures, make synthetic ones, inspect them.")
+    p.add_argument("--version", action="version", version=f"deep4d {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    imp = sub.add_parser("import", help="import a folder of per-frame meshes, or a capture folder",
+                         description="Import SOURCE_DIR (per-frame OBJ/PLY meshes with textures, or a Deep4D "
+                                     "capture folder) into CAPTURE_DIR.")
+    imp.add_argument("source_dir", metavar="SOURCE_DIR")
+    imp.add_argument("capture_dir", metavar="CAPTURE_DIR")
+    imp.add_argument("--skeleton", metavar="FILE", help="BVH file or joints array (.npy T×J×3, .csv) for the sequence")
+    imp.add_argument("--texture-dir", metavar="DIR", help="folder with one texture image per frame")
+    imp.add_argument("--name", metavar="SEQUENCE", help="sequence name (default: the source folder's name)")
+    imp.add_argument("--append", action="store_true", help="add the sequence to an existing capture")
+    imp.add_argument("--overwrite", action="store_true", help="replace CAPTURE_DIR if it exists")
+    imp.add_argument("--up", choices=("Y", "Z"), default="Y",
+                     help="up axis of the source files (default Y, as OBJ/BVH usually are; converted to Z up)")
+    imp.add_argument("--scale", type=float, default=1.0, help="source units to metres (default 1)")
+    imp.add_argument("--fps", type=float, default=None, help="frame rate (default: the BVH's, else 30)")
+    imp.add_argument("--landmarks", type=int, default=32,
+                     help="landmark vertices used as pose input when there is no skeleton (default 32)")
+    imp.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    imp.set_defaults(func=cmd_import)
+
+    syn = sub.add_parser("synth", help="generate a synthetic capture")
+    syn.add_argument("out", metavar="OUT")
+    syn.add_argument("--preset", choices=("tiny", "demo", "full"), default="demo")
+    syn.add_argument("--seed", type=int, default=0)
+    syn.add_argument("--bvh", nargs="+", metavar="FILE", help="drive the character with these BVH files instead")
+    syn.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    syn.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    syn.set_defaults(func=cmd_synth)
+
+    ins = sub.add_parser("inspect", help="print a JSON summary of a capture")
+    ins.add_argument("capture", metavar="CAPTURE")
+    ins.set_defaults(func=cmd_inspect)
+
+    val = sub.add_parser("validate", help="check every frame of a capture")
+    val.add_argument("capture", metavar="CAPTURE")
+    val.add_argument("--decode", action="store_true", help="decode every texture as well")
+    val.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    val.set_defaults(func=cmd_validate)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        result = args.func(args)
+    except Deep4DError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    if getattr(args, "json_progress", False):
+        JsonProgress().emit({"event": "result", **result})
+    else:
+        print(json.dumps(result, indent=1))
+    return 0

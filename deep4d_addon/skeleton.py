@@ -1,0 +1,121 @@
+"""Skeletons and motions as plain arrays (no Blender types).
+
+A :class:`Skeleton` is a joint hierarchy with rest offsets; a :class:`Motion` is per-frame root translation
+and per-joint *local* rotations.  Forward kinematics gives world-space joint positions and rotations, the form
+a capture stores (``joints.npy`` and ``rotations.npy``).
+
+Conventions: quaternions ``w, x, y, z``; ``world_rot[j] = world_rot[parent] * local_rot[j]``;
+``world_pos[j] = world_pos[parent] + rotate(world_rot[parent], offset[j])``; the root's position is the
+motion's root translation (the root offset is ignored, as BVH players do when a position channel exists).
+Parents always come before their children.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import quat
+from .errors import Deep4DError
+
+
+@dataclass
+class Skeleton:
+    names: list[str]
+    parents: list[int]            # -1 for the root
+    offsets: np.ndarray           # (J, 3) rest offset of each joint from its parent
+    end_sites: dict = field(default_factory=dict)  # joint index -> (3,) offset of a BVH End Site
+
+    def __post_init__(self):
+        self.offsets = np.asarray(self.offsets, dtype=np.float64).reshape(-1, 3)
+        if not (len(self.names) == len(self.parents) == len(self.offsets)):
+            raise Deep4DError("skeleton: names, parents and offsets differ in length")
+        for j, p in enumerate(self.parents):
+            if p >= j:
+                raise Deep4DError(f"skeleton: joint {self.names[j]!r} comes before its parent")
+        if len(set(self.names)) != len(self.names):
+            raise Deep4DError("skeleton: joint names are not unique")
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise Deep4DError(f"skeleton has no joint named {name!r}") from None
+
+    def children(self, j: int) -> list[int]:
+        return [c for c, p in enumerate(self.parents) if p == j]
+
+    def rest_positions(self) -> np.ndarray:
+        """World positions of the joints in the rest pose, root at its offset."""
+        pos = np.zeros((self.num_joints, 3))
+        for j, p in enumerate(self.parents):
+            pos[j] = self.offsets[j] if p < 0 else pos[p] + self.offsets[j]
+        return pos
+
+
+@dataclass
+class Motion:
+    root_positions: np.ndarray    # (T, 3)
+    local_rotations: np.ndarray   # (T, J, 4)
+    fps: float
+    # (T, J, 3) per-frame local offsets replacing ``Skeleton.offsets`` (BVH joints with position channels);
+    # None when every non-root joint keeps its rest offset.
+    local_translations: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.root_positions = np.asarray(self.root_positions, dtype=np.float64)
+        self.local_rotations = np.asarray(self.local_rotations, dtype=np.float64)
+        if self.local_translations is not None:
+            self.local_translations = np.asarray(self.local_translations, dtype=np.float64)
+            if self.local_translations.shape != self.local_rotations.shape[:2] + (3,):
+                raise Deep4DError(f"motion: local translations have shape {self.local_translations.shape}, "
+                                  f"expected {self.local_rotations.shape[:2] + (3,)}")
+        if self.root_positions.ndim != 2 or self.root_positions.shape[1] != 3:
+            raise Deep4DError(f"motion: root positions have shape {self.root_positions.shape}, expected (T, 3)")
+        if self.local_rotations.ndim != 3 or self.local_rotations.shape[2] != 4:
+            raise Deep4DError(f"motion: rotations have shape {self.local_rotations.shape}, expected (T, J, 4)")
+        if len(self.root_positions) != len(self.local_rotations):
+            raise Deep4DError("motion: root positions and rotations differ in frame count")
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.root_positions)
+
+
+def forward_kinematics(skeleton: Skeleton, motion: Motion) -> tuple[np.ndarray, np.ndarray]:
+    """World joint positions (T, J, 3) and world rotations (T, J, 4) for every frame."""
+    T = motion.num_frames
+    J = skeleton.num_joints
+    if motion.local_rotations.shape[1] != J:
+        raise Deep4DError(f"motion has {motion.local_rotations.shape[1]} joints, skeleton has {J}")
+    pos = np.zeros((T, J, 3))
+    rot = np.zeros((T, J, 4))
+    for j, p in enumerate(skeleton.parents):
+        if p < 0:
+            rot[:, j] = motion.local_rotations[:, j]
+            pos[:, j] = motion.root_positions
+        else:
+            rot[:, j] = quat.multiply(rot[:, p], motion.local_rotations[:, j])
+            off = skeleton.offsets[j] if motion.local_translations is None else motion.local_translations[:, j]
+            pos[:, j] = pos[:, p] + quat.rotate(rot[:, p], off)
+    return pos, quat.normalize(rot)
+
+
+def convert_y_up_to_z_up(skeleton: Skeleton, motion: Motion, scale: float = 1.0) -> tuple[Skeleton, Motion]:
+    """The same skeleton and motion expressed Z up (Blender) instead of Y up, lengths times ``scale``.
+
+    Rotations are conjugated by the change of basis so that forward kinematics of the result equals the
+    converted forward kinematics of the input.
+    """
+    c = quat.Y_UP_TO_Z_UP
+    offsets = quat.rotate(c, skeleton.offsets) * scale
+    ends = {j: quat.rotate(c, np.asarray(o, dtype=np.float64)) * scale for j, o in skeleton.end_sites.items()}
+    rots = quat.multiply(quat.multiply(c, motion.local_rotations), quat.conjugate(c))
+    root = quat.rotate(c, motion.root_positions) * scale
+    trans = None if motion.local_translations is None else quat.rotate(c, motion.local_translations) * scale
+    return (Skeleton(list(skeleton.names), list(skeleton.parents), offsets, ends),
+            Motion(root, quat.normalize(rots), motion.fps, trans))

@@ -1,0 +1,16 @@
+"""Operators: gather settings, call the engine, report errors.  One ``classes`` tuple for the package."""
+import bpy
+
+from . import import_ops, job_ops
+
+classes = (*import_ops.classes, *job_ops.classes)
+
+
+def register():
+    for c in classes:
+        bpy.utils.register_class(c)
+
+
+def unregister():
+    for c in reversed(classes):
+        bpy.utils.unregister_class(c)

@@ -1,0 +1,69 @@
+"""Deep4D state stored in the .blend: one PropertyGroup pointer per ID type.
+
+``Object.deep4d`` marks a Deep4D character and says what it plays; ``Scene.deep4d`` holds the progress of
+the running background job (import, synthesis, later training) for the panel.
+"""
+from __future__ import annotations
+
+import bpy
+
+
+class Deep4DSequence(bpy.types.PropertyGroup):
+    # ``name`` (the sequence name) comes from PropertyGroup.
+    frames: bpy.props.IntProperty(name="Frames", min=0)
+
+
+def _sequence_search(self, context, edit_text):
+    return [s.name for s in self.sequences if edit_text.lower() in s.name.lower()]
+
+
+def _tag_redraw(self, context):
+    from . import handlers
+    handlers.refresh_object(context.scene, self.id_data)
+
+
+class Deep4DObjectSettings(bpy.types.PropertyGroup):
+    is_character: bpy.props.BoolProperty(name="Deep4D Character", default=False)
+    capture_dir: bpy.props.StringProperty(
+        name="Capture", description="Capture folder of this character (relative to the .blend when saved)",
+        subtype='DIR_PATH')
+    sequences: bpy.props.CollectionProperty(type=Deep4DSequence)
+    num_vertices: bpy.props.IntProperty(name="Vertices", min=0)
+    playback: bpy.props.EnumProperty(
+        name="Playback", description="Where the shape of each frame comes from",
+        items=[('CAPTURE', "Captured Frames", "Play the captured meshes and textures of a sequence"),
+               ('NONE', "Off", "Keep the current mesh")],
+        default='CAPTURE', update=_tag_redraw)
+    sequence: bpy.props.StringProperty(
+        name="Sequence", description="Captured sequence to play", search=_sequence_search,
+        update=_tag_redraw)
+    frame_start: bpy.props.IntProperty(
+        name="Start Frame", description="Scene frame that shows the sequence's first frame", default=1,
+        update=_tag_redraw)
+    texture: bpy.props.PointerProperty(type=bpy.types.Image, name="Texture",
+                                       description="Image the frame handler writes each frame's texture into")
+    status: bpy.props.StringProperty(name="Status", description="Why playback is not updating, if it is not")
+
+
+class Deep4DSceneSettings(bpy.types.PropertyGroup):
+    job_running: bpy.props.BoolProperty(default=False)
+    job_label: bpy.props.StringProperty(default="")
+    job_progress: bpy.props.FloatProperty(default=0.0, min=0.0, max=1.0, subtype='FACTOR')
+    job_message: bpy.props.StringProperty(default="")
+
+
+classes = (Deep4DSequence, Deep4DObjectSettings, Deep4DSceneSettings)
+
+
+def register():
+    for c in classes:
+        bpy.utils.register_class(c)
+    bpy.types.Object.deep4d = bpy.props.PointerProperty(type=Deep4DObjectSettings)
+    bpy.types.Scene.deep4d = bpy.props.PointerProperty(type=Deep4DSceneSettings)
+
+
+def unregister():
+    del bpy.types.Scene.deep4d
+    del bpy.types.Object.deep4d
+    for c in reversed(classes):
+        bpy.utils.unregister_class(c)

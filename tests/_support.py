@@ -1,0 +1,52 @@
+"""Paths and helpers shared by the tests (importable because conftest puts tests/ on sys.path)."""
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+import os
+import subprocess
+import sys
+import textwrap
+
+ADDON = "deep4d"
+
+
+def addon_link_dir(base: Path) -> Path:
+    """A folder holding ``deep4d`` -> this checkout, so Blender can enable the add-on from source."""
+    base.mkdir(parents=True, exist_ok=True)
+    link = base / ADDON
+    if not link.exists():
+        os.symlink(ROOT, link, target_is_directory=True)
+    return base
+
+
+def enable_addon_from_source(base: Path):
+    """Factory settings, then the add-on enabled from this checkout in the running bpy module."""
+    import bpy
+    import addon_utils
+    d = str(addon_link_dir(base))
+    if d not in sys.path:
+        sys.path.insert(0, d)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    addon_utils.enable(ADDON, default_set=True, handle_error=None)
+    assert hasattr(bpy.ops.deep4d, "import_capture"), "the add-on did not register"
+    return sys.modules[ADDON]
+
+
+def run_blender_script(code: str, *, tmp: Path, timeout: int = 600, env=None) -> str:
+    """Run ``code`` in a fresh Python with the bpy module; fail on a non-zero exit or a Traceback.
+
+    The script gets ``ADDON_PATH`` (a folder with the add-on as ``deep4d``) on sys.path.  Blender can exit 0
+    after a script error, so the output is checked for tracebacks as well.
+    """
+    script = tmp / f"script_{abs(hash(code)) % 10**8}.py"
+    prelude = f"import sys\nsys.path.insert(0, {str(addon_link_dir(tmp / 'addon'))!r})\n"
+    script.write_text(prelude + textwrap.dedent(code), encoding="utf-8")
+    full_env = dict(os.environ, **(env or {}))
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=timeout,
+                       env=full_env, cwd=tmp)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, f"exit {r.returncode}\n{out[-4000:]}"
+    assert "Traceback" not in out, out[-4000:]
+    return out

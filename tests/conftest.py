@@ -1,0 +1,31 @@
+"""Shared test set-up: the repository root and tests/ on sys.path, the shared real data, Blender fixtures."""
+import sys
+from pathlib import Path
+
+import pytest
+
+_TESTS = Path(__file__).resolve().parent
+for p in (_TESTS.parent, _TESTS):
+    if str(p) not in sys.path:
+        sys.path.insert(0, str(p))
+
+from _support import ROOT, SHARED_DATA  # noqa: E402
+
+
+@pytest.fixture
+def shared_data():
+    """The real data folder beside the project; tests that need it skip where it is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real test data not found at {SHARED_DATA}")
+    return SHARED_DATA
+
+
+@pytest.fixture
+def blender(tmp_path_factory):
+    """The bpy module with factory settings and the Deep4D add-on enabled from this checkout.
+
+    Yields the add-on package (``deep4d``), whose ``deep4d_addon`` is the engine as Blender sees it.
+    """
+    pytest.importorskip("bpy")
+    from _support import enable_addon_from_source
+    yield enable_addon_from_source(tmp_path_factory.getbasetemp() / "addon")
