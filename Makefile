@@ -8,7 +8,8 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.deep4d-installed
-BLENDER_EXT = $(shell $(PY) -c "import bpy, pathlib; print(next(pathlib.Path(bpy.__file__).parent.glob('*/scripts/addons_core/bl_pkg/cli/blender_ext.py')))")
+# Blender's extension builder, shipped inside the bpy wheel.
+BLENDER_EXT = $(shell $(PY) -c "import sysconfig, pathlib; print(next(pathlib.Path(sysconfig.get_paths()['purelib'], 'bpy').glob('*/scripts/addons_core/bl_pkg/cli/blender_ext.py')))")
 
 .PHONY: demo test extension wheels venv clean
 

@@ -53,7 +53,8 @@ def build_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarra
 def build_material(name: str, image: bpy.types.Image | None) -> bpy.types.Material:
     """Principled BSDF whose base colour is the per-frame texture image."""
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    if mat.node_tree is None:   # Blender < 5.0 makes materials without nodes
+        mat.use_nodes = True
     nodes = mat.node_tree.nodes
     bsdf = next((n for n in nodes if n.type == 'BSDF_PRINCIPLED'), None)
     if bsdf is None:

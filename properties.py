@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import bpy
 
+# Blender 4.5+ wants path properties that may hold "//" paths to say so; 4.2-4.4 lack the option.
+PATH_OPTIONS = {'PATH_SUPPORTS_BLEND_RELATIVE'} if bpy.app.version >= (4, 5, 0) else set()
+
 
 class Deep4DSequence(bpy.types.PropertyGroup):
     # ``name`` (the sequence name) comes from PropertyGroup.
@@ -26,7 +29,7 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
     is_character: bpy.props.BoolProperty(name="Deep4D Character", default=False)
     capture_dir: bpy.props.StringProperty(
         name="Capture", description="Capture folder of this character (relative to the .blend when saved)",
-        subtype='DIR_PATH')
+        subtype='DIR_PATH', options=PATH_OPTIONS)
     sequences: bpy.props.CollectionProperty(type=Deep4DSequence)
     num_vertices: bpy.props.IntProperty(name="Vertices", min=0)
     playback: bpy.props.EnumProperty(

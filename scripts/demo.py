@@ -77,7 +77,6 @@ def setup_scene(cap: Capture, seq: str):
     floor = bpy.context.active_object
     floor.name = "Floor"
     mat = bpy.data.materials.new("Floor")
-    mat.use_nodes = True
     mat.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (0.35, 0.36, 0.38, 1.0)
     floor.data.materials.append(mat)
 
@@ -102,7 +101,8 @@ def setup_scene(cap: Capture, seq: str):
     fill.rotation_euler = (centre - fill.location).to_track_quat('-Z', 'Y').to_euler()
     scene.collection.objects.link(fill)
     world = bpy.data.worlds.new("World")
-    world.use_nodes = True
+    if world.node_tree is None:
+        world.use_nodes = True
     world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.55, 0.6, 0.68, 1.0)
     world.node_tree.nodes["Background"].inputs["Strength"].default_value = 0.6
     scene.world = world
