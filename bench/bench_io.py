@@ -1,0 +1,82 @@
+"""Reading what importers read, against Blender's own readers measured in the same run.
+
+    .venv/bin/python bench/bench_io.py
+
+Prints, per case, the engine's time, Blender's time and the ratio (engine / Blender; < 1 is faster).
+Uses the real crane OBJ from ../shared/data where present, else a generated mesh of the same size.
+"""
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from deep4d_addon import imageio, meshio  # noqa: E402
+
+
+def best(fn, n=5):
+    t_best = float("inf")
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        t_best = min(t_best, time.perf_counter() - t)
+    return t_best
+
+
+def row(name, ours, theirs):
+    print(f"{name:<38} {ours * 1e3:9.1f} ms {theirs * 1e3:11.1f} ms {ours / theirs:8.2f}")
+
+
+def main():
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    tmp = Path(tempfile.mkdtemp())
+    print(f"{'case':<38} {'engine':>12} {'Blender':>14} {'ratio':>8}")
+
+    crane = ROOT.parent / "shared" / "data" / "meshseq" / "vlasic_crane" / "mesh_0000.obj"
+    if not crane.is_file():
+        rng = np.random.default_rng(0)
+        crane = tmp / "mesh.obj"
+        meshio.write_obj(crane, rng.normal(size=(10002, 3)), rng.integers(0, 10002, (20000, 3)))
+
+    def blender_obj():
+        bpy.ops.wm.obj_import(filepath=str(crane))
+        for o in list(bpy.data.objects):
+            bpy.data.objects.remove(o)
+    row(f"OBJ {crane.name} (10k v, 20k f)", best(lambda: meshio.read_obj(crane)), best(blender_obj))
+
+    rng = np.random.default_rng(1)
+    for size in (256, 1024):
+        img = (rng.random((size, size, 3)) * 40 + np.linspace(0, 200, size)[None, :, None]).astype(np.uint8)
+        ours = tmp / f"ours_{size}.png"
+        imageio.write_png(ours, img)
+        # Blender writes the same pixels with libpng (which picks Average/Paeth rows) for the second case.
+        im = bpy.data.images.new(f"t{size}", size, size, alpha=False)
+        rgba = np.concatenate([img, np.full((size, size, 1), 255, np.uint8)], axis=2)[::-1]
+        im.pixels.foreach_set((rgba.astype(np.float32) / 255).ravel())
+        theirs = tmp / f"blender_{size}.png"
+        im.filepath_raw = str(theirs)
+        im.file_format = 'PNG'
+        im.save()
+        buf = np.empty(size * size * 4, np.float32)
+
+        def blender_png(path):
+            def run():
+                b = bpy.data.images.load(str(path), check_existing=False)
+                b.pixels.foreach_get(buf)
+                bpy.data.images.remove(b)
+            return run
+        row(f"PNG {size}² (engine's file)", best(lambda: imageio.read_png(ours)), best(blender_png(ours)))
+        row(f"PNG {size}² (Blender's file)", best(lambda: imageio.read_png(theirs)), best(blender_png(theirs)))
+        row(f"PNG {size}² write", best(lambda: imageio.write_png(ours, img)),
+            best(lambda: im.save()))
+
+
+if __name__ == "__main__":
+    main()
