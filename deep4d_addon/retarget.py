@@ -1,0 +1,333 @@
+"""Position-based retargeting of human motion capture onto another skeleton.
+
+Both skeletons are in Blender space (Z up, metres), e.g. from :func:`deep4d_addon.bvh.load_bvh`.  Joints are
+matched through the canonical human joints below (the synthetic character's; they are also Mixamo's names)
+and name maps for the common mocap conventions.  Only joint *positions* of the source are used, so the two
+rest poses may differ freely (T-pose, A-pose, a Reallusion rig whose rest pose lies on its back).
+
+How a frame is solved, parents first:
+
+* the target's pelvis follows the source's, scaled by the ratio of the target's leg length to the source's
+  (thigh + shin, measured on the rest pose of the target and on the motion of the source), so stride and
+  hip height fit the target; the point carried over is the midpoint of the thigh joints, which every rig
+  places alike (its "hips" joint it does not);
+* the hips and the chest (the joint where the arms branch) take the rotation that carries a frame built on
+  the target's rest pose (up: towards the next spine joint; across: right thigh to left thigh, or right arm
+  to left arm) onto the same frame built on the source;
+* every other mapped joint turns by the shortest arc that takes its bone (towards the next canonical joint)
+  from the direction it inherits from its parent onto the source's direction, so no twist is invented;
+* leaves (Head, hands, toes), joints without a usable source direction and target joints outside the
+  canonical set keep an identity local rotation: they follow their parent.
+
+A canonical joint the source lacks (one spine joint where the canonical skeleton has three, no clavicle)
+is placed on the straight line between its nearest mapped ancestor and its nearest mapped descendant, at the
+fraction the target's rest bone lengths give.  A missing toe falls back to the End Site of the source foot.
+Target bone lengths never change; only directions are matched.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import quat
+from .errors import Deep4DError
+from .skeleton import Motion, Skeleton, forward_kinematics
+
+__all__ = ["CANONICAL_JOINTS", "CANONICAL_PARENTS", "ESSENTIAL_JOINTS", "JOINT_MAPS", "BONES",
+           "detect_joint_map", "leg_length", "retarget_motion"]
+
+CANONICAL_JOINTS = [
+    "Hips", "Spine", "Spine1", "Spine2", "Neck", "Head",
+    "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand",
+    "RightShoulder", "RightArm", "RightForeArm", "RightHand",
+    "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
+    "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase",
+]
+_PARENT_NAMES = {
+    "Hips": None, "Spine": "Hips", "Spine1": "Spine", "Spine2": "Spine1", "Neck": "Spine2", "Head": "Neck",
+    "LeftShoulder": "Spine2", "LeftArm": "LeftShoulder", "LeftForeArm": "LeftArm", "LeftHand": "LeftForeArm",
+    "RightShoulder": "Spine2", "RightArm": "RightShoulder", "RightForeArm": "RightArm",
+    "RightHand": "RightForeArm",
+    "LeftUpLeg": "Hips", "LeftLeg": "LeftUpLeg", "LeftFoot": "LeftLeg", "LeftToeBase": "LeftFoot",
+    "RightUpLeg": "Hips", "RightLeg": "RightUpLeg", "RightFoot": "RightLeg", "RightToeBase": "RightFoot",
+}
+# Parent index of each canonical joint (-1 for Hips), in the form Skeleton.parents takes.
+CANONICAL_PARENTS = [-1 if _PARENT_NAMES[n] is None else CANONICAL_JOINTS.index(_PARENT_NAMES[n])
+                     for n in CANONICAL_JOINTS]
+
+# The joint each canonical joint's bone points at; leaves have none.
+_NEXT = {
+    "Hips": "Spine", "Spine": "Spine1", "Spine1": "Spine2", "Spine2": "Neck", "Neck": "Head",
+    "LeftShoulder": "LeftArm", "LeftArm": "LeftForeArm", "LeftForeArm": "LeftHand",
+    "RightShoulder": "RightArm", "RightArm": "RightForeArm", "RightForeArm": "RightHand",
+    "LeftUpLeg": "LeftLeg", "LeftLeg": "LeftFoot", "LeftFoot": "LeftToeBase",
+    "RightUpLeg": "RightLeg", "RightLeg": "RightFoot", "RightFoot": "RightToeBase",
+}
+
+# (joint, joint its bone points at): the bones whose directions retargeting matches.  The links from the
+# hips to the thighs and from the chest to the clavicles are not among them: they follow the hips and chest.
+BONES = list(_NEXT.items())
+
+ESSENTIAL_JOINTS = ["Hips", "Head",
+                    "LeftUpLeg", "LeftLeg", "LeftFoot", "RightUpLeg", "RightLeg", "RightFoot",
+                    "LeftArm", "LeftForeArm", "LeftHand", "RightArm", "RightForeArm", "RightHand"]
+
+
+def _sides(left: dict) -> dict:
+    """A name map from its left-side and centre entries: the right side mirrors the left."""
+    out = dict(left)
+    for c, names in left.items():
+        if c.startswith("Left"):
+            out["Right" + c[4:]] = tuple(_mirror(n) for n in names)
+    return out
+
+
+def _mirror(name: str) -> str:
+    for a, b in (("Left", "Right"), ("left", "right"), ("_L_", "_R_")):
+        if a in name:
+            return name.replace(a, b)
+    if name[0] == "l" and name[1].isupper():            # DAZ: lShldr -> rShldr
+        return "r" + name[1:]
+    raise ValueError(name)
+
+
+# canonical joint -> source joint name(s), first present wins.  Matching ignores case and any namespace
+# prefix ending in ':' or '|' (``mixamorig7:Hips``).
+JOINT_MAPS: dict[str, dict[str, tuple[str, ...]]] = {
+    # The canonical names themselves; Mixamo rigs use the same names.
+    "canonical": {c: (c,) for c in CANONICAL_JOINTS},
+    # CMU, cgspeed MotionBuilder-friendly release.  Shoulders branch from Spine1 (the canonical Spine2); its
+    # Neck joint sits on Spine1, so the canonical Neck is Neck1.  The canonical Spine1 is interpolated.
+    "cmu_motionbuilder": _sides({
+        "Hips": ("Hips",), "Spine": ("Spine",), "Spine2": ("Spine1",), "Neck": ("Neck1",), "Head": ("Head",),
+        "LeftShoulder": ("LeftShoulder",), "LeftArm": ("LeftArm",), "LeftForeArm": ("LeftForeArm",),
+        "LeftHand": ("LeftHand",), "LeftUpLeg": ("LeftUpLeg",), "LeftLeg": ("LeftLeg",),
+        "LeftFoot": ("LeftFoot",), "LeftToeBase": ("LeftToeBase",),
+    }),
+    # CMU, cgspeed 3dsMax-friendly release: here LeftShoulder is the upper arm and LeftCollar the clavicle.
+    "cmu_3dsmax": _sides({
+        "Hips": ("Hips",), "Spine": ("Chest",), "Spine2": ("Chest2",), "Neck": ("Neck",), "Head": ("Head",),
+        "LeftShoulder": ("LeftCollar",), "LeftArm": ("LeftShoulder",), "LeftForeArm": ("LeftElbow",),
+        "LeftHand": ("LeftWrist",), "LeftUpLeg": ("LeftHip",), "LeftLeg": ("LeftKnee",),
+        "LeftFoot": ("LeftAnkle",), "LeftToeBase": ("LeftToe",),
+    }),
+    # DAZ / Poser (and the cgspeed Daz-friendly release); Genesis 3/8 names as alternatives.
+    "daz": _sides({
+        "Hips": ("hip",), "Spine": ("abdomen", "abdomenLower"), "Spine1": ("abdomen2", "abdomenUpper"),
+        "Spine2": ("chest", "chestUpper"), "Neck": ("neck", "neckLower"), "Head": ("head",),
+        "LeftShoulder": ("lCollar",), "LeftArm": ("lShldr", "lShldrBend"),
+        "LeftForeArm": ("lForeArm", "lForearmBend"), "LeftHand": ("lHand",),
+        "LeftUpLeg": ("lThigh", "lThighBend"), "LeftLeg": ("lShin",), "LeftFoot": ("lFoot",),
+        "LeftToeBase": ("lToe",),
+    }),
+    # Reallusion Character Creator / iClone (CC3, CC4).  The rig's root RL_BoneRoot is not mapped.
+    "reallusion_cc": _sides({
+        "Hips": ("CC_Base_Hip",), "Spine": ("CC_Base_Waist",), "Spine1": ("CC_Base_Spine01",),
+        "Spine2": ("CC_Base_Spine02",), "Neck": ("CC_Base_NeckTwist01",), "Head": ("CC_Base_Head",),
+        "LeftShoulder": ("CC_Base_L_Clavicle",), "LeftArm": ("CC_Base_L_Upperarm",),
+        "LeftForeArm": ("CC_Base_L_Forearm",), "LeftHand": ("CC_Base_L_Hand",),
+        "LeftUpLeg": ("CC_Base_L_Thigh",), "LeftLeg": ("CC_Base_L_Calf",), "LeftFoot": ("CC_Base_L_Foot",),
+        "LeftToeBase": ("CC_Base_L_ToeBase",),
+    }),
+}
+
+
+def _normal(name: str) -> str:
+    """Case-folded name without a namespace prefix (``mixamorig7:LeftArm`` -> ``leftarm``)."""
+    return name.replace("|", ":").rsplit(":", 1)[-1].strip().lower()
+
+
+def _lookup(skeleton: Skeleton) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for n in skeleton.names:
+        out.setdefault(_normal(n), n)
+    return out
+
+
+def detect_joint_map(skeleton: Skeleton, *, source_name: str = "skeleton") -> dict[str, str]:
+    """Canonical joint -> joint name of ``skeleton``, from the naming convention that fits best.
+
+    A convention scores the joints it finds minus those it misses.  Raises :class:`Deep4DError` naming
+    ``source_name`` and the essential joints (:data:`ESSENTIAL_JOINTS`) that cannot be found.
+    """
+    names = _lookup(skeleton)
+    best, best_key, best_score = {}, None, None
+    for key, conv in JOINT_MAPS.items():
+        found = {}
+        for c, alts in conv.items():
+            hit = next((names[_normal(a)] for a in alts if _normal(a) in names), None)
+            if hit is not None:
+                found[c] = hit
+        score = 2 * len(found) - len(conv)
+        if best_score is None or score > best_score:
+            best, best_key, best_score = found, key, score
+    missing = [c for c in ESSENTIAL_JOINTS if c not in best]
+    if missing:
+        raise Deep4DError(f"{source_name}: cannot retarget, no joint found for {', '.join(missing)} "
+                          f"(closest naming: {best_key}; its joints include "
+                          f"{', '.join(skeleton.names[:6])}{' ...' if skeleton.num_joints > 6 else ''})")
+    return best
+
+
+def _resolve_map(skeleton: Skeleton, joint_map: dict, source_name: str) -> dict[str, str]:
+    """Check a caller's canonical -> joint name map against the skeleton (exact names, else as matched)."""
+    names = _lookup(skeleton)
+    out, unknown = {}, []
+    for c, n in joint_map.items():
+        if c not in _PARENT_NAMES:
+            raise Deep4DError(f"joint map: {c!r} is not a canonical joint ({', '.join(CANONICAL_JOINTS)})")
+        if n in skeleton.names:
+            out[c] = n
+        elif _normal(n) in names:
+            out[c] = names[_normal(n)]
+        else:
+            unknown.append(f"{c} -> {n}")
+    if unknown:
+        raise Deep4DError(f"{source_name}: the joint map names joints it does not have: {', '.join(unknown)}")
+    missing = [c for c in ESSENTIAL_JOINTS if c not in out]
+    if missing:
+        raise Deep4DError(f"{source_name}: the joint map lacks {', '.join(missing)}")
+    return out
+
+
+def leg_length(positions: dict[str, np.ndarray]) -> float:
+    """Mean over both sides of thigh + shin length, from canonical joint positions ((3,) or (T, 3))."""
+    total = []
+    for side in ("Left", "Right"):
+        up, knee, ankle = (np.asarray(positions[side + n]) for n in ("UpLeg", "Leg", "Foot"))
+        total.append(np.linalg.norm(knee - up, axis=-1) + np.linalg.norm(ankle - knee, axis=-1))
+    return float(np.median(np.mean(total, axis=0)))
+
+
+def _next_in(c: str, present) -> str | None:
+    """The first canonical joint below ``c`` along bone directions that is in ``present``."""
+    k = _NEXT.get(c)
+    while k is not None and k not in present:
+        k = _NEXT.get(k)
+    return k
+
+
+def _frame(primary: np.ndarray, across: np.ndarray):
+    """Orthonormal frames (..., 3, 3), columns: primary, ``across`` made orthogonal to it, their cross."""
+    e1 = primary / np.maximum(np.linalg.norm(primary, axis=-1, keepdims=True), 1e-12)
+    a = across - np.sum(across * e1, axis=-1, keepdims=True) * e1
+    n = np.linalg.norm(a, axis=-1)
+    e2 = a / np.maximum(n, 1e-12)[..., None]
+    return np.stack([e1, e2, np.cross(e1, e2)], axis=-1), n
+
+
+def _lca(skeleton: Skeleton, a: int, b: int) -> int:
+    up = set()
+    while a >= 0:
+        up.add(a)
+        a = skeleton.parents[a]
+    while b >= 0 and b not in up:
+        b = skeleton.parents[b]
+    return b
+
+
+def _continuous(q: np.ndarray) -> np.ndarray:
+    """Flip quaternion signs along axis 0 so consecutive frames stay in the same hemisphere."""
+    if len(q) < 2:
+        return q
+    d = np.sum(q[1:] * q[:-1], axis=-1)
+    s = np.cumprod(np.where(d < 0.0, -1.0, 1.0), axis=0)
+    out = q.copy()
+    out[1:] *= s[..., None]
+    return out
+
+
+def retarget_motion(target_skeleton: Skeleton, source_skeleton: Skeleton, source_motion: Motion,
+                    joint_map: dict | None = None, *, source_name: str = "source skeleton") -> Motion:
+    """Drive ``target_skeleton`` with ``source_motion``; a Motion with the source's frames and fps.
+
+    ``joint_map`` is canonical joint -> source joint name, detected with :func:`detect_joint_map` when None;
+    the target's own joints are found the same way (its names are normally the canonical ones).
+    """
+    smap = (detect_joint_map(source_skeleton, source_name=source_name) if joint_map is None
+            else _resolve_map(source_skeleton, joint_map, source_name))
+    tmap = detect_joint_map(target_skeleton, source_name="target skeleton")
+    t_index = {c: target_skeleton.index(n) for c, n in tmap.items()}
+    t_canon = {j: c for c, j in t_index.items()}
+    rest = target_skeleton.rest_positions()
+    R = {c: rest[j] for c, j in t_index.items()}
+
+    T = source_motion.num_frames
+    Jt = target_skeleton.num_joints
+    if T == 0:
+        return Motion(np.zeros((0, 3)), np.zeros((0, Jt, 4)), source_motion.fps)
+    P, W = forward_kinematics(source_skeleton, source_motion)
+    s_index = {c: source_skeleton.index(n) for c, n in smap.items()}
+
+    # Source position of every canonical joint we can place.
+    S = {c: P[:, j] for c, j in s_index.items()}
+    for c in CANONICAL_JOINTS:
+        if c in S:
+            continue
+        above = [c]
+        a = _PARENT_NAMES[c]
+        while a not in S:                      # Hips is always mapped, so this stops
+            above.append(a)
+            a = _PARENT_NAMES[a]
+        below = []
+        d = _NEXT.get(c)
+        while d is not None and d not in s_index:
+            below.append(d)
+            d = _NEXT.get(d)
+        if d is not None:
+            chain = [a] + above[::-1] + below + [d]
+            if all(x in R for x in chain):
+                seg = [np.linalg.norm(R[y] - R[x]) for x, y in zip(chain[:-1], chain[1:])]
+            else:
+                seg = [1.0] * (len(chain) - 1)
+            cum = np.concatenate([[0.0], np.cumsum(seg)])
+            f = cum[chain.index(c)] / cum[-1] if cum[-1] > 0 else 0.5
+            S[c] = (1.0 - f) * S[a] + f * S[d]
+            continue
+        p = _PARENT_NAMES[c]
+        end = source_skeleton.end_sites.get(s_index[p]) if p in s_index and _NEXT.get(p) == c else None
+        if end is not None and np.linalg.norm(end) > 1e-9:
+            S[c] = P[:, s_index[p]] + quat.rotate(W[:, s_index[p]], np.asarray(end, dtype=np.float64))
+
+    # Frames for the pelvis and the chest: the joints where the legs and the arms branch.
+    frames = {}
+    for joint_pair in (("LeftUpLeg", "RightUpLeg"), ("LeftArm", "RightArm")):
+        lca = _lca(target_skeleton, t_index[joint_pair[0]], t_index[joint_pair[1]])
+        c = t_canon.get(lca)
+        if c is not None and c in S:
+            frames[c] = joint_pair
+
+    scale = leg_length(R) / max(leg_length(S), 1e-12)
+
+    world = np.empty((T, Jt, 4))
+    local = quat.identity((T, Jt))
+    for j, p in enumerate(target_skeleton.parents):
+        wp = quat.identity((T,)) if p < 0 else world[:, p]
+        wj = wp
+        c = t_canon.get(j)
+        k = None if c is None else _next_in(c, R)
+        if c is not None and c in S and k is not None and k in S:
+            d_src = S[k] - S[c]
+            arc = quat.multiply(quat.between(quat.rotate(wp, R[k] - R[c]), d_src), wp)
+            wj = arc
+            if c in frames:
+                left, right = frames[c]
+                f_src, n_src = _frame(d_src, S[left] - S[right])
+                f_tgt, n_tgt = _frame(R[k] - R[c], R[left] - R[right])
+                q = quat.from_matrix(f_src @ np.swapaxes(f_tgt, -1, -2))
+                ok = (n_src > 1e-6 * np.linalg.norm(S[left] - S[right], axis=-1)) & (n_tgt > 1e-9)
+                wj = np.where(ok[:, None], q, arc)
+        world[:, j] = wj
+        local[:, j] = quat.multiply(quat.conjugate(wp), wj)
+
+    # Root: the pelvis follows the source's, scaled.  Rigs put their hips joint at different heights relative
+    # to the hip joints proper (DAZ and Reallusion below the thighs, Mixamo above), so the point that is
+    # carried over is the midpoint of the two thigh joints; joints above the target hips keep their offsets.
+    hips = t_index["Hips"]
+    mid_src = 0.5 * (S["LeftUpLeg"] + S["RightUpLeg"])
+    mid_tgt = 0.5 * (R["LeftUpLeg"] + R["RightUpLeg"]) - R["Hips"]
+    hips_pos = scale * mid_src - quat.rotate(world[:, hips], mid_tgt)
+    root = hips
+    while target_skeleton.parents[root] >= 0:
+        root = target_skeleton.parents[root]
+    root_positions = hips_pos - (rest[hips] - rest[root])
+    return Motion(root_positions, _continuous(quat.normalize(local)), source_motion.fps)
