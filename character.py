@@ -124,3 +124,39 @@ def build_character(context, capture_dir: str, *, name: str | None = None) -> bp
     from . import handlers
     handlers.refresh_object(context.scene, obj)
     return obj
+
+
+def bake_model(obj, model_dir: str) -> str:
+    """Attach a trained model folder to a character and bake the latent code of every captured frame.
+
+    Everything is read and checked before the object is touched, so a failure leaves the previous bake
+    (and model) as they were.  Returns a one-line description of the model.
+    """
+    from .deep4d_addon import modelfile
+    from . import handlers
+    model = modelfile.ModelFolder.open(model_dir)
+    s = obj.deep4d
+    cap_path = resolve_path(s.capture_dir)
+    if os.path.isfile(os.path.join(cap_path, "capture.json")):
+        model.check_capture(Capture.open(cap_path))
+    if model.num_vertices != len(obj.data.vertices):
+        raise Deep4DError(f"{model_dir}: model trained on {model.num_vertices:,} vertices, "
+                          f"{obj.name} has {len(obj.data.vertices):,}")
+    names = [q.name for q in s.sequences]
+    baked = {}
+    for name in model.sequence_names:
+        mu, pos, rot = model.latents(name)
+        baked[name] = (np.ascontiguousarray(mu, np.float32), np.ascontiguousarray(pos, np.float32),
+                       np.ascontiguousarray(rot, np.float32))
+    missing = [n for n in names if n not in baked]
+    if missing:
+        raise Deep4DError(f"{model_dir}: no latents for sequence(s) {', '.join(missing)} of {obj.name}")
+    dim = int(next(iter(baked.values()))[0].shape[1])
+    obj[handlers.LATENTS] = {n: b[0].ravel() for n, b in baked.items()}
+    obj[handlers.ROOT_POSITION] = {n: b[1].ravel() for n, b in baked.items()}
+    obj[handlers.ROOT_ROTATION] = {n: b[2].ravel() for n, b in baked.items()}
+    obj[handlers.LATENT_DIM] = dim
+    s.model_dir = store_path(model_dir)
+    s.model_info = model.describe()
+    s.bake_version += 1
+    return s.model_info

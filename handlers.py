@@ -13,6 +13,7 @@ import os
 import bpy
 import numpy as np
 from bpy.app.handlers import persistent
+from mathutils import Matrix, Quaternion
 
 from .deep4d_addon import imageio
 from .deep4d_addon.capture import Capture
@@ -20,24 +21,56 @@ from .deep4d_addon.errors import Deep4DError
 
 
 class Player:
-    """Per-object playback state: the open capture, reusable buffers, what was written last."""
+    """Per-object playback state: open capture and model, baked latents as arrays, reusable buffers."""
 
     def __init__(self):
         self.capture = None
         self.capture_path = None
+        self.model = None
+        self.decoder = None
+        self.model_path = None
+        self.baked = None
+        self.baked_key = None
         self.vert_buf = None
         self.pix_buf = None
         self.last_key = None
+        self.last_texture_key = None
 
+    # -- sources -----------------------------------------------------------------------------------
     def open_capture(self, path: str) -> Capture:
         if self.capture is None or self.capture_path != path:
+            if not os.path.isfile(os.path.join(path, "capture.json")):
+                raise Deep4DError(f"capture folder not found: {path or '(none)'}")
             self.capture = Capture.open(path)
             self.capture_path = path
-            self.last_key = None
+            self.last_key = self.last_texture_key = None
         return self.capture
 
+    def open_decoder(self, path: str):
+        if self.decoder is None or self.model_path != path:
+            from .deep4d_addon import decoding, modelfile
+            if not os.path.isfile(os.path.join(path, "model.json")):
+                raise Deep4DError(f"model folder not found: {path or '(none)'}")
+            self.model = modelfile.ModelFolder.open(path)
+            self.decoder = decoding.ShapeDecoder(self.model)
+            self.model_path = path
+            self.last_key = None
+        return self.decoder
+
+    def baked_latents(self, obj):
+        """{sequence: (mu (T, D), root_position (T, 3), root_rotation (T, 4))} from the object's properties."""
+        key = (obj.session_uid, obj.deep4d.bake_version)
+        if self.baked is None or self.baked_key != key:
+            self.baked = read_baked(obj)
+            self.baked_key = key
+            self.last_key = None
+        return self.baked
+
     def frame_source(self, scene, obj):
-        """(sequence, frame index) shown at the scene's current frame, held at the ends."""
+        """(sequence, frame index) shown at the scene's current frame, held at the ends.
+
+        This is the one place that says what a frame shows; motion-graph and mocap tracks will answer here.
+        """
         s = obj.deep4d
         seq = next((q for q in s.sequences if q.name == s.sequence), None)
         if seq is None:
@@ -45,32 +78,67 @@ class Player:
         k = scene.frame_current - s.frame_start
         return seq.name, int(min(max(k, 0), seq.frames - 1))
 
+    # -- writing -----------------------------------------------------------------------------------
+    def _vertex_buffer(self, n: int) -> np.ndarray:
+        if self.vert_buf is None or self.vert_buf.size != n * 3:
+            self.vert_buf = np.empty(n * 3, dtype=np.float32)
+        return self.vert_buf
+
     def apply(self, scene, obj) -> None:
         from .character import resolve_path
         s = obj.deep4d
-        path = resolve_path(s.capture_dir)
-        if not os.path.isfile(os.path.join(path, "capture.json")):
-            raise Deep4DError(f"capture folder not found: {path or '(none)'}")
-        cap = self.open_capture(path)
         name, k = self.frame_source(scene, obj)
-        key = (path, name, k, obj.data.as_pointer(), s.texture.as_pointer() if s.texture else 0)
-        if key == self.last_key:
-            return
         mesh = obj.data
-        verts = cap.vertices(name)
-        if verts.shape[1] != len(mesh.vertices):
-            raise Deep4DError(f"{path}: {verts.shape[1]} vertices per frame, the object's mesh has "
-                              f"{len(mesh.vertices)}")
-        if self.vert_buf is None or self.vert_buf.size != verts.shape[1] * 3:
-            self.vert_buf = np.empty(verts.shape[1] * 3, dtype=np.float32)
-        self.vert_buf[:] = verts[k].reshape(-1)
-        mesh.vertices.foreach_set("co", self.vert_buf)
-        mesh.update()
-        image = s.texture
-        if image is not None and cap.has_textures:
-            pixels = imageio.read_png(cap.texture_path(name, k))
-            self.write_image(image, pixels)
-        self.last_key = key
+        if s.playback == 'MODEL':
+            decoder = self.open_decoder(resolve_path(s.model_dir))
+            baked = self.baked_latents(obj)
+            if name not in baked:
+                raise Deep4DError(f"no baked latents for sequence {name!r}; load the model again")
+            mu, root_pos, root_rot = baked[name]
+            key = ('MODEL', self.model_path, name, k, mesh.as_pointer(), self.baked_key)
+            if key != self.last_key:
+                if decoder.num_vertices != len(mesh.vertices):
+                    raise Deep4DError(f"the model decodes {decoder.num_vertices} vertices, the object's mesh has "
+                                      f"{len(mesh.vertices)}")
+                buf = self._vertex_buffer(len(mesh.vertices))
+                decoder.decode(mu[k], out=buf.reshape(-1, 3))
+                mesh.vertices.foreach_set("co", buf)
+                mesh.update()
+                obj.matrix_basis = root_matrix(root_pos[k], root_rot[k])
+                self.last_key = key
+        else:
+            cap = self.open_capture(resolve_path(s.capture_dir))
+            key = ('CAPTURE', self.capture_path, name, k, mesh.as_pointer())
+            if key != self.last_key:
+                verts = cap.vertices(name)
+                if verts.shape[1] != len(mesh.vertices):
+                    raise Deep4DError(f"{self.capture_path}: {verts.shape[1]} vertices per frame, the object's "
+                                      f"mesh has {len(mesh.vertices)}")
+                buf = self._vertex_buffer(verts.shape[1])
+                buf[:] = verts[k].reshape(-1)
+                mesh.vertices.foreach_set("co", buf)
+                mesh.update()
+                obj.matrix_basis = IDENTITY
+                self.last_key = key
+        self.apply_texture(obj, name, k)
+
+    def apply_texture(self, obj, name: str, k: int) -> None:
+        """The captured texture of the frame (until an appearance model decodes it), when the capture is here."""
+        from .character import resolve_path
+        image = obj.deep4d.texture
+        if image is None:
+            return
+        try:
+            cap = self.open_capture(resolve_path(obj.deep4d.capture_dir))
+        except Deep4DError:
+            if obj.deep4d.playback == 'MODEL':
+                return          # a model plays without its capture; the texture keeps its last frame
+            raise
+        key = (self.capture_path, name, k, image.as_pointer())
+        if not cap.has_textures or key == self.last_texture_key:
+            return
+        self.write_image(image, imageio.read_png(cap.texture_path(name, k)))
+        self.last_texture_key = key
 
     def write_image(self, image, pixels: np.ndarray) -> None:
         """uint8 (H, W, 3), row 0 at the top, into a Blender Image (float RGBA, row 0 at the bottom)."""
@@ -84,6 +152,40 @@ class Player:
         np.multiply(pixels[::-1, :, :3], np.float32(1.0 / 255.0), out=view[:, :, :3], casting="unsafe")
         image.pixels.foreach_set(self.pix_buf)
         image.update()
+
+
+IDENTITY = Matrix.Identity(4)
+
+
+def root_matrix(position, rotation) -> Matrix:
+    """Object matrix of the character from the captured root (parent it to an empty to move it) (position, quaternion w, x, y, z)."""
+    m = Quaternion((float(rotation[0]), float(rotation[1]), float(rotation[2]), float(rotation[3]))).to_matrix().to_4x4()
+    m.translation = (float(position[0]), float(position[1]), float(position[2]))
+    return m
+
+
+# Baked model state on the character, as plain ID properties so a saved .blend describes itself:
+#   obj["deep4d_latents"][seq]        float32 array, T x latent_dim (row-major)
+#   obj["deep4d_root_position"][seq]  float32 array, T x 3
+#   obj["deep4d_root_rotation"][seq]  float32 array, T x 4 (w, x, y, z)
+#   obj["deep4d_latent_dim"]          int
+LATENTS, ROOT_POSITION, ROOT_ROTATION, LATENT_DIM = (
+    "deep4d_latents", "deep4d_root_position", "deep4d_root_rotation", "deep4d_latent_dim")
+
+
+def read_baked(obj) -> dict:
+    if LATENTS not in obj:
+        raise Deep4DError("no latents baked on this character; train or load a model")
+    dim = int(obj.get(LATENT_DIM, 128))
+    out = {}
+    for seq in obj[LATENTS].keys():
+        mu = np.array(obj[LATENTS][seq], dtype=np.float32).reshape(-1, dim)
+        pos = np.array(obj[ROOT_POSITION][seq], dtype=np.float32).reshape(-1, 3)
+        rot = np.array(obj[ROOT_ROTATION][seq], dtype=np.float32).reshape(-1, 4)
+        if not (len(mu) == len(pos) == len(rot)):
+            raise Deep4DError(f"baked latents of {seq!r} are inconsistent; load the model again")
+        out[seq] = (mu, pos, rot)
+    return out
 
 
 _players: dict[int, Player] = {}

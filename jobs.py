@@ -15,6 +15,7 @@ import queue
 import subprocess
 import sys
 import threading
+import time
 
 import bpy
 
@@ -37,6 +38,8 @@ class Job:
         self.progress = 0.0
         self.message = ""
         self._open_streams = 2
+        self.last_event = None
+        self._cancel_time = None
 
     def command(self) -> list[str]:
         return [self.python, "-m", "deep4d_addon", *self.argv, "--json-progress"]
@@ -67,17 +70,31 @@ class Job:
         except ValueError:
             self.tail.append(line)
             return
-        if event.get("event") == "progress":
+        kind = event.get("event")
+        self.last_event = event
+        if kind == "progress":
             total = event.get("total") or 0
             self.progress = event["done"] / total if total else 0.0
             self.message = f"{event.get('stage', '')} {event['done']}/{total}" if total else event.get("stage", "")
-        elif event.get("event") == "result":
+        elif kind == "epoch":
+            epochs = event.get("epochs") or 0
+            self.progress = event["epoch"] / epochs if epochs else 0.0
+            msg = f"epoch {event['epoch']}/{epochs}"
+            if event.get("val_rmse") is not None:
+                msg += f", validation {1000 * float(event['val_rmse']):.1f} mm"
+            if event.get("eta_s") is not None:
+                msg += f", {float(event['eta_s']):.0f} s left"
+            self.message = msg
+        elif kind == "result":
             self.result = {k: v for k, v in event.items() if k != "event"}
 
     def poll(self) -> bool:
         """Handle what the child printed; True while it is still running."""
         self._drain(block=False)
         if self.proc.poll() is None:
+            # A cancelled child gets time to save its checkpoint, then is killed.
+            if self._cancel_time is not None and time.monotonic() - self._cancel_time > 60:
+                self.proc.kill()
             return True
         self._drain(block=True)   # what the readers still hold after the exit
         self._finish()
@@ -108,13 +125,11 @@ class Job:
                 print(f"Deep4D: {self.label}: last output of the child process:\n" + "\n".join(last))
 
     def cancel(self) -> None:
+        """Ask the child to stop (SIGTERM: it saves what it has and exits); :meth:`poll` sees it end."""
         if self.proc is not None and self.proc.poll() is None:
             self.cancelled = True
+            self._cancel_time = time.monotonic()
             self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
 
 
 _current: Job | None = None

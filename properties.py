@@ -34,9 +34,17 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
     num_vertices: bpy.props.IntProperty(name="Vertices", min=0)
     playback: bpy.props.EnumProperty(
         name="Playback", description="Where the shape of each frame comes from",
-        items=[('CAPTURE', "Captured Frames", "Play the captured meshes and textures of a sequence"),
+        items=[('MODEL', "Decoded Sequence",
+                "Decode each frame of a captured sequence from its baked latent code with the model"),
+               ('CAPTURE', "Captured Frames", "Play the captured meshes and textures of a sequence as they are"),
                ('NONE', "Off", "Keep the current mesh")],
         default='CAPTURE', update=_tag_redraw)
+    model_dir: bpy.props.StringProperty(
+        name="Model", description="Trained model folder (relative to the .blend when saved)",
+        subtype='DIR_PATH', options=PATH_OPTIONS)
+    model_info: bpy.props.StringProperty(name="Model Info", description="What the attached model is")
+    bake_version: bpy.props.IntProperty(
+        name="Bake Version", description="Changes whenever latents are baked, so playback reloads them", min=0)
     sequence: bpy.props.StringProperty(
         name="Sequence", description="Captured sequence to play", search=_sequence_search,
         update=_tag_redraw)

@@ -1,9 +1,9 @@
 """Operators: gather settings, call the engine, report errors.  One ``classes`` tuple for the package."""
 import bpy
 
-from . import import_ops, job_ops
+from . import import_ops, job_ops, model_ops
 
-classes = (*import_ops.classes, *job_ops.classes)
+classes = (*import_ops.classes, *model_ops.classes, *job_ops.classes)
 
 
 def register():

@@ -49,11 +49,22 @@ class DEEP4D_PT_character(bpy.types.Panel):
         layout.label(text=f"{len(s.sequences)} sequence(s), {sum(q.frames for q in s.sequences)} frames, "
                           f"{s.num_vertices} vertices")
         layout.prop(s, "playback")
-        if s.playback == 'CAPTURE':
+        if s.playback != 'NONE':
             layout.prop(s, "sequence")
             layout.prop(s, "frame_start")
         if s.status:
             layout.label(text=s.status, icon='ERROR')
+
+        box = layout.box()
+        box.label(text="Model", icon='NETWORK_DRIVE')
+        if s.model_dir:
+            box.prop(s, "model_dir", text="")
+            box.label(text=s.model_info)
+        else:
+            box.label(text="No model yet: train one or load a model folder")
+        row = box.row(align=True)
+        row.operator("deep4d.train", icon='PLAY')
+        row.operator("deep4d.load_model", icon='FILE_FOLDER')
 
 
 classes = (DEEP4D_PT_main, DEEP4D_PT_character)

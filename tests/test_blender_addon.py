@@ -41,7 +41,8 @@ def _mesh_co(obj):
 
 def test_operators_panels_and_preferences_register(blender):
     import bpy
-    for op in ("import_capture", "import_mesh_folder", "import_scene_sequence", "synthesize_capture", "cancel_job"):
+    for op in ("import_capture", "import_mesh_folder", "import_scene_sequence", "synthesize_capture", "cancel_job",
+               "train", "load_model", "play_sequence"):
         assert hasattr(bpy.ops.deep4d, op), op
         assert bpy.ops.deep4d.__getattr__(op).idname() == f"DEEP4D_OT_{op}"
     assert hasattr(bpy.types, "DEEP4D_PT_main") and bpy.types.DEEP4D_PT_main.bl_category == "Deep4D"

@@ -142,6 +142,42 @@ def test_blender_obj_export_sequence_imports_with_textures_and_bvh(blender, tmp_
     assert np.allclose(np.sort(np.unique(cap.uv.reshape(-1, 2).round(4), axis=0), axis=0),
                        np.sort(np.unique(blender_uv.round(4), axis=0), axis=0))
 
+    # The capture-folder importer: copy it, load it as the character, compare with Blender's own frames.
+    r = cli("import", tmp_path / "cap", tmp_path / "copy")
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(Capture.open(tmp_path / "copy").vertices("walk"), verts)
+    assert bpy.ops.deep4d.import_capture(directory=str(tmp_path / "copy")) == {'FINISHED'}
+    char = bpy.context.active_object
+    char.deep4d.frame_start = 1
+    bpy.context.scene.frame_set(3)
+    np.testing.assert_allclose(_evaluated_world_vertices(bpy, char), expected[2], atol=1e-4)
+
+    # The scene-object importer on Blender's own OBJ files: import them back, stack them as shape keys of one
+    # object keyed one per frame (a mesh sequence as Alembic/Mesh Cache would give), capture that.
+    frames = []
+    for f in range(1, T + 1):
+        bpy.ops.wm.obj_import(filepath=str(src / f"walk_{f:04d}.obj"), forward_axis='NEGATIVE_Z', up_axis='Y')
+        frames.append(bpy.context.selected_objects[0])
+    base = frames[0]
+    base.shape_key_add(name="Basis")
+    for i, o in enumerate(frames[1:], start=2):
+        key = base.shape_key_add(name=f"f{i}")
+        co = np.empty(len(o.data.vertices) * 3, np.float32)
+        o.data.vertices.foreach_get("co", co)
+        key.data.foreach_set("co", co)
+        for f in range(1, T + 1):
+            key.value = 1.0 if f == i else 0.0
+            key.keyframe_insert("value", frame=f)
+    for o in frames[1:]:
+        bpy.data.objects.remove(o)
+    bpy.context.view_layer.objects.active = base
+    r = bpy.ops.deep4d.import_scene_sequence(capture_dir=str(tmp_path / "from_scene"), sequence_name="walk",
+                                             texture_dir=str(texdir), frame_start=1, frame_end=T, load=False)
+    assert r == {'FINISHED'}
+    sc = Capture.open(tmp_path / "from_scene")
+    for t in range(T):
+        np.testing.assert_allclose(sc.vertices("walk")[t], expected[t], atol=1e-4)
+
     # --append a second sequence (a PLY export of the same object, if this Blender has the PLY exporter).
     if hasattr(bpy.ops.wm, "ply_export"):
         src2 = tmp_path / "run_plys"

@@ -1,0 +1,165 @@
+"""Model operators: train (child process), attach a trained model folder, choose what plays."""
+from __future__ import annotations
+
+import os
+
+import bpy
+
+from .. import character, jobs
+from ..deep4d_addon.errors import Deep4DError
+from ..preferences import training_python
+
+
+def _fail(op, message: str):
+    op.report({'ERROR'}, message)
+    return {'CANCELLED'}
+
+
+def _active_character(context):
+    obj = context.active_object
+    return obj if obj is not None and obj.type == 'MESH' and obj.deep4d.is_character else None
+
+
+_PRESETS = [('tiny', "Tiny", "A few epochs, small networks: seconds (tests)"),
+            ('demo', "Demo", "The default for captures of a few hundred frames (minutes on a CPU)"),
+            ('full', "Full", "Paper-scale captures; use a GPU")]
+
+
+class DEEP4D_OT_train(bpy.types.Operator):
+    """Train the active character's model in a separate Python process with PyTorch, then load it"""
+    bl_idname = "deep4d.train"
+    bl_label = "Train"
+
+    model_dir: bpy.props.StringProperty(
+        name="Model Folder", subtype='DIR_PATH',
+        description="Where the trained model is written (empty: beside the capture, named <capture>_model)")
+    preset: bpy.props.EnumProperty(name="Preset", items=_PRESETS, default='demo')
+    device: bpy.props.EnumProperty(name="Device", default='auto', items=[
+        ('auto', "Automatic", "A CUDA GPU when the training Python has one, else the CPU"),
+        ('cpu', "CPU", "Train on the CPU"), ('cuda', "CUDA", "Train on a CUDA GPU")])
+    resume: bpy.props.BoolProperty(name="Resume", description="Continue from the last checkpoint in the folder")
+
+    @classmethod
+    def poll(cls, context):
+        return _active_character(context) is not None and jobs.current() is None
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_props_dialog(self)
+
+    def execute(self, context):
+        obj = _active_character(context)
+        if obj is None:
+            return _fail(self, "Select a Deep4D character")
+        capture = character.resolve_path(obj.deep4d.capture_dir)
+        if not os.path.isfile(os.path.join(capture, "capture.json")):
+            return _fail(self, f"{obj.name}: capture folder not found: {capture}")
+        python = training_python(context)
+        if not python:
+            return _fail(self, "No training Python with PyTorch: set one in Preferences > Add-ons > Deep4D")
+        model_dir = bpy.path.abspath(self.model_dir) if self.model_dir else os.path.normpath(capture) + "_model"
+        argv = ["train", capture, model_dir, "--preset", self.preset, "--device", self.device]
+        if self.resume:
+            argv.append("--resume")
+        obj_name = obj.name
+
+        def on_done(job):
+            if job.error:
+                print(f"Deep4D: {job.error}")
+                return
+            target = bpy.data.objects.get(obj_name)
+            if target is None:
+                job.error = f"Train: {obj_name} was deleted while training; the model is in {model_dir}"
+                return
+            try:
+                info = character.bake_model(target, model_dir)
+                target.deep4d.playback = 'MODEL'
+            except Deep4DError as e:
+                job.error = f"Train: {e}"
+                print(f"Deep4D: {job.error}")
+                return
+            print(f"Deep4D: {obj_name}: {info}")
+
+        job = jobs.Job("Train", argv, python=python, on_done=on_done, scene=context.scene)
+        try:
+            if bpy.app.background:
+                jobs.run_blocking(job)
+                if job.error:
+                    return _fail(self, job.error)
+                self.report({'INFO'}, f"Trained {model_dir}: {obj.deep4d.model_info}")
+                return {'FINISHED'}
+            jobs.start(job)
+        except RuntimeError as e:
+            return _fail(self, str(e))
+        self.report({'INFO'}, "Training started; progress is in the Deep4D panel")
+        return {'FINISHED'}
+
+
+class DEEP4D_OT_load_model(bpy.types.Operator):
+    """Attach a trained model folder to the active character and bake the latent code of every frame"""
+    bl_idname = "deep4d.load_model"
+    bl_label = "Load Model"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    directory: bpy.props.StringProperty(name="Model Folder", subtype='DIR_PATH',
+                                        description="Folder holding model.json")
+    filter_folder: bpy.props.BoolProperty(default=True, options={'HIDDEN'})
+
+    @classmethod
+    def poll(cls, context):
+        return _active_character(context) is not None
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {'RUNNING_MODAL'}
+
+    def execute(self, context):
+        obj = _active_character(context)
+        if obj is None:
+            return _fail(self, "Select a Deep4D character")
+        if not self.directory:
+            return _fail(self, "Choose a model folder")
+        try:
+            info = character.bake_model(obj, bpy.path.abspath(self.directory))
+        except Deep4DError as e:
+            return _fail(self, str(e))
+        obj.deep4d.playback = 'MODEL'
+        from .. import handlers
+        handlers.refresh_object(context.scene, obj)
+        self.report({'INFO'}, f"{obj.name}: {info}")
+        return {'FINISHED'}
+
+
+class DEEP4D_OT_play_sequence(bpy.types.Operator):
+    """Play a captured sequence on the active character from a scene frame (decoded by the model when one is
+    attached): scene frame F + k shows captured frame k"""
+    bl_idname = "deep4d.play_sequence"
+    bl_label = "Play Sequence"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    sequence: bpy.props.StringProperty(name="Sequence", description="Name of a captured sequence")
+    frame_start: bpy.props.IntProperty(name="Start Frame", default=1,
+                                       description="Scene frame that shows the sequence's first frame")
+
+    @classmethod
+    def poll(cls, context):
+        return _active_character(context) is not None
+
+    def execute(self, context):
+        obj = _active_character(context)
+        if obj is None:
+            return _fail(self, "Select a Deep4D character")
+        s = obj.deep4d
+        names = [q.name for q in s.sequences]
+        if self.sequence not in names:
+            return _fail(self, f"{obj.name} has no sequence {self.sequence!r} (has {', '.join(names)})")
+        s.sequence = self.sequence
+        s.frame_start = self.frame_start
+        s.playback = 'MODEL' if "deep4d_latents" in obj and s.model_dir else 'CAPTURE'
+        from .. import handlers
+        handlers.refresh_object(context.scene, obj)
+        if s.status:
+            return _fail(self, s.status)
+        return {'FINISHED'}
+
+
+classes = (DEEP4D_OT_train, DEEP4D_OT_load_model, DEEP4D_OT_play_sequence)
