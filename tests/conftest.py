@@ -29,3 +29,22 @@ def blender(tmp_path_factory):
     pytest.importorskip("bpy")
     from _support import enable_addon_from_source
     yield enable_addon_from_source(tmp_path_factory.getbasetemp() / "addon")
+
+
+@pytest.fixture(scope="session")
+def tiny_capture(tmp_path_factory):
+    """The tiny synthetic capture (seed 0), made once per test session.  Treat it as read-only."""
+    from deep4d_addon import synth
+    out = tmp_path_factory.mktemp("shared_tiny") / "tiny"
+    synth.generate(out, "tiny", seed=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tiny_capture, tmp_path_factory):
+    """Pose2Shape trained on the tiny capture with the tiny preset's whole budget, once per session."""
+    pytest.importorskip("torch")
+    from deep4d_addon import training
+    out = tmp_path_factory.mktemp("shared_tiny_model") / "model"
+    training.train(tiny_capture, out, preset="tiny", emit=lambda e: None)
+    return out

@@ -1,0 +1,198 @@
+"""Running a trained model's ONNX parts with onnxruntime (no torch, no bpy): latent -> mesh, pose -> latent.
+
+    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.decoding import ShapeDecoder, to_world
+
+    model = ModelFolder.open("/data/model")
+    decoder = ShapeDecoder(model)                  # one onnxruntime session, 2 threads, sequential
+    mu, root_pos, root_rot = model.latents("walk")
+    local = decoder.decode(mu[k])                  # (V, 3) float32 in the root frame of frame k
+    world = to_world(local, root_pos[k], root_rot[k])   # or set the object's matrix from root_pos/root_rot
+
+``decode`` reuses its input and output buffers between calls (onnxruntime I/O binding): the returned array
+is that buffer, overwritten by the next call of the same batch size; pass ``out=`` (a C-contiguous float32
+array) to decode straight into memory of your own (e.g. the array handed to ``foreach_set``).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import quat
+from .errors import Deep4DError
+
+INTRA_OP_THREADS = 2
+
+
+def _load_ort():
+    try:
+        import onnxruntime as ort
+    except ImportError as e:  # pragma: no cover - the extension ships onnxruntime
+        raise Deep4DError(f"onnxruntime is not available ({e}); reinstall the Deep4D extension") from None
+    return ort
+
+
+def open_session(path, threads: int = INTRA_OP_THREADS):
+    """An onnxruntime CPU session for ``path``; a missing or corrupted file raises Deep4DError naming it."""
+    ort = _load_ort()
+    path = Path(path)
+    if not path.is_file():
+        raise Deep4DError(f"{path}: missing (the model folder is incomplete; train it again)")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads)
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3
+    try:
+        return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types (InvalidProtobuf, Fail, ...)
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise Deep4DError(f"{path}: corrupted or not a Deep4D ONNX model ({msg[:160]})") from None
+
+
+def _model_path(model, key: str) -> tuple[Path, object]:
+    from .modelfile import ModelFolder
+    if hasattr(model, "file"):          # a ModelFolder (or anything that names its files the same way)
+        return model.file(key), model
+    model = ModelFolder.open(model)
+    return model.file(key), model
+
+
+class _Bound:
+    """One onnxruntime session run through I/O binding on preallocated buffers, per batch size."""
+
+    def __init__(self, session, in_name: str, out_names: list, in_dim: int, out_shapes: list, path: Path):
+        self.session = session
+        self.in_name = in_name
+        self.out_names = out_names
+        self.in_dim = in_dim
+        self.out_shapes = out_shapes      # per output, the shape after the batch axis
+        self.path = path
+        self._cache = {}
+
+    def _slot(self, n: int):
+        slot = self._cache.get(n)
+        if slot is None:
+            inbuf = np.zeros((n, self.in_dim), dtype=np.float32)
+            outs = [np.empty((n,) + tuple(s), dtype=np.float32) for s in self.out_shapes]
+            binding = self.session.io_binding()
+            binding.bind_cpu_input(self.in_name, inbuf)
+            for name, buf in zip(self.out_names, outs):
+                binding.bind_output(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
+            slot = self._cache[n] = [inbuf, outs, binding]
+            if len(self._cache) > 8:   # keep a few batch sizes, not every one ever seen
+                self._cache.pop(next(iter(self._cache)))
+        return slot
+
+    def run(self, x: np.ndarray, out: np.ndarray | None = None) -> list:
+        n = x.shape[0]
+        inbuf, outs, binding = self._slot(n)
+        inbuf[...] = x
+        rebound = False
+        if out is not None:
+            expected = (n,) + tuple(self.out_shapes[0])
+            if out.dtype != np.float32 or not out.flags.c_contiguous or out.size != int(np.prod(expected)):
+                raise ValueError(f"out must be a C-contiguous float32 array of {int(np.prod(expected))} values")
+            binding.bind_output(self.out_names[0], "cpu", 0, np.float32, list(expected), out.ctypes.data)
+            rebound = True
+        try:
+            self.session.run_with_iobinding(binding)
+        except Exception as e:
+            raise Deep4DError(f"{self.path}: onnxruntime failed ({str(e).splitlines()[0][:160]})") from None
+        finally:
+            if rebound:
+                binding.bind_output(self.out_names[0], "cpu", 0, np.float32, list(outs[0].shape),
+                                    outs[0].ctypes.data)
+        if rebound:
+            return [out] + outs[1:]
+        return outs
+
+
+class ShapeDecoder:
+    """Latent code(s) -> root-frame vertices through ``shape_decoder.onnx`` (one session, created once)."""
+
+    def __init__(self, model, threads: int = INTRA_OP_THREADS):
+        path, self.model = _model_path(model, "decoder")
+        self.path = path
+        self.session = open_session(path, threads)
+        self.latent_dim = self.model.latent_dim
+        self.num_vertices = self.model.num_vertices
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        if len(inputs) != 1 or inputs[0].shape[-1] != self.latent_dim or outputs[0].shape[-2:] != [
+                self.num_vertices, 3]:
+            raise Deep4DError(f"{path}: takes {inputs[0].shape} and gives {outputs[0].shape}; model.json says "
+                              f"(N, {self.latent_dim}) -> (N, {self.num_vertices}, 3)")
+        self._run = _Bound(self.session, inputs[0].name, [outputs[0].name], self.latent_dim,
+                           [(self.num_vertices, 3)], path)
+
+    def decode(self, latent, out: np.ndarray | None = None) -> np.ndarray:
+        """(L,) -> (V, 3) or (N, L) -> (N, V, 3) float32, root frame.  See the module docstring on buffers."""
+        z = np.asarray(latent, dtype=np.float32)
+        single = z.ndim == 1
+        z2 = z.reshape(1, -1) if single else z
+        if z2.ndim != 2 or z2.shape[1] != self.latent_dim:
+            raise Deep4DError(f"{self.path}: latent has shape {z.shape}, expected ({self.latent_dim},) or "
+                              f"(N, {self.latent_dim})")
+        res = self._run.run(z2, out)[0]
+        if out is not None:
+            return out
+        return res[0] if single else res
+
+    def decode_world(self, latent, root_position, root_rotation, out: np.ndarray | None = None) -> np.ndarray:
+        local = self.decode(latent)
+        return to_world(local, root_position, root_rotation, out)
+
+
+class ShapeEncoder:
+    """Pose -> latent code through ``shape_encoder.onnx`` (the mocap path; also what eval uses)."""
+
+    def __init__(self, model, threads: int = INTRA_OP_THREADS):
+        path, self.model = _model_path(model, "encoder")
+        self.path = path
+        self.session = open_session(path, threads)
+        self.pose_input = self.model.pose_input
+        self.latent_dim = self.model.latent_dim
+        inputs = self.session.get_inputs()
+        outs = [o.name for o in self.session.get_outputs()]
+        if len(inputs) != 1 or inputs[0].shape[-1] != self.pose_input.dim or "mu" not in outs:
+            raise Deep4DError(f"{path}: takes {inputs[0].shape}; model.json says (N, {self.pose_input.dim}) "
+                              "pose features -> mu")
+        self.in_name = inputs[0].name
+        self._run = _Bound(self.session, self.in_name, ["mu", "logvar"], self.pose_input.dim,
+                           [(self.latent_dim,), (self.latent_dim,)], path)
+
+    def encode_features(self, features: np.ndarray, chunk: int = 1024) -> np.ndarray:
+        """Raw pose features (N, D) -> mu (N, L) float32 (a new array)."""
+        features = np.asarray(features, dtype=np.float32)
+        mu = np.empty((features.shape[0], self.latent_dim), dtype=np.float32)
+        for s in range(0, features.shape[0], chunk):
+            mu[s:s + chunk] = self._run.run(features[s:s + chunk])[0]
+        return mu
+
+    def encode_motion(self, joints, rotations=None):
+        """A motion (T, J, 3) world joints [+ (T, J, 4) rotations] -> (mu, root_position, root_rotation)."""
+        pos, rot = self.pose_input.roots(joints, rotations)
+        feats = self.pose_input.features(joints, rotations, roots=(pos, rot))
+        return self.encode_features(feats), pos.astype(np.float32), rot.astype(np.float32)
+
+
+def to_world(local_vertices, root_position, root_rotation, out: np.ndarray | None = None) -> np.ndarray:
+    """Root-frame vertices -> world: ``R(root_rotation) @ v + root_position``.
+
+    (V, 3) with (3,), (4,) for one frame, or (N, V, 3) with (N, 3), (N, 4).  ``out`` may be preallocated
+    (float32, same shape); it must not be ``local_vertices`` itself.
+    """
+    v = np.asarray(local_vertices)
+    R = quat.to_matrix(np.asarray(root_rotation, dtype=np.float64)).astype(np.float32)
+    t = np.asarray(root_position, dtype=np.float32)
+    if out is None:
+        out = np.empty(v.shape, dtype=np.float32)
+    if v.ndim == 2:
+        np.matmul(v, R.T, out=out)
+        out += t
+    else:
+        np.matmul(v, np.swapaxes(R, -1, -2), out=out)
+        out += t[:, None, :]
+    return out

@@ -1,0 +1,261 @@
+"""``python -m deep4d_addon eval MODEL_DIR CAPTURE --json``: how well a trained model reproduces a capture.
+
+numpy + onnxruntime only (what users get: the ONNX encoder and decoder, not torch).
+
+Every frame of every sequence is encoded from its captured pose by ``shape_encoder.onnx`` (``"latents":
+"encoded"``; for the model's own capture these equal the baked ``latents.npz`` mu, reported as
+``latent_check``), decoded by ``shape_decoder.onnx`` and placed in the world with the frame's root transform,
+then compared with the captured vertices.  Frames are grouped by the model's split (``train``, ``val``);
+sequences the model never saw (appended to the capture later) are reported under ``test``.
+
+Figures (metres; see :mod:`deep4d_addon.metrics`): ``mesh_rmse``, ``mesh_std`` (spread of the per-vertex
+Euclidean errors) and ``mesh_hausdorff`` (symmetric Hausdorff distance between the decoded and captured
+vertex sets, computed per frame and averaged over the frames).
+
+Baselines, fitted on the model's training frames of all sequences and evaluated on the same frames:
+
+* ``lbs``: linear blend skinning fitted by least squares (:func:`deep4d_addon.lbs.fit_lbs`, free weights
+  and rest positions per bone) from the world joint rotations and positions; only for captures with
+  rotations;
+* ``ridge``: ridge regression from the model's own pose input (the same features as the encoder) to the
+  root-frame vertices, the regularisation chosen by 5-fold cross-validation on the training frames; the
+  linear baseline for landmark captures;
+* ``mean``: the mean root-frame shape of the training frames, placed with each frame's root transform.
+
+Output keys: ``sequences.<name>.<split>.{mesh_rmse, mesh_std, mesh_hausdorff, frames}``,
+``overall.<split>.…``, ``baselines.<lbs|ridge|mean>.<split>.…`` and
+``baselines.<…>.sequences.<name>.<split>.…``; a baseline that cannot run has ``{"skipped": reason}``.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import metrics
+from .capture import Capture
+from .decoding import ShapeDecoder, ShapeEncoder, to_world
+from .errors import Deep4DError
+from .modelfile import ModelFolder, to_root_frame
+
+CHUNK = 64
+RIDGE_BIAS = 100.0      # the constant feature standing in for the intercept (its penalty becomes negligible)
+
+
+class _Collector:
+    """ErrorStats per sequence and split, plus the overall figures."""
+
+    def __init__(self, table):
+        self.table = table
+        self.per = {}
+
+    def add(self, seq: str, split: str, pred, truth) -> None:
+        key = (seq, split)
+        if key not in self.per:
+            self.per[key] = metrics.ErrorStats(self.table)
+        self.per[key].add(pred, truth)
+
+    def report(self) -> tuple[dict, dict]:
+        seqs, overall = {}, {}
+        for (seq, split), st in self.per.items():
+            seqs.setdefault(seq, {})[split] = st.result()
+            if split not in overall:
+                overall[split] = metrics.ErrorStats(self.table)
+            overall[split].merge(st)
+        return seqs, {k: v.result() for k, v in overall.items()}
+
+
+def frame_groups(model: ModelFolder, capture: Capture) -> dict:
+    """sequence -> {split: frame indices} from the model's split ("test" for sequences it never saw)."""
+    groups = {}
+    for s in capture.sequences:
+        sp = model.split.get(s.name)
+        if sp is None:
+            groups[s.name] = {"test": np.arange(s.frames)}
+            continue
+        g = {}
+        for key in ("train", "val"):
+            idx = np.asarray(sp.get(key, []), dtype=np.int64)
+            if len(idx) and int(idx.max()) >= s.frames:
+                raise Deep4DError(f"{capture.root}: sequence {s.name!r} has {s.frames} frames, the model was "
+                                  f"trained on more ({int(idx.max()) + 1})")
+            if len(idx):
+                g[key] = idx
+        groups[s.name] = g
+    return groups
+
+
+class RidgeCV:
+    """Ridge regression X -> Y with the penalty chosen by k-fold cross-validation, in closed form.
+
+    Each fold's validation error is computed from the Gram matrices alone, so trying many penalties costs
+    a few D x D x M products per fold however many frames there are.
+    """
+
+    def __init__(self, folds: int = 5, grid=None, seed: int = 0):
+        self.folds = folds
+        self.grid = np.logspace(-7, 1, 17) if grid is None else np.asarray(grid)
+        self.seed = seed
+
+    def fit(self, X: np.ndarray, Y: np.ndarray) -> "RidgeCV":
+        X = self._design(X)
+        Y = np.asarray(Y, dtype=np.float64)
+        N = len(X)
+        folds = min(self.folds, N)
+        fold_of = np.random.default_rng(self.seed).permutation(N) % max(folds, 1)
+        G = X.T @ X
+        H = X.T @ Y
+        scale = max(np.trace(G[:-1, :-1]) / max(G.shape[0] - 1, 1), 1e-30)   # the features', not the bias's
+        errs = np.zeros(len(self.grid))
+        if folds >= 2:
+            for f in range(folds):
+                m = fold_of == f
+                Gf, Hf = X[m].T @ X[m], X[m].T @ Y[m]
+                yy = float((Y[m] ** 2).sum())
+                evals, Q = np.linalg.eigh(G - Gf)
+                Z = Q.T @ (H - Hf)                       # (D, M)
+                A = Q.T @ Hf                             # (D, M)
+                M_ = Q.T @ Gf @ Q                        # (D, D)
+                S = Z @ Z.T                              # (D, D)
+                za = (Z * A).sum(axis=1)                 # (D,)
+                for i, lam in enumerate(self.grid):
+                    d = 1.0 / (np.maximum(evals, 0.0) + lam * scale)
+                    errs[i] += yy - 2.0 * float((d * za).sum()) + float((M_ * S * np.outer(d, d)).sum())
+            best = int(np.argmin(errs))
+        else:
+            best = len(self.grid) // 2
+        self.lam = float(self.grid[best])
+        self.W = np.linalg.solve(G + self.lam * scale * np.eye(G.shape[0]), H)
+        return self
+
+    @staticmethod
+    def _design(X):
+        X = np.asarray(X, dtype=np.float64)
+        return np.concatenate([X, np.full((len(X), 1), RIDGE_BIAS)], axis=1)
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        return (self._design(X) @ self.W).astype(np.float32)
+
+
+def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool = True, progress=None) -> dict:
+    t0 = time.monotonic()
+    progress = progress or (lambda *a: None)
+    model = ModelFolder.open(model_dir)
+    capture = Capture.open(capture_path)
+    model.check_capture(capture)
+    encoder = ShapeEncoder(model)
+    decoder = ShapeDecoder(model)
+    pose = model.pose_input
+    groups = frame_groups(model, capture)
+    V = capture.num_vertices
+    table = metrics.neighbour_table(np.asarray(capture.vertices(capture.sequences[0].name)[0])) if hausdorff \
+        else None
+
+    ours = _Collector(table)
+    per_seq = {}
+    latent_diff = 0.0
+    total = capture.total_frames
+    done = 0
+    for s in capture.sequences:
+        joints = np.asarray(capture.joints(s.name))
+        rots = capture.rotations(s.name)
+        rots = None if rots is None else np.asarray(rots)
+        pos, rot = pose.roots(joints, rots)
+        feats = pose.features(joints, rots, roots=(pos, rot))
+        mu = encoder.encode_features(feats)
+        if s.name in model.split:
+            baked, _, _ = model.latents(s.name)
+            if baked.shape == mu.shape:
+                latent_diff = max(latent_diff, float(np.abs(baked - mu).max()))
+        verts = capture.vertices(s.name)
+        per_seq[s.name] = (feats, pos.astype(np.float32), rot.astype(np.float32), rots, joints)
+        world = np.empty((CHUNK, V, 3), dtype=np.float32)
+        for split, idx in groups[s.name].items():
+            for c in range(0, len(idx), CHUNK):
+                sel = idx[c:c + CHUNK]
+                local = decoder.decode(mu[sel])
+                out = world[:len(sel)]
+                to_world(local, pos[sel], rot[sel], out)
+                ours.add(s.name, split, out, np.asarray(verts[sel]))
+                done += len(sel)
+                progress("eval", done, total)
+    seqs, overall = ours.report()
+    result = {
+        "model_dir": str(model.path), "capture": str(capture.root), "variant": model.variant,
+        "latents": "encoded", "latent_check": {"max_abs_diff_to_baked_mu": latent_diff},
+        "units": "m",
+        "definitions": {"mesh_rmse": "sqrt(mean over frames and vertices of squared Euclidean vertex error)",
+                        "mesh_std": "standard deviation of the per-vertex Euclidean errors",
+                        "mesh_hausdorff": "symmetric Hausdorff distance between decoded and captured vertex "
+                                          "sets per frame, mean over frames"},
+        "sequences": seqs, "overall": overall,
+    }
+    if baselines:
+        result["baselines"] = _baselines(model, capture, groups, per_seq, table, pose, progress)
+    result["seconds"] = round(time.monotonic() - t0, 2)
+    return result
+
+
+def _baselines(model, capture, groups, per_seq, table, pose, progress) -> dict:
+    train_frames = [(s.name, groups[s.name]["train"]) for s in capture.sequences if "train" in groups[s.name]]
+    out = {}
+    if not train_frames:
+        skipped = {"skipped": "the model's split has no training frames in this capture"}
+        return {"lbs": skipped, "ridge": skipped, "mean": skipped}
+
+    # Root-frame training meshes and features.
+    Xtr, Ytr = [], []
+    for name, idx in train_frames:
+        feats, pos, rot, _, _ = per_seq[name]
+        Xtr.append(pose.normalise(feats[idx]))
+        Ytr.append(to_root_frame(np.asarray(capture.vertices(name)[idx]), pos[idx], rot[idx]).reshape(len(idx), -1))
+    Xtr = np.concatenate(Xtr)
+    Ytr = np.concatenate(Ytr)
+    V = capture.num_vertices
+
+    def run(predict_local_or_world, world: bool) -> dict:
+        col = _Collector(table)
+        for s in capture.sequences:
+            feats, pos, rot, rots, joints = per_seq[s.name]
+            verts = capture.vertices(s.name)
+            for split, idx in groups[s.name].items():
+                for c in range(0, len(idx), CHUNK):
+                    sel = idx[c:c + CHUNK]
+                    pred = predict_local_or_world(s.name, sel)
+                    if not world:
+                        pred = to_world(pred.reshape(len(sel), V, 3), pos[sel], rot[sel])
+                    col.add(s.name, split, pred, np.asarray(verts[sel]))
+        seqs, overall = col.report()
+        return {**overall, "sequences": seqs}
+
+    # Mean shape.
+    mean_shape = Ytr.mean(axis=0).astype(np.float32)
+    out["mean"] = run(lambda name, sel: np.broadcast_to(mean_shape, (len(sel), mean_shape.size)), False)
+    progress("baselines", 1, 3)
+
+    # Ridge regression from the model's pose input.
+    ridge = RidgeCV().fit(Xtr, Ytr)
+    del Ytr
+    out["ridge"] = {**run(lambda name, sel: ridge.predict(pose.normalise(per_seq[name][0][sel])), False),
+                    "lambda_relative": ridge.lam, "input": "the model's pose features"}
+    progress("baselines", 2, 3)
+
+    # Linear blend skinning from world joint rotations and positions.
+    if any(per_seq[s.name][3] is None for s in capture.sequences):
+        out["lbs"] = {"skipped": "the capture has no joint rotations (landmark or position-only skeleton)"}
+    else:
+        try:
+            from . import lbs
+        except ImportError as e:
+            out["lbs"] = {"skipped": f"deep4d_addon.lbs unavailable ({e})"}
+        else:
+            rot_tr = np.concatenate([per_seq[n][3][idx] for n, idx in train_frames])
+            pos_tr = np.concatenate([per_seq[n][4][idx] for n, idx in train_frames])
+            v_tr = np.concatenate([np.asarray(capture.vertices(n)[idx]) for n, idx in train_frames])
+            fitted = lbs.fit_lbs(rot_tr, pos_tr, v_tr)
+            del v_tr
+            out["lbs"] = {**run(lambda name, sel: np.asarray(
+                fitted.predict(per_seq[name][3][sel], per_seq[name][4][sel]), dtype=np.float32), True),
+                "input": "world joint rotations and positions"}
+    progress("baselines", 3, 3)
+    return out

@@ -1,0 +1,388 @@
+"""The trained-model folder: its manifest, its latent store and the pose input it was trained on.
+
+numpy only (no torch, no onnxruntime, no bpy): Blender reads model folders with this module.
+
+Layout (schema version 1; readers ignore keys they don't know)::
+
+    MODEL_DIR/
+      model.json          manifest: {"format": "deep4d-model", "version": 1, "deep4d": "0.1.0", "torch": "2.13.0",
+                           "kind": "pose2shape", "variant": "deep4d+" | "paper",
+                           "capture": {"path", "checksum" (sha256 of the capture's files), "topology" (sha256 of
+                                       the faces), "vertices", "faces", "joints", "joint_names", "landmarks",
+                                       "fps", "sequences": [{"name", "frames"}]},
+                           "latent_dim": 128, "input": {pose input spec and normalisation, see PoseInput},
+                           "training": {preset, epochs, batch, lr, kl_weight, device, seconds, ...},
+                           "metrics": {"train_rmse", "val_rmse", "best_epoch", ...} (metres),
+                           "split": {"<sequence>": {"train": [frame indices], "val": [frame indices]}},
+                           "files": {"encoder": "shape_encoder.onnx", "decoder": "shape_decoder.onnx",
+                                     "latents": "latents.npz", "weights": "shape.pt",
+                                     "checkpoint": "checkpoint.pt"}}
+      shape_encoder.onnx  raw pose features (N, D) float32 -> "mu" (N, 128), "logvar" (N, 128)
+      shape_decoder.onnx  "latent" (N, 128) float32 -> "vertices" (N, V, 3), root-relative (see below)
+      latents.npz         per sequence: "<seq>.mu" (T, 128) float32, "<seq>.root_position" (T, 3) float32,
+                          "<seq>.root_rotation" (T, 4) float32 (w, x, y, z)
+      shape.pt            final torch weights (tensors and plain containers only; torch.load(weights_only=True))
+      checkpoint.pt       training state for ``train --resume``
+
+Root frame: the decoder outputs vertices in the root frame of the frame; world vertices are
+``R(root_rotation) @ v + root_position`` (:func:`deep4d_addon.decoding.to_world`).  For a skeleton the root
+position is the root joint's and the rotation is the heading (a rotation about Z) of the pelvis, taken from
+the vector between the thigh joints where those are found by name, else from the twist about Z of the root
+joint's world rotation, else none.  For a landmark capture the root is the landmarks' centroid, with no
+rotation.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from . import quat
+from .errors import Deep4DError
+
+FORMAT = "deep4d-model"
+VERSION = 1
+MODEL_JSON = "model.json"
+ENCODER_ONNX = "shape_encoder.onnx"
+DECODER_ONNX = "shape_decoder.onnx"
+LATENTS = "latents.npz"
+WEIGHTS = "shape.pt"
+CHECKPOINT = "checkpoint.pt"
+DEFAULT_FILES = {"encoder": ENCODER_ONNX, "decoder": DECODER_ONNX, "latents": LATENTS, "weights": WEIGHTS,
+                 "checkpoint": CHECKPOINT}
+
+
+# -- capture identity ----------------------------------------------------------------------------------
+
+def _hash_file(h, path: Path, chunk: int = 1 << 22) -> None:
+    h.update(path.name.encode())
+    h.update(str(path.stat().st_size).encode())
+    with open(path, "rb") as f:
+        while True:
+            block = f.read(chunk)
+            if not block:
+                break
+            h.update(block)
+
+
+def capture_checksum(capture) -> str:
+    """sha256 over capture.json, topology.npz and every sequence's vertices/joints/rotations files."""
+    h = hashlib.sha256()
+    root = Path(capture.root)
+    for name in ("capture.json", "topology.npz"):
+        _hash_file(h, root / name)
+    for s in capture.sequences:
+        for kind in ("vertices", "joints", "rotations"):
+            p = root / s.name / f"{kind}.npy"
+            if p.is_file():
+                h.update(s.name.encode())
+                _hash_file(h, p)
+    return h.hexdigest()
+
+
+def topology_digest(faces: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(faces, dtype=np.int32).tobytes()).hexdigest()
+
+
+# -- the pose input ------------------------------------------------------------------------------------
+
+_LEFT_HIP = {"leftupleg", "lefthip", "lhip", "hipl", "leftthigh", "lthigh", "thighl", "lupleg", "uplegl",
+             "leftfemur", "lfemur"}
+_RIGHT_HIP = {"rightupleg", "righthip", "rhip", "hipr", "rightthigh", "rthigh", "thighr", "rupleg", "uplegr",
+              "rightfemur", "rfemur"}
+
+
+def _norm_name(name: str) -> str:
+    n = "".join(c for c in name.lower() if c.isalnum())
+    for prefix in ("mixamorig", "bip01", "bip001", "def"):
+        if n.startswith(prefix) and len(n) > len(prefix):
+            n = n[len(prefix):]
+    return n
+
+
+def find_hip_joints(joint_names) -> tuple[int, int] | None:
+    """Indices of the left and right thigh joints, found by name (LeftUpLeg, l_hip, thigh_L, ...)."""
+    names = [_norm_name(n) for n in joint_names]
+    left = next((i for i, n in enumerate(names) if n in _LEFT_HIP), None)
+    right = next((i for i, n in enumerate(names) if n in _RIGHT_HIP), None)
+    if left is None or right is None or left == right:
+        return None
+    return left, right
+
+
+def root_spec_for(capture) -> dict:
+    """How the root frame is found for this capture (stored in the manifest's ``input.root``)."""
+    if not capture.has_skeleton:
+        return {"mode": "centroid"}
+    root = next(i for i, p in enumerate(capture.parents) if p < 0)
+    hips = find_hip_joints(capture.joint_names)
+    if hips is not None:
+        return {"mode": "hips", "joint": root, "left": hips[0], "right": hips[1]}
+    seq0 = capture.sequences[0].name
+    if capture.rotations(seq0) is not None:
+        return {"mode": "twist", "joint": root}
+    return {"mode": "joint", "joint": root}
+
+
+def _heading_from_angles(angle: np.ndarray) -> np.ndarray:
+    """Angles (T,) with NaN where unknown -> quaternions about Z, NaNs filled from the nearest known frame."""
+    a = np.array(angle, dtype=np.float64)
+    ok = np.isfinite(a)
+    if not ok.any():
+        a[:] = 0.0
+    elif not ok.all():
+        idx = np.arange(len(a))
+        known = idx[ok]
+        nearest = known[np.clip(np.searchsorted(known, idx), 0, len(known) - 1)]
+        prev = known[np.clip(np.searchsorted(known, idx) - 1, 0, len(known) - 1)]
+        pick = np.where(np.abs(prev - idx) <= np.abs(nearest - idx), prev, nearest)
+        a = a[pick]
+    q = np.zeros((len(a), 4))
+    q[:, 0] = np.cos(0.5 * a)
+    q[:, 3] = np.sin(0.5 * a)
+    return q
+
+
+def root_transforms(spec: dict, joints: np.ndarray, rotations=None) -> tuple[np.ndarray, np.ndarray]:
+    """Root position (T, 3) and root rotation (T, 4 w,x,y,z) per frame, float64."""
+    joints = np.asarray(joints, dtype=np.float64)
+    T = joints.shape[0]
+    mode = spec.get("mode")
+    if mode == "centroid":
+        return joints.mean(axis=1), quat.identity((T,))
+    j = int(spec.get("joint", 0))
+    pos = joints[:, j].copy()
+    if mode == "hips":
+        across = joints[:, int(spec["left"])] - joints[:, int(spec["right"])]
+        n = np.hypot(across[:, 0], across[:, 1])
+        angle = np.where(n > 1e-4 * np.maximum(np.linalg.norm(across, axis=1), 1e-12),
+                         np.arctan2(across[:, 1], across[:, 0]), np.nan)
+        return pos, _heading_from_angles(angle)
+    if mode == "twist":
+        if rotations is None:
+            raise Deep4DError("pose input: this model takes the root heading from joint rotations, which the "
+                              "motion lacks")
+        q = np.asarray(rotations, dtype=np.float64)[:, j]
+        n = np.hypot(q[:, 0], q[:, 3])
+        angle = np.where(n > 1e-6, 2.0 * np.arctan2(q[:, 3], np.where(n > 1e-6, q[:, 0], 1.0)), np.nan)
+        return pos, _heading_from_angles(angle)
+    if mode == "joint":
+        return pos, quat.identity((T,))
+    raise Deep4DError(f"pose input: unknown root mode {mode!r}")
+
+
+def to_root_frame(points: np.ndarray, root_position: np.ndarray, root_rotation: np.ndarray) -> np.ndarray:
+    """World points (T, N, 3) -> root frame: ``R^T (p - t)`` per frame (float32 out)."""
+    R = quat.to_matrix(root_rotation)  # (T, 3, 3)
+    out = np.empty(points.shape, dtype=np.float32)
+    for start in range(0, points.shape[0], 256):
+        sl = slice(start, start + 256)
+        d = np.asarray(points[sl], dtype=np.float32) - root_position[sl, None, :].astype(np.float32)
+        # (p - t) @ R  ==  (R^T (p - t))^T
+        np.matmul(d, R[sl].astype(np.float32), out=out[sl])
+    return out
+
+
+class PoseInput:
+    """The encoder's input, built from joint positions (and rotations where the spec needs the heading).
+
+    Features per frame, in the root frame of that frame (see the module docstring):
+
+    * ``positions``: every joint's position relative to the root, (J*3,), metres;
+    * ``velocity_lags`` (deep4d+): for each lag k in the list, ``fps / k * R_t^T (J_t - J_{t-k})``, the world
+      displacement of every joint over the last k frames in metres per second, seen from the current root
+      frame; frames before the start of the sequence repeat the first frame (so frame 0 reads as at rest).
+
+    The raw features go into ``shape_encoder.onnx``, which normalises them itself with ``mean``/``std``
+    (stored here as well).
+    """
+
+    def __init__(self, spec: dict):
+        self.spec = spec
+        self.root = spec["root"]
+        self.num_joints = int(spec["joints"])
+        self.lags = [int(k) for k in spec.get("velocity_lags", [])]
+        self.fps = float(spec.get("fps", 30.0))
+        self.mean = None if spec.get("mean") is None else np.asarray(spec["mean"], dtype=np.float32)
+        self.std = None if spec.get("std") is None else np.asarray(spec["std"], dtype=np.float32)
+
+    @property
+    def dim(self) -> int:
+        return self.num_joints * 3 * (1 + len(self.lags))
+
+    def roots(self, joints, rotations=None):
+        return root_transforms(self.root, joints, rotations)
+
+    def features(self, joints, rotations=None, roots=None) -> np.ndarray:
+        """Raw features (T, D) float32 for a contiguous run of frames of one motion."""
+        joints = np.asarray(joints, dtype=np.float64)
+        if joints.ndim != 3 or joints.shape[1:] != (self.num_joints, 3):
+            raise Deep4DError(f"pose input: joints have shape {joints.shape}, the model takes (T, "
+                              f"{self.num_joints}, 3)")
+        pos, rot = roots if roots is not None else self.roots(joints, rotations)
+        parts = [to_root_frame(joints, pos, rot).reshape(len(joints), -1)]
+        R = quat.to_matrix(rot)
+        for k in self.lags:
+            prev = joints[np.maximum(np.arange(len(joints)) - k, 0)]
+            d = (joints - prev) * (self.fps / k)
+            parts.append(np.einsum("tnj,tji->tni", d, R).reshape(len(joints), -1).astype(np.float32))
+        return np.ascontiguousarray(np.concatenate(parts, axis=1), dtype=np.float32)
+
+    def normalise(self, features: np.ndarray) -> np.ndarray:
+        return (features - self.mean) / self.std
+
+
+# -- the model folder -------------------------------------------------------------------------------------
+
+class ModelFolder:
+    """A trained model folder opened for reading (validated).  Use :meth:`open`."""
+
+    def __init__(self, path: Path, manifest: dict):
+        self.path = Path(path)
+        self.manifest = manifest
+        self.files = {**DEFAULT_FILES, **manifest.get("files", {})}
+        self._latents = None
+
+    @classmethod
+    def open(cls, path) -> "ModelFolder":
+        path = Path(path)
+        mpath = path / MODEL_JSON
+        if not path.is_dir():
+            raise Deep4DError(f"{path}: model folder not found")
+        if not mpath.is_file():
+            hint = " (training was interrupted: run train --resume)" if (path / CHECKPOINT).is_file() else ""
+            raise Deep4DError(f"{path}: not a Deep4D model (no {MODEL_JSON}){hint}")
+        try:
+            manifest = json.loads(mpath.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise Deep4DError(f"{mpath}: unreadable JSON ({e})") from None
+        _check_manifest(manifest, mpath)
+        folder = cls(path, manifest)
+        for key in ("encoder", "decoder", "latents"):
+            p = folder.file(key)
+            if not p.is_file():
+                raise Deep4DError(f"{p}: missing (the model folder is incomplete; train it again)")
+        folder._load_latents()
+        return folder
+
+    # -- manifest fields ------------------------------------------------------------------------------
+    def file(self, key: str) -> Path:
+        return self.path / self.files[key]
+
+    @property
+    def variant(self) -> str:
+        return self.manifest.get("variant", "")
+
+    @property
+    def latent_dim(self) -> int:
+        return int(self.manifest["latent_dim"])
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.manifest["capture"]["vertices"])
+
+    @property
+    def split(self) -> dict:
+        return self.manifest["split"]
+
+    @property
+    def sequence_names(self) -> list[str]:
+        return [s["name"] for s in self.manifest["capture"]["sequences"]]
+
+    @property
+    def pose_input(self) -> PoseInput:
+        return PoseInput(self.manifest["input"])
+
+    @property
+    def metrics(self) -> dict:
+        return self.manifest.get("metrics", {})
+
+    # -- latents ----------------------------------------------------------------------------------------
+    def _load_latents(self) -> None:
+        p = self.file("latents")
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                data = {k: np.asarray(z[k]) for k in z.files}
+        except (OSError, ValueError, EOFError) as e:
+            raise Deep4DError(f"{p}: unreadable ({e})") from None
+        L = self.latent_dim
+        for s in self.manifest["capture"]["sequences"]:
+            name, T = s["name"], int(s["frames"])
+            for key, shape in ((f"{name}.mu", (T, L)), (f"{name}.root_position", (T, 3)),
+                               (f"{name}.root_rotation", (T, 4))):
+                if key not in data:
+                    raise Deep4DError(f"{p}: array {key!r} missing")
+                a = data[key]
+                if a.shape != shape or a.dtype != np.float32:
+                    raise Deep4DError(f"{p}: {key!r} has shape {a.shape} {a.dtype}, expected {shape} float32")
+                if not np.isfinite(a).all():
+                    raise Deep4DError(f"{p}: {key!r} holds NaN or infinite values")
+        self._latents = data
+
+    def latents(self, sequence: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(mu (T, 128), root_position (T, 3), root_rotation (T, 4 w,x,y,z)) of a captured sequence."""
+        if f"{sequence}.mu" not in self._latents:
+            raise Deep4DError(f"{self.file('latents')}: no sequence named {sequence!r} (has "
+                              f"{', '.join(self.sequence_names)})")
+        d = self._latents
+        return d[f"{sequence}.mu"], d[f"{sequence}.root_position"], d[f"{sequence}.root_rotation"]
+
+    # -- compatibility ----------------------------------------------------------------------------------
+    def check_capture(self, capture) -> None:
+        """Raise a Deep4DError naming the difference when ``capture`` is not the character trained on."""
+        c = self.manifest["capture"]
+        where = f"{capture.root}"
+        V = capture.num_vertices
+        if V != int(c["vertices"]):
+            raise Deep4DError(f"{where}: model trained on {int(c['vertices']):,} vertices, capture has {V:,}")
+        if len(capture.faces) != int(c["faces"]) or topology_digest(capture.faces) != c.get("topology"):
+            raise Deep4DError(f"{where}: the capture's triangles differ from the model's ({int(c['faces']):,} "
+                              f"faces trained on, capture has {len(capture.faces):,} or a different face list)")
+        if capture.num_joints != int(c["joints"]) or list(capture.joint_names) != list(c["joint_names"]):
+            raise Deep4DError(f"{where}: model trained on {int(c['joints'])} joints "
+                              f"({', '.join(c['joint_names'][:4])}, ...), capture has {capture.num_joints} "
+                              f"({', '.join(capture.joint_names[:4])}, ...)")
+        if (c.get("landmarks") or None) != (capture.meta.get("landmarks") or None):
+            raise Deep4DError(f"{where}: the capture's landmark vertices differ from the model's")
+
+
+def _check_manifest(m, path) -> None:
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise Deep4DError(f"{path}: not a Deep4D model (format is "
+                          f"{m.get('format') if isinstance(m, dict) else None!r})")
+    version = m.get("version")
+    if not isinstance(version, int):
+        raise Deep4DError(f"{path}: 'version' missing or not an integer")
+    if version > VERSION:
+        raise Deep4DError(f"{path.name}: model schema version {version} is newer than this Deep4D understands "
+                          f"({VERSION}); update the add-on")
+    for key in ("latent_dim", "capture", "input", "split"):
+        if key not in m:
+            raise Deep4DError(f"{path}: field {key!r} missing")
+    c = m["capture"]
+    for key in ("vertices", "faces", "joints", "joint_names", "sequences"):
+        if not isinstance(c, dict) or key not in c:
+            raise Deep4DError(f"{path}: field 'capture.{key}' missing")
+    if not isinstance(m["latent_dim"], int) or m["latent_dim"] < 1:
+        raise Deep4DError(f"{path}: field 'latent_dim' must be a positive integer")
+    inp = m["input"]
+    if not isinstance(inp, dict) or "root" not in inp or "joints" not in inp:
+        raise Deep4DError(f"{path}: field 'input' must describe the pose input (root, joints)")
+    if not isinstance(m["split"], dict):
+        raise Deep4DError(f"{path}: field 'split' must map sequences to train/val frame lists")
+
+
+def sequence_split(names_frames, seed: int = 0, val_fraction: float = 0.2) -> dict:
+    """Random (seeded) per-sequence split of frame indices into train (~80 %) and validation (~20 %)."""
+    rng = np.random.default_rng(seed)
+    split = {}
+    for name, T in names_frames:
+        perm = rng.permutation(T)
+        n_val = int(math.floor(val_fraction * T + 0.5)) if T >= 5 else (1 if T >= 2 else 0)
+        val = np.sort(perm[:n_val])
+        train = np.sort(perm[n_val:])
+        split[name] = {"train": [int(i) for i in train], "val": [int(i) for i in val]}
+    return split

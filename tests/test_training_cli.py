@@ -1,0 +1,170 @@
+"""``python -m deep4d_addon train``: JSON lines, the model folder it writes, cancelling and resuming, bad input."""
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+
+from _support import ROOT  # noqa: E402
+from deep4d_addon import modelfile as mf, synth  # noqa: E402
+from deep4d_addon.capture import Capture  # noqa: E402
+
+EPOCH_KEYS = {"event", "epoch", "epochs", "loss", "recon", "kl", "val_rmse", "best_val_rmse", "eta_s", "elapsed_s"}
+
+
+@pytest.fixture(scope="session")
+def tiny(tiny_capture):
+    return tiny_capture
+
+
+def _cli(*args, env=None, timeout=300):
+    return subprocess.run([sys.executable, "-m", "deep4d_addon", *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, env=env, timeout=timeout)
+
+
+def _events(stdout):
+    return [json.loads(line) for line in stdout.splitlines() if line.strip()]
+
+
+@pytest.fixture(scope="session")
+def trained(tiny, tmp_path_factory):
+    out = tmp_path_factory.mktemp("train_cli_model") / "model"
+    r = _cli("train", tiny, out, "--preset", "tiny", "--epochs", "6")
+    assert r.returncode == 0, r.stderr
+    return out, _events(r.stdout)
+
+
+def test_train_prints_json_lines_and_writes_the_model_folder(trained, tiny):
+    out, events = trained
+    kinds = [e["event"] for e in events]
+    assert kinds[0] == "start" and kinds[-1] == "result"
+    epochs = [e for e in events if e["event"] == "epoch"]
+    assert [e["epoch"] for e in epochs] == list(range(1, 7))
+    for e in epochs:
+        assert EPOCH_KEYS <= set(e) and e["epochs"] == 6
+        assert np.isfinite([e["loss"], e["recon"], e["kl"], e["val_rmse"]]).all()
+        assert e["best_val_rmse"] <= e["val_rmse"] + 1e-12
+    assert "checkpoint" in kinds
+    result = events[-1]
+    assert result["model_dir"] == str(out) and result["val_rmse"] == pytest.approx(
+        min(e["val_rmse"] for e in epochs))
+
+    names = {p.name for p in out.iterdir()}
+    assert {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "shape.pt", "checkpoint.pt",
+            "latents.npz"} <= names
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]     # no temporary folders left
+    m = json.loads((out / "model.json").read_text())
+    assert m["format"] == "deep4d-model" and m["version"] == 1 and m["variant"] == "deep4d+"
+    assert m["torch"] and m["deep4d"] and len(m["capture"]["checksum"]) == 64
+    assert m["capture"]["joints"] == 22 and m["metrics"]["val_rmse"] == pytest.approx(result["val_rmse"])
+    assert len(m["input"]["mean"]) == len(m["input"]["std"]) == m["network"]["in_dim"]
+    cap = Capture.open(tiny)
+    assert set(m["split"]) == set(cap.sequence_names)
+    for s in cap.sequences:
+        sp = m["split"][s.name]
+        assert sorted(sp["train"] + sp["val"]) == list(range(s.frames))
+        assert abs(len(sp["val"]) - 0.2 * s.frames) <= 1
+    import torch
+    weights = torch.load(out / "shape.pt", weights_only=True)
+    assert weights["config"]["latent_dim"] == 128
+    torch.load(out / "checkpoint.pt", weights_only=True)
+    model = mf.ModelFolder.open(out)
+    assert model.file("decoder").stat().st_size < 20e6
+
+
+def test_sigterm_keeps_a_checkpoint_and_the_previous_model_then_resume_finishes(trained, tiny, tmp_path):
+    previous, _ = trained
+    model_dir = shutil.copytree(previous, tmp_path / "model")
+    before = {p.name: p.read_bytes() for p in model_dir.iterdir() if p.name != "checkpoint.pt"}
+    p = subprocess.Popen([sys.executable, "-m", "deep4d_addon", "train", str(tiny), str(model_dir), "--preset",
+                          "tiny", "--epochs", "5000", "--seed", "7"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    seen = []
+    try:
+        for line in p.stdout:
+            seen.append(json.loads(line))
+            if sum(e["event"] == "epoch" for e in seen) == 2:
+                p.send_signal(signal.SIGTERM)
+                break
+        rest, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    seen += _events(rest)
+    assert p.returncode == 128 + signal.SIGTERM, err
+    assert seen[-1]["event"] == "cancelled" and seen[-1]["signal"] == "SIGTERM"
+    assert err.strip().splitlines()[-1].startswith("error: training cancelled by SIGTERM")
+    ckpt = model_dir / "checkpoint.pt"
+    assert str(ckpt) == seen[-1]["checkpoint"] and ckpt.is_file()
+    # The model that was there is untouched.
+    assert {p.name: p.read_bytes() for p in model_dir.iterdir() if p.name != "checkpoint.pt"} == before
+    import torch
+    state = torch.load(ckpt, weights_only=True)
+    stopped_at = state["epoch"]
+    assert stopped_at >= 2 and state["seed"] == 7
+
+    r = _cli("train", tiny, model_dir, "--resume", "--epochs", str(stopped_at + 3))
+    assert r.returncode == 0, r.stderr
+    events = _events(r.stdout)
+    assert events[0]["start_epoch"] == stopped_at
+    assert [e["epoch"] for e in events if e["event"] == "epoch"] == list(range(stopped_at + 1, stopped_at + 4))
+    m = json.loads((model_dir / "model.json").read_text())
+    assert m["training"]["seed"] == 7 and m["training"]["epochs_run"] == stopped_at + 3
+    mf.ModelFolder.open(model_dir)
+
+
+def test_without_torch_the_command_says_which_python(tiny, tmp_path):
+    shadow = tmp_path / "shadow"
+    shadow.mkdir()
+    (shadow / "torch.py").write_text("raise ImportError('No module named torch')\n")
+    env = dict(os.environ, PYTHONPATH=f"{shadow}{os.pathsep}{ROOT}")
+    r = _cli("train", tiny, tmp_path / "model", env=env)
+    assert r.returncode == 2
+    assert r.stderr.strip() == (f"error: PyTorch is not installed in {sys.executable}; choose a training Python "
+                                "with torch in the add-on preferences")
+    assert not (tmp_path / "model").exists()
+
+
+def test_bad_train_input(tiny, tmp_path):
+    r = _cli("train", tiny, tmp_path / "fresh", "--resume")
+    assert r.returncode == 2 and "no checkpoint to resume from" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    other = tmp_path / "photos"
+    other.mkdir()
+    (other / "holiday.jpg").write_bytes(b"keep me")
+    r = _cli("train", tiny, other)
+    assert r.returncode == 2 and "not a Deep4D model folder" in r.stderr
+    assert (other / "holiday.jpg").read_bytes() == b"keep me"
+    r = _cli("train", tmp_path / "no_capture", tmp_path / "m")
+    assert r.returncode == 2 and "capture folder not found" in r.stderr
+
+
+def test_resume_refuses_another_capture(trained, tmp_path):
+    model_dir = shutil.copytree(trained[0], tmp_path / "model")
+    other = tmp_path / "tiny1"
+    synth.generate(other, "tiny", seed=1)
+    r = _cli("train", other, model_dir, "--resume")
+    assert r.returncode == 2 and "different capture" in r.stderr
+
+
+def test_torchrun_trains_with_two_processes(tiny, tmp_path):
+    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
+    if torchrun is None:
+        pytest.skip("torchrun not found beside the interpreter")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "deep4d_addon", "train", str(tiny),
+                        str(tmp_path / "model"), "--epochs", "3"], capture_output=True, text=True, cwd=ROOT,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    events = _events(r.stdout)
+    assert events[0]["world_size"] == 2
+    assert sum(e["event"] == "result" for e in events) == 1          # only rank 0 reports
+    assert [e["epoch"] for e in events if e["event"] == "epoch"] == [1, 2, 3]
+    mf.ModelFolder.open(tmp_path / "model")
