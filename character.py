@@ -132,9 +132,10 @@ def bake_model(obj, model_dir: str) -> str:
     Everything is read and checked before the object is touched, so a failure leaves the previous bake
     (and model) as they were.  Returns a one-line description of the model.
     """
-    from .deep4d_addon import modelfile
+    from .deep4d_addon import decoding, modelfile
     from . import handlers
     model = modelfile.ModelFolder.open(model_dir)
+    decoding.ShapeDecoder(model)        # a missing or corrupted decoder fails here, not at the next frame
     s = obj.deep4d
     cap_path = resolve_path(s.capture_dir)
     if os.path.isfile(os.path.join(cap_path, "capture.json")):
@@ -157,6 +158,13 @@ def bake_model(obj, model_dir: str) -> str:
     obj[handlers.ROOT_ROTATION] = {n: b[2].ravel() for n, b in baked.items()}
     obj[handlers.LATENT_DIM] = dim
     s.model_dir = store_path(model_dir)
-    s.model_info = model.describe()
+    s.model_info = describe_model(model)
     s.bake_version += 1
     return s.model_info
+
+
+def describe_model(model) -> str:
+    """One line for the panel: the variant and its validation error."""
+    val = (model.metrics or {}).get("val_rmse")
+    text = f"Pose2Shape ({model.variant}), {model.num_vertices:,} vertices, {model.latent_dim}-d latent"
+    return text + (f", validation RMSE {1000 * float(val):.1f} mm" if val is not None else "")

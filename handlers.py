@@ -238,20 +238,24 @@ def on_load_post(*_args):
 
 @persistent
 def on_save_pre(filepath=None, *_args):
-    """Store capture paths relative to the .blend being saved, so the folder can move (and go to a farm)."""
+    """Store capture and model paths relative to the .blend being saved, so the folder can move (and go to a farm)."""
     blend = filepath if isinstance(filepath, str) and filepath else bpy.data.filepath
     if not blend:
         return
     base = os.path.dirname(os.path.abspath(blend))
     for obj in bpy.data.objects:
         s = obj.deep4d
-        if not s.is_character or not s.capture_dir or s.capture_dir.startswith("//"):
+        if not s.is_character:
             continue
-        try:
-            rel = os.path.relpath(os.path.abspath(bpy.path.abspath(s.capture_dir)), base)
-        except ValueError:  # another drive on Windows
-            continue
-        s.capture_dir = "//" + rel.replace(os.sep, "/")
+        for prop in ("capture_dir", "model_dir"):
+            value = getattr(s, prop)
+            if not value or value.startswith("//"):
+                continue
+            try:
+                rel = os.path.relpath(os.path.abspath(bpy.path.abspath(value)), base)
+            except ValueError:  # another drive on Windows
+                continue
+            setattr(s, prop, "//" + rel.replace(os.sep, "/"))
 
 
 _handlers = (

@@ -23,9 +23,10 @@ ENGINE_ROOT = os.path.dirname(os.path.abspath(__file__))  # the folder that hold
 
 
 class Job:
-    def __init__(self, label: str, argv: list[str], *, python: str | None = None, on_done=None, scene=None):
+    def __init__(self, label: str, argv: list[str], *, python: str | None = None, on_done=None, scene=None,
+                 json_flag: str | None = "--json-progress"):
         self.label = label
-        self.argv = list(argv)
+        self.argv = list(argv) + ([json_flag] if json_flag else [])   # `train` prints JSON lines anyway
         self.python = python or sys.executable
         self.on_done = on_done            # called on the main thread with (job) when the child ends
         self.scene_name = scene.name if scene is not None else None
@@ -42,7 +43,7 @@ class Job:
         self._cancel_time = None
 
     def command(self) -> list[str]:
-        return [self.python, "-m", "deep4d_addon", *self.argv, "--json-progress"]
+        return [self.python, "-m", "deep4d_addon", *self.argv]
 
     def start(self) -> None:
         env = dict(os.environ)

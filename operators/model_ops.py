@@ -79,7 +79,7 @@ class DEEP4D_OT_train(bpy.types.Operator):
                 return
             print(f"Deep4D: {obj_name}: {info}")
 
-        job = jobs.Job("Train", argv, python=python, on_done=on_done, scene=context.scene)
+        job = jobs.Job("Train", argv, python=python, on_done=on_done, scene=context.scene, json_flag=None)
         try:
             if bpy.app.background:
                 jobs.run_blocking(job)

@@ -1,4 +1,5 @@
-"""The demo (``make demo``): synthetic capture -> .blend with the Deep4D character -> a Cycles frame.
+"""The demo (``make demo``): synthetic capture -> .blend with the character -> Cycles frame -> Pose2Shape
+training -> evaluation against fitted LBS -> a Cycles clip of a captured sequence played from latents.
 
 Run with the project's venv Python (Blender as a module).  Each step is skipped when its result is already
 there and up to date, so re-running is quick; ``--force`` redoes everything.  Writes to ``out/demo/``.
@@ -59,16 +60,16 @@ def enable_addon():
         raise SystemExit("the Deep4D add-on did not register")
 
 
-def setup_scene(cap: Capture, seq: str):
-    """Camera framing the sequence, a sun and a fill light, a floor, Cycles settings."""
+def setup_scene(cap: Capture, seq: str, frames: int):
+    """Camera framing the first ``frames`` of the sequence, a sun and a fill light, a floor, Cycles settings."""
     import bpy
     import numpy as np
     from mathutils import Vector
 
     scene = bpy.context.scene
-    verts = cap.vertices(seq)
-    lo = np.asarray(verts[::max(1, len(verts) // 20)]).reshape(-1, 3).min(axis=0)
-    hi = np.asarray(verts[::max(1, len(verts) // 20)]).reshape(-1, 3).max(axis=0)
+    verts = np.asarray(cap.vertices(seq)[:frames])
+    lo = verts.reshape(-1, 3).min(axis=0)
+    hi = verts.reshape(-1, 3).max(axis=0)
     centre = Vector(((lo + hi) / 2).tolist())
     height = float(hi[2] - lo[2])
     width = float(max(hi[0] - lo[0], hi[1] - lo[1]))
@@ -85,7 +86,7 @@ def setup_scene(cap: Capture, seq: str):
     cam = bpy.data.objects.new("Camera", cam_data)
     scene.collection.objects.link(cam)
     span = max(height, width * 0.75)
-    dist = 1.3 * span / (2 * np.tan(cam_data.angle_y / 2)) + 1.0
+    dist = 1.25 * span / (2 * np.tan(cam_data.angle_y / 2))
     cam.location = centre + Vector((0.35 * dist, -dist, 0.1 * height))
     cam.rotation_euler = (centre - cam.location).to_track_quat('-Z', 'Y').to_euler()
     scene.camera = cam
@@ -117,7 +118,7 @@ def setup_scene(cap: Capture, seq: str):
     scene.render.image_settings.file_format = 'PNG'
 
 
-def build_blend(cap: Capture, blend: Path, force: bool) -> str:
+def build_blend(cap: Capture, blend: Path, force: bool, frames: int) -> str:
     import bpy
     enable_addon()
     if blend.is_file() and not force and blend.stat().st_mtime >= (cap.root / "capture.json").stat().st_mtime:
@@ -136,12 +137,80 @@ def build_blend(cap: Capture, blend: Path, force: bool) -> str:
     obj = bpy.context.active_object
     obj.deep4d.sequence = seq
     obj.deep4d.frame_start = 1
-    setup_scene(cap, seq)
+    setup_scene(cap, seq, frames)
     blend.parent.mkdir(parents=True, exist_ok=True)
     # Saving stores the capture path relative to the .blend (the folder can move, or go to a farm).
     bpy.ops.wm.save_as_mainfile(filepath=str(blend), relative_remap=True)
     print(f"saved {blend} (character {obj.name!r}, capture {obj.deep4d.capture_dir})")
     return seq
+
+
+def train_model(cap: Capture, model_dir: Path, preset: str, force: bool) -> None:
+    """Pose2Shape for the character (reused when a model of this very capture is there), baked onto it."""
+    import bpy
+    from deep4d_addon import modelfile
+    obj = next(o for o in bpy.context.scene.objects if o.deep4d.is_character)
+    bpy.context.view_layer.objects.active = obj
+    reuse = False
+    if not force and (model_dir / "model.json").is_file():
+        try:
+            modelfile.ModelFolder.open(model_dir).check_capture(cap)
+            reuse = True
+        except Deep4DError as e:
+            print(f"retraining: {e}")
+    t0 = time.monotonic()
+    if reuse:
+        print(f"reusing {model_dir}")
+        result = bpy.ops.deep4d.load_model(directory=str(model_dir))
+    else:
+        result = bpy.ops.deep4d.train(model_dir=str(model_dir), preset=preset)
+        print(f"trained in {time.monotonic() - t0:.0f} s")
+    if result != {'FINISHED'}:
+        raise SystemExit("training failed")
+    print(obj.deep4d.model_info)
+    bpy.ops.wm.save_mainfile()
+
+
+def evaluate(cap: Capture, model_dir: Path, out: Path, force: bool) -> dict:
+    """``python -m deep4d_addon eval`` against the fitted-LBS baseline, saved as JSON."""
+    import subprocess
+    path = out / "eval.json"
+    if path.is_file() and not force and path.stat().st_mtime >= (model_dir / "model.json").stat().st_mtime:
+        print(f"reusing {path}")
+    else:
+        r = subprocess.run([sys.executable, "-m", "deep4d_addon", "eval", str(model_dir), str(cap.root), "--json"],
+                           capture_output=True, text=True, cwd=ROOT)
+        if r.returncode != 0:
+            raise SystemExit(f"eval failed: {r.stderr.strip()}")
+        path.write_text(r.stdout)
+    report = json.loads(path.read_text())
+    val, lbs = report["overall"]["val"], report.get("baselines", {}).get("lbs", {}).get("val")
+    line = f"validation mesh RMSE {1000 * val['mesh_rmse']:.2f} mm"
+    if lbs:
+        line += f" (fitted LBS {1000 * lbs['mesh_rmse']:.2f} mm, ratio {val['mesh_rmse'] / lbs['mesh_rmse']:.2f})"
+    print(line)
+    return report
+
+
+def render_clip(blend: Path, seq: str, frames: int, out_dir: Path, force: bool) -> list:
+    """A short Cycles clip of a captured sequence played from its baked latents."""
+    import bpy
+    first = out_dir / "0001.png"
+    pngs = [out_dir / f"{f:04d}.png" for f in range(1, frames + 1)]
+    if not force and all(p.is_file() and p.stat().st_mtime >= blend.stat().st_mtime for p in pngs):
+        print(f"reusing {out_dir}")
+        return pngs
+    scene = bpy.context.scene
+    bpy.ops.deep4d.play_sequence(sequence=seq, frame_start=1)
+    scene.frame_start, scene.frame_end = 1, frames
+    scene.render.filepath = str(out_dir) + "/"
+    scene.cycles.samples = 16
+    scene.render.resolution_x = scene.render.resolution_y = 480
+    t0 = time.monotonic()
+    bpy.ops.render.render(animation=True)
+    print(f"rendered {frames} frames with Cycles in {time.monotonic() - t0:.0f} s -> {out_dir}")
+    assert first.is_file()
+    return pngs
 
 
 def render_frame(blend: Path, frame: int, png: Path, force: bool):
@@ -163,29 +232,41 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "out" / "demo"))
     ap.add_argument("--force", action="store_true", help="redo every step")
+    ap.add_argument("--clip-frames", type=int, default=24, help="frames in the clip (default 24)")
     args = ap.parse_args(argv)
     out = Path(args.out).absolute()
     out.mkdir(parents=True, exist_ok=True)
 
-    step(f"1/3 synthetic capture (preset {args.preset}, seed {args.seed})")
+    step(f"1/5 synthetic capture (preset {args.preset}, seed {args.seed})")
     cap = make_capture(out, args.preset, args.seed, args.force)
     summary = cap.summary()
     print(json.dumps({k: summary[k] for k in ("frames", "vertices", "joints", "texture_size", "bytes_on_disk")}))
 
-    step("2/3 .blend with the Deep4D character")
+    step("2/5 .blend with the Deep4D character")
     blend = out / "demo.blend"
-    seq = build_blend(cap, blend, args.force)
+    seq = build_blend(cap, blend, args.force, args.clip_frames)
 
-    step("3/3 Cycles render")
-    frame = 1 + cap.sequence(seq).frames // 2
+    step("3/5 still frame of the captured sequence (Cycles)")
+    frame = 1 + min(cap.sequence(seq).frames, args.clip_frames) // 2
     png = out / f"frame_{frame:04d}.png"
     render_frame(blend, frame, png, args.force)
+
+    step(f"4/5 Pose2Shape training (preset {args.preset}) and baking")
+    model_dir = out / "model"
+    train_model(cap, model_dir, args.preset, args.force)
+    evaluate(cap, model_dir, out, args.force)
+
+    step("5/5 Cycles clip played from latents")
+    clip_frames = min(cap.sequence(seq).frames, args.clip_frames)
+    pngs = render_clip(blend, seq, clip_frames, out / "clip", args.force)
 
     print("\nDemo made:")
     print(f"  capture   {cap.root}  ({summary['frames']} frames, {summary['vertices']} vertices, "
           f"{summary['bytes_on_disk'] / 1e6:.1f} MB)")
     print(f"  blend     {blend}")
     print(f"  render    {png}")
+    print(f"  model     {model_dir}  (eval: {out / 'eval.json'})")
+    print(f"  clip      {pngs[0].parent}/  ({len(pngs)} frames of {seq!r} decoded from latents)")
     print(f"  open it:  blender {blend}")
     return 0
 
