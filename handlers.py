@@ -79,47 +79,72 @@ class Player:
         return seq.name, int(min(max(k, 0), seq.frames - 1))
 
     # -- writing -----------------------------------------------------------------------------------
-    def _vertex_buffer(self, n: int) -> np.ndarray:
-        if self.vert_buf is None or self.vert_buf.size != n * 3:
-            self.vert_buf = np.empty(n * 3, dtype=np.float32)
-        return self.vert_buf
+    def _vertex_buffers(self, n: int):
+        """Two reused (n, 3) float32 buffers: this frame's vertices and the next frame's (for velocity)."""
+        if self.vert_buf is None or self.vert_buf.shape != (2, n, 3):
+            self.vert_buf = np.empty((2, n, 3), dtype=np.float32)
+        return self.vert_buf[0], self.vert_buf[1]
 
     def apply(self, scene, obj) -> None:
         from .character import resolve_path
         s = obj.deep4d
         name, k = self.frame_source(scene, obj)
         mesh = obj.data
+        V = len(mesh.vertices)
         if s.playback == 'MODEL':
             decoder = self.open_decoder(resolve_path(s.model_dir))
             baked = self.baked_latents(obj)
             if name not in baked:
                 raise Deep4DError(f"no baked latents for sequence {name!r}; load the model again")
             mu, root_pos, root_rot = baked[name]
-            key = ('MODEL', self.model_path, name, k, mesh.as_pointer(), self.baked_key)
-            if key != self.last_key:
-                if decoder.num_vertices != len(mesh.vertices):
-                    raise Deep4DError(f"the model decodes {decoder.num_vertices} vertices, the object's mesh has "
-                                      f"{len(mesh.vertices)}")
-                buf = self._vertex_buffer(len(mesh.vertices))
-                decoder.decode(mu[k], out=buf.reshape(-1, 3))
-                mesh.vertices.foreach_set("co", buf)
-                mesh.update()
-                obj.matrix_basis = root_matrix(root_pos[k], root_rot[k])
-                self.last_key = key
+            if decoder.num_vertices != V:
+                raise Deep4DError(f"the model decodes {decoder.num_vertices} vertices, the object's mesh has {V}")
+            frames = len(mu)
+            source = ('MODEL', self.model_path, self.baked_key)
+
+            def shape(i, out):
+                decoder.decode(mu[i], out=out)
         else:
             cap = self.open_capture(resolve_path(s.capture_dir))
-            key = ('CAPTURE', self.capture_path, name, k, mesh.as_pointer())
-            if key != self.last_key:
-                verts = cap.vertices(name)
-                if verts.shape[1] != len(mesh.vertices):
-                    raise Deep4DError(f"{self.capture_path}: {verts.shape[1]} vertices per frame, the object's "
-                                      f"mesh has {len(mesh.vertices)}")
-                buf = self._vertex_buffer(verts.shape[1])
-                buf[:] = verts[k].reshape(-1)
-                mesh.vertices.foreach_set("co", buf)
-                mesh.update()
-                obj.matrix_basis = IDENTITY
-                self.last_key = key
+            verts = cap.vertices(name)
+            if verts.shape[1] != V:
+                raise Deep4DError(f"{self.capture_path}: {verts.shape[1]} vertices per frame, the object's mesh "
+                                  f"has {V}")
+            frames = len(verts)
+            source = ('CAPTURE', self.capture_path)
+
+            def shape(i, out):
+                out[:] = verts[i]
+        key = (source, name, k, mesh.as_pointer())
+        if key != self.last_key:
+            cur, nxt = self._vertex_buffers(V)
+            shape(k, cur)
+            mesh.vertices.foreach_set("co", cur.reshape(-1))
+            # Cycles motion blur: a point velocity (object space, metres per second) from the next frame's shape.
+            if k + 1 < frames:
+                shape(k + 1, nxt)
+                np.subtract(nxt, cur, out=nxt)
+                nxt *= np.float32(scene.render.fps / scene.render.fps_base)
+            else:
+                nxt[:] = 0.0
+            velocity = mesh.attributes.get("velocity")
+            if velocity is None or velocity.domain != 'POINT' or velocity.data_type != 'FLOAT_VECTOR':
+                if velocity is not None:
+                    mesh.attributes.remove(velocity)
+                velocity = mesh.attributes.new("velocity", 'FLOAT_VECTOR', 'POINT')
+            velocity.data.foreach_set("vector", nxt.reshape(-1))
+            mesh.update()
+            self.last_key = key
+        if s.playback == 'MODEL':
+            # The root between frames too, so Cycles blurs the character's travel (subframes while rendering).
+            t = min(max(scene.frame_current_final - s.frame_start, 0.0), frames - 1.0)
+            i0 = int(np.floor(t))
+            i1 = min(i0 + 1, frames - 1)
+            f = float(t - i0)
+            obj.matrix_basis = root_matrix(root_pos[i0] * (1 - f) + root_pos[i1] * f,
+                                           slerp_wxyz(root_rot[i0], root_rot[i1], f))
+        else:
+            obj.matrix_basis = IDENTITY
         self.apply_texture(obj, name, k)
 
     def apply_texture(self, obj, name: str, k: int) -> None:
@@ -155,6 +180,13 @@ class Player:
 
 
 IDENTITY = Matrix.Identity(4)
+
+
+def slerp_wxyz(a, b, f: float) -> Quaternion:
+    qa = Quaternion((float(a[0]), float(a[1]), float(a[2]), float(a[3])))
+    if f <= 0.0:
+        return qa
+    return qa.slerp(Quaternion((float(b[0]), float(b[1]), float(b[2]), float(b[3]))), f)
 
 
 def root_matrix(position, rotation) -> Matrix:

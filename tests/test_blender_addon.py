@@ -85,6 +85,15 @@ def test_frame_handler_plays_the_captured_sequence(blender, small_capture):
         px = np.array(obj.deep4d.texture.pixels[:]).reshape(8, 8, 4)
         assert px[0, 0, 0] == pytest.approx(30 * k / 255, abs=1e-3)
         assert px[7, 0, 1] == pytest.approx(1.0) and px[0, 0, 1] == pytest.approx(0.0)  # top row at the top
+    # Cycles motion blur reads a point velocity (metres per second) from the next frame's shape.
+    scene.frame_set(10 + 2)
+    vel = np.empty(cap.num_vertices * 3, np.float32)
+    attr = obj.data.attributes["velocity"]
+    assert attr.domain == 'POINT' and attr.data_type == 'FLOAT_VECTOR'
+    attr.data.foreach_get("vector", vel)
+    fps = scene.render.fps / scene.render.fps_base
+    np.testing.assert_allclose(vel.reshape(-1, 3), (cap.vertices("wave")[3] - cap.vertices("wave")[2]) * fps,
+                               atol=1e-4)
     scene.frame_set(100)   # past the end: holds the last frame
     np.testing.assert_allclose(_mesh_co(obj), cap.vertices("wave")[T - 1], atol=1e-6)
     assert obj.deep4d.status == ""

@@ -64,3 +64,30 @@ def test_saved_blend_renders_captured_frames_in_a_fresh_process(tmp_path):
     cols_a = np.where((a.max(axis=2) - a.min(axis=2)).max(axis=0) > 60)[0]
     cols_b = np.where((b.max(axis=2) - b.min(axis=2)).max(axis=0) > 60)[0]
     assert cols_b.mean() > cols_a.mean() + 2, "the mesh should move right between frames"
+
+
+def test_motion_blur_comes_from_the_velocity_attribute(tmp_path):
+    """The wall moves 0.6 m a frame; with motion blur its edges smear, and only the velocity attribute can
+    cause that (the object does not move and the mesh is the same at every subframe)."""
+    test_saved_blend_renders_captured_frames_in_a_fresh_process(tmp_path)
+    run_blender_script(f"""
+        import bpy, addon_utils
+        addon_utils.enable("deep4d", default_set=True)
+        bpy.ops.wm.open_mainfile(filepath={str(tmp_path / 'shot.blend')!r})
+        scene = bpy.context.scene
+        scene.cycles.samples = 16
+        for blur in (False, True):
+            scene.render.use_motion_blur = blur
+            scene.render.motion_blur_shutter = 1.0
+            scene.frame_set(1)
+            scene.render.filepath = {str(tmp_path)!r} + ("/blur.png" if blur else "/sharp.png")
+            bpy.ops.render.render(write_still=True)
+        obj = next(o for o in scene.objects if o.deep4d.is_character)
+        obj.data.attributes.remove(obj.data.attributes["velocity"])
+        scene.render.filepath = {str(tmp_path / 'novel.png')!r}
+        bpy.ops.render.render(write_still=True)   # motion blur on, velocity attribute gone
+    """, tmp=tmp_path)
+    sharp, blur, novel = (imageio.read_png(tmp_path / f"{n}.png")[..., :3].astype(float)
+                          for n in ("sharp", "blur", "novel"))
+    assert np.abs(blur - sharp).mean() > 3 * max(np.abs(novel - sharp).mean(), 0.5), \
+        "motion blur did not come from the velocity attribute"
