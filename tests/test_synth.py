@@ -97,7 +97,8 @@ def test_progress_is_reported_for_every_frame(tiny):
     assert len(frames) == summary["frames"]
     assert [c[1] for c in frames] == list(range(1, summary["frames"] + 1))
     assert all(c[2] == summary["frames"] for c in frames)
-    assert {c[0] for c in frames} == {s["name"] for s in summary["sequences"]}
+    assert {c[0] for c in frames} == {"synthesize"}
+    assert [c[1] for c in calls if c[0] == "prepare"] == [0, 1, 2, 3]
 
 
 def test_edges_never_stretch_far_beyond_their_rest_length(tiny, tiny_character):

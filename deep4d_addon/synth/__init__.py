@@ -11,8 +11,13 @@ print, so a fitted linear-blend-skinning model leaves a clearly measurable resid
     generate(out_dir, preset="tiny" | "demo" | "full", seed=0, bvh_files=None, overwrite=False, progress=None)
 
 Everything is deterministic per seed.  The mocap is also written as BVH files inside the capture
-(``bvh/<sequence>.bvh``), and ``capture.json`` records the generator, preset, seed and those files under
-``"source"``.
+(``bvh/<sequence>.bvh``), and ``capture.json`` records under ``"source"``: ``generator`` ("deep4d-synth"),
+``preset``, ``seed``, ``motion`` ("procedural" or "bvh"), ``bvh`` ({sequence: "bvh/<sequence>.bvh"}),
+``parts`` ({part: [first vertex, end vertex]}, e.g. "head", "tunic") and ``cloth_parts`` (the simulated ones).
+
+Modules: :mod:`.rig` (skeleton, joint-angle vocabulary), :mod:`.mocap` (procedural motion, root solver),
+:mod:`.body` (mesh, UV atlas, skinning weights), :mod:`.deform` (skinning, bulges, cloth simulation, folds),
+:mod:`.texture` (rasterised atlas, painted albedo, per-frame shading).
 """
 from __future__ import annotations
 
@@ -227,7 +232,8 @@ def generate(out_dir, preset="tiny", seed=0, bvh_files=None, overwrite=False, pr
     600 frames of walk/run/jump/wave, 256^2) or "full" (paper scale: 1,800 frames, 1024^2, streamed).
     ``bvh_files``: BVH paths that drive the performer instead of the procedural mocap, one sequence each
     (named after the file), resampled to 30 fps and cropped to the preset's frame budget.
-    ``progress(stage, done, total)`` is called for every frame; ``done``/``total`` count all frames.
+    ``progress(stage, done, total)``: stage "prepare" (0..3 of 3: character, motion, BVH files), then
+    "synthesize" once per frame with ``done``/``total`` counting all frames of all sequences.
     """
     from ..bvh import write_bvh
     from ..capture import CaptureWriter
@@ -274,7 +280,7 @@ def generate(out_dir, preset="tiny", seed=0, bvh_files=None, overwrite=False, pr
             for t, (verts, joints, rots, tex) in enumerate(simulate_sequence(character, s)):
                 out.write_frame(t, vertices=verts, joints=joints, texture=tex, rotations=rots)
                 done += 1
-                report(s.name, done, total)
+                report("synthesize", done, total)
     return {
         "path": str(Path(out_dir).absolute()),
         "preset": p.name,

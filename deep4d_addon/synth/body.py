@@ -233,9 +233,9 @@ def make_parts(skeleton: Skeleton, density: float = 1.0) -> list[Part]:
         d_up = (el - sh) / np.linalg.norm(el - sh)
         d_lo = (wr - el) / np.linalg.norm(wr - el)
         upper = np.linalg.norm(el - sh)
-        # Sleeve: from inside the shoulder to just above the elbow, flaring like a bell.
+        # Sleeve: from inside the shoulder to just below the elbow, flaring like a bell.  The sleeve head is
+        # closed (a cap inside the shoulder), so no opening shows when the arm turns.
         parts.append(make_part(
-            # The sleeve head is closed (a cap inside the shoulder), so no opening shows when the arm turns.
             f"sleeve_{side}", "cloth", [sh - 0.03 * d_up, sh + 1.1 * upper * d_up],
             [(0.0, 0.0, 0.0), (0.05, .048, .053), (0.13, .066, .071), (0.35, .074, .077), (0.7, .080, .083),
              (1.0, .094, .097)],
@@ -267,7 +267,7 @@ def make_parts(skeleton: Skeleton, density: float = 1.0) -> list[Part]:
             R(10, 5), S(10, 6), close_start=True, close_end=True, bones=[full + "ForeArm", full + "Hand"],
             sigma=0.03, profile_by="distance", smooth=0.0, density=0.9,
             bumps=[(0.3, 0.1, thumb_theta, 0.35, 0.012)]))
-        # Loose trousers from the waist (under the tunic) to mid-calf.
+        # Loose calf-length trousers from the waist (under the tunic) to below the knee.
         hip, knee, ankle = P(full + "UpLeg"), P(full + "Leg"), P(full + "Foot")
         top = np.array([sx * 0.078, 0.0, 1.0])
         hem = knee + 0.36 * (ankle - knee)
@@ -514,23 +514,16 @@ def skin_weights(mesh: Mesh, skeleton: Skeleton, influences: int = 4) -> tuple[n
         w = np.exp(logits)
         w /= w.sum(axis=1, keepdims=True)
         if part.name == "tunic":
-            # The shoulders of the tunic ride on the shoulder girdle, not on the spine; the front of the
-            # skirt is carried a little by the thighs (so a raised knee lifts it instead of piercing it).
+            # The shoulders of the tunic ride on the shoulder girdle and the arms, not on the spine.
             p = mesh.vertices[sl]
-            n = mesh.normals[sl]
             left = (p[:, 0] > 0).astype(float)
             sh = 0.6 * _smooth01(0.10, 0.20, np.abs(p[:, 0])) * _smooth01(1.33, 1.42, p[:, 2])
             arm = 0.25 * _smooth01(0.15, 0.21, np.abs(p[:, 0])) * _smooth01(1.30, 1.40, p[:, 2])
             sh = np.minimum(sh, 1.0 - arm)
-            leg = 0.32 * _smooth01(-0.90, -0.62, -p[:, 2]) * np.maximum(0.0, -n[:, 1]) ** 2
-            leg_l = leg * _smooth01(-0.16, 0.16, p[:, 0])
-            leg_r = leg - leg_l
-            rest = np.clip(1.0 - sh - arm - leg, 0.0, 1.0)
-            cands = cands + [rig.J["LeftShoulder"], rig.J["RightShoulder"], rig.J["LeftArm"], rig.J["RightArm"],
-                             rig.J["LeftUpLeg"], rig.J["RightUpLeg"]]
+            rest = np.clip(1.0 - sh - arm, 0.0, 1.0)
+            cands = cands + [rig.J["LeftShoulder"], rig.J["RightShoulder"], rig.J["LeftArm"], rig.J["RightArm"]]
             w = np.concatenate([w * rest[:, None], (sh * left)[:, None], (sh * (1 - left))[:, None],
-                                (arm * left)[:, None], (arm * (1 - left))[:, None],
-                                leg_l[:, None], leg_r[:, None]], axis=1)
+                                (arm * left)[:, None], (arm * (1 - left))[:, None]], axis=1)
         k = min(influences, w.shape[1])
         top = np.argsort(-w, axis=1, kind="stable")[:, :k]
         wt = np.take_along_axis(w, top, axis=1)

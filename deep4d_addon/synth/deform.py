@@ -96,8 +96,9 @@ def capsules(world_pos: np.ndarray, world_rot: np.ndarray):
 
 
 def _closest(x, a, b):
+    """Closest points on segment(s) a-b (one segment, or one per point) to points x, and their parameter."""
     ab = b - a
-    t = np.clip(np.sum((x - a) * ab, axis=-1) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0)
+    t = np.clip(np.sum((x - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12), 0.0, 1.0)
     return a + t[..., None] * ab, t
 
 
@@ -138,6 +139,7 @@ class Deformer:
         self._setup_bulges(parts)
         self._setup_folds(parts)
         self._setup_occlusion(parts)
+        self._setup_skirt(parts)
         self.x = None
         self.vel = None
         self.prev_target = None
@@ -245,8 +247,9 @@ class Deformer:
         free = (anchor != np.arange(len(self.ci))) & ~self.pinned
         self._lra = (np.nonzero(free)[0], anchor[free], reach[free])
 
-    def _layer(self, x, margin=0.012):
-        """Push the outer layer's vertices out of the inner layer's tube (ring centres and radii now)."""
+    def _layer(self, x, tgt, margin=0.012):
+        """Push the outer layer's vertices out of the inner layer's tube (ring centres and radii now), on
+        their target's side."""
         for outer, grid in self._layers:
             r = x[grid]                                                  # (R, S, 3)
             c = r.mean(axis=1)
@@ -266,8 +269,7 @@ class Deformer:
             if np.any(inside):
                 i = idx[inside]
                 kk = k[inside]
-                dd = d[i, kk] / np.maximum(dl[i, kk], 1e-9)[:, None]
-                x[outer[i]] = p[i, kk] + dd * rr[i, kk][:, None]
+                x[outer[i]] = self._push_out(x[outer[i]], p[i, kk], rr[i, kk], tgt[outer[i]], a[kk], b[kk])
         return x
 
     def _attach(self, x, slack=1.03):
@@ -337,6 +339,42 @@ class Deformer:
         self.ring_rest = np.linalg.norm(m.vertices[self.ring_edges[:, 0]] - m.vertices[self.ring_edges[:, 1]], axis=1)
         self.all_edges = e
 
+    def _setup_skirt(self, parts):
+        """The front of the skirt is lifted by the knees: a pose-space rotation of its target about the
+        hips by a share of the *mean* thigh swing (both knees up in a crouch lift it; legs swinging in
+        opposite phases while walking leave it hanging)."""
+        m = self.mesh
+        self.skirt_w = np.zeros(self.V)
+        for p in parts:
+            if p.name == "tunic":
+                sl = slice(p.first, p.first + p.count)
+                z, ny = m.vertices[sl, 2], m.normals[sl, 1]
+                self.skirt_w[sl] = 1.05 * _smooth(-0.98, -0.70, -z) * np.maximum(0.0, -ny) ** 1.2
+        self.skirt_ids = np.nonzero(self.skirt_w > 1e-4)[0]
+
+    def _skirt(self, p, world_pos, world_rot):
+        if not len(self.skirt_ids):
+            return p
+        J = rig.J
+        hl, hr = world_pos[J["LeftUpLeg"]], world_pos[J["RightUpLeg"]]
+        d = (world_pos[J["LeftLeg"]] - hl) / max(np.linalg.norm(world_pos[J["LeftLeg"]] - hl), 1e-9) + \
+            (world_pos[J["RightLeg"]] - hr) / max(np.linalg.norm(world_pos[J["RightLeg"]] - hr), 1e-9)
+        d0 = quat.rotate(world_rot[J["Hips"]], np.array([0.0, 0.0, -1.0]))
+        nd = np.linalg.norm(d)
+        if nd < 1e-6:
+            return p
+        d = d / nd
+        axis = np.cross(d0, d)
+        s = np.linalg.norm(axis)
+        if s < 1e-6:
+            return p
+        angle = np.arctan2(s, float(np.dot(d0, d)))
+        ids = self.skirt_ids
+        q = quat.from_axis_angle(np.broadcast_to(axis / s, (len(ids), 3)), self.skirt_w[ids] * angle)
+        h = 0.5 * (hl + hr)
+        p[ids] = h + quat.rotate(q, p[ids] - h)
+        return p
+
     def _setup_occlusion(self, parts):
         self.occluders = []
         for p in parts:
@@ -375,7 +413,9 @@ class Deformer:
         return p
 
     def target(self, world_pos, world_rot):
+        """Where every vertex would be without the cloth's dynamics: skinning, muscle bulges, skirt lift."""
         p, n = self.skin(world_pos, world_rot)
+        p = self._skirt(p, world_pos, world_rot)
         return self._bulge(p, n, world_rot), n
 
     # -- simulation --------------------------------------------------------------------------------------
@@ -399,7 +439,6 @@ class Deformer:
         for s in range(1, n + 1):
             a = s / n
             tgt = (1 - a) * t0 + a * t1
-            prev_pts = (1 - (s - 1) / n) * caps0[0] + (s - 1) / n * caps1[0]
             cap_pts = (1 - a) * caps0[0] + a * caps1[0]
             rel = v - vt
             rel *= np.exp(-c * dt)
@@ -413,11 +452,11 @@ class Deformer:
             xp[pin] = tgt[pin]
             xp = self._constraints(xp, iterations=2)
             free = xp.copy()
-            xp = self._collide(xp, cap_pts, caps1[1], prev_pts, x)
+            xp = self._collide(xp, cap_pts, caps1[1], tgt)
             xp = self._limit_strain(xp, 1.1, sweeps=2)
             xp = self._attach(xp)
-            xp = self._collide(xp, cap_pts, caps1[1], prev_pts, x)
-            xp = self._layer(xp)
+            xp = self._collide(xp, cap_pts, caps1[1], tgt)
+            xp = self._layer(xp, tgt)
             # Never wander far from the target.
             d = xp - tgt
             dl = np.linalg.norm(d, axis=1, keepdims=True)
@@ -459,9 +498,9 @@ class Deformer:
             x = x + 1.5 * dx * self.inv_deg[:, None]
         return x
 
-    def _collide(self, x, pts, rad, prev_pts=None, x_prev=None):
-        """Push cloth vertices out of the capsules.  A vertex that was outside a capsule at the start of the
-        step leaves it on the side it came from (so a fast limb cannot push cloth through to its far side)."""
+    def _collide(self, x, pts, rad, tgt):
+        """Push cloth vertices out of the capsules, on the side where their target lies: cloth that a limb
+        got behind (a knee coming up under a skirt) is put back on its own side instead of staying caught."""
         x = x.copy()
         for ci, (members, extra) in self.cap_members.items():
             a, b = pts[ci, 0], pts[ci, 1]
@@ -473,17 +512,24 @@ class Deformer:
             inside = dl < r
             if not np.any(inside):
                 continue
-            dd = d[inside] / np.maximum(dl[inside], 1e-9)[:, None]
-            if x_prev is not None:
-                qp = x_prev[members[inside]]
-                cp, _tp = _closest(qp, prev_pts[ci, 0], prev_pts[ci, 1])
-                dp = qp - cp
-                dpl = np.linalg.norm(dp, axis=1)
-                came = (dpl > 0.5 * r[inside]) & (np.sum(dp * dd, axis=1) < 0.0)
-                if np.any(came):
-                    dd[came] = dp[came] / dpl[came][:, None]
-            x[members[inside]] = c[inside] + dd * r[inside][:, None]
+            idx = members[inside]
+            x[idx] = self._push_out(q[inside], c[inside], r[inside], tgt[idx], a, b)
         return x
+
+    @staticmethod
+    def _push_out(q, c, r, target, a, b):
+        """Points ``q`` inside a capsule (closest axis points ``c``, radii ``r``) moved onto its surface:
+        towards their target's side of the axis when the target is clear of the capsule, else radially."""
+        d = q - c
+        dl = np.linalg.norm(d, axis=1)
+        dd = d / np.maximum(dl, 1e-9)[:, None]
+        ct, _ = _closest(target, a, b)
+        dt = target - ct
+        dtl = np.linalg.norm(dt, axis=1)
+        clear = dtl > r
+        if np.any(clear):
+            dd[clear] = dt[clear] / dtl[clear][:, None]
+        return c + dd * r[:, None]
 
     def _limit_strain(self, x, max_ratio, min_ratio=0.3, sweeps=12):
         """Hard limits on edge length (at most ``max_ratio``, at least ``min_ratio`` times the rest length):
