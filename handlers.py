@@ -34,6 +34,7 @@ class Player:
         self.vert_buf = None
         self.pix_buf = None
         self.last_key = None
+        self.next_key = None            # the frame whose shape the look-ahead buffer holds
         self.last_texture_key = None
 
     # -- sources -----------------------------------------------------------------------------------
@@ -80,10 +81,11 @@ class Player:
 
     # -- writing -----------------------------------------------------------------------------------
     def _vertex_buffers(self, n: int):
-        """Two reused (n, 3) float32 buffers: this frame's vertices and the next frame's (for velocity)."""
-        if self.vert_buf is None or self.vert_buf.shape != (2, n, 3):
-            self.vert_buf = np.empty((2, n, 3), dtype=np.float32)
-        return self.vert_buf[0], self.vert_buf[1]
+        """Reused (n, 3) float32 buffers: this frame's vertices, the next frame's, and the velocity."""
+        if self.vert_buf is None or self.vert_buf.shape != (3, n, 3):
+            self.vert_buf = np.empty((3, n, 3), dtype=np.float32)
+            self.next_key = None
+        return self.vert_buf[0], self.vert_buf[1], self.vert_buf[2]
 
     def apply(self, scene, obj) -> None:
         from .character import resolve_path
@@ -117,22 +119,27 @@ class Player:
                 out[:] = verts[i]
         key = (source, name, k, mesh.as_pointer())
         if key != self.last_key:
-            cur, nxt = self._vertex_buffers(V)
-            shape(k, cur)
+            cur, nxt, vel = self._vertex_buffers(V)
+            if self.next_key == key:
+                cur[:] = nxt            # playing forward: last frame's look-ahead is this frame
+            else:
+                shape(k, cur)
             mesh.vertices.foreach_set("co", cur.reshape(-1))
             # Cycles motion blur: a point velocity (object space, metres per second) from the next frame's shape.
             if k + 1 < frames:
                 shape(k + 1, nxt)
-                np.subtract(nxt, cur, out=nxt)
-                nxt *= np.float32(scene.render.fps / scene.render.fps_base)
+                np.subtract(nxt, cur, out=vel)
+                vel *= np.float32(scene.render.fps / scene.render.fps_base)
+                self.next_key = (source, name, k + 1, mesh.as_pointer())
             else:
-                nxt[:] = 0.0
+                vel[:] = 0.0
+                self.next_key = None
             velocity = mesh.attributes.get("velocity")
             if velocity is None or velocity.domain != 'POINT' or velocity.data_type != 'FLOAT_VECTOR':
                 if velocity is not None:
                     mesh.attributes.remove(velocity)
                 velocity = mesh.attributes.new("velocity", 'FLOAT_VECTOR', 'POINT')
-            velocity.data.foreach_set("vector", nxt.reshape(-1))
+            velocity.data.foreach_set("vector", vel.reshape(-1))
             mesh.update()
             self.last_key = key
         if s.playback == 'MODEL':
