@@ -9,11 +9,7 @@ import bpy
 
 from .. import character, jobs
 from ..deep4d_addon.errors import Deep4DError
-
-
-def _fail(op, message: str):
-    op.report({'ERROR'}, message)
-    return {'CANCELLED'}
+from .common import fail as _fail, launch
 
 
 def _run_job(op, context, label: str, argv: list[str], capture_dir: str, refresh_only: bool = False):
@@ -35,18 +31,7 @@ def _run_job(op, context, label: str, argv: list[str], capture_dir: str, refresh
             print(f"Deep4D: {job.error}")
 
     job = jobs.Job(label, argv, on_done=on_done, scene=context.scene)
-    try:
-        if bpy.app.background:
-            jobs.run_blocking(job)
-            if job.error:
-                return _fail(op, job.error)
-            op.report({'INFO'}, f"{label}: done ({capture_dir})")
-            return {'FINISHED'}
-        jobs.start(job)
-    except RuntimeError as e:
-        return _fail(op, str(e))
-    op.report({'INFO'}, f"{label} started; progress is in the Deep4D panel")
-    return {'FINISHED'}
+    return launch(op, job, lambda: f"{label}: done ({capture_dir})")
 
 
 def _character_of(scene, capture_dir: str):

@@ -8,11 +8,7 @@ import bpy
 from .. import character, jobs
 from ..deep4d_addon.errors import Deep4DError
 from ..preferences import training_python
-
-
-def _fail(op, message: str):
-    op.report({'ERROR'}, message)
-    return {'CANCELLED'}
+from .common import fail as _fail, launch
 
 
 def _active_character(context):
@@ -80,18 +76,7 @@ class DEEP4D_OT_train(bpy.types.Operator):
             print(f"Deep4D: {obj_name}: {info}")
 
         job = jobs.Job("Train", argv, python=python, on_done=on_done, scene=context.scene, json_flag=None)
-        try:
-            if bpy.app.background:
-                jobs.run_blocking(job)
-                if job.error:
-                    return _fail(self, job.error)
-                self.report({'INFO'}, f"Trained {model_dir}: {obj.deep4d.model_info}")
-                return {'FINISHED'}
-            jobs.start(job)
-        except RuntimeError as e:
-            return _fail(self, str(e))
-        self.report({'INFO'}, "Training started; progress is in the Deep4D panel")
-        return {'FINISHED'}
+        return launch(self, job, lambda: f"Trained {model_dir}: {obj.deep4d.model_info}")
 
 
 class DEEP4D_OT_load_model(bpy.types.Operator):
