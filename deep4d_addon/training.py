@@ -625,10 +625,11 @@ def train(capture_path, model_dir, *, preset: str = "auto", device: str = "auto"
     train_seconds = prior_s + time.monotonic() - t_start
 
     if distributed:
+        # Every collective is done: all ranks leave the group now (rank 0 leaving only at exit made gloo
+        # abort the process, "terminate called without an active exception", under load).
         dist.barrier()
+        dist.destroy_process_group()
     if rank != 0:
-        if distributed:
-            dist.destroy_process_group()
         return {}
 
     # -- the model folder -----------------------------------------------------------------------------
