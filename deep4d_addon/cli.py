@@ -50,9 +50,11 @@ def cmd_validate(args) -> dict:
 def cmd_train(args) -> dict:
     from . import training
     try:
-        result = training.train(args.capture, args.model_dir, preset=args.preset, device=args.device,
-                                resume=args.resume, variant=args.variant, epochs=args.epochs, seed=args.seed,
-                                kl_weight=args.kl_weight, threads=args.threads)
+        result = training.train(args.capture, args.model_dir, parts=args.parts, preset=args.preset,
+                                device=args.device, resume=args.resume, variant=args.variant, epochs=args.epochs,
+                                seed=args.seed, kl_weight=args.kl_weight, threads=args.threads,
+                                appearance_widths=args.appearance_widths, appearance_epochs=args.appearance_epochs,
+                                texture_cache_mb=args.texture_cache_mb)
     except training.Cancelled as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(128 + int(e.signum))
@@ -64,7 +66,8 @@ def cmd_train(args) -> dict:
 def cmd_eval(args) -> dict:
     from . import evaluation
     return evaluation.evaluate(args.model_dir, args.capture, hausdorff=not args.no_hausdorff,
-                               baselines=not args.no_baselines, progress=_progress(args))
+                               baselines=not args.no_baselines, textures=not args.no_textures,
+                               progress=_progress(args))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,11 +115,21 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     val.set_defaults(func=cmd_validate)
 
-    tr = sub.add_parser("train", help="train Pose2Shape on a capture (needs PyTorch)",
-                        description="Train Pose2Shape on CAPTURE and write the model folder MODEL_DIR "
+    tr = sub.add_parser("train", help="train Pose2Shape and Pose2Appearance on a capture (needs PyTorch)",
+                        description="Train the model's parts on CAPTURE and write the model folder MODEL_DIR "
                                     "atomically.  Prints JSON lines on stdout (see deep4d_addon/training.py).")
     tr.add_argument("capture", metavar="CAPTURE")
     tr.add_argument("model_dir", metavar="MODEL_DIR")
+    tr.add_argument("--parts", default=None, metavar="PARTS",
+                    help="shape, appearance or shape,appearance (default: both when the capture has textures, "
+                         "else shape); appearance alone adds the part to the shape model in MODEL_DIR")
+    tr.add_argument("--appearance-widths", choices=("basis", "paper"), default=None,
+                    help="basis (default: mean/pattern textures + a learnt low-rank basis + a small conv "
+                         "residual, fast to decode) or paper (the paper's PGGAN-width generator)")
+    tr.add_argument("--appearance-epochs", type=int, default=None,
+                    help="total appearance epochs over all growth phases (default: the widths preset's)")
+    tr.add_argument("--texture-cache-mb", type=int, default=None,
+                    help="decoded textures kept in memory while training the appearance (default 2048 MiB)")
     tr.add_argument("--preset", choices=("auto", "tiny", "demo", "full"), default="auto",
                     help="epochs, batch and widths (default auto: tiny below 300 frames, else demo)")
     tr.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
@@ -124,22 +137,28 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true", help="continue from MODEL_DIR/checkpoint.pt")
     tr.add_argument("--variant", choices=("deep4d+", "paper"), default=None,
                     help="deep4d+ (default: velocities + PCA decoder) or the paper's plain Pose2Shape")
-    tr.add_argument("--epochs", type=int, default=None, help="total epochs (upper bound; early stopping)")
+    tr.add_argument("--epochs", type=int, default=None,
+                    help="total shape epochs (upper bound; early stopping)")
     tr.add_argument("--seed", type=int, default=0, help="train/validation split and initialisation seed")
     tr.add_argument("--kl-weight", type=float, default=None, help="omega, the weight of the KL term")
     tr.add_argument("--threads", type=int, default=None,
                     help="CPU threads for torch (default: 1 for deep4d+, all cores for the paper variant)")
     tr.set_defaults(func=cmd_train, json_progress=True)
 
-    ev = sub.add_parser("eval", help="mesh error of a trained model against a capture, with baselines",
+    ev = sub.add_parser("eval", help="mesh (and texture) error of a trained model against a capture, with "
+                                     "baselines",
                         description="Decode every frame of CAPTURE through MODEL_DIR's ONNX encoder and "
-                                    "decoder and report RMSE, spread and Hausdorff distance per sequence "
-                                    "and split, beside the LBS and ridge baselines (JSON on stdout).")
+                                    "decoders and report RMSE, spread and Hausdorff distance per sequence "
+                                    "and split, beside the LBS and ridge baselines, and the texture MSE, PSNR "
+                                    "and SSIM beside the mean texture (JSON on stdout).")
     ev.add_argument("model_dir", metavar="MODEL_DIR")
     ev.add_argument("capture", metavar="CAPTURE")
     ev.add_argument("--json", action="store_true", help="JSON on stdout (the default output)")
     ev.add_argument("--no-hausdorff", action="store_true", help="skip the Hausdorff distances (faster)")
-    ev.add_argument("--no-baselines", action="store_true", help="skip the LBS and ridge baselines")
+    ev.add_argument("--no-baselines", action="store_true", help="skip the baselines (LBS, ridge, mean shape, "
+                    "mean texture)")
+    ev.add_argument("--no-textures", action="store_true",
+                    help="skip the texture figures of a model with an appearance part")
     ev.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     ev.set_defaults(func=cmd_eval)
     return p

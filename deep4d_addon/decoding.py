@@ -12,6 +12,20 @@
 ``decode`` reuses its input and output buffers between calls (onnxruntime I/O binding): the returned array
 is that buffer, overwritten by the next call of the same batch size; pass ``out=`` (a C-contiguous float32
 array) to decode straight into memory of your own (e.g. the array handed to ``foreach_set``).
+
+Textures (a model with an appearance part)::
+
+    from deep4d_addon.decoding import AppearanceDecoder, to_rgb8
+
+    tex = AppearanceDecoder(model)                 # sessions opened per level of detail, on first use
+    tex.lods                                       # [16, 32, 64, 128, 256]: sizes available
+    pixels = tex.decode(mu[k], lod=256)            # (256, 256, 4) float32 RGBA, rows bottom-up, RGB in [0, 1]
+    image.pixels.foreach_set(pixels.ravel())       # a 256x256 bpy Image, as is (or decode(..., out=buf))
+    rgb8 = to_rgb8(pixels)                         # uint8 (256, 256, 3), top row first (the capture's layout)
+
+onnxruntime runs every node of a graph whatever outputs are fetched, so each level of detail gets its own
+session on the graph cut down to that output (:mod:`deep4d_addon.onnx_prune`): a 64x64 decode never
+computes the larger levels.
 """
 from __future__ import annotations
 
@@ -21,6 +35,7 @@ import numpy as np
 
 from . import quat
 from .errors import Deep4DError
+from .onnx_prune import graph_outputs, prune_outputs
 
 INTRA_OP_THREADS = 2
 
@@ -48,6 +63,22 @@ def open_session(path, threads: int = INTRA_OP_THREADS):
     try:
         return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types (InvalidProtobuf, Fail, ...)
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise Deep4DError(f"{path}: corrupted or not a Deep4D ONNX model ({msg[:160]})") from None
+
+
+def open_session_bytes(data: bytes, path, threads: int = INTRA_OP_THREADS):
+    """Like :func:`open_session` for a model held in memory (``path`` names it in errors)."""
+    ort = _load_ort()
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads)
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3
+    try:
+        return ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
+    except Exception as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise Deep4DError(f"{path}: corrupted or not a Deep4D ONNX model ({msg[:160]})") from None
 
@@ -145,6 +176,81 @@ class ShapeDecoder:
         return to_world(local, root_position, root_rotation, out)
 
 
+class AppearanceDecoder:
+    """Latent code(s) -> texture through ``appearance_decoder.onnx``, one session per level of detail used."""
+
+    def __init__(self, model, threads: int = INTRA_OP_THREADS):
+        from .modelfile import ModelFolder
+        if not hasattr(model, "file"):
+            model = ModelFolder.open(model)
+        self.model = model
+        if not getattr(model, "has_appearance", True):
+            raise Deep4DError(f"{model.path}: the model has no appearance part (train it with --parts appearance)")
+        self.path = Path(model.file("appearance_decoder"))
+        self.threads = int(threads)
+        self.latent_dim = int(model.latent_dim)
+        if not self.path.is_file():
+            raise Deep4DError(f"{self.path}: missing (the model folder is incomplete; train it again)")
+        try:
+            self._bytes = self.path.read_bytes()
+        except OSError as e:
+            raise Deep4DError(f"{self.path}: cannot read ({e.strerror or e})") from None
+        try:
+            names = graph_outputs(self._bytes)
+        except Exception:
+            raise Deep4DError(f"{self.path}: corrupted or not a Deep4D ONNX model") from None
+        have = sorted(int(n[4:]) for n in names if n.startswith("lod_") and n[4:].isdigit())
+        want = [int(s) for s in model.lods]
+        if have != want:
+            raise Deep4DError(f"{self.path}: levels of detail {have} in the file, model.json says {want}")
+        self.lods = want
+        self._runs = {}
+
+    @property
+    def texture_size(self) -> int:
+        return self.lods[-1]
+
+    def _check_lod(self, lod) -> int:
+        if lod is None:
+            return self.lods[-1]
+        s = int(lod)
+        if s not in self.lods:
+            raise Deep4DError(f"{self.path}: no {s}x{s} level of detail (model has "
+                              f"{', '.join(str(v) for v in self.lods)})")
+        return s
+
+    def session(self, lod=None):
+        """The onnxruntime session computing only level ``lod`` (created on first use)."""
+        s = self._check_lod(lod)
+        run = self._runs.get(s)
+        if run is None:
+            name = f"lod_{s}"
+            pruned = prune_outputs(self._bytes, [name], where=str(self.path))
+            session = open_session_bytes(pruned, self.path, self.threads)
+            inputs = session.get_inputs()
+            if len(inputs) != 1 or inputs[0].shape[-1] != self.latent_dim:
+                raise Deep4DError(f"{self.path}: takes {inputs[0].shape}; model.json says (N, {self.latent_dim})")
+            run = self._runs[s] = _Bound(session, inputs[0].name, [name], self.latent_dim, [(s, s, 4)], self.path)
+        return run.session
+
+    def decode(self, latent, lod=None, out: np.ndarray | None = None) -> np.ndarray:
+        """(L,) -> (s, s, 4) or (N, L) -> (N, s, s, 4) float32 RGBA, rows bottom-up, at level ``lod``
+        (default: the full size).  The result is a reused buffer unless ``out`` is given (C-contiguous
+        float32 with N*s*s*4 values, e.g. the array given to ``Image.pixels.foreach_set``)."""
+        s = self._check_lod(lod)
+        self.session(s)
+        z = np.asarray(latent, dtype=np.float32)
+        single = z.ndim == 1
+        z2 = z.reshape(1, -1) if single else z
+        if z2.ndim != 2 or z2.shape[1] != self.latent_dim:
+            raise Deep4DError(f"{self.path}: latent has shape {z.shape}, expected ({self.latent_dim},) or "
+                              f"(N, {self.latent_dim})")
+        res = self._runs[s].run(z2, out)[0]
+        if out is not None:
+            return out
+        return res[0] if single else res
+
+
 class ShapeEncoder:
     """Pose -> latent code through ``shape_encoder.onnx`` (the mocap path; also what eval uses)."""
 
@@ -176,6 +282,19 @@ class ShapeEncoder:
         pos, rot = self.pose_input.roots(joints, rotations)
         feats = self.pose_input.features(joints, rotations, roots=(pos, rot))
         return self.encode_features(feats), pos.astype(np.float32), rot.astype(np.float32)
+
+
+def to_rgb8(decoded: np.ndarray) -> np.ndarray:
+    """A decoded texture, (s, s, 4) [or (N, s, s, 4)] float RGBA with rows bottom-up, -> uint8 (s, s, 3) [or
+    (N, s, s, 3)] with the top row first (the capture's layout), for evaluation and saving.
+
+    Rounds as Blender does when a float is written into an 8-bit image: ``floor(255 v + 0.5)``, clipped.
+    """
+    x = np.asarray(decoded)
+    rgb = x[..., ::-1, :, :3]
+    out = np.empty(rgb.shape, dtype=np.uint8)
+    np.clip(np.floor(rgb * np.float32(255.0) + np.float32(0.5)), 0, 255, out=out, casting="unsafe")
+    return out
 
 
 def to_world(local_vertices, root_position, root_rotation, out: np.ndarray | None = None) -> np.ndarray:

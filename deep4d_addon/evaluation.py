@@ -25,6 +25,16 @@ Baselines, fitted on the model's training frames of all sequences and evaluated 
 Output keys: ``sequences.<name>.<split>.{mesh_rmse, mesh_std, mesh_hausdorff, frames}``,
 ``overall.<split>.…``, ``baselines.<lbs|ridge|mean>.<split>.…`` and
 ``baselines.<…>.sequences.<name>.<split>.…``; a baseline that cannot run has ``{"skipped": reason}``.
+
+Textures (a model with an appearance part, a capture with textures; ``--no-textures`` skips them): each
+frame's texture is decoded at the full size by ``appearance_decoder.onnx`` from the same encoded latent,
+rounded to 8 bits as Blender stores it (:func:`deep4d_addon.decoding.to_rgb8`) and compared with the
+captured texture, frame by frame (nothing is held in memory but one frame): ``tex_mse``, ``tex_psnr`` and
+``tex_ssim`` join the mesh figures under ``sequences.<name>.<split>`` and ``overall.<split>`` (definitions in
+:mod:`deep4d_addon.metrics`: MSE of RGB values in [0, 1]; PSNR = 10 log10(1 / MSE) over the group's frames;
+SSIM with the standard 11x11 Gaussian window, sigma 1.5, on each of R, G, B and averaged over the channels,
+then over the frames).  Baseline ``baselines.mean_texture``: the mean of the model's training frames'
+textures (rounded to 8 bits) shown for every frame, with the same keys.
 """
 from __future__ import annotations
 
@@ -137,7 +147,8 @@ class RidgeCV:
         return (self._design(X) @ self.W).astype(np.float32)
 
 
-def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool = True, progress=None) -> dict:
+def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool = True, textures: bool = True,
+             progress=None) -> dict:
     t0 = time.monotonic()
     progress = progress or (lambda *a: None)
     model = ModelFolder.open(model_dir)
@@ -168,7 +179,7 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
             if baked.shape == mu.shape:
                 latent_diff = max(latent_diff, float(np.abs(baked - mu).max()))
         verts = capture.vertices(s.name)
-        per_seq[s.name] = (feats, pos.astype(np.float32), rot.astype(np.float32), rots, joints)
+        per_seq[s.name] = (feats, pos.astype(np.float32), rot.astype(np.float32), rots, joints, mu)
         world = np.empty((CHUNK, V, 3), dtype=np.float32)
         for split, idx in groups[s.name].items():
             for c in range(0, len(idx), CHUNK):
@@ -192,8 +203,77 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
     }
     if baselines:
         result["baselines"] = _baselines(model, capture, groups, per_seq, table, pose, progress)
+    if textures and model.has_appearance and capture.has_textures:
+        _texture_figures(result, model, capture, groups, per_seq, baselines, progress)
+    elif textures and model.has_appearance:
+        result["textures"] = {"skipped": "the capture has no textures"}
     result["seconds"] = round(time.monotonic() - t0, 2)
     return result
+
+
+def _texture_figures(result: dict, model: ModelFolder, capture: Capture, groups: dict, per_seq: dict,
+                     baselines: bool, progress) -> None:
+    """Adds tex_mse / tex_psnr / tex_ssim to ``result`` (and ``baselines.mean_texture``), streamed."""
+    from .decoding import AppearanceDecoder, to_rgb8
+    S = model.texture_size
+    if tuple(capture.texture_size) != (S, S):
+        raise Deep4DError(f"{capture.root}: textures are {capture.texture_size[0]}x{capture.texture_size[1]}, "
+                          f"the model's appearance part was trained on {S}x{S}")
+    decoder = AppearanceDecoder(model)
+    mean_rgb8 = None
+    if baselines:
+        train_frames = [(n, g["train"]) for n, g in groups.items() if "train" in g]
+        total = sum(len(i) for _, i in train_frames)
+        if total:
+            acc = np.zeros((S, S, 3), dtype=np.float64)
+            done = 0
+            for name, idx in train_frames:
+                for t in idx:
+                    acc += capture.texture(name, int(t))
+                    done += 1
+                    progress("mean texture", done, total)
+            mean_rgb8 = np.clip(np.floor(acc / total + 0.5), 0, 255).astype(np.uint8)
+            mean_unit = metrics.to_unit(mean_rgb8)
+            mean_stats = None
+    ours, base = {}, {}
+    total = sum(len(i) for g in groups.values() for i in g.values())
+    done = 0
+    for s in capture.sequences:
+        mu = per_seq[s.name][5]
+        for split, idx in groups[s.name].items():
+            st = ours.setdefault((s.name, split), metrics.TextureStats())
+            bt = base.setdefault((s.name, split), metrics.TextureStats()) if mean_rgb8 is not None else None
+            for t in idx:
+                truth = metrics.to_unit(capture.texture(s.name, int(t)))
+                stats = metrics.ssim_stats(truth)
+                st.add(metrics.to_unit(to_rgb8(decoder.decode(mu[int(t)]))), truth, truth_stats=stats)
+                if bt is not None:
+                    bt.add(mean_unit, truth, truth_stats=stats)
+                done += 1
+                progress("eval textures", done, total)
+
+    def fold(table, seqs_out, overall_out):
+        over = {}
+        for (name, split), st in table.items():
+            seqs_out.setdefault(name, {}).setdefault(split, {}).update(st.result())
+            over.setdefault(split, metrics.TextureStats()).merge(st)
+        for split, st in over.items():
+            overall_out.setdefault(split, {}).update(st.result())
+
+    fold(ours, result["sequences"], result["overall"])
+    if mean_rgb8 is not None:
+        mt = {"sequences": {}, "input": "the mean of the training frames' textures, rounded to 8 bits"}
+        fold(base, mt["sequences"], mt)
+        result.setdefault("baselines", {})["mean_texture"] = mt
+    result["textures"] = {"size": S, "lod": S, "latents": "encoded", "widths": model.appearance.get("widths"),
+                          "definitions": {
+                              "tex_mse": "mean squared error of RGB in [0, 1] (8-bit value / 255) over frames, "
+                                         "texels and channels, at the full texture size; decoded textures "
+                                         "rounded to 8 bits first",
+                              "tex_psnr": "10 log10(1 / tex_mse) over the group's frames (dB)",
+                              "tex_ssim": "SSIM (Wang et al. 2004; 11x11 Gaussian window, sigma 1.5, K1 0.01, "
+                                          "K2 0.03, valid positions) per RGB channel, mean over channels then "
+                                          "frames"}}
 
 
 def _baselines(model, capture, groups, per_seq, table, pose, progress) -> dict:
@@ -206,7 +286,7 @@ def _baselines(model, capture, groups, per_seq, table, pose, progress) -> dict:
     # Root-frame training meshes and features.
     Xtr, Ytr = [], []
     for name, idx in train_frames:
-        feats, pos, rot, _, _ = per_seq[name]
+        feats, pos, rot, _, _, _ = per_seq[name]
         Xtr.append(pose.normalise(feats[idx]))
         Ytr.append(to_root_frame(np.asarray(capture.vertices(name)[idx]), pos[idx], rot[idx]).reshape(len(idx), -1))
     Xtr = np.concatenate(Xtr)
@@ -216,7 +296,7 @@ def _baselines(model, capture, groups, per_seq, table, pose, progress) -> dict:
     def run(predict_local_or_world, world: bool) -> dict:
         col = _Collector(table)
         for s in capture.sequences:
-            feats, pos, rot, rots, joints = per_seq[s.name]
+            feats, pos, rot, rots, joints, _ = per_seq[s.name]
             verts = capture.vertices(s.name)
             for split, idx in groups[s.name].items():
                 for c in range(0, len(idx), CHUNK):

@@ -116,3 +116,111 @@ def rmse(pred: np.ndarray, target: np.ndarray) -> float:
     """sqrt of the mean squared Euclidean vertex error."""
     d = np.asarray(pred, dtype=np.float64) - np.asarray(target, dtype=np.float64)
     return float(np.sqrt((d ** 2).sum(axis=-1).mean()))
+
+
+# -- texture figures ------------------------------------------------------------------------------------------
+#
+# Computed on 8-bit RGB textures as values in [0, 1] (value / 255), at the full texture size:
+#
+# * ``tex_mse``: mean over frames, texels and the three channels of the squared difference;
+# * ``tex_psnr``: ``10 log10(1 / tex_mse)`` dB, from the MSE of the whole group of frames (not a mean of
+#   per-frame PSNRs);
+# * ``tex_ssim``: the standard SSIM of Wang et al. (2004): Gaussian window sigma = 1.5, 11 x 11 (normalised),
+#   K1 = 0.01, K2 = 0.03, dynamic range 1, population (not sample) statistics, over the positions where the
+#   window fits inside the image ("valid"); computed on each of R, G and B and averaged over the channels,
+#   then over the frames.  Equal to ``skimage.metrics.structural_similarity(a, b, channel_axis=2,
+#   data_range=1, gaussian_weights=True, sigma=1.5, use_sample_covariance=False)``.
+
+SSIM_SIGMA = 1.5
+SSIM_RADIUS = 5
+SSIM_K1, SSIM_K2 = 0.01, 0.03
+
+
+def gaussian_window(sigma: float = SSIM_SIGMA, radius: int = SSIM_RADIUS) -> np.ndarray:
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    w = np.exp(-0.5 * (x / sigma) ** 2)
+    return w / w.sum()
+
+
+def _filter_valid(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Separable 'valid' correlation of (..., H, W, C) arrays with the 1-D window ``w`` along H and W."""
+    n = len(w)
+    H, W = x.shape[-3], x.shape[-2]
+    rows = w[0] * x[..., 0:H - n + 1, :, :]
+    for i in range(1, n):
+        rows = rows + w[i] * x[..., i:H - n + 1 + i, :, :]
+    out = w[0] * rows[..., :, 0:W - n + 1, :]
+    for i in range(1, n):
+        out = out + w[i] * rows[..., :, i:W - n + 1 + i, :]
+    return out
+
+
+def to_unit(rgb8: np.ndarray) -> np.ndarray:
+    return np.asarray(rgb8, dtype=np.float32) * np.float32(1.0 / 255.0)
+
+
+def ssim(a: np.ndarray, b: np.ndarray) -> float:
+    """SSIM of two (H, W, C) images with values in [0, 1] (mean over the valid window positions and channels)."""
+    return float(ssim_map(a, b).mean())
+
+
+def ssim_map(a: np.ndarray, b: np.ndarray, stats_a=None) -> np.ndarray:
+    """The SSIM map (H-10, W-10, C).  ``stats_a``: :func:`ssim_stats` of ``a`` when reused across calls."""
+    w = gaussian_window().astype(np.float32)
+    a = np.asarray(a, dtype=np.float32)
+    b = np.asarray(b, dtype=np.float32)
+    if a.shape != b.shape or a.ndim != 3:
+        raise ValueError(f"ssim: images of shapes {a.shape} and {b.shape}; expected the same (H, W, C)")
+    if min(a.shape[0], a.shape[1]) < 2 * SSIM_RADIUS + 1:
+        raise ValueError(f"ssim: images of {a.shape[1]}x{a.shape[0]} are smaller than the 11x11 window")
+    mu_a, s_aa = stats_a if stats_a is not None else ssim_stats(a)
+    mu_b, s_bb = ssim_stats(b)
+    s_ab = _filter_valid(a * b, w) - mu_a * mu_b
+    c1, c2 = SSIM_K1 ** 2, SSIM_K2 ** 2
+    return ((2 * mu_a * mu_b + c1) * (2 * s_ab + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1) * (s_aa + s_bb + c2))
+
+
+def ssim_stats(a: np.ndarray):
+    """Local means and variances of an image under the SSIM window (to reuse a reference's)."""
+    w = gaussian_window().astype(np.float32)
+    a = np.asarray(a, dtype=np.float32)
+    mu = _filter_valid(a, w)
+    return mu, _filter_valid(a * a, w) - mu * mu
+
+
+def psnr(mse: float) -> float | None:
+    if mse is None:
+        return None
+    return float(10.0 * np.log10(1.0 / max(float(mse), 1e-12)))
+
+
+class TextureStats:
+    """Accumulates tex_mse / tex_psnr / tex_ssim over frames (see the definitions above)."""
+
+    def __init__(self):
+        self.frames = 0
+        self.sq = 0.0
+        self.n = 0
+        self.ssim_sum = 0.0
+
+    def add(self, pred: np.ndarray, truth: np.ndarray, truth_stats=None) -> None:
+        """One frame: ``pred`` and ``truth`` (H, W, 3) in [0, 1] (float) or uint8."""
+        p = to_unit(pred) if np.asarray(pred).dtype == np.uint8 else np.asarray(pred, np.float32)
+        t = to_unit(truth) if np.asarray(truth).dtype == np.uint8 else np.asarray(truth, np.float32)
+        d = p.astype(np.float64) - t
+        self.sq += float((d * d).sum())
+        self.n += d.size
+        self.ssim_sum += float(ssim_map(t, p, stats_a=truth_stats).mean())
+        self.frames += 1
+
+    def merge(self, other: "TextureStats") -> None:
+        self.frames += other.frames
+        self.sq += other.sq
+        self.n += other.n
+        self.ssim_sum += other.ssim_sum
+
+    def result(self) -> dict:
+        if self.frames == 0:
+            return {"tex_mse": None, "tex_psnr": None, "tex_ssim": None}
+        mse = self.sq / self.n
+        return {"tex_mse": mse, "tex_psnr": psnr(mse), "tex_ssim": self.ssim_sum / self.frames}

@@ -16,13 +16,30 @@ Layout (schema version 1; readers ignore keys they don't know)::
                            "split": {"<sequence>": {"train": [frame indices], "val": [frame indices]}},
                            "files": {"encoder": "shape_encoder.onnx", "decoder": "shape_decoder.onnx",
                                      "latents": "latents.npz", "weights": "shape.pt",
-                                     "checkpoint": "checkpoint.pt"}}
+                                     "checkpoint": "checkpoint.pt",
+                                     + with an appearance part: "appearance_decoder": "appearance_decoder.onnx",
+                                     "appearance_weights": "appearance.pt"},
+                           "parts": ["shape"] or ["shape", "appearance"] (absent: ["shape"]),
+                           "appearance": {Pose2Appearance, only with that part:
+                                          "kind": "pose2appearance", "widths": "basis" | "paper",
+                                          "arch": "basis" | "conv", "texture_size": S, "lods": [16, 32, ..., S],
+                                          "latent": what the decoder takes (the shape part's mu),
+                                          "output": the layout below, "network": {...},
+                                          "training": {widths, stages, epochs, batch, lr, seconds, ...},
+                                          "metrics": {"train_mse", "val_mse", "train_psnr", "val_psnr", ...},
+                                          "textures": {"digest", "frames"}}}
       shape_encoder.onnx  raw pose features (N, D) float32 -> "mu" (N, 128), "logvar" (N, 128)
       shape_decoder.onnx  "latent" (N, 128) float32 -> "vertices" (N, V, 3), root-relative (see below)
       latents.npz         per sequence: "<seq>.mu" (T, 128) float32, "<seq>.root_position" (T, 3) float32,
                           "<seq>.root_rotation" (T, 4) float32 (w, x, y, z)
       shape.pt            final torch weights (tensors and plain containers only; torch.load(weights_only=True))
       checkpoint.pt       training state for ``train --resume``
+      appearance_decoder.onnx   (appearance part) "latent" (N, 128) float32 -> one output per level of detail,
+                          "lod_<s>" (N, s, s, 4) float32 for s = 16, 32, ..., texture size: RGBA, rows from the
+                          BOTTOM row to the top (Blender's Image.pixels order), RGB = 8-bit sRGB value / 255
+                          clipped to [0, 1], alpha 1
+      appearance.pt       its torch weights
+      appearance_checkpoint.pt  only while an appearance training is unfinished (``train --resume``)
 
 Root frame: the decoder outputs vertices in the root frame of the frame; world vertices are
 ``R(root_rotation) @ v + root_position`` (:func:`deep4d_addon.decoding.to_world`).  For a skeleton the root
@@ -53,6 +70,10 @@ WEIGHTS = "shape.pt"
 CHECKPOINT = "checkpoint.pt"
 DEFAULT_FILES = {"encoder": ENCODER_ONNX, "decoder": DECODER_ONNX, "latents": LATENTS, "weights": WEIGHTS,
                  "checkpoint": CHECKPOINT}
+APPEARANCE_ONNX = "appearance_decoder.onnx"
+APPEARANCE_WEIGHTS = "appearance.pt"
+APPEARANCE_CHECKPOINT = "appearance_checkpoint.pt"
+APPEARANCE_FILES = {"appearance_decoder": APPEARANCE_ONNX, "appearance_weights": APPEARANCE_WEIGHTS}
 
 
 # -- capture identity ----------------------------------------------------------------------------------
@@ -261,7 +282,7 @@ class ModelFolder:
             raise Deep4DError(f"{mpath}: unreadable JSON ({e})") from None
         _check_manifest(manifest, mpath)
         folder = cls(path, manifest)
-        for key in ("encoder", "decoder", "latents"):
+        for key in ("encoder", "decoder", "latents") + (("appearance_decoder",) if folder.has_appearance else ()):
             p = folder.file(key)
             if not p.is_file():
                 raise Deep4DError(f"{p}: missing (the model folder is incomplete; train it again)")
@@ -299,6 +320,29 @@ class ModelFolder:
     @property
     def metrics(self) -> dict:
         return self.manifest.get("metrics", {})
+
+    @property
+    def parts(self) -> list[str]:
+        return list(self.manifest.get("parts", ["shape"]))
+
+    @property
+    def has_appearance(self) -> bool:
+        return "appearance" in self.manifest
+
+    @property
+    def appearance(self) -> dict:
+        """The manifest's appearance section; Deep4DError naming the folder when the model has none."""
+        if not self.has_appearance:
+            raise Deep4DError(f"{self.path}: the model has no appearance part (train it with --parts appearance)")
+        return self.manifest["appearance"]
+
+    @property
+    def texture_size(self) -> int:
+        return int(self.appearance["texture_size"])
+
+    @property
+    def lods(self) -> list[int]:
+        return [int(s) for s in self.appearance["lods"]]
 
     # -- latents ----------------------------------------------------------------------------------------
     def _load_latents(self) -> None:
@@ -373,6 +417,15 @@ def _check_manifest(m, path) -> None:
         raise Deep4DError(f"{path}: field 'input' must describe the pose input (root, joints)")
     if not isinstance(m["split"], dict):
         raise Deep4DError(f"{path}: field 'split' must map sequences to train/val frame lists")
+    if "appearance" in m:
+        a = m["appearance"]
+        if not isinstance(a, dict) or not isinstance(a.get("texture_size"), int) or a["texture_size"] < 1:
+            raise Deep4DError(f"{path}: field 'appearance.texture_size' must be a positive integer")
+        lods = a.get("lods")
+        if not isinstance(lods, list) or not lods or not all(isinstance(v, int) and v > 0 for v in lods):
+            raise Deep4DError(f"{path}: field 'appearance.lods' must list the levels of detail (sizes)")
+        if "appearance_decoder" not in m.get("files", {}):
+            raise Deep4DError(f"{path}: field 'files.appearance_decoder' missing")
 
 
 def sequence_split(names_frames, seed: int = 0, val_fraction: float = 0.2) -> dict:

@@ -48,7 +48,7 @@ def test_eval_reports_every_sequence_and_split(report, model, tiny):
     for name in names:
         for key in ("train", "val"):
             fig = report["sequences"][name][key]
-            assert set(fig) == FIGURES and fig["frames"] == len(split[name][key])
+            assert FIGURES <= set(fig) and fig["frames"] == len(split[name][key])
             assert 0 < fig["mesh_rmse"] < 0.05 and 0 < fig["mesh_std"] < fig["mesh_rmse"]
             # The vertex sets are never further apart than the worst corresponding vertex pair.
             assert 0 < fig["mesh_hausdorff"] < 0.5

@@ -26,7 +26,7 @@ def tiny(tiny_capture):
 def quick_model(tiny, tmp_path_factory):
     """A briefly trained model folder (the reader and decoder tests need a real one, not a good one)."""
     out = tmp_path_factory.mktemp("p2s_model") / "model"
-    training.train(tiny.root, out, preset="tiny", epochs=4, emit=lambda e: None)
+    training.train(tiny.root, out, parts="shape", preset="tiny", epochs=4, emit=lambda e: None)
     return out
 
 
@@ -301,10 +301,10 @@ def test_ridge_cv_matches_explicit_cross_validation():
 
 
 def test_model_module_is_the_only_torch_user():
-    """modelfile, decoding, metrics and evaluation import without torch (Blender has none)."""
+    """modelfile, decoding, metrics, evaluation, appearance and onnx_prune import without torch (Blender has none)."""
     import ast
     from _support import ROOT
-    for name in ("modelfile", "decoding", "metrics", "evaluation"):
+    for name in ("modelfile", "decoding", "metrics", "evaluation", "appearance", "onnx_prune"):
         tree = ast.parse((ROOT / "deep4d_addon" / f"{name}.py").read_text())
         mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
         mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module

@@ -35,8 +35,9 @@ def _events(stdout):
 
 @pytest.fixture(scope="session")
 def trained(tiny, tmp_path_factory):
+    """The default parts (shape and appearance: the tiny capture has textures), a short shape budget."""
     out = tmp_path_factory.mktemp("train_cli_model") / "model"
-    r = _cli("train", tiny, out, "--preset", "tiny", "--epochs", "6")
+    r = _cli("train", tiny, out, "--preset", "tiny", "--epochs", "6", "--appearance-epochs", "9")
     assert r.returncode == 0, r.stderr
     return out, _events(r.stdout)
 
@@ -45,7 +46,8 @@ def test_train_prints_json_lines_and_writes_the_model_folder(trained, tiny):
     out, events = trained
     kinds = [e["event"] for e in events]
     assert kinds[0] == "start" and kinds[-1] == "result"
-    epochs = [e for e in events if e["event"] == "epoch"]
+    assert events[0]["part"] == "shape" and events[-1]["parts"] == ["shape", "appearance"]
+    epochs = [e for e in events if e["event"] == "epoch" and e["part"] == "shape"]
     assert [e["epoch"] for e in epochs] == list(range(1, 7))
     for e in epochs:
         assert EPOCH_KEYS <= set(e) and e["epochs"] == 6
@@ -84,7 +86,7 @@ def test_sigterm_keeps_a_checkpoint_and_the_previous_model_then_resume_finishes(
     model_dir = shutil.copytree(previous, tmp_path / "model")
     before = {p.name: p.read_bytes() for p in model_dir.iterdir() if p.name != "checkpoint.pt"}
     p = subprocess.Popen([sys.executable, "-m", "deep4d_addon", "train", str(tiny), str(model_dir), "--preset",
-                          "tiny", "--epochs", "5000", "--seed", "7"], stdout=subprocess.PIPE,
+                          "tiny", "--epochs", "5000", "--seed", "7", "--parts", "shape"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, cwd=ROOT)
     seen = []
     try:
@@ -110,7 +112,7 @@ def test_sigterm_keeps_a_checkpoint_and_the_previous_model_then_resume_finishes(
     stopped_at = state["epoch"]
     assert stopped_at >= 2 and state["seed"] == 7
 
-    r = _cli("train", tiny, model_dir, "--resume", "--epochs", str(stopped_at + 3))
+    r = _cli("train", tiny, model_dir, "--resume", "--epochs", str(stopped_at + 3), "--parts", "shape")
     assert r.returncode == 0, r.stderr
     events = _events(r.stdout)
     assert events[0]["start_epoch"] == stopped_at
@@ -160,7 +162,7 @@ def test_torchrun_trains_with_two_processes(tiny, tmp_path):
         pytest.skip("torchrun not found beside the interpreter")
     env = dict(os.environ, OMP_NUM_THREADS="1")
     r = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "deep4d_addon", "train", str(tiny),
-                        str(tmp_path / "model"), "--epochs", "3"], capture_output=True, text=True, cwd=ROOT,
+                        str(tmp_path / "model"), "--epochs", "3", "--parts", "shape"], capture_output=True, text=True, cwd=ROOT,
                        env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     events = _events(r.stdout)
