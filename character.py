@@ -136,6 +136,8 @@ def bake_model(obj, model_dir: str) -> str:
     from . import handlers
     model = modelfile.ModelFolder.open(model_dir)
     decoding.ShapeDecoder(model)        # a missing or corrupted decoder fails here, not at the next frame
+    if model.has_appearance:
+        decoding.AppearanceDecoder(model)
     s = obj.deep4d
     cap_path = resolve_path(s.capture_dir)
     if os.path.isfile(os.path.join(cap_path, "capture.json")):
@@ -167,4 +169,9 @@ def describe_model(model) -> str:
     """One line for the panel: the variant and its validation error."""
     val = (model.metrics or {}).get("val_rmse")
     text = f"Pose2Shape ({model.variant}), {model.num_vertices:,} vertices, {model.latent_dim}-d latent"
-    return text + (f", validation RMSE {1000 * float(val):.1f} mm" if val is not None else "")
+    text += f", validation RMSE {1000 * float(val):.1f} mm" if val is not None else ""
+    if model.has_appearance:
+        size = model.texture_size
+        psnr = (model.appearance.get("metrics") or {}).get("val_psnr")
+        text += f"; textures {size}x{size}" + (f", validation PSNR {float(psnr):.1f} dB" if psnr is not None else "")
+    return text

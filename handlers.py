@@ -3,7 +3,11 @@
 The handler asks one place, :meth:`Player.frame_source`, what the current frame shows (today: a captured
 frame of a sequence; later a decoded latent from a model, a motion-graph track or mocap), then writes the
 vertices with ``foreach_set`` and the texture into the character's one reused Image.  Buffers are allocated
-once per character and reused.  Errors never escape a handler: the object keeps its last mesh and
+once per character and reused.  Textures (decoded by the appearance model, or read from the capture) pass
+through a bounded cache; while the timeline plays forward a worker thread decodes the next frames into it
+(plain arrays only: Blender data is touched on the main thread alone).  The Image gets the viewport level of
+detail while working and the render one while rendering (``render_init`` / ``render_complete``) and in
+background mode.  Errors never escape a handler: the object keeps its last mesh and
 ``Object.deep4d.status`` says why.
 """
 from __future__ import annotations
@@ -32,10 +36,12 @@ class Player:
         self.baked = None
         self.baked_key = None
         self.vert_buf = None
-        self.pix_buf = None
         self.last_key = None
         self.next_key = None            # the frame whose shape the look-ahead buffer holds
-        self.last_texture_key = None
+        self.last_texture_key = None    # what the Image holds now
+        self.last_texture_frame = None  # the (source, sequence, frame) shown last, to see playback go forward
+        self.tex_decoder = self.tex_worker_decoder = self.tex_decoder_path = None
+        self.tex_cache = self.tex_cache_source = None
 
     # -- sources -----------------------------------------------------------------------------------
     def open_capture(self, path: str) -> Capture:
@@ -154,36 +160,131 @@ class Player:
             obj.matrix_basis = IDENTITY
         self.apply_texture(obj, name, k)
 
-    def apply_texture(self, obj, name: str, k: int) -> None:
-        """The captured texture of the frame (until an appearance model decodes it), when the capture is here."""
+    # -- textures ----------------------------------------------------------------------------------
+    def texture_source(self, obj):
+        """What the character's texture comes from now: (source key, decode, worker decode, frame count) or None.
+
+        ``decode(name, i)`` returns a new float32 (s, s, 4) array, rows bottom-up (``Image.pixels`` order).
+        With a model that has an appearance part, MODEL playback decodes the baked latent at the level of
+        detail chosen by :func:`texture_lod`; otherwise the captured PNGs are read, when the capture is here.
+        """
         from .character import resolve_path
+        s = obj.deep4d
+        if s.playback == 'MODEL' and self.model is not None and self.model.has_appearance:
+            if self.tex_decoder is None or self.tex_decoder_path != self.model_path:
+                from .deep4d_addon import decoding
+                self.close_textures()
+                self.tex_decoder = decoding.AppearanceDecoder(self.model)
+                self.tex_worker_decoder = decoding.AppearanceDecoder(self.model)
+                self.tex_decoder_path = self.model_path
+            lod = texture_lod(self.tex_decoder.lods, s)
+            baked = self.baked
+            main, worker = self.tex_decoder, self.tex_worker_decoder
+
+            def decode(name, i, dec=main):
+                out = np.empty((lod, lod, 4), dtype=np.float32)
+                return dec.decode(baked[name][0][i], lod=lod, out=out)
+
+            def decode_ahead(name, i):
+                return decode(name, i, worker)
+            frames = {n: len(b[0]) for n, b in baked.items()}
+            return ('MODEL', self.model_path, self.baked_key, lod), decode, decode_ahead, frames
+        try:
+            cap = self.open_capture(resolve_path(s.capture_dir))
+        except Deep4DError:
+            if s.playback == 'MODEL':
+                return None     # a model without appearance plays without its capture; the texture stays
+            raise
+        if not cap.has_textures:
+            return None
+
+        def read(name, i):
+            from .deep4d_addon.appearance import to_blender_pixels
+            return to_blender_pixels(imageio.read_png(cap.texture_path(name, i)))
+        frames = {q.name: q.frames for q in cap.sequences}
+        return ('CAPTURE', self.capture_path), read, read, frames
+
+    def texture_cache(self, source, decode, decode_ahead):
+        """The bounded cache of decoded textures for this source (a new one when the source changes)."""
+        from .deep4d_addon.framecache import FrameCache
+        if self.tex_cache is None or self.tex_cache_source != source:
+            if self.tex_cache is not None:
+                self.tex_cache.close()
+            self.tex_cache = FrameCache(lambda key: decode(*key), worker_decode=lambda key: decode_ahead(*key),
+                                        max_bytes=TEXTURE_CACHE_BYTES)
+            self.tex_cache_source = source
+        return self.tex_cache
+
+    def apply_texture(self, obj, name: str, k: int) -> None:
+        """Write frame k's texture into the character's one Image (decoded ahead while playing forward)."""
         image = obj.deep4d.texture
         if image is None:
             return
-        try:
-            cap = self.open_capture(resolve_path(obj.deep4d.capture_dir))
-        except Deep4DError:
-            if obj.deep4d.playback == 'MODEL':
-                return          # a model plays without its capture; the texture keeps its last frame
-            raise
-        key = (self.capture_path, name, k, image.as_pointer())
-        if not cap.has_textures or key == self.last_texture_key:
+        found = self.texture_source(obj)
+        if found is None:
             return
-        self.write_image(image, imageio.read_png(cap.texture_path(name, k)))
-        self.last_texture_key = key
+        source, decode, decode_ahead, frames = found
+        cache = self.texture_cache(source, decode, decode_ahead)
+        last, self.last_texture_frame = self.last_texture_frame, (source, name, k)
+        key = (source, name, k, image.as_pointer())
+        if key != self.last_texture_key:
+            self.write_pixels(image, cache.get((name, k)))
+            self.last_texture_key = key
+        if (last is not None and last[:2] == (source, name) and k == last[2] + 1) or animation_playing():
+            n = frames.get(name, 0)
+            cache.prefetch([(name, i) for i in range(k + 1, min(k + 1 + PREFETCH, n))])
+        if cache.errors:
+            raise Deep4DError(f"decoding a texture ahead failed: {cache.errors.pop()}")
 
-    def write_image(self, image, pixels: np.ndarray) -> None:
-        """uint8 (H, W, 3), row 0 at the top, into a Blender Image (float RGBA, row 0 at the bottom)."""
+    @staticmethod
+    def write_pixels(image, pixels: np.ndarray) -> None:
+        """float32 (h, w, 4), rows bottom-up, into a Blender Image (resized to match when it differs)."""
         h, w = pixels.shape[:2]
         if tuple(image.size) != (w, h):
             image.scale(w, h)
-        n = w * h * 4
-        if self.pix_buf is None or self.pix_buf.size != n:
-            self.pix_buf = np.ones(n, dtype=np.float32)
-        view = self.pix_buf.reshape(h, w, 4)
-        np.multiply(pixels[::-1, :, :3], np.float32(1.0 / 255.0), out=view[:, :, :3], casting="unsafe")
-        image.pixels.foreach_set(self.pix_buf)
+        image.pixels.foreach_set(pixels.reshape(-1))
         image.update()
+
+    def close_textures(self) -> None:
+        if self.tex_cache is not None:
+            self.tex_cache.close()
+        self.tex_cache = self.tex_cache_source = None
+        self.tex_decoder = self.tex_worker_decoder = self.tex_decoder_path = None
+        self.last_texture_key = self.last_texture_frame = None
+
+
+# Levels of detail of decoded textures: the Image gets the largest level the model has that is no larger than
+# the setting (the viewport's while working, the render's while rendering and in background mode).
+TEXTURE_SIZES = ('FULL', '4096', '2048', '1024', '512', '256', '128', '64', '32', '16')
+TEXTURE_CACHE_BYTES = 256 << 20
+PREFETCH = 8                    # frames decoded ahead on the worker while playing forward
+_rendering = False
+
+
+def final_render() -> bool:
+    """True while rendering, and always in background mode (farm renders and scripts get the full texture)."""
+    return _rendering or bpy.app.background
+
+
+def pick_lod(lods, setting: str) -> int:
+    """The largest of ``lods`` no larger than the setting ('FULL' or a size); the smallest if all are larger."""
+    lods = sorted(int(v) for v in lods)
+    if setting == 'FULL':
+        return lods[-1]
+    limit = int(setting)
+    fit = [v for v in lods if v <= limit]
+    return fit[-1] if fit else lods[0]
+
+
+def texture_lod(lods, settings) -> int:
+    return pick_lod(lods, settings.render_texture if final_render() else settings.viewport_texture)
+
+
+def animation_playing() -> bool:
+    wm = getattr(bpy.context, "window_manager", None)
+    if wm is None:
+        return False
+    return any(w.screen is not None and w.screen.is_animation_playing for w in wm.windows)
 
 
 IDENTITY = Matrix.Identity(4)
@@ -230,6 +331,12 @@ def read_baked(obj) -> dict:
 _players: dict[int, Player] = {}
 
 
+def clear_players() -> None:
+    for p in _players.values():
+        p.close_textures()
+    _players.clear()
+
+
 def player_for(obj) -> Player:
     key = obj.session_uid
     p = _players.get(key)
@@ -267,8 +374,24 @@ def on_frame_change_pre(scene, depsgraph=None):
 
 
 @persistent
+def on_render_init(scene, *_args):
+    """Final renders get the render texture size: rewrite the characters' textures before Cycles syncs."""
+    global _rendering
+    _rendering = True
+    refresh_scene(scene)            # a no-op where the Image already has that size (background mode)
+
+
+@persistent
+def on_render_end(scene, *_args):
+    """Back to the viewport texture size once the render is done or cancelled."""
+    global _rendering
+    _rendering = False
+    refresh_scene(scene)
+
+
+@persistent
 def on_load_post(*_args):
-    _players.clear()
+    clear_players()
     for scene in bpy.data.scenes:
         if any(o.deep4d.is_character for o in scene.objects):
             scene.render.use_lock_interface = True
@@ -301,6 +424,9 @@ _handlers = (
     (bpy.app.handlers.frame_change_pre, on_frame_change_pre),
     (bpy.app.handlers.load_post, on_load_post),
     (bpy.app.handlers.save_pre, on_save_pre),
+    (bpy.app.handlers.render_init, on_render_init),
+    (bpy.app.handlers.render_complete, on_render_end),
+    (bpy.app.handlers.render_cancel, on_render_end),
 )
 
 
@@ -314,4 +440,4 @@ def unregister():
     for lst, fn in _handlers:
         while fn in lst:
             lst.remove(fn)
-    _players.clear()
+    clear_players()

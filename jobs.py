@@ -80,9 +80,14 @@ class Job:
         elif kind == "epoch":
             epochs = event.get("epochs") or 0
             self.progress = event["epoch"] / epochs if epochs else 0.0
-            msg = f"epoch {event['epoch']}/{epochs}"
+            part = event.get("part")
+            msg = (f"{part} " if part else "") + f"epoch {event['epoch']}/{epochs}"
+            if event.get("stage"):
+                msg += f" ({event['stage']})"
             if event.get("val_rmse") is not None:
                 msg += f", validation {1000 * float(event['val_rmse']):.1f} mm"
+            if event.get("val_psnr") is not None:
+                msg += f", validation {float(event['val_psnr']):.1f} dB"
             if event.get("eta_s") is not None:
                 msg += f", {float(event['eta_s']):.0f} s left"
             self.message = msg

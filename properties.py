@@ -25,6 +25,11 @@ def _tag_redraw(self, context):
     handlers.refresh_object(context.scene, self.id_data)
 
 
+_texture_items = [('FULL', "Full", "The model's full texture size", 0)] + [
+    (v, f"{v} px", f"At most {v} x {v} texels", i) for i, v in enumerate(
+        ('4096', '2048', '1024', '512', '256', '128', '64', '32', '16'), start=1)]
+
+
 class Deep4DObjectSettings(bpy.types.PropertyGroup):
     is_character: bpy.props.BoolProperty(name="Deep4D Character", default=False)
     capture_dir: bpy.props.StringProperty(
@@ -53,6 +58,12 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
         update=_tag_redraw)
     texture: bpy.props.PointerProperty(type=bpy.types.Image, name="Texture",
                                        description="Image the frame handler writes each frame's texture into")
+    viewport_texture: bpy.props.EnumProperty(
+        name="Viewport Texture", description="Texture size decoded for the viewport (the largest level of detail "
+        "the model has that is no larger)", items=_texture_items, default='512', update=_tag_redraw)
+    render_texture: bpy.props.EnumProperty(
+        name="Render Texture", description="Texture size decoded while rendering and in background mode",
+        items=_texture_items, default='FULL', update=_tag_redraw)
     status: bpy.props.StringProperty(name="Status", description="Why playback is not updating, if it is not")
 
 

@@ -30,14 +30,20 @@ class FrameCache:
         self._wake = threading.Condition(self._lock)
         self._thread = None
         self._stop = False
+        self._inflight = None           # the key the worker is decoding now
         self.hits = 0
         self.misses = 0
         self.errors: list = []
 
     # -- main thread ---------------------------------------------------------------------------------
     def get(self, key):
-        """The decoded frame for ``key``: from the cache, else decoded now (and kept)."""
+        """The decoded frame for ``key``: from the cache, else decoded now (and kept).
+
+        When the worker is decoding that very key, waits for it rather than decoding it twice.
+        """
         with self._lock:
+            while self._inflight == key:
+                self._wake.wait(timeout=1.0)
             arr = self._items.get(key)
             if arr is not None:
                 self._items.move_to_end(key)
@@ -109,9 +115,14 @@ class FrameCache:
                 key = self._wanted.popleft()
                 if key in self._items:
                     continue
+                self._inflight = key
             try:
                 arr = self.worker_decode(key)
             except Exception as e:  # reported to the main thread, never raised in the worker
                 self.errors.append(f"{key}: {e}")
-                continue
-            self._put(key, arr)
+                arr = None
+            if arr is not None:
+                self._put(key, arr)
+            with self._lock:
+                self._inflight = None
+                self._wake.notify_all()

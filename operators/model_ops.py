@@ -33,6 +33,11 @@ class DEEP4D_OT_train(bpy.types.Operator):
     device: bpy.props.EnumProperty(name="Device", default='auto', items=[
         ('auto', "Automatic", "A CUDA GPU when the training Python has one, else the CPU"),
         ('cpu', "CPU", "Train on the CPU"), ('cuda', "CUDA", "Train on a CUDA GPU")])
+    parts: bpy.props.EnumProperty(name="Parts", default='AUTO', items=[
+        ('AUTO', "Automatic", "Shape and appearance when the capture has textures, else shape"),
+        ('shape,appearance', "Shape and Appearance", "Pose2Shape, then Pose2Appearance on its latent codes"),
+        ('shape', "Shape", "Pose2Shape only"),
+        ('appearance', "Appearance", "Pose2Appearance only, added to the shape model already in the folder")])
     resume: bpy.props.BoolProperty(name="Resume", description="Continue from the last checkpoint in the folder")
 
     @classmethod
@@ -54,6 +59,8 @@ class DEEP4D_OT_train(bpy.types.Operator):
             return _fail(self, "No training Python with PyTorch: set one in Preferences > Add-ons > Deep4D")
         model_dir = bpy.path.abspath(self.model_dir) if self.model_dir else os.path.normpath(capture) + "_model"
         argv = ["train", capture, model_dir, "--preset", self.preset, "--device", self.device]
+        if self.parts != 'AUTO':
+            argv += ["--parts", self.parts]
         if self.resume:
             argv.append("--resume")
         obj_name = obj.name

@@ -52,6 +52,10 @@ class DEEP4D_PT_character(bpy.types.Panel):
         if s.playback != 'NONE':
             layout.prop(s, "sequence")
             layout.prop(s, "frame_start")
+        if s.playback == 'MODEL' and s.texture is not None:
+            col = layout.column(align=True)
+            col.prop(s, "viewport_texture")
+            col.prop(s, "render_texture")
         if s.status:
             layout.label(text=s.status, icon='ERROR')
 

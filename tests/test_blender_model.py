@@ -46,6 +46,7 @@ def test_train_operator_end_to_end(blender, tiny_capture, tmp_path):
     assert r == {'FINISHED'}
     s = obj.deep4d
     assert s.playback == 'MODEL' and "validation RMSE" in s.model_info
+    assert "textures 64x64" in s.model_info, "the default parts train appearance too on a textured capture"
     cap = Capture.open(cap_dir)
     for q in cap.sequences:
         assert len(obj["deep4d_latents"][q.name]) == q.frames * 128

@@ -47,3 +47,21 @@ def test_worker_errors_are_collected_not_raised():
     assert cache.errors and "decoder exploded" in cache.errors[0]
     assert cache.get(1).shape == (1,)     # the main thread still decodes
     cache.close()
+
+
+def test_asking_for_the_frame_the_worker_is_decoding_waits_for_it():
+    started, release = threading.Event(), threading.Event()
+    main_calls = []
+
+    def worker(k):
+        started.set()
+        release.wait(5)
+        return np.full(10, k, np.float32)
+
+    cache = FrameCache(lambda k: main_calls.append(k) or np.full(10, -1, np.float32), worker_decode=worker)
+    cache.prefetch([3])
+    assert started.wait(5)
+    threading.Timer(0.1, release.set).start()
+    assert cache.get(3)[0] == 3, "the main thread decoded the frame again instead of waiting for the worker"
+    assert main_calls == []
+    cache.close()
