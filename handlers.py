@@ -175,7 +175,7 @@ class Player:
                 from .deep4d_addon import decoding
                 self.close_textures()
                 self.tex_decoder = decoding.AppearanceDecoder(self.model)
-                self.tex_worker_decoder = decoding.AppearanceDecoder(self.model)
+                self.tex_worker_decoder = decoding.AppearanceDecoder(self.model, threads=WORKER_THREADS)
                 self.tex_decoder_path = self.model_path
             lod = texture_lod(self.tex_decoder.lods, s)
             baked = self.baked
@@ -258,6 +258,7 @@ class Player:
 TEXTURE_SIZES = ('FULL', '4096', '2048', '1024', '512', '256', '128', '64', '32', '16')
 TEXTURE_CACHE_BYTES = 256 << 20
 PREFETCH = 8                    # frames decoded ahead on the worker while playing forward
+WORKER_THREADS = 2              # onnxruntime threads of the worker's own decoder (1 thread: 339 instead of 399 fps)
 _rendering = False
 
 

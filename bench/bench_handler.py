@@ -1,14 +1,23 @@
-"""Shape decodes per second through the frame handler, beside Blender's own way of playing the same frames.
+"""Frames per second through the frame handler, beside Blender's own way of playing the same frames.
 
-    .venv/bin/python bench/bench_handler.py [--capture out/demo/capture --model out/demo/model] [--frames 300]
+    .venv/bin/python bench/bench_handler.py [--capture out/demo/capture --model out/demo/model] [--frames 240]
+                                            [--no-1024]
 
-Defaults to what ``make demo`` made.  Rows, all measured in this run on this machine:
-  * bare ONNX decode (batch 1), the decoder alone;
-  * handler, shape only: ``scene.frame_set`` with the character decoding each frame from its latent;
-  * handler, shape + captured texture (until Pose2Appearance decodes it);
-  * Blender's way: a Mesh Cache modifier on a PC2 file of the same frames (the baseline).
-Every case reads the evaluated vertices back after each frame change.
-Prints frames per second and the ratio to the baseline.
+Defaults to what ``make demo`` made.  Rows, all measured in this run on this machine (``scene.frame_set``
+forward through the longest sequence, reading the evaluated vertices back after each frame change, so
+lazily evaluated paths cannot look faster than they are):
+  * bare ONNX decodes (batch 1): the shape decoder, the appearance decoder at full size;
+  * handler, shape only (the character's Image detached);
+  * handler, full frame: shape + decoded texture at full size, with decode-ahead (what playback and a render
+    farm see) and without it (every texture decoded on the main thread);
+  * handler, viewport levels of detail (smaller textures, as the viewport setting gives);
+  * handler, captured frames (the capture's meshes and PNG textures through the same cache);
+  * handler, full frame at 1024^2: the demo's shape model with a 1024^2 appearance decoder of the default
+    widths and random weights (speed does not depend on the weights), the Image scaled to 1024^2;
+  * Blender's own way: a Mesh Cache modifier on a PC2 file of the same frames, alone and with the frame's PNG
+    loaded by Blender (``images.load`` + reading its pixels: what an image sequence on the material costs per
+    frame; in background mode an image sequence is otherwise never loaded).  The latter is the baseline.
+Prints frames per second, ms per frame and the ratio to the baseline.
 """
 from __future__ import annotations
 
@@ -34,9 +43,9 @@ def write_pc2(path: Path, frames: np.ndarray, fps: float) -> None:
         f.write(np.ascontiguousarray(frames, dtype="<f4").tobytes())
 
 
-def timed_frames(scene, obj, frames, start):
+def timed_frames(scene, obj, frames, start, after=None):
     """Frames per second of ``frame_set`` followed by reading the evaluated vertices back (what a renderer
-    or exporter sees), so lazily evaluated paths cannot look faster than they are."""
+    or exporter sees), so lazily evaluated paths cannot look faster than they are; ``after(k)`` runs too."""
     import bpy
     dg = bpy.context.evaluated_depsgraph_get()
     buf = np.empty(len(obj.data.vertices) * 3, np.float32)
@@ -45,40 +54,83 @@ def timed_frames(scene, obj, frames, start):
     for k in range(frames):
         scene.frame_set(start + 1 + k)
         obj.evaluated_get(dg).data.vertices.foreach_get("co", buf)
+        if after is not None:
+            after(1 + k)
     return frames / (time.perf_counter() - t)
+
+
+def png_sequence_load(paths, buf):
+    """Blender's own PNG loader, one frame: what an image sequence on the material costs per frame change."""
+    import bpy
+
+    def load(k):
+        img = bpy.data.images.load(str(paths[k]), check_existing=False)
+        img.pixels.foreach_get(buf)
+        bpy.data.images.remove(img)
+    return load
+
+
+def with_appearance_1024(model_dir: Path, tmp: Path) -> Path:
+    """A copy of the demo model whose appearance part is a 1024^2 decoder of the default widths (random
+    weights): the handler's cost at the paper's texture size, on the demo's character."""
+    import json
+    import shutil
+    sys.path.insert(0, str(ROOT / "bench"))
+    from bench_texture import build
+    folder = tmp / "model_1024"
+    shutil.copytree(model_dir, folder)
+    path, _, lods = build("basis", 1024, tmp)
+    m = json.loads((folder / "model.json").read_text())
+    shutil.copyfile(path, folder / m["files"]["appearance_decoder"])
+    m["appearance"]["texture_size"], m["appearance"]["lods"] = 1024, lods
+    (folder / "model.json").write_text(json.dumps(m))
+    return folder
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--capture", default=str(ROOT / "out" / "demo" / "capture"))
     ap.add_argument("--model", default=str(ROOT / "out" / "demo" / "model"))
-    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--frames", type=int, default=240)
+    ap.add_argument("--no-1024", action="store_true", help="skip the 1024^2 row")
     args = ap.parse_args(argv)
     cap_dir, model_dir = Path(args.capture), Path(args.model)
     if not (cap_dir / "capture.json").is_file() or not (model_dir / "model.json").is_file():
         raise SystemExit("need a capture and a trained model: run `make demo` first, or pass --capture/--model")
 
+    import os
     import bpy
     from _support import enable_addon_from_source
     from deep4d_addon import decoding, modelfile
     from deep4d_addon.capture import Capture
 
+    print(f"load average {os.getloadavg()[0]:.2f} at the start")
     cap = Capture.open(cap_dir)
     seq = max(cap.sequences, key=lambda s: s.frames)
     n = min(args.frames, seq.frames - 1)
+    tmp = Path(tempfile.mkdtemp())
 
     model = modelfile.ModelFolder.open(model_dir)
     dec = decoding.ShapeDecoder(model)
     mu = model.latents(seq.name)[0]
     out = np.empty((model.num_vertices, 3), np.float32)
-    dec.decode(mu[0], out=out)
-    t = time.perf_counter()
-    reps = 2000
-    for i in range(reps):
-        dec.decode(mu[i % len(mu)], out=out)
-    bare = reps / (time.perf_counter() - t)
 
-    enable_addon_from_source(Path(tempfile.mkdtemp()))
+    def bare(fn, reps):
+        fn(0)
+        t = time.perf_counter()
+        for i in range(reps):
+            fn(i % len(mu))
+        return reps / (time.perf_counter() - t)
+    rows = [("bare ONNX shape decode (batch 1)", bare(lambda i: dec.decode(mu[i], out=out), 2000))]
+    S = 0
+    if model.has_appearance:
+        tex = decoding.AppearanceDecoder(model)
+        S = tex.texture_size
+        tbuf = np.empty((S, S, 4), np.float32)
+        rows.append((f"bare ONNX texture decode {S}² (batch 1)", bare(lambda i: tex.decode(mu[i], out=tbuf), 300)))
+
+    enable_addon_from_source(tmp)
+    from deep4d import handlers
     scene = bpy.context.scene
     bpy.ops.deep4d.import_capture(directory=str(cap_dir))
     obj = bpy.context.active_object
@@ -86,13 +138,33 @@ def main(argv=None):
     bpy.ops.deep4d.play_sequence(sequence=seq.name, frame_start=1)
     image = obj.deep4d.texture
     obj.deep4d.texture = None
-    shape_only = timed_frames(scene, obj, n, 1)
+    rows.append(("handler: shape decode + foreach_set + root", timed_frames(scene, obj, n, 1)))
     obj.deep4d.texture = image
-    with_texture = timed_frames(scene, obj, n, 1)
+    if S:
+        rows.append((f"handler: full frame, shape + {S}² texture", timed_frames(scene, obj, n, 1)))
+        prefetch, handlers.PREFETCH = handlers.PREFETCH, 0
+        handlers.player_for(obj).close_textures()
+        rows.append((f"handler: full frame {S}², no decode-ahead", timed_frames(scene, obj, n, 1)))
+        handlers.PREFETCH = prefetch
+        final_render = handlers.final_render
+        handlers.final_render = lambda: False          # the viewport's setting, as in the interface
+        for size in (128, 64):
+            if size < S:
+                obj.deep4d.viewport_texture = str(size)
+                rows.append((f"handler: viewport, shape + {size}² texture", timed_frames(scene, obj, n, 1)))
+        handlers.final_render = final_render
+    obj.deep4d.playback = 'CAPTURE'
+    rows.append(("handler: captured mesh + PNG texture", timed_frames(scene, obj, n, 1)))
+    obj.deep4d.playback = 'MODEL'
+    if S and not args.no_1024:
+        big = with_appearance_1024(model_dir, tmp)
+        bpy.ops.deep4d.load_model(directory=str(big))
+        rows.append(("handler: full frame, shape + 1024² texture", timed_frames(scene, obj, min(n, 120), 1)))
+        assert tuple(image.size) == (1024, 1024), tuple(image.size)
     assert obj.deep4d.status == "", obj.deep4d.status
 
-    # Blender's own way: the same frames from a PC2 file through a Mesh Cache modifier.
-    pc2 = Path(tempfile.mkdtemp()) / "frames.pc2"
+    # Blender's own way: the same frames from a PC2 file through a Mesh Cache modifier (+ the PNG).
+    pc2 = tmp / "frames.pc2"
     write_pc2(pc2, np.asarray(cap.vertices(seq.name)), cap.fps)
     obj.deep4d.playback = 'NONE'
     obj.matrix_basis.identity()
@@ -100,16 +172,22 @@ def main(argv=None):
     mod.cache_format = 'PC2'
     mod.filepath = str(pc2)
     mod.frame_start = 1
-    baseline = timed_frames(scene, obj, n, 1)
+    rows.append(("Blender: Mesh Cache modifier on PC2", timed_frames(scene, obj, n, 1)))
+    baseline = None
+    if cap.has_textures:
+        w, h = cap.texture_size
+        paths = [cap.texture_path(seq.name, k) for k in range(seq.frames)]
+        load = png_sequence_load(paths, np.empty(w * h * 4, np.float32))
+        baseline = timed_frames(scene, obj, n, 1, after=lambda k: load(k))
+        rows.append((f"Blender: Mesh Cache + {w}² PNG sequence (baseline)", baseline))
+    baseline = baseline or rows[-1][1]
 
     V = model.num_vertices
     print(f"demo character: {V:,} vertices, sequence {seq.name!r}, {n} frames, {model.variant}")
-    print(f"{'case':<52} {'frames/s':>10} {'ms/frame':>10} {'vs Mesh Cache':>14}")
-    for name, fps in (("bare ONNX shape decode (batch 1)", bare),
-                      ("handler: shape decode + foreach_set + root", shape_only),
-                      ("handler: shape + captured 256² texture", with_texture),
-                      ("Blender: Mesh Cache modifier on PC2 (baseline)", baseline)):
-        print(f"{name:<52} {fps:10.0f} {1000 / fps:10.2f} {fps / baseline:14.2f}")
+    print(f"{'case':<52} {'frames/s':>10} {'ms/frame':>10} {'vs baseline':>12}")
+    for name, fps in rows:
+        print(f"{name:<52} {fps:10.0f} {1000 / fps:10.2f} {fps / baseline:12.2f}")
+    print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
 
 if __name__ == "__main__":

@@ -50,25 +50,15 @@ def _load_ort():
 
 def open_session(path, threads: int = INTRA_OP_THREADS):
     """An onnxruntime CPU session for ``path``; a missing or corrupted file raises Deep4DError naming it."""
-    ort = _load_ort()
     path = Path(path)
     if not path.is_file():
         raise Deep4DError(f"{path}: missing (the model folder is incomplete; train it again)")
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = int(threads)
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.log_severity_level = 3
-    try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
-    except Exception as e:  # onnxruntime raises its own exception types (InvalidProtobuf, Fail, ...)
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise Deep4DError(f"{path}: corrupted or not a Deep4D ONNX model ({msg[:160]})") from None
+    return open_session_bytes(str(path), path, threads)
 
 
-def open_session_bytes(data: bytes, path, threads: int = INTRA_OP_THREADS):
-    """Like :func:`open_session` for a model held in memory (``path`` names it in errors)."""
+def open_session_bytes(data, path, threads: int = INTRA_OP_THREADS):
+    """Like :func:`open_session` for a model held in memory (``data``: bytes, or a file name; ``path`` names it
+    in errors)."""
     ort = _load_ort()
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads)
@@ -76,9 +66,13 @@ def open_session_bytes(data: bytes, path, threads: int = INTRA_OP_THREADS):
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
+    # Several sessions take turns on the same cores (shape, texture, the decode-ahead worker): threads that
+    # spin after a run steal the CPU from the next session (shape + 256^2 texture one after the other on 2
+    # cores: 4.7 ms spinning, 1.7 ms not; the shape decode alone is the same 0.12 ms either way).
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
-    except Exception as e:
+    except Exception as e:  # onnxruntime raises its own exception types (InvalidProtobuf, Fail, ...)
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise Deep4DError(f"{path}: corrupted or not a Deep4D ONNX model ({msg[:160]})") from None
 

@@ -1,5 +1,6 @@
-"""The demo (``make demo``): synthetic capture -> .blend with the character -> Cycles frame -> Pose2Shape
-training -> evaluation against fitted LBS -> a Cycles clip of a captured sequence played from latents.
+"""The demo (``make demo``): synthetic capture -> .blend with the character -> Cycles frame -> Pose2Shape and
+Pose2Appearance training -> evaluation against fitted LBS and the mean texture -> a Cycles clip of a captured
+sequence played from latents (mesh and texture decoded every frame).
 
 Run with the project's venv Python (Blender as a module).  Each step is skipped when its result is already
 there and up to date, so re-running is quick; ``--force`` redoes everything.  Writes to ``out/demo/``.
@@ -146,25 +147,30 @@ def build_blend(cap: Capture, blend: Path, force: bool, frames: int) -> str:
 
 
 def train_model(cap: Capture, model_dir: Path, preset: str, force: bool) -> None:
-    """Pose2Shape for the character (reused when a model of this very capture is there), baked onto it."""
+    """Pose2Shape + Pose2Appearance for the character, baked onto it.
+
+    A model of this very capture is reused; one without an appearance part gets it added (``--parts
+    appearance`` keeps its shape part).
+    """
     import bpy
     from deep4d_addon import modelfile
     obj = next(o for o in bpy.context.scene.objects if o.deep4d.is_character)
     bpy.context.view_layer.objects.active = obj
-    reuse = False
+    parts = None
     if not force and (model_dir / "model.json").is_file():
         try:
-            modelfile.ModelFolder.open(model_dir).check_capture(cap)
-            reuse = True
+            model = modelfile.ModelFolder.open(model_dir)
+            model.check_capture(cap)
+            parts = 'appearance' if cap.has_textures and not model.has_appearance else ''
         except Deep4DError as e:
             print(f"retraining: {e}")
     t0 = time.monotonic()
-    if reuse:
+    if parts == '':
         print(f"reusing {model_dir}")
         result = bpy.ops.deep4d.load_model(directory=str(model_dir))
     else:
-        result = bpy.ops.deep4d.train(model_dir=str(model_dir), preset=preset)
-        print(f"trained in {time.monotonic() - t0:.0f} s")
+        result = bpy.ops.deep4d.train(model_dir=str(model_dir), preset=preset, parts=parts or 'AUTO')
+        print(f"trained {parts or 'every part'} in {time.monotonic() - t0:.0f} s")
     if result != {'FINISHED'}:
         raise SystemExit("training failed")
     print(obj.deep4d.model_info)
@@ -189,11 +195,18 @@ def evaluate(cap: Capture, model_dir: Path, out: Path, force: bool) -> dict:
     if lbs:
         line += f" (fitted LBS {1000 * lbs['mesh_rmse']:.2f} mm, ratio {val['mesh_rmse'] / lbs['mesh_rmse']:.2f})"
     print(line)
+    tex = val.get("tex_psnr")
+    if tex is not None:
+        base = report.get("baselines", {}).get("mean_texture", {}).get("val", {})
+        line = f"validation texture PSNR {tex:.2f} dB, SSIM {val['tex_ssim']:.4f}"
+        if base.get("tex_psnr") is not None:
+            line += f" (mean texture {base['tex_psnr']:.2f} dB, SSIM {base['tex_ssim']:.4f})"
+        print(line)
     return report
 
 
 def render_clip(blend: Path, seq: str, frames: int, out_dir: Path, force: bool) -> list:
-    """A short Cycles clip of a captured sequence played from its baked latents."""
+    """A short Cycles clip of a captured sequence played from its baked latents: mesh and texture decoded."""
     import bpy
     first = out_dir / "0001.png"
     pngs = [out_dir / f"{f:04d}.png" for f in range(1, frames + 1)]
@@ -251,12 +264,12 @@ def main(argv=None) -> int:
     png = out / f"frame_{frame:04d}.png"
     render_frame(blend, frame, png, args.force)
 
-    step(f"4/5 Pose2Shape training (preset {args.preset}) and baking")
+    step(f"4/5 Pose2Shape + Pose2Appearance training (preset {args.preset}) and baking")
     model_dir = out / "model"
     train_model(cap, model_dir, args.preset, args.force)
     evaluate(cap, model_dir, out, args.force)
 
-    step("5/5 Cycles clip played from latents")
+    step("5/5 Cycles clip played from latents (decoded mesh and texture)")
     clip_frames = min(cap.sequence(seq).frames, args.clip_frames)
     pngs = render_clip(blend, seq, clip_frames, out / "clip", args.force)
 
@@ -266,7 +279,7 @@ def main(argv=None) -> int:
     print(f"  blend     {blend}")
     print(f"  render    {png}")
     print(f"  model     {model_dir}  (eval: {out / 'eval.json'})")
-    print(f"  clip      {pngs[0].parent}/  ({len(pngs)} frames of {seq!r} decoded from latents)")
+    print(f"  clip      {pngs[0].parent}/  ({len(pngs)} frames of {seq!r}, mesh and texture decoded from latents)")
     print(f"  open it:  blender {blend}")
     return 0
 
