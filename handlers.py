@@ -233,8 +233,9 @@ class Player:
         if (last is not None and last[:2] == (source, name) and k == last[2] + 1) or animation_playing():
             n = frames.get(name, 0)
             cache.prefetch([(name, i) for i in range(k + 1, min(k + 1 + PREFETCH, n))])
-        if cache.errors:
-            raise Deep4DError(f"decoding a texture ahead failed: {cache.errors.pop()}")
+        # A frame the worker could not decode is decoded again on the main thread when it is shown, and
+        # that reports the error for the frame at fault; nothing to report for frames not shown yet.
+        cache.errors.clear()
 
     @staticmethod
     def write_pixels(image, pixels: np.ndarray) -> None:

@@ -97,7 +97,6 @@ def test_playing_forward_decodes_the_next_frames_ahead(character):
     hits = cache.hits
     scene.frame_set(4)
     assert cache.hits == hits + 1, "frame 4 was decoded again instead of taken from the cache"
-    assert not cache.errors
 
 
 def test_without_an_appearance_part_the_captured_texture_plays(blender, tiny_capture, tiny_model, tmp_path):
@@ -122,6 +121,23 @@ def test_without_an_appearance_part_the_captured_texture_plays(blender, tiny_cap
     want = Capture.open(tiny_capture).texture("wave", 7)[::-1] / 255.0
     assert obj.deep4d.status == ""
     assert np.abs(got[..., :3] - want).max() <= 0.5 / 255 + 1e-6
+
+
+def test_a_missing_captured_texture_is_named_and_playback_goes_on(blender, tiny_capture, tmp_path):
+    import shutil
+    import bpy
+    cap_dir = shutil.copytree(tiny_capture, tmp_path / "tiny")
+    missing = Capture.open(cap_dir).texture_path("walk", 10)
+    missing.unlink()
+    bpy.ops.deep4d.import_capture(directory=str(cap_dir))
+    obj, scene = bpy.context.active_object, bpy.context.scene
+    for f in range(1, 11):                  # playing forward: frame 10 is asked for ahead, and fails there
+        scene.frame_set(f)
+        assert obj.deep4d.status == ""
+    scene.frame_set(11)
+    assert str(missing) in obj.deep4d.status
+    scene.frame_set(12)
+    assert obj.deep4d.status == ""
 
 
 def test_a_corrupted_appearance_decoder_is_refused_and_the_bake_kept(character, tiny_model, tmp_path):

@@ -38,13 +38,14 @@ def conv_model():
 def test_configurations():
     assert pa.lod_sizes(256) == [16, 32, 64, 128, 256] and pa.lod_sizes(16) == [16]
     paper = pa.make_config("conv", 1024)
-    assert paper["conv_widths"] == [512, 512, 512, 512, 512, 256, 128, 64, 32]
-    # The paper's generator at 1024^2 is PGGAN-sized: 23.6 M parameters in the convolutions, plus the four FC
-    # layers and PGGAN's dense layer to 4x4x512.
+    assert paper["conv_widths"] == [512, 512, 512, 512, 256, 128, 64, 32, 16]
+    # The paper's generator at 1024^2 has PGGAN's widths: 18.9 M parameters in the 3x3 convolutions and toRGB
+    # layers, plus the four FC layers and the dense layer to 4x4x512: 23.9 M in all, 96 MB as float32 (the
+    # paper's decoder is 94 MB).
     m = pa.Pose2Appearance(paper)
     n_conv = sum(p.numel() for name, p in m.named_parameters() if name.startswith(("blocks", "heads")))
-    assert 23.0e6 < n_conv < 24.0e6
-    assert 28.0e6 < pa.count_parameters(m) < 29.5e6
+    assert 18.5e6 < n_conv < 19.5e6
+    assert 23.5e6 < pa.count_parameters(m) < 24.5e6
     basis = pa.make_config("basis", 1024)
     assert basis["map_res"] == 64 and basis["conv_widths"] == [] and basis["lods"][-1] == 1024
     assert pa.make_config("basis", 64)["map_res"] == 16

@@ -9,9 +9,9 @@ progressive (see ``training.train_appearance``): at each stage one block is adde
 
 ``arch: "conv"`` (``--appearance-widths paper``)
     The paper's generator: the blocks go up to the texture size, toRGB at every resolution gives that level
-    of detail.  The paper's widths (PGGAN's: 512 up to 64x64, then halving: 256 at 128, 128 at 256, 64 at
-    512, 32 at 1024) make it 23.6 M parameters at 1024^2; on 2 CPU cores onnxruntime takes ~360 ms for one
-    1024^2 texture, too slow to play back.
+    of detail.  The paper's widths (PGGAN's: 512 up to 32x32, then halving: 256 at 64, 128 at 128, 64 at
+    256, 32 at 512, 16 at 1024) make it 23.9 M parameters at 1024^2 (96 MB); on 2 CPU cores onnxruntime
+    takes hundreds of ms for one texture (``bench/bench_texture.py``), too slow to play back.
 
 ``arch: "basis"`` (the default, ``--appearance-widths basis``)
     A learnt low-rank appearance model with a small convolutional residual:
@@ -55,10 +55,12 @@ LRELU = 0.2
 PIXNORM_EPS = 1e-8
 MIN_LOD = 16
 
-# Channel widths per resolution of the conv generator (4x4 up).  PGGAN's (the paper's): 512 up to 64x64,
-# then halving.
-PAPER_WIDTHS = {4: 512, 8: 512, 16: 512, 32: 512, 64: 512, 128: 256, 256: 128, 512: 64, 1024: 32, 2048: 16,
-                4096: 8}
+# Channel widths per resolution of the conv generator (4x4 up).  PGGAN's (Karras et al. 2018, table 2; the
+# paper's): 512 up to 32x32, then halving: 256 at 64, 128 at 128, 64 at 256, 32 at 512, 16 at 1024.  With the
+# four FC layers and the dense layer to 4x4x512 that is 24 M parameters at 1024^2, 96 MB as float32 (the
+# paper reports a 94 MB decoder).
+PAPER_WIDTHS = {4: 512, 8: 512, 16: 512, 32: 512, 64: 256, 128: 128, 256: 64, 512: 32, 1024: 16, 2048: 8,
+                4096: 4}
 # The basis architecture's optional convolutional residual (``conv_widths`` setting), a small generator up to
 # 32x32 adding to the maps.  Not in the default: on the demo capture it did not improve the validation
 # textures (42.19 dB with it, 42.32 dB without, same schedule) and cost 40 % more training time, a 16 instead
