@@ -14,7 +14,6 @@ frames from 0 (the first MOTION row is frame 0).
 """
 from __future__ import annotations
 
-import os
 import re
 from dataclasses import dataclass, field
 from itertools import chain
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from . import quat
+from .atomic import atomic_open
 from .errors import Deep4DError
 from .skeleton import Motion, Skeleton, convert_y_up_to_z_up, forward_kinematics
 
@@ -452,7 +452,7 @@ def write_bvh(path, skeleton: Skeleton, motion: Motion, *, order: str = "ZXY") -
     The root gets 6 channels; other joints 3 rotations, plus 3 positions where ``motion.local_translations``
     moves them away from their offset.  ``order`` is the Euler order of every joint's rotation channels.
     End Sites come from ``skeleton.end_sites``; a leaf joint without one gets a short End Site along its
-    bone.  The file is written to ``path + ".tmp"`` and then renamed over ``path``.
+    bone.  The file is written to a temporary file beside ``path`` and then renamed over it.
     """
     path = str(path)
     label = Path(path).name
@@ -531,16 +531,7 @@ def write_bvh(path, skeleton: Skeleton, motion: Motion, *, order: str = "ZXY") -
     body = "\n".join(out) + "\n"
     rows = "\n".join(" ".join(f"{x:.6f}" for x in row) for row in table)
 
-    tmp = path + ".tmp"
-    try:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as f:
-            f.write(body)
-            if rows:
-                f.write(rows + "\n")
-        os.replace(tmp, path)
-    except OSError as e:
-        try:
-            os.remove(tmp)
-        except OSError:
-            pass
-        raise Deep4DError(f"{path}: cannot write ({e.strerror or e})") from None
+    with atomic_open(path, "w", encoding="utf-8", newline="\n") as f:
+        f.write(body)
+        if rows:
+            f.write(rows + "\n")

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_open
 from .errors import Deep4DError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -109,19 +110,9 @@ def _chunk(kind: bytes, payload: bytes) -> bytes:
 
 
 def _atomic_write(path, blobs) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            for b in blobs:
-                f.write(b)
-        os.replace(tmp, path)
-    except OSError as e:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise Deep4DError(f"{path}: cannot write ({e.strerror or e})") from None
+    with atomic_open(path, "wb") as f:
+        for b in blobs:
+            f.write(b)
 
 
 def _sad(filtered: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_open
 from .errors import Deep4DError
 
 
@@ -730,17 +731,8 @@ def _fmt_rows(prefix: str, arr: np.ndarray) -> str:
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except OSError as e:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise Deep4DError(f"{path}: cannot write ({e.strerror or e})") from None
+    with atomic_open(path, "w", encoding="utf-8", newline="\n") as f:
+        f.write(text)
 
 
 def write_obj(path, vertices, faces, uv=None, *, mtl_texture=None) -> None:

@@ -88,6 +88,7 @@ import numpy as np
 from . import __version__
 from . import modelfile as mf
 from .capture import Capture, write_json_atomic
+from .atomic import atomic_open
 from .errors import Deep4DError
 
 LATENT_DIM = 128
@@ -277,9 +278,8 @@ def _emit_default(obj: dict) -> None:
 
 
 def _atomic_torch_save(torch, obj, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_open(path, "wb") as f:
+        torch.save(obj, f)
 
 
 def _check_model_dir(model_dir: Path) -> None:
