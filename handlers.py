@@ -255,9 +255,8 @@ class Player:
 
 
 # Levels of detail of decoded textures: the Image gets the largest level the model has that is no larger than
-# the setting (the viewport's while working, the render's while rendering and in background mode).
-TEXTURE_SIZES = ('FULL', '4096', '2048', '1024', '512', '256', '128', '64', '32', '16')
-TEXTURE_CACHE_BYTES = 256 << 20
+# the setting (``viewport_texture`` while working, ``render_texture`` while rendering and in background mode).
+TEXTURE_CACHE_BYTES = 256 << 20     # decoded textures kept per character (16 frames at 1024^2, 64 at 512^2)
 PREFETCH = 8                    # frames decoded ahead on the worker while playing forward
 WORKER_THREADS = 2              # onnxruntime threads of the worker's own decoder (1 thread: 339 instead of 399 fps)
 _rendering = False
