@@ -17,7 +17,8 @@ lazily evaluated paths cannot look faster than they are):
   * Blender's own way: a Mesh Cache modifier on a PC2 file of the same frames, alone and with the frame's PNG
     loaded by Blender (``images.load`` + reading its pixels: what an image sequence on the material costs per
     frame; in background mode an image sequence is otherwise never loaded).  The latter is the baseline.
-Prints frames per second, ms per frame and the ratio to the baseline.
+Prints frames per second (the median of ``--repeats`` passes, with the slowest and fastest), ms per frame
+and the ratio to the baseline.
 """
 from __future__ import annotations
 
@@ -43,20 +44,34 @@ def write_pc2(path: Path, frames: np.ndarray, fps: float) -> None:
         f.write(np.ascontiguousarray(frames, dtype="<f4").tobytes())
 
 
+REPEATS = 3
+
+
 def timed_frames(scene, obj, frames, start, after=None):
     """Frames per second of ``frame_set`` followed by reading the evaluated vertices back (what a renderer
-    or exporter sees), so lazily evaluated paths cannot look faster than they are; ``after(k)`` runs too."""
+    or exporter sees), so lazily evaluated paths cannot look faster than they are; ``after(k)`` runs too.
+
+    ``REPEATS`` passes over the same frames, each starting with the character's decoded textures dropped
+    (so every pass decodes what the first did); returns (median, slowest, fastest) frames per second.
+    """
     import bpy
     dg = bpy.context.evaluated_depsgraph_get()
     buf = np.empty(len(obj.data.vertices) * 3, np.float32)
-    scene.frame_set(start)
-    t = time.perf_counter()
-    for k in range(frames):
-        scene.frame_set(start + 1 + k)
-        obj.evaluated_get(dg).data.vertices.foreach_get("co", buf)
-        if after is not None:
-            after(1 + k)
-    return frames / (time.perf_counter() - t)
+    rates = []
+    for _ in range(REPEATS):
+        handlers = sys.modules.get("deep4d.handlers")
+        if handlers is not None:
+            handlers.player_for(obj).close_textures()
+        scene.frame_set(start)
+        t = time.perf_counter()
+        for k in range(frames):
+            scene.frame_set(start + 1 + k)
+            obj.evaluated_get(dg).data.vertices.foreach_get("co", buf)
+            if after is not None:
+                after(1 + k)
+        rates.append(frames / (time.perf_counter() - t))
+    rates.sort()
+    return rates[len(rates) // 2], rates[0], rates[-1]
 
 
 def png_sequence_load(paths, buf):
@@ -88,12 +103,15 @@ def with_appearance_1024(model_dir: Path, tmp: Path) -> Path:
 
 
 def main(argv=None):
+    global REPEATS
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--capture", default=str(ROOT / "out" / "demo" / "capture"))
     ap.add_argument("--model", default=str(ROOT / "out" / "demo" / "model"))
     ap.add_argument("--frames", type=int, default=240)
     ap.add_argument("--no-1024", action="store_true", help="skip the 1024^2 row")
+    ap.add_argument("--repeats", type=int, default=REPEATS, help="passes per case (the median is printed)")
     args = ap.parse_args(argv)
+    REPEATS = max(1, args.repeats)
     cap_dir, model_dir = Path(args.capture), Path(args.model)
     if not (cap_dir / "capture.json").is_file() or not (model_dir / "model.json").is_file():
         raise SystemExit("need a capture and a trained model: run `make demo` first, or pass --capture/--model")
@@ -117,10 +135,14 @@ def main(argv=None):
 
     def bare(fn, reps):
         fn(0)
-        t = time.perf_counter()
-        for i in range(reps):
-            fn(i % len(mu))
-        return reps / (time.perf_counter() - t)
+        rates = []
+        for _ in range(REPEATS):
+            t = time.perf_counter()
+            for i in range(reps):
+                fn(i % len(mu))
+            rates.append(reps / (time.perf_counter() - t))
+        rates.sort()
+        return rates[len(rates) // 2], rates[0], rates[-1]
     rows = [("bare ONNX shape decode (batch 1)", bare(lambda i: dec.decode(mu[i], out=out), 2000))]
     S = 0
     if model.has_appearance:
@@ -180,13 +202,14 @@ def main(argv=None):
         load = png_sequence_load(paths, np.empty(w * h * 4, np.float32))
         baseline = timed_frames(scene, obj, n, 1, after=lambda k: load(k))
         rows.append((f"Blender: Mesh Cache + {w}² PNG sequence (baseline)", baseline))
-    baseline = baseline or rows[-1][1]
+    baseline = (baseline or rows[-1][1])[0]
 
     V = model.num_vertices
     print(f"demo character: {V:,} vertices, sequence {seq.name!r}, {n} frames, {model.variant}")
-    print(f"{'case':<52} {'frames/s':>10} {'ms/frame':>10} {'vs baseline':>12}")
-    for name, fps in rows:
-        print(f"{name:<52} {fps:10.0f} {1000 / fps:10.2f} {fps / baseline:12.2f}")
+    print(f"median of {REPEATS} passes (slowest-fastest in brackets)")
+    print(f"{'case':<52} {'frames/s':>10} {'(range)':>13} {'ms/frame':>9} {'vs baseline':>12}")
+    for name, (fps, lo, hi) in rows:
+        print(f"{name:<52} {fps:10.0f} {f'({lo:.0f}-{hi:.0f})':>13} {1000 / fps:9.2f} {fps / baseline:12.2f}")
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
 
