@@ -42,6 +42,7 @@ class Player:
         self.last_texture_frame = None  # the (source, sequence, frame) shown last, to see playback go forward
         self.tex_decoder = self.tex_worker_decoder = self.tex_decoder_path = None
         self.tex_cache = self.tex_cache_source = None
+        self.tex_source = None          # (source key, decode, decode ahead, frames per sequence), reused per frame
 
     # -- sources -----------------------------------------------------------------------------------
     def open_capture(self, path: str) -> Capture:
@@ -178,6 +179,9 @@ class Player:
                 self.tex_worker_decoder = decoding.AppearanceDecoder(self.model, threads=WORKER_THREADS)
                 self.tex_decoder_path = self.model_path
             lod = texture_lod(self.tex_decoder.lods, s)
+            source = ('MODEL', self.model_path, self.baked_key, lod)
+            if self.tex_source is not None and self.tex_source[0] == source:
+                return self.tex_source          # the same closures as last frame
             baked = self.baked
             main, worker = self.tex_decoder, self.tex_worker_decoder
 
@@ -188,7 +192,8 @@ class Player:
             def decode_ahead(name, i):
                 return decode(name, i, worker)
             frames = {n: len(b[0]) for n, b in baked.items()}
-            return ('MODEL', self.model_path, self.baked_key, lod), decode, decode_ahead, frames
+            self.tex_source = (source, decode, decode_ahead, frames)
+            return self.tex_source
         try:
             cap = self.open_capture(resolve_path(s.capture_dir))
         except Deep4DError:
@@ -197,12 +202,16 @@ class Player:
             raise
         if not cap.has_textures:
             return None
+        source = ('CAPTURE', self.capture_path)
+        if self.tex_source is not None and self.tex_source[0] == source:
+            return self.tex_source
 
         def read(name, i):
             from .deep4d_addon.appearance import to_blender_pixels
             return to_blender_pixels(imageio.read_png(cap.texture_path(name, i)))
         frames = {q.name: q.frames for q in cap.sequences}
-        return ('CAPTURE', self.capture_path), read, read, frames
+        self.tex_source = (source, read, read, frames)
+        return self.tex_source
 
     def texture_cache(self, source, decode, decode_ahead):
         """The bounded cache of decoded textures for this source (a new one when the source changes)."""
@@ -250,6 +259,7 @@ class Player:
         if self.tex_cache is not None:
             self.tex_cache.close()
         self.tex_cache = self.tex_cache_source = None
+        self.tex_source = None          # (source key, decode, decode ahead, frames per sequence), reused per frame
         self.tex_decoder = self.tex_worker_decoder = self.tex_decoder_path = None
         self.last_texture_key = self.last_texture_frame = None
 

@@ -134,6 +134,19 @@ class _Bound:
             return [out] + outs[1:]
         return outs
 
+    def decode(self, latent, out: np.ndarray | None = None) -> np.ndarray:
+        """A latent (L,) or a batch (N, L) -> the first output for it (without or with the batch axis)."""
+        z = np.asarray(latent, dtype=np.float32)
+        single = z.ndim == 1
+        z2 = z.reshape(1, -1) if single else z
+        if z2.ndim != 2 or z2.shape[1] != self.in_dim:
+            raise Deep4DError(f"{self.path}: latent has shape {z.shape}, expected ({self.in_dim},) or "
+                              f"(N, {self.in_dim})")
+        res = self.run(z2, out)[0]
+        if out is not None:
+            return out
+        return res[0] if single else res
+
 
 class ShapeDecoder:
     """Latent code(s) -> root-frame vertices through ``shape_decoder.onnx`` (one session, created once)."""
@@ -154,16 +167,7 @@ class ShapeDecoder:
 
     def decode(self, latent, out: np.ndarray | None = None) -> np.ndarray:
         """(L,) -> (V, 3) or (N, L) -> (N, V, 3) float32, root frame.  See the module docstring on buffers."""
-        z = np.asarray(latent, dtype=np.float32)
-        single = z.ndim == 1
-        z2 = z.reshape(1, -1) if single else z
-        if z2.ndim != 2 or z2.shape[1] != self.latent_dim:
-            raise Deep4DError(f"{self.path}: latent has shape {z.shape}, expected ({self.latent_dim},) or "
-                              f"(N, {self.latent_dim})")
-        res = self._run.run(z2, out)[0]
-        if out is not None:
-            return out
-        return res[0] if single else res
+        return self._run.decode(latent, out)
 
     def decode_world(self, latent, root_position, root_rotation, out: np.ndarray | None = None) -> np.ndarray:
         local = self.decode(latent)
@@ -233,16 +237,7 @@ class AppearanceDecoder:
         float32 with N*s*s*4 values, e.g. the array given to ``Image.pixels.foreach_set``)."""
         s = self._check_lod(lod)
         self.session(s)
-        z = np.asarray(latent, dtype=np.float32)
-        single = z.ndim == 1
-        z2 = z.reshape(1, -1) if single else z
-        if z2.ndim != 2 or z2.shape[1] != self.latent_dim:
-            raise Deep4DError(f"{self.path}: latent has shape {z.shape}, expected ({self.latent_dim},) or "
-                              f"(N, {self.latent_dim})")
-        res = self._runs[s].run(z2, out)[0]
-        if out is not None:
-            return out
-        return res[0] if single else res
+        return self._runs[s].decode(latent, out)
 
 
 class ShapeEncoder:

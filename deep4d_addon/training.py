@@ -277,6 +277,28 @@ def _emit_default(obj: dict) -> None:
     sys.stdout.flush()
 
 
+def _loop_checkpoint(torch, epoch, model, opt, sched, gen, best_state, best_val, best_epoch, bad_epochs, history,
+                     stopped, elapsed_s) -> dict:
+    """The training loop's state in a checkpoint (both parts); :func:`_restore_loop` reads it back."""
+    return {"epoch": epoch, "model": _state_to_cpu(torch, model.state_dict()), "optimizer": opt.state_dict(),
+            "scheduler": sched.state_dict() if sched is not None else None, "best_state": best_state,
+            "best_val": best_val, "best_epoch": best_epoch, "bad_epochs": bad_epochs, "history": history,
+            "generator": gen.get_state(), "rng": torch.get_rng_state(), "stopped": stopped, "elapsed_s": elapsed_s}
+
+
+def _restore_loop(torch, ckpt, opt, sched, gen) -> tuple:
+    """Optimizer, scheduler and random state from a checkpoint; returns (start epoch, best validation, best
+    epoch, epochs without improvement, history, best state, seconds already spent, why it stopped or None)."""
+    opt.load_state_dict(ckpt["optimizer"])
+    if sched is not None and ckpt.get("scheduler"):
+        sched.load_state_dict(ckpt["scheduler"])
+    gen.set_state(ckpt["generator"])
+    torch.set_rng_state(ckpt["rng"])
+    return (int(ckpt["epoch"]), float(ckpt["best_val"]), int(ckpt["best_epoch"]), int(ckpt["bad_epochs"]),
+            list(ckpt.get("history", [])), ckpt.get("best_state"), float(ckpt.get("elapsed_s", 0.0)),
+            ckpt.get("stopped"))
+
+
 def _atomic_torch_save(torch, obj, path: Path) -> None:
     with atomic_open(path, "wb") as f:
         torch.save(obj, f)
@@ -510,19 +532,8 @@ def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = 
     gen = torch.Generator()
     gen.manual_seed(seed + 1)
     if ckpt is not None:
-        opt.load_state_dict(ckpt["optimizer"])
-        if sched is not None and ckpt.get("scheduler"):
-            sched.load_state_dict(ckpt["scheduler"])
-        start_epoch = int(ckpt["epoch"])
-        best_val = float(ckpt["best_val"])
-        best_epoch = int(ckpt["best_epoch"])
-        bad_epochs = int(ckpt["bad_epochs"])
-        history = list(ckpt.get("history", []))
-        best_state = ckpt["best_state"]
-        prior_s = float(ckpt.get("elapsed_s", 0.0))
-        gen.set_state(ckpt["generator"])
-        torch.set_rng_state(ckpt["rng"])
-        stopped = ckpt.get("stopped")
+        (start_epoch, best_val, best_epoch, bad_epochs, history, best_state, prior_s,
+         stopped) = _restore_loop(torch, ckpt, opt, sched, gen)
         if start_epoch < E:       # a later --epochs asks for more: go on (early stopping re-checks)
             stopped = None
     else:
@@ -546,12 +557,9 @@ def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = 
     def make_checkpoint(epoch: int) -> dict:
         return {"format": CHECKPOINT_FORMAT, "version": 1, "deep4d": __version__, "variant": variant,
                 "preset": preset, "settings": cfg, "seed": seed, "capture_checksum": checksum, "split": split,
-                "input": pose_spec, "config": config, "epoch": epoch,
-                "model": _state_to_cpu(torch, model.state_dict()), "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict() if sched is not None else None, "best_state": best_state,
-                "best_val": best_val, "best_epoch": best_epoch, "bad_epochs": bad_epochs, "history": history,
-                "generator": gen.get_state(), "rng": torch.get_rng_state(), "stopped": stopped,
-                "elapsed_s": prior_s + time.monotonic() - t_start}
+                "input": pose_spec, "config": config,
+                **_loop_checkpoint(torch, epoch, model, opt, sched, gen, best_state, best_val, best_epoch,
+                                   bad_epochs, history, stopped, prior_s + time.monotonic() - t_start)}
 
     def save_checkpoint(epoch: int) -> None:
         if rank == 0:
@@ -1071,19 +1079,8 @@ def train_appearance(capture: Capture, model_dir: Path, shape_dir: Path, *, resu
     best_state = None
     stopped = None
     if ckpt is not None:
-        opt.load_state_dict(ckpt["optimizer"])
-        if sched is not None and ckpt.get("scheduler"):
-            sched.load_state_dict(ckpt["scheduler"])
-        start_epoch = int(ckpt["epoch"])
-        best_val = float(ckpt["best_val"])
-        best_epoch = int(ckpt["best_epoch"])
-        bad = int(ckpt["bad_epochs"])
-        history = list(ckpt.get("history", []))
-        best_state = ckpt.get("best_state")
-        prior_s = float(ckpt.get("elapsed_s", 0.0))
-        gen.set_state(ckpt["generator"])
-        torch.set_rng_state(ckpt["rng"])
-        stopped = ckpt.get("stopped")
+        start_epoch, best_val, best_epoch, bad, history, best_state, prior_s, stopped = _restore_loop(
+            torch, ckpt, opt, sched, gen)
 
     n_params = pa.count_parameters(model)
     say({"event": "start", "capture": str(capture.root), "model_dir": str(model_dir), "widths": widths,
@@ -1140,12 +1137,9 @@ def train_appearance(capture: Capture, model_dir: Path, shape_dir: Path, *, resu
         return {"format": APPEARANCE_CHECKPOINT_FORMAT, "version": 1, "deep4d": __version__, "widths": widths,
                 "settings": cfg, "schedule": [list(x) for x in schedule], "seed": seed, "config": config,
                 "capture_checksum": checksum, "texture_digest": tex_digest, "shape_digest": shape_digest,
-                "shape_source": shape_source, "epoch": epoch, "model": _state_to_cpu(torch, model.state_dict()),
-                "optimizer": opt.state_dict(), "scheduler": sched.state_dict() if sched is not None else None,
-                "best_state": best_state, "best_val": best_val, "best_epoch": best_epoch, "bad_epochs": bad,
-                "history": history, "generator": gen.get_state(), "rng": torch.get_rng_state(),
-                "stopped": stopped, "finished": finished, "init": init_info,
-                "elapsed_s": prior_s + time.monotonic() - t_start}
+                "shape_source": shape_source, "finished": finished, "init": init_info,
+                **_loop_checkpoint(torch, epoch, model, opt, sched, gen, best_state, best_val, best_epoch, bad,
+                                   history, stopped, prior_s + time.monotonic() - t_start)}
 
     def save_checkpoint(epoch: int) -> None:
         model_dir.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
+import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -50,3 +52,51 @@ def run_blender_script(code: str, *, tmp: Path, timeout: int = 600, env=None) ->
     assert r.returncode == 0, f"exit {r.returncode}\n{out[-4000:]}"
     assert "Traceback" not in out, out[-4000:]
     return out
+
+
+def render_blend_in_fresh_process(blend: Path, *, tmp: Path, check: str = "") -> str:
+    """What ``blender -b BLEND -a`` does on a farm: a new process with the add-on enabled opens BLEND and renders
+    its animation.  ``check`` is Python run after opening (with ``obj``, the first Deep4D character, if any);
+    the output has ``STATUS <repr of that character's status>`` after the render.
+    """
+    return run_blender_script(f"""
+import bpy, addon_utils
+addon_utils.enable("deep4d", default_set=True)
+bpy.ops.wm.open_mainfile(filepath={str(blend)!r})
+obj = next((o for o in bpy.context.scene.objects if o.deep4d.is_character), None)
+{textwrap.dedent(check).strip()}
+bpy.ops.render.render(animation=True)
+print("STATUS", repr(obj.deep4d.status if obj is not None else None))
+""", tmp=tmp)
+
+
+def cli(*args, env=None, timeout=600):
+    """``python -m deep4d_addon ARGS`` from the repository root, output captured."""
+    return subprocess.run([sys.executable, "-m", "deep4d_addon", *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, env=env, timeout=timeout)
+
+
+def events(stdout: str) -> list:
+    """The JSON lines a command printed."""
+    return [json.loads(line) for line in stdout.splitlines() if line.strip()]
+
+
+def cli_until_sigterm(args, stop, timeout=300):
+    """Start ``python -m deep4d_addon ARGS``, send SIGTERM once ``stop(events so far)`` is true, wait for it.
+
+    Returns (exit status, every JSON line it printed, its stderr).
+    """
+    p = subprocess.Popen([sys.executable, "-m", "deep4d_addon", *map(str, args)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    seen = []
+    try:
+        for line in p.stdout:
+            seen.append(json.loads(line))
+            if stop(seen):
+                p.send_signal(signal.SIGTERM)
+                break
+        rest, err = p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return p.returncode, seen + events(rest), err

@@ -3,8 +3,6 @@ folder and its atomic replacement, cancelling and resuming, the texture figures 
 import json
 import shutil
 import signal
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,7 +10,7 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
-from _support import ROOT  # noqa: E402
+from _support import cli as _cli, cli_until_sigterm, events as _events  # noqa: E402
 from deep4d_addon import appearance, imageio, metrics, modelfile as mf  # noqa: E402
 from deep4d_addon.capture import Capture, CaptureWriter  # noqa: E402
 from deep4d_addon.decoding import AppearanceDecoder  # noqa: E402
@@ -21,15 +19,6 @@ from deep4d_addon.decoding import AppearanceDecoder  # noqa: E402
 # matter (64^2 grows through 9 phases, one epoch each at least).
 SHORT_APP_EPOCHS = "10"
 SHAPE_EPOCHS = "20"
-
-
-def _cli(*args, timeout=600):
-    return subprocess.run([sys.executable, "-m", "deep4d_addon", *map(str, args)], capture_output=True, text=True,
-                          cwd=ROOT, timeout=timeout)
-
-
-def _events(stdout):
-    return [json.loads(line) for line in stdout.splitlines() if line.strip()]
 
 
 def _cli_error(r):
@@ -154,22 +143,10 @@ def test_appearance_alone_adds_the_part_to_a_shape_model_atomically(tiny_capture
     assert "appearance" not in before
 
     # SIGTERM during the appearance training: a checkpoint, and the shape model as it was.
-    p = subprocess.Popen([sys.executable, "-m", "deep4d_addon", "train", str(tiny_capture), str(model_dir),
-                          "--parts", "appearance", "--appearance-epochs", SHORT_APP_EPOCHS], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    seen = []
-    try:
-        for line in p.stdout:
-            seen.append(json.loads(line))
-            if sum(e["event"] == "epoch" for e in seen) == 3:
-                p.send_signal(signal.SIGTERM)
-                break
-        rest, err = p.communicate(timeout=300)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    seen += _events(rest)
-    assert p.returncode == 128 + signal.SIGTERM, err
+    returncode, seen, err = cli_until_sigterm(
+        ["train", tiny_capture, model_dir, "--parts", "appearance", "--appearance-epochs", SHORT_APP_EPOCHS],
+        lambda seen: sum(e["event"] == "epoch" for e in seen) == 3)
+    assert returncode == 128 + signal.SIGTERM, err
     assert seen[-1]["event"] == "cancelled" and seen[-1]["part"] == "appearance"
     assert (model_dir / "appearance_checkpoint.pt").is_file()
     assert json.loads((model_dir / "model.json").read_text()) == before
@@ -267,21 +244,10 @@ def test_shape_only_capture_trains_shape_by_default_and_refuses_appearance(tiny_
 def test_both_parts_cancelled_in_the_appearance_keep_the_previous_model_then_resume(both, tiny_capture, tmp_path):
     model_dir = shutil.copytree(both[0], tmp_path / "model")
     before = {p.name: p.read_bytes() for p in model_dir.iterdir() if p.name != "checkpoint.pt"}
-    p = subprocess.Popen([sys.executable, "-m", "deep4d_addon", "train", str(tiny_capture), str(model_dir),
-                          "--epochs", "4", "--seed", "5", "--appearance-epochs", SHORT_APP_EPOCHS],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    seen = []
-    try:
-        for line in p.stdout:
-            seen.append(json.loads(line))
-            if sum(e["event"] == "epoch" and e["part"] == "appearance" for e in seen) == 2:
-                p.send_signal(signal.SIGTERM)
-                break
-        rest, err = p.communicate(timeout=300)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 128 + signal.SIGTERM, err
+    returncode, _, err = cli_until_sigterm(
+        ["train", tiny_capture, model_dir, "--epochs", "4", "--seed", "5", "--appearance-epochs", SHORT_APP_EPOCHS],
+        lambda seen: sum(e["event"] == "epoch" and e["part"] == "appearance" for e in seen) == 2)
+    assert returncode == 128 + signal.SIGTERM, err
     # The new shape part waits inside the folder; the previous model (both parts) is untouched and opens.
     assert (model_dir / ".pending-shape" / "model.json").is_file()
     assert {n: (model_dir / n).read_bytes() for n in before} == before

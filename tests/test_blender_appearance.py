@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from _support import run_blender_script
+from _support import render_blend_in_fresh_process, run_blender_script
 from deep4d_addon import imageio
 from deep4d_addon.capture import Capture
 from deep4d_addon.decoding import AppearanceDecoder, to_rgb8
@@ -199,14 +199,7 @@ def test_cycles_renders_the_decoded_texture_of_each_frame(tiny_capture, tiny_mod
         scene.render.filepath = {str(tmp_path / 'f_')!r}
         bpy.ops.wm.save_as_mainfile(filepath={str(tmp_path / 'shot.blend')!r})
     """, tmp=tmp_path)
-    out = run_blender_script(f"""
-        import bpy, addon_utils
-        addon_utils.enable("deep4d", default_set=True)
-        bpy.ops.wm.open_mainfile(filepath={str(tmp_path / 'shot.blend')!r})
-        obj = next(o for o in bpy.context.scene.objects if o.deep4d.is_character)
-        bpy.ops.render.render(animation=True)
-        print("STATUS", repr(obj.deep4d.status))
-    """, tmp=tmp_path)
+    out = render_blend_in_fresh_process(tmp_path / "shot.blend", tmp=tmp_path)
     assert "STATUS ''" in out
     model = ModelFolder.open(tiny_model)
     mu = model.latents("walk")[0]

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from _support import ROOT, run_blender_script
+from _support import ROOT, render_blend_in_fresh_process, run_blender_script
 from deep4d_addon import imageio
 from deep4d_addon.capture import Capture
 
@@ -214,15 +214,9 @@ def test_saved_blend_renders_decoded_frames_in_a_fresh_process(tiny_capture, tin
         scene.render.filepath = {str(tmp_path / 'f_')!r}
         bpy.ops.wm.save_as_mainfile(filepath={str(tmp_path / 'shot.blend')!r})
     """, tmp=tmp_path)
-    out = run_blender_script(f"""
-        import bpy, addon_utils
-        addon_utils.enable("deep4d", default_set=True)
-        bpy.ops.wm.open_mainfile(filepath={str(tmp_path / 'shot.blend')!r})
-        obj = next(o for o in bpy.context.scene.objects if o.deep4d.is_character)
+    out = render_blend_in_fresh_process(tmp_path / "shot.blend", tmp=tmp_path, check="""
         assert obj.deep4d.playback == 'MODEL' and obj.deep4d.model_dir.startswith("//"), obj.deep4d.model_dir
-        bpy.ops.render.render(animation=True)
-        print("STATUS", repr(obj.deep4d.status))
-    """, tmp=tmp_path)
+    """)
     assert "STATUS ''" in out
     a = imageio.read_png(tmp_path / "f_0001.png")[..., :3].astype(int)
     b = imageio.read_png(tmp_path / "f_0030.png")[..., :3].astype(int)

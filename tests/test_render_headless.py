@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from _support import ROOT, run_blender_script
+from _support import ROOT, render_blend_in_fresh_process, run_blender_script
 from deep4d_addon import imageio
 
 pytest.importorskip("bpy")
@@ -50,12 +50,7 @@ def test_saved_blend_renders_captured_frames_in_a_fresh_process(tmp_path):
         bpy.ops.wm.save_as_mainfile(filepath={str(tmp_path / 'shot.blend')!r})
     """, tmp=tmp_path)
     # ...and render it in another, as `blender -b shot.blend -a` does on a farm.
-    run_blender_script(f"""
-        import bpy, addon_utils
-        addon_utils.enable("deep4d", default_set=True)
-        bpy.ops.wm.open_mainfile(filepath={str(tmp_path / 'shot.blend')!r})
-        bpy.ops.render.render(animation=True)
-    """, tmp=tmp_path)
+    render_blend_in_fresh_process(tmp_path / "shot.blend", tmp=tmp_path)
     a = imageio.read_png(tmp_path / "frame_0001.png")[..., :3].astype(int)
     b = imageio.read_png(tmp_path / "frame_0002.png")[..., :3].astype(int)
     # Frame 1 shows the red texture, frame 2 the blue one, and the wall moved between them.

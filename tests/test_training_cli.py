@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
-from _support import ROOT  # noqa: E402
+from _support import ROOT, cli, cli_until_sigterm, events as _events  # noqa: E402
 from deep4d_addon import modelfile as mf, synth  # noqa: E402
 from deep4d_addon.capture import Capture  # noqa: E402
 
@@ -25,12 +25,7 @@ def tiny(tiny_capture):
 
 
 def _cli(*args, env=None, timeout=300):
-    return subprocess.run([sys.executable, "-m", "deep4d_addon", *map(str, args)], capture_output=True, text=True,
-                          cwd=ROOT, env=env, timeout=timeout)
-
-
-def _events(stdout):
-    return [json.loads(line) for line in stdout.splitlines() if line.strip()]
+    return cli(*args, env=env, timeout=timeout)
 
 
 @pytest.fixture(scope="session")
@@ -85,22 +80,10 @@ def test_sigterm_keeps_a_checkpoint_and_the_previous_model_then_resume_finishes(
     previous, _ = trained
     model_dir = shutil.copytree(previous, tmp_path / "model")
     before = {p.name: p.read_bytes() for p in model_dir.iterdir() if p.name != "checkpoint.pt"}
-    p = subprocess.Popen([sys.executable, "-m", "deep4d_addon", "train", str(tiny), str(model_dir), "--preset",
-                          "tiny", "--epochs", "5000", "--seed", "7", "--parts", "shape"], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    seen = []
-    try:
-        for line in p.stdout:
-            seen.append(json.loads(line))
-            if sum(e["event"] == "epoch" for e in seen) == 2:
-                p.send_signal(signal.SIGTERM)
-                break
-        rest, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    seen += _events(rest)
-    assert p.returncode == 128 + signal.SIGTERM, err
+    returncode, seen, err = cli_until_sigterm(
+        ["train", tiny, model_dir, "--preset", "tiny", "--epochs", "5000", "--seed", "7", "--parts", "shape"],
+        lambda seen: sum(e["event"] == "epoch" for e in seen) == 2, timeout=120)
+    assert returncode == 128 + signal.SIGTERM, err
     assert seen[-1]["event"] == "cancelled" and seen[-1]["signal"] == "SIGTERM"
     assert err.strip().splitlines()[-1].startswith("error: training cancelled by SIGTERM")
     ckpt = model_dir / "checkpoint.pt"

@@ -49,8 +49,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-OPSET = 17
-IR_VERSION = 8
+from .onnxgraph import Graph
+
 LRELU = 0.2
 PIXNORM_EPS = 1e-8
 MIN_LOD = 16
@@ -306,26 +306,8 @@ def count_parameters(model: nn.Module) -> int:
 
 # -- ONNX export ----------------------------------------------------------------------------------------------
 
-class _Graph:
-    def __init__(self, name: str):
-        from onnx import helper
-        self.h = helper
-        self.name = name
-        self.nodes, self.inits = [], []
-        self._n = 0
-
-    def const(self, array: np.ndarray, hint: str) -> str:
-        from onnx import numpy_helper
-        self._n += 1
-        name = f"{hint}_{self._n}"
-        self.inits.append(numpy_helper.from_array(np.ascontiguousarray(array), name))
-        return name
-
-    def op(self, kind: str, inputs: list, out: str | None = None, **attrs) -> str:
-        self._n += 1
-        out = out or f"{kind.lower()}_{self._n}"
-        self.nodes.append(self.h.make_node(kind, inputs, [out], name=f"{kind}_{self._n}", **attrs))
-        return out
+class _Graph(Graph):
+    """The shared builder plus the generator's layers."""
 
     def f32(self, array, hint: str, half: bool = False) -> str:
         """A float constant, stored as float16 and cast back when ``half`` (onnxruntime folds the cast)."""
@@ -334,12 +316,6 @@ class _Graph:
             return self.op("Cast", [self.const(np.asarray(array, dtype=np.float16), hint + "_f16")],
                            to=TensorProto.FLOAT)
         return self.const(np.asarray(array, dtype=np.float32), hint)
-
-    def gemm(self, x: str, weight, bias, hint: str) -> str:
-        ins = [x, self.const(np.asarray(weight, np.float32), hint + "_w")]
-        if bias is not None:
-            ins.append(self.const(np.asarray(bias, np.float32), hint + "_b"))
-        return self.op("Gemm", ins, transB=1)
 
     def conv(self, x: str, layer: EqConv2d, hint: str) -> str:
         w, b = layer.effective()
@@ -377,19 +353,6 @@ class _Graph:
         if nhwc:
             x = self.op("Transpose", [x], perm=[0, 2, 3, 1])
         return x
-
-    def model(self, inputs, outputs, doc: str):
-        from onnx import TensorProto, checker
-        h = self.h
-        graph = h.make_graph(self.nodes, self.name,
-                             [h.make_tensor_value_info(n, TensorProto.FLOAT, s) for n, s in inputs],
-                             [h.make_tensor_value_info(n, TensorProto.FLOAT, s) for n, s in outputs],
-                             initializer=self.inits)
-        m = h.make_model(graph, opset_imports=[h.make_opsetid("", OPSET)], producer_name="deep4d",
-                         doc_string=doc)
-        m.ir_version = IR_VERSION
-        checker.check_model(m)
-        return m
 
 
 def _finish(g: _Graph, rgb: str, out: str) -> str:

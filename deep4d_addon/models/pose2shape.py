@@ -25,9 +25,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from .onnxgraph import Graph
+
 VARIANTS = ("deep4d+", "paper")
-OPSET = 17
-IR_VERSION = 8          # readable by onnxruntime 1.15+ (the extension ships 1.23 / 1.32)
 
 
 class Pose2Shape(nn.Module):
@@ -105,47 +105,6 @@ def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
 
 # -- ONNX export -------------------------------------------------------------------------------------------
 
-class _Graph:
-    def __init__(self, name: str):
-        from onnx import helper
-        self.h = helper
-        self.name = name
-        self.nodes, self.inits = [], []
-        self._n = 0
-
-    def const(self, array: np.ndarray, hint: str) -> str:
-        from onnx import numpy_helper
-        self._n += 1
-        name = f"{hint}_{self._n}"
-        self.inits.append(numpy_helper.from_array(np.ascontiguousarray(array), name))
-        return name
-
-    def op(self, kind: str, inputs: list, out: str | None = None, **attrs) -> str:
-        self._n += 1
-        out = out or f"{kind.lower()}_{self._n}"
-        self.nodes.append(self.h.make_node(kind, inputs, [out], name=f"{kind}_{self._n}", **attrs))
-        return out
-
-    def gemm(self, x: str, weight: np.ndarray, bias: np.ndarray | None, hint: str, out=None, trans_b=1) -> str:
-        ins = [x, self.const(weight.astype(np.float32), hint + "_w")]
-        if bias is not None:
-            ins.append(self.const(bias.astype(np.float32), hint + "_b"))
-        return self.op("Gemm", ins, out, transB=trans_b)
-
-    def model(self, inputs, outputs, doc: str):
-        from onnx import TensorProto, checker
-        h = self.h
-        graph = h.make_graph(self.nodes, self.name,
-                             [h.make_tensor_value_info(n, TensorProto.FLOAT, s) for n, s in inputs],
-                             [h.make_tensor_value_info(n, TensorProto.FLOAT, s) for n, s in outputs],
-                             initializer=self.inits)
-        m = h.make_model(graph, opset_imports=[h.make_opsetid("", OPSET)], producer_name="deep4d",
-                         doc_string=doc)
-        m.ir_version = IR_VERSION
-        checker.check_model(m)
-        return m
-
-
 def _weights(model: Pose2Shape) -> dict:
     return {k: v.detach().to("cpu", torch.float32).numpy().copy() for k, v in model.state_dict().items()}
 
@@ -154,7 +113,7 @@ def encoder_onnx(model: Pose2Shape):
     w = _weights(model)
     L = model.latent_dim
     D = int(model.config["in_dim"])
-    g = _Graph("pose2shape_encoder")
+    g = Graph("pose2shape_encoder")
     x = g.op("Sub", ["pose", g.const(w["in_mean"], "in_mean")])
     x = g.op("Mul", [x, g.const((1.0 / w["in_std"]).astype(np.float32), "in_inv_std")])
     xn = x
@@ -174,7 +133,7 @@ def encoder_onnx(model: Pose2Shape):
 def decoder_onnx(model: Pose2Shape):
     w = _weights(model)
     L, V = model.latent_dim, model.num_vertices
-    g = _Graph("pose2shape_decoder")
+    g = Graph("pose2shape_decoder")
     x = "latent"
     for i in range(len(model.dec)):
         x = g.op("Elu", [g.gemm(x, w[f"dec.{i}.weight"], w[f"dec.{i}.bias"], f"dec{i}")], alpha=1.0)
