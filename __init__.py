@@ -2,17 +2,23 @@
 
 Registration only; the engine is ``deep4d_addon`` (no bpy), the Blender side lives in ``operators``,
 ``panels``, ``properties``, ``preferences`` and ``handlers``.
-"""
-from . import handlers, operators, panels, preferences, properties
 
-_modules = (preferences, properties, operators, panels, handlers)
+The submodules are imported when Blender registers the add-on, not when this file is imported: the
+repository root is the extension, so pytest imports this file as a package ``__init__`` of the checkout's
+folder, whose name (``mktemp -d`` gives ``tmp.XXXXXXXXXX``) need not be a valid package name.
+"""
+
+
+def _modules():
+    from . import handlers, operators, panels, preferences, properties
+    return (preferences, properties, operators, panels, handlers)
 
 
 def register():
-    for m in _modules:
+    for m in _modules():
         m.register()
 
 
 def unregister():
-    for m in reversed(_modules):
+    for m in reversed(_modules()):
         m.unregister()
