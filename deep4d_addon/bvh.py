@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from . import quat
-from .atomic import atomic_open
+from .fileio import atomic_open
 from .errors import Deep4DError
 from .skeleton import Motion, Skeleton, convert_y_up_to_z_up, forward_kinematics
 

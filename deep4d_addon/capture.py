@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_open
+from .fileio import atomic_open, save_npy_atomic, write_json_atomic  # noqa: F401 (re-exported)
 from .errors import Deep4DError
 
 FORMAT = "deep4d-capture"
@@ -49,18 +49,6 @@ def check_sequence_name(name: str) -> str:
         raise Deep4DError(f"sequence name {name!r}: use letters, digits, '_', '-' or '.', starting with a "
                           "letter or digit (at most 64 characters)")
     return name
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename."""
-    with atomic_open(path, "w", encoding="utf-8", fsync=True) as f:
-        json.dump(data, f, indent=1)
-        f.write("\n")
-
-
-def save_npy_atomic(path: Path, array: np.ndarray) -> None:
-    with atomic_open(path, "wb") as f:
-        np.save(f, array)
 
 
 @dataclass

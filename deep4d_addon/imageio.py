@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_open
+from .fileio import atomic_open
 from .errors import Deep4DError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_open
+from .fileio import atomic_open
 from .errors import Deep4DError
 
 

@@ -87,8 +87,9 @@ import numpy as np
 
 from . import __version__
 from . import modelfile as mf
-from .capture import Capture, write_json_atomic
-from .atomic import atomic_open
+from .capture import Capture
+from .fileio import atomic_open, write_json_atomic
+from .cancel import Cancelled, CancelWatch  # noqa: F401 (Cancelled is part of this module's API)
 from .errors import Deep4DError
 
 LATENT_DIM = 128
@@ -123,14 +124,6 @@ VARIANT_SETTINGS = {
               "lr_schedule": "constant", "kl_weight": 1e-6},
 }
 DEFAULT_VARIANT = "deep4d+"
-
-
-class Cancelled(Deep4DError):
-    """Training stopped by SIGTERM/SIGINT after writing its checkpoint."""
-
-    def __init__(self, message: str, signum: int):
-        super().__init__(message)
-        self.signum = signum
 
 
 def import_torch():
@@ -247,30 +240,6 @@ def linear_init(torch, model, X: np.ndarray, C: np.ndarray, sigma: np.ndarray) -
 
 
 # -- the training run ------------------------------------------------------------------------------------
-
-class _Signals:
-    """SIGTERM/SIGINT set a flag that the loop checks after each step."""
-
-    def __init__(self):
-        self.signum = None
-        self._old = {}
-
-    def __enter__(self):
-        for s in (signal.SIGTERM, signal.SIGINT):
-            try:
-                self._old[s] = signal.signal(s, self._handle)
-            except (ValueError, OSError):     # not the main thread
-                pass
-        return self
-
-    def _handle(self, signum, frame):
-        self.signum = signum
-
-    def __exit__(self, *exc):
-        for s, h in self._old.items():
-            signal.signal(s, h)
-        return False
-
 
 def _emit_default(obj: dict) -> None:
     sys.stdout.write(json.dumps(obj) + "\n")
@@ -573,7 +542,7 @@ def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = 
     t_loop = time.monotonic()
     epoch_times = []
     epoch = start_epoch
-    with _Signals() as sig:
+    with CancelWatch() as sig:
         model.train()
         while epoch < E and stopped is None:
             t_ep = time.monotonic()
@@ -613,11 +582,11 @@ def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = 
                 # The epoch did not finish: the checkpoint resumes at its start with the weights reached.
                 save_checkpoint(epoch)
                 signum = sig.signum or signal.SIGTERM
-                name = signal.Signals(signum).name
+                name = sig.requested or "SIGTERM"
                 say({"event": "cancelled", "epoch": epoch, "signal": name, "checkpoint": str(ckpt_path)})
                 if distributed:
                     dist.destroy_process_group()
-                raise Cancelled(f"training cancelled by {name}; checkpoint saved at {ckpt_path} "
+                raise Cancelled(f"training cancelled {sig.describe()}; checkpoint saved at {ckpt_path} "
                                 f"(run train again with --resume to continue)", signum)
             epoch += 1
             sums = sums.cpu().numpy()
@@ -1155,7 +1124,7 @@ def train_appearance(capture: Capture, model_dir: Path, shape_dir: Path, *, resu
 
     epoch = start_epoch
     min_samples = int(cfg.get("min_epoch_samples", 0))
-    with _Signals() as sig:
+    with CancelWatch() as sig:
         model.train()
         while epoch < E and stopped is None:
             t_ep = time.monotonic()
@@ -1198,9 +1167,9 @@ def train_appearance(capture: Capture, model_dir: Path, shape_dir: Path, *, resu
                     loader.close()
             if interrupted:
                 save_checkpoint(epoch)
-                name = signal.Signals(sig.signum).name
+                name = sig.requested
                 say({"event": "cancelled", "epoch": epoch, "signal": name, "checkpoint": str(ckpt_path)})
-                raise Cancelled(f"training cancelled by {name}; checkpoint saved at {ckpt_path} "
+                raise Cancelled(f"training cancelled {sig.describe()}; checkpoint saved at {ckpt_path} "
                                 f"(run train again with --resume to continue)", sig.signum)
             epoch += 1
             alpha = 1.0 if phase != "fade" else min(1.0, (i_phase + 1) / n_phase)

@@ -1,0 +1,151 @@
+"""Files and folders, the one way the engine reads and writes them.
+
+* :func:`atomic_open` - a file written under a temporary name beside the target and renamed over it only once
+  complete: a reader never sees half a file, a failed write leaves the previous file (or none) in place.
+* :func:`write_json_atomic` / :func:`read_json` - JSON manifests (``capture.json``, ``model.json``).  Writing
+  refuses NaN and infinities (they are not JSON; a reader would refuse them), reading names the file and
+  what is wrong with it.
+* :func:`save_npy_atomic` - a numpy array through the same temporary-then-rename path.
+* :func:`build_dir_beside` / :func:`replace_folder` - a folder built under a hidden temporary name beside its
+  target, then swapped into place by two renames (the previous folder is kept until the new one is in place).
+
+Every OSError becomes a :class:`Deep4DError` that names the path.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+from .errors import Deep4DError
+
+
+def _reason(e: OSError) -> str:
+    return e.strerror or str(e) or type(e).__name__
+
+
+@contextlib.contextmanager
+def atomic_open(path, mode: str = "wb", *, fsync: bool = False, **kwargs):
+    """``with atomic_open(path, "w", encoding="utf-8") as f: ...`` writes ``path`` atomically.
+
+    The temporary file (``.<name>.<pid>.<random>.tmp`` in the same folder, so the rename stays on one file
+    system) is removed when the block raises; an OSError becomes a Deep4DError naming ``path``.
+    ``fsync`` flushes the data to disk before the rename (for small files that describe others).
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, mode, **kwargs) as f:
+            yield f
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(e, OSError):
+            raise Deep4DError(f"{path}: cannot write ({_reason(e)})") from None
+        raise
+
+
+def _first_nonfinite(obj, where: str = ""):
+    """The JSON path of the first NaN or infinite float in ``obj``, or None."""
+    if isinstance(obj, float):
+        return where or "(value)" if not math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            found = _first_nonfinite(v, f"{where}.{k}" if where else str(k))
+            if found:
+                return found
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            found = _first_nonfinite(v, f"{where}[{i}]")
+            if found:
+                return found
+    return None
+
+
+def write_json_atomic(path, data) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename; NaN or infinity is refused by field."""
+    path = Path(path)
+    bad = _first_nonfinite(data)
+    if bad:
+        raise Deep4DError(f"{path}: field {bad!r} is not a finite number; nothing was written")
+    with atomic_open(path, "w", encoding="utf-8", fsync=True) as f:
+        json.dump(data, f, indent=1, allow_nan=False)
+        f.write("\n")
+
+
+def _refuse_constant(name):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def read_json(path, *, what: str = "JSON file") -> dict:
+    """The object in a JSON manifest.  Missing, unreadable, non-UTF-8, malformed, not an object or holding
+    NaN/Infinity: a Deep4DError naming the file and the reason (``what`` says what the file should be)."""
+    path = Path(path)
+    if not path.is_file():
+        raise Deep4DError(f"{path}: missing ({what})")
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
+    except OSError as e:
+        raise Deep4DError(f"{path}: unreadable ({_reason(e)})") from None
+    except UnicodeDecodeError as e:
+        raise Deep4DError(f"{path}: not UTF-8 text (byte {e.start}); not a {what}") from None
+    try:
+        data = json.loads(text, parse_constant=_refuse_constant)
+    except json.JSONDecodeError as e:
+        raise Deep4DError(f"{path}: unreadable JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    except ValueError as e:
+        raise Deep4DError(f"{path}: unreadable JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise Deep4DError(f"{path}: not a {what} (the JSON is a {type(data).__name__}, not an object)")
+    return data
+
+
+def save_npy_atomic(path, array) -> None:
+    import numpy as np
+    with atomic_open(path, "wb") as f:
+        np.save(f, array)
+
+
+def build_dir_beside(target, tag: str = "build") -> Path:
+    """A new empty hidden folder ``.<name>.<tag>-<random>`` beside ``target`` (created with its parents)."""
+    target = Path(target).absolute()
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        build = target.parent / f".{target.name}.{tag}-{uuid.uuid4().hex[:8]}"
+        build.mkdir()
+    except OSError as e:
+        raise Deep4DError(f"{target.parent}: cannot write ({_reason(e)})") from None
+    return build
+
+
+def replace_folder(build, target) -> None:
+    """Put the finished folder ``build`` at ``target``: renamed into place, or swapped with the folder there
+    (two renames; the old folder is moved aside first and deleted only once the new one is in place)."""
+    build, target = Path(build), Path(target)
+    try:
+        if target.exists():
+            trash = target.parent / f".{target.name}.old-{uuid.uuid4().hex[:8]}"
+            os.rename(target, trash)
+            try:
+                os.rename(build, target)
+            except OSError:
+                os.rename(trash, target)       # put the previous folder back
+                raise
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.rename(build, target)
+    except OSError as e:
+        raise Deep4DError(f"{target}: cannot replace the folder ({_reason(e)})") from None
+
+
+def remove_tree(path) -> None:
+    """Delete a folder this program made (temporary or superseded), ignoring what is already gone."""
+    shutil.rmtree(path, ignore_errors=True)
