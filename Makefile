@@ -1,6 +1,7 @@
 # Deep4D for Blender: environment, demo, tests and the extension zips.
 #   make demo       the main job: synthetic capture -> .blend with the character -> Cycles frame in out/demo/
 #   make test       the whole test suite, headless, with Blender as a Python module (bpy)
+#   make test-fast  the suite without the tests marked slow (trainings, renders, fresh Blender processes)
 #   make extension  dist/deep4d-<version>-<platform>.zip, one per platform, built by Blender's own builder
 # Each target first makes .venv (Python 3.11) from requirements-dev.txt if it is missing or out of date.
 
@@ -11,7 +12,7 @@ STAMP := $(VENV)/.deep4d-installed
 # Blender's extension builder, shipped inside the bpy wheel.
 BLENDER_EXT = $(shell $(PY) -c "import sysconfig, pathlib; print(next(pathlib.Path(sysconfig.get_paths()['purelib'], 'bpy').glob('*/scripts/addons_core/bl_pkg/cli/blender_ext.py')))")
 
-.PHONY: demo test extension wheels venv clean
+.PHONY: demo test test-fast extension wheels venv clean
 
 venv: $(STAMP)
 
@@ -30,6 +31,9 @@ demo: $(STAMP)
 
 test: $(STAMP) wheels
 	$(PY) -m pytest
+
+test-fast: $(STAMP) wheels
+	$(PY) -m pytest -m "not slow"
 
 extension: $(STAMP) wheels
 	$(PY) $(BLENDER_EXT) validate .

@@ -3,7 +3,8 @@
     .venv/bin/python bench/bench_io.py
 
 Prints, per case, the engine's time, Blender's time and the ratio (engine / Blender; < 1 is faster).
-Uses the real crane OBJ from ../shared/data where present, else a generated mesh of the same size.
+Uses the real crane OBJ from ../shared/data where present, else a generated mesh of the same size, and the
+real CMU 01_01.bvh (2,752 frames, 96 channels) against Blender's own BVH importer where present.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deep4d_addon import imageio, meshio  # noqa: E402
+from deep4d_addon import bvh, imageio, meshio  # noqa: E402
 
 
 def best(fn, n=5):
@@ -50,6 +51,16 @@ def main():
         for o in list(bpy.data.objects):
             bpy.data.objects.remove(o)
     row(f"OBJ {crane.name} (10k v, 20k f)", best(lambda: meshio.read_obj(crane)), best(blender_obj))
+
+    big_bvh = ROOT.parent / "shared" / "data" / "bvh" / "cmu_mb_fairmotion" / "01_01.bvh"
+    if big_bvh.is_file():
+        def blender_bvh():
+            bpy.ops.import_anim.bvh(filepath=str(big_bvh))
+            for o in list(bpy.data.objects):
+                bpy.data.objects.remove(o)
+            for a in list(bpy.data.actions):
+                bpy.data.actions.remove(a)
+        row("BVH 01_01.bvh (2,752 frames)", best(lambda: bvh.read_bvh(big_bvh), n=3), best(blender_bvh, n=3))
 
     rng = np.random.default_rng(1)
     for size in (256, 1024):

@@ -5,6 +5,7 @@
 Generates the preset (timed), prints its size, then fits the fairest linear-blend skinning (free weights
 and rest positions per bone, least squares on ALL frames) and prints the residual RMSE overall and per
 body part: the cloth should be far off, the skin-tight head (the baseline within the same fit) near zero.
+Last, the time of one paper-scale (1024^2) texture frame from a baked layout (best of 3).
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from deep4d_addon import lbs, synth  # noqa: E402
+from deep4d_addon.synth import body, rig, texture  # noqa: E402
 from deep4d_addon.capture import Capture  # noqa: E402
 
 
@@ -46,6 +48,17 @@ def main(argv=None):
     parts = cap.meta.get("source", {}).get("parts", {})
     for name, (lo, hi) in parts.items():
         print(f"  {name:<12} {1000 * np.sqrt((err[:, lo:hi] ** 2).mean()):8.2f} mm")
+
+    big = body.build_mesh(body.make_parts(rig.make_skeleton(), 1.0), 1024)
+    baker = texture.TextureBaker(big, 1024, 0)
+    rng = np.random.default_rng(0)
+    V = len(big.vertices)
+    best = np.inf
+    for _ in range(3):
+        t = time.perf_counter()
+        baker.frame(rng.uniform(size=V), rng.uniform(size=V), rng.uniform(size=V))
+        best = min(best, time.perf_counter() - t)
+    print(f"1024^2 texture frame from the baked layout: {1000 * best:.0f} ms (best of 3)")
 
 
 if __name__ == "__main__":

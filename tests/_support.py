@@ -70,10 +70,12 @@ print("STATUS", repr(obj.deep4d.status if obj is not None else None))
 """, tmp=tmp)
 
 
-def cli(*args, env=None, timeout=600):
-    """``python -m deep4d_addon ARGS`` from the repository root, output captured."""
+def cli(*args, env=None, timeout=600, cwd=None):
+    """``python -m deep4d_addon ARGS`` (from the repository root unless ``cwd``), output captured.
+
+    The one way tests run the engine's command line (``env`` replaces the environment when given)."""
     return subprocess.run([sys.executable, "-m", "deep4d_addon", *map(str, args)], capture_output=True, text=True,
-                          cwd=ROOT, env=env, timeout=timeout)
+                          cwd=cwd or ROOT, env=env, timeout=timeout)
 
 
 def events(stdout: str) -> list:

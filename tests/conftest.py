@@ -1,4 +1,9 @@
-"""Shared test set-up: the repository root and tests/ on sys.path, the shared real data, Blender fixtures."""
+"""Shared test set-up: the repository root and tests/ on sys.path, the shared real data, Blender fixtures.
+
+Test tiers: ``make test`` runs everything; ``make test-fast`` (``pytest -m "not slow"``) skips tests marked
+``slow``: trainings, renders, the extension build and fresh Blender processes.  A test that asks for a
+fixture in ``SLOW_FIXTURES`` (each trains a model) is marked ``slow`` here, so it never needs saying twice.
+"""
 import sys
 from pathlib import Path
 
@@ -10,6 +15,14 @@ for p in (_TESTS.parent, _TESTS):
         sys.path.insert(0, str(p))
 
 from _support import ROOT, SHARED_DATA  # noqa: E402
+
+SLOW_FIXTURES = {"tiny_model"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture

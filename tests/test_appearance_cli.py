@@ -9,6 +9,7 @@ import pytest
 
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
+pytestmark = pytest.mark.slow        # every test here trains
 
 from _support import cli as _cli, cli_until_sigterm, events as _events  # noqa: E402
 from deep4d_addon import appearance, imageio, metrics, modelfile as mf  # noqa: E402

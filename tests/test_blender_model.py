@@ -36,6 +36,7 @@ def fake_python(path, body: str):
     return str(path)
 
 
+@pytest.mark.slow
 def test_train_operator_end_to_end(blender, tiny_capture, tmp_path):
     import bpy
     cap_dir = tmp_path / "tiny"

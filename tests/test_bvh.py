@@ -1,5 +1,4 @@
 """BVH reading, writing and unit inference (deep4d_addon.bvh)."""
-import time
 from functools import lru_cache
 
 import numpy as np
@@ -230,13 +229,12 @@ def test_real_file_details(shared_data):
     assert 150.0 < bvh.figure_height(sk, mo) < 200.0
 
 
-def test_large_file_loads_fast(shared_data):
+def test_large_file_loads_whole(shared_data):
+    """2,752 frames of 96 channels (its speed against Blender's importer: bench/bench_io.py)."""
     path = shared_data / "bvh" / "cmu_mb_fairmotion" / "01_01.bvh"
-    t = time.perf_counter()
     sk, mo, info = bvh.read_bvh(path)
-    elapsed = time.perf_counter() - t
     assert info.num_channels == 96 and mo.num_frames == 2752
-    assert elapsed < 1.0, f"read_bvh took {elapsed:.2f} s"
+    assert np.isfinite(mo.root_positions).all() and mo.root_positions.shape == (2752, 3)
 
 
 @pytest.mark.parametrize("rel", sorted(REAL_FILES))

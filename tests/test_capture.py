@@ -1,12 +1,10 @@
 """The capture folder: writing is atomic and complete, reading checks structure, bad data is named."""
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from _support import ROOT
+from _support import cli
 from deep4d_addon import capture as capfmt
 from deep4d_addon.capture import Capture, CaptureWriter
 from deep4d_addon.errors import Deep4DError
@@ -147,8 +145,7 @@ def _edit_meta(path, **changes):
 
 def test_inspect_cli_prints_summary(tmp_path):
     path = write_capture(tmp_path / "cap", names=("walk", "run"))
-    r = subprocess.run([sys.executable, "-m", "deep4d_addon", "inspect", str(path)], capture_output=True,
-                       text=True, cwd=ROOT)
+    r = cli("inspect", path)
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["vertices"] == V and info["joints"] == J and info["frames"] == 2 * T
@@ -157,8 +154,7 @@ def test_inspect_cli_prints_summary(tmp_path):
 
 
 def test_inspect_cli_bad_input_is_one_line(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "deep4d_addon", "inspect", str(tmp_path / "nope")],
-                       capture_output=True, text=True, cwd=ROOT)
+    r = cli("inspect", tmp_path / "nope")
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "capture folder not found" in r.stderr
     assert "Traceback" not in r.stderr

@@ -1,9 +1,7 @@
 """The engine (deep4d_addon/) must run without Blender: in the training subprocess and on farms."""
 import ast
-import subprocess
-import sys
 
-from _support import ROOT
+from _support import ROOT, cli
 
 FORBIDDEN = {"bpy", "mathutils", "bmesh", "gpu", "bpy_extras", "bl_math"}
 
@@ -41,7 +39,6 @@ def test_cli_runs_in_a_plain_python_without_bpy(tmp_path):
     blocker = tmp_path / "bpy.py"
     blocker.write_text("raise ImportError('the engine imported bpy')\n")
     env = {"PYTHONPATH": f"{tmp_path}:{ROOT}", "PATH": "/usr/bin:/bin"}
-    r = subprocess.run([sys.executable, "-m", "deep4d_addon", "--version"], capture_output=True, text=True,
-                       env=env, cwd=tmp_path)
+    r = cli("--version", env=env, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "deep4d" in r.stdout

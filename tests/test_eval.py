@@ -1,16 +1,15 @@
 """``python -m deep4d_addon eval``: figures per sequence and split, baselines, and bad input."""
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
+pytestmark = pytest.mark.slow        # trains the tiny model (and more)
 
-from _support import ROOT  # noqa: E402
+from _support import cli as _cli  # noqa: E402
 from deep4d_addon import synth, training  # noqa: E402
 from deep4d_addon.capture import Capture, CaptureWriter  # noqa: E402
 
@@ -26,11 +25,6 @@ def tiny(tiny_capture):
 def model(tiny_model):
     """The tiny preset's full training budget (early stopping), as a user would run it (tests/conftest.py)."""
     return tiny_model
-
-
-def _cli(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "deep4d_addon", *map(str, args)], capture_output=True, text=True,
-                          cwd=ROOT, timeout=timeout)
 
 
 @pytest.fixture(scope="session")

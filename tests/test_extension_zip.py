@@ -12,6 +12,7 @@ import pytest
 from _support import ROOT, run_blender_script
 
 bpy = pytest.importorskip("bpy")
+pytestmark = pytest.mark.slow        # builds the zips, installs one in a fresh Blender process
 
 
 def blender_ext() -> Path:

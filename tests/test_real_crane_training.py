@@ -1,8 +1,6 @@
 """Pose2Shape on real data: the 60 frames of Vlasic's crane (10,002 vertices, 32 landmark vertices as the pose
 input), read in place from ../shared/data.  Prints the validation RMSE beside the baselines (pytest -s)."""
 import json
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -10,8 +8,9 @@ import pytest
 
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
+pytestmark = pytest.mark.slow
 
-from _support import ROOT  # noqa: E402
+from _support import cli  # noqa: E402
 from deep4d_addon import importers, training  # noqa: E402
 
 
@@ -24,8 +23,7 @@ def test_crane_pose2shape_beats_the_mean_shape(shared_data, tmp_path):
     t = time.monotonic()
     result = training.train(cap, tmp_path / "model", preset="tiny", epochs=120, emit=lambda e: None)
     seconds = time.monotonic() - t
-    r = subprocess.run([sys.executable, "-m", "deep4d_addon", "eval", str(tmp_path / "model"), str(cap), "--json"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    r = cli("eval", tmp_path / "model", cap, "--json", timeout=300)
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)
     ours = rep["overall"]["val"]["mesh_rmse"]

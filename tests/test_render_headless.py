@@ -6,6 +6,7 @@ from _support import ROOT, render_blend_in_fresh_process, run_blender_script
 from deep4d_addon import imageio
 
 pytest.importorskip("bpy")
+pytestmark = pytest.mark.slow        # fresh Blender processes rendering with Cycles
 
 
 def test_saved_blend_renders_captured_frames_in_a_fresh_process(tmp_path):

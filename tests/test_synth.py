@@ -1,6 +1,5 @@
 """The synthetic capture generator: a plausible, deterministic, capture-like performer (not skinned geometry)."""
 import json
-import time
 
 import numpy as np
 import pytest
@@ -79,7 +78,7 @@ def test_the_performer_is_a_person_of_about_1_75_m(tiny):
 
 
 def test_bvh_written_beside_the_capture_replays_the_joints(tiny):
-    bvh = pytest.importorskip("deep4d_addon.bvh")
+    from deep4d_addon import bvh
     out = tiny[0]
     cap = Capture.open(out)
     for s in cap.sequences:
@@ -220,20 +219,14 @@ def test_rasterised_atlas_and_fast_textures():
     uv = np.einsum("nk,nkc->nc", bary[hit], mesh.uv[tri[hit]])
     assert np.abs(uv[:, 0] - (c + 0.5) / 64).max() < 1e-4
     assert np.abs(uv[:, 1] - (1 - (r + 0.5) / 64)).max() < 1e-4
-    # a paper-scale texture frame is cheap once the layout is baked
+    # a paper-scale texture frame from the baked layout
     parts = body.make_parts(rig.make_skeleton(), 1.0)
     big = body.build_mesh(parts, 1024)
     baker = texture.TextureBaker(big, 1024, 0)
     V = len(big.vertices)
     rng = np.random.default_rng(0)
-    best = np.inf
-    for _ in range(3):
-        t = time.perf_counter()
-        img = baker.frame(rng.uniform(size=V), rng.uniform(size=V), rng.uniform(size=V))
-        best = min(best, time.perf_counter() - t)
-    print(f"1024^2 texture frame: {1000 * best:.0f} ms")
-    assert img.shape == (1024, 1024, 3) and img.dtype == np.uint8
-    assert best < 0.5
+    img = baker.frame(rng.uniform(size=V), rng.uniform(size=V), rng.uniform(size=V))
+    assert img.shape == (1024, 1024, 3) and img.dtype == np.uint8   # its speed: bench/bench_synth.py
 
 
 def test_text_font_spells_the_logo():
@@ -354,8 +347,6 @@ def test_simulation_survives_violent_motion(tiny_character):
 # -- external mocap -----------------------------------------------------------------------------------------
 
 def test_an_external_bvh_drives_the_performer(tmp_path, shared_data):
-    pytest.importorskip("deep4d_addon.bvh")
-    pytest.importorskip("deep4d_addon.retarget")
     src = shared_data / "bvh" / "xia_cmu_skeleton" / "neutral_01_000.bvh"
     if not src.is_file():
         pytest.skip(f"{src} not found")

@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
+pytestmark = pytest.mark.slow        # every test here trains
 
 from _support import ROOT, cli, cli_until_sigterm, events as _events  # noqa: E402
 from deep4d_addon import modelfile as mf, synth  # noqa: E402
