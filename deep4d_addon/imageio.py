@@ -17,6 +17,11 @@ a couple of thousand frames), so PNG is handled here in full and fast:
 
 Pixel arrays are ``(H, W, C)`` with row 0 the TOP row of the image (the usual image convention; Blender's
 pixel buffers start at the bottom, so the Blender side flips).
+
+Limits, checked from the header before anything is allocated: an image side is at most
+:data:`MAX_IMAGE_SIDE` (16,384) pixels, and the compressed image data must be long enough to hold what the
+header claims (deflate packs at most :data:`MAX_DEFLATE_RATIO` bytes into one), so a small file claiming a
+huge image is refused at once instead of being inflated.
 """
 from __future__ import annotations
 
@@ -42,6 +47,10 @@ _COLOR_TYPE_OF_CHANNELS = {1: 0, 2: 4, 3: 2, 4: 6}
 _ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
 # the wavefront decoder works in bands whose skewed buffers stay below about this many bytes
 _WAVEFRONT_BUDGET = 1 << 25
+# the largest image side read or written (a 16,384^2 RGB texture is 768 MiB decoded)
+MAX_IMAGE_SIDE = 16384
+# deflate never expands data by more than this factor (its maximum, 258 bytes from a 2-bit code, is ~1032:1)
+MAX_DEFLATE_RATIO = 1032
 
 
 @dataclass(frozen=True)
@@ -175,6 +184,9 @@ def _check_header(payload: bytes, path) -> tuple:
     w, h, depth, ctype, comp, filt, interlace = struct.unpack(">IIBBBBB", payload)
     if w == 0 or h == 0 or w > 0x7FFFFFFF or h > 0x7FFFFFFF:
         raise Deep4DError(f"{path}: invalid PNG size {w}x{h}")
+    if w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
+        raise Deep4DError(f"{path}: PNG header claims {w}x{h} pixels; images larger than {MAX_IMAGE_SIDE} pixels "
+                          "a side are not read")
     if ctype not in _SAMPLES:
         raise Deep4DError(f"{path}: invalid PNG colour type {ctype}")
     if depth not in _DEPTHS[ctype]:
@@ -411,6 +423,10 @@ def _decode_png(data: bytes, path):
         expected = sum(ph * (1 + rowbytes(pw)) for *_, pw, ph in passes)
     else:
         expected = h * (1 + rowbytes(w))
+    compressed = sum(len(c) for c in idat)
+    if expected > MAX_DEFLATE_RATIO * compressed + 64:
+        raise Deep4DError(f"{path}: truncated PNG image data ({compressed:,} compressed bytes cannot hold the "
+                          f"{w}x{h} image the header claims)")
     try:
         dec = zlib.decompressobj()
         raw = dec.decompress(b"".join(idat), min(expected, 1 << 62))

@@ -9,6 +9,10 @@ can say "quads were triangulated".
 Coordinates are returned exactly as stored (no axis change, no scaling); the caller converts.  Indices are
 0-based in the returned arrays.  Messages name OBJ vertices 1-based and OBJ lines by number, as a text editor
 shows them; PLY vertices and faces 0-based, as the file numbers them.
+
+A PLY header's element counts are checked before anything is allocated: at most :data:`MAX_PLY_ELEMENTS`
+(100 million) instances of an element, and no more than the rest of the file can hold (each instance takes
+at least its fixed-size fields in a binary file, at least two bytes a value in an ascii one).
 """
 from __future__ import annotations
 
@@ -427,6 +431,9 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
 _UV_NAMES = (("u", "v"), ("s", "t"), ("texture_u", "texture_v"), ("texture_s", "texture_t"))
 
 
+MAX_PLY_ELEMENTS = 100_000_000
+
+
 @dataclass
 class _PlyProp:
     name: str
@@ -475,7 +482,28 @@ def _ply_header(data: bytes, path):
             raise Deep4DError(f"{path} line {ln}: malformed PLY header line {raw.decode('ascii', 'replace').strip()!r}") from None
     if fmt is None:
         raise Deep4DError(f"{path}: PLY header has no format line")
+    _check_ply_counts(elements, fmt, len(data) - body_start, path)
     return fmt, elements, body_start
+
+
+def _ply_min_bytes(el: _PlyElement, fmt: str) -> int:
+    """The fewest bytes one instance of ``el`` can take in the file (lists counted as empty)."""
+    if fmt == "ascii":
+        return 2 * len(el.props)              # a digit and a separator per value (a list: its count)
+    return sum(np.dtype(p.count_type if p.count_type else p.type).itemsize for p in el.props)
+
+
+def _check_ply_counts(elements, fmt: str, body_bytes: int, path) -> None:
+    """Every element count of the header is possible for this file, before any array is sized from it."""
+    need = 0
+    for el in elements:
+        if el.count < 0 or el.count > MAX_PLY_ELEMENTS:
+            raise Deep4DError(f"{path}: PLY header claims {el.count:,} {el.name!r} elements; at most "
+                              f"{MAX_PLY_ELEMENTS:,} are read")
+        need += el.count * _ply_min_bytes(el, fmt)
+        if need > body_bytes + 1:
+            raise Deep4DError(f"{path}: truncated PLY file (the header claims {el.count:,} {el.name!r} elements, "
+                              f"the {body_bytes:,} bytes after it cannot hold them)")
 
 
 def _ply_read_binary(data: bytes, pos: int, el: _PlyElement, order: str, path):
