@@ -1,8 +1,14 @@
 """The command line of the engine, ``python -m deep4d_addon COMMAND …``.
 
 Commands print their result as JSON on stdout and progress on stderr (``--json-progress`` puts progress on
-stdout as JSON lines instead, for programs).  Bad input exits with status 2 and one line on stderr that
-says what is wrong and where; no traceback.
+stdout as JSON lines instead, for programs: the events of ``deep4d_addon/events.py``).  Bad input exits with
+status 2 and one line on stderr that says what is wrong and where; no traceback.
+
+Every command runs inside one :class:`~deep4d_addon.cancel.CancelWatch`: SIGTERM, SIGINT or (with
+``DEEP4D_CANCEL_ON_STDIN=1``) a ``cancel`` line on stdin or its end stop the work at its next progress point
+(training: after the current step, with a checkpoint), leave no temporary folder behind, print one line
+``error: … cancelled …`` on stderr (and, with JSON progress, a ``cancelled`` event) and exit with status
+128 + the signal number (143 for SIGTERM and for a request by message, 130 for SIGINT).
 """
 from __future__ import annotations
 
@@ -10,7 +16,8 @@ import argparse
 import json
 import sys
 
-from . import __version__
+from . import __version__, events
+from .cancel import Cancelled, CancelWatch
 from .errors import Deep4DError
 from .progress import ConsoleProgress, JsonProgress
 
@@ -49,15 +56,13 @@ def cmd_validate(args) -> dict:
 
 def cmd_train(args) -> dict:
     from . import training
-    try:
-        result = training.train(args.capture, args.model_dir, parts=args.parts, preset=args.preset,
-                                device=args.device, resume=args.resume, variant=args.variant, epochs=args.epochs,
-                                seed=args.seed, kl_weight=args.kl_weight, threads=args.threads,
-                                appearance_widths=args.appearance_widths, appearance_epochs=args.appearance_epochs,
-                                texture_cache_mb=args.texture_cache_mb)
-    except training.Cancelled as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(128 + int(e.signum))
+    # A cancel arrives as training.Cancelled (cancel.Cancelled): main() reports it, after training has
+    # printed its own ``cancelled`` event with the checkpoint.
+    result = training.train(args.capture, args.model_dir, parts=args.parts, preset=args.preset,
+                            device=args.device, resume=args.resume, variant=args.variant, epochs=args.epochs,
+                            seed=args.seed, kl_weight=args.kl_weight, threads=args.threads,
+                            appearance_widths=args.appearance_widths, appearance_epochs=args.appearance_epochs,
+                            texture_cache_mb=args.texture_cache_mb, emit=events.emit)
     if not result:          # a torchrun worker other than rank 0: rank 0 reports
         sys.exit(0)
     return result
@@ -143,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--kl-weight", type=float, default=None, help="omega, the weight of the KL term")
     tr.add_argument("--threads", type=int, default=None,
                     help="CPU threads for torch (default: 1 for deep4d+, all cores for the paper variant)")
-    tr.set_defaults(func=cmd_train, json_progress=True)
+    tr.set_defaults(func=cmd_train, json_progress=True, prints_cancelled=True)
 
     ev = sub.add_parser("eval", help="mesh (and texture) error of a trained model against a capture, with "
                                      "baselines",
@@ -166,16 +171,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    json_progress = getattr(args, "json_progress", False)
+    watch = CancelWatch(label=args.command)
     try:
-        result = args.func(args)
+        with watch:
+            result = args.func(args)
+    except Cancelled as e:
+        if json_progress and not getattr(args, "prints_cancelled", False):     # training prints its own
+            events.emit({"event": "cancelled", "signal": watch.requested or "SIGTERM"})
+        print(f"error: {e}", file=sys.stderr)
+        return e.exit_status
     except Deep4DError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
-    if getattr(args, "json_progress", False):
-        JsonProgress().emit({"event": "result", **result})
+    if json_progress:
+        events.emit({"event": "result", **result})
     else:
         print(json.dumps(result, indent=1))
     return 0

@@ -48,3 +48,16 @@ def tiny_model(tiny_capture, tmp_path_factory):
     out = tmp_path_factory.mktemp("shared_tiny_model") / "model"
     training.train(tiny_capture, out, preset="tiny", emit=lambda e: None)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_shape_cli(tiny_capture, tmp_path_factory):
+    """``train TINY OUT --preset tiny --epochs 3 --parts shape`` through the CLI, once per session: (the model
+    folder, the JSON lines it printed).  Treat the folder as read-only (copy it to change it)."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    from _support import cli, events
+    out = tmp_path_factory.mktemp("tiny_shape_cli") / "model"
+    r = cli("train", tiny_capture, out, "--preset", "tiny", "--epochs", "3", "--parts", "shape")
+    assert r.returncode == 0, r.stderr
+    return out, events(r.stdout)
