@@ -4,7 +4,14 @@ The child prints JSON lines (``{"event": "progress", …}`` and a final ``{"even
 threads put them on a queue and a ``bpy.app.timers`` callback drains it on the main thread, updates
 ``Scene.deep4d`` for the panel's progress bar and, when the child ends, calls the job's completion callback
 there (never touching Blender data from a thread).  Timers do not run in background mode (``blender -b``),
-so there :func:`run_blocking` waits for the child and prints its progress instead.
+so there :func:`run_blocking` waits for the child and prints its progress instead.  The panel's text and
+the console's lines are the engine's ``events.progress_text`` of the last event.
+
+Cancel is a message, so it works the same on Windows (where ``Popen.terminate()`` is TerminateProcess and the
+child could not save anything): the child runs with ``DEEP4D_CANCEL_ON_STDIN=1`` and its stdin a pipe;
+:meth:`Job.cancel` writes ``cancel`` on it, the child stops at its next step (training saves a checkpoint)
+and exits.  Only a child still running ``cancel_grace_s`` later is terminated, and killed
+``terminate_grace_s`` after that.  Closing Blender closes the pipe, which the child takes as a cancel too.
 """
 from __future__ import annotations
 
@@ -19,10 +26,16 @@ import time
 
 import bpy
 
+from .deep4d_addon import events
+from .deep4d_addon.cancel import CANCEL_LINE, STDIN_ENV
+
 ENGINE_ROOT = os.path.dirname(os.path.abspath(__file__))  # the folder that holds deep4d_addon/
 
 
 class Job:
+    cancel_grace_s = 60.0      # after the cancel message: time to finish the step and save a checkpoint
+    terminate_grace_s = 10.0   # after terminate(): then kill()
+
     def __init__(self, label: str, argv: list[str], *, python: str | None = None, on_done=None, scene=None,
                  json_flag: str | None = "--json-progress"):
         self.label = label
@@ -40,7 +53,9 @@ class Job:
         self.message = ""
         self._open_streams = 2
         self.last_event = None
+        self.cancelled_event = None       # the child's own ``cancelled`` event, if it printed one
         self._cancel_time = None
+        self._terminate_time = None
 
     def command(self) -> list[str]:
         return [self.python, "-m", "deep4d_addon", *self.argv]
@@ -49,9 +64,11 @@ class Job:
         env = dict(os.environ)
         env["PYTHONPATH"] = ENGINE_ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         env["PYTHONUNBUFFERED"] = "1"
+        env[STDIN_ENV] = "1"          # cancel by a line on stdin (see cancel())
         try:
-            self.proc = subprocess.Popen(self.command(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                         text=True, encoding="utf-8", errors="replace", env=env, cwd=ENGINE_ROOT)
+            self.proc = subprocess.Popen(self.command(), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         stderr=subprocess.PIPE, text=True, encoding="utf-8", errors="replace",
+                                         env=env, cwd=ENGINE_ROOT)
         except OSError as e:
             raise RuntimeError(f"could not start {self.python}: {e}") from None
         threading.Thread(target=self._read, args=(self.proc.stdout, "out"), daemon=True).start()
@@ -71,36 +88,29 @@ class Job:
         except ValueError:
             self.tail.append(line)
             return
+        if not isinstance(event, dict):
+            self.tail.append(line)
+            return
         kind = event.get("event")
         self.last_event = event
-        if kind == "progress":
-            total = event.get("total") or 0
-            self.progress = event["done"] / total if total else 0.0
-            self.message = f"{event.get('stage', '')} {event['done']}/{total}" if total else event.get("stage", "")
-        elif kind == "epoch":
-            epochs = event.get("epochs") or 0
-            self.progress = event["epoch"] / epochs if epochs else 0.0
-            part = event.get("part")
-            msg = (f"{part} " if part else "") + f"epoch {event['epoch']}/{epochs}"
-            if event.get("stage"):
-                msg += f" ({event['stage']})"
-            if event.get("val_rmse") is not None:
-                msg += f", validation {1000 * float(event['val_rmse']):.1f} mm"
-            if event.get("val_psnr") is not None:
-                msg += f", validation {float(event['val_psnr']):.1f} dB"
-            if event.get("eta_s") is not None:
-                msg += f", {float(event['eta_s']):.0f} s left"
-            self.message = msg
-        elif kind == "result":
+        fraction = events.progress_fraction(event)
+        if fraction is not None:
+            self.progress = fraction
+        if kind == "result":
             self.result = {k: v for k, v in event.items() if k != "event"}
+            return
+        if kind == "cancelled":
+            self.cancelled_event = event
+        if kind != "checkpoint":          # it would hide the epoch line until the next epoch
+            text = events.progress_text(event)
+            if text:
+                self.message = text
 
     def poll(self) -> bool:
         """Handle what the child printed; True while it is still running."""
         self._drain(block=False)
         if self.proc.poll() is None:
-            # A cancelled child gets time to save its checkpoint, then is killed.
-            if self._cancel_time is not None and time.monotonic() - self._cancel_time > 60:
-                self.proc.kill()
+            self._escalate()
             return True
         self._drain(block=True)   # what the readers still hold after the exit
         self._finish()
@@ -119,8 +129,12 @@ class Job:
 
     def _finish(self) -> None:
         rc = self.proc.returncode
+        self._close_stdin()
+        if self.cancelled and rc == 0 and self.result is not None:
+            self.cancelled = False        # it finished before it read the cancel: the result is complete
         if self.cancelled:
-            self.error = f"{self.label}: cancelled"
+            ev = self.cancelled_event
+            self.error = f"{self.label}: {events.progress_text(ev)}" if ev else f"{self.label}: cancelled"
         elif rc != 0 or self.result is None:
             last = [l for l in self.tail if l.strip()]
             reason = last[-1] if last else f"exit status {rc}"
@@ -131,11 +145,42 @@ class Job:
                 print(f"Deep4D: {self.label}: last output of the child process:\n" + "\n".join(last))
 
     def cancel(self) -> None:
-        """Ask the child to stop (SIGTERM: it saves what it has and exits); :meth:`poll` sees it end."""
-        if self.proc is not None and self.proc.poll() is None:
+        """Ask the child to stop: a ``cancel`` line on its stdin (it saves what it has and exits); :meth:`poll`
+        sees it end, and terminates it only if it is still running ``cancel_grace_s`` later."""
+        if self.proc is not None and self.proc.poll() is None and self._cancel_time is None:
             self.cancelled = True
             self._cancel_time = time.monotonic()
-            self.proc.terminate()
+            self._send_cancel()
+
+    def _send_cancel(self) -> None:
+        stdin = self.proc.stdin
+        if stdin is None:
+            return
+        try:
+            stdin.write(CANCEL_LINE + "\n")
+            stdin.flush()
+        except (BrokenPipeError, OSError, ValueError):     # the child already ended (or closed its stdin)
+            pass
+
+    def _escalate(self) -> None:
+        """The fallback for a child that does not stop on the message: terminate(), then kill()."""
+        if self._cancel_time is None:
+            return
+        now = time.monotonic()
+        if self._terminate_time is None:
+            if now - self._cancel_time >= self.cancel_grace_s:
+                self._terminate_time = now
+                self.proc.terminate()
+        elif now - self._terminate_time >= self.terminate_grace_s:
+            self.proc.kill()
+
+    def _close_stdin(self) -> None:
+        stdin = self.proc.stdin if self.proc is not None else None
+        if stdin is not None and not stdin.closed:
+            try:
+                stdin.close()
+            except (BrokenPipeError, OSError, ValueError):
+                pass
 
 
 _current: Job | None = None

@@ -14,8 +14,11 @@ class DEEP4D_OT_cancel_job(bpy.types.Operator):
         return jobs.current() is not None
 
     def execute(self, context):
+        job = jobs.current()
         jobs.cancel_current()
-        self.report({'INFO'}, "Deep4D job cancelled")
+        label = job.label if job is not None else "Deep4D job"
+        self.report({'INFO'}, f"{label}: cancelling; it stops after its current step (a training keeps a "
+                              "checkpoint to resume from)")
         return {'FINISHED'}
 
 

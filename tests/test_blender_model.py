@@ -178,19 +178,91 @@ def test_crash_of_the_child_is_reported_with_its_last_lines(blender, tiny_captur
     assert "deep4d_latents" not in obj
 
 
-def test_cancel_stops_the_child(blender, tmp_path):
+def _wait_for_end(job, limit_s=120):
+    """Poll the job like the panel's timer until its child ended (the limit only stops a hung test)."""
     import time
+    t0 = time.monotonic()
+    while job.poll():
+        if time.monotonic() - t0 > limit_s:
+            job.proc.kill()
+            pytest.fail("the child did not stop")
+        time.sleep(0.05)
+
+
+def test_cancel_is_a_line_on_the_childs_stdin(blender, tmp_path):
+    """What Windows needs: the child reads ``cancel`` on stdin, saves and exits; it is never terminated."""
+    jobs = blender.jobs
+    py = fake_python(tmp_path / "python-reads-stdin",
+                     f'echo "$DEEP4D_CANCEL_ON_STDIN" > "{tmp_path / "env.txt"}"; '
+                     'echo \'{"event": "start"}\'; read line; '
+                     f'echo "$line" > "{tmp_path / "got.txt"}"; '
+                     'echo \'{"event": "cancelled", "part": "shape", "epoch": 4, "signal": "request", '
+                     '"checkpoint": "/m/checkpoint.pt"}\'; echo "error: training cancelled by request" >&2; '
+                     'exit 143')
+    job = jobs.Job("Train", ["train"], python=py)
+    job.cancel_grace_s = 1e9        # only the message may stop it
+    job.start()
+
+    def refuse():
+        raise AssertionError("the child was terminated or killed instead of asked")
+
+    job.proc.terminate = job.proc.kill = refuse
+    job.cancel()
+    _wait_for_end(job)
+    assert (tmp_path / "got.txt").read_text() == "cancel\n"
+    assert (tmp_path / "env.txt").read_text() == "1\n"
+    assert job.proc.returncode == 143 and job.cancelled and job.result is None
+    assert job.error == "Train: shape cancelled at epoch 4, checkpoint saved"
+    assert job.proc.stdin.closed
+
+
+def test_cancel_falls_back_to_terminate_for_a_child_that_does_not_read_stdin(blender, tmp_path):
     jobs = blender.jobs
     py = fake_python(tmp_path / "python-slow", 'echo \'{"event": "start"}\'; sleep 30')
     job = jobs.Job("Train", ["train"], python=py)
+    job.cancel_grace_s = 0.0        # terminate at the first poll after the message
     job.start()
-    time.sleep(0.3)
     job.cancel()
-    t0 = time.monotonic()
-    while job.poll():
-        assert time.monotonic() - t0 < 10, "the child did not stop"
-        time.sleep(0.05)
+    _wait_for_end(job)
+    assert job.proc.returncode == -15
     assert job.error == "Train: cancelled"
+
+
+def test_cancel_of_a_child_that_already_ended_is_harmless(blender, tmp_path):
+    jobs = blender.jobs
+    py = fake_python(tmp_path / "python-done", 'exec 0<&-; echo \'{"event": "result", "capture": "/c"}\'')
+    job = jobs.Job("Import", ["import"], python=py)
+    job.start()
+    job.proc.wait()
+    job._send_cancel()               # its stdin is a broken pipe now: ignored
+    job.cancel()                     # ended: nothing to do
+    _wait_for_end(job)
+    assert job.error is None and job.result == {"capture": "/c"} and not job.cancelled
+
+
+def test_a_job_that_finished_before_it_read_the_cancel_is_done(blender, tmp_path):
+    jobs = blender.jobs
+    py = fake_python(tmp_path / "python-finishes", 'read line; echo \'{"event": "result", "capture": "/c"}\'')
+    job = jobs.Job("Import", ["import"], python=py)
+    job.cancel_grace_s = 1e9
+    job.start()
+    job.cancel()
+    _wait_for_end(job)
+    assert job.proc.returncode == 0 and job.result == {"capture": "/c"}
+    assert job.error is None and not job.cancelled
+
+
+def test_progress_text_of_the_child_is_the_panel_message(blender, tmp_path):
+    jobs = blender.jobs
+    from deep4d_addon.events import progress_text
+    epoch = {"event": "epoch", "part": "shape", "epoch": 3, "epochs": 200, "val_rmse": 0.00425, "eta_s": 31.4}
+    lines = [{"event": "start", "part": "shape", "epochs": 200, "start_epoch": 0}, epoch,
+             {"event": "checkpoint", "part": "shape", "epoch": 3, "path": "/m/checkpoint.pt"}]
+    job = jobs.Job("Train", ["train"])
+    for e in lines:
+        job._handle("out", json.dumps(e))
+    assert job.message == progress_text(epoch) == "shape epoch 3/200, validation 4.2 mm, 31 s left"
+    assert job.progress == pytest.approx(3 / 200)
 
 
 def test_saved_blend_renders_decoded_frames_in_a_fresh_process(tiny_capture, tiny_model, tmp_path):
