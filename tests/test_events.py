@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from _support import cli, events as _events
 from deep4d_addon import events
 from deep4d_addon.events import check_event, event_problems, progress_fraction, progress_text
 from deep4d_addon.progress import ConsoleProgress, JsonProgress
@@ -26,6 +27,27 @@ def test_every_event_of_a_tiny_training_follows_the_schema(tiny_shape_cli):
     assert [progress_fraction(e) for e in printed if e["event"] == "epoch"] == pytest.approx([1 / 3, 2 / 3, 1])
     for e in printed:
         assert progress_text(e), e
+
+
+@pytest.mark.slow
+def test_every_event_of_a_tiny_two_part_training_follows_the_schema(tiny_capture, tmp_path):
+    pytest.importorskip("torch")
+    r = cli("train", tiny_capture, tmp_path / "model", "--preset", "tiny", "--epochs", "3",
+            "--appearance-epochs", "9")
+    assert r.returncode == 0, r.stderr
+    printed = _events(r.stdout)
+    kinds = [(check_event(e), e.get("part")) for e in printed]
+    for seen in [("start", "appearance"), ("epoch", "appearance"), ("checkpoint", "appearance"),
+                 ("progress", "appearance"), ("stopped", "shape"), ("result", None)]:
+        assert seen in kinds
+
+
+def test_every_event_of_synth_follows_the_schema(tmp_path):
+    r = cli("synth", tmp_path / "cap", "--preset", "tiny", "--json-progress")
+    assert r.returncode == 0, r.stderr
+    printed = _events(r.stdout)
+    assert {check_event(e) for e in printed} == {"progress", "result"}
+    assert printed[-1]["event"] == "result"
 
 
 def test_progress_text_of_representative_events():
