@@ -1,5 +1,8 @@
 """Importers: turn what capture pipelines deliver into a Deep4D capture folder.
 
+* :func:`write_mesh_sequence` — the one writer of mesh sequences (per-frame vertices of one topology, with
+  textures and a skeleton or landmarks) into a capture: every per-frame check lives there.  The mesh-folder
+  importer and Blender's scene-object importer (``scene_import.py``) both feed it frames.
 * :func:`import_mesh_folder` — a folder of per-frame mesh files (OBJ or PLY) with one texture per frame (named
   by the OBJ's material, found in a texture folder, or matched by file name) and a skeleton from a BVH file
   or a joints array (.npy / .csv).  Without a skeleton the pose input becomes landmarks: fixed mesh vertices
@@ -13,8 +16,9 @@ behind on failure (see :class:`capture.CaptureWriter`).  Inputs are only ever re
 from __future__ import annotations
 
 import csv
+import itertools
 import re
-import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -201,12 +205,195 @@ def _frame_texture(mesh, mesh_path: Path):
     return None
 
 
-def _load_texture(path: Path, frame: int, mesh_name: str):
-    """uint8 RGB pixels of a texture file; 16-bit or grey images are refused with the reason."""
-    if not Path(path).is_file():
-        raise Deep4DError(f"{path}: texture missing ({mesh_name}, frame {frame})")
-    pixels, info = imageio.read_image(path)
-    return imageio.to_rgb8(pixels, info)
+# -- the one writer of mesh sequences ---------------------------------------------------------------
+
+@dataclass
+class MeshFrame:
+    """One frame of a mesh sequence on its way into a capture (see :func:`write_mesh_sequence`).
+
+    ``vertices`` (V, 3) world space, Z up, metres (the importer has converted them); ``faces`` (F, 3) vertex
+    indices; ``uv`` (F, 3, 2) per face corner or None; ``where`` names the input in error messages
+    ("frame_0003.obj (frame 3)", "Sphere frame 4") and ``label`` the frame alone ("frame 3"), for messages
+    about its texture file; ``texture`` an image file, uint8 (H, W, 3) pixels (row 0 at the top) or None.
+    """
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray | None
+    where: str
+    label: str = ""
+    texture: object = None
+    triangulated: bool = False
+
+
+def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: int | None = None,
+                        skeleton: SkeletonTrack | None = None, append: bool = False, overwrite: bool = False,
+                        fps: float | None = None, default_fps: float = DEFAULT_FPS,
+                        landmarks: int = DEFAULT_LANDMARKS, extra: dict | None = None,
+                        progress=None) -> dict:
+    """Write one sequence of per-frame meshes (one topology) into the capture ``capture_dir``.
+
+    What every importer of mesh sequences goes through, so that each check is made once, here:
+    ``frames`` yields :class:`MeshFrame` one at a time (``count`` of them; ``len(frames)`` when omitted), so
+    a sequence never has to fit in memory.  Frame 0 fixes the topology, the UV layout, the vertex count,
+    whether there are textures and their size; every later frame must match it, and the skeleton track
+    (``skeleton``, already in world Z-up metres) must have ``count`` frames.  Without a skeleton the pose
+    input is ``landmarks`` vertices chosen on frame 0, or, when appending to a landmark capture, the
+    capture's own.  The frame rate is ``fps``, else the skeleton file's, else (appending) the capture's,
+    else ``default_fps``.  ``extra`` holds fields for a new capture's capture.json (e.g. ``source``); an
+    existing capture keeps its own.  ``source`` names the whole input ("walk", "Sphere") in messages.
+    ``progress("import", done, count)`` after each frame.  Returns the summary the CLI prints.
+    """
+    progress = progress or (lambda *a: None)
+    name = capfmt.check_sequence_name(name)
+    n = len(frames) if count is None else int(count)
+    if n < 1:
+        raise Deep4DError(f"{source}: no frames")
+    track = skeleton
+    if track is not None and track.frames != n:
+        label = Path(track.source).name if track.source is not None else "skeleton"
+        raise Deep4DError(f"{label}: {track.frames} skeleton frames, {source} has {n} mesh frames")
+    existing = _existing_capture(capture_dir) if append else None
+
+    frames = iter(frames)
+    first = next(frames, None)
+    if first is None:
+        raise Deep4DError(f"{source}: no frames")
+    faces = np.ascontiguousarray(first.faces, dtype=np.int32)
+    _check_frame(first, first, faces)
+    V = len(first.vertices)
+    notes = []
+    if first.triangulated:
+        notes.append("polygons were triangulated")
+    has_tex = first.texture is not None
+    tex_size = (0, 0)
+    if has_tex:
+        if first.uv is None:
+            raise Deep4DError(f"{first.where}: a texture was found but the mesh has no UV coordinates")
+        tex_size = _texture_size(first)
+    else:
+        notes.append("no textures found: shape-only capture (appearance training needs textures)")
+    uv = first.uv if first.uv is not None else np.zeros((len(faces), 3, 2), dtype=np.float32)
+
+    lm = None
+    if track is None:
+        if existing is not None and existing.meta.get("landmarks"):
+            lm = np.asarray(existing.meta["landmarks"], dtype=np.int64)
+            notes.append(f"no skeleton: the capture's {len(lm)} landmark vertices are the pose input")
+        else:
+            lm = select_landmarks(first.vertices, landmarks)
+            notes.append(f"no skeleton: {len(lm)} landmark vertices are the pose input")
+        joint_names, parents = landmark_names(lm), [-1] * len(lm)
+    else:
+        joint_names, parents = track.names, track.parents
+
+    if fps is None and track is not None and track.fps:
+        fps = track.fps
+    if fps is None and existing is not None:
+        fps = existing.fps
+    fps = float(fps if fps is not None else default_fps)
+
+    meta = {}
+    if existing is None:
+        meta = dict(extra or {})
+        if lm is not None:
+            meta["landmarks"] = [int(i) for i in lm]
+        if not has_tex:
+            meta["appearance"] = False
+
+    rotations = track is not None and track.rotations is not None
+    with capfmt.CaptureWriter(capture_dir, fps=fps, joints=joint_names, parents=parents, faces=faces, uv=uv,
+                              texture_size=tex_size, append=append, overwrite=overwrite,
+                              extra=meta) as writer:
+        if writer.existing is not None and V != writer.existing.num_vertices:
+            raise Deep4DError(f"{first.where}: {V} vertices, the capture's meshes have "
+                              f"{writer.existing.num_vertices}")
+        seq = writer.add_sequence(name, n, with_rotations=rotations)
+        done = 0
+        for t, frame in enumerate(itertools.chain([first], frames)):
+            if t >= n:
+                raise Deep4DError(f"{source}: more than the {n} frames announced")
+            if t:
+                _check_frame(frame, first, faces)
+            pixels = _frame_pixels(frame, first, tex_size) if has_tex else None
+            if not has_tex and frame.texture is not None:
+                raise Deep4DError(f"{frame.where}: has a texture ({_texture_name(frame.texture)}) but "
+                                  f"{first.where} has none")
+            verts = frame.vertices
+            seq.write_frame(t, vertices=verts, joints=verts[lm] if track is None else track.positions[t],
+                            rotations=track.rotations[t] if rotations else None, texture=pixels,
+                            source=frame.where)
+            done = t + 1
+            progress("import", done, n)
+        if done < n:
+            raise Deep4DError(f"{source}: {done} frames, {n} were announced")
+    return {"capture": str(Path(capture_dir)), "sequence": name, "frames": n, "vertices": int(V),
+            "faces": int(len(faces)), "joints": len(joint_names), "texture_size": list(tex_size),
+            "fps": fps, "notes": notes}
+
+
+def _existing_capture(capture_dir):
+    """The capture an append goes into, or None where there is none yet."""
+    if not (Path(capture_dir) / capfmt.CAPTURE_JSON).is_file():
+        return None
+    return capfmt.Capture.open(capture_dir)
+
+
+def _check_frame(frame: MeshFrame, first: MeshFrame, faces: np.ndarray) -> None:
+    """Frame ``frame`` has frame 0's topology, UV layout and vertex count, and finite vertices."""
+    where = frame.where
+    verts = np.asarray(frame.vertices)
+    if len(verts) == 0:
+        raise Deep4DError(f"{where}: no vertices")
+    if verts.ndim != 2 or verts.shape[1] != 3:
+        raise Deep4DError(f"{where}: vertices have shape {verts.shape}, expected (V, 3)")
+    if frame is not first:
+        f = np.asarray(frame.faces)
+        if f.shape != faces.shape or not np.array_equal(f, faces):
+            raise Deep4DError(f"{where}: triangles differ from {first.where}: {len(f)} vs {len(faces)} "
+                              "faces or a different face list; a capture needs the same topology in every frame")
+        if (frame.uv is None) != (first.uv is None) or (
+                first.uv is not None and not np.allclose(frame.uv, first.uv, atol=1e-5)):
+            raise Deep4DError(f"{where}: UV layout differs from {first.where}")
+        if len(verts) != len(first.vertices):
+            raise Deep4DError(f"{where}: {len(verts)} vertices, {first.where} has {len(first.vertices)}")
+    ok = np.isfinite(verts).all(axis=1)
+    if not ok.all():
+        raise Deep4DError(f"{where}: vertex {int(np.argmin(ok))} is NaN or infinite")
+
+
+def _texture_name(texture) -> str:
+    return "pixels" if isinstance(texture, np.ndarray) else Path(texture).name
+
+
+def _texture_size(first: MeshFrame) -> tuple[int, int]:
+    """(width, height) of frame 0's texture (from the file's header: nothing is decoded)."""
+    tex = first.texture
+    if isinstance(tex, np.ndarray):
+        return int(tex.shape[1]), int(tex.shape[0])
+    if not Path(tex).is_file():
+        raise Deep4DError(f"{first.where}: texture file {tex} not found")
+    w, h = imageio.image_size(tex)
+    return int(w), int(h)
+
+
+def _frame_pixels(frame: MeshFrame, first: MeshFrame, size) -> np.ndarray:
+    """uint8 RGB pixels of the frame's texture, the size of frame 0's; 16-bit or grey images are refused."""
+    tex = frame.texture
+    if tex is None:
+        raise Deep4DError(f"{frame.where}: no texture found ({first.label or first.where} has "
+                          f"{_texture_name(first.texture)}); give a texture folder (--texture-dir)")
+    if isinstance(tex, np.ndarray):
+        pixels, what = tex, frame.where
+    else:
+        path = Path(tex)
+        if not path.is_file():
+            raise Deep4DError(f"{frame.where}: texture file {path} not found")
+        pixels = imageio.read_image_rgb8(path)
+        what = f"{path} ({frame.label})" if frame.label else str(path)
+    if pixels.ndim < 2 or (pixels.shape[1], pixels.shape[0]) != tuple(size):
+        raise Deep4DError(f"{what}: texture is {pixels.shape[1]}x{pixels.shape[0]}, "
+                          f"{first.label or first.where}'s is {size[0]}x{size[1]}")
+    return pixels
 
 
 # -- the mesh-folder importer -------------------------------------------------------------------------
@@ -214,8 +401,7 @@ def _load_texture(path: Path, frame: int, mesh_name: str):
 def import_mesh_folder(source_dir, capture_dir, *, skeleton=None, texture_dir=None, name=None,
                        append: bool = False, overwrite: bool = False, up_axis: str = "Y", scale: float = 1.0,
                        fps: float | None = None, landmarks: int = DEFAULT_LANDMARKS, progress=None) -> dict:
-    """Import one sequence from a folder of per-frame meshes.  Returns a summary dict."""
-    progress = progress or (lambda *a: None)
+    """Import one sequence from a folder of per-frame meshes (read one at a time).  Returns a summary dict."""
     source_dir = Path(source_dir)
     if not source_dir.is_dir():
         raise Deep4DError(f"{source_dir}: folder not found")
@@ -223,113 +409,30 @@ def import_mesh_folder(source_dir, capture_dir, *, skeleton=None, texture_dir=No
     if not mesh_files:
         raise Deep4DError(f"{source_dir}: no mesh files (.obj or .ply)")
     name = capfmt.check_sequence_name(name or _default_name(source_dir))
-    notes = []
-    if up_axis.upper() == "Y":
-        notes.append("converted from Y up to Blender's Z up")
-    n = len(mesh_files)
-
-    first = meshio.read_mesh(mesh_files[0])
-    faces = np.ascontiguousarray(first.faces, dtype=np.int32)
-    uv = first.uv
-    has_uv = uv is not None
-    if getattr(first, "triangulated", False):
-        notes.append("polygons were triangulated")
-    track = None
-    if skeleton is not None:
-        track = read_skeleton_file(skeleton, up_axis=up_axis, scale=scale)
-        if track.frames != n:
-            raise Deep4DError(f"{Path(skeleton).name}: {track.frames} skeleton frames, {source_dir.name} has {n} mesh frames")
-        if fps is None and track.fps:
-            fps = float(track.fps)
-
+    convert_points(np.zeros((0, 3)), up_axis, scale)         # refuses an unknown up axis before any reading
+    track = read_skeleton_file(skeleton, up_axis=up_axis, scale=scale) if skeleton is not None else None
     tex_plan = _texture_dir_plan(mesh_files, texture_dir) if texture_dir is not None else None
-    tex0 = tex_plan[0] if tex_plan is not None else _frame_texture(first, mesh_files[0])
-    has_tex = tex0 is not None
-    if has_tex and not has_uv:
-        raise Deep4DError(f"{mesh_files[0].name}: a texture was found but the mesh has no UV coordinates")
-    tex_size = None
-    if has_tex:
-        if not Path(tex0).is_file():
-            raise Deep4DError(f"{tex0}: texture missing ({mesh_files[0].name}, frame 0)")
-        tex_size = tuple(imageio.image_size(tex0))
-    else:
-        notes.append("no textures found: shape-only capture (appearance training needs textures)")
-    if uv is None:
-        uv = np.zeros((len(faces), 3, 2), dtype=np.float32)
 
-    v0 = convert_points(first.vertices, up_axis, scale)
-    if track is None:
-        lm = select_landmarks(v0, landmarks)
-        joint_names, parents = landmark_names(lm), [-1] * len(lm)
-        notes.append(f"no skeleton: {len(lm)} landmark vertices are the pose input")
-    else:
-        lm = None
-        joint_names, parents = track.names, track.parents
-
-    extra = {"source": {"importer": "mesh-folder", "path": str(source_dir.absolute())}}
-    if lm is not None:
-        extra["landmarks"] = [int(i) for i in lm]
-    if not has_tex:
-        extra["appearance"] = False
-    existing_meta = _existing_meta(capture_dir) if append else None
-    if existing_meta is not None:
-        fps = fps if fps is not None else float(existing_meta["fps"])
-        if lm is not None and existing_meta.get("landmarks"):
-            lm = np.array(existing_meta["landmarks"])
-            joint_names = landmark_names(lm)
-            extra["landmarks"] = [int(i) for i in lm]
-        extra.pop("source")
-    fps = float(fps if fps is not None else DEFAULT_FPS)
-
-    with capfmt.CaptureWriter(capture_dir, fps=fps, joints=joint_names, parents=parents, faces=faces, uv=uv,
-                              texture_size=tex_size or (0, 0), append=append, overwrite=overwrite,
-                              extra=extra) as writer:
-        seq = writer.add_sequence(name, n, with_rotations=track is not None and track.rotations is not None)
+    def frames():
         for t, path in enumerate(mesh_files):
-            mesh = first if t == 0 else meshio.read_mesh(path)
-            _check_same_topology(mesh, faces, first.uv, path, t, mesh_files[0].name)
-            verts = v0 if t == 0 else convert_points(mesh.vertices, up_axis, scale)
-            joints = verts[lm] if track is None else track.positions[t]
-            rot = None if track is None or track.rotations is None else track.rotations[t]
-            pixels = None
-            if has_tex:
-                tex_path = tex_plan[t] if tex_plan is not None else _frame_texture(mesh, path)
-                if tex_path is None:
-                    raise Deep4DError(f"{path.name} (frame {t}): no texture found (frame 0 has {Path(tex0).name}); "
-                                      "give --texture-dir")
-                pixels = _load_texture(tex_path, t, path.name)
-                if (pixels.shape[1], pixels.shape[0]) != tuple(tex_size):
-                    raise Deep4DError(f"{tex_path} (frame {t}): texture is {pixels.shape[1]}x{pixels.shape[0]}, "
-                                      f"frame 0's is {tex_size[0]}x{tex_size[1]}")
-            seq.write_frame(t, vertices=verts, joints=joints, rotations=rot, texture=pixels,
-                            source=f"{path.name} (frame {t})")
-            progress("import", t + 1, n)
-    return {"capture": str(Path(capture_dir)), "sequence": name, "frames": n, "vertices": int(len(v0)),
-            "faces": int(len(faces)), "joints": len(joint_names), "texture_size": list(tex_size or (0, 0)),
-            "fps": fps, "notes": notes}
+            mesh = meshio.read_mesh(path)
+            yield MeshFrame(convert_points(mesh.vertices, up_axis, scale), mesh.faces, mesh.uv,
+                            where=f"{path.name} (frame {t})", label=f"frame {t}",
+                            texture=tex_plan[t] if tex_plan is not None else _frame_texture(mesh, path),
+                            triangulated=bool(getattr(mesh, "triangulated", False)))
+
+    summary = write_mesh_sequence(
+        capture_dir, frames(), count=len(mesh_files), name=name, source=source_dir.name, skeleton=track,
+        append=append, overwrite=overwrite, fps=fps, landmarks=landmarks,
+        extra={"source": {"importer": "mesh-folder", "path": str(source_dir.absolute())}}, progress=progress)
+    if up_axis.upper() == "Y":
+        summary["notes"].insert(0, "converted from Y up to Blender's Z up")
+    return summary
 
 
 def _default_name(folder: Path) -> str:
     cleaned = re.sub(r"[^A-Za-z0-9_.\-]", "_", folder.absolute().name).strip("_.-") or "sequence"
     return cleaned[:64]
-
-
-def _existing_meta(capture_dir):
-    p = Path(capture_dir) / capfmt.CAPTURE_JSON
-    if not p.is_file():
-        return None
-    return capfmt.Capture.open(capture_dir).meta
-
-
-def _check_same_topology(mesh, faces, uv0, path, t, first_name):
-    if len(mesh.vertices) == 0:
-        raise Deep4DError(f"{path.name} (frame {t}): no vertices")
-    if mesh.faces.shape != faces.shape or not np.array_equal(mesh.faces, faces):
-        raise Deep4DError(f"{path.name} (frame {t}): triangles differ from {first_name} "
-                          f"({len(mesh.faces)} vs {len(faces)} faces or a different face list); "
-                          "a capture needs the same topology in every frame")
-    if (mesh.uv is None) != (uv0 is None) or (uv0 is not None and not np.allclose(mesh.uv, uv0, atol=1e-5)):
-        raise Deep4DError(f"{path.name} (frame {t}): UV layout differs from {first_name}")
 
 
 # -- the capture-folder importer ----------------------------------------------------------------------

@@ -376,3 +376,79 @@ def test_real_crane_capture_imports_with_landmarks(shared_data, tmp_path):
     z = np.asarray(cap.vertices("crane")[0])[:, 2]
     assert 1.5 < z.max() - z.min() < 2.1, "Y-up crane should stand about 1.8 m tall along Z"
     assert s["joints"] == 32
+
+
+# -- appending a second range to a landmark capture ------------------------------------------------------------
+
+def test_scene_object_append_reuses_the_captures_landmarks_and_fps(blender, tmp_path):
+    """A second frame range of a scene object appended to a landmark capture made from its first range: the
+    capture's landmark vertices and frame rate are kept (the scene's fps changed in between)."""
+    import bpy
+    obj = _animated_object(bpy, 2 * T)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 24, 1.0
+    out = tmp_path / "cap"
+    r = bpy.ops.deep4d.import_scene_sequence(capture_dir=str(out), sequence_name="first", frame_start=1,
+                                             frame_end=T, load=False)
+    assert r == {'FINISHED'}
+    first = Capture.open(out)
+    lm = first.meta["landmarks"]
+    assert first.fps == 24.0
+    scene.frame_set(T + 1)
+    fresh = select_landmarks(_evaluated_world_vertices(bpy, obj), len(lm))
+    assert sorted(fresh.tolist()) != sorted(lm), "the second range would pick other landmarks on its own"
+    scene.render.fps = 30
+    bpy.context.view_layer.objects.active = obj
+    r = bpy.ops.deep4d.import_scene_sequence(capture_dir=str(out), sequence_name="second", frame_start=T + 1,
+                                             frame_end=2 * T, append=True, load=False)
+    assert r == {'FINISHED'}
+    cap = Capture.open(out)
+    assert cap.sequence_names == ["first", "second"]
+    assert cap.meta["landmarks"] == lm and cap.fps == 24.0
+    assert cap.meta["source"] == first.meta["source"]
+    for t in range(T):
+        scene.frame_set(T + 1 + t)
+        v = _evaluated_world_vertices(bpy, obj)
+        np.testing.assert_allclose(cap.vertices("second")[t], v, atol=1e-5)
+        np.testing.assert_allclose(cap.joints("second")[t], v[lm], atol=1e-5)
+    cap.validate()
+
+
+def test_mesh_folder_append_reuses_the_captures_landmarks_and_fps(tmp_path):
+    """``import --append`` without --fps onto a landmark capture imported at 24 fps: 24 fps and the same
+    landmark vertices, though the new folder's own first frame would pick others."""
+    write_folder(tmp_path / "walk")
+    src = tmp_path / "run"
+    src.mkdir()
+    verts, faces, uv = _grid()
+    rng = np.random.default_rng(3)
+    for t in range(T):
+        v = verts * np.array([2.0, 0.5, 1.0]) + 0.2 * rng.normal(size=verts.shape)
+        meshio.write_obj(src / f"frame_{t:04d}.obj", v, faces, uv)
+        imageio.write_png(src / f"frame_{t:04d}.png", np.full((8, 8, 3), 7 * t, dtype=np.uint8))
+    r = cli("import", tmp_path / "walk", tmp_path / "cap", "--fps", "24", "--landmarks", "5")
+    assert r.returncode == 0, r.stderr
+    lm = Capture.open(tmp_path / "cap").meta["landmarks"]
+    own = select_landmarks(quat.y_up_to_z_up(meshio.read_mesh(src / "frame_0000.obj").vertices), 5)
+    assert sorted(own.tolist()) != sorted(lm), "the new folder would pick other landmarks on its own"
+    r = cli("import", src, tmp_path / "cap", "--append", "--landmarks", "5")
+    assert r.returncode == 0, r.stderr
+    cap = Capture.open(tmp_path / "cap")
+    assert cap.sequence_names == ["walk", "run"] and cap.fps == 24.0 and cap.meta["landmarks"] == lm
+    np.testing.assert_allclose(cap.joints("run")[3], cap.vertices("run")[3][lm], atol=1e-6)
+    assert json.loads(r.stdout)["fps"] == 24.0
+    cap.validate()
+
+
+def test_scene_object_errors_name_the_object_and_frame(blender, tmp_path):
+    """The scene importer's frames go through the same per-frame checks: a topology that changes over the
+    range (a Build modifier) is refused as "<object> frame <n>", and nothing is written."""
+    import bpy
+    obj = _animated_object(bpy, T)
+    build = obj.modifiers.new("Build", 'BUILD')
+    build.frame_start, build.frame_duration = -20, 30
+    out = tmp_path / "cap"
+    with pytest.raises(RuntimeError, match=r"Sphere frame 2: triangles differ from Sphere frame 1: \d+ vs \d+ faces"):
+        bpy.ops.deep4d.import_scene_sequence(capture_dir=str(out), frame_start=1, frame_end=T, load=False)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    assert bpy.context.scene.frame_current == 1
