@@ -18,18 +18,16 @@ when everything is written, so a failed import leaves nothing behind.
 """
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
-import tempfile
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .fileio import atomic_open, save_npy_atomic, write_json_atomic  # noqa: F401 (re-exported)
+from .fileio import (atomic_open, build_dir_beside, merge_into, read_json, remove_tree,  # noqa: F401
+                     replace_folder, save_npy_atomic, write_json_atomic)
 from .errors import Deep4DError
 
 FORMAT = "deep4d-capture"
@@ -85,10 +83,7 @@ class Capture:
             raise Deep4DError(f"{root}: capture folder not found")
         if not meta_path.is_file():
             raise Deep4DError(f"{root}: not a Deep4D capture (no {CAPTURE_JSON})")
-        try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise Deep4DError(f"{meta_path}: unreadable JSON ({e})") from None
+        meta = read_json(meta_path, what="Deep4D capture manifest")
         _check_meta(meta, meta_path)
         faces, uv = read_topology(root / TOPOLOGY)
         cap = cls(root, meta, faces, uv)
@@ -474,17 +469,17 @@ class CaptureWriter:
         return self.build_dir
 
     def __enter__(self):
-        self.out_dir.parent.mkdir(parents=True, exist_ok=True)
         exists = self.out_dir.exists()
         if exists and self.append and (self.out_dir / CAPTURE_JSON).is_file():
             self.existing = Capture.open(self.out_dir)
             self._check_compatible(self.existing)
-            self.build_dir = Path(tempfile.mkdtemp(prefix=".deep4d-append-", dir=self.out_dir))
+            # New sequences are built inside the capture (hidden), then renamed into it: one file system.
+            self.build_dir = build_dir_beside(self.out_dir / "deep4d", "append")
         else:
             if exists and not self.overwrite and not _is_empty_dir(self.out_dir):
                 raise Deep4DError(f"{self.out_dir}: already exists (choose another folder, append to a capture, "
                                   "or overwrite)")
-            self.build_dir = Path(tempfile.mkdtemp(prefix=f".{self.out_dir.name}.deep4d-", dir=self.out_dir.parent))
+            self.build_dir = build_dir_beside(self.out_dir, "deep4d")
         return self
 
     def _check_compatible(self, cap: Capture) -> None:
@@ -512,6 +507,9 @@ class CaptureWriter:
             taken |= set(self.existing.sequence_names)
         if name in taken:
             raise Deep4DError(f"sequence {name!r} already exists in {self.out_dir}; choose another name")
+        if self.existing is not None and (self.out_dir / name).exists():
+            raise Deep4DError(f"{self.out_dir / name}: in the way of sequence {name!r} (not a sequence of the "
+                              "capture); move it or choose another name")
         V = self.existing.num_vertices if self.existing is not None else None
         if V is None and self.sequences:
             first = self.sequences[0]._verts
@@ -567,41 +565,22 @@ class CaptureWriter:
         if self.existing is None:
             np.savez(self.build_dir / TOPOLOGY, faces=self.faces, uv=self.uv)
             write_json_atomic(self.build_dir / CAPTURE_JSON, meta)
-            if self.out_dir.exists():
-                trash = self.out_dir.with_name(f".{self.out_dir.name}.old-{uuid.uuid4().hex[:8]}")
-                os.rename(self.out_dir, trash)
-                os.rename(self.build_dir, self.out_dir)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                os.rename(self.build_dir, self.out_dir)
+            replace_folder(self.build_dir, self.out_dir)
         else:
-            # Extra files written beside the new sequences (e.g. bvh/) are merged in first.
-            for item in self.build_dir.iterdir():
-                if item.name in {s.name for s in self.sequences}:
-                    continue
-                _merge_tree(item, self.out_dir / item.name)
-            for s in self.sequences:
-                os.rename(self.build_dir / s.name, self.out_dir / s.name)
+            # The new sequences and extra files (e.g. bvh/) move in; the capture.json naming them comes last.
+            merge_into(self.build_dir, self.out_dir)
             write_json_atomic(self.out_dir / CAPTURE_JSON, meta)
-            shutil.rmtree(self.build_dir, ignore_errors=True)
+            remove_tree(self.build_dir)
         self.build_dir = None
 
     def _discard(self) -> None:
         for s in self.sequences:
             s._verts = s._joints = s._rots = None
         if self.build_dir is not None:
-            shutil.rmtree(self.build_dir, ignore_errors=True)
+            remove_tree(self.build_dir)
             self.build_dir = None
 
 
 def _is_empty_dir(path: Path) -> bool:
     return path.is_dir() and not any(path.iterdir())
 
-
-def _merge_tree(src: Path, dst: Path) -> None:
-    if src.is_dir():
-        dst.mkdir(exist_ok=True)
-        for item in src.iterdir():
-            _merge_tree(item, dst / item.name)
-    else:
-        os.replace(src, dst)

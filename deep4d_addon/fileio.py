@@ -7,7 +7,8 @@
   what is wrong with it.
 * :func:`save_npy_atomic` - a numpy array through the same temporary-then-rename path.
 * :func:`build_dir_beside` / :func:`replace_folder` - a folder built under a hidden temporary name beside its
-  target, then swapped into place by two renames (the previous folder is kept until the new one is in place).
+  target, then swapped into place by two renames (the previous folder is kept until the new one is in place);
+  :func:`merge_into` moves a built folder's contents into an existing one (appending to a capture).
 
 Every OSError becomes a :class:`Deep4DError` that names the path.
 """
@@ -144,6 +145,22 @@ def replace_folder(build, target) -> None:
             os.rename(build, target)
     except OSError as e:
         raise Deep4DError(f"{target}: cannot replace the folder ({_reason(e)})") from None
+
+
+def merge_into(build, target) -> None:
+    """Move everything in the folder ``build`` into the existing folder ``target`` and remove ``build``:
+    a folder ``target`` lacks is renamed in whole, one it has is merged, a file replaces its namesake."""
+    build, target = Path(build), Path(target)
+    try:
+        for item in sorted(build.iterdir()):
+            dst = target / item.name
+            if item.is_dir() and dst.is_dir():
+                merge_into(item, dst)
+            else:
+                os.replace(item, dst)
+        build.rmdir()
+    except OSError as e:
+        raise Deep4DError(f"{target}: cannot move the new files in ({_reason(e)})") from None
 
 
 def remove_tree(path) -> None:

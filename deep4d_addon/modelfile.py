@@ -51,7 +51,6 @@ rotation.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from pathlib import Path
 
@@ -59,6 +58,7 @@ import numpy as np
 
 from . import quat
 from .errors import Deep4DError
+from .fileio import read_json
 
 FORMAT = "deep4d-model"
 VERSION = 1
@@ -276,10 +276,7 @@ class ModelFolder:
         if not mpath.is_file():
             hint = " (training was interrupted: run train --resume)" if (path / CHECKPOINT).is_file() else ""
             raise Deep4DError(f"{path}: not a Deep4D model (no {MODEL_JSON}){hint}")
-        try:
-            manifest = json.loads(mpath.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise Deep4DError(f"{mpath}: unreadable JSON ({e})") from None
+        manifest = read_json(mpath, what="Deep4D model manifest")
         _check_manifest(manifest, mpath)
         folder = cls(path, manifest)
         for key in ("encoder", "decoder", "latents") + (("appearance_decoder",) if folder.has_appearance else ()):

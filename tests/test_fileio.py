@@ -66,3 +66,19 @@ def test_replace_folder_swaps_and_keeps_nothing_of_the_old(tmp_path):
     replace_folder(build, target)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]
     assert sorted(p.name for p in target.iterdir()) == ["new.txt"]
+
+
+def test_merge_into_moves_new_folders_whole_merges_existing_ones_and_removes_the_build(tmp_path):
+    from deep4d_addon.fileio import build_dir_beside, merge_into
+    target = tmp_path / "cap"
+    (target / "bvh").mkdir(parents=True)
+    (target / "bvh" / "walk.bvh").write_text("walk")
+    (target / "walk").mkdir()
+    build = build_dir_beside(target / "deep4d", "append")
+    (build / "run").mkdir()
+    (build / "run" / "vertices.npy").write_text("v")
+    (build / "bvh").mkdir()
+    (build / "bvh" / "run.bvh").write_text("run")
+    merge_into(build, target)
+    assert sorted(str(p.relative_to(target)) for p in target.rglob("*")) == [
+        "bvh", "bvh/run.bvh", "bvh/walk.bvh", "run", "run/vertices.npy", "walk"]
