@@ -51,6 +51,17 @@ def _image_sequence_dir(obj) -> str | None:
     return None
 
 
+def _cache_files(obj) -> list[str]:
+    """Files the object's modifiers stream its frames from (Alembic/USD caches, Mesh Cache files)."""
+    files = []
+    for mod in obj.modifiers:
+        if mod.type == 'MESH_SEQUENCE_CACHE' and mod.cache_file is not None and mod.cache_file.filepath:
+            files.append(bpy.path.abspath(mod.cache_file.filepath))
+        elif mod.type == 'MESH_CACHE' and mod.filepath:
+            files.append(bpy.path.abspath(mod.filepath))
+    return files
+
+
 def capture_from_object(context, obj, capture_dir: str, *, frame_start: int, frame_end: int, name=None,
                         texture_dir=None, skeleton=None, append=False, landmarks=importers.DEFAULT_LANDMARKS):
     """Write frames ``frame_start..frame_end`` of ``obj`` (world space) as a capture sequence.
@@ -101,6 +112,7 @@ def capture_from_object(context, obj, capture_dir: str, *, frame_start: int, fra
             capture_dir, frames(), count=n, name=name, source=obj.name, skeleton=track, append=append,
             default_fps=scene.render.fps / scene.render.fps_base, landmarks=landmarks,
             extra={"source": {"importer": "blender-object", "object": obj.name}},
+            inputs=[texture_dir, skeleton, *_cache_files(obj)],
             progress=lambda _stage, done, _total: wm.progress_update(done))
     finally:
         wm.progress_end()

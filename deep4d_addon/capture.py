@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .fileio import (atomic_open, build_dir_beside, merge_into, read_json, remove_tree,  # noqa: F401
-                     replace_folder, save_npy_atomic, write_json_atomic)
+from .fileio import (atomic_open, build_dir_beside, check_output_folder, merge_into, read_json,  # noqa: F401
+                     remove_tree, replace_folder, save_npy_atomic, write_json_atomic)
 from .errors import Deep4DError
 
 FORMAT = "deep4d-capture"
@@ -441,12 +441,17 @@ class CaptureWriter:
 
     Use as a context manager: on a clean exit every sequence is checked complete, ``capture.json`` is
     written and the result is moved into place; on an exception nothing of the new data remains and an
-    existing capture is left exactly as it was.
+    existing capture is left exactly as it was.  ``inputs`` are the files and folders the caller reads
+    (source folder, skeleton file, texture folder, ...): on entering, :func:`fileio.check_output_folder`
+    refuses an output that overlaps one of them, and an ``overwrite`` of anything but a Deep4D capture or
+    model folder, before anything is written.
     """
 
     def __init__(self, out_dir, *, fps, joints, parents, faces, uv, texture_size, overwrite: bool = False,
-                 append: bool = False, extra: dict | None = None):
-        self.out_dir = Path(out_dir).absolute()
+                 append: bool = False, extra: dict | None = None, inputs=()):
+        self.given = out_dir
+        self.out_dir = Path(os.path.realpath(os.fspath(out_dir)))
+        self.inputs = [p for p in inputs if p is not None]
         self.fps = float(fps)
         self.joints = list(joints)
         self.parents = [int(p) for p in parents]
@@ -468,17 +473,23 @@ class CaptureWriter:
     def extra_dir(self) -> Path:
         return self.build_dir
 
+    @staticmethod
+    def check_target(out_dir, inputs=(), *, overwrite: bool = False, append: bool = False) -> Path:
+        """What entering a writer checks first (:func:`fileio.check_output_folder`), for an importer to call
+        before it reads much: refuses the output folder or returns its real path."""
+        adding = append and (Path(os.path.realpath(os.fspath(out_dir))) / CAPTURE_JSON).is_file()
+        return check_output_folder(out_dir, inputs, overwrite=overwrite, adding=adding)
+
     def __enter__(self):
-        exists = self.out_dir.exists()
-        if exists and self.append and (self.out_dir / CAPTURE_JSON).is_file():
+        # Nothing is touched before the rule is passed (no overlap with an input; overwrite only a Deep4D
+        # folder); the build and the swap happen at the real path, links and '..' resolved.
+        self.out_dir = self.check_target(self.given, self.inputs, overwrite=self.overwrite, append=self.append)
+        if self.append and (self.out_dir / CAPTURE_JSON).is_file():
             self.existing = Capture.open(self.out_dir)
             self._check_compatible(self.existing)
             # New sequences are built inside the capture (hidden), then renamed into it: one file system.
             self.build_dir = build_dir_beside(self.out_dir / "deep4d", "append")
         else:
-            if exists and not self.overwrite and not _is_empty_dir(self.out_dir):
-                raise Deep4DError(f"{self.out_dir}: already exists (choose another folder, append to a capture, "
-                                  "or overwrite)")
             self.build_dir = build_dir_beside(self.out_dir, "deep4d")
         return self
 
@@ -579,8 +590,4 @@ class CaptureWriter:
         if self.build_dir is not None:
             remove_tree(self.build_dir)
             self.build_dir = None
-
-
-def _is_empty_dir(path: Path) -> bool:
-    return path.is_dir() and not any(path.iterdir())
 

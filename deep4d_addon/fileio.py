@@ -9,6 +9,9 @@
 * :func:`build_dir_beside` / :func:`replace_folder` - a folder built under a hidden temporary name beside its
   target, then swapped into place by two renames (the previous folder is kept until the new one is in place);
   :func:`merge_into` moves a built folder's contents into an existing one (appending to a capture).
+* :func:`check_output_folder` - the rule an output folder passes before anything is written: it does not
+  overlap an input (links resolved, either direction), and ``--overwrite`` only replaces a Deep4D capture
+  or model folder.
 
 Every OSError becomes a :class:`Deep4DError` that names the path.
 """
@@ -113,6 +116,68 @@ def save_npy_atomic(path, array) -> None:
     import numpy as np
     with atomic_open(path, "wb") as f:
         np.save(f, array)
+
+
+# -- output folders ------------------------------------------------------------------------------------
+
+# The manifests that make a folder recognisably Deep4D's (capture.FORMAT and modelfile.FORMAT).
+DEEP4D_MANIFESTS = {"capture.json": "deep4d-capture", "model.json": "deep4d-model"}
+
+
+def deep4d_folder_kind(path) -> str | None:
+    """``"deep4d-capture"`` or ``"deep4d-model"`` where ``path`` holds a readable manifest of that format."""
+    for name, fmt in DEEP4D_MANIFESTS.items():
+        manifest = Path(path) / name
+        if manifest.is_file():
+            try:
+                if read_json(manifest).get("format") == fmt:
+                    return fmt
+            except Deep4DError:
+                pass
+    return None
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    return path != folder and folder in path.parents
+
+
+def check_output_folder(target, inputs=(), *, overwrite: bool = False, adding: bool = False) -> Path:
+    """The rule every writer of an output folder follows before it touches anything; returns the folder's
+    real path (links and ``..`` resolved), which is where the writer then builds and swaps.
+
+    1. The output must not overlap an input (the files and folders the writer reads), after resolving links,
+       in either direction: not the same folder, not inside an input folder, not holding an input.
+    2. Unless ``adding`` (appending into an existing capture): an existing folder must be empty, or
+       ``overwrite`` is given and it is recognisably a Deep4D capture or model folder (see
+       :func:`deep4d_folder_kind`).  A folder of anyone else's files is never replaced.
+    """
+    real = Path(os.path.realpath(os.fspath(target)))
+    for given in inputs:
+        if given is None or os.fspath(given) == "":
+            continue
+        inp = Path(os.path.realpath(os.fspath(given)))
+        if inp == real:
+            raise Deep4DError(f"{target}: is the input {given} (the same folder); choose another output folder")
+        if _inside(real, inp):
+            raise Deep4DError(f"{target}: is inside the input folder {given}; choose an output folder outside it")
+        if _inside(inp, real):
+            raise Deep4DError(f"{target}: holds the input {given}; choose an output folder that does not")
+    if adding or not os.path.lexists(real):
+        return real
+    if not real.is_dir():
+        raise Deep4DError(f"{target}: exists and is not a folder; choose another output folder")
+    try:
+        empty = not any(real.iterdir())
+    except OSError as e:
+        raise Deep4DError(f"{target}: unreadable ({_reason(e)})") from None
+    if empty:
+        return real
+    if not overwrite:
+        raise Deep4DError(f"{target}: already exists (choose another folder, append to a capture, or overwrite)")
+    if deep4d_folder_kind(real) is None:
+        raise Deep4DError(f"{target}: not a Deep4D capture or model folder; --overwrite only replaces those "
+                          "(move its files away or choose another folder)")
+    return real
 
 
 def build_dir_beside(target, tag: str = "build") -> Path:

@@ -11,7 +11,8 @@
 * :func:`import_source` — picks one of the two, as ``python -m deep4d_addon import`` does.
 
 Every function validates everything before anything is written in place and leaves no partial capture
-behind on failure (see :class:`capture.CaptureWriter`).  Inputs are only ever read.
+behind on failure (see :class:`capture.CaptureWriter`).  Inputs are only ever read: an output folder that
+overlaps one (links resolved) is refused, and ``overwrite`` replaces only a Deep4D capture or model folder.
 """
 from __future__ import annotations
 
@@ -228,7 +229,7 @@ class MeshFrame:
 def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: int | None = None,
                         skeleton: SkeletonTrack | None = None, append: bool = False, overwrite: bool = False,
                         fps: float | None = None, default_fps: float = DEFAULT_FPS,
-                        landmarks: int = DEFAULT_LANDMARKS, extra: dict | None = None,
+                        landmarks: int = DEFAULT_LANDMARKS, extra: dict | None = None, inputs=(),
                         progress=None) -> dict:
     """Write one sequence of per-frame meshes (one topology) into the capture ``capture_dir``.
 
@@ -240,11 +241,14 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
     input is ``landmarks`` vertices chosen on frame 0, or, when appending to a landmark capture, the
     capture's own.  The frame rate is ``fps``, else the skeleton file's, else (appending) the capture's,
     else ``default_fps``.  ``extra`` holds fields for a new capture's capture.json (e.g. ``source``); an
-    existing capture keeps its own.  ``source`` names the whole input ("walk", "Sphere") in messages.
+    existing capture keeps its own.  ``source`` names the whole input ("walk", "Sphere") in messages;
+    ``inputs`` are the files and folders the frames are read from, which the capture must not overlap
+    (see :func:`fileio.check_output_folder`, checked before anything is read).
     ``progress("import", done, count)`` after each frame.  Returns the summary the CLI prints.
     """
     progress = progress or (lambda *a: None)
     name = capfmt.check_sequence_name(name)
+    capfmt.CaptureWriter.check_target(capture_dir, inputs, overwrite=overwrite, append=append)
     n = len(frames) if count is None else int(count)
     if n < 1:
         raise Deep4DError(f"{source}: no frames")
@@ -302,8 +306,8 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
 
     rotations = track is not None and track.rotations is not None
     with capfmt.CaptureWriter(capture_dir, fps=fps, joints=joint_names, parents=parents, faces=faces, uv=uv,
-                              texture_size=tex_size, append=append, overwrite=overwrite,
-                              extra=meta) as writer:
+                              texture_size=tex_size, append=append, overwrite=overwrite, extra=meta,
+                              inputs=inputs) as writer:
         if writer.existing is not None and V != writer.existing.num_vertices:
             raise Deep4DError(f"{first.where}: {V} vertices, the capture's meshes have "
                               f"{writer.existing.num_vertices}")
@@ -424,7 +428,8 @@ def import_mesh_folder(source_dir, capture_dir, *, skeleton=None, texture_dir=No
     summary = write_mesh_sequence(
         capture_dir, frames(), count=len(mesh_files), name=name, source=source_dir.name, skeleton=track,
         append=append, overwrite=overwrite, fps=fps, landmarks=landmarks,
-        extra={"source": {"importer": "mesh-folder", "path": str(source_dir.absolute())}}, progress=progress)
+        extra={"source": {"importer": "mesh-folder", "path": str(source_dir.absolute())}},
+        inputs=(source_dir, skeleton, texture_dir), progress=progress)
     if up_axis.upper() == "Y":
         summary["notes"].insert(0, "converted from Y up to Blender's Z up")
     return summary
@@ -441,9 +446,8 @@ def import_capture_folder(source_dir, capture_dir, *, name=None, append: bool = 
                           progress=None) -> dict:
     """Check a capture folder in depth and copy it (or its sequence ``name``) to ``capture_dir``."""
     progress = progress or (lambda *a: None)
+    capfmt.CaptureWriter.check_target(capture_dir, (source_dir,), overwrite=overwrite, append=append)
     src = capfmt.Capture.open(source_dir)
-    if Path(capture_dir).absolute() == src.root.absolute():
-        raise Deep4DError(f"{capture_dir}: source and destination are the same capture")
     src.validate(progress=progress)
     names = [src.sequence(name).name] if name else src.sequence_names
     meta = {k: v for k, v in src.meta.items() if k not in ("sequences",)}
@@ -451,7 +455,7 @@ def import_capture_folder(source_dir, capture_dir, *, name=None, append: bool = 
     done = 0
     with capfmt.CaptureWriter(capture_dir, fps=src.fps, joints=src.joint_names, parents=src.parents,
                               faces=src.faces, uv=src.uv, texture_size=src.texture_size, append=append,
-                              overwrite=overwrite, extra=meta) as writer:
+                              overwrite=overwrite, extra=meta, inputs=(source_dir,)) as writer:
         if append and writer.existing is not None and writer.existing.meta.get("landmarks") != src.meta.get("landmarks"):
             raise Deep4DError(f"{src.root}: its landmark vertices differ from those of {capture_dir}")
         for n in names:

@@ -243,6 +243,7 @@ def generate(out_dir, preset="tiny", seed=0, bvh_files=None, overwrite=False, pr
     report = progress or (lambda stage, done, total: None)
     if isinstance(bvh_files, (str, Path)):
         bvh_files = [bvh_files]
+    CaptureWriter.check_target(out_dir, bvh_files or (), overwrite=overwrite)
     report("prepare", 0, 3)
     character = build_character(p, seed)
     report("prepare", 1, 3)
@@ -269,7 +270,8 @@ def generate(out_dir, preset="tiny", seed=0, bvh_files=None, overwrite=False, pr
     size = p.texture_size
     done = 0
     with CaptureWriter(out_dir, fps=FPS, joints=rig.JOINTS, parents=rig.PARENTS, faces=mesh.faces, uv=mesh.uv,
-                       texture_size=(size, size), overwrite=overwrite, extra=extra) as writer:
+                       texture_size=(size, size), overwrite=overwrite, extra=extra,
+                       inputs=bvh_files or ()) as writer:
         bvh_dir = Path(writer.extra_dir) / "bvh"
         bvh_dir.mkdir(parents=True, exist_ok=True)
         for s in seqs:
