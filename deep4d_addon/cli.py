@@ -117,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train Pose2Shape and Pose2Appearance on a capture (needs PyTorch)",
                         description="Train the model's parts on CAPTURE and write the model folder MODEL_DIR "
-                                    "atomically.  Prints JSON lines on stdout (see deep4d_addon/training.py).")
+                                    "atomically.  Prints JSON lines on stdout (see deep4d_addon/training/).")
     tr.add_argument("capture", metavar="CAPTURE")
     tr.add_argument("model_dir", metavar="MODEL_DIR")
     tr.add_argument("--parts", default=None, metavar="PARTS",

@@ -8,7 +8,7 @@ N(0, I), trained with vertex error + omega * KL):
     The pose input is the root-relative joint positions; the decoder is an MLP whose last layer outputs all
     3V vertex coordinates (scaled to the capture's size).
 
-``deep4d+`` (default; see training.py for what it measurably buys)
+``deep4d+`` (default; see training/config.py for what it measurably buys)
     The pose input adds joint velocities in the root frame over a few frame lags, so the decoder can
     predict cloth that lags behind the body; the decoder's MLP outputs K coefficients of a PCA basis of the
     training meshes (mean shape + K components as a fixed last linear layer), plus a linear skip path from

@@ -1,0 +1,79 @@
+"""Training checkpoints, the same for both parts: written atomically, read back with every check.
+
+A checkpoint is a dict saved by ``torch.save``: the part's header (``format``, ``version``, ``deep4d``, what the
+part needs to rebuild its model and data, the capture checksum it was trained on) followed by the loop's
+state (:func:`loop_state`: epoch, weights, optimiser, scheduler, best weights so far, random states, ...).
+Formats: ``deep4d-train-checkpoint`` (``MODEL_DIR/checkpoint.pt``, the shape part) and
+``deep4d-appearance-checkpoint`` (``MODEL_DIR/appearance_checkpoint.pt``).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import Deep4DError
+from ..fileio import atomic_open
+
+VERSION = 1
+
+
+def save(torch, obj: dict, path: Path) -> None:
+    """``torch.save`` through a temporary file and a rename (a reader never sees half a checkpoint)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path, "wb") as f:
+        torch.save(obj, f)
+
+
+def _read(torch, path: Path):
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise Deep4DError(f"{path}: unreadable checkpoint ({(str(e).splitlines() or [type(e).__name__])[0][:160]})") \
+            from None
+
+
+def load(torch, path: Path, fmt: str, *, what: str, capture_root, checksum: str, digests: dict | None = None,
+         expect: dict | None = None) -> dict:
+    """The checkpoint at ``path`` to resume from, refused (a Deep4DError naming the file) when it is missing,
+    unreadable, of another format or version, trained on another capture (``checksum`` and each of
+    ``digests``: {key: value} that must match), or when one of ``expect`` ({key: value}, None = any) differs.
+    ``what`` names the kind in the message ("training checkpoint")."""
+    path = Path(path)
+    if not path.is_file():
+        raise Deep4DError(f"{path}: no checkpoint to resume from (train without --resume)")
+    ckpt = _read(torch, path)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != fmt:
+        raise Deep4DError(f"{path}: not a Deep4D {what}")
+    if ckpt.get("version") != VERSION:
+        raise Deep4DError(f"{path}: a {what} of version {ckpt.get('version')!r}; this Deep4D reads version "
+                          f"{VERSION} (train without --resume)")
+    if ckpt.get("capture_checksum") != checksum or any(ckpt.get(k) != v for k, v in (digests or {}).items()):
+        raise Deep4DError(f"{path}: the checkpoint was trained on a different capture (or {capture_root} "
+                          "changed since); train without --resume")
+    for key, value in (expect or {}).items():
+        if value is not None and value != ckpt.get(key):
+            raise Deep4DError(f"{path}: the checkpoint is of the {ckpt.get(key)!r} {key}, not {value!r}")
+    return ckpt
+
+
+def peek(torch, path: Path, fmt: str):
+    """The checkpoint at ``path`` if it is a readable one of format ``fmt``, else None (never raises)."""
+    if not Path(path).is_file():
+        return None
+    try:
+        ckpt = _read(torch, path)
+    except Deep4DError:
+        return None
+    return ckpt if isinstance(ckpt, dict) and ckpt.get("format") == fmt else None
+
+
+def state_to_cpu(sd: dict) -> dict:
+    return {k: v.detach().to("cpu").clone() for k, v in sd.items()}
+
+
+def loop_state(torch, *, epoch, model, opt, sched, gen, best_state, best_val, best_epoch, bad_epochs, history,
+               stopped, elapsed_s) -> dict:
+    """The training loop's part of a checkpoint (the same for both parts)."""
+    return {"epoch": epoch, "model": state_to_cpu(model.state_dict()), "optimizer": opt.state_dict(),
+            "scheduler": sched.state_dict() if sched is not None else None, "best_state": best_state,
+            "best_val": best_val, "best_epoch": best_epoch, "bad_epochs": bad_epochs, "history": history,
+            "generator": gen.get_state(), "rng": torch.get_rng_state(), "stopped": stopped, "elapsed_s": elapsed_s}

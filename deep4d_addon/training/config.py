@@ -1,0 +1,185 @@
+"""What a training run is configured by: presets, variant settings, the appearance growth schedule, the device
+and the threads.  No torch at import time (:func:`import_torch` brings it in, with a message naming the Python
+when it is missing)."""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+
+from ..capture import Capture
+from ..errors import Deep4DError
+
+LATENT_DIM = 128
+LEARNING_RATE = 1e-3
+CHECKPOINT_FORMAT = "deep4d-train-checkpoint"
+APPEARANCE_CHECKPOINT_FORMAT = "deep4d-appearance-checkpoint"
+PENDING_SHAPE = ".pending-shape"      # inside MODEL_DIR: a new shape part waiting for its appearance part
+PARTS = ("shape", "appearance")
+DEVICES = ("auto", "cpu", "cuda")
+
+# Epochs are upper bounds: early stopping usually ends sooner.
+PRESETS = {
+    "tiny": {"epochs": 200, "batch": 16, "min_epoch_samples": 256, "enc_hidden": [128, 128],
+             "dec_hidden": [128, 128], "pca_k": 48, "paper_enc_hidden": [256, 128], "paper_dec_hidden": [128, 256],
+             "patience": 40, "checkpoint_every": 5},
+    "demo": {"epochs": 800, "batch": 32, "enc_hidden": [256, 256], "dec_hidden": [256, 256], "pca_k": 128,
+             "paper_enc_hidden": [512, 256], "paper_dec_hidden": [256, 512], "patience": 80,
+             "checkpoint_every": 10},
+    "full": {"epochs": 1500, "batch": 64, "enc_hidden": [512, 512], "dec_hidden": [512, 512], "pca_k": 128,
+             "paper_enc_hidden": [512, 256], "paper_dec_hidden": [256, 512], "patience": 120,
+             "checkpoint_every": 10},
+}
+# Measured on the demo capture (synth demo, seed 0: 3,689 vertices, 600 frames, 480 train / 120 validation),
+# 2 CPU cores, validation mesh RMSE: deep4d+ as below 4.25 mm in 37 s; without the ridge start 5.82 mm; with
+# velocity lags [1, 4] 4.70 mm; without velocities 4.73 mm; the paper variant 6.34 mm in 374 s (decoder
+# 23 MB); KL weight (400-epoch runs) 1e-6: 4.49 mm, 1e-5: 4.65 mm, 1e-4: 5.95 mm.  Baselines: ridge from
+# the same input 4.91 mm, fitted LBS 16.55 mm.
+# K = 128 = the latent size lets the start at the ridge solution be exact.
+VARIANT_SETTINGS = {
+    "deep4d+": {"velocity_lags": [1, 4, 8, 16], "decoder": "pca", "skip": True, "enc_skip": True,
+                "linear_init": True, "lr_schedule": "plateau", "kl_weight": 1e-6},
+    "paper": {"velocity_lags": [], "decoder": "vertices", "skip": False, "enc_skip": False, "linear_init": False,
+              "lr_schedule": "constant", "kl_weight": 1e-6},
+}
+DEFAULT_VARIANT = "deep4d+"
+
+# Per growth phase, in epochs (an epoch is one pass over the training frames, or several passes adding up
+# to at least ``min_epoch_samples`` images on a small capture): every resolution from 4x4 up is faded in
+# over ``fade`` epochs, then stabilised over ``stable``; the last (full size) is stabilised for up to
+# ``final`` epochs, with early stopping on the validation frames.
+#
+# Measured on the demo capture (synth demo, seed 0: 600 frames, 480 train / 120 validation, 256^2), 2 CPU
+# cores shared with other jobs, the same 30-epoch final phase with cosine decay, validation PSNR at 256^2
+# (torch): the default (K = 64, two patterns, no conv residual) 42.32 dB in 289 s; with the conv residual
+# (RESIDUAL_WIDTHS) 42.19 dB in 408 s; K = 32 41.55 dB; one pattern: see the report.  The mean texture gives
+# 30.1 dB.  A constant learning rate of 1e-3 (the paper's) peaked at 39.6 dB and then drifted down (39.6 ->
+# 37.3 dB in 5 epochs); the cosine decay from 1e-3 fixes that.
+APPEARANCE_PRESETS = {       # the widths presets: architecture and optimisation
+    "basis": {"arch": "basis", "basis_k": 64, "patterns": 2, "conv_widths": None, "batch": 16,
+              "lr_schedule": "cosine", "aux_weight": 0.25, "checkpoint_every": 5, "start_res": 4},
+    "paper": {"arch": "conv", "conv_widths": None, "batch": 16, "batch_by_res": {512: 8, 1024: 4, 2048: 2, 4096: 1},
+              "lr_schedule": "constant", "aux_weight": 0.25, "checkpoint_every": 2, "start_res": 4},
+}
+APPEARANCE_BUDGETS = {       # per capture preset (--preset): epochs per growth phase
+    "tiny": {"fade": 2, "stable": 1, "final": 12, "patience": 6, "min_epoch_samples": 256},
+    "demo": {"fade": 2, "stable": 1, "final": 40, "patience": 10, "min_epoch_samples": 0},
+    "full": {"fade": 2, "stable": 1, "final": 30, "patience": 8, "min_epoch_samples": 0},
+}
+DEFAULT_APPEARANCE_WIDTHS = "basis"
+
+
+def import_torch():
+    # Idle OpenMP threads sleep instead of spinning: on a machine shared with other jobs, spinning threads wait
+    # on each other (measured on 2 busy cores: 2.2-4.9 s an appearance step with spinning threads, 0.06-0.23 s
+    # with this, 0.08-0.23 s with one thread).  Read when torch starts its thread pool, so set before importing.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise Deep4DError(f"PyTorch is not installed in {sys.executable}; choose a training Python with torch "
+                          "in the add-on preferences") from None
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        raise Deep4DError(f"the onnx package is not installed in {sys.executable}; pip install onnx there, or "
+                          "choose another training Python in the add-on preferences") from None
+    return torch
+
+
+def choose_preset(capture: Capture, preset: str) -> str:
+    if preset != "auto":
+        if preset not in PRESETS:
+            raise Deep4DError(f"--preset {preset!r}: choose auto, {', '.join(PRESETS)}")
+        return preset
+    return "tiny" if capture.total_frames < 300 else "demo"
+
+
+def use_cuda(torch, device: str) -> bool:
+    """Whether to train on CUDA for ``--device`` (auto, cpu, cuda); ``cuda`` without a CUDA device is refused."""
+    if device not in DEVICES:
+        raise Deep4DError(f"--device {device!r}: choose auto, cpu or cuda")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise Deep4DError(f"--device cuda: no CUDA device is available to the torch in {sys.executable}")
+    return device == "cuda" or (device == "auto" and torch.cuda.is_available())
+
+
+def set_threads(torch, threads: int | None, default: int) -> None:
+    torch.set_num_threads(max(1, int(threads if threads is not None else default)))
+
+
+def shape_threads(cfg: dict, cuda: bool, local_world: int) -> int:
+    """Threads when ``--threads`` is not given: all cores (os.cpu_count(), shared among local torchrun workers)
+    for the paper variant, whose 3V-wide layers gain from them; one for deep4d+, whose steps are small matrices:
+    measured on 2 cores, one thread is as fast (2.1 vs 2.1-3.8 ms a step) and stays so when another process is
+    busy, where two threads wait on each other (3.8-214 ms a step)."""
+    if cfg["decoder"] == "pca" and not cuda:
+        return 1
+    return max(1, (os.cpu_count() or 1) // max(1, local_world))
+
+
+def appearance_threads() -> int:
+    return os.cpu_count() or 1
+
+
+def shape_settings(capture: Capture, variant: str | None, preset: str, kl_weight, settings) -> tuple:
+    """(variant, preset, settings) of a new shape training: the preset's and the variant's, then overrides."""
+    from ..models.pose2shape import VARIANTS
+    variant = variant or DEFAULT_VARIANT
+    if variant not in VARIANTS:
+        raise Deep4DError(f"--variant {variant!r}: choose {' or '.join(VARIANTS)}")
+    preset = choose_preset(capture, preset)
+    cfg = {**PRESETS[preset], **VARIANT_SETTINGS[variant]}
+    if variant == "paper":
+        cfg["enc_hidden"], cfg["dec_hidden"] = cfg["paper_enc_hidden"], cfg["paper_dec_hidden"]
+    if kl_weight is not None:
+        cfg["kl_weight"] = float(kl_weight)
+    cfg.update(settings or {})
+    return variant, preset, cfg
+
+
+def check_widths(widths: str) -> str:
+    if widths not in APPEARANCE_PRESETS:
+        raise Deep4DError(f"--appearance-widths {widths!r}: choose {' or '.join(APPEARANCE_PRESETS)}")
+    return widths
+
+
+def appearance_settings(capture: Capture, widths: str | None, preset: str, settings) -> tuple:
+    """(widths, settings) of a new appearance training: the widths preset, the capture preset's budget, overrides."""
+    widths = check_widths(widths or DEFAULT_APPEARANCE_WIDTHS)
+    preset = choose_preset(capture, preset)
+    return widths, {**APPEARANCE_PRESETS[widths], **APPEARANCE_BUDGETS[preset], "preset": preset, **(settings or {})}
+
+
+def appearance_schedule(texture_size: int, cfg: dict) -> list:
+    """[(resolution, phase, epochs)] for the growth phases (phase: "fade", "stable" or "final")."""
+    S = int(texture_size)
+    r = int(min(cfg.get("start_res", 4), S))
+    out = []
+    while r <= S:
+        if r > cfg.get("start_res", 4):
+            out.append((r, "fade", int(cfg["fade"])))
+        out.append((r, "final" if r == S else "stable", int(cfg["final"] if r == S else cfg["stable"])))
+        r *= 2
+    return [(r, p, n) for r, p, n in out if n > 0 or p == "final"]
+
+
+def scale_schedule(schedule: list, total: int) -> list:
+    """The same phases with ``total`` epochs in all, shared as the preset shares them (at least 1 each)."""
+    n = len(schedule)
+    if total < n:
+        raise Deep4DError(f"--appearance-epochs {total}: growing to the full size takes {n} phases, at least one "
+                          f"epoch each (give {n} or more)")
+    weights = np.array([max(e, 1) for _, _, e in schedule], dtype=np.float64)
+    extra = np.floor((total - n) * weights / weights.sum()).astype(int)
+    extra[-1] += total - n - int(extra.sum())
+    return [(r, p, 1 + int(x)) for (r, p, _), x in zip(schedule, extra)]
+
+
+def epoch_plan(schedule: list) -> list:
+    """Epoch e (0-based) -> (resolution, phase, index within the phase, phase length)."""
+    plan = []
+    for r, phase, n in schedule:
+        plan += [(r, phase, i, n) for i in range(n)]
+    return plan

@@ -1,0 +1,72 @@
+"""ONNX export of both parts, each checked against torch on a few inputs before the model folder is written."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .. import modelfile as mf
+from ..errors import Deep4DError
+
+
+def _onnxruntime():
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return None
+    return ort
+
+
+def export_shape(torch, model, folder: Path, features: np.ndarray) -> None:
+    """shape_encoder.onnx and shape_decoder.onnx in ``folder``, checked on ``features`` (a few frames)."""
+    from ..models.pose2shape import export_onnx
+    enc_path, dec_path = folder / mf.ENCODER_ONNX, folder / mf.DECODER_ONNX
+    export_onnx(model, enc_path, dec_path)
+    verify_shape(torch, model, enc_path, dec_path, features)
+
+
+def verify_shape(torch, model, enc_path: Path, dec_path: Path, features: np.ndarray) -> None:
+    """The exported parts must give what torch gives (skipped where onnxruntime is not installed)."""
+    ort = _onnxruntime()
+    if ort is None:
+        return
+    x = np.ascontiguousarray(features, dtype=np.float32)
+    with torch.no_grad():
+        mu_t, lv_t = model.encode(torch.as_tensor(x))
+        v_t = model.decode(mu_t).numpy().reshape(len(x), -1, 3)
+    enc = ort.InferenceSession(str(enc_path), providers=["CPUExecutionProvider"])
+    dec = ort.InferenceSession(str(dec_path), providers=["CPUExecutionProvider"])
+    mu_o, lv_o = enc.run(["mu", "logvar"], {"pose": x})
+    v_o = dec.run(["vertices"], {"latent": mu_o})[0]
+    tol_mu = 1e-4 * (1.0 + float(np.abs(mu_t.numpy()).max()))
+    tol_v = 1e-5 + 1e-4 * float(np.abs(v_t).max())
+    if np.abs(mu_o - mu_t.numpy()).max() > tol_mu or np.abs(v_o - v_t).max() > tol_v:
+        raise Deep4DError(f"{dec_path.parent}: the exported ONNX model disagrees with the trained network "
+                          f"(max differences {np.abs(mu_o - mu_t.numpy()).max():.2e}, "
+                          f"{np.abs(v_o - v_t).max():.2e}); please report this")
+
+
+def export_appearance(torch, model, folder: Path, z: np.ndarray) -> None:
+    """appearance_decoder.onnx in ``folder``, checked on the latents ``z`` (a few frames)."""
+    from ..models.pose2appearance import export_onnx
+    path = folder / mf.APPEARANCE_ONNX
+    export_onnx(model, path)
+    verify_appearance(torch, model, path, z)
+
+
+def verify_appearance(torch, model, path: Path, z: np.ndarray) -> None:
+    """Every level of the exported decoder gives what torch gives (float16 storage: within 2/255)."""
+    ort = _onnxruntime()
+    if ort is None:
+        return
+    z = np.ascontiguousarray(z, dtype=np.float32)
+    with torch.no_grad():
+        ref = model(torch.as_tensor(z))
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    outs = sess.run([f"lod_{s}" for s in model.lods], {"latent": z})
+    for s, o in zip(model.lods, outs):
+        t = ref[s].clamp(0, 1).permute(0, 2, 3, 1).numpy()
+        err = float(np.abs(o[..., :3] - t).max())
+        if o.shape != (len(z), s, s, 4) or err > 2.0 / 255 or not np.all(o[..., 3] == 1.0):
+            raise Deep4DError(f"{path}: the exported ONNX model disagrees with the trained network at {s}x{s} "
+                              f"(max difference {err:.2e}); please report this")

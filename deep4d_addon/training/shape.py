@@ -1,0 +1,443 @@
+"""The shape part (Pose2Shape): its data, its start, its step and validation, and its model folder.
+
+The loop (``loop.py``) runs it; :func:`train_shape` wires the two together.  Under torchrun each rank holds
+the whole training set and trains its DistributedSampler share with DistributedDataParallel.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from .. import modelfile as mf
+from ..capture import Capture
+from ..errors import Deep4DError
+from . import checkpoint
+from .config import (CHECKPOINT_FORMAT, LATENT_DIM, LEARNING_RATE, import_torch, set_threads, shape_settings,
+                     shape_threads, use_cuda)
+from .loop import Loop, Part, Ranks
+from .modelfolder import check_model_dir, write_shape_folder
+
+
+class Data:
+    """Every frame of the capture as the network sees it: raw pose features and root-frame vertices."""
+
+    def __init__(self, capture: Capture, pose: mf.PoseInput, split: dict):
+        feats, verts, roots_p, roots_r = [], [], [], []
+        self.sequences = []
+        for s in capture.sequences:
+            joints = np.asarray(capture.joints(s.name))
+            rots = capture.rotations(s.name)
+            rots = None if rots is None else np.asarray(rots)
+            pos, rot = pose.roots(joints, rots)
+            feats.append(pose.features(joints, rots, roots=(pos, rot)))
+            verts.append(mf.to_root_frame(capture.vertices(s.name), pos, rot).reshape(s.frames, -1))
+            roots_p.append(pos.astype(np.float32))
+            roots_r.append(rot.astype(np.float32))
+            self.sequences.append((s.name, s.frames))
+        self.features = np.concatenate(feats)
+        self.vertices = np.concatenate(verts)             # (N, 3V) float32, root frame
+        self.root_position = roots_p
+        self.root_rotation = roots_r
+        offsets = np.cumsum([0] + [T for _, T in self.sequences])
+        self.offsets = {name: int(o) for (name, _), o in zip(self.sequences, offsets)}
+        self.train_idx = np.concatenate([self.offsets[n] + np.asarray(split[n]["train"], dtype=np.int64)
+                                         for n, _ in self.sequences])
+        self.val_idx = np.concatenate([self.offsets[n] + np.asarray(split[n]["val"], dtype=np.int64)
+                                       for n, _ in self.sequences])
+        self.num_vertices = capture.num_vertices
+
+
+def fit_pca(Y: np.ndarray, k: int):
+    """Mean (3V,) and the top-k principal directions (k, 3V) with their standard deviations (k,)."""
+    Y = np.asarray(Y, dtype=np.float64)
+    mean = Y.mean(axis=0)
+    Yc = Y - mean
+    N, M = Yc.shape
+    k = max(1, min(k, N - 1 if N > 1 else 1, M))
+    if N <= M:
+        evals, evecs = np.linalg.eigh(Yc @ Yc.T)
+        order = np.argsort(evals)[::-1][:k]
+        evals = np.maximum(evals[order], 1e-30)
+        comps = (Yc.T @ evecs[:, order]) / np.sqrt(evals)
+        comps = comps.T
+    else:
+        evals, evecs = np.linalg.eigh(Yc.T @ Yc)
+        order = np.argsort(evals)[::-1][:k]
+        evals = np.maximum(evals[order], 1e-30)
+        comps = evecs[:, order].T
+    # Re-orthonormalise (the Gram route loses a little precision on small components).
+    q, r = np.linalg.qr(comps.T)
+    comps = (q * np.sign(np.diag(r))).T
+    sigma = np.sqrt(np.maximum(((Yc @ comps.T) ** 2).mean(axis=0), 1e-20))
+    total_var = float((Yc ** 2).sum() / N)      # per frame, summed over coordinates
+    return mean, comps, sigma, total_var
+
+
+def linear_init(torch, model, X: np.ndarray, C: np.ndarray, sigma: np.ndarray) -> dict:
+    """Start the network at the ridge regression from the pose features to the PCA coefficients.
+
+    The ridge matrix (D x K, penalty by cross-validation) is factored through the latent code by SVD: the
+    encoder's linear skip gets the left factor, the decoder's linear skip the right one, the output bias the
+    intercept; the non-linear branches start near zero.  Training then only has to learn what is not linear
+    in the pose, and starts from a model as good as the best linear one.
+    """
+    from ..evaluation import RIDGE_BIAS, RidgeCV
+    r = RidgeCV().fit(X, C * sigma)          # in metres, so cross-validation weighs as the loss does
+    Wm, b = r.W[:-1], r.W[-1] * RIDGE_BIAS / sigma
+    L = model.latent_dim
+    # Factor in metres (so a rank cut drops what matters least for the vertex error), then back to sigma units.
+    U, S, Vt = np.linalg.svd(Wm, full_matrices=False)
+    k = min(L, len(S))
+    A = U[:, :k] * np.sqrt(S[:k])                          # (D, k): x -> latent
+    Bm = (Vt[:k].T * np.sqrt(S[:k])) / sigma[:, None]      # (K, k): latent -> coefficients
+    with torch.no_grad():
+        model.enc_skip.weight.zero_()
+        model.enc_skip.weight[:k] = torch.as_tensor(A.T, dtype=torch.float32)
+        model.skip.weight.zero_()
+        model.skip.weight[:, :k] = torch.as_tensor(Bm, dtype=torch.float32)
+        model.out.bias.copy_(torch.as_tensor(b, dtype=torch.float32))
+        model.out.weight.mul_(0.01)
+        model.head.weight[:L].mul_(0.01)
+        model.head.bias[:L].zero_()
+    return {"ridge_lambda": r.lam, "rank": int(k)}
+
+
+def _pose_spec(capture: Capture, cfg: dict) -> dict:
+    lags = list(cfg["velocity_lags"])
+    return {"root": mf.root_spec_for(capture), "joints": capture.num_joints, "velocity_lags": lags,
+            "fps": capture.fps, "features": "root-relative joint positions" + (
+                " + joint velocities (m/s, root frame) over lags " + str(lags) if lags else "")}
+
+
+def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarray, Ytr: np.ndarray, V: int,
+               seed: int):
+    """A fresh Pose2Shape: normalisation and PCA from the training frames, then (deep4d+) the ridge start."""
+    from ..models.pose2shape import Pose2Shape
+    config = {"variant": variant, "in_dim": pose.dim, "latent_dim": LATENT_DIM, "num_vertices": V,
+              "enc_hidden": list(cfg["enc_hidden"]), "dec_hidden": list(cfg["dec_hidden"]),
+              "decoder": cfg["decoder"], "skip": bool(cfg["skip"]), "enc_skip": bool(cfg.get("enc_skip")),
+              "pca_k": int(cfg["pca_k"])}
+    torch.manual_seed(seed)
+    if config["decoder"] == "pca":
+        pmean, comps, sigma, total_var = fit_pca(Ytr, int(cfg["pca_k"]))
+        config["pca_k"] = int(len(sigma))
+    else:
+        pmean = Ytr.astype(np.float64).mean(axis=0)
+        total_var = float(((Ytr - pmean) ** 2).sum() / len(Ytr))
+    config["shape_variance"] = total_var / V           # mean squared deviation per vertex, m^2
+    model = Pose2Shape(config)
+    with torch.no_grad():
+        model.in_mean.copy_(torch.as_tensor(pose.mean))
+        model.in_std.copy_(torch.as_tensor(pose.std))
+        model.out_mean.copy_(torch.as_tensor(pmean, dtype=torch.float32))
+        if model.pca:
+            model.basis.copy_(torch.as_tensor(comps * sigma[:, None], dtype=torch.float32))
+        else:
+            model.out_scale.fill_(math.sqrt(total_var / (3 * V)))
+    if cfg.get("linear_init") and model.pca and model.skip is not None and model.enc_skip is not None:
+        config["linear_init"] = linear_init(torch, model, pose.normalise(Xtr),
+                                            ((Ytr.astype(np.float64) - pmean) @ comps.T) / sigma, sigma)
+    return model, config
+
+
+class ShapePart(Part):
+    """Pose2Shape for the loop: loss = mean squared vertex error / the capture's shape variance + omega * KL,
+    validated by the vertex RMSE (metres) of the validation frames."""
+    name = "shape"
+    min_improvement = 1e-5
+    history_keys = ("epoch", "loss", "recon", "kl", "val_rmse")
+
+    def __init__(self, torch, capture: Capture, model_dir: Path, ckpt, *, variant, preset, cfg, seed, cuda,
+                 dev, ranks: Ranks, t_start: float):
+        self.torch, self.capture, self.model_dir, self.ranks, self.t_start = torch, capture, model_dir, ranks, t_start
+        self.variant, self.preset, self.cfg, self.seed, self.cuda, self.dev = variant, preset, cfg, seed, cuda, dev
+        self.ckpt_path = model_dir / mf.CHECKPOINT
+        self.checksum = mf.capture_checksum(capture)
+        self.epochs, self.patience = int(cfg["epochs"]), int(cfg["patience"])
+        self.checkpoint_every = int(cfg["checkpoint_every"])
+        self._data(ckpt)
+        self._model(ckpt)
+        self._targets()
+        self._optimiser()
+        self.epoch_times = []
+
+    # -- set-up ----------------------------------------------------------------------------------------
+
+    def _data(self, ckpt) -> None:
+        """Split, pose input (normalised by the training frames) and the frames as the network sees them."""
+        capture = self.capture
+        if ckpt is not None:
+            self.split, self.pose_spec = ckpt["split"], ckpt["input"]
+        else:
+            self.split = mf.sequence_split([(s.name, s.frames) for s in capture.sequences], seed=self.seed)
+            self.pose_spec = _pose_spec(capture, self.cfg)
+        self.pose = mf.PoseInput(self.pose_spec)
+        self.data = data = Data(capture, self.pose, self.split)
+        if len(data.train_idx) < 2:
+            raise Deep4DError(f"{capture.root}: only {len(data.train_idx)} training frame(s); a model needs more "
+                              "frames")
+        self.V = data.num_vertices
+        self.Xtr_np = data.features[data.train_idx]
+        if ckpt is None:
+            std = self.Xtr_np.std(axis=0)
+            self.pose_spec["mean"] = [float(v) for v in self.Xtr_np.mean(axis=0)]
+            self.pose_spec["std"] = [float(v) for v in np.where(std < 1e-6, 1.0, std)]
+            self.pose = mf.PoseInput(self.pose_spec)
+
+    def _model(self, ckpt) -> None:
+        """A new model or the checkpoint's; under torchrun rank 0's buffers and weights on every rank."""
+        torch = self.torch
+        if ckpt is None:
+            self.model, self.config = _new_model(torch, self.cfg, self.variant, self.pose, self.Xtr_np,
+                                                 self.data.vertices[self.data.train_idx], self.V, self.seed)
+        else:
+            from ..models.pose2shape import Pose2Shape
+            self.config = dict(ckpt["config"])
+            self.model = Pose2Shape(self.config)
+            self.model.load_state_dict(ckpt["model"])
+        self.shape_var = float(self.config["shape_variance"])
+        # Broadcast what rank 0 computed so every rank trains on identical buffers (on the device: nccl needs it).
+        self.model.to(self.dev)
+        self.ranks.init(torch, self.dev, "nccl" if self.cuda else "gloo")
+        if self.ranks.distributed:
+            import torch.distributed as dist
+            for b in self.model.buffers():
+                dist.broadcast(b, 0)
+            for p in self.model.parameters():
+                dist.broadcast(p.data, 0)
+
+    def _target_of(self, idx):
+        """(outputs the network should give, squared error outside them) for frames ``idx``: PCA coefficients in
+        sigma units plus the per-frame remainder outside the basis, or the normalised coordinates."""
+        Yc = self.data.vertices[idx].astype(np.float64) - self.out_mean
+        if self.model.pca:
+            C = (Yc @ self.B.T) / self.sig2
+            rest = np.maximum((Yc ** 2).sum(axis=1) - ((C ** 2) * self.sig2).sum(axis=1), 0.0)
+            return C.astype(np.float32), rest
+        return (Yc / self.out_s).astype(np.float32), np.zeros(len(idx))
+
+    def _targets(self) -> None:
+        torch, data, dev, model = self.torch, self.data, self.dev, self.model
+        with torch.no_grad():
+            self.out_mean = model.out_mean.double().cpu().numpy()
+            if model.pca:
+                self.B = model.basis.double().cpu().numpy()              # (K, 3V) = sigma_k * u_k
+                self.sig2 = weight_np = (self.B ** 2).sum(axis=1)        # loss weight per output (m^2 per unit)
+            else:
+                self.out_s = float(model.out_scale)
+                weight_np = np.full(3 * self.V, self.out_s * self.out_s)
+        Ttr_np, self.rest_tr = self._target_of(data.train_idx)
+        Tva_np, self.rest_va = self._target_of(data.val_idx) if len(data.val_idx) else (None, None)
+        self.Xtr = torch.as_tensor(self.Xtr_np, device=dev)
+        self.Ttr = torch.as_tensor(Ttr_np, device=dev)
+        self.Xva = torch.as_tensor(data.features[data.val_idx], device=dev) if Tva_np is not None else None
+        self.Tva = torch.as_tensor(Tva_np, device=dev) if Tva_np is not None else None
+        self.weight = torch.as_tensor(weight_np, dtype=torch.float32, device=dev)
+
+    def _optimiser(self) -> None:
+        torch, cfg, model = self.torch, self.cfg, self.model
+
+        class Step(torch.nn.Module):
+            def __init__(self, m):
+                super().__init__()
+                self.m = m
+
+            def forward(self, x):
+                mu, logvar, z = self.m(x, sample=True)
+                return self.m.outputs(z), mu, logvar
+
+        self.step_module = Step(model)
+        if self.ranks.distributed:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+            self.step_module = DDP(self.step_module, device_ids=[self.dev.index] if self.cuda else None)
+        try:
+            self.opt = torch.optim.Adam(model.parameters(), lr=LEARNING_RATE, fused=True)
+        except (RuntimeError, TypeError, ValueError):      # no fused kernel for this device / build
+            self.opt = torch.optim.Adam(model.parameters(), lr=LEARNING_RATE)
+        self.sched = None
+        if cfg.get("lr_schedule") == "plateau":
+            self.sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+                self.opt, mode="min", factor=0.5, patience=max(3, int(cfg["patience"]) // 3), min_lr=1e-5)
+        self.omega = float(cfg["kl_weight"])
+        self.batch = int(cfg["batch"])
+        self.passes = max(1, math.ceil(int(cfg.get("min_epoch_samples", 0)) / max(1, len(self.Xtr))))
+        self.best_state = checkpoint.state_to_cpu(model.state_dict())
+        self.gen = torch.Generator()
+        self.gen.manual_seed(self.seed + 1)
+        self.sampler = None
+        if self.ranks.distributed:
+            from torch.utils.data import DistributedSampler
+            self.sampler = DistributedSampler(range(len(self.Xtr)), num_replicas=self.ranks.world,
+                                              rank=self.ranks.rank, shuffle=True, seed=self.seed)
+
+    # -- what the loop calls -----------------------------------------------------------------------------
+
+    def start_record(self, start_epoch: int) -> dict:
+        n_val = 0 if self.Xva is None else len(self.Xva)
+        return {"capture": str(self.capture.root), "model_dir": str(self.model_dir), "variant": self.variant,
+                "preset": self.preset, "device": str(self.dev), "world_size": self.ranks.world,
+                "epochs": self.epochs, "start_epoch": start_epoch,
+                "frames": {"train": int(len(self.Xtr)), "val": int(n_val)}, "vertices": self.V,
+                "joints": self.capture.num_joints,
+                "pca_components": self.config["pca_k"] if self.model.pca else None, "deep4d": __version__,
+                "torch": self.torch.__version__}
+
+    def _order(self, e: int):
+        torch = self.torch
+        if self.sampler is not None:
+            self.sampler.set_epoch(e)
+            order = torch.as_tensor(list(iter(self.sampler)), dtype=torch.long)
+        else:
+            order = torch.randperm(len(self.Xtr), generator=self.gen)
+        if self.passes > 1:      # small captures: an epoch is several passes, so it is worth a validation
+            order = torch.cat([order] + [order[torch.randperm(len(order), generator=self.gen)]
+                                         for _ in range(self.passes - 1)])
+        return order
+
+    def run_epoch(self, e: int, stop) -> dict | None:
+        from ..models.pose2shape import kl_divergence
+        torch, V = self.torch, self.V
+        order = self._order(e)
+        sums = torch.zeros(3, dtype=torch.float64, device=self.dev)
+        n_seen = 0
+        for s0 in range(0, len(order), self.batch):
+            idx = order[s0:s0 + self.batch].to(self.dev)
+            out, mu, logvar = self.step_module(self.Xtr[idx])
+            recon = (((out - self.Ttr[idx]) ** 2) * self.weight).sum(dim=1).mean() / (V * self.shape_var)
+            kl = kl_divergence(mu, logvar)
+            loss = recon + self.omega * kl
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            with torch.no_grad():
+                sums += len(idx) * torch.stack([loss.detach(), recon.detach(), kl.detach()]).double()
+            n_seen += len(idx)
+            if stop():
+                return None
+        means = sums.cpu().numpy() / max(n_seen, 1)
+        return {"loss": float(means[0]), "recon": float(means[1]), "kl": float(means[2])}
+
+    def rmse(self, X, T, rest) -> float:
+        """Vertex RMSE (metres) of the frames ``X`` with targets ``T`` and remainders ``rest``."""
+        model = self.model
+        model.eval()
+        with self.torch.no_grad():
+            mu, _ = model.encode(X)
+            err = (((model.outputs(mu) - T) ** 2) * self.weight).sum(dim=1).double().cpu().numpy()
+        model.train()
+        return float(math.sqrt((err + rest).mean() / self.V))
+
+    def validate(self, e: int, means: dict) -> float:
+        if self.Xva is not None:
+            return self.rmse(self.Xva, self.Tva, self.rest_va)
+        return float(math.sqrt(means["recon"] * self.shape_var))
+
+    def epoch_fields(self, e: int, val: float, means: dict, best_val: float) -> dict:
+        return {**means, "val_rmse": val, "best_val_rmse": best_val}
+
+    def eta(self, e: int, seconds: float) -> float:
+        self.epoch_times.append(seconds)
+        recent = self.epoch_times[-10:]
+        return sum(recent) / len(recent) * (self.epochs - (e + 1))
+
+    def header(self) -> dict:
+        return {"format": CHECKPOINT_FORMAT, "version": checkpoint.VERSION, "deep4d": __version__,
+                "variant": self.variant, "preset": self.preset, "settings": self.cfg, "seed": self.seed,
+                "capture_checksum": self.checksum, "split": self.split, "input": self.pose_spec,
+                "config": self.config}
+
+    # -- the model folder ------------------------------------------------------------------------------------
+
+    def finish(self, loop: Loop, pending: bool) -> dict:
+        """The best epoch's weights on the CPU, their figures, the model folder; returns the result dict."""
+        torch, model = self.torch, self.model
+        model.load_state_dict(loop.best_state)
+        model.to("cpu").eval()
+        self.weight = self.weight.cpu()
+        Xtr, Ttr = self.Xtr.cpu(), self.Ttr.cpu()
+        Xva = self.Xva.cpu() if self.Xva is not None else None
+        Tva = self.Tva.cpu() if self.Tva is not None else None
+        train_rmse = self.rmse(Xtr, Ttr, self.rest_tr)
+        val_rmse = self.rmse(Xva, Tva, self.rest_va) if Xva is not None else None
+        model.eval()
+        with torch.no_grad():
+            mu_all = model.encode(torch.as_tensor(self.data.features))[0].numpy().astype(np.float32)
+        final_ckpt = loop.checkpoint()
+        manifest = self.manifest(loop, train_rmse, val_rmse)
+        files = write_shape_folder(torch, self.model_dir, model, manifest, self.data, mu_all, final_ckpt,
+                                   pending=pending)
+        return {"model_dir": str(self.model_dir), "val_rmse": val_rmse, "train_rmse": train_rmse,
+                "best_epoch": loop.best_epoch, "epochs_run": loop.epoch, "stopped": loop.stopped,
+                "seconds": round(loop.elapsed(), 2), "variant": self.variant, "preset": self.preset,
+                "device": "cuda" if self.cuda else "cpu", "files": files}
+
+    def manifest(self, loop: Loop, train_rmse: float, val_rmse) -> dict:
+        capture, config, cfg, data = self.capture, self.config, self.cfg, self.data
+        return {
+            "format": mf.FORMAT, "version": mf.VERSION, "kind": "pose2shape", "variant": self.variant,
+            "deep4d": __version__, "torch": self.torch.__version__, "latent_dim": LATENT_DIM,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "capture": {"path": str(capture.root), "checksum": self.checksum,
+                        "topology": mf.topology_digest(capture.faces), "vertices": self.V,
+                        "faces": int(len(capture.faces)), "joints": capture.num_joints,
+                        "joint_names": list(capture.joint_names), "landmarks": capture.meta.get("landmarks"),
+                        "fps": capture.fps, "sequences": [{"name": n, "frames": int(T)} for n, T in data.sequences]},
+            "input": self.pose_spec,
+            "network": {k: config[k] for k in ("in_dim", "latent_dim", "enc_hidden", "dec_hidden", "decoder",
+                                               "skip", "pca_k") if k in config} | {"activation": "elu"},
+            "training": {"preset": self.preset, "epochs": self.epochs, "epochs_run": loop.epoch,
+                         "stopped": loop.stopped, "batch": int(cfg["batch"]), "optimizer": "adam",
+                         "lr": LEARNING_RATE, "lr_schedule": cfg.get("lr_schedule"), "kl_weight": self.omega,
+                         "patience": self.patience, "seed": self.seed, "device": "cuda" if self.cuda else "cpu",
+                         "world_size": self.ranks.world, "threads": int(self.torch.get_num_threads()),
+                         "seconds": round(loop.seconds, 2)},
+            "metrics": {"train_rmse": train_rmse, "val_rmse": val_rmse, "best_epoch": loop.best_epoch,
+                        "units": "m", "latents": "mu of the encoder on the captured poses"},
+            "split": self.split,
+            "files": dict(mf.DEFAULT_FILES),
+        }
+
+
+def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = "auto", resume: bool = False,
+                variant: str | None = None, epochs: int | None = None, seed: int = 0, kl_weight: float | None = None,
+                threads: int | None = None, emit=None, settings: dict | None = None, pending: bool = False) -> dict:
+    """Train Pose2Shape on a capture and write MODEL_DIR.  Returns the result dict (see the package docstring;
+    {} on a torchrun worker other than rank 0).
+
+    ``settings`` overrides preset/variant settings by key (experiments and tests).  ``pending``: the finished
+    shape part goes to MODEL_DIR/.pending-shape (an appearance part follows, see ``train``) instead of
+    replacing MODEL_DIR.
+    """
+    torch = import_torch()
+    t_start = time.monotonic()
+    ranks = Ranks()
+    cuda = use_cuda(torch, device)
+    dev = torch.device(f"cuda:{ranks.local_rank}" if cuda else "cpu")
+    if cuda:
+        torch.cuda.set_device(dev)
+    capture = Capture.open(capture_path)
+    model_dir = Path(model_dir).absolute()
+    check_model_dir(model_dir)
+    ckpt = None
+    if resume:
+        ckpt = checkpoint.load(torch, model_dir / mf.CHECKPOINT, CHECKPOINT_FORMAT, what="training checkpoint",
+                               capture_root=capture.root, checksum=mf.capture_checksum(capture),
+                               expect={"variant": variant})
+        variant, preset, cfg, seed = ckpt["variant"], ckpt["preset"], dict(ckpt["settings"]), int(ckpt["seed"])
+    else:
+        variant, preset, cfg = shape_settings(capture, variant, preset, kl_weight, settings)
+    set_threads(torch, threads, shape_threads(cfg, cuda, ranks.local_world))
+    if epochs is not None:
+        if epochs < 1:
+            raise Deep4DError("--epochs must be at least 1")
+        cfg["epochs"] = int(epochs)
+    part = ShapePart(torch, capture, model_dir, ckpt, variant=variant, preset=preset, cfg=cfg, seed=seed, cuda=cuda,
+                     dev=dev, ranks=ranks, t_start=t_start)
+    loop = Loop(part, emit, ckpt, ranks).run()
+    if ranks.rank != 0:
+        return {}
+    return part.finish(loop, pending)
