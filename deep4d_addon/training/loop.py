@@ -158,11 +158,11 @@ class Loop:
         """Seconds of training so far, earlier runs (before a resume) included."""
         return self.prior_s + time.monotonic() - self.part.t_start
 
-    def checkpoint(self, epoch: int | None = None) -> dict:
+    def checkpoint(self) -> dict:
         """The checkpoint as it would be written now: the part's header, then the loop's state."""
         p = self.part
         return {**p.header(), **checkpoint.loop_state(
-            self.torch, epoch=self.epoch if epoch is None else epoch, model=p.model, opt=p.opt, sched=p.sched,
+            self.torch, epoch=self.epoch, model=p.model, opt=p.opt, sched=p.sched,
             gen=p.gen, best_state=self.best_state, best_val=self.best_val, best_epoch=self.best_epoch,
             bad_epochs=self.bad_epochs, history=self.history, stopped=self.stopped, elapsed_s=self.elapsed())}
 
