@@ -14,21 +14,19 @@ of its checkpoint (:meth:`Part.header`).
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
-import sys
 import time
 
+from .. import events
 from ..cancel import Cancelled, CancelWatch
 from . import checkpoint
 
 
 def emit_stdout(obj: dict) -> None:
-    """The default ``emit``: one JSON object a line on stdout."""
-    sys.stdout.write(json.dumps(obj) + "\n")
-    sys.stdout.flush()
+    """The default ``emit``: one JSON object a line on stdout (:func:`deep4d_addon.events.emit`)."""
+    events.emit(obj)
 
 
 class Ranks:
