@@ -5,25 +5,18 @@ non-zero with a one-line error, leaves no CAPTURE_DIR and never touches the inpu
 """
 import hashlib
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from _support import ROOT
+from _support import cli
 from deep4d_addon import imageio, meshio, quat
 from deep4d_addon.capture import Capture
 from deep4d_addon.errors import Deep4DError
 from deep4d_addon.importers import import_mesh_folder, import_source, select_landmarks
 
 T = 5
-
-
-def cli(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "deep4d_addon", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd)
 
 
 def tree_digest(folder: Path) -> str:
