@@ -83,13 +83,19 @@ def events(stdout: str) -> list:
     return [json.loads(line) for line in stdout.splitlines() if line.strip()]
 
 
+def cli_start(args, *, env=None, stdin=None):
+    """``python -m deep4d_addon ARGS`` started from the repository root (pipes for stdout and stderr, and for
+    stdin when ``stdin`` is ``subprocess.PIPE``): the running counterpart of :func:`cli`."""
+    return subprocess.Popen([sys.executable, "-m", "deep4d_addon", *map(str, args)], stdin=stdin,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+
+
 def cli_until_sigterm(args, stop, timeout=300):
     """Start ``python -m deep4d_addon ARGS``, send SIGTERM once ``stop(events so far)`` is true, wait for it.
 
     Returns (exit status, every JSON line it printed, its stderr).
     """
-    p = subprocess.Popen([sys.executable, "-m", "deep4d_addon", *map(str, args)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    p = cli_start(args)
     seen = []
     try:
         for line in p.stdout:

@@ -7,13 +7,12 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from _support import ROOT, cli, events as _events
+from _support import cli, cli_start, events as _events
 from deep4d_addon import cancel, cli as engine_cli, imageio, importers
 from deep4d_addon.cancel import Cancelled, CancelWatch
 from deep4d_addon.events import check_event
@@ -63,8 +62,7 @@ def popen(args, *, stdin_cancel: bool):
     env.pop(cancel.STDIN_ENV, None)
     if stdin_cancel:
         env[cancel.STDIN_ENV] = "1"
-    return subprocess.Popen([sys.executable, "-m", "deep4d_addon", *map(str, args)], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+    return cli_start(args, env=env, stdin=subprocess.PIPE)
 
 
 def ask_to_stop(p, how: str) -> None:
