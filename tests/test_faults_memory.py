@@ -64,9 +64,11 @@ def tree_digest(folder: Path) -> str:
 
 def import_measured(src: Path, out: Path):
     """``import SRC OUT`` in a child that reports its own peak resident memory (MiB) on its last stderr line."""
-    code = ("import resource, sys\nfrom deep4d_addon.cli import main\nrc = main(sys.argv[1:])\n"
-            "print('PEAK_MB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, file=sys.stderr)\n"
-            "sys.exit(rc)\n")
+    # VmHWM, not getrusage's ru_maxrss: Linux carries the forking parent's peak (pytest with bpy and torch
+    # loaded) over exec into ru_maxrss, while VmHWM belongs to the new process's own memory.
+    code = ("import re, sys\nfrom deep4d_addon.cli import main\nrc = main(sys.argv[1:])\n"
+            "kb = int(re.search(r'VmHWM:\\s*(\\d+)', open('/proc/self/status').read()).group(1))\n"
+            "print('PEAK_MB', kb / 1024, file=sys.stderr)\nsys.exit(rc)\n")
     r = subprocess.run([sys.executable, "-c", code, "import", str(src), str(out)], capture_output=True, text=True,
                        cwd=ROOT, timeout=300)
     lines = r.stderr.strip().splitlines()
