@@ -277,6 +277,9 @@ def read_bvh(path) -> tuple[Skeleton, Motion, BvhInfo]:
         raise Deep4DError(f"{label} line {i + 1}: Frame Time {m.group(1)!r} is not a number") from None
     if not (np.isfinite(frame_time) and frame_time > 0.0):
         raise Deep4DError(f"{label} line {i + 1}: Frame Time must be positive, got {m.group(1)}")
+    if not np.isfinite(1.0 / frame_time):
+        raise Deep4DError(f"{label} line {i + 1}: Frame Time {m.group(1)} is too small (the frame rate would be "
+                          "infinite)")
     first_data = i + 1
 
     # --- MOTION rows

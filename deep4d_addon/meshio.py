@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import checks
 from .fileio import atomic_open
 from .errors import Deep4DError
 
@@ -266,11 +267,13 @@ def _resolve_indices(idx: np.ndarray, defined_before, total: int, sizes, lnos, p
     neg = idx < 0
     if neg.any():
         out = np.where(neg, idx + defined_before(), out)
-    bad = (out < 0) | (out >= total)
-    if skip is not None:
-        bad &= ~skip
-    if bad.any():
-        c = int(np.argmax(bad))
+    if skip is None:
+        c = checks.first_outside(out, total)
+    else:
+        kept = np.flatnonzero(~skip)
+        c = checks.first_outside(out[kept], total)
+        c = None if c is None else int(kept[c])
+    if c is not None:
         face = int(np.searchsorted(np.cumsum(sizes), c, side="right"))
         i = int(idx[c])
         if i == 0:
@@ -709,9 +712,8 @@ def read_ply(path) -> MeshData:
         k = int(np.argmax(sizes < 3))
         raise Deep4DError(f"{path_s}: face {k} has {int(sizes[k])} corner(s), needs at least 3")
     cv = flat.astype(np.int64)
-    bad = (cv < 0) | (cv >= len(verts))
-    if bad.any():
-        c = int(np.argmax(bad))
+    c = checks.first_outside(cv, len(verts))
+    if c is not None:
         k = int(np.searchsorted(np.cumsum(sizes), c, side="right"))
         raise Deep4DError(f"{path_s}: face {k} refers to vertex {int(cv[c])}, file has {len(verts)} "
                           f"(numbered from 0)")
@@ -778,8 +780,7 @@ def write_obj(path, vertices, faces, uv=None, *, mtl_texture=None) -> None:
         raise Deep4DError(f"{path}: vertices must be (V, 3), got {vertices.shape}")
     if faces.ndim != 2 or faces.shape[1] < 3:
         raise Deep4DError(f"{path}: faces must be (F, k>=3), got {faces.shape}")
-    if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
-        raise Deep4DError(f"{path}: faces refer to vertices outside 0..{len(vertices) - 1}")
+    checks.check_index_range(faces, len(vertices), f"{path}")
     parts = ["# written by Deep4D\n"]
     if mtl_texture is not None:
         mtl_path = path.with_suffix(".mtl")
