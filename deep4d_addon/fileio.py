@@ -12,6 +12,9 @@
 * :func:`check_output_folder` - the rule an output folder passes before anything is written: it does not
   overlap an input (links resolved, either direction), and ``--overwrite`` only replaces a Deep4D capture
   or model folder.
+* :func:`inside_folder` / :func:`manifest_member` - the rule for reading a folder's files: a manifest names
+  files inside its folder (no absolute path, no ``..``), and no file of the folder resolves, links followed,
+  outside it.
 
 Every OSError becomes a :class:`Deep4DError` that names the path.
 """
@@ -74,6 +77,12 @@ def _first_nonfinite(obj, where: str = ""):
     return None
 
 
+def first_nonfinite_field(data) -> str | None:
+    """The field (``"fps"``, ``"a.b[2]"``) of the first NaN or infinity in JSON-able ``data``, or None: what
+    :func:`write_json_atomic` would refuse, for a writer to check before it writes anything else."""
+    return _first_nonfinite(data)
+
+
 def write_json_atomic(path, data) -> None:
     """Write JSON to ``path`` through a temporary file and a rename; NaN or infinity is refused by field."""
     path = Path(path)
@@ -116,6 +125,37 @@ def save_npy_atomic(path, array) -> None:
     import numpy as np
     with atomic_open(path, "wb") as f:
         np.save(f, array)
+
+
+# -- files inside a folder ------------------------------------------------------------------------------
+
+def inside_folder(path, folder, kind: str, *, real_folder: str | None = None) -> Path:
+    """``path``, a file of ``folder``, refused where it resolves (links followed) outside the folder:
+    "<path>: a link to <target>, outside the <kind> folder; a <kind> folder holds its own files".
+
+    The folder itself may be reached through a link; ``real_folder`` is its resolved path, when known."""
+    real_folder = real_folder or os.path.realpath(folder)
+    real = os.path.realpath(path)
+    if real != real_folder and not real.startswith(real_folder.rstrip(os.sep) + os.sep):
+        raise Deep4DError(f"{path}: a link to {real}, outside the {kind} folder; a {kind} folder holds its own "
+                          "files")
+    return Path(path)
+
+
+def manifest_member(folder, name, *, manifest, field: str, kind: str, real_folder: str | None = None) -> Path:
+    """The file a manifest's entry ``name`` names inside ``folder``.  Refused: anything but a non-empty relative
+    name without ``..`` (on either kind of path syntax, so a folder made on one system reads the same on
+    another), and a file that resolves outside the folder (:func:`inside_folder`)."""
+    from pathlib import PurePosixPath, PureWindowsPath
+    ok = isinstance(name, str) and name.strip() != "" and "\0" not in name
+    if ok:
+        for pure in (PurePosixPath(name), PureWindowsPath(name)):
+            if pure.anchor or ".." in pure.parts:
+                ok = False
+    if not ok:
+        raise Deep4DError(f"{manifest}: field {field!r} is {name!r}; a manifest names files inside its folder "
+                          "(no absolute path, no '..')")
+    return inside_folder(Path(folder) / name, folder, kind, real_folder=real_folder)
 
 
 # -- output folders ------------------------------------------------------------------------------------
