@@ -2,9 +2,15 @@
 
     .venv/bin/python bench/bench_io.py
 
+    .venv/bin/python bench/bench_io.py --frames     (the frame reads alone, no Blender)
+
 Prints, per case, the engine's time, Blender's time and the ratio (engine / Blender; < 1 is faster).
 Uses the real crane OBJ from ../shared/data where present, else a generated mesh of the same size, and the
 real CMU 01_01.bvh (2,752 frames, 96 channels) against Blender's own BVH importer where present.
+
+First, the frame handler's read (one frame of a capture's vertices into a reused buffer, once per scene
+frame): ``Capture.vertices(name)[i]`` (ordinary reads, the file's size checked on every read) against the
+read-only memory map it replaced, per frame, the page cache warm for both.
 """
 from __future__ import annotations
 
@@ -34,10 +40,39 @@ def row(name, ours, theirs):
     print(f"{name:<38} {ours * 1e3:9.1f} ms {theirs * 1e3:11.1f} ms {ours / theirs:8.2f}")
 
 
+def frame_reads(tmp: Path) -> None:
+    from deep4d_addon.capture import FrameArray
+    print(f"{'case':<38} {'read':>12} {'memmap':>14} {'ratio':>8}")
+    rng = np.random.default_rng(2)
+    for V, T in ((10_000, 240), (100_000, 48)):
+        path = tmp / f"vertices_{V}.npy"
+        np.save(path, rng.normal(size=(T, V, 3)).astype(np.float32))
+        ours, theirs = FrameArray(path), np.load(path, mmap_mode="r")
+        out = np.empty((V, 3), np.float32)
+
+        def every_frame(arr):
+            def run():
+                for t in range(T):
+                    out[:] = arr[t]
+            return run
+        def every_frame_into():
+            for t in range(T):
+                ours.read_into(t, out)
+        a, b = best(every_frame(ours)) / T, best(every_frame(theirs)) / T
+        c = best(every_frame_into) / T
+        print(f"{f'frame read a[i], {V:,} vertices':<38} {a * 1e6:9.1f} us {b * 1e6:11.1f} us {a / b:8.2f}")
+        print(f"{f'frame read_into, {V:,} vertices':<38} {c * 1e6:9.1f} us {b * 1e6:11.1f} us {c / b:8.2f}")
+        ours.close()
+    print()
+
+
 def main():
+    tmp = Path(tempfile.mkdtemp())
+    frame_reads(tmp)
+    if "--frames" in sys.argv[1:]:
+        return
     import bpy
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    tmp = Path(tempfile.mkdtemp())
     print(f"{'case':<38} {'engine':>12} {'Blender':>14} {'ratio':>8}")
 
     crane = ROOT.parent / "shared" / "data" / "meshseq" / "vlasic_crane" / "mesh_0000.obj"

@@ -12,22 +12,37 @@ Layout (schema version 1; readers ignore keys they don't know, writers keep the 
       <sequence>/rotations.npy  optional (T, J, 4) float32 world joint rotations (w, x, y, z)
       <sequence>/textures/000000.png ...   one 8-bit RGB image per frame
 
-Arrays are opened memory-mapped and textures are read one at a time, so a paper-scale capture never has to
-fit in memory.  Writers build the folder under a temporary name beside the target and rename it into place
-when everything is written, so a failed import leaves nothing behind.
+Arrays are read a frame (or a run of frames) at a time with ordinary reads (:class:`FrameArray`) and
+textures one at a time, so a paper-scale capture never has to fit in memory.  No file is memory-mapped: a
+memory map of a file that shrinks under it (truncated, or a full disk while writing) kills the process with
+SIGBUS, unsaved Blender work with it.  Each read checks the file's size against its header instead and raises
+a Deep4DError naming the file ("changed on disk since the capture was opened").  Writers write the arrays with
+ordinary writes (:class:`SequenceWriter`), so a full disk is an error naming the file; they build the folder
+under a temporary name beside the target and rename it into place when everything is written, so a failed
+import leaves nothing behind.
+
+Every file of a capture is inside its folder: a file that resolves, links followed, outside it is refused
+(:func:`fileio.inside_folder`).  The writer runs the reader's own checks on what it is about to write
+(:func:`_check_meta`, :func:`check_topology`, the index and number rules of :mod:`deep4d_addon.checks`), so
+it never writes a capture the reader refuses.
 """
 from __future__ import annotations
 
+import io
+import json
+import math
 import os
 import re
-import shutil
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .fileio import (atomic_open, build_dir_beside, check_output_folder, merge_into, read_json,  # noqa: F401
-                     remove_tree, replace_folder, save_npy_atomic, write_json_atomic)
+from . import checks
+from .fileio import (atomic_open, build_dir_beside, check_output_folder, first_nonfinite_field,  # noqa: F401
+                     inside_folder, merge_into, read_json, remove_tree, replace_folder, save_npy_atomic,
+                     write_json_atomic)
 from .errors import Deep4DError
 
 FORMAT = "deep4d-capture"
@@ -58,6 +73,196 @@ class SequenceInfo:
         return {"name": self.name, "frames": int(self.frames)}
 
 
+def _reason(e: OSError) -> str:
+    return e.strerror or str(e) or type(e).__name__
+
+
+class FrameArray:
+    """A (T, ...) array in a ``.npy`` file, read with ordinary reads, a frame or a run of frames at a time.
+
+    It stands where a read-only memory map stood and answers what callers ask of one: ``a[i]`` (a new array
+    holding frame ``i``), ``a[i:j]`` and ``a[i:j:k]``, ``a[index_array]`` or ``a[bool_mask]`` (frames in that
+    order), a tuple ``a[frames, rest...]`` (the first index picks the frames, the rest applies to them),
+    ``len(a)``, ``a.shape``, ``a.dtype``, ``a.ndim``, iteration, and ``np.asarray(a)``, which reads every frame
+    (as do numpy functions given ``a`` itself).
+
+    The file is opened once and its header read and checked against its size.  Every read then checks the
+    file's size again: a file truncated (or grown) since it was opened raises a Deep4DError naming it, where a
+    memory map would have killed the process with SIGBUS.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        try:
+            f = open(path, "rb", buffering=0)
+        except OSError as e:
+            raise Deep4DError(f"{path}: unreadable ({_reason(e)})") from None
+        try:
+            try:
+                version = np.lib.format.read_magic(f)
+                if version == (1, 0):
+                    shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+                elif version == (2, 0):
+                    shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+                else:
+                    raise ValueError(f"unsupported .npy format version {version[0]}.{version[1]}")
+                offset = f.tell()
+                size = os.fstat(f.fileno()).st_size
+            except OSError as e:
+                raise Deep4DError(f"{path}: unreadable ({_reason(e)})") from None
+            except (ValueError, SyntaxError, EOFError) as e:
+                raise Deep4DError(f"{path}: unreadable ({e})") from None
+            if dtype.hasobject:
+                raise Deep4DError(f"{path}: holds Python objects, not numbers")
+            if not shape:
+                raise Deep4DError(f"{path}: holds a single value, not an array of frames")
+            if fortran and len(shape) > 1:
+                raise Deep4DError(f"{path}: stored in Fortran order; a capture's arrays are in C order")
+            self.shape = tuple(int(n) for n in shape)
+            self.dtype = dtype
+            self._offset = offset
+            self._frame_bytes = math.prod(self.shape[1:]) * dtype.itemsize
+            expected = offset + self.shape[0] * self._frame_bytes
+            if size != expected:
+                raise Deep4DError(f"{path}: {size:,} bytes, its header describes {expected:,} (shape {self.shape} "
+                                  f"{dtype}); the file is truncated or damaged")
+        except BaseException:
+            f.close()
+            raise
+        self._file = f
+        self._size = size
+        self._lock = threading.Lock()
+
+    # -- what an ndarray answers ------------------------------------------------------------------------
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def size(self) -> int:
+        return math.prod(self.shape)
+
+    @property
+    def nbytes(self) -> int:
+        return self.shape[0] * self._frame_bytes
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __repr__(self) -> str:
+        return f"FrameArray({str(self.path)!r}, shape={self.shape}, dtype={self.dtype})"
+
+    def __iter__(self):
+        for t in range(self.shape[0]):
+            yield self[t]
+
+    def __array__(self, dtype=None, copy=None):
+        out = self._run(0, self.shape[0])
+        return out if dtype is None else out.astype(dtype, copy=False)
+
+    def __getitem__(self, key):
+        if isinstance(key, tuple):
+            if not key:
+                return self[:]
+            first, rest = key[0], key[1:]
+            if first is Ellipsis or first is None:
+                return np.asarray(self)[key]
+            block = self[first]
+            if not rest:
+                return block
+            return block[rest] if _is_int(first) else block[(slice(None),) + rest]
+        T = self.shape[0]
+        if _is_int(key):
+            t = int(key)
+            if not -T <= t < T:
+                raise IndexError(f"index {t} is out of bounds for axis 0 with size {T}")
+            return self._run(t % T, 1)[0]
+        if isinstance(key, slice):
+            start, stop, step = key.indices(T)
+            if step == 1:
+                return self._run(start, max(stop - start, 0))
+            return self._frames(np.arange(start, stop, step))
+        if key is Ellipsis:
+            return self[:]
+        if key is None:
+            return np.asarray(self)[None]
+        idx = np.asarray(key)
+        if idx.dtype == bool:
+            if idx.shape != (T,):
+                raise IndexError(f"boolean index did not match axis 0 of size {T}")
+            return self._frames(np.flatnonzero(idx))
+        if idx.size == 0:
+            idx = idx.astype(np.int64)
+        if idx.dtype.kind not in "iu":
+            raise IndexError("only integers, slices, ellipsis and integer or boolean arrays are valid indices")
+        flat = idx.reshape(-1).astype(np.int64)
+        bad = (flat < -T) | (flat >= T)
+        if bad.any():
+            raise IndexError(f"index {int(flat[np.argmax(bad)])} is out of bounds for axis 0 with size {T}")
+        return self._frames(flat % max(T, 1)).reshape(idx.shape + self.shape[1:])
+
+    # -- reading --------------------------------------------------------------------------------------------
+    def read_into(self, t: int, out: np.ndarray) -> np.ndarray:
+        """Frame ``t`` read straight into ``out`` (C-contiguous, the frame's shape and dtype): no new array."""
+        if not (_is_int(t) and 0 <= int(t) < self.shape[0]):
+            raise IndexError(f"index {t} is out of bounds for axis 0 with size {self.shape[0]}")
+        if out.shape != self.shape[1:] or out.dtype != self.dtype or not out.flags.c_contiguous:
+            raise ValueError(f"read_into: out must be C-contiguous {self.shape[1:]} {self.dtype}")
+        self._read_into(int(t), out)
+        return out
+
+    def close(self) -> None:
+        self._file.close()
+
+    def _frames(self, indices: np.ndarray) -> np.ndarray:
+        """Frames ``indices`` (in range, in that order): one read per run of consecutive frames."""
+        out = np.empty((len(indices),) + self.shape[1:], dtype=self.dtype)
+        if len(indices):
+            breaks = np.flatnonzero(np.diff(indices) != 1) + 1
+            for a, b in zip(np.concatenate([[0], breaks]), np.concatenate([breaks, [len(indices)]])):
+                self._read_into(int(indices[a]), out[a:b])
+        return out
+
+    def _run(self, start: int, count: int) -> np.ndarray:
+        out = np.empty((count,) + self.shape[1:], dtype=self.dtype)
+        if count:
+            self._read_into(start, out)
+        return out
+
+    def _changed(self, now: int) -> Deep4DError:
+        return Deep4DError(f"{self.path}: changed on disk since the capture was opened ({self._size:,} bytes then, "
+                           f"{now:,} now); open the capture again")
+
+    def _read_into(self, start: int, out: np.ndarray) -> None:
+        view = memoryview(out.reshape(-1).view(np.uint8))
+        pos = self._offset + start * self._frame_bytes
+        with self._lock:
+            try:
+                fd = self._file.fileno()
+                now = os.fstat(fd).st_size
+                if now != self._size:
+                    raise self._changed(now)
+                done = 0
+                while done < len(view):
+                    if hasattr(os, "preadv"):
+                        n = os.preadv(fd, [view[done:]], pos + done)
+                    else:
+                        self._file.seek(pos + done)
+                        n = self._file.readinto(view[done:])
+                    if not n:                       # shorter since the check above
+                        raise self._changed(os.fstat(fd).st_size)
+                    done += n
+            except OSError as e:
+                raise Deep4DError(f"{self.path}: unreadable ({_reason(e)})") from None
+            except ValueError:                      # closed
+                raise Deep4DError(f"{self.path}: the capture was closed") from None
+
+
+def _is_int(key) -> bool:
+    return (isinstance(key, (int, np.integer)) and not isinstance(key, (bool, np.bool_))) or (
+        isinstance(key, np.ndarray) and key.ndim == 0 and key.dtype.kind in "iu")
+
+
 class Capture:
     """A capture folder opened for reading.  Use :meth:`open`."""
 
@@ -72,6 +277,7 @@ class Capture:
         self.texture_size = (int(meta["texture_size"][0]), int(meta["texture_size"][1]))
         self.sequences = [SequenceInfo(s["name"], int(s["frames"])) for s in meta["sequences"]]
         self._arrays: dict = {}
+        self._real_root = os.path.realpath(self.root)
 
     # -- opening ------------------------------------------------------------------------------------
     @classmethod
@@ -83,9 +289,11 @@ class Capture:
             raise Deep4DError(f"{root}: capture folder not found")
         if not meta_path.is_file():
             raise Deep4DError(f"{root}: not a Deep4D capture (no {CAPTURE_JSON})")
+        real_root = os.path.realpath(root)
+        inside_folder(meta_path, root, "capture", real_folder=real_root)
         meta = read_json(meta_path, what="Deep4D capture manifest")
         _check_meta(meta, meta_path)
-        faces, uv = read_topology(root / TOPOLOGY)
+        faces, uv = read_topology(inside_folder(root / TOPOLOGY, root, "capture", real_folder=real_root))
         cap = cls(root, meta, faces, uv)
         if check_arrays:
             cap.check_arrays()
@@ -128,29 +336,38 @@ class Capture:
         key = (name, kind)
         if key not in self._arrays:
             self.sequence(name)
-            path = self.root / name / f"{kind}.npy"
+            path = self._member(self.root / name / f"{kind}.npy")
             if not path.is_file():
                 if required:
                     raise Deep4DError(f"{path}: missing")
                 self._arrays[key] = None
             else:
-                try:
-                    self._arrays[key] = np.load(path, mmap_mode="r", allow_pickle=False)
-                except (OSError, ValueError) as e:
-                    raise Deep4DError(f"{path}: unreadable ({e})") from None
+                self._arrays[key] = FrameArray(path)
         return self._arrays[key]
 
-    def vertices(self, name: str) -> np.ndarray:
+    def _member(self, path: Path) -> Path:
+        """``path``, refused where it resolves (links followed) outside the capture folder."""
+        return inside_folder(path, self.root, "capture", real_folder=self._real_root)
+
+    def vertices(self, name: str) -> "FrameArray":
+        """(T, V, 3) float32, read a frame or a run of frames at a time (see :class:`FrameArray`)."""
         return self._load(name, "vertices")
 
-    def joints(self, name: str) -> np.ndarray:
+    def joints(self, name: str) -> "FrameArray":
         return self._load(name, "joints")
 
     def rotations(self, name: str):
         return self._load(name, "rotations", required=False)
 
+    def close(self) -> None:
+        """Close the array files (reading again opens them again)."""
+        for arr in self._arrays.values():
+            if arr is not None:
+                arr.close()
+        self._arrays.clear()
+
     def texture_path(self, name: str, frame: int) -> Path:
-        return self.root / name / TEXTURE_DIR / texture_name(frame)
+        return self._member(self.root / name / TEXTURE_DIR / texture_name(frame))
 
     def texture(self, name: str, frame: int) -> np.ndarray:
         """The frame's texture, uint8 (H, W, 3), row 0 at the top of the image."""
@@ -166,9 +383,6 @@ class Capture:
         """Shapes and dtypes of every sequence's arrays agree with each other and with the topology."""
         V = None
         J = self.num_joints
-        F = len(self.faces)
-        if F and int(self.faces.max()) < 0:
-            raise Deep4DError(f"{self.root / TOPOLOGY}: negative face index")
         for s in self.sequences:
             verts = self.vertices(s.name)
             joints = self.joints(s.name)
@@ -180,9 +394,8 @@ class Capture:
                 raise Deep4DError(f"{where / 'vertices.npy'}: {verts.shape[0]} frames, capture.json says {s.frames}")
             if V is None:
                 V = verts.shape[1]
-                if F and int(self.faces.max()) >= V:
-                    raise Deep4DError(f"{self.root / TOPOLOGY}: faces refer to vertex {int(self.faces.max())}, "
-                                      f"sequence {s.name!r} has {V} vertices")
+                checks.check_index_range(self.faces, V, f"{self.root / TOPOLOGY}")
+                _check_landmarks(self.meta, V, self.root / CAPTURE_JSON)
             elif verts.shape[1] != V:
                 raise Deep4DError(f"{where / 'vertices.npy'}: {verts.shape[1]} vertices, other sequences have {V}")
             if joints.shape != (s.frames, J, 3) or joints.dtype != np.float32:
@@ -255,7 +468,7 @@ class Capture:
 
 
 def first_nonfinite_frame(arr: np.ndarray, chunk: int = 256):
-    """Index of the first frame holding NaN/inf, or None; reads a memmap in chunks."""
+    """Index of the first frame holding NaN/inf, or None; reads ``arr`` (a :class:`FrameArray`) in chunks."""
     for start in range(0, arr.shape[0], chunk):
         block = np.asarray(arr[start:start + chunk])
         ok = np.isfinite(block).reshape(block.shape[0], -1).all(axis=1)
@@ -275,7 +488,20 @@ def _check_texture_pixels(pixels: np.ndarray, path, size) -> None:
                           f"{size[0]}x{size[1]}")
 
 
-def _check_meta(meta, path) -> None:
+def _check_landmarks(meta, num_vertices: int, path) -> None:
+    """A landmark capture's ``landmarks``: one vertex index per joint, each in 0..V-1."""
+    lm = meta.get("landmarks")
+    if not lm:
+        return
+    if (not isinstance(lm, list) or len(lm) != len(meta["joints"])
+            or not all(isinstance(i, int) and not isinstance(i, bool) for i in lm)):
+        raise Deep4DError(f"{path}: field 'landmarks' must list one vertex index per joint")
+    checks.check_index_range(np.asarray(lm), num_vertices, f"{path}", item="landmark")
+
+
+def _check_meta(meta, path, *, partial: bool = False) -> None:
+    """What the reader refuses in ``capture.json``; ``partial`` (a writer, before any sequence is added)
+    leaves out the sequences."""
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise Deep4DError(f"{path}: not a Deep4D capture (format is {meta.get('format') if isinstance(meta, dict) else None!r})")
     version = meta.get("version")
@@ -304,6 +530,8 @@ def _check_meta(meta, path) -> None:
             and (ts[0] > 0) == (ts[1] > 0)):
         raise Deep4DError(f"{path}: field 'texture_size' must be [width, height] ([0, 0] for a capture "
                           "without textures)")
+    if partial:
+        return
     seqs = meta["sequences"]
     if not isinstance(seqs, list) or not seqs:
         raise Deep4DError(f"{path}: field 'sequences' must be a non-empty list")
@@ -348,8 +576,107 @@ def check_topology(faces, uv, where) -> None:
 
 # -- writing --------------------------------------------------------------------------------------
 
+def _write_at(f, pos: int, data, shown) -> None:
+    """Write all of ``data`` at offset ``pos`` of the open file ``f`` with ordinary writes (``os.pwrite``,
+    else a seek and a write): a full disk is an OSError here, turned into a Deep4DError naming ``shown``."""
+    view = memoryview(data).cast("B")
+    try:
+        while len(view):
+            if hasattr(os, "pwrite"):
+                n = os.pwrite(f.fileno(), view, pos)
+            else:
+                f.seek(pos)
+                n = f.write(view)
+            if not n:
+                raise OSError(0, "nothing was written")
+            view = view[n:]
+            pos += n
+    except OSError as e:
+        raise Deep4DError(f"{shown}: cannot write ({_reason(e)})") from None
+
+
+def _create(path: Path, shown):
+    try:
+        return open(path, "xb", buffering=0)
+    except OSError as e:
+        raise Deep4DError(f"{shown}: cannot write ({_reason(e)})") from None
+
+
+def _close(f, shown) -> None:
+    try:
+        f.close()
+    except OSError as e:
+        raise Deep4DError(f"{shown}: cannot write ({_reason(e)})") from None
+
+
+def _write_file(path: Path, data: bytes, shown, *, fsync: bool = False) -> None:
+    """A new file of the folder being built, written whole (its folder is what is swapped in atomically)."""
+    f = _create(path, shown)
+    try:
+        _write_at(f, 0, data, shown)
+        if fsync:
+            try:
+                os.fsync(f.fileno())
+            except OSError as e:
+                raise Deep4DError(f"{shown}: cannot write ({_reason(e)})") from None
+    finally:
+        _close(f, shown)
+
+
+def _json_bytes(meta: dict) -> bytes:
+    """capture.json as :func:`fileio.write_json_atomic` writes it (NaN was refused before)."""
+    return (json.dumps(meta, indent=1, allow_nan=False) + "\n").encode("utf-8")
+
+
+class _ArrayFile:
+    """A (T, ...) float32 ``.npy`` file being written: its header first, then each frame at its offset, with
+    ordinary writes (no memory map, whose writes to a full disk end the process with SIGBUS)."""
+
+    def __init__(self, path: Path, shape, shown):
+        self.shape = tuple(int(n) for n in shape)
+        self.shown = shown
+        buf = io.BytesIO()
+        np.lib.format.write_array_header_1_0(buf, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
+                                                   "fortran_order": False, "shape": self.shape})
+        header = buf.getvalue()
+        self._offset = len(header)
+        self._frame_bytes = math.prod(self.shape[1:]) * 4
+        self._f = _create(path, shown)
+        _write_at(self._f, 0, header, shown)
+
+    def write(self, t: int, frame: np.ndarray) -> None:
+        data = np.ascontiguousarray(frame, dtype=np.float32).reshape(-1).view(np.uint8)
+        _write_at(self._f, self._offset + t * self._frame_bytes, data, self.shown)
+
+    def close(self) -> None:
+        if self._f is not None:
+            f, self._f = self._f, None
+            _close(f, self.shown)
+
+    def discard(self) -> None:
+        if self._f is not None:
+            f, self._f = self._f, None
+            try:
+                f.close()
+            except OSError:
+                pass
+
+
+def _float32_rows(values, where: str, what: str, item: str) -> np.ndarray:
+    """``values`` (rows of coordinates) as float32: real numbers only, every row finite and within float32."""
+    arr = checks.check_real_array(values, where, what)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = np.asarray(arr, dtype=np.float32)
+    if out.ndim >= 1 and out.size and not np.isfinite(out).all():
+        ok = np.isfinite(out).reshape(len(out), -1).all(axis=1)
+        k = int(np.argmin(ok))
+        src_ok = np.isfinite(np.asarray(arr[k], dtype=np.float64)).all()
+        raise Deep4DError(f"{where}: {item} {k} is {'too large for float32' if src_ok else 'NaN or infinite'}")
+    return out
+
+
 class SequenceWriter:
-    """Fills one sequence of a capture being written, frame by frame (memory-mapped)."""
+    """Fills one sequence of a capture being written, frame by frame (ordinary writes at each frame's offset)."""
 
     def __init__(self, writer: "CaptureWriter", name: str, num_frames: int, with_rotations: bool,
                  num_vertices: int | None):
@@ -357,18 +684,21 @@ class SequenceWriter:
         self.name = name
         self.frames = int(num_frames)
         self.dir = writer.build_dir / name
-        self.dir.mkdir()
-        if writer.texture_size != (0, 0):
-            (self.dir / TEXTURE_DIR).mkdir()
+        self.shown_dir = Path(writer.given) / name       # where the files end up, as messages name them
+        try:
+            self.dir.mkdir()
+            if writer.texture_size != (0, 0):
+                (self.dir / TEXTURE_DIR).mkdir()
+        except OSError as e:
+            raise Deep4DError(f"{self.shown_dir}: cannot write ({_reason(e)})") from None
         self._num_vertices = num_vertices
         self._verts = None
         J = len(writer.joints)
-        self._joints = np.lib.format.open_memmap(self.dir / "joints.npy", mode="w+", dtype=np.float32,
-                                                 shape=(self.frames, J, 3))
         self._rots = None
+        self._joints = _ArrayFile(self.dir / "joints.npy", (self.frames, J, 3), self.shown_dir / "joints.npy")
         if with_rotations:
-            self._rots = np.lib.format.open_memmap(self.dir / "rotations.npy", mode="w+", dtype=np.float32,
-                                                   shape=(self.frames, J, 4))
+            self._rots = _ArrayFile(self.dir / "rotations.npy", (self.frames, J, 4),
+                                    self.shown_dir / "rotations.npy")
         self._written = np.zeros(self.frames, dtype=bool)
 
     def _vertex_array(self, V: int):
@@ -376,8 +706,7 @@ class SequenceWriter:
             if self._num_vertices is not None and V != self._num_vertices:
                 raise Deep4DError(f"sequence {self.name!r}: {V} vertices, the capture's meshes have "
                                   f"{self._num_vertices}")
-            self._verts = np.lib.format.open_memmap(self.dir / "vertices.npy", mode="w+", dtype=np.float32,
-                                                    shape=(self.frames, V, 3))
+            self._verts = _ArrayFile(self.dir / "vertices.npy", (self.frames, V, 3), self.shown_dir / "vertices.npy")
         return self._verts
 
     def write_frame(self, t: int, *, vertices, joints, texture=None, texture_file=None, rotations=None,
@@ -387,30 +716,27 @@ class SequenceWriter:
         where = source or f"sequence {self.name!r} frame {t}"
         if not 0 <= t < self.frames:
             raise Deep4DError(f"{where}: frame {t} outside 0..{self.frames - 1}")
-        vertices = np.asarray(vertices, dtype=np.float32)
-        joints = np.asarray(joints, dtype=np.float32)
+        vertices = _float32_rows(vertices, where, "vertices", "vertex")
+        joints = _float32_rows(joints, where, "joints", "joint")
         if vertices.ndim != 2 or vertices.shape[1] != 3:
             raise Deep4DError(f"{where}: vertices have shape {vertices.shape}, expected (V, 3)")
         arr = self._vertex_array(vertices.shape[0])
         if vertices.shape[0] != arr.shape[1]:
             raise Deep4DError(f"{where}: {vertices.shape[0]} vertices, expected {arr.shape[1]}")
-        if not np.isfinite(vertices).all():
-            bad = int(np.argmin(np.isfinite(vertices).all(axis=1)))
-            raise Deep4DError(f"{where}: vertex {bad} is NaN or infinite")
         if joints.shape != self._joints.shape[1:]:
             raise Deep4DError(f"{where}: joints have shape {joints.shape}, expected {self._joints.shape[1:]}")
-        if not np.isfinite(joints).all():
-            raise Deep4DError(f"{where}: joint positions hold NaN or infinite values")
-        arr[t] = vertices
-        self._joints[t] = joints
         if self._rots is not None:
             if rotations is None:
                 raise Deep4DError(f"{where}: rotations missing")
-            rotations = np.asarray(rotations, dtype=np.float32)
-            if rotations.shape != self._rots.shape[1:] or not np.isfinite(rotations).all():
-                raise Deep4DError(f"{where}: rotations must be finite, shape {self._rots.shape[1:]}")
-            self._rots[t] = rotations
+            rotations = _float32_rows(rotations, where, "rotations", "joint rotation")
+            if rotations.shape != self._rots.shape[1:]:
+                raise Deep4DError(f"{where}: rotations have shape {rotations.shape}, expected {self._rots.shape[1:]}")
+        arr.write(t, vertices)
+        self._joints.write(t, joints)
+        if self._rots is not None:
+            self._rots.write(t, rotations)
         out = self.dir / TEXTURE_DIR / texture_name(t)
+        shown = self.shown_dir / TEXTURE_DIR / texture_name(t)
         size = self.writer.texture_size
         if size == (0, 0):
             if texture is not None or texture_file is not None:
@@ -418,10 +744,14 @@ class SequenceWriter:
         elif texture is not None:
             from . import imageio
             texture = np.asarray(texture)
-            _check_texture_pixels(texture, source or out, size)
-            imageio.write_png(out, np.ascontiguousarray(texture))
+            _check_texture_pixels(texture, source or shown, size)
+            _write_file(out, imageio.encode_png(np.ascontiguousarray(texture)), shown)
         elif texture_file is not None:
-            shutil.copyfile(texture_file, out)
+            try:
+                data = Path(texture_file).read_bytes()
+            except OSError as e:
+                raise Deep4DError(f"{texture_file}: unreadable ({_reason(e)})") from None
+            _write_file(out, data, shown)
         else:
             raise Deep4DError(f"{where}: no texture")
         self._written[t] = True
@@ -432,8 +762,25 @@ class SequenceWriter:
             raise Deep4DError(f"sequence {self.name!r}: frame {missing} was never written")
         for a in (self._verts, self._joints, self._rots):
             if a is not None:
-                a.flush()
-        self._verts = self._joints = self._rots = None
+                a.close()
+
+    def discard(self) -> None:
+        for a in (self._verts, self._joints, self._rots):
+            if a is not None:
+                a.discard()
+
+
+def _writable_faces(faces, where: str) -> np.ndarray:
+    """Triangles as int32, refused when they are not integers or an index is negative or beyond int32."""
+    arr = checks.check_real_array(faces, where, "faces", integer=True)
+    checks.check_index_range(arr, None, where)
+    checks.check_index_range(arr, 2 ** 31, where)
+    return np.ascontiguousarray(arr, dtype=np.int32)
+
+
+def _json_int(v):
+    """numpy integers as Python ints for capture.json; anything else as it is (for the reader's check)."""
+    return int(v) if isinstance(v, np.integer) else v
 
 
 class CaptureWriter:
@@ -445,6 +792,11 @@ class CaptureWriter:
     (source folder, skeleton file, texture folder, ...): on entering, :func:`fileio.check_output_folder`
     refuses an output that overlaps one of them, and an ``overwrite`` of anything but a Deep4D capture or
     model folder, before anything is written.
+
+    What it is given is checked when it is made, with the reader's checks (:func:`_check_meta` on the
+    capture.json it will write, :func:`check_topology`, the number and index rules of :mod:`checks`):
+    a writer never writes what :meth:`Capture.open` would refuse.  Messages name the files where they end
+    up (``CAPTURE_DIR/walk/vertices.npy``), not the temporary folder they are built in.
     """
 
     def __init__(self, out_dir, *, fps, joints, parents, faces, uv, texture_size, overwrite: bool = False,
@@ -452,21 +804,30 @@ class CaptureWriter:
         self.given = out_dir
         self.out_dir = Path(os.path.realpath(os.fspath(out_dir)))
         self.inputs = [p for p in inputs if p is not None]
-        self.fps = float(fps)
+        manifest = Path(out_dir) / CAPTURE_JSON
+        topology = f"{Path(out_dir) / TOPOLOGY}"
+        self.fps = checks.positive_number(fps, f"{manifest}: field 'fps'")
         self.joints = list(joints)
-        self.parents = [int(p) for p in parents]
-        self.faces = np.ascontiguousarray(faces, dtype=np.int32)
-        self.uv = np.ascontiguousarray(uv, dtype=np.float32)
-        self.texture_size = (int(texture_size[0]), int(texture_size[1]))
+        self.parents = [_json_int(p) for p in parents]
+        self.faces = _writable_faces(faces, topology)
+        self.uv = np.ascontiguousarray(checks.check_real_array(uv, topology, "uv"), dtype=np.float32)
+        self.texture_size = tuple(_json_int(v) for v in texture_size)
         self.extra = dict(extra or {})
         self.overwrite = overwrite
         self.append = append
         self.existing: Capture | None = None
         self.sequences: list[SequenceWriter] = []
         self.build_dir: Path | None = None
-        check_topology(self.faces, self.uv, "new capture")
-        if len(self.parents) != len(self.joints):
-            raise Deep4DError("new capture: 'parents' must list one index per joint")
+        check_topology(self.faces, self.uv, topology)
+        self._check_meta(self._meta(), partial=True)
+
+    def _check_meta(self, meta: dict, partial: bool = False) -> None:
+        """What the reader would refuse in the capture.json about to be written (NaN and infinity included)."""
+        manifest = Path(self.given) / CAPTURE_JSON
+        bad = first_nonfinite_field(meta)
+        if bad:
+            raise Deep4DError(f"{manifest}: field {bad!r} is not a finite number")
+        _check_meta(meta, manifest, partial=partial)
 
     # The folder where extra files (e.g. bvh/) go; it ends up inside the capture.
     @property
@@ -570,12 +931,16 @@ class CaptureWriter:
             if s._verts.shape[1] != V:
                 raise Deep4DError(f"sequence {s.name!r}: {s._verts.shape[1]} vertices, other sequences have {V}")
             s.close()
-        if int(self.faces.max()) >= V:
-            raise Deep4DError(f"faces refer to vertex {int(self.faces.max())}, the meshes have {V} vertices")
+        given = Path(self.given)
+        checks.check_index_range(self.faces, V, f"{given / TOPOLOGY}")
         meta = self._meta()
+        _check_landmarks(meta, V, given / CAPTURE_JSON)
+        self._check_meta(meta)
         if self.existing is None:
-            np.savez(self.build_dir / TOPOLOGY, faces=self.faces, uv=self.uv)
-            write_json_atomic(self.build_dir / CAPTURE_JSON, meta)
+            topology = io.BytesIO()
+            np.savez(topology, faces=self.faces, uv=self.uv)
+            _write_file(self.build_dir / TOPOLOGY, topology.getvalue(), given / TOPOLOGY)
+            _write_file(self.build_dir / CAPTURE_JSON, _json_bytes(meta), given / CAPTURE_JSON, fsync=True)
             replace_folder(self.build_dir, self.out_dir)
         else:
             # The new sequences and extra files (e.g. bvh/) move in; the capture.json naming them comes last.
@@ -586,7 +951,7 @@ class CaptureWriter:
 
     def _discard(self) -> None:
         for s in self.sequences:
-            s._verts = s._joints = s._rots = None
+            s.discard()
         if self.build_dir is not None:
             remove_tree(self.build_dir)
             self.build_dir = None

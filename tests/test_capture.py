@@ -47,7 +47,7 @@ def test_round_trip(tmp_path):
     np.testing.assert_array_equal(cap.vertices("run")[2], v)
     np.testing.assert_array_equal(cap.joints("walk")[2], j)
     np.testing.assert_array_equal(cap.texture("walk", 2), tex)
-    assert isinstance(cap.vertices("walk"), np.memmap)
+    assert isinstance(cap.vertices("walk"), capfmt.FrameArray)      # read a frame at a time, no memory map
     assert (path / "walk" / "textures" / "000003.png").is_file()
     cap.validate(decode_textures=True)
     assert not list(tmp_path.glob(".*")), "temporary folders left behind"
