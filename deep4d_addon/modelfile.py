@@ -47,18 +47,22 @@ position is the root joint's and the rotation is the heading (a rotation about Z
 the vector between the thigh joints where those are found by name, else from the twist about Z of the root
 joint's world rotation, else none.  For a landmark capture the root is the landmarks' centroid, with no
 rotation.
+
+The ``files`` entries name files inside the model folder only (no absolute path, no ``..``), and no file of
+the folder may resolve, links followed, outside it (:func:`fileio.manifest_member`).
 """
 from __future__ import annotations
 
 import hashlib
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 
-from . import quat
+from . import checks, quat
 from .errors import Deep4DError
-from .fileio import read_json
+from .fileio import inside_folder, manifest_member, read_json
 
 FORMAT = "deep4d-model"
 VERSION = 1
@@ -266,6 +270,7 @@ class ModelFolder:
         self.manifest = manifest
         self.files = {**DEFAULT_FILES, **manifest.get("files", {})}
         self._latents = None
+        self._real_path = os.path.realpath(self.path)
 
     @classmethod
     def open(cls, path) -> "ModelFolder":
@@ -276,9 +281,12 @@ class ModelFolder:
         if not mpath.is_file():
             hint = " (training was interrupted: run train --resume)" if (path / CHECKPOINT).is_file() else ""
             raise Deep4DError(f"{path}: not a Deep4D model (no {MODEL_JSON}){hint}")
+        inside_folder(mpath, path, "model")
         manifest = read_json(mpath, what="Deep4D model manifest")
         _check_manifest(manifest, mpath)
         folder = cls(path, manifest)
+        for key in folder.files:                 # every entry, used now or not, names a file inside the folder
+            folder.file(key)
         for key in ("encoder", "decoder", "latents") + (("appearance_decoder",) if folder.has_appearance else ()):
             p = folder.file(key)
             if not p.is_file():
@@ -288,7 +296,9 @@ class ModelFolder:
 
     # -- manifest fields ------------------------------------------------------------------------------
     def file(self, key: str) -> Path:
-        return self.path / self.files[key]
+        """The file of manifest entry ``files.<key>``, refused where it is not inside the model folder."""
+        return manifest_member(self.path, self.files[key], manifest=self.path / MODEL_JSON, field=f"files.{key}",
+                               kind="model", real_folder=self._real_path)
 
     @property
     def variant(self) -> str:
@@ -414,6 +424,9 @@ def _check_manifest(m, path) -> None:
         raise Deep4DError(f"{path}: field 'input' must describe the pose input (root, joints)")
     if not isinstance(m["split"], dict):
         raise Deep4DError(f"{path}: field 'split' must map sequences to train/val frame lists")
+    _check_split(m, path)
+    if not isinstance(m.get("files", {}), dict):
+        raise Deep4DError(f"{path}: field 'files' must map each part to a file name in the model folder")
     if "appearance" in m:
         a = m["appearance"]
         if not isinstance(a, dict) or not isinstance(a.get("texture_size"), int) or a["texture_size"] < 1:
@@ -423,6 +436,23 @@ def _check_manifest(m, path) -> None:
             raise Deep4DError(f"{path}: field 'appearance.lods' must list the levels of detail (sizes)")
         if "appearance_decoder" not in m.get("files", {}):
             raise Deep4DError(f"{path}: field 'files.appearance_decoder' missing")
+
+
+def _check_split(m, path) -> None:
+    """Each sequence's train and val lists hold frame indices inside the sequence (both sides checked)."""
+    frames = {s.get("name"): s.get("frames") for s in m["capture"]["sequences"] if isinstance(s, dict)} \
+        if isinstance(m["capture"]["sequences"], list) else {}
+    for name, sp in m["split"].items():
+        if not isinstance(sp, dict):
+            raise Deep4DError(f"{path}: field 'split.{name}' must hold 'train' and 'val' frame lists")
+        count = frames.get(name)
+        count = count if isinstance(count, int) and not isinstance(count, bool) else None
+        for key in ("train", "val"):
+            idx = sp.get(key, [])
+            if not isinstance(idx, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in idx):
+                raise Deep4DError(f"{path}: field 'split.{name}.{key}' must list frame indices")
+            checks.check_index_range(np.asarray(idx, dtype=object), count, f"{path}",
+                                     item=f"field 'split.{name}.{key}' entry", target="frame")
 
 
 def sequence_split(names_frames, seed: int = 0, val_fraction: float = 0.2) -> dict:
