@@ -2,7 +2,9 @@
 
 Commands print their result as JSON on stdout and progress on stderr (``--json-progress`` puts progress on
 stdout as JSON lines instead, for programs: the events of ``deep4d_addon/events.py``).  Bad input exits with
-status 2 and one line on stderr that says what is wrong and where; no traceback.
+status 2 and one line on stderr that says what is wrong and where; no traceback.  That includes a bad
+argument: a number flag is checked for type, range and finiteness as it is parsed (``--fps`` and ``--scale``
+positive and finite, ``--landmarks`` a whole number of at least 1; the rules of ``deep4d_addon/checks.py``).
 
 Every command runs inside one :class:`~deep4d_addon.cancel.CancelWatch`: SIGTERM, SIGINT or (with
 ``DEEP4D_CANCEL_ON_STDIN=1``) a ``cancel`` line on stdin or its end stop the work at its next progress point
@@ -16,12 +18,35 @@ import argparse
 import json
 import sys
 
-from . import __version__, events
+from . import __version__, checks, events
 from .cancel import Cancelled, CancelWatch
-from .errors import Deep4DError
+from .errors import Deep4DError, shown
 from .progress import ConsoleProgress, JsonProgress
 
 EXIT_BAD_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad argument is one line on stderr (status 2), like every other bad input."""
+
+    def error(self, message):
+        self.exit(EXIT_BAD_INPUT, f"error: {shown(message)} (see {self.prog} --help)\n")
+
+
+def positive_number(text: str) -> float:
+    """A flag's value: a positive finite number (``nan``, ``inf``, 0 and negatives are refused)."""
+    problem = checks.number_problem(text, positive=True, text=True)
+    if problem:
+        raise argparse.ArgumentTypeError(f"{problem}, got {text!r}")
+    return float(text)
+
+
+def at_least_one(text: str) -> int:
+    """A flag's value: a whole number of at least 1."""
+    problem = checks.number_problem(text, integer=True, minimum=1, text=True)
+    if problem:
+        raise argparse.ArgumentTypeError(f"{problem}, got {text!r}")
+    return int(text)
 
 
 def _progress(args):
@@ -76,7 +101,7 @@ def cmd_eval(args) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m deep4d_addon",
+    p = _Parser(prog="python -m deep4d_addon",
                                 description="Deep4D engine: import captures, make synthetic ones, inspect them, "
                                             "train and evaluate models.")
     p.add_argument("--version", action="version", version=f"deep4d {__version__}")
@@ -94,9 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     imp.add_argument("--overwrite", action="store_true", help="replace CAPTURE_DIR if it exists")
     imp.add_argument("--up", choices=("Y", "Z"), default="Y",
                      help="up axis of the source files (default Y, as OBJ/BVH usually are; converted to Z up)")
-    imp.add_argument("--scale", type=float, default=1.0, help="source units to metres (default 1)")
-    imp.add_argument("--fps", type=float, default=None, help="frame rate (default: the BVH's, else 30)")
-    imp.add_argument("--landmarks", type=int, default=32,
+    imp.add_argument("--scale", type=positive_number, default=1.0, help="source units to metres (default 1)")
+    imp.add_argument("--fps", type=positive_number, default=None, help="frame rate (default: the BVH's, else 30)")
+    imp.add_argument("--landmarks", type=at_least_one, default=32,
                      help="landmark vertices used as pose input when there is no skeleton (default 32)")
     imp.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     imp.set_defaults(func=cmd_import)

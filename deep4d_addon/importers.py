@@ -17,6 +17,7 @@ overlaps one (links resolved) is refused, and ``overwrite`` replaces only a Deep
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import re
 from dataclasses import dataclass
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from . import capture as capfmt
-from . import imageio, meshio, quat
+from . import checks, imageio, meshio, quat
 from .errors import Deep4DError
 
 MESH_EXTENSIONS = (".obj", ".ply")
@@ -45,13 +46,14 @@ def list_files(folder: Path, extensions) -> list[Path]:
 
 
 def convert_points(points: np.ndarray, up_axis: str, scale: float) -> np.ndarray:
-    """Source coordinates to Blender's Z-up metres."""
+    """Source coordinates to Blender's Z-up metres (``scale``: a positive finite number)."""
+    scale = checks.positive_number(scale, "scale")
     pts = np.asarray(points, dtype=np.float64)
     if up_axis.upper() == "Y":
         pts = quat.y_up_to_z_up(pts)
     elif up_axis.upper() != "Z":
         raise Deep4DError(f"up axis {up_axis!r}: use 'Y' or 'Z'")
-    return pts * float(scale)
+    return pts * scale
 
 
 def select_landmarks(vertices: np.ndarray, count: int = DEFAULT_LANDMARKS) -> np.ndarray:
@@ -60,9 +62,7 @@ def select_landmarks(vertices: np.ndarray, count: int = DEFAULT_LANDMARKS) -> np
     Starts from the vertex farthest from the centroid so the choice does not depend on vertex order.
     """
     v = np.asarray(vertices, dtype=np.float64)
-    count = int(min(count, len(v)))
-    if count < 1:
-        raise Deep4DError("landmarks: need at least one")
+    count = min(checks.whole_number(count, "landmarks"), len(v))
     first = int(np.argmax(np.linalg.norm(v - v.mean(axis=0), axis=1)))
     chosen = [first]
     dist = np.linalg.norm(v - v[first], axis=1)
@@ -99,10 +99,13 @@ def read_skeleton_file(path, *, up_axis: str = "Y", scale: float = 1.0) -> Skele
     """A skeleton from BVH (positions and rotations by forward kinematics) or a joints array.
 
     BVH files are read in their own units times ``scale`` (the same factor as the meshes, since both come
-    from one capture), converted from Y up like the meshes.  ``.npy`` holds (T, J, 3); ``.csv`` holds one
-    row per frame of x, y, z per joint, with an optional header row naming the columns ``<joint>.x`` ...
+    from one capture), converted from Y up like the meshes.  ``.npy`` holds (T, J, 3) real numbers; ``.csv``
+    (UTF-8, a byte order mark allowed) holds one row per frame of x, y, z per joint, with an optional header
+    row naming the columns ``<joint>.x`` ...  Every value must be finite; a message names the file, and the
+    frame and joint (``.npy``) or line and column (``.csv``) of the first that is not.
     """
     path = Path(path)
+    checks.positive_number(scale, "scale")
     if not path.is_file():
         raise Deep4DError(f"{path}: skeleton file not found")
     ext = path.suffix.lower()
@@ -120,8 +123,14 @@ def read_skeleton_file(path, *, up_axis: str = "Y", scale: float = 1.0) -> Skele
             arr = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as e:
             raise Deep4DError(f"{path}: unreadable ({e})") from None
-        if arr.ndim != 3 or arr.shape[2] != 3 or arr.shape[0] < 1:
-            raise Deep4DError(f"{path}: joints array has shape {arr.shape}, expected (frames, joints, 3)")
+        checks.check_real_array(arr, path, "joints")
+        if arr.ndim != 3 or arr.shape[2] != 3 or arr.shape[0] < 1 or arr.shape[1] < 1:
+            raise Deep4DError(f"{path}: joints array has shape {arr.shape}, expected (frames, joints, 3) with at "
+                              "least one frame and one joint")
+        ok = np.isfinite(arr).all(axis=2)
+        if not ok.all():
+            t, j = (int(i) for i in np.argwhere(~ok)[0])
+            raise Deep4DError(f"{path}: frame {t}, joint {j} is NaN or infinite")
         names = [f"joint_{j:02d}" for j in range(arr.shape[1])]
         pos = convert_points(arr, up_axis, scale)
         return SkeletonTrack(names, [-1] * len(names), pos, source=path)
@@ -140,38 +149,49 @@ def _scaled(skel, motion, scale):
 
 def _read_joints_csv(path: Path, up_axis: str, scale: float) -> SkeletonTrack:
     try:
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
-    except (OSError, UnicodeDecodeError) as e:
-        raise Deep4DError(f"{path}: unreadable ({e})") from None
+        text = path.read_bytes().decode("utf-8-sig")          # a byte order mark is not part of the first name
+    except OSError as e:
+        raise Deep4DError(f"{path}: unreadable ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise Deep4DError(f"{path}: not UTF-8 text (byte {e.start})") from None
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        rows = [(reader.line_num, r) for r in reader if r and any(c.strip() for c in r)]
+    except csv.Error as e:
+        raise Deep4DError(f"{path} line {reader.line_num}: unreadable CSV ({e})") from None
     if not rows:
         raise Deep4DError(f"{path}: empty joints file")
     header = None
     try:
-        float(rows[0][0])
+        float(rows[0][1][0])
     except ValueError:
         header, rows = rows[0], rows[1:]
     if not rows:
         raise Deep4DError(f"{path}: no frames after the header")
-    width = len(rows[0])
+    first_line, first = rows[0]
+    width = len(first)
     if width % 3:
-        raise Deep4DError(f"{path} line {2 if header else 1}: {width} columns; expected x, y, z per joint")
+        raise Deep4DError(f"{path} line {first_line}: {width} columns; expected x, y, z per joint")
+    if header is not None and len(header[1]) != width:
+        raise Deep4DError(f"{path} line {header[0]}: the header has {len(header[1])} columns, the frames have "
+                          f"{width}")
     data = np.empty((len(rows), width))
-    for i, r in enumerate(rows):
-        line = i + (2 if header else 1)
+    for i, (line, r) in enumerate(rows):
         if len(r) != width:
             raise Deep4DError(f"{path} line {line}: {len(r)} columns, expected {width}")
-        try:
-            data[i] = [float(c) for c in r]
-        except ValueError:
-            raise Deep4DError(f"{path} line {line}: not a number") from None
+        for k, c in enumerate(r):
+            try:
+                data[i, k] = float(c)
+            except ValueError:
+                raise Deep4DError(f"{path} line {line}: column {k + 1} is {c.strip()!r}, not a number") from None
+            if not np.isfinite(data[i, k]):
+                raise Deep4DError(f"{path} line {line}: column {k + 1} is {c.strip()!r}, not a finite number")
     J = width // 3
-    if header is not None and len(header) == width:
-        names = [re.sub(r"[._ ]?[xX]$", "", header[3 * j].strip()) or f"joint_{j:02d}" for j in range(J)]
-        if len(set(names)) != J:
-            names = [f"joint_{j:02d}" for j in range(J)]
-    else:
-        names = [f"joint_{j:02d}" for j in range(J)]
+    names = [f"joint_{j:02d}" for j in range(J)]
+    if header is not None:
+        named = [re.sub(r"[._ ]?[xX]$", "", header[1][3 * j].strip()) or f"joint_{j:02d}" for j in range(J)]
+        if len(set(named)) == J:
+            names = named
     pos = convert_points(data.reshape(len(rows), J, 3), up_axis, scale)
     return SkeletonTrack(names, [-1] * J, pos, source=path)
 
@@ -248,13 +268,14 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
     """
     progress = progress or (lambda *a: None)
     name = capfmt.check_sequence_name(name)
+    landmarks = checks.whole_number(landmarks, "landmarks")
     capfmt.CaptureWriter.check_target(capture_dir, inputs, overwrite=overwrite, append=append)
     n = len(frames) if count is None else int(count)
     if n < 1:
         raise Deep4DError(f"{source}: no frames")
     track = skeleton
     if track is not None and track.frames != n:
-        label = Path(track.source).name if track.source is not None else "skeleton"
+        label = track.source if track.source is not None else "skeleton"
         raise Deep4DError(f"{label}: {track.frames} skeleton frames, {source} has {n} mesh frames")
     existing = _existing_capture(capture_dir) if append else None
 
@@ -294,7 +315,7 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
         fps = track.fps
     if fps is None and existing is not None:
         fps = existing.fps
-    fps = float(fps if fps is not None else default_fps)
+    fps = checks.positive_number(fps if fps is not None else default_fps, "fps")
 
     meta = {}
     if existing is None:
@@ -413,7 +434,8 @@ def import_mesh_folder(source_dir, capture_dir, *, skeleton=None, texture_dir=No
     if not mesh_files:
         raise Deep4DError(f"{source_dir}: no mesh files (.obj or .ply)")
     name = capfmt.check_sequence_name(name or _default_name(source_dir))
-    convert_points(np.zeros((0, 3)), up_axis, scale)         # refuses an unknown up axis before any reading
+    convert_points(np.zeros((0, 3)), up_axis, scale)         # refuses an unknown up axis or a bad scale first
+    checks.whole_number(landmarks, "landmarks")
     track = read_skeleton_file(skeleton, up_axis=up_axis, scale=scale) if skeleton is not None else None
     tex_plan = _texture_dir_plan(mesh_files, texture_dir) if texture_dir is not None else None
 
