@@ -47,7 +47,7 @@ def frame_reads(tmp: Path) -> None:
     for V, T in ((10_000, 240), (100_000, 48)):
         path = tmp / f"vertices_{V}.npy"
         np.save(path, rng.normal(size=(T, V, 3)).astype(np.float32))
-        ours, theirs = FrameArray(path), np.load(path, mmap_mode="r")
+        ours, theirs = FrameArray(path), np.load(path, mmap_mode="r", allow_pickle=False)
         out = np.empty((V, 3), np.float32)
 
         def every_frame(arr):
