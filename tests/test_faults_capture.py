@@ -102,9 +102,15 @@ def run_cli_case(tmp: Path, args, expected: str):
 
 # -- item 4: full disks and files changed under a reader ---------------------------------------------------
 
+_REAL_PWRITE = getattr(os, "pwrite", None)
+
+
 def _fill_disk_after(monkeypatch, budget: int):
-    """``os.pwrite`` (what the capture writer writes through) raises ENOSPC once ``budget`` bytes are written."""
-    real = os.pwrite
+    """``os.pwrite`` (what the capture writer writes through) raises ENOSPC once ``budget`` more bytes are
+    written."""
+    if _REAL_PWRITE is None:
+        pytest.skip("no os.pwrite here (the writer seeks and writes instead)")
+    real = _REAL_PWRITE
     left = [budget]
 
     def pwrite(fd, data, offset):
@@ -125,8 +131,17 @@ def test_4_1_a_full_disk_is_an_error_naming_the_file_and_leaves_the_folder_clean
         importers.import_mesh_folder(src, saved, name="walk", overwrite=True)
     assert str(e.value) == f"{saved}/walk/vertices.npy: cannot write (No space left on device)"
     assert tree_digest(tmp_path) == before
+    # Appending: the sequence is built inside the capture (hidden); nothing of it may remain.
+    more = mesh_folder(tmp_path / "more", frames=40)
+    before = tree_digest(tmp_path)
+    _fill_disk_after(monkeypatch, 2000)
+    with pytest.raises(Deep4DError) as e:
+        importers.import_mesh_folder(more, saved, name="run", append=True)
+    assert str(e.value) == f"{saved}/run/vertices.npy: cannot write (No space left on device)"
+    assert tree_digest(tmp_path) == before
     # The command line, in the same process: status 2, one line, nothing changed.
     from deep4d_addon import cli as cli_module
+    _fill_disk_after(monkeypatch, 2000)
     assert cli_module.main(["import", str(src), str(tmp_path / "new"), "--name", "walk", "--json-progress"]) == 2
     assert capsys.readouterr().err == f"error: {tmp_path}/new/walk/vertices.npy: cannot write (No space left " \
                                       "on device)\n"
