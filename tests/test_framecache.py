@@ -65,3 +65,27 @@ def test_asking_for_the_frame_the_worker_is_decoding_waits_for_it():
     assert cache.get(3)[0] == 3, "the main thread decoded the frame again instead of waiting for the worker"
     assert main_calls == []
     cache.close()
+
+
+def test_two_workers_with_their_own_decoders_share_the_frames_wanted():
+    seen = [[], []]
+    both_busy = threading.Barrier(2, timeout=5)
+
+    def worker(i):
+        def decode(k):
+            if not seen[i]:
+                both_busy.wait()            # each worker's first frame: both run at once
+            seen[i].append((k, threading.get_ident()))
+            return np.full(10, k, np.float32)
+        return decode
+
+    cache = FrameCache(lambda k: np.full(10, -1, np.float32), worker_decode=[worker(0), worker(1)])
+    cache.prefetch(list(range(8)))
+    t0 = time.monotonic()
+    while not all(k in cache for k in range(8)):
+        assert time.monotonic() - t0 < 5, "prefetch did not finish"
+        time.sleep(0.01)
+    keys = [k for s in seen for k, _ in s]
+    assert sorted(keys) == list(range(8)), "every frame decoded once"
+    assert seen[0] and seen[1] and {t for _, t in seen[0]}.isdisjoint({t for _, t in seen[1]})
+    cache.close()
