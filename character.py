@@ -13,6 +13,19 @@ import numpy as np
 from .deep4d_addon.capture import Capture
 from .deep4d_addon.errors import Deep4DError
 
+# Baked model state on the character, as plain ID properties so a saved .blend describes itself:
+#   obj["deep4d_latents"][seq]        float32 array, T x latent_dim (row-major)
+#   obj["deep4d_root_position"][seq]  float32 array, T x 3
+#   obj["deep4d_root_rotation"][seq]  float32 array, T x 4 (w, x, y, z)
+#   obj["deep4d_latent_dim"]          int
+#   obj["deep4d_schema"]              int, the version of this layout (and of ``obj.deep4d``) it was saved with
+LATENTS, ROOT_POSITION, ROOT_ROTATION, LATENT_DIM = (
+    "deep4d_latents", "deep4d_root_position", "deep4d_root_rotation", "deep4d_latent_dim")
+SCHEMA = "deep4d_schema"
+# History of the character schema; each step says what :func:`migrate_character` changes to reach it.
+#   1  the first stamped version.  Characters saved before the stamp hold the same properties: nothing to change.
+SCHEMA_VERSION = 1
+
 
 def store_path(path: str) -> str:
     """A path as stored in the .blend: relative to the saved .blend where possible (``//…``)."""
@@ -110,6 +123,7 @@ def build_character(context, capture_dir: str, *, name: str | None = None) -> bp
         # A self-describing .blend for other tools: the capture's facts as plain ID properties too.
         obj["deep4d_joint_names"] = ",".join(cap.joint_names)
         obj["deep4d_fps"] = cap.fps
+        obj[SCHEMA] = SCHEMA_VERSION
         context.collection.objects.link(obj)
     except BaseException:
         for coll, block in reversed(made):
@@ -133,7 +147,7 @@ def bake_model(obj, model_dir: str) -> str:
     (and model) as they were.  Returns a one-line description of the model.
     """
     from .deep4d_addon import decoding, modelfile
-    from . import handlers
+    check_schema(obj)
     model = modelfile.ModelFolder.open(model_dir)
     decoding.ShapeDecoder(model)        # a missing or corrupted decoder fails here, not at the next frame
     if model.has_appearance:
@@ -155,14 +169,46 @@ def bake_model(obj, model_dir: str) -> str:
     if missing:
         raise Deep4DError(f"{model_dir}: no latents for sequence(s) {', '.join(missing)} of {obj.name}")
     dim = int(next(iter(baked.values()))[0].shape[1])
-    obj[handlers.LATENTS] = {n: b[0].ravel() for n, b in baked.items()}
-    obj[handlers.ROOT_POSITION] = {n: b[1].ravel() for n, b in baked.items()}
-    obj[handlers.ROOT_ROTATION] = {n: b[2].ravel() for n, b in baked.items()}
-    obj[handlers.LATENT_DIM] = dim
+    obj[LATENTS] = {n: b[0].ravel() for n, b in baked.items()}
+    obj[ROOT_POSITION] = {n: b[1].ravel() for n, b in baked.items()}
+    obj[ROOT_ROTATION] = {n: b[2].ravel() for n, b in baked.items()}
+    obj[LATENT_DIM] = dim
+    obj[SCHEMA] = SCHEMA_VERSION
     s.model_dir = store_path(model_dir)
     s.model_info = describe_model(model)
     s.bake_version += 1
     return s.model_info
+
+
+def schema_version(obj) -> int:
+    """The character schema a character was saved with (0: before the stamp)."""
+    v = obj.get(SCHEMA, 0)
+    return v if isinstance(v, int) and not isinstance(v, bool) else -1
+
+
+def check_schema(obj) -> None:
+    """Deep4DError when the character was saved by a newer Deep4D than this one (its data may mean more)."""
+    v = schema_version(obj)
+    if v > SCHEMA_VERSION:
+        raise Deep4DError(f"{obj.name} was saved by a newer Deep4D (character schema {v}, this one reads up to "
+                          f"{SCHEMA_VERSION}); update the add-on")
+    if v < 0:
+        raise Deep4DError(f"{obj.name}: {SCHEMA} is {obj.get(SCHEMA)!r}, expected a whole number")
+
+
+def migrate_character(obj) -> bool:
+    """Bring a character saved by an older Deep4D up to :data:`SCHEMA_VERSION`; True when it changed.
+
+    Runs from the ``load_post`` handler on every character of the opened file.  Each schema step, when one
+    comes, goes here as ``if v < N: <change>; v = N``.  Today the only step stamps the version.  Characters
+    of a newer schema and linked (read-only) ones are left as they are.
+    """
+    v = schema_version(obj)
+    if v < 0 or v >= SCHEMA_VERSION or obj.library is not None:
+        return False
+    # v == 0 -> 1: the unstamped layout is schema 1's; nothing to change but the stamp.
+    obj[SCHEMA] = SCHEMA_VERSION
+    return True
 
 
 def describe_model(model) -> str:

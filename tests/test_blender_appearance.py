@@ -86,8 +86,9 @@ def test_playing_forward_decodes_the_next_frames_ahead(character):
     obj, scene = character, bpy.context.scene
     for f in (1, 2, 3):
         scene.frame_set(f)
-    cache = handlers.player_for(obj).tex_cache
-    want = [("walk", k) for k in range(3, 3 + handlers.PREFETCH)]
+    source = handlers.player_for(obj).source
+    cache = source.texture_cache
+    want = [("walk", k) for k in range(3, 3 + source.prefetch)]
     for _ in range(200):                    # the worker finishes within moments
         if all(key in cache for key in want):
             break
