@@ -18,7 +18,9 @@ lazily evaluated paths cannot look faster than they are):
     loaded by Blender (``images.load`` + reading its pixels: what an image sequence on the material costs per
     frame; in background mode an image sequence is otherwise never loaded).  The latter is the baseline.
 Prints frames per second (the median of ``--repeats`` passes, with the slowest and fastest), ms per frame
-and the ratio to the baseline.
+and the ratio to the baseline, then the two targets as ratios of frame times: the handler's shape-only frame
+to the Mesh Cache modifier's (target at most 2x) and its full frame at the demo's texture size to Mesh Cache +
+PNG sequence (target at most 1x).
 """
 from __future__ import annotations
 
@@ -160,14 +162,17 @@ def main(argv=None):
     bpy.ops.deep4d.play_sequence(sequence=seq.name, frame_start=1)
     image = obj.deep4d.texture
     obj.deep4d.texture = None
-    rows.append(("handler: shape decode + foreach_set + root", timed_frames(scene, obj, n, 1)))
+    shape_only = timed_frames(scene, obj, n, 1)
+    rows.append(("handler: shape decode + foreach_set + root", shape_only))
     obj.deep4d.texture = image
+    full = None
     if S:
-        rows.append((f"handler: full frame, shape + {S}² texture", timed_frames(scene, obj, n, 1)))
-        prefetch, handlers.PREFETCH = handlers.PREFETCH, 0
-        handlers.player_for(obj).close_textures()
+        full = timed_frames(scene, obj, n, 1)
+        rows.append((f"handler: full frame, shape + {S}² texture", full))
+        source = handlers.player_for(obj).source
+        prefetch, source.prefetch = source.prefetch, 0
         rows.append((f"handler: full frame {S}², no decode-ahead", timed_frames(scene, obj, n, 1)))
-        handlers.PREFETCH = prefetch
+        source.prefetch = prefetch
         final_render = handlers.final_render
         handlers.final_render = lambda: False          # the viewport's setting, as in the interface
         for size in (128, 64):
@@ -194,7 +199,8 @@ def main(argv=None):
     mod.cache_format = 'PC2'
     mod.filepath = str(pc2)
     mod.frame_start = 1
-    rows.append(("Blender: Mesh Cache modifier on PC2", timed_frames(scene, obj, n, 1)))
+    mesh_cache = timed_frames(scene, obj, n, 1)
+    rows.append(("Blender: Mesh Cache modifier on PC2", mesh_cache))
     baseline = None
     if cap.has_textures:
         w, h = cap.texture_size
@@ -202,6 +208,7 @@ def main(argv=None):
         load = png_sequence_load(paths, np.empty(w * h * 4, np.float32))
         baseline = timed_frames(scene, obj, n, 1, after=lambda k: load(k))
         rows.append((f"Blender: Mesh Cache + {w}² PNG sequence (baseline)", baseline))
+    with_png = baseline
     baseline = (baseline or rows[-1][1])[0]
 
     V = model.num_vertices
@@ -210,6 +217,11 @@ def main(argv=None):
     print(f"{'case':<52} {'frames/s':>10} {'(range)':>13} {'ms/frame':>9} {'vs baseline':>12}")
     for name, (fps, lo, hi) in rows:
         print(f"{name:<52} {fps:10.0f} {f'({lo:.0f}-{hi:.0f})':>13} {1000 / fps:9.2f} {fps / baseline:12.2f}")
+    # Targets, as ratios of median frame times (lower is better).
+    print(f"shape only: handler / Mesh Cache {mesh_cache[0] / shape_only[0]:.2f}x (target <= 2x)")
+    if full is not None and with_png is not None:
+        print(f"full frame {S}²: handler / (Mesh Cache + PNG sequence) {with_png[0] / full[0]:.2f}x "
+              "(target <= 1x)")
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
 
