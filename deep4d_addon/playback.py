@@ -4,22 +4,22 @@ A :class:`FrameSource` answers, for a scene frame and subframe, a :class:`Frame`
 (a hashable key), which one the next scene frame shows (for the point velocity and decode-ahead) and the
 root transform (4x4, interpolated at subframes).  It writes a frame's vertices into a caller's buffer
 (:meth:`FrameSource.shape`) and gives its texture at a level of detail (:meth:`FrameSource.texture`) through a
-bounded :class:`~deep4d_addon.framecache.FrameCache` that decodes the next frames ahead on a worker thread
-while playback goes forward (the worker gets plain arrays only).  The frame handler only copies the arrays
+bounded :class:`~deep4d_addon.framecache.FrameCache` that decodes the next frames ahead on worker threads
+while playback goes forward (the workers get plain arrays only).  The frame handler only copies the arrays
 into Blender data::
 
     decoders = ModelDecoders.open(model_folder)             # opened once, shared by every track of the model
     track = LatentTrack(mu, root_position, root_rotation, decoders, name="walk", timing=Timing(start=1))
-    frame = track.at(scene_frame, subframe)                 # Frame(key, next, matrix, forward)
+    frame = track.at(scene_frame, subframe)                 # Frame(frame, key, next, matrix, ahead)
     motion = MotionBuffers(track.num_vertices)
-    motion.load(track, frame, fps)                          # motion.co, motion.velocity: (V, 3) float32
+    motion.load(track, frame, fps)                          # motion.co_flat, motion.velocity_flat: float32
     pixels = track.texture(frame.key, pick_lod(track.lods, '512'))   # (s, s, 4) float32, rows bottom-up
 
 Two sources play what a capture holds: :class:`CapturedSequence` (the captured meshes and PNG textures, root
 at the origin) and a :class:`LatentTrack` made from a sequence's baked latents (:func:`baked_tracks` checks
 the arrays read from the character's ID properties).  Any other per-frame latent track (a motion-graph
 performance, a mocap drive through the pose encoder) is a :class:`LatentTrack` built from its own arrays and
-plays through the same handler.  :class:`Timing` is the one place that maps scene frames to source frames
+plays through the same handler; a source of another kind subclasses :class:`FrameSource`.  :class:`Timing` is the one place that maps scene frames to source frames
 (start frame; hold, repeat or bounce outside the source's range).
 """
 from __future__ import annotations
