@@ -12,7 +12,7 @@ from deep4d_addon import quat
 from deep4d_addon.appearance import to_blender_pixels
 from deep4d_addon.capture import Capture
 from deep4d_addon.errors import Deep4DError
-from deep4d_addon.playback import (BOUNCE, HOLD, REPEAT, CapturedSequence, LatentTrack, ModelDecoders,
+from deep4d_addon.playback import (BOUNCE, REPEAT, CapturedSequence, LatentTrack, ModelDecoders,
                                    MotionBuffers, Timing, baked_tracks, decoded_sequence, pick_lod,
                                    root_matrices)
 
