@@ -484,7 +484,11 @@ class CapturedSequence(FrameSource):
         self.textures = CapturedTextures(capture, sequence) if capture.has_textures else None
 
     def shape(self, key, out: np.ndarray) -> None:
-        out[...] = self.vertices[key[1]]
+        read_into = getattr(self.vertices, "read_into", None)     # a capture's FrameArray: no new array
+        if read_into is not None and out.dtype == np.float32 and out.flags.c_contiguous:
+            read_into(key[1], out)
+        else:
+            out[...] = self.vertices[key[1]]
 
 
 # -- baked latents ---------------------------------------------------------------------------------------
