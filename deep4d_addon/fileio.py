@@ -11,9 +11,11 @@
   :func:`merge_into` moves a built folder's contents into an existing one (appending to a capture).
 * :func:`check_output_folder` - the rule an output folder passes before anything is written: it does not
   overlap an input (links resolved, either direction), and ``--overwrite`` only replaces a Deep4D capture
-  or model folder.
+  or model folder, recognised by its manifest (:data:`DEEP4D_MANIFESTS`) and nothing else.
+* :func:`check_writable` - a folder can take new files (checked before a long job, not after it).
 
-Every OSError becomes a :class:`Deep4DError` that names the path.
+Every OSError becomes a :class:`Deep4DError` that names the path; a failed write raises :class:`WriteError`
+(a Deep4DError that also carries the path and the reason, for a caller to name what it was writing).
 """
 from __future__ import annotations
 
@@ -30,6 +32,18 @@ from .errors import Deep4DError
 
 def _reason(e: OSError) -> str:
     return e.strerror or str(e) or type(e).__name__
+
+
+class WriteError(Deep4DError):
+    """A write that failed (disk full, read-only, no permission, ...): ``path`` and ``reason`` as well."""
+
+    def __init__(self, message: str, path=None, reason: str = ""):
+        super().__init__(message)
+        self.path, self.reason = path, reason
+
+
+def _write_error(path, e: OSError, what: str = "cannot write") -> WriteError:
+    return WriteError(f"{path}: {what} ({_reason(e)})", path, _reason(e))
 
 
 @contextlib.contextmanager
@@ -53,7 +67,7 @@ def atomic_open(path, mode: str = "wb", *, fsync: bool = False, **kwargs):
         with contextlib.suppress(OSError):
             tmp.unlink()
         if isinstance(e, OSError):
-            raise Deep4DError(f"{path}: cannot write ({_reason(e)})") from None
+            raise _write_error(path, e) from None
         raise
 
 
@@ -74,6 +88,9 @@ def _first_nonfinite(obj, where: str = ""):
     return None
 
 
+first_nonfinite = _first_nonfinite      # the JSON path of the first NaN/infinity in a JSON-like object
+
+
 def write_json_atomic(path, data) -> None:
     """Write JSON to ``path`` through a temporary file and a rename; NaN or infinity is refused by field."""
     path = Path(path)
@@ -91,7 +108,8 @@ def _refuse_constant(name):
 
 def read_json(path, *, what: str = "JSON file") -> dict:
     """The object in a JSON manifest.  Missing, unreadable, non-UTF-8, malformed, not an object or holding
-    NaN/Infinity: a Deep4DError naming the file and the reason (``what`` says what the file should be)."""
+    NaN/Infinity (written as such, or a number too large for a float, such as 1e999): a Deep4DError naming
+    the file and the reason (``what`` says what the file should be)."""
     path = Path(path)
     if not path.is_file():
         raise Deep4DError(f"{path}: missing ({what})")
@@ -109,6 +127,9 @@ def read_json(path, *, what: str = "JSON file") -> dict:
         raise Deep4DError(f"{path}: unreadable JSON ({e})") from None
     if not isinstance(data, dict):
         raise Deep4DError(f"{path}: not a {what} (the JSON is a {type(data).__name__}, not an object)")
+    bad = _first_nonfinite(data)
+    if bad:
+        raise Deep4DError(f"{path}: field {bad!r} is not a finite number")
     return data
 
 
@@ -120,12 +141,17 @@ def save_npy_atomic(path, array) -> None:
 
 # -- output folders ------------------------------------------------------------------------------------
 
-# The manifests that make a folder recognisably Deep4D's (capture.FORMAT and modelfile.FORMAT).
-DEEP4D_MANIFESTS = {"capture.json": "deep4d-capture", "model.json": "deep4d-model"}
+# The manifests that make a folder recognisably Deep4D's (capture.FORMAT, modelfile.FORMAT and
+# modelfile.TRAINING_FORMAT: a model folder whose first training has not finished yet).  Nothing else does:
+# a folder holding a file named like a checkpoint is not a model folder.
+DEEP4D_MANIFESTS = {"capture.json": "deep4d-capture", "model.json": "deep4d-model",
+                    "training.json": "deep4d-training"}
+FOLDER_NOUNS = {"deep4d-capture": "capture", "deep4d-model": "model", "deep4d-training": "model"}
 
 
 def deep4d_folder_kind(path) -> str | None:
-    """``"deep4d-capture"`` or ``"deep4d-model"`` where ``path`` holds a readable manifest of that format."""
+    """The format of the first readable manifest ``path`` holds (``"deep4d-capture"``, ``"deep4d-model"`` or
+    ``"deep4d-training"``), else None."""
     for name, fmt in DEEP4D_MANIFESTS.items():
         manifest = Path(path) / name
         if manifest.is_file():
@@ -141,7 +167,8 @@ def _inside(path: Path, folder: Path) -> bool:
     return path != folder and folder in path.parents
 
 
-def check_output_folder(target, inputs=(), *, overwrite: bool = False, adding: bool = False) -> Path:
+def check_output_folder(target, inputs=(), *, overwrite: bool = False, adding: bool = False,
+                        kinds=None) -> Path:
     """The rule every writer of an output folder follows before it touches anything; returns the folder's
     real path (links and ``..`` resolved), which is where the writer then builds and swaps.
 
@@ -150,6 +177,8 @@ def check_output_folder(target, inputs=(), *, overwrite: bool = False, adding: b
     2. Unless ``adding`` (appending into an existing capture): an existing folder must be empty, or
        ``overwrite`` is given and it is recognisably a Deep4D capture or model folder (see
        :func:`deep4d_folder_kind`).  A folder of anyone else's files is never replaced.
+       ``kinds`` (formats, e.g. ``{"deep4d-model", "deep4d-training"}`` for a model writer) narrows what may be
+       replaced; the default is any Deep4D folder.
     """
     real = Path(os.path.realpath(os.fspath(target)))
     for given in inputs:
@@ -174,10 +203,40 @@ def check_output_folder(target, inputs=(), *, overwrite: bool = False, adding: b
         return real
     if not overwrite:
         raise Deep4DError(f"{target}: already exists (choose another folder, append to a capture, or overwrite)")
-    if deep4d_folder_kind(real) is None:
-        raise Deep4DError(f"{target}: not a Deep4D capture or model folder; --overwrite only replaces those "
-                          "(move its files away or choose another folder)")
+    kind = deep4d_folder_kind(real)
+    if kinds is None:
+        if kind is None:
+            raise Deep4DError(f"{target}: not a Deep4D capture or model folder; --overwrite only replaces those "
+                              "(move its files away or choose another folder)")
+        return real
+    wanted = sorted({FOLDER_NOUNS[k] for k in kinds})
+    noun = " or ".join(wanted)
+    manifests = " or ".join(n for n, f in DEEP4D_MANIFESTS.items() if f in kinds)
+    if kind is None:
+        raise Deep4DError(f"{target}: not a Deep4D {noun} folder (no {manifests}); it would be replaced (move its "
+                          "files away or choose another folder)")
+    if kind not in kinds:
+        raise Deep4DError(f"{target}: a Deep4D {FOLDER_NOUNS[kind]} folder, not a {noun} folder; it would be "
+                          "replaced (choose another folder)")
     return real
+
+
+def check_writable(folder) -> None:
+    """``folder`` (which exists) takes a new file: one is created and removed again, or a WriteError names
+    the folder and the reason (read-only file system, no permission, not a folder, ...)."""
+    probe = Path(folder) / f".deep4d-write-check-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        fd = os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+    except OSError as e:
+        raise _write_error(folder, e) from None
+    try:
+        os.write(fd, b"deep4d")
+    except OSError as e:
+        raise _write_error(folder, e) from None
+    finally:
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            os.unlink(probe)
 
 
 def build_dir_beside(target, tag: str = "build") -> Path:
@@ -188,7 +247,7 @@ def build_dir_beside(target, tag: str = "build") -> Path:
         build = target.parent / f".{target.name}.{tag}-{uuid.uuid4().hex[:8]}"
         build.mkdir()
     except OSError as e:
-        raise Deep4DError(f"{target.parent}: cannot write ({_reason(e)})") from None
+        raise _write_error(target.parent, e) from None
     return build
 
 
@@ -209,7 +268,7 @@ def replace_folder(build, target) -> None:
         else:
             os.rename(build, target)
     except OSError as e:
-        raise Deep4DError(f"{target}: cannot replace the folder ({_reason(e)})") from None
+        raise _write_error(target, e, "cannot replace the folder") from None
 
 
 def merge_into(build, target) -> None:
@@ -225,7 +284,7 @@ def merge_into(build, target) -> None:
                 os.replace(item, dst)
         build.rmdir()
     except OSError as e:
-        raise Deep4DError(f"{target}: cannot move the new files in ({_reason(e)})") from None
+        raise _write_error(target, e, "cannot move the new files in") from None
 
 
 def remove_tree(path) -> None:

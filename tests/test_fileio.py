@@ -87,7 +87,8 @@ def test_merge_into_moves_new_folders_whole_merges_existing_ones_and_removes_the
 def test_the_manifests_fileio_recognises_are_the_capture_and_model_formats(tmp_path):
     from deep4d_addon import capture, modelfile
     from deep4d_addon.fileio import DEEP4D_MANIFESTS, deep4d_folder_kind
-    assert DEEP4D_MANIFESTS == {capture.CAPTURE_JSON: capture.FORMAT, modelfile.MODEL_JSON: modelfile.FORMAT}
+    assert DEEP4D_MANIFESTS == {capture.CAPTURE_JSON: capture.FORMAT, modelfile.MODEL_JSON: modelfile.FORMAT,
+                                modelfile.TRAINING_JSON: modelfile.TRAINING_FORMAT}
     (tmp_path / "model.json").write_text('{"format": "deep4d-model"}')
     assert deep4d_folder_kind(tmp_path) == "deep4d-model"
     (tmp_path / "model.json").write_text('{"format": "deep4d-model"')       # unreadable: not recognised
