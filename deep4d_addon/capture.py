@@ -18,6 +18,7 @@ when everything is written, so a failed import leaves nothing behind.
 """
 from __future__ import annotations
 
+import math
 import os
 import re
 import shutil
@@ -287,8 +288,8 @@ def _check_meta(meta, path) -> None:
     for key in ("fps", "joints", "parents", "texture_size", "sequences"):
         if key not in meta:
             raise Deep4DError(f"{path}: field {key!r} missing")
-    if not isinstance(meta["fps"], (int, float)) or not meta["fps"] > 0:
-        raise Deep4DError(f"{path}: field 'fps' must be a positive number")
+    if not isinstance(meta["fps"], (int, float)) or not math.isfinite(meta["fps"]) or not meta["fps"] > 0:
+        raise Deep4DError(f"{path}: field 'fps' must be a finite positive number")
     if meta.get("units", "m") != "m":
         raise Deep4DError(f"{path}: field 'units' is {meta.get('units')!r}; only 'm' is supported")
     joints, parents = meta["joints"], meta["parents"]
