@@ -8,8 +8,9 @@ Layout (schema version 1; readers ignore keys they don't know)::
       model.json          manifest: {"format": "deep4d-model", "version": 1, "deep4d": "0.1.0", "torch": "2.13.0",
                            "kind": "pose2shape", "variant": "deep4d+" | "paper",
                            "capture": {"path", "checksum" (sha256 of the capture's files), "topology" (sha256 of
-                                       the faces), "vertices", "faces", "joints", "joint_names", "landmarks",
-                                       "fps", "sequences": [{"name", "frames"}]},
+                                       the faces), "vertices", "faces", "joints", "joint_names", "parents",
+                                       "landmarks", "fps", "sequences": [{"name", "frames", "digest" (sha256
+                                       of the sequence's arrays, see sequence_digests)}]},
                            "latent_dim": 128, "input": {pose input spec and normalisation, see PoseInput},
                            "training": {preset, epochs, batch, lr, kl_weight, device, seconds, ...},
                            "metrics": {"train_rmse", "val_rmse", "best_epoch", ...} (metres),
@@ -40,6 +41,10 @@ Layout (schema version 1; readers ignore keys they don't know)::
                           clipped to [0, 1], alpha 1
       appearance.pt       its torch weights
       appearance_checkpoint.pt  only while an appearance training is unfinished (``train --resume``)
+
+An unfinished folder (a first training cancelled or interrupted before it wrote its model) holds
+``training.json`` ({"format": "deep4d-training", "version": 1, ...}) instead of model.json, beside
+checkpoint.pt: what marks it as a Deep4D folder that ``train --resume`` continues and ``train`` may replace.
 
 Root frame: the decoder outputs vertices in the root frame of the frame; world vertices are
 ``R(root_rotation) @ v + root_position`` (:func:`deep4d_addon.decoding.to_world`).  For a skeleton the root
@@ -74,6 +79,11 @@ APPEARANCE_ONNX = "appearance_decoder.onnx"
 APPEARANCE_WEIGHTS = "appearance.pt"
 APPEARANCE_CHECKPOINT = "appearance_checkpoint.pt"
 APPEARANCE_FILES = {"appearance_decoder": APPEARANCE_ONNX, "appearance_weights": APPEARANCE_WEIGHTS}
+# An unfinished model folder (a first training cancelled or interrupted before its model was written) holds
+# this manifest instead of model.json: it marks the folder as Deep4D's, so ``train --resume`` may continue in it
+# and a later training may replace it.  A finished training replaces the whole folder, manifest included.
+TRAINING_JSON = "training.json"
+TRAINING_FORMAT = "deep4d-training"
 
 
 # -- capture identity ----------------------------------------------------------------------------------
@@ -102,6 +112,21 @@ def capture_checksum(capture) -> str:
                 h.update(s.name.encode())
                 _hash_file(h, p)
     return h.hexdigest()
+
+
+def sequence_digests(capture) -> dict:
+    """{sequence: sha256 over its vertices/joints/rotations files}: which sequences of a capture are the ones
+    a model was trained on (model.json: ``capture.sequences[i].digest``) when the capture as a whole changed."""
+    root = Path(capture.root)
+    out = {}
+    for s in capture.sequences:
+        h = hashlib.sha256()
+        for kind in ("vertices", "joints", "rotations"):
+            p = root / s.name / f"{kind}.npy"
+            if p.is_file():
+                _hash_file(h, p)
+        out[s.name] = h.hexdigest()
+    return out
 
 
 def topology_digest(faces: np.ndarray) -> str:
@@ -373,7 +398,10 @@ class ModelFolder:
 
     # -- compatibility ----------------------------------------------------------------------------------
     def check_capture(self, capture) -> None:
-        """Raise a Deep4DError naming the difference when ``capture`` is not the character trained on."""
+        """Raise a Deep4DError naming the difference when ``capture`` is not the character trained on: other
+        vertices, triangles, skeleton (joint names, and the hierarchy where model.json records ``parents``) or
+        landmarks.  The same character with other frames passes (``eval`` reports those frames as unseen, see
+        ``deep4d_addon.evaluation.capture_match``)."""
         c = self.manifest["capture"]
         where = f"{capture.root}"
         V = capture.num_vertices
@@ -386,6 +414,10 @@ class ModelFolder:
             raise Deep4DError(f"{where}: model trained on {int(c['joints'])} joints "
                               f"({', '.join(c['joint_names'][:4])}, ...), capture has {capture.num_joints} "
                               f"({', '.join(capture.joint_names[:4])}, ...)")
+        parents = c.get("parents")
+        if parents is not None and [int(p) for p in parents] != list(capture.parents):
+            raise Deep4DError(f"{where}: the capture's skeleton differs from the model's (the same joint names, "
+                              "another hierarchy of parents)")
         if (c.get("landmarks") or None) != (capture.meta.get("landmarks") or None):
             raise Deep4DError(f"{where}: the capture's landmark vertices differ from the model's")
 
