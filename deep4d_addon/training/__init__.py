@@ -17,7 +17,8 @@ The package
   cuda`` without CUDA is refused) and threads.
 * ``shape.py``, ``appearance.py`` - each part's data, model, step, validation and model-folder content.
 * ``export.py`` - ONNX export of both parts, checked against torch; ``modelfolder.py`` - the model folder built
-  beside MODEL_DIR and swapped into place, the pending shape folder; ``parts.py`` - :func:`train`.
+  beside MODEL_DIR and swapped into place, the pending shape folder, which folders may be MODEL_DIR;
+  ``lock.py`` - one training at a time per model folder; ``parts.py`` - :func:`train`.
 
 torch is imported lazily here (and in ``deep4d_addon.models``) only; an interpreter without it gets a
 Deep4DError telling the user to choose a training Python in the add-on preferences.
@@ -87,7 +88,23 @@ once (``"stage": "read textures"``), then per epoch ``{"event": "epoch", "part":
 "eta_s", "elapsed_s"}`` (no ``val_rmse``: that is the shape's, in metres), ``checkpoint``, ``stopped``,
 ``cancelled`` as for the shape.
 
-Errors a user can act on print ``error: ...`` on stderr and exit 2, as every command does.
+Before anything is written
+--------------------------
+* MODEL_DIR is missing, empty, or a Deep4D model folder recognised by its manifest only: ``model.json``, or
+  ``training.json`` ({"format": "deep4d-training"}), which a first training writes into MODEL_DIR with its
+  first checkpoint (or its pending shape part), so that a training cancelled before its model was written
+  still resumes.  A folder of anything else (a file named ``checkpoint.pt`` among the user's files included),
+  a capture folder, the capture itself or a folder inside it is refused (``fileio.check_output_folder``).
+* One training at a time: ``.<MODEL_DIR name>.train.lock`` beside MODEL_DIR, created atomically, holds the
+  pid, host and start time; a second training is refused naming them; a lock whose process is gone from this
+  host is stale and taken over; released on every way out (cancel included); under torchrun rank 0 holds it.
+* The place is writable: creating the lock is the first write beside MODEL_DIR, and a file is created and
+  removed in an existing MODEL_DIR; a read-only, full or impossible place (a path under a file) fails now.
+* Every array of the capture is finite and within +-1e4 (``deep4d_addon.finite``), checked as it is read.
+
+Errors a user can act on print ``error: ...`` on stderr and exit 2, as every command does; a write that fails
+later (disk full) is one of them: ``MODEL_DIR/checkpoint.pt: cannot write (No space left on device)``, or
+``MODEL_DIR: cannot write the model folder (...); the previous model, if any, is unchanged``.
 """
 from __future__ import annotations
 
@@ -98,6 +115,7 @@ from .config import (APPEARANCE_BUDGETS, APPEARANCE_CHECKPOINT_FORMAT, APPEARANC
                      PENDING_SHAPE, PRESETS, VARIANT_SETTINGS, appearance_schedule, choose_preset, import_torch,
                      scale_schedule)
 from .loop import Loop, Part, Ranks  # noqa: F401
+from . import lock  # noqa: F401
 from .modelfolder import check_model_dir, write_appearance_part, write_shape_folder  # noqa: F401
 from .parts import resolve_parts, train  # noqa: F401
 from .shape import Data, ShapePart, fit_pca, linear_init, train_shape  # noqa: F401

@@ -19,8 +19,10 @@ from . import checkpoint
 from .config import (APPEARANCE_CHECKPOINT_FORMAT, LATENT_DIM, LEARNING_RATE, appearance_schedule,
                      appearance_settings, appearance_threads, epoch_plan, import_torch, scale_schedule, set_threads,
                      use_cuda)
+from . import lock
 from .loop import Loop, Part, emit_stdout
-from .modelfolder import PENDING_SHAPE, check_shape_source, shape_digest, write_appearance_part
+from .modelfolder import (PENDING_SHAPE, check_model_dir, check_model_writable, check_shape_source, shape_digest,
+                          write_appearance_part)
 from .shape import fit_pca
 
 
@@ -359,7 +361,6 @@ def train_appearance(capture: Capture, model_dir: Path, shape_dir: Path, *, resu
     ``stopped``; ``cancelled``.
     """
     torch = import_torch()
-    from ..appearance import check_textures, texture_digest
     emit = emit or emit_stdout
 
     def say(obj):
@@ -370,6 +371,18 @@ def train_appearance(capture: Capture, model_dir: Path, shape_dir: Path, *, resu
     set_threads(torch, threads or None, appearance_threads())
     capture = capture if isinstance(capture, Capture) else Capture.open(capture)
     model_dir, shape_dir = Path(model_dir).absolute(), Path(shape_dir).absolute()
+    model_dir = check_model_dir(model_dir, [capture.root])
+    with lock.held(model_dir):
+        check_model_dir(model_dir, [capture.root])           # again, under the lock
+        check_model_writable(model_dir)
+        return _train_appearance(torch, capture, model_dir, shape_dir, say, t_start, cuda, resume=resume,
+                                 widths=widths, preset=preset, epochs=epochs, seed=seed, emit=emit,
+                                 settings=settings, cache_mb=cache_mb)
+
+
+def _train_appearance(torch, capture, model_dir, shape_dir, say, t_start, cuda, *, resume, widths, preset, epochs,
+                      seed, emit, settings, cache_mb) -> dict:
+    from ..appearance import check_textures, texture_digest
     S = check_textures(capture)
     source = {"texture_size": S, "shape": check_shape_source(shape_dir, capture),
               "checksum": mf.capture_checksum(capture), "texture_digest": texture_digest(capture)}

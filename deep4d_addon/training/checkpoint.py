@@ -8,19 +8,54 @@ Formats: ``deep4d-train-checkpoint`` (``MODEL_DIR/checkpoint.pt``, the shape par
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
+from .. import __version__
+from .. import modelfile as mf
 from ..errors import Deep4DError
-from ..fileio import atomic_open
+from ..fileio import WriteError, _reason, atomic_open, deep4d_folder_kind, write_json_atomic
 
 VERSION = 1
 
 
-def save(torch, obj: dict, path: Path) -> None:
-    """``torch.save`` through a temporary file and a rename (a reader never sees half a checkpoint)."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with atomic_open(path, "wb") as f:
+def write_torch(torch, obj, f) -> None:
+    """``torch.save(obj, f)`` into an open file; a failed write is the OSError it is (torch wraps the file's
+    OSError in a RuntimeError, "unexpected pos ..."), so the caller names the file and the reason."""
+    try:
         torch.save(obj, f)
+    except RuntimeError as e:
+        if isinstance(e.__context__, OSError):
+            raise e.__context__ from None
+        raise
+
+
+def mark_training(folder: Path) -> None:
+    """Before training writes its first file into MODEL_DIR (a checkpoint, the pending shape part): a folder
+    without a Deep4D model manifest gets ``training.json``, which marks it as a Deep4D training in progress
+    (what lets ``train --resume`` continue there, and a later training replace it; see
+    ``fileio.check_output_folder``).  A finished training replaces the whole folder, this file with it."""
+    folder = Path(folder)
+    if deep4d_folder_kind(folder) in (mf.FORMAT, mf.TRAINING_FORMAT):
+        return
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise WriteError(f"{folder}: cannot write ({_reason(e)})", folder, _reason(e)) from None
+    write_json_atomic(folder / mf.TRAINING_JSON, {
+        "format": mf.TRAINING_FORMAT, "version": VERSION, "deep4d": __version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "about": "a Deep4D model folder whose first training has not finished: 'train CAPTURE THIS_FOLDER "
+                 "--resume' continues it; a finished training replaces this folder with the model"})
+
+
+def save(torch, obj: dict, path: Path) -> None:
+    """``torch.save`` through a temporary file and a rename (a reader never sees half a checkpoint), into a
+    folder marked as Deep4D's (:func:`mark_training`).  A failed write raises a WriteError naming ``path``."""
+    path = Path(path)
+    mark_training(path.parent)
+    with atomic_open(path, "wb") as f:
+        write_torch(torch, obj, f)
 
 
 def _read(torch, path: Path):

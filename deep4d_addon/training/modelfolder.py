@@ -1,8 +1,15 @@
 """The model folder training writes: built beside MODEL_DIR under a hidden name, checked, then swapped into
 place (``fileio.replace_folder``: the previous model stays until the new one is complete).  With both parts
-the new shape part waits in ``MODEL_DIR/.pending-shape`` while the appearance part trains on its latents."""
+the new shape part waits in ``MODEL_DIR/.pending-shape`` while the appearance part trains on its latents.
+
+MODEL_DIR is recognised by its manifest only (``model.json``, or ``training.json`` while a first training is
+unfinished; :func:`check_model_dir`), and it must be writable before training starts
+(:func:`check_model_writable`).  A write that fails while the folder is built (disk full, read-only, ...) is
+one Deep4DError naming MODEL_DIR and the reason; the previous model (if any) stays as it was.
+"""
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import shutil
 from pathlib import Path
@@ -12,23 +19,47 @@ import numpy as np
 from .. import modelfile as mf
 from ..capture import Capture
 from ..errors import Deep4DError
-from ..fileio import build_dir_beside, read_json, remove_tree, replace_folder, write_json_atomic
-from .checkpoint import state_to_cpu
+from ..fileio import (WriteError, _reason, build_dir_beside, check_output_folder, check_writable, read_json,
+                      remove_tree, replace_folder, write_json_atomic)
+from .checkpoint import mark_training, state_to_cpu, write_torch
 from .config import PENDING_SHAPE
 from .export import export_appearance, export_shape
 
+MODEL_KINDS = frozenset({mf.FORMAT, mf.TRAINING_FORMAT})
 
-def check_model_dir(model_dir: Path) -> None:
-    """MODEL_DIR may be missing, empty or a Deep4D model folder; never anything else (it gets replaced)."""
-    if not model_dir.exists():
-        return
-    if not model_dir.is_dir():
-        raise Deep4DError(f"{model_dir}: exists and is not a folder; choose another model folder")
-    names = {p.name for p in model_dir.iterdir()}
-    if not names or names & {mf.MODEL_JSON, mf.CHECKPOINT, mf.APPEARANCE_CHECKPOINT, PENDING_SHAPE}:
-        return
-    raise Deep4DError(f"{model_dir}: exists and is not a Deep4D model folder (no {mf.MODEL_JSON}); choose "
-                      "another folder, it would be replaced")
+
+def check_model_dir(model_dir: Path, inputs=()) -> Path:
+    """MODEL_DIR may be missing, empty, a Deep4D model folder (``model.json``) or an unfinished one
+    (``training.json``), recognised by that manifest only; never anything else (it gets replaced), and never
+    overlapping ``inputs`` (the capture).  The rule of ``fileio.check_output_folder``; returns the real path."""
+    return check_output_folder(model_dir, inputs, overwrite=True, kinds=MODEL_KINDS)
+
+
+def check_model_writable(model_dir: Path) -> None:
+    """Before training: MODEL_DIR, where checkpoints go, takes files (its parent does: the training lock is
+    there).  A read-only or full place fails now, not after the first epochs."""
+    if model_dir.is_dir():
+        try:
+            check_writable(model_dir)
+        except WriteError as e:
+            raise WriteError(f"{model_dir}: cannot write here ({e.reason}); choose a model folder in a place you "
+                             "can write to", model_dir, e.reason) from None
+
+
+@contextlib.contextmanager
+def _writing(model_dir: Path):
+    """Every failed write while the model folder is built or swapped in: one Deep4DError naming MODEL_DIR."""
+    try:
+        yield
+    except (WriteError, OSError) as e:
+        reason = e.reason if isinstance(e, WriteError) else _reason(e)
+        raise Deep4DError(f"{model_dir}: cannot write the model folder ({reason}); the previous model, if any, "
+                          "is unchanged") from None
+
+
+def _save_torch(torch, obj, path: Path) -> None:
+    with open(path, "wb") as f:
+        write_torch(torch, obj, f)
 
 
 def _files(folder: Path) -> dict:
@@ -50,23 +81,24 @@ def write_shape_folder(torch, model_dir: Path, model, manifest: dict, data, mu_a
     """Build the folder beside MODEL_DIR, check the ONNX parts against torch, then swap it into place (or, with
     ``pending``, into MODEL_DIR/.pending-shape, where the appearance training picks it up).  Returns
     {file name: bytes}."""
-    build = build_dir_beside(model_dir, "build")
-    try:
-        export_shape(torch, model, build, data.features[:8])
-        np.savez(build / mf.LATENTS, **_latents(data, mu_all))
-        torch.save({"format": "deep4d-pose2shape-weights", "config": model.config,
-                    "state_dict": state_to_cpu(model.state_dict())}, build / mf.WEIGHTS)
-        torch.save(checkpoint, build / mf.CHECKPOINT)
-        write_json_atomic(build / mf.MODEL_JSON, manifest)
-        files = _files(build)
-        if pending:
-            model_dir.mkdir(parents=True, exist_ok=True)
-            replace_folder(build, model_dir / PENDING_SHAPE)
-        else:
-            replace_folder(build, model_dir)
-    except BaseException:
-        remove_tree(build)
-        raise
+    with _writing(model_dir):
+        build = build_dir_beside(model_dir, "build")
+        try:
+            export_shape(torch, model, build, data.features[:8])
+            np.savez(build / mf.LATENTS, **_latents(data, mu_all))
+            _save_torch(torch, {"format": "deep4d-pose2shape-weights", "config": model.config,
+                                "state_dict": state_to_cpu(model.state_dict())}, build / mf.WEIGHTS)
+            _save_torch(torch, checkpoint, build / mf.CHECKPOINT)
+            write_json_atomic(build / mf.MODEL_JSON, manifest)
+            files = _files(build)
+            if pending:
+                mark_training(model_dir)
+                replace_folder(build, model_dir / PENDING_SHAPE)
+            else:
+                replace_folder(build, model_dir)
+        except BaseException:
+            remove_tree(build)
+            raise
     return files
 
 
@@ -75,9 +107,14 @@ def write_appearance_part(torch, model_dir: Path, shape_dir: Path, model, sectio
 
     The appearance training checkpoint is not kept in the finished folder (a finished appearance training is
     not resumed; ``appearance.pt`` holds the weights), so the old folder's goes with it."""
+    manifest = read_json(shape_dir / mf.MODEL_JSON, what="Deep4D model.json")
+    with _writing(model_dir):
+        return _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check, manifest)
+
+
+def _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check, manifest) -> dict:
     build = build_dir_beside(model_dir, "build")
     try:
-        manifest = read_json(shape_dir / mf.MODEL_JSON, what="Deep4D model.json")
         for key, name in {**mf.DEFAULT_FILES, **manifest.get("files", {})}.items():
             if key.startswith("appearance"):
                 continue
@@ -85,8 +122,8 @@ def write_appearance_part(torch, model_dir: Path, shape_dir: Path, model, sectio
             if src.is_file():
                 shutil.copy2(src, build / name)
         export_appearance(torch, model, build, z_check)
-        torch.save({"format": "deep4d-pose2appearance-weights", "config": model.config,
-                    "state_dict": state_to_cpu(model.state_dict())}, build / mf.APPEARANCE_WEIGHTS)
+        _save_torch(torch, {"format": "deep4d-pose2appearance-weights", "config": model.config,
+                            "state_dict": state_to_cpu(model.state_dict())}, build / mf.APPEARANCE_WEIGHTS)
         manifest["parts"] = ["shape", "appearance"]
         manifest["appearance"] = section
         manifest["files"] = {**{k: v for k, v in manifest.get("files", {}).items() if not k.startswith("appearance")},

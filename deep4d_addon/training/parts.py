@@ -7,12 +7,12 @@ from pathlib import Path
 from .. import modelfile as mf
 from ..capture import Capture
 from ..errors import Deep4DError
-from . import checkpoint
+from . import checkpoint, lock
 from .appearance import train_appearance
 from .config import APPEARANCE_CHECKPOINT_FORMAT, DEFAULT_APPEARANCE_WIDTHS, PARTS, PENDING_SHAPE, check_widths, \
     import_torch
 from .loop import Ranks, emit_stdout
-from .modelfolder import check_model_dir, shape_digest
+from .modelfolder import check_model_dir, check_model_writable, shape_digest
 from .shape import train_shape
 
 
@@ -58,19 +58,36 @@ def train(capture_path, model_dir, *, parts=None, preset: str = "auto", device: 
 
     ``--resume`` continues the part that was interrupted: the appearance part when MODEL_DIR holds an
     unfinished appearance checkpoint whose shape part is still there, else the shape part (as before).
+
+    Before anything is written: MODEL_DIR must be missing, empty or a Deep4D model folder recognised by its
+    manifest (``check_model_dir``), not overlapping the capture; no other training may hold its lock
+    (``lock.py``; taken here, released on every way out); MODEL_DIR's place must take files.
     """
     import_torch()
     emit = emit or emit_stdout
     capture = Capture.open(capture_path)
-    model_dir = Path(model_dir).absolute()
-    check_model_dir(model_dir)
+    model_dir = check_model_dir(Path(model_dir).absolute(), [capture.root])
+    rank = Ranks().rank
+    with lock.held(model_dir, rank):
+        if rank == 0:
+            check_model_dir(model_dir, [capture.root])       # again, under the lock
+            check_model_writable(model_dir)
+        return _train(capture, capture_path, model_dir, rank, parts=parts, preset=preset, device=device,
+                      resume=resume, variant=variant, epochs=epochs, seed=seed, kl_weight=kl_weight,
+                      threads=threads, emit=emit, settings=settings, appearance_widths=appearance_widths,
+                      appearance_epochs=appearance_epochs, appearance_settings=appearance_settings,
+                      texture_cache_mb=texture_cache_mb)
+
+
+def _train(capture, capture_path, model_dir, rank, *, parts, preset, device, resume, variant, epochs, seed,
+           kl_weight, threads, emit, settings, appearance_widths, appearance_epochs, appearance_settings,
+           texture_cache_mb) -> dict:
     parts = resolve_parts(parts, capture)
     if "appearance" in parts:
         from ..appearance import check_textures
         check_textures(capture)            # fail before a long shape training, not after it
         check_widths(appearance_widths or DEFAULT_APPEARANCE_WIDTHS)
     t0 = time.monotonic()
-    rank = Ranks().rank
 
     app_resume = resumable_appearance(model_dir, capture) if resume and "appearance" in parts else None
     result = {}

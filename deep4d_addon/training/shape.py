@@ -11,29 +11,33 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
+from .. import __version__, finite
 from .. import modelfile as mf
 from ..capture import Capture
 from ..errors import Deep4DError
 from . import checkpoint
 from .config import (CHECKPOINT_FORMAT, LATENT_DIM, LEARNING_RATE, import_torch, set_threads, shape_settings,
                      shape_threads, use_cuda)
+from . import lock
 from .loop import Loop, Part, Ranks
-from .modelfolder import check_model_dir, write_shape_folder
+from .modelfolder import check_model_dir, check_model_writable, write_shape_folder
 
 
 class Data:
-    """Every frame of the capture as the network sees it: raw pose features and root-frame vertices."""
+    """Every frame of the capture as the network sees it: raw pose features and root-frame vertices.  Every
+    array is checked as it enters (finite, within ``finite.CEILING``; see ``deep4d_addon.finite``)."""
 
     def __init__(self, capture: Capture, pose: mf.PoseInput, split: dict):
         feats, verts, roots_p, roots_r = [], [], [], []
         self.sequences = []
         for s in capture.sequences:
+            finite.check_sequence(capture, s.name)
             joints = np.asarray(capture.joints(s.name))
             rots = capture.rotations(s.name)
             rots = None if rots is None else np.asarray(rots)
             pos, rot = pose.roots(joints, rots)
             feats.append(pose.features(joints, rots, roots=(pos, rot)))
+            finite.check_features(feats[-1], capture, s.name, pose.fps)
             verts.append(mf.to_root_frame(capture.vertices(s.name), pos, rot).reshape(s.frames, -1))
             roots_p.append(pos.astype(np.float32))
             roots_r.append(rot.astype(np.float32))
@@ -377,6 +381,7 @@ class ShapePart(Part):
 
     def manifest(self, loop: Loop, train_rmse: float, val_rmse) -> dict:
         capture, config, cfg, data = self.capture, self.config, self.cfg, self.data
+        digests = mf.sequence_digests(capture)
         return {
             "format": mf.FORMAT, "version": mf.VERSION, "kind": "pose2shape", "variant": self.variant,
             "deep4d": __version__, "torch": self.torch.__version__, "latent_dim": LATENT_DIM,
@@ -384,8 +389,9 @@ class ShapePart(Part):
             "capture": {"path": str(capture.root), "checksum": self.checksum,
                         "topology": mf.topology_digest(capture.faces), "vertices": self.V,
                         "faces": int(len(capture.faces)), "joints": capture.num_joints,
-                        "joint_names": list(capture.joint_names), "landmarks": capture.meta.get("landmarks"),
-                        "fps": capture.fps, "sequences": [{"name": n, "frames": int(T)} for n, T in data.sequences]},
+                        "joint_names": list(capture.joint_names), "parents": list(capture.parents),
+                        "landmarks": capture.meta.get("landmarks"), "fps": capture.fps,
+                        "sequences": [{"name": n, "frames": int(T), "digest": digests[n]} for n, T in data.sequences]},
             "input": self.pose_spec,
             "network": {k: config[k] for k in ("in_dim", "latent_dim", "enc_hidden", "dec_hidden", "decoder",
                                                "skip", "pca_k") if k in config} | {"activation": "elu"},
@@ -420,8 +426,18 @@ def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = 
     if cuda:
         torch.cuda.set_device(dev)
     capture = Capture.open(capture_path)
-    model_dir = Path(model_dir).absolute()
-    check_model_dir(model_dir)
+    model_dir = check_model_dir(Path(model_dir).absolute(), [capture.root])
+    with lock.held(model_dir, ranks.rank):
+        if ranks.rank == 0:
+            check_model_dir(model_dir, [capture.root])       # again, under the lock
+            check_model_writable(model_dir)
+        return _train_shape(torch, capture, model_dir, ranks, cuda, dev, t_start, preset=preset, resume=resume,
+                            variant=variant, epochs=epochs, seed=seed, kl_weight=kl_weight, threads=threads,
+                            emit=emit, settings=settings, pending=pending)
+
+
+def _train_shape(torch, capture, model_dir, ranks, cuda, dev, t_start, *, preset, resume, variant, epochs, seed,
+                 kl_weight, threads, emit, settings, pending) -> dict:
     ckpt = None
     if resume:
         ckpt = checkpoint.load(torch, model_dir / mf.CHECKPOINT, CHECKPOINT_FORMAT, what="training checkpoint",
