@@ -8,6 +8,26 @@ Every frame of every sequence is encoded from its captured pose by ``shape_encod
 then compared with the captured vertices.  Frames are grouped by the model's split (``train``, ``val``);
 sequences the model never saw (appended to the capture later) are reported under ``test``.
 
+Which capture (``capture_match``): the capture given is compared with the one recorded in model.json.  Another
+character is refused with the reason (other vertices, triangles, skeleton or landmarks, see
+``ModelFolder.check_capture``; for a model whose pose input has joint velocities, another frame rate).  The
+same character with other frames is evaluated, every frame of it, and said so: a sequence is grouped by the
+model's split only when it holds exactly the frames the model was trained on (the capture's checksum is
+the model's, or the sequence's own digest is, ``model.json: capture.sequences[i].digest``); any other
+sequence (new, longer or shorter, other motion, or unverifiable: a model without digests on a changed
+capture) is evaluated in full under ``test``.  Never is a subset of a sequence evaluated silently::
+
+    "capture_match": {"same_capture": bool, "trained_on": path recorded in model.json,
+                      "sequences": {"<name>": {"frames": n, "trained_frames": m or null,
+                                               "evaluated_as": "split" | "test", "reason": why "test"}},
+                      "missing": [sequences the model was trained on that the capture lacks],
+                      "warnings": [one sentence per difference; empty when the capture is the model's own]}
+
+Numbers: every array read from the capture is checked first (finite, within ``finite.CEILING``; see
+:mod:`deep4d_addon.finite`), and so is what the model makes of it (its encoder's latents, its decoders'
+vertices and textures): a model whose own numbers are not finite is refused, naming the part and the frame.
+No figure in the report is ever NaN or infinite (one that would be is a Deep4DError).
+
 Figures (metres; see :mod:`deep4d_addon.metrics`): ``mesh_rmse``, ``mesh_std`` (spread of the per-vertex
 Euclidean errors) and ``mesh_hausdorff`` (symmetric Hausdorff distance between the decoded and captured
 vertex sets, computed per frame and averaged over the frames).
@@ -38,15 +58,17 @@ textures (rounded to 8 bits) shown for every frame, with the same keys.
 """
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 
-from . import metrics
+from . import finite, metrics
 from .capture import Capture
 from .decoding import ShapeDecoder, ShapeEncoder, to_world
 from .errors import Deep4DError
-from .modelfile import ModelFolder, to_root_frame
+from .fileio import first_nonfinite
+from .modelfile import ModelFolder, capture_checksum, sequence_digests, to_root_frame
 
 CHUNK = 64
 RIDGE_BIAS = 100.0      # the constant feature standing in for the intercept (its penalty becomes negligible)
@@ -75,11 +97,57 @@ class _Collector:
         return seqs, {k: v.result() for k, v in overall.items()}
 
 
-def frame_groups(model: ModelFolder, capture: Capture) -> dict:
-    """sequence -> {split: frame indices} from the model's split ("test" for sequences it never saw)."""
+def capture_match(model: ModelFolder, capture: Capture) -> dict:
+    """The ``capture_match`` section (see the module docstring); refuses another character, and another frame
+    rate for a model with joint velocities in its pose input."""
+    model.check_capture(capture)
+    c, inp = model.manifest["capture"], model.manifest["input"]
+    fps = inp.get("fps")
+    if inp.get("velocity_lags") and fps is not None and not math.isclose(float(fps), capture.fps, rel_tol=1e-6):
+        raise Deep4DError(f"{capture.root}: the capture is {capture.fps:g} fps, the model's pose input (joint "
+                          f"velocities) was trained at {float(fps):g} fps")
+    same = c.get("checksum") == capture_checksum(capture)
+    trained = {t["name"]: t for t in c["sequences"]}
+    digests = {} if same else sequence_digests(capture)
+    out = {"same_capture": same, "trained_on": c.get("path"), "sequences": {},
+           "missing": [n for n in trained if n not in capture.sequence_names], "warnings": []}
+    if not same:
+        out["warnings"].append(f"the capture is not the one the model was trained on ({c.get('path')}; the "
+                               "checksums differ): only sequences holding exactly the frames it was trained on "
+                               "are grouped by its split")
+    for s in capture.sequences:
+        t = trained.get(s.name)
+        entry = {"frames": s.frames, "trained_frames": None if t is None else int(t["frames"]),
+                 "evaluated_as": "split"}
+        reason = None
+        if same and s.name in model.split:
+            pass
+        elif t is None or s.name not in model.split:
+            reason = "the model was not trained on a sequence of this name"
+        elif int(t["frames"]) != s.frames:
+            reason = f"{s.frames} frames; the model was trained on {int(t['frames'])} frames of a sequence of this name"
+        elif t.get("digest") is None:
+            reason = "the model records no digest of the sequences it was trained on, and the capture changed"
+        elif t["digest"] != digests[s.name]:
+            reason = "other frames than the sequence of this name the model was trained on"
+        if reason is not None:
+            entry.update(evaluated_as="test", reason=reason)
+            out["warnings"].append(f"sequence {s.name!r}: {reason}; all {s.frames} frames are evaluated as unseen "
+                                   "('test')")
+        out["sequences"][s.name] = entry
+    for name in out["missing"]:
+        out["warnings"].append(f"sequence {name!r}, which the model was trained on, is not in this capture")
+    return out
+
+
+def frame_groups(model: ModelFolder, capture: Capture, match: dict | None = None) -> dict:
+    """sequence -> {split: frame indices}: the model's split for a sequence of the frames it was trained on,
+    every frame under "test" for any other (``match``: :func:`capture_match`; None: judged by name alone)."""
     groups = {}
     for s in capture.sequences:
         sp = model.split.get(s.name)
+        if match is not None and match["sequences"][s.name]["evaluated_as"] == "test":
+            sp = None
         if sp is None:
             groups[s.name] = {"test": np.arange(s.frames)}
             continue
@@ -153,11 +221,15 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
     progress = progress or (lambda *a: None)
     model = ModelFolder.open(model_dir)
     capture = Capture.open(capture_path)
-    model.check_capture(capture)
+    match = capture_match(model, capture)
+    finite.check_capture(capture)
     encoder = ShapeEncoder(model)
     decoder = ShapeDecoder(model)
     pose = model.pose_input
-    groups = frame_groups(model, capture)
+    if pose.std is not None and not (pose.std > 0).all():
+        raise Deep4DError(f"{model.path / 'model.json'}: field 'input.std' holds "
+                          f"{float(pose.std[np.argmin(pose.std > 0)]):g}; every value must be positive")
+    groups = frame_groups(model, capture, match)
     V = capture.num_vertices
     table = metrics.neighbour_table(np.asarray(capture.vertices(capture.sequences[0].name)[0])) if hausdorff \
         else None
@@ -173,7 +245,9 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
         rots = None if rots is None else np.asarray(rots)
         pos, rot = pose.roots(joints, rots)
         feats = pose.features(joints, rots, roots=(pos, rot))
+        finite.check_features(feats, capture, s.name, pose.fps)
         mu = encoder.encode_features(feats)
+        _check_output(mu, encoder.path, s.name)
         if s.name in model.split:
             baked, _, _ = model.latents(s.name)
             if baked.shape == mu.shape:
@@ -185,6 +259,7 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
             for c in range(0, len(idx), CHUNK):
                 sel = idx[c:c + CHUNK]
                 local = decoder.decode(mu[sel])
+                _check_output(local, decoder.path, s.name, sel)
                 out = world[:len(sel)]
                 to_world(local, pos[sel], rot[sel], out)
                 ours.add(s.name, split, out, np.asarray(verts[sel]))
@@ -199,7 +274,7 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
                         "mesh_std": "standard deviation of the per-vertex Euclidean errors",
                         "mesh_hausdorff": "symmetric Hausdorff distance between decoded and captured vertex "
                                           "sets per frame, mean over frames"},
-        "sequences": seqs, "overall": overall,
+        "sequences": seqs, "overall": overall, "capture_match": match,
     }
     if baselines:
         result["baselines"] = _baselines(model, capture, groups, per_seq, table, pose, progress)
@@ -208,7 +283,22 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
     elif textures and model.has_appearance:
         result["textures"] = {"skipped": "the capture has no textures"}
     result["seconds"] = round(time.monotonic() - t0, 2)
+    bad = first_nonfinite(result)
+    if bad:
+        raise Deep4DError(f"{model.path}: the figure {bad!r} is not a finite number; nothing is reported "
+                          "(please report this)")
     return result
+
+
+def _check_output(values: np.ndarray, path, sequence: str, frames=None) -> None:
+    """What a model part gives for a sequence's frames is finite; else its own numbers are not (the inputs
+    were checked): a Deep4DError naming the file and the first frame."""
+    ok = np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    if not ok.all():
+        i = int(np.argmin(ok))
+        t = int(frames[i]) if frames is not None else i
+        raise Deep4DError(f"{path}: gives values that are not finite (sequence {sequence!r}, frame {t}); the "
+                          "model's numbers are not finite: train it again")
 
 
 def _texture_figures(result: dict, model: ModelFolder, capture: Capture, groups: dict, per_seq: dict,
@@ -246,7 +336,9 @@ def _texture_figures(result: dict, model: ModelFolder, capture: Capture, groups:
             for t in idx:
                 truth = metrics.to_unit(capture.texture(s.name, int(t)))
                 stats = metrics.ssim_stats(truth)
-                st.add(metrics.to_unit(to_rgb8(decoder.decode(mu[int(t)]))), truth, truth_stats=stats)
+                decoded = decoder.decode(mu[int(t)])
+                _check_output(decoded[None], model.file("appearance_decoder"), s.name, [t])
+                st.add(metrics.to_unit(to_rgb8(decoded)), truth, truth_stats=stats)
                 if bt is not None:
                     bt.add(mean_unit, truth, truth_stats=stats)
                 done += 1
