@@ -88,9 +88,6 @@ def _first_nonfinite(obj, where: str = ""):
     return None
 
 
-first_nonfinite = _first_nonfinite      # the JSON path of the first NaN/infinity in a JSON-like object
-
-
 def write_json_atomic(path, data) -> None:
     """Write JSON to ``path`` through a temporary file and a rename; NaN or infinity is refused by field."""
     path = Path(path)
