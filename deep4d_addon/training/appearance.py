@@ -368,7 +368,7 @@ def train_appearance(capture: Capture, model_dir: Path, shape_dir: Path, *, resu
 
     t_start = time.monotonic()
     cuda = use_cuda(torch, device)
-    set_threads(torch, threads or None, appearance_threads())
+    set_threads(torch, threads, appearance_threads())
     capture = capture if isinstance(capture, Capture) else Capture.open(capture)
     model_dir, shape_dir = Path(model_dir).absolute(), Path(shape_dir).absolute()
     model_dir = check_model_dir(model_dir, [capture.root])

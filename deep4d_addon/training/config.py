@@ -3,6 +3,7 @@ and the threads.  No torch at import time (:func:`import_torch` brings it in, wi
 when it is missing)."""
 from __future__ import annotations
 
+import math
 import os
 import sys
 
@@ -106,6 +107,8 @@ def use_cuda(torch, device: str) -> bool:
 
 
 def set_threads(torch, threads: int | None, default: int) -> None:
+    if threads is not None and int(threads) < 1:
+        raise Deep4DError(f"--threads {threads}: give at least 1")
     torch.set_num_threads(max(1, int(threads if threads is not None else default)))
 
 
@@ -134,6 +137,8 @@ def shape_settings(capture: Capture, variant: str | None, preset: str, kl_weight
     if variant == "paper":
         cfg["enc_hidden"], cfg["dec_hidden"] = cfg["paper_enc_hidden"], cfg["paper_dec_hidden"]
     if kl_weight is not None:
+        if not math.isfinite(float(kl_weight)) or float(kl_weight) < 0:
+            raise Deep4DError(f"--kl-weight {kl_weight}: give a finite number, 0 or more")
         cfg["kl_weight"] = float(kl_weight)
     cfg.update(settings or {})
     return variant, preset, cfg
