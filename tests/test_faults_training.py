@@ -106,7 +106,8 @@ def test_a_folder_of_the_users_files_with_a_checkpoint_pt_is_refused(tiny_captur
 def test_a_model_folder_that_is_a_capture_or_overlaps_it_is_refused(cap, tmp_path, where, unchanged):
     if where == "a capture":
         target = Path(shutil.copytree(cap, tmp_path / "other_capture"))
-        expected = f"{target}: a Deep4D capture folder, not a model folder; it would be replaced (choose another folder)"
+        expected = f"{target}: a Deep4D capture folder, not a model folder; it would be replaced (choose another " \
+                   "folder)"
     elif where == "the capture itself":
         target = cap
         expected = f"{cap}: is the input {cap} (the same folder); choose another output folder"
