@@ -513,8 +513,8 @@ def _check_meta(meta, path, *, partial: bool = False) -> None:
     for key in ("fps", "joints", "parents", "texture_size", "sequences"):
         if key not in meta:
             raise Deep4DError(f"{path}: field {key!r} missing")
-    if not isinstance(meta["fps"], (int, float)) or not meta["fps"] > 0:
-        raise Deep4DError(f"{path}: field 'fps' must be a positive number")
+    if not isinstance(meta["fps"], (int, float)) or not math.isfinite(meta["fps"]) or not meta["fps"] > 0:
+        raise Deep4DError(f"{path}: field 'fps' must be a finite positive number")
     if meta.get("units", "m") != "m":
         raise Deep4DError(f"{path}: field 'units' is {meta.get('units')!r}; only 'm' is supported")
     joints, parents = meta["joints"], meta["parents"]
