@@ -67,7 +67,7 @@ from . import finite, metrics
 from .capture import Capture
 from .decoding import ShapeDecoder, ShapeEncoder, to_world
 from .errors import Deep4DError
-from .fileio import _first_nonfinite
+from .fileio import first_nonfinite_field
 from .modelfile import ModelFolder, capture_checksum, sequence_digests, to_root_frame
 
 CHUNK = 64
@@ -283,7 +283,7 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
     elif textures and model.has_appearance:
         result["textures"] = {"skipped": "the capture has no textures"}
     result["seconds"] = round(time.monotonic() - t0, 2)
-    bad = _first_nonfinite(result)
+    bad = first_nonfinite_field(result)
     if bad:
         raise Deep4DError(f"{model.path}: the figure {bad!r} is not a finite number; nothing is reported "
                           "(please report this)")
