@@ -4,6 +4,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
+import hashlib
 import json
 import os
 import signal
@@ -108,3 +109,20 @@ def cli_until_sigterm(args, stop, timeout=300):
         if p.poll() is None:
             p.kill()
     return p.returncode, seen + events(rest), err
+
+
+def tree_digest(root: Path) -> dict:
+    """Every entry under ``root`` (hidden ones included; links not followed, named by their target) with its
+    kind and the hash of its bytes: equal before and after a command means the command touched nothing."""
+    out = {}
+    for dirpath, dirs, files in os.walk(root, followlinks=False):
+        for name in dirs + files:
+            p = Path(dirpath) / name
+            rel = os.fsdecode(p.relative_to(root))
+            if p.is_symlink():
+                out[rel] = "link -> " + os.fsdecode(os.readlink(p))
+            elif p.is_dir():
+                out[rel] = "folder"
+            else:
+                out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out

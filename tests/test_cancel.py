@@ -1,7 +1,6 @@
 """Cancel: SIGTERM, SIGINT, a ``cancel`` line on stdin and the end of stdin all stop a command the same way,
 at its next progress point (training: after the current step, with a checkpoint), leaving no temporary
 folder and the previous capture or model exactly as it was."""
-import hashlib
 import json
 import os
 import shutil
@@ -12,22 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _support import cli, cli_start, events as _events
+from _support import cli, cli_start, events as _events, tree_digest
 from deep4d_addon import cancel, cli as engine_cli, imageio, importers
 from deep4d_addon.cancel import Cancelled, CancelWatch
 from deep4d_addon.events import check_event
 from deep4d_addon.progress import JsonProgress
 
 FRAMES = 1000       # an import of this many frames takes seconds; a cancel is handled within a frame or two
-
-
-def tree_digest(folder: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(folder.rglob("*")):
-        h.update(str(p.relative_to(folder)).encode())
-        if p.is_file():
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 def write_mesh_folder(folder: Path, frames: int, n: int = 6, tex: int = 128) -> Path:

@@ -22,7 +22,6 @@ The rules under test:
   U+FFFD for each undecodable byte.
 """
 import errno
-import hashlib
 import json
 import os
 import shutil
@@ -33,29 +32,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _support import ROOT, cli, run_blender_script
+from _support import ROOT, cli, run_blender_script, tree_digest
 from deep4d_addon import checks, importers, meshio
 from deep4d_addon.capture import Capture, CaptureWriter
 from deep4d_addon.errors import Deep4DError
 
 T = 4
 HELP = "(see python -m deep4d_addon import --help)"
-
-
-def tree_digest(root: Path) -> dict:
-    """Every entry under ``root`` (hidden ones included; links not followed): its kind and its bytes."""
-    out = {}
-    for dirpath, dirs, files in os.walk(root, followlinks=False):
-        for name in dirs + files:
-            p = Path(dirpath) / name
-            rel = os.fsencode(p.relative_to(root))
-            if p.is_symlink():
-                out[rel] = b"link -> " + os.fsencode(os.readlink(p))
-            elif p.is_dir():
-                out[rel] = b"folder"
-            else:
-                out[rel] = hashlib.sha256(p.read_bytes()).digest()
-    return out
 
 
 def grid(n: int = 3):
@@ -335,7 +318,7 @@ def test_9_the_writer_refuses_what_the_reader_would(case, tmp_path):
         run(tmp_path)
     assert str(e.value) == expected.format(out=tmp_path / "out")
     after = tree_digest(tmp_path)
-    assert {k for k in after if not k.startswith(b"src")} == {k for k in before if not k.startswith(b"src")}
+    assert {k for k in after if not k.startswith("src")} == {k for k in before if not k.startswith("src")}
 
 
 # -- item 10: indices ----------------------------------------------------------------------------------------

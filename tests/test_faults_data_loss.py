@@ -8,35 +8,17 @@ Each case below builds a small tree under tmp_path, runs ``python -m deep4d_addo
 one-line error with exit status 2, and that the whole tree (every input file, any capture saved before, and
 no temporary folder left behind) is byte-identical afterwards.  The last cases are the ones that are allowed.
 """
-import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from _support import cli
+from _support import cli, tree_digest
 from deep4d_addon import imageio, meshio
 from deep4d_addon.capture import Capture
 from deep4d_addon.importers import import_mesh_folder
 
 T = 3
-
-
-def tree_digest(root: Path) -> dict:
-    """Every entry under ``root`` (hidden ones included; links not followed): its kind and its bytes."""
-    out = {}
-    for dirpath, dirs, files in os.walk(root, followlinks=False):
-        for name in dirs + files:
-            p = Path(dirpath) / name
-            rel = str(p.relative_to(root))
-            if p.is_symlink():
-                out[rel] = "link -> " + os.readlink(p)
-            elif p.is_dir():
-                out[rel] = "folder"
-            else:
-                out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
-    return out
 
 
 def mesh_folder(folder: Path, frames: int = T) -> Path:

@@ -6,7 +6,6 @@ memory far below what the header claims, nothing written, and the inputs byte-id
 for issue 9, item 6 (a 1.1 MB PNG claiming 20000x20000 took 7 GB and 62 s; a PLY claiming 10^12 faces raised
 a numpy MemoryError).
 """
-import hashlib
 import struct
 import subprocess
 import sys
@@ -16,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _support import ROOT
+from _support import ROOT, tree_digest
 from deep4d_addon import imageio, meshio
 
 # A Python with numpy and the engine imported stays far below this; every bomb claims gigabytes.
@@ -51,15 +50,6 @@ def obj_with_texture(folder: Path, png: Path) -> None:
     (folder / "frame_0000.mtl").write_text(f"newmtl skin\nmap_Kd {png.name}\n")
     (folder / "frame_0000.obj").write_text("mtllib frame_0000.mtl\nusemtl skin\nv 0 0 0\nv 1 0 0\nv 0 1 0\n"
                                            "vt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n")
-
-
-def tree_digest(folder: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(folder.rglob("*")):
-        h.update(str(p.relative_to(folder)).encode())
-        if p.is_file():
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 def import_measured(src: Path, out: Path):

@@ -29,8 +29,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _support import ROOT, cli, cli_until_sigterm, events
-from test_faults_data_loss import tree_digest
+from _support import ROOT, cli, cli_until_sigterm, events, tree_digest
 
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")

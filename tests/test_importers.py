@@ -3,29 +3,19 @@
 The CLI is the contract (``python -m deep4d_addon import SOURCE_DIR CAPTURE_DIR …``): bad input exits
 non-zero with a one-line error, leaves no CAPTURE_DIR and never touches the input files.
 """
-import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from _support import cli
+from _support import cli, tree_digest
 from deep4d_addon import imageio, meshio, quat
 from deep4d_addon.capture import Capture
 from deep4d_addon.errors import Deep4DError
 from deep4d_addon.importers import import_mesh_folder, import_source, select_landmarks
 
 T = 5
-
-
-def tree_digest(folder: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(folder.rglob("*")):
-        h.update(str(p.relative_to(folder)).encode())
-        if p.is_file():
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 def _grid(n=4):
