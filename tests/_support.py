@@ -126,3 +126,12 @@ def tree_digest(root: Path) -> dict:
             else:
                 out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
     return out
+
+
+def image_pixels(image):
+    """A bpy Image's pixels as float32 (height, width, 4), rows bottom-up as Blender stores them."""
+    import numpy as np
+    w, h = image.size
+    px = np.empty(w * h * 4, np.float32)
+    image.pixels.foreach_get(px)
+    return px.reshape(h, w, 4)

@@ -63,6 +63,17 @@ def tiny_model(tiny_capture, tmp_path_factory):
     return out
 
 
+@pytest.fixture
+def character(blender, tiny_capture, tiny_model):
+    """The tiny capture imported as the active character, the tiny model loaded, playing "walk" from frame 1."""
+    import bpy
+    bpy.ops.deep4d.import_capture(directory=str(tiny_capture))
+    obj = bpy.context.active_object
+    assert bpy.ops.deep4d.load_model(directory=str(tiny_model)) == {'FINISHED'}
+    assert bpy.ops.deep4d.play_sequence(sequence="walk", frame_start=1) == {'FINISHED'}
+    return obj
+
+
 @pytest.fixture(scope="session")
 def tiny_shape_cli(tiny_capture, tmp_path_factory):
     """``train TINY OUT --preset tiny --epochs 3 --parts shape`` through the CLI, once per session: (the model

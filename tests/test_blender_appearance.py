@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from _support import render_blend_in_fresh_process, run_blender_script
+from _support import render_blend_in_fresh_process, run_blender_script, image_pixels
 from deep4d_addon import imageio
 from deep4d_addon.capture import Capture
 from deep4d_addon.decoding import AppearanceDecoder, to_rgb8
@@ -13,23 +13,6 @@ from deep4d_addon.modelfile import ModelFolder
 
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
-
-
-def image_pixels(image):
-    w, h = image.size
-    px = np.empty(w * h * 4, np.float32)
-    image.pixels.foreach_get(px)
-    return px.reshape(h, w, 4)
-
-
-@pytest.fixture
-def character(blender, tiny_capture, tiny_model):
-    import bpy
-    bpy.ops.deep4d.import_capture(directory=str(tiny_capture))
-    obj = bpy.context.active_object
-    assert bpy.ops.deep4d.load_model(directory=str(tiny_model)) == {'FINISHED'}
-    assert bpy.ops.deep4d.play_sequence(sequence="walk", frame_start=1) == {'FINISHED'}
-    return obj
 
 
 def test_the_handler_writes_the_decoded_texture_of_each_frame(character, tiny_model):

@@ -4,7 +4,7 @@ the character, never raised from the handler."""
 import numpy as np
 import pytest
 
-from _support import run_blender_script
+from _support import run_blender_script, image_pixels
 from deep4d_addon import quat
 from deep4d_addon.decoding import AppearanceDecoder, ShapeDecoder
 from deep4d_addon.modelfile import ModelFolder
@@ -23,23 +23,6 @@ def velocity(obj):
     v = np.empty(len(obj.data.vertices) * 3, np.float32)
     obj.data.attributes["velocity"].data.foreach_get("vector", v)
     return v.reshape(-1, 3)
-
-
-def image_pixels(image):
-    w, h = image.size
-    px = np.empty(w * h * 4, np.float32)
-    image.pixels.foreach_get(px)
-    return px.reshape(h, w, 4)
-
-
-@pytest.fixture
-def character(blender, tiny_capture, tiny_model):
-    import bpy
-    bpy.ops.deep4d.import_capture(directory=str(tiny_capture))
-    obj = bpy.context.active_object
-    assert bpy.ops.deep4d.load_model(directory=str(tiny_model)) == {'FINISHED'}
-    assert bpy.ops.deep4d.play_sequence(sequence="walk", frame_start=1) == {'FINISHED'}
-    return obj
 
 
 def performance(model, T=30):
