@@ -87,10 +87,26 @@ def cmd_train(args) -> dict:
                             device=args.device, resume=args.resume, variant=args.variant, epochs=args.epochs,
                             seed=args.seed, kl_weight=args.kl_weight, threads=args.threads,
                             appearance_widths=args.appearance_widths, appearance_epochs=args.appearance_epochs,
-                            texture_cache_mb=args.texture_cache_mb, emit=events.emit)
+                            texture_cache_mb=args.texture_cache_mb, emit=events.emit,
+                            split=_split_arg(args))
     if not result:          # a torchrun worker other than rank 0: rank 0 reports
         sys.exit(0)
     return result
+
+
+def _split_arg(args) -> dict:
+    from .modelfile import parse_split
+    kind, held = parse_split(args.split)
+    return {"kind": kind, "held_out": held, "seed": args.split_seed, "val_fraction": args.val_fraction,
+            "test_fraction": args.test_fraction}
+
+
+def fraction(text: str) -> float:
+    """A flag's value: a finite number from 0 to below 1."""
+    problem = checks.number_problem(text, text=True)
+    if problem or not 0 <= float(text) < 1:
+        raise argparse.ArgumentTypeError(f"{problem or 'give a number from 0 to below 1'}, got {text!r}")
+    return float(text)
 
 
 def cmd_eval(args) -> dict:
@@ -169,7 +185,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="deep4d+ (default: velocities + PCA decoder) or the paper's plain Pose2Shape")
     tr.add_argument("--epochs", type=int, default=None,
                     help="total shape epochs (upper bound; early stopping)")
-    tr.add_argument("--seed", type=int, default=0, help="train/validation split and initialisation seed")
+    tr.add_argument("--seed", type=int, default=0, help="initialisation seed, and the split's unless --split-seed")
+    tr.add_argument("--split", default="random", metavar="KIND",
+                    help="how frames are held out: random (default; per sequence, seeded), block (per sequence "
+                         "one contiguous validation block and one test block, away from the ends: unseen "
+                         "motion), sequence[:NAME,...] (those sequences, default the last, are the test set)")
+    tr.add_argument("--split-seed", type=int, default=None, help="the split's seed (default: --seed)")
+    tr.add_argument("--val-fraction", type=fraction, default=None,
+                    help="validation frames per sequence (default 0.2; early stopping watches them)")
+    tr.add_argument("--test-fraction", type=fraction, default=None,
+                    help="test frames per sequence (default 0.15; never seen in training, reported by eval)")
     tr.add_argument("--kl-weight", type=float, default=None, help="omega, the weight of the KL term")
     tr.add_argument("--threads", type=int, default=None,
                     help="CPU threads for torch (default: 1 for deep4d+, all cores for the paper variant)")

@@ -20,6 +20,8 @@ checkpoint ``part``, ``epoch``, ``path``
 stopped    ``part``, ``epoch``, ``reason`` (``"early stopping"`` or ``"epochs"``), ``best_epoch``
 cancelled  ``signal`` (``"SIGTERM"``, ``"SIGINT"`` or ``"request"``: a ``cancel`` line on stdin or its end);
            training adds ``part``, ``epoch`` and ``checkpoint`` (the path of the checkpoint it saved)
+warning    ``message``; *part*, *kind* (``"near_duplicates"``: held-out frames with a near-identical
+           training frame, see ``metrics.near_duplicates``)
 result     the command's result (each command's own keys); the last line, exit status 0
 ========== =============================================================================================
 
@@ -77,6 +79,7 @@ SCHEMA = {
     "checkpoint": Spec({"part": STR, "epoch": INT, "path": STR}),
     "stopped": Spec({"part": STR, "epoch": INT, "reason": STR, "best_epoch": INT}),
     "cancelled": Spec({"signal": STR}, {"part": STR, "epoch": INT, "checkpoint": STR}),
+    "warning": Spec({"message": STR}, {"part": STR, "kind": STR}),
     "result": Spec({}, open_keys=True),
 }
 EVENTS = tuple(SCHEMA)
@@ -193,6 +196,8 @@ def progress_text(event: dict) -> str:
         if epochs is None:
             return lead + "starting"
         return lead + (f"resuming at epoch {start}/{epochs}" if start else f"starting, {epochs} epochs")
+    if kind == "warning":
+        return lead + f"warning: {event.get('message', '')}"
     if kind == "checkpoint":
         return lead + f"checkpoint saved at epoch {event.get('epoch')}"
     if kind == "stopped":

@@ -79,6 +79,7 @@ class ErrorStats:
         self.sumsq = 0.0      # of |e|^2
         self.frames = 0
         self.haus_sum = 0.0
+        self.frame_ms = []    # per frame: mean over vertices of |e|^2 (the spread of the per-frame error)
 
     def add(self, pred: np.ndarray, target: np.ndarray) -> None:
         pred = np.asarray(pred, dtype=np.float64).reshape(-1, *np.shape(target)[-2:])
@@ -88,6 +89,7 @@ class ErrorStats:
         self.sum += float(e.sum())
         self.sumsq += float((e ** 2).sum())
         self.frames += pred.shape[0]
+        self.frame_ms.extend(float(v) for v in (e ** 2).reshape(pred.shape[0], -1).mean(axis=1))
         if self.table is not None:
             for p, q in zip(pred, target):
                 self.haus_sum += hausdorff(p, q, self.table)
@@ -98,6 +100,7 @@ class ErrorStats:
         self.sumsq += other.sumsq
         self.frames += other.frames
         self.haus_sum += other.haus_sum
+        self.frame_ms.extend(other.frame_ms)
 
     def result(self) -> dict:
         if self.n == 0:
@@ -109,7 +112,75 @@ class ErrorStats:
             "mesh_rmse": float(np.sqrt(self.sumsq / self.n)),
             "mesh_std": float(np.sqrt(var)),
             "mesh_hausdorff": float(self.haus_sum / self.frames) if self.table is not None else None,
+            "frame_rmse": frame_spread(self.frame_ms),
         }
+
+
+def frame_spread(frame_ms, resamples: int = 400, seed: int = 0) -> dict:
+    """The spread of the per-frame error: per-frame RMSE percentiles and their standard deviation, and a
+    bootstrap 95 % interval of the group's ``mesh_rmse`` (frames resampled with replacement, seeded).  Frames
+    of one sequence are correlated, so the interval is narrower than a fresh capture's spread would be."""
+    ms = np.asarray(frame_ms, dtype=np.float64)
+    r = np.sqrt(ms)
+    out = {"std": float(r.std()), "p10": float(np.percentile(r, 10)), "p50": float(np.percentile(r, 50)),
+           "p90": float(np.percentile(r, 90)), "max": float(r.max())}
+    if len(ms) > 1:
+        idx = np.random.default_rng(seed).integers(0, len(ms), size=(resamples, len(ms)))
+        boot = np.sqrt(ms[idx].mean(axis=1))
+        out["rmse_ci95"] = [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
+    return out
+
+
+NEAR_DUPLICATE_M = 1e-3      # a test frame whose nearest training pose is closer than this is a near-duplicate
+
+
+def nearest_poses(query: np.ndarray, pool: np.ndarray, chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """For each pose of ``query`` (N, J, 3), the nearest of ``pool`` (M, J, 3): (indices (N,), distances (N,))
+    where the distance is the RMS over joints of the Euclidean joint distance (metres)."""
+    q = np.asarray(query, dtype=np.float64).reshape(len(query), -1)
+    p = np.asarray(pool, dtype=np.float64).reshape(len(pool), -1)
+    J = max(q.shape[1] // 3, 1)
+    psq = np.einsum("ij,ij->i", p, p)
+    idx = np.empty(len(q), dtype=np.int64)
+    dist = np.empty(len(q))
+    for s in range(0, len(q), chunk):
+        qs = q[s:s + chunk]
+        d = np.einsum("ij,ij->i", qs, qs)[:, None] + psq[None, :] - 2.0 * qs @ p.T
+        i = np.argmin(d, axis=1)
+        idx[s:s + chunk] = i
+        # Exact for the chosen one (the Gram form loses precision at small distances).
+        dist[s:s + chunk] = np.sqrt(((qs - p[i]) ** 2).sum(axis=1) / J)
+    return idx, dist
+
+
+def near_duplicates(query_poses, pool_poses, query_meshes=None, pool_meshes=None,
+                    threshold: float = NEAR_DUPLICATE_M) -> dict:
+    """How close held-out frames are to training frames: for each query frame the nearest pool frame by pose
+    (root-frame joint positions, :func:`nearest_poses`), its pose distance and (meshes given: (N, V, 3)
+    root-frame vertices) the mesh RMSE between the two frames.  ``near_duplicates``: the query frames within
+    ``threshold`` (a replayed loop, or a capture sampled faster than its motion changes)."""
+    if len(query_poses) == 0 or len(pool_poses) == 0:
+        return {"frames": int(len(query_poses)), "near_duplicates": 0, "threshold_m": threshold}
+    idx, dist = nearest_poses(query_poses, pool_poses)
+    out = {"frames": int(len(dist)), "near_duplicates": int((dist < threshold).sum()), "threshold_m": threshold,
+           "nearest_pose_distance_m": {"min": float(dist.min()), "p50": float(np.median(dist)),
+                                       "max": float(dist.max())}}
+    if query_meshes is not None and pool_meshes is not None:
+        m = np.array([rmse(np.asarray(pool_meshes[j]).reshape(-1, 3), np.asarray(query_meshes[i]).reshape(-1, 3))
+                      for i, j in enumerate(idx)])
+        out["nearest_mesh_rmse_m"] = {"min": float(m.min()), "p50": float(np.median(m)), "max": float(m.max())}
+    return out
+
+
+def duplicate_warning(report: dict, what: str = "test") -> str | None:
+    """One sentence when ``report`` (:func:`near_duplicates`) found near-duplicates, else None."""
+    n = int(report.get("near_duplicates", 0))
+    if not n:
+        return None
+    return (f"{n} of {report['frames']} {what} frames have a training frame within "
+            f"{1000 * report['threshold_m']:g} mm (RMS joint distance): the capture repeats its motion (a "
+            "replayed loop?), so the figures on those frames measure recall, not generalisation; hold out a "
+            "whole sequence or a whole cycle (--split sequence, or a capture without the repeat)")
 
 
 def rmse(pred: np.ndarray, target: np.ndarray) -> float:

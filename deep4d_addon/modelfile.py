@@ -14,7 +14,14 @@ Layout (schema version 1; readers ignore keys they don't know)::
                            "latent_dim": 128, "input": {pose input spec and normalisation, see PoseInput},
                            "training": {preset, epochs, batch, lr, kl_weight, device, seconds, ...},
                            "metrics": {"train_rmse", "val_rmse", "best_epoch", ...} (metres),
-                           "split": {"<sequence>": {"train": [frame indices], "val": [frame indices]}},
+                           "split": {"<sequence>": {"train": [frame indices], "val": [...], "test": [...]}} (sorted,
+                                    disjoint; "test" absent in folders trained before issue 12),
+                           "protocol": {how the split was made: "kind" (random | block | sequence), "seed",
+                                        "val_fraction", "test_fraction", "margin", "held_out", "frames",
+                                        "blocks" (block/sequence: [start, stop) per sequence); see
+                                        make_split},
+                           "split_report": {"near_duplicates": test frames whose nearest training pose is
+                                            within "threshold_m", ... (see metrics.near_duplicates)},
                            "files": {"encoder": "shape_encoder.onnx", "decoder": "shape_decoder.onnx",
                                      "latents": "latents.npz", "weights": "shape.pt",
                                      "checkpoint": "checkpoint.pt",
@@ -236,6 +243,9 @@ def to_root_frame(points: np.ndarray, root_position: np.ndarray, root_rotation: 
     return out
 
 
+VELOCITY_STARTS = ("one-sided", "repeat")
+
+
 class PoseInput:
     """The encoder's input, built from joint positions (and rotations where the spec needs the heading).
 
@@ -244,7 +254,16 @@ class PoseInput:
     * ``positions``: every joint's position relative to the root, (J*3,), metres;
     * ``velocity_lags`` (deep4d+): for each lag k in the list, ``fps / k * R_t^T (J_t - J_{t-k})``, the world
       displacement of every joint over the last k frames in metres per second, seen from the current root
-      frame; frames before the start of the sequence repeat the first frame (so frame 0 reads as at rest).
+      frame.  Where the sequence has fewer than k frames of history (``velocity_start``):
+
+      - ``"one-sided"`` (models trained since issue 12): no motion is invented.  Frame t < k takes the
+        backward difference over the t frames it has, ``fps / t * (J_t - J_0)``; frame 0 takes the forward
+        difference ``fps / m * (J_m - J_0)`` with m = min(k, T - 1) (a one-frame motion: zero).  A motion at
+        constant velocity reads that velocity on every frame, the first included.  Frame 0's value needs
+        frames after it: a caller that streams poses must hand the motion over from its start.
+      - ``"repeat"`` (absent from the spec: model folders trained before): frames before the start repeat
+        frame 0, so the first k frames read as slower than they are (frame 0 at rest).  Kept so those
+        models see the features they were trained on.
 
     The raw features go into ``shape_encoder.onnx``, which normalises them itself with ``mean``/``std``
     (stored here as well).
@@ -256,6 +275,10 @@ class PoseInput:
         self.num_joints = int(spec["joints"])
         self.lags = [int(k) for k in spec.get("velocity_lags", [])]
         self.fps = float(spec.get("fps", 30.0))
+        self.velocity_start = spec.get("velocity_start", "repeat")
+        if self.velocity_start not in VELOCITY_STARTS:
+            raise Deep4DError(f"pose input: velocity_start {self.velocity_start!r} unknown (this Deep4D knows "
+                              f"{', '.join(VELOCITY_STARTS)}); update the add-on")
         self.mean = None if spec.get("mean") is None else np.asarray(spec["mean"], dtype=np.float32)
         self.std = None if spec.get("std") is None else np.asarray(spec["std"], dtype=np.float32)
 
@@ -275,9 +298,18 @@ class PoseInput:
         pos, rot = roots if roots is not None else self.roots(joints, rotations)
         parts = [to_root_frame(joints, pos, rot).reshape(len(joints), -1)]
         R = quat.to_matrix(rot)
+        T = len(joints)
+        t = np.arange(T)
         for k in self.lags:
-            prev = joints[np.maximum(np.arange(len(joints)) - k, 0)]
-            d = (joints - prev) * (self.fps / k)
+            if self.velocity_start == "repeat":
+                d = (joints - joints[np.maximum(t - k, 0)]) * (self.fps / k)
+            else:
+                a, b = np.maximum(t - k, 0), t.copy()
+                if T:
+                    b[0] = min(k, T - 1)            # frame 0: forward over the lag available
+                lag = (b - a).astype(np.float64)
+                scale = np.where(lag > 0, self.fps / np.maximum(lag, 1.0), 0.0)
+                d = (joints[b] - joints[a]) * scale[:, None, None]
             parts.append(np.einsum("tnj,tji->tni", d, R).reshape(len(joints), -1).astype(np.float32))
         return np.ascontiguousarray(np.concatenate(parts, axis=1), dtype=np.float32)
 
@@ -479,7 +511,7 @@ def _check_split(m, path) -> None:
             raise Deep4DError(f"{path}: field 'split.{name}' must hold 'train' and 'val' frame lists")
         count = frames.get(name)
         count = count if isinstance(count, int) and not isinstance(count, bool) else None
-        for key in ("train", "val"):
+        for key in ("train", "val", "test"):
             idx = sp.get(key, [])
             if not isinstance(idx, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in idx):
                 raise Deep4DError(f"{path}: field 'split.{name}.{key}' must list frame indices")
@@ -487,14 +519,123 @@ def _check_split(m, path) -> None:
                                      item=f"field 'split.{name}.{key}' entry", target="frame")
 
 
-def sequence_split(names_frames, seed: int = 0, val_fraction: float = 0.2) -> dict:
-    """Random (seeded) per-sequence split of frame indices into train (~80 %) and validation (~20 %)."""
+SPLIT_KINDS = ("random", "block", "sequence")
+VAL_FRACTION = 0.2       # the validation frames of a seed are the ones trainings before issue 12 used
+TEST_FRACTION = 0.15
+
+
+def parse_split(text) -> tuple[str, list]:
+    """``--split`` -> (kind, held-out sequence names): ``random``, ``block``, ``sequence`` or
+    ``sequence:NAME,NAME``."""
+    text = "random" if text is None else str(text).strip()
+    kind, colon, names = text.partition(":")
+    if kind not in SPLIT_KINDS or (colon and kind != "sequence"):
+        raise Deep4DError(f"--split {text!r}: choose random, block, sequence or sequence:NAME[,NAME...]")
+    held = [n.strip() for n in names.split(",") if n.strip()]
+    if colon and not held:
+        raise Deep4DError(f"--split {text!r}: name the sequences to hold out after 'sequence:'")
+    return kind, held
+
+
+def _count(fraction: float, T: int, small: int) -> int:
+    """Frames of a sequence of T frames for a set of ``fraction``; one below 5 frames from ``small`` up."""
+    if T >= 5:
+        return int(math.floor(fraction * T + 0.5)) if fraction > 0 else 0
+    return 1 if fraction > 0 and T >= small else 0
+
+
+def _blocks(rng, T: int, sizes, margin: int) -> list:
+    """Non-overlapping [start, stop) blocks of ``sizes`` (in a seeded order and place) inside
+    [margin, T - margin); the margin shrinks where the sequence is too short for it."""
+    need = sum(sizes)
+    margin = max(0, min(int(margin), (T - need) // 2))
+    free = T - 2 * margin - need
+    cuts = np.sort(rng.integers(0, free + 1, size=len(sizes)))
+    gaps = np.diff(np.concatenate([[0], cuts]))
+    order = rng.permutation(len(sizes))
+    out, at = [None] * len(sizes), margin
+    for g, j in zip(gaps, order):
+        at += int(g)
+        out[j] = (at, at + int(sizes[j]))
+        at += int(sizes[j])
+    return out
+
+
+def make_split(names_frames, *, kind: str = "random", seed: int = 0, val_fraction: float = VAL_FRACTION,
+               test_fraction: float = TEST_FRACTION, held_out=(), margin: int = 0) -> tuple[dict, dict]:
+    """(split, protocol): per sequence ``{"train", "val", "test"}`` frame lists (sorted, disjoint, covering
+    the sequence), and the description that reproduces it (``make_split(..., **protocol_args(protocol))``).
+
+    * ``random``: per sequence, a seeded permutation; its first ``val_fraction`` are validation (with the
+      default 0.2 exactly the frames trainings before issue 12 validated on), the next ``test_fraction`` test.
+    * ``block``: per sequence, one contiguous block for validation and another for test, seeded in place and
+      order, kept ``margin`` frames (the longest velocity lag) away from both ends of the sequence, so no
+      block holds the frames whose velocities lack history; the rest is training.  The honest test for unseen
+      motion (neighbouring frames are near-identical, so a random split mostly tests interpolation).
+    * ``sequence``: the sequences named in ``held_out`` (default: the last one) are test in full; every other
+      sequence gives a validation block as ``block`` does, and no test frames.
+    """
+    if kind not in SPLIT_KINDS:
+        raise Deep4DError(f"--split {kind!r}: choose random, block or sequence")
+    for name, f in (("--val-fraction", val_fraction), ("--test-fraction", test_fraction)):
+        if not (isinstance(f, (int, float)) and math.isfinite(f) and 0 <= f < 1):
+            raise Deep4DError(f"{name} {f}: give a number from 0 to below 1")
+    if val_fraction + test_fraction >= 0.9:
+        raise Deep4DError(f"--val-fraction {val_fraction} + --test-fraction {test_fraction}: leave at least "
+                          "10 % of the frames for training")
+    names = [n for n, _ in names_frames]
+    held = list(held_out)
+    if kind == "sequence":
+        if not held:
+            held = names[-1:]
+        missing = [n for n in held if n not in names]
+        if missing:
+            raise Deep4DError(f"--split sequence:{','.join(held)}: no sequence named {missing[0]!r} in the "
+                              f"capture (has {', '.join(names)})")
+        if len(set(held)) >= len(names):
+            raise Deep4DError(f"--split sequence: the capture has {len(names)} sequence(s); hold out fewer than "
+                              "all of them (the rest train the model)")
+    elif held:
+        raise Deep4DError("held-out sequences need --split sequence")
     rng = np.random.default_rng(seed)
-    split = {}
+    split, blocks = {}, {}
     for name, T in names_frames:
-        perm = rng.permutation(T)
-        n_val = int(math.floor(val_fraction * T + 0.5)) if T >= 5 else (1 if T >= 2 else 0)
-        val = np.sort(perm[:n_val])
-        train = np.sort(perm[n_val:])
-        split[name] = {"train": [int(i) for i in train], "val": [int(i) for i in val]}
-    return split
+        T = int(T)
+        frames = np.arange(T)
+        if kind == "random":
+            perm = rng.permutation(T)
+            n_val = _count(val_fraction, T, 2)
+            n_test = min(_count(test_fraction, T, 3), max(T - n_val - 1, 0))
+            val, test = perm[:n_val], perm[n_val:n_val + n_test]
+        elif kind == "sequence" and name in held:
+            val, test = frames[:0], frames
+        else:
+            n_val = _count(val_fraction, T, 2)
+            n_test = 0 if kind == "sequence" else min(_count(test_fraction, T, 3), max(T - n_val - 1, 0))
+            (v0, v1), (t0, t1) = _blocks(rng, T, [n_val, n_test], margin)
+            val, test = frames[v0:v1], frames[t0:t1]
+            blocks[name] = {"val": [v0, v1]} | ({"test": [t0, t1]} if n_test else {})
+        rest = np.setdiff1d(frames, np.concatenate([val, test]))
+        split[name] = {"train": [int(i) for i in rest], "val": [int(i) for i in np.sort(val)],
+                       "test": [int(i) for i in np.sort(test)]}
+    counts = {k: int(sum(len(sp[k]) for sp in split.values())) for k in ("train", "val", "test")}
+    protocol = {"kind": kind, "seed": int(seed), "val_fraction": float(val_fraction),
+                "test_fraction": float(test_fraction), "margin": int(margin), "held_out": held,
+                "frames": counts}
+    if blocks:
+        protocol["blocks"] = blocks         # [start, stop) per sequence
+    return split, protocol
+
+
+def protocol_args(protocol: dict) -> dict:
+    """The keyword arguments of :func:`make_split` a stored protocol was made with."""
+    return {"kind": protocol["kind"], "seed": int(protocol["seed"]), "val_fraction": protocol["val_fraction"],
+            "test_fraction": protocol["test_fraction"], "held_out": list(protocol.get("held_out", [])),
+            "margin": int(protocol.get("margin", 0))}
+
+
+def sequence_split(names_frames, seed: int = 0, val_fraction: float = VAL_FRACTION) -> dict:
+    """Random (seeded) per-sequence split of frame indices into train (~80 %) and validation (~20 %), as
+    trainings made it before issue 12 (no test frames): ``make_split`` with ``test_fraction=0``."""
+    split, _ = make_split(names_frames, kind="random", seed=seed, val_fraction=val_fraction, test_fraction=0.0)
+    return {n: {"train": sp["train"], "val": sp["val"]} for n, sp in split.items()}

@@ -4,8 +4,8 @@ The loop owns everything the parts share: the cancel watch (SIGTERM/SIGINT, or a
 see ``deep4d_addon.cancel``) polled after every optimiser step; the checkpoint (every ``checkpoint_every``
 epochs, and on cancel: written, the ``cancelled`` line printed, :class:`Cancelled` raised); resuming from a
 checkpoint (read with every check by ``checkpoint.load`` before the part is built); keeping the best epoch's
-weights; early stopping after ``patience`` epochs without improvement; the ``start``, ``epoch``,
-``checkpoint``, ``stopped`` and ``cancelled`` lines; and, under torchrun, the cancel flag agreed by all ranks,
+weights; early stopping after ``patience`` epochs without improvement; the ``start``, ``warning``,
+``epoch``, ``checkpoint``, ``stopped`` and ``cancelled`` lines; and, under torchrun, the cancel flag agreed by all ranks,
 rank 0's validation figure, printing and writing on rank 0 only, and leaving the process group at the end.
 
 A part supplies its data, model, optimiser and step (:meth:`Part.run_epoch`), its validation figure
@@ -104,6 +104,10 @@ class Part:
         """The figure of epoch ``e`` that early stopping and the scheduler watch (lower is better)."""
         raise NotImplementedError
 
+    def notices(self) -> list:
+        """``warning`` lines (without ``event`` and ``part``) printed after ``start``."""
+        return []
+
     def tracks_best(self, e: int) -> bool:
         """Whether epoch ``e`` competes for the best epoch (and counts towards patience, steps the scheduler)."""
         return True
@@ -172,6 +176,8 @@ class Loop:
     def run(self) -> "Loop":
         """Train to the end; prints ``start`` ... ``stopped``.  Raises Cancelled (after the checkpoint) on request."""
         self.say({"event": "start", **self.part.start_record(self.epoch)})
+        for notice in self.part.notices():
+            self.say({"event": "warning", **notice})
         with CancelWatch() as watch:
             self.part.model.train()
             while self.epoch < self.part.epochs and self.stopped is None:

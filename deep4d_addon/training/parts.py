@@ -47,7 +47,7 @@ def train(capture_path, model_dir, *, parts=None, preset: str = "auto", device: 
           variant: str | None = None, epochs: int | None = None, seed: int = 0, kl_weight: float | None = None,
           threads: int | None = None, emit=None, settings: dict | None = None, appearance_widths: str | None = None,
           appearance_epochs: int | None = None, appearance_settings: dict | None = None,
-          texture_cache_mb: int | None = None) -> dict:
+          texture_cache_mb: int | None = None, split: dict | None = None) -> dict:
     """Train the parts of a Deep4D model on a capture and write MODEL_DIR atomically; returns the result dict.
 
     ``parts``: "shape", "appearance" or both (default: both when the capture has textures).  With both, the
@@ -55,6 +55,8 @@ def train(capture_path, model_dir, *, parts=None, preset: str = "auto", device: 
     latents; MODEL_DIR is replaced only when both are done.  ``appearance`` alone adds (or replaces) the
     appearance part of the shape model already in MODEL_DIR, through the same atomic replace.  Retraining the
     shape part alone drops an appearance part (it decodes the old shape latents).
+
+    ``split``: how the shape part splits the frames into train / validation / test (``train_shape``).
 
     ``--resume`` continues the part that was interrupted: the appearance part when MODEL_DIR holds an
     unfinished appearance checkpoint whose shape part is still there, else the shape part (as before).
@@ -76,12 +78,12 @@ def train(capture_path, model_dir, *, parts=None, preset: str = "auto", device: 
                       resume=resume, variant=variant, epochs=epochs, seed=seed, kl_weight=kl_weight,
                       threads=threads, emit=emit, settings=settings, appearance_widths=appearance_widths,
                       appearance_epochs=appearance_epochs, appearance_settings=appearance_settings,
-                      texture_cache_mb=texture_cache_mb)
+                      texture_cache_mb=texture_cache_mb, split=split)
 
 
 def _train(capture, capture_path, model_dir, rank, *, parts, preset, device, resume, variant, epochs, seed,
            kl_weight, threads, emit, settings, appearance_widths, appearance_epochs, appearance_settings,
-           texture_cache_mb) -> dict:
+           texture_cache_mb, split=None) -> dict:
     parts = resolve_parts(parts, capture)
     if "appearance" in parts:
         from ..appearance import check_textures
@@ -95,7 +97,7 @@ def _train(capture, capture_path, model_dir, rank, *, parts, preset, device, res
     if "shape" in parts and app_resume is None:
         result = train_shape(capture_path, model_dir, preset=preset, device=device, resume=resume, variant=variant,
                              epochs=epochs, seed=seed, kl_weight=kl_weight, threads=threads, emit=emit,
-                             settings=settings, pending="appearance" in parts)
+                             settings=settings, pending="appearance" in parts, split=split)
         if not result:                     # a torchrun worker other than rank 0
             return {}
         if "appearance" in parts:

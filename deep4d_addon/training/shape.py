@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__, finite
+from .. import __version__, finite, metrics
 from .. import modelfile as mf
 from ..capture import Capture
 from ..errors import Deep4DError
@@ -52,7 +52,29 @@ class Data:
                                          for n, _ in self.sequences])
         self.val_idx = np.concatenate([self.offsets[n] + np.asarray(split[n]["val"], dtype=np.int64)
                                        for n, _ in self.sequences])
+        # Test frames: never looked at while training (nor by early stopping); figures once it is done.
+        self.test_idx = np.concatenate([self.offsets[n] + np.asarray(split[n].get("test", []), dtype=np.int64)
+                                        for n, _ in self.sequences])
+        self.pose_dims = 3 * capture.num_joints        # the root-relative joint positions lead the features
         self.num_vertices = capture.num_vertices
+
+
+def split_report(data: Data) -> dict:
+    """``split_report`` of model.json: for the test and validation frames, the nearest training frame by pose
+    (root-frame joint positions) and its mesh (``metrics.near_duplicates``); ``near_duplicates`` at the top
+    counts the test frames (the validation frames when there is no test set)."""
+    J3 = data.pose_dims
+    tr = data.features[data.train_idx, :J3].reshape(len(data.train_idx), -1, 3)
+    vtr = data.vertices[data.train_idx]
+    out = {}
+    for key, idx in (("test", data.test_idx), ("val", data.val_idx)):
+        out[key] = metrics.near_duplicates(data.features[idx, :J3].reshape(len(idx), -1, 3), tr,
+                                           data.vertices[idx], vtr)
+    main = out["test"] if out["test"]["frames"] else out["val"]
+    return {"near_duplicates": main["near_duplicates"], "threshold_m": metrics.NEAR_DUPLICATE_M,
+            "pose_distance": "RMS over joints of the Euclidean distance of root-frame joint positions (m)",
+            "mesh_distance": "RMSE of the root-frame vertices of the frame and of that nearest training frame (m)",
+            **out}
 
 
 def fit_pca(Y: np.ndarray, k: int):
@@ -113,7 +135,7 @@ def linear_init(torch, model, X: np.ndarray, C: np.ndarray, sigma: np.ndarray) -
 def _pose_spec(capture: Capture, cfg: dict) -> dict:
     lags = list(cfg["velocity_lags"])
     return {"root": mf.root_spec_for(capture), "joints": capture.num_joints, "velocity_lags": lags,
-            "fps": capture.fps, "features": "root-relative joint positions" + (
+            "velocity_start": "one-sided", "fps": capture.fps, "features": "root-relative joint positions" + (
                 " + joint velocities (m/s, root frame) over lags " + str(lags) if lags else "")}
 
 
@@ -156,7 +178,8 @@ class ShapePart(Part):
     history_keys = ("epoch", "loss", "recon", "kl", "val_rmse")
 
     def __init__(self, torch, capture: Capture, model_dir: Path, ckpt, *, variant, preset, cfg, seed, cuda,
-                 dev, ranks: Ranks, t_start: float):
+                 dev, ranks: Ranks, t_start: float, split_spec: dict | None = None):
+        self.split_spec = dict(split_spec or {})
         self.torch, self.capture, self.model_dir, self.ranks, self.t_start = torch, capture, model_dir, ranks, t_start
         self.variant, self.preset, self.cfg, self.seed, self.cuda, self.dev = variant, preset, cfg, seed, cuda, dev
         self.ckpt_path = model_dir / mf.CHECKPOINT
@@ -176,11 +199,19 @@ class ShapePart(Part):
         capture = self.capture
         if ckpt is not None:
             self.split, self.pose_spec = ckpt["split"], ckpt["input"]
+            self.protocol = ckpt.get("protocol")
         else:
-            self.split = mf.sequence_split([(s.name, s.frames) for s in capture.sequences], seed=self.seed)
+            sp = self.split_spec
+            self.split, self.protocol = mf.make_split(
+                [(s.name, s.frames) for s in capture.sequences], kind=sp.get("kind", "random"),
+                seed=self.seed if sp.get("seed") is None else int(sp["seed"]), held_out=sp.get("held_out", ()),
+                val_fraction=mf.VAL_FRACTION if sp.get("val_fraction") is None else float(sp["val_fraction"]),
+                test_fraction=mf.TEST_FRACTION if sp.get("test_fraction") is None else float(sp["test_fraction"]),
+                margin=max(self.cfg["velocity_lags"], default=0))
             self.pose_spec = _pose_spec(capture, self.cfg)
         self.pose = mf.PoseInput(self.pose_spec)
         self.data = data = Data(capture, self.pose, self.split)
+        self.split_report = split_report(data)
         if len(data.train_idx) < 2:
             raise Deep4DError(f"{capture.root}: only {len(data.train_idx)} training frame(s); a model needs more "
                               "frames")
@@ -280,12 +311,18 @@ class ShapePart(Part):
 
     # -- what the loop calls -----------------------------------------------------------------------------
 
+    def notices(self) -> list:
+        rep = self.split_report
+        which = "test" if rep["test"]["frames"] else "val"
+        msg = metrics.duplicate_warning(rep[which], "test" if which == "test" else "validation")
+        return [{"kind": "near_duplicates", "message": msg}] if msg else []
+
     def start_record(self, start_epoch: int) -> dict:
         n_val = 0 if self.Xva is None else len(self.Xva)
         return {"capture": str(self.capture.root), "model_dir": str(self.model_dir), "variant": self.variant,
                 "preset": self.preset, "device": str(self.dev), "world_size": self.ranks.world,
                 "epochs": self.epochs, "start_epoch": start_epoch,
-                "frames": {"train": int(len(self.Xtr)), "val": int(n_val)}, "vertices": self.V,
+                "frames": {"train": int(len(self.Xtr)), "val": int(n_val), "test": int(len(self.data.test_idx))}, "vertices": self.V,
                 "joints": self.capture.num_joints,
                 "pca_components": self.config["pca_k"] if self.model.pca else None, "deep4d": __version__,
                 "torch": self.torch.__version__}
@@ -351,7 +388,8 @@ class ShapePart(Part):
     def header(self) -> dict:
         return {"format": CHECKPOINT_FORMAT, "version": checkpoint.VERSION, "deep4d": __version__,
                 "variant": self.variant, "preset": self.preset, "settings": self.cfg, "seed": self.seed,
-                "capture_checksum": self.checksum, "split": self.split, "input": self.pose_spec,
+                "capture_checksum": self.checksum, "split": self.split, "protocol": self.protocol,
+                "input": self.pose_spec,
                 "config": self.config}
 
     # -- the model folder ------------------------------------------------------------------------------------
@@ -367,19 +405,25 @@ class ShapePart(Part):
         Tva = self.Tva.cpu() if self.Tva is not None else None
         train_rmse = self.rmse(Xtr, Ttr, self.rest_tr)
         val_rmse = self.rmse(Xva, Tva, self.rest_va) if Xva is not None else None
+        test_rmse = None
+        if len(self.data.test_idx):        # after training: nothing above looked at these frames
+            Tte, rest_te = self._target_of(self.data.test_idx)
+            test_rmse = self.rmse(torch.as_tensor(self.data.features[self.data.test_idx]), torch.as_tensor(Tte),
+                                  rest_te)
         model.eval()
         with torch.no_grad():
             mu_all = model.encode(torch.as_tensor(self.data.features))[0].numpy().astype(np.float32)
         final_ckpt = loop.checkpoint()
-        manifest = self.manifest(loop, train_rmse, val_rmse)
+        manifest = self.manifest(loop, train_rmse, val_rmse, test_rmse)
         files = write_shape_folder(torch, self.model_dir, model, manifest, self.data, mu_all, final_ckpt,
                                    pending=pending)
         return {"model_dir": str(self.model_dir), "val_rmse": val_rmse, "train_rmse": train_rmse,
+                "test_rmse": test_rmse, "split": self.protocol, "split_report": self.split_report,
                 "best_epoch": loop.best_epoch, "epochs_run": loop.epoch, "stopped": loop.stopped,
                 "seconds": round(loop.elapsed(), 2), "variant": self.variant, "preset": self.preset,
                 "device": "cuda" if self.cuda else "cpu", "files": files}
 
-    def manifest(self, loop: Loop, train_rmse: float, val_rmse) -> dict:
+    def manifest(self, loop: Loop, train_rmse: float, val_rmse, test_rmse=None) -> dict:
         capture, config, cfg, data = self.capture, self.config, self.cfg, self.data
         digests = mf.sequence_digests(capture)
         return {
@@ -401,22 +445,27 @@ class ShapePart(Part):
                          "patience": self.patience, "seed": self.seed, "device": "cuda" if self.cuda else "cpu",
                          "world_size": self.ranks.world, "threads": int(self.torch.get_num_threads()),
                          "seconds": round(loop.seconds, 2)},
-            "metrics": {"train_rmse": train_rmse, "val_rmse": val_rmse, "best_epoch": loop.best_epoch,
+            "metrics": {"train_rmse": train_rmse, "val_rmse": val_rmse, "test_rmse": test_rmse,
+                        "best_epoch": loop.best_epoch,
                         "units": "m", "latents": "mu of the encoder on the captured poses"},
             "split": self.split,
+            **({"protocol": self.protocol} if self.protocol else {}),
+            "split_report": self.split_report,
             "files": dict(mf.DEFAULT_FILES),
         }
 
 
 def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = "auto", resume: bool = False,
                 variant: str | None = None, epochs: int | None = None, seed: int = 0, kl_weight: float | None = None,
-                threads: int | None = None, emit=None, settings: dict | None = None, pending: bool = False) -> dict:
+                threads: int | None = None, emit=None, settings: dict | None = None, pending: bool = False,
+                split: dict | None = None) -> dict:
     """Train Pose2Shape on a capture and write MODEL_DIR.  Returns the result dict (see the package docstring;
     {} on a torchrun worker other than rank 0).
 
     ``settings`` overrides preset/variant settings by key (experiments and tests).  ``pending``: the finished
     shape part goes to MODEL_DIR/.pending-shape (an appearance part follows, see ``train``) instead of
-    replacing MODEL_DIR.
+    replacing MODEL_DIR.  ``split``: how to split the frames, ``{"kind", "held_out", "seed" (default: ``seed``),
+    "val_fraction", "test_fraction"}`` (see ``modelfile.make_split``); a resumed training keeps its own.
     """
     torch = import_torch()
     t_start = time.monotonic()
@@ -433,11 +482,11 @@ def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = 
             check_model_writable(model_dir)
         return _train_shape(torch, capture, model_dir, ranks, cuda, dev, t_start, preset=preset, resume=resume,
                             variant=variant, epochs=epochs, seed=seed, kl_weight=kl_weight, threads=threads,
-                            emit=emit, settings=settings, pending=pending)
+                            emit=emit, settings=settings, pending=pending, split=split)
 
 
 def _train_shape(torch, capture, model_dir, ranks, cuda, dev, t_start, *, preset, resume, variant, epochs, seed,
-                 kl_weight, threads, emit, settings, pending) -> dict:
+                 kl_weight, threads, emit, settings, pending, split=None) -> dict:
     ckpt = None
     if resume:
         ckpt = checkpoint.load(torch, model_dir / mf.CHECKPOINT, CHECKPOINT_FORMAT, what="training checkpoint",
@@ -452,7 +501,7 @@ def _train_shape(torch, capture, model_dir, ranks, cuda, dev, t_start, *, preset
             raise Deep4DError("--epochs must be at least 1")
         cfg["epochs"] = int(epochs)
     part = ShapePart(torch, capture, model_dir, ckpt, variant=variant, preset=preset, cfg=cfg, seed=seed, cuda=cuda,
-                     dev=dev, ranks=ranks, t_start=t_start)
+                     dev=dev, ranks=ranks, t_start=t_start, split_spec=split)
     loop = Loop(part, emit, ckpt, ranks).run()
     if ranks.rank != 0:
         return {}

@@ -1,0 +1,122 @@
+"""Issue 12: the train / validation / test protocol (split kinds), the near-duplicate report, velocity
+features at sequence starts, and eval's baselines on a capture with a known answer."""
+import json
+
+import numpy as np
+import pytest
+
+from deep4d_addon import metrics
+from deep4d_addon import modelfile as mf
+from deep4d_addon.errors import Deep4DError
+
+SEQS = [("walk", 120), ("run", 41), ("hop", 9), ("one", 1)]
+
+
+def _runs(idx):
+    """Contiguous runs of a sorted index list, as [start, stop) pairs."""
+    idx = np.asarray(idx)
+    if not len(idx):
+        return []
+    cuts = np.flatnonzero(np.diff(idx) != 1) + 1
+    return [(int(r[0]), int(r[-1]) + 1) for r in np.split(idx, cuts)]
+
+
+@pytest.mark.parametrize("kind", ["random", "block", "sequence"])
+def test_split_kinds_cover_every_frame_once_and_reproduce(kind):
+    split, proto = mf.make_split(SEQS, kind=kind, seed=5, margin=16)
+    for name, T in SEQS:
+        sp = split[name]
+        sets = [set(sp[k]) for k in ("train", "val", "test")]
+        assert sum(len(s) for s in sets) == T and set().union(*sets) == set(range(T))
+        assert all(sp[k] == sorted(sp[k]) for k in sp)
+    assert proto["kind"] == kind and proto["frames"]["test"] > 0
+    again, proto2 = mf.make_split(SEQS, **mf.protocol_args(proto))
+    assert again == split and proto2 == proto
+    assert mf.make_split(SEQS, **{**mf.protocol_args(proto), "seed": 6})[0] != split
+
+
+def test_block_split_is_contiguous_and_away_from_the_ends():
+    split, proto = mf.make_split(SEQS, kind="block", seed=1, margin=16)
+    walk = split["walk"]
+    assert _runs(walk["val"]) == [tuple(proto["blocks"]["walk"]["val"])]
+    assert _runs(walk["test"]) == [tuple(proto["blocks"]["walk"]["test"])]
+    assert len(walk["val"]) == 24 and len(walk["test"]) == 18
+    assert min(walk["val"] + walk["test"]) >= 16 and max(walk["val"] + walk["test"]) < 120 - 16
+    for name in ("run", "hop"):
+        assert len(_runs(split[name]["val"])) == 1 and len(_runs(split[name]["test"])) == 1
+
+
+def test_random_split_keeps_the_old_validation_frames():
+    old = mf.sequence_split(SEQS[:2], seed=3)
+    new, _ = mf.make_split(SEQS[:2], seed=3)
+    for name, _ in SEQS[:2]:
+        assert new[name]["val"] == old[name]["val"] and not set(new[name]["test"]) & set(old[name]["val"])
+
+
+def test_sequence_split_holds_out_whole_sequences():
+    split, proto = mf.make_split(SEQS, kind="sequence", held_out=["run"], seed=0)
+    assert split["run"]["test"] == list(range(41)) and not split["run"]["train"]
+    assert all(not split[n]["test"] for n in ("walk", "hop", "one"))
+    assert proto["held_out"] == ["run"]
+    assert mf.parse_split("sequence:run,hop") == ("sequence", ["run", "hop"])
+    for bad in ("blocks", "random:run", "sequence:"):
+        with pytest.raises(Deep4DError, match="--split"):
+            mf.parse_split(bad)
+    with pytest.raises(Deep4DError, match="no sequence named 'jog'"):
+        mf.make_split(SEQS, kind="sequence", held_out=["jog"])
+    with pytest.raises(Deep4DError, match="fewer than all"):
+        mf.make_split(SEQS[:1], kind="sequence")
+
+
+def test_near_duplicates_find_a_replayed_loop():
+    rng = np.random.default_rng(0)
+    loop = rng.normal(size=(24, 5, 3))
+    poses = np.concatenate([loop, loop + 1e-5])          # a 24-frame loop played twice
+    test = np.arange(30, 36)
+    train = np.setdiff1d(np.arange(48), test)
+    r = metrics.near_duplicates(poses[test], poses[train], poses[test], poses[train])
+    assert r["near_duplicates"] == 6 and r["nearest_pose_distance_m"]["max"] < 1e-4
+    assert "replayed loop" in metrics.duplicate_warning(r)
+    r2 = metrics.near_duplicates(loop[18:], loop[:18])
+    assert r2["near_duplicates"] == 0 and metrics.duplicate_warning(r2) is None
+    idx, dist = metrics.nearest_poses(poses[test], poses[train])
+    assert np.array_equal(train[idx], test - 24)
+
+
+def _hips_spec(lags, start="one-sided"):
+    return {"root": {"mode": "hips", "joint": 0, "left": 1, "right": 2}, "joints": 3, "velocity_lags": lags,
+            "fps": 30.0, "velocity_start": start}
+
+
+def test_velocity_of_frame_zero_is_the_motion_not_rest():
+    T, J = 20, 3
+    joints = np.zeros((T, J, 3))
+    joints[:, 1, 0], joints[:, 2, 0] = 1.0, -1.0
+    joints[:, :, 1] = (np.arange(T) * 0.1)[:, None]        # constant 3 m/s along +Y
+    lags = [1, 4, 8, 16]
+    f = mf.PoseInput(_hips_spec(lags)).features(joints)
+    vel = f[:, J * 3:].reshape(T, len(lags), J, 3)
+    np.testing.assert_allclose(vel[..., 1], 3.0, atol=1e-5)   # every frame, frame 0 included, every lag
+    np.testing.assert_allclose(vel[..., [0, 2]], 0.0, atol=1e-6)
+    # Model folders trained before keep the features they were trained on (frames before the start repeat 0).
+    old = mf.PoseInput(_hips_spec(lags, start=None) | {"velocity_start": "repeat"}).features(joints)
+    assert np.allclose(old[0, J * 3:], 0.0)
+    spec = _hips_spec(lags)
+    del spec["velocity_start"]
+    np.testing.assert_array_equal(mf.PoseInput(spec).features(joints), old)
+    # A one-frame motion has no velocity to read: zero, not NaN.
+    assert np.all(mf.PoseInput(_hips_spec(lags)).features(joints[:1])[:, J * 3:] == 0)
+    with pytest.raises(Deep4DError, match="velocity_start"):
+        mf.PoseInput(_hips_spec(lags, start="mirror"))
+
+
+def test_frame_spread_of_error_stats():
+    st = metrics.ErrorStats()
+    truth = np.zeros((4, 10, 3))
+    pred = truth.copy()
+    pred[:, :, 0] = np.array([1.0, 2.0, 3.0, 4.0])[:, None] * 1e-3
+    st.add(pred, truth)
+    r = st.result()["frame_rmse"]
+    assert r["p50"] == pytest.approx(2.5e-3) and r["max"] == pytest.approx(4e-3)
+    lo, hi = r["rmse_ci95"]
+    assert 1e-3 <= lo <= st.result()["mesh_rmse"] <= hi <= 4e-3
