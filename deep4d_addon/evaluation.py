@@ -32,6 +32,14 @@ Figures (metres; see :mod:`deep4d_addon.metrics`): ``mesh_rmse``, ``mesh_std`` (
 Euclidean errors) and ``mesh_hausdorff`` (symmetric Hausdorff distance between the decoded and captured
 vertex sets, computed per frame and averaged over the frames).
 
+Groups: ``train``, ``val`` (early stopping and model choice looked at these) and ``test`` (nothing was tuned
+on them: the model's test split, ``model.json: split.<seq>.test``, and every frame of a sequence the model
+was not trained on); ``protocol`` repeats how the model's split was made.  Each group's figures carry
+``frame_rmse`` (the spread of the per-frame RMSE: std, p10, p50, p90, max, and a bootstrap 95 % interval of
+``mesh_rmse``).  ``split_report``: for the test (and validation) frames the nearest training frame by pose
+and its mesh distance, ``near_duplicates`` counting the test frames within 1 mm, with a warning sentence
+(a replayed loop makes a random or block split leak).
+
 Baselines, fitted on the model's training frames of all sequences and evaluated on the same frames:
 
 * ``lbs``: linear blend skinning fitted by least squares (:func:`deep4d_addon.lbs.fit_lbs`, free weights
@@ -40,10 +48,13 @@ Baselines, fitted on the model's training frames of all sequences and evaluated 
 * ``ridge``: ridge regression from the model's own pose input (the same features as the encoder) to the
   root-frame vertices, the regularisation chosen by 5-fold cross-validation on the training frames; the
   linear baseline for landmark captures;
+* ``ridge_joints``: ridge regression from the root-relative joint positions alone (no velocities), the
+  penalty by 5-fold cross-validation on the training frames;
+* ``nearest``: the root-frame mesh of the training frame whose root-frame joint positions are nearest;
 * ``mean``: the mean root-frame shape of the training frames, placed with each frame's root transform.
 
 Output keys: ``sequences.<name>.<split>.{mesh_rmse, mesh_std, mesh_hausdorff, frames}``,
-``overall.<split>.…``, ``baselines.<lbs|ridge|mean>.<split>.…`` and
+``overall.<split>.…``, ``baselines.<lbs|ridge|ridge_joints|nearest|mean>.<split>.…`` and
 ``baselines.<…>.sequences.<name>.<split>.…``; a baseline that cannot run has ``{"skipped": reason}``.
 
 Textures (a model with an appearance part, a capture with textures; ``--no-textures`` skips them): each
@@ -152,7 +163,7 @@ def frame_groups(model: ModelFolder, capture: Capture, match: dict | None = None
             groups[s.name] = {"test": np.arange(s.frames)}
             continue
         g = {}
-        for key in ("train", "val"):
+        for key in ("train", "val", "test"):
             idx = np.asarray(sp.get(key, []), dtype=np.int64)
             if len(idx) and int(idx.max()) >= s.frames:
                 raise Deep4DError(f"{capture.root}: sequence {s.name!r} has {s.frames} frames, the model was "
@@ -276,8 +287,12 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
                                           "sets per frame, mean over frames"},
         "sequences": seqs, "overall": overall, "capture_match": match,
     }
+    result["protocol"] = model.manifest.get("protocol") or {"kind": "random", "test_fraction": 0.0,
+                                                            "note": "trained before issue 12: no test frames"}
+    train_set = _training_set(capture, groups, per_seq, pose)
+    result["split_report"] = _split_report(capture, groups, per_seq, pose, train_set)
     if baselines:
-        result["baselines"] = _baselines(model, capture, groups, per_seq, table, pose, progress)
+        result["baselines"] = _baselines(model, capture, groups, per_seq, table, pose, progress, train_set)
     if textures and model.has_appearance and capture.has_textures:
         _texture_figures(result, model, capture, groups, per_seq, baselines, progress)
     elif textures and model.has_appearance:
@@ -368,22 +383,61 @@ def _texture_figures(result: dict, model: ModelFolder, capture: Capture, groups:
                                           "frames"}}
 
 
-def _baselines(model, capture, groups, per_seq, table, pose, progress) -> dict:
+def _training_set(capture, groups, per_seq, pose):
+    """(train_frames, normalised features, root-frame meshes (N, 3V), root-frame joint positions (N, J, 3)) of
+    the model's training frames in this capture; None when it holds none."""
     train_frames = [(s.name, groups[s.name]["train"]) for s in capture.sequences if "train" in groups[s.name]]
-    out = {}
     if not train_frames:
-        skipped = {"skipped": "the model's split has no training frames in this capture"}
-        return {"lbs": skipped, "ridge": skipped, "mean": skipped}
-
-    # Root-frame training meshes and features.
+        return None
     Xtr, Ytr = [], []
     for name, idx in train_frames:
         feats, pos, rot, _, _, _ = per_seq[name]
         Xtr.append(pose.normalise(feats[idx]))
         Ytr.append(to_root_frame(np.asarray(capture.vertices(name)[idx]), pos[idx], rot[idx]).reshape(len(idx), -1))
-    Xtr = np.concatenate(Xtr)
-    Ytr = np.concatenate(Ytr)
+    Xtr, Ytr = np.concatenate(Xtr), np.concatenate(Ytr)
+    J3 = 3 * pose.num_joints
+    return train_frames, Xtr, Ytr, (Xtr[:, :J3] * pose.std[:J3] + pose.mean[:J3]).reshape(len(Xtr), -1, 3)
+
+
+def _split_report(capture, groups, per_seq, pose, train_set) -> dict:
+    """``split_report``: the held-out groups' nearest training frames (``metrics.near_duplicates``)."""
+    out = {"threshold_m": metrics.NEAR_DUPLICATE_M,
+           "pose_distance": "RMS over joints of the Euclidean distance of root-frame joint positions (m)",
+           "mesh_distance": "RMSE of the root-frame vertices of the frame and of that nearest training frame (m)",
+           "warnings": []}
+    if train_set is None:
+        return {**out, "near_duplicates": 0, "skipped": "no training frames in this capture"}
+    _, _, Ytr, Ptr = train_set
+    J3 = 3 * pose.num_joints
+    for key in ("test", "val"):
+        P, Y = [], []
+        for s in capture.sequences:
+            idx = groups[s.name].get(key)
+            if idx is None or not len(idx):
+                continue
+            feats, pos, rot, _, _, _ = per_seq[s.name]
+            P.append(feats[idx, :J3].reshape(len(idx), -1, 3))
+            Y.append(to_root_frame(np.asarray(capture.vertices(s.name)[idx]), pos[idx], rot[idx]))
+        if P:
+            out[key] = metrics.near_duplicates(np.concatenate(P), Ptr, np.concatenate(Y), Ytr)
+            msg = metrics.duplicate_warning(out[key], "test" if key == "test" else "validation")
+            if msg:
+                out["warnings"].append(msg)
+    main = out.get("test") or out.get("val") or {}
+    out["near_duplicates"] = int(main.get("near_duplicates", 0))
+    return out
+
+
+def _baselines(model, capture, groups, per_seq, table, pose, progress, train_set=None) -> dict:
+    train_set = train_set if train_set is not None else _training_set(capture, groups, per_seq, pose)
+    out = {}
+    if train_set is None:
+        skipped = {"skipped": "the model's split has no training frames in this capture"}
+        return {"lbs": skipped, "ridge": skipped, "mean": skipped, "ridge_joints": skipped, "nearest": skipped}
+    train_frames, Xtr, Ytr, Ptr = train_set
     V = capture.num_vertices
+    J3 = 3 * pose.num_joints
+    steps = 5
 
     def run(predict_local_or_world, world: bool) -> dict:
         col = _Collector(table)
@@ -403,14 +457,30 @@ def _baselines(model, capture, groups, per_seq, table, pose, progress) -> dict:
     # Mean shape.
     mean_shape = Ytr.mean(axis=0).astype(np.float32)
     out["mean"] = run(lambda name, sel: np.broadcast_to(mean_shape, (len(sel), mean_shape.size)), False)
-    progress("baselines", 1, 3)
+    progress("baselines", 1, steps)
 
     # Ridge regression from the model's pose input.
     ridge = RidgeCV().fit(Xtr, Ytr)
-    del Ytr
     out["ridge"] = {**run(lambda name, sel: ridge.predict(pose.normalise(per_seq[name][0][sel])), False),
                     "lambda_relative": ridge.lam, "input": "the model's pose features"}
-    progress("baselines", 2, 3)
+    progress("baselines", 2, steps)
+
+    # Ridge regression from the root-relative joint positions alone (no velocities).
+    rj = RidgeCV().fit(Xtr[:, :J3], Ytr)
+    out["ridge_joints"] = {**run(lambda name, sel: rj.predict(pose.normalise(per_seq[name][0][sel])[:, :J3]),
+                                 False),
+                           "lambda_relative": rj.lam, "input": "root-relative joint positions (root frame)",
+                           "penalty": "5-fold cross-validation on the training frames"}
+    progress("baselines", 3, steps)
+
+    # The nearest training pose's mesh.
+    def nearest(name, sel):
+        idx, _ = metrics.nearest_poses(per_seq[name][0][sel, :J3].reshape(len(sel), -1, 3), Ptr)
+        return Ytr[idx]
+    out["nearest"] = {**run(nearest, False),
+                      "input": "the mesh of the training frame with the nearest root-frame joint positions"}
+    del Ytr
+    progress("baselines", 4, steps)
 
     # Linear blend skinning from world joint rotations and positions.
     if any(per_seq[s.name][3] is None for s in capture.sequences):
@@ -429,5 +499,5 @@ def _baselines(model, capture, groups, per_seq, table, pose, progress) -> dict:
             out["lbs"] = {**run(lambda name, sel: np.asarray(
                 fitted.predict(per_seq[name][3][sel], per_seq[name][4][sel]), dtype=np.float32), True),
                 "input": "world joint rotations and positions"}
-    progress("baselines", 3, 3)
+    progress("baselines", steps, steps)
     return out

@@ -51,9 +51,10 @@ def test_eval_reports_every_sequence_and_split(report, model, tiny):
     m = json.loads((model / "model.json").read_text())
     assert report["overall"]["val"]["mesh_rmse"] == pytest.approx(m["metrics"]["val_rmse"], rel=1e-3)
     assert report["overall"]["train"]["mesh_rmse"] == pytest.approx(m["metrics"]["train_rmse"], rel=1e-3)
-    for base in ("lbs", "ridge", "mean"):
+    assert report["overall"]["test"]["mesh_rmse"] == pytest.approx(m["metrics"]["test_rmse"], rel=1e-3)
+    for base in ("lbs", "ridge", "ridge_joints", "nearest", "mean"):
         b = report["baselines"][base]
-        assert set(b["val"]) == FIGURES and set(b["sequences"]) == set(names)
+        assert FIGURES | {"frame_rmse"} == set(b["test"]) == set(b["val"]) and set(b["sequences"]) == set(names)
 
 
 def test_model_beats_fitted_lbs_on_validation_frames(report):

@@ -120,3 +120,77 @@ def test_frame_spread_of_error_stats():
     assert r["p50"] == pytest.approx(2.5e-3) and r["max"] == pytest.approx(4e-3)
     lo, hi = r["rmse_ci95"]
     assert 1e-3 <= lo <= st.result()["mesh_rmse"] <= hi <= 4e-3
+
+
+# -- trained: the protocol end to end, and baselines with a known answer --------------------------------------
+
+def _linear_capture(path):
+    """A capture whose vertices are an exact affine map of the joints, rows of the map summing to one (so the
+    root-frame vertices are an exact linear map of the root-relative joints): sequence ``loop`` is a 24-frame
+    loop played twice, ``free`` a motion that never repeats."""
+    from deep4d_addon.capture import CaptureWriter
+    rng = np.random.default_rng(7)
+    J, V = 6, 30
+    W = rng.random((V, J))
+    W /= W.sum(axis=1, keepdims=True)
+    b = rng.normal(scale=0.05, size=(V, 3))
+    base = rng.normal(scale=0.3, size=(J, 3))
+    amp = rng.normal(scale=0.1, size=(J, 3))
+    freq, phase = rng.uniform(0.5, 2.0, (J, 3)), rng.random((J, 3))
+
+    def motion(t):          # never repeats within the sequence: a drift and incommensurate frequencies
+        return base + amp * np.sin(0.2 * freq * t + 6.28 * phase) + np.array([0.02 * t, 0, 0])
+
+    faces = np.array([[i, i + 1, i + 2] for i in range(0, V - 2, 3)], dtype=np.int32)
+    with CaptureWriter(path, fps=30, joints=[f"bone{j}" for j in range(J)], parents=[-1] + [0] * (J - 1),
+                       faces=faces, uv=np.zeros((len(faces), 3, 2), np.float32), texture_size=(0, 0)) as w:
+        for name, T in (("loop", 48), ("free", 60)):
+            s = w.add_sequence(name, T)
+            for t in range(T):
+                if name == "loop":
+                    k = t % 24
+                    joints = base + amp * np.sin(2 * np.pi * k / 24 * np.round(freq) + 6.28 * phase)
+                else:
+                    joints = motion(t)
+                s.write_frame(t, vertices=(W @ joints + b).astype(np.float32), joints=joints.astype(np.float32))
+    return path
+
+
+@pytest.fixture(scope="module")
+def linear_capture(tmp_path_factory):
+    return _linear_capture(tmp_path_factory.mktemp("linear") / "cap")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["random", "block"])
+def test_ridge_baselines_are_exact_on_a_linear_capture_and_the_loop_is_flagged(linear_capture, tmp_path, kind):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    from deep4d_addon import evaluation, training
+    out = tmp_path / "model"
+    ev = []
+    res = training.train(linear_capture, out, parts="shape", preset="tiny", epochs=2, threads=1, emit=ev.append,
+                         split={"kind": kind, "seed": 3})
+    m = json.loads((out / "model.json").read_text())
+    frames = [(s["name"], s["frames"]) for s in m["capture"]["sequences"]]
+    assert mf.make_split(frames, **mf.protocol_args(m["protocol"]))[0] == m["split"]     # stored split reproduces
+    assert m["protocol"]["kind"] == kind and m["metrics"]["test_rmse"] == res["test_rmse"] is not None
+    # The replayed loop: its test frames have a training twin; the train command says so.
+    n_dup, loop_test = m["split_report"]["near_duplicates"], m["split"]["loop"]["test"]
+    assert n_dup > 0 and m["split_report"]["test"]["frames"] == m["protocol"]["frames"]["test"]
+    if kind == "block":              # the block's twins, a cycle away, are all training frames
+        assert n_dup == len(loop_test) > 0
+    warnings = [e for e in ev if e["event"] == "warning"]
+    assert warnings and warnings[0]["kind"] == "near_duplicates" and "replayed loop" in warnings[0]["message"]
+    r = evaluation.evaluate(out, linear_capture, hausdorff=False)
+    assert r["overall"]["test"]["frames"] == m["protocol"]["frames"]["test"]
+    assert r["split_report"]["near_duplicates"] == m["split_report"]["near_duplicates"]
+    base = r["baselines"]
+    scale = base["mean"]["test"]["mesh_rmse"]
+    assert scale > 1e-3
+    assert base["ridge_joints"]["test"]["mesh_rmse"] < 1e-3 * scale
+    assert base["ridge"]["test"]["mesh_rmse"] < 0.1 * scale     # 4x the inputs, so CV picks more penalty
+    if kind == "block":              # the loop's test frames are recalled exactly by their training twins
+        assert base["nearest"]["sequences"]["loop"]["test"]["mesh_rmse"] < 1e-4 * scale
+    assert base["nearest"]["test"]["mesh_rmse"] < scale
+    assert "frame_rmse" in r["overall"]["test"] and base["lbs"].get("skipped")
