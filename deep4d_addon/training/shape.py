@@ -64,11 +64,11 @@ def split_report(data: Data) -> dict:
     (root-frame joint positions) and its mesh (``metrics.near_duplicates``); ``near_duplicates`` at the top
     counts the test frames (the validation frames when there is no test set)."""
     J3 = data.pose_dims
-    tr = data.features[data.train_idx, :J3].reshape(len(data.train_idx), -1, 3)
+    tr = data.features[data.train_idx, :J3].reshape(len(data.train_idx), J3 // 3, 3)
     vtr = data.vertices[data.train_idx]
     out = {}
     for key, idx in (("test", data.test_idx), ("val", data.val_idx)):
-        out[key] = metrics.near_duplicates(data.features[idx, :J3].reshape(len(idx), -1, 3), tr,
+        out[key] = metrics.near_duplicates(data.features[idx, :J3].reshape(len(idx), J3 // 3, 3), tr,
                                            data.vertices[idx], vtr)
     main = out["test"] if out["test"]["frames"] else out["val"]
     return {"near_duplicates": main["near_duplicates"], "threshold_m": metrics.NEAR_DUPLICATE_M,
