@@ -67,8 +67,9 @@ def test_train_prints_json_lines_and_writes_the_model_folder(trained, tiny):
     assert set(m["split"]) == set(cap.sequence_names)
     for s in cap.sequences:
         sp = m["split"][s.name]
-        assert sorted(sp["train"] + sp["val"]) == list(range(s.frames))
-        assert abs(len(sp["val"]) - 0.2 * s.frames) <= 1
+        assert sorted(sp["train"] + sp["val"] + sp["test"]) == list(range(s.frames))
+        assert abs(len(sp["val"]) - 0.2 * s.frames) <= 1 and abs(len(sp["test"]) - 0.15 * s.frames) <= 1
+    assert m["protocol"]["kind"] == "random" and "near_duplicates" in m["split_report"]
     import torch
     weights = torch.load(out / "shape.pt", weights_only=True)
     assert weights["config"]["latent_dim"] == 128
