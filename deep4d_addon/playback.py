@@ -21,15 +21,23 @@ the arrays read from the character's ID properties).  Any other per-frame latent
 performance, a mocap drive through the pose encoder) is a :class:`LatentTrack` built from its own arrays and
 plays through the same handler; a source of another kind subclasses :class:`FrameSource`.  :class:`Timing` is the one place that maps scene frames to source frames
 (start frame; hold, repeat or bounce outside the source's range).
+
+Every :meth:`FrameSource.at` first asks the source whether what it reads is still there
+(:meth:`FrameSource.check`): a source that reads a capture (its meshes, or its PNGs under a shape-only model)
+raises ``capture folder not found: ROOT`` (:func:`check_capture_folder`) while the folder is gone, even where
+the frame itself would come from an open file or from frames decoded ahead.
 """
 from __future__ import annotations
 
 import math
+import numbers
+import os
 from typing import Hashable, NamedTuple
 
 import numpy as np
 
-from . import quat
+from . import checks, quat
+from .capture import CAPTURE_JSON
 from .errors import Deep4DError
 from .framecache import FrameCache
 
@@ -137,6 +145,14 @@ def interpolate_root(p0, q0, p1, q1, f: float, out: np.ndarray) -> np.ndarray:
     return out
 
 
+def check_capture_folder(root) -> None:
+    """The one message for a capture that is not there (moved, renamed, deleted, its drive unmounted):
+    ``capture folder not found: ROOT``, at open and on every frame played from it."""
+    root = os.fspath(root) if root else ""
+    if not root or not os.path.isfile(os.path.join(root, CAPTURE_JSON)):
+        raise Deep4DError(f"capture folder not found: {root or '(none)'}")
+
+
 # -- frames and sources ----------------------------------------------------------------------------------
 class Frame(NamedTuple):
     """What a source shows at one scene time."""
@@ -161,6 +177,7 @@ class FrameSource:
     frames = 0
     num_vertices = 0
     textures = None                 # a DecodedTextures, CapturedTextures or None (the Image is left alone)
+    note = ""                       # what it cannot show while it plays (the character's status), if anything
 
     def __init__(self, *, timing: Timing | None = None):
         self.timing = timing or Timing()
@@ -185,6 +202,14 @@ class FrameSource:
         """The 4x4 root transform a fraction ``f`` of the way from frame ``i0`` to ``i1``."""
         return IDENTITY
 
+    def check(self) -> None:
+        """Raise a Deep4DError when what the frames are read from is gone (asked on every frame: a file
+        opened earlier can still be read after its folder was deleted, shapes and textures decoded ahead
+        are in memory, and neither must hide that the capture is gone)."""
+        check = getattr(self.textures, "check", None)
+        if check is not None:
+            check()
+
     # -- the interface -------------------------------------------------------------------------------
     def key(self, index: int):
         return (self.name, index)
@@ -195,6 +220,7 @@ class FrameSource:
         The shape and texture follow the integer frame; the root follows the subframe too (motion blur).
         ``playing``: the timeline is playing (decode ahead even when frames are skipped).
         """
+        self.check()
         frame = int(frame)
         frames, timing = self.frames, self.timing
         ahead = playing or (self._last_frame is not None and frame == self._last_frame + 1)
@@ -351,6 +377,9 @@ class CapturedTextures:
     def check_lod(self, lod: int) -> None:
         pass                                # one size: whatever was asked, the PNG is what there is
 
+    def check(self) -> None:
+        check_capture_folder(self.capture.root)
+
     def decode(self, index: int, lod: int, worker: int | None = None) -> np.ndarray:
         from .appearance import to_blender_pixels
         return to_blender_pixels(self.capture.texture(self.sequence, index))
@@ -483,6 +512,9 @@ class CapturedSequence(FrameSource):
         self.num_vertices = int(self.vertices.shape[1])
         self.textures = CapturedTextures(capture, sequence) if capture.has_textures else None
 
+    def check(self) -> None:
+        check_capture_folder(self.capture.root)
+
     def shape(self, key, out: np.ndarray) -> None:
         read_into = getattr(self.vertices, "read_into", None)     # a capture's FrameArray: no new array
         if read_into is not None and out.dtype == np.float32 and out.flags.c_contiguous:
@@ -492,56 +524,110 @@ class CapturedSequence(FrameSource):
 
 
 # -- baked latents ---------------------------------------------------------------------------------------
+AGAIN = "; load the model again"
+BAKED_PROPERTIES = ("deep4d_latents", "deep4d_root_position", "deep4d_root_rotation")
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def describe_value(value) -> str:
+    """What a value that should have been something else is, in words ("text", "a table", "the number 3")."""
+    if value is None:
+        return "missing"
+    if isinstance(value, (str, bytes)):
+        return "text"
+    if isinstance(value, (bool, np.bool_)):
+        return f"{bool(value)} (true/false)"
+    if isinstance(value, numbers.Number):
+        return f"the single number {value!r}"
+    if hasattr(value, "keys"):
+        return "a table"
+    try:
+        return f"a list of {len(value):,} items"
+    except TypeError:
+        return f"a {type(value).__name__}"
+
+
+def _baked_numbers(value, where: str, width: int, frames: int | None, unit: str) -> np.ndarray:
+    """One baked array as float32 (T, width), or a Deep4DError naming ``where`` (property and sequence)."""
+    if value is None:
+        raise Deep4DError(f"{where} is missing{AGAIN}")
+    a = None
+    if not isinstance(value, (str, bytes, numbers.Number)) and not hasattr(value, "keys"):
+        try:
+            a = np.asarray(value)
+        except (TypeError, ValueError):
+            a = None
+    if a is None or a.ndim == 0:
+        raise Deep4DError(f"{where} is {describe_value(value)}, not an array of numbers{AGAIN}")
+    if a.dtype.kind not in "fiu":
+        what = "mixed items" if a.dtype.kind == "O" else ("true/false values" if a.dtype.kind == "b" else
+                                                          f"{a.dtype} values")
+        raise Deep4DError(f"{where} holds {what}, not numbers{AGAIN}")
+    if a.ndim == 2 and a.shape[1] == width:
+        a = a.reshape(-1)
+    if a.ndim != 1:
+        raise Deep4DError(f"{where} is an array of shape {a.shape}, expected {width} numbers per frame{AGAIN}")
+    n = a.size
+    if frames is not None and n != frames * width:
+        raise Deep4DError(f"{where} holds {n:,} numbers; the character's sequence has {frames:,} frames of "
+                          f"{width}{unit}, {frames * width:,} numbers{AGAIN}")
+    if n % width:
+        raise Deep4DError(f"{where} holds {n:,} numbers, not whole frames of {width}{unit}{AGAIN}")
+    if n == 0:
+        raise Deep4DError(f"{where} holds no frames{AGAIN}")
+    rows = a.reshape(-1, width)
+    wide = rows.astype(np.float64, copy=False)
+    bad = ~np.isfinite(wide) | (np.abs(wide) > _FLOAT32_MAX)
+    if bad.any():
+        k, j = divmod(int(np.argmax(bad.reshape(-1))), width)
+        raise Deep4DError(f"{where}: frame {k} holds {float(wide[k, j])!r} (number {j}), not a finite float32"
+                          f"{AGAIN}")
+    return np.ascontiguousarray(rows, dtype=np.float32)
+
+
 def baked_tracks(latents, root_position, root_rotation, latent_dim, *, frames: dict | None = None) -> dict:
     """Check the baked state read from a character's ID properties and return {sequence: (mu (T, D),
     root_position (T, 3), root_rotation (T, 4))} as float32 arrays.
 
     ``latents``, ``root_position`` and ``root_rotation`` are {sequence: flat array} (None where the property
-    is missing); ``latent_dim`` the stored latent size; ``frames`` {sequence: frame count} of the
-    character's sequence table.  Every mismatch is a Deep4DError naming the sequence and what is wrong.
+    is missing; any other value is described in the message); ``latent_dim`` the stored latent size;
+    ``frames`` {sequence: frame count} of the character's sequence table.  Every mismatch is a Deep4DError
+    that names the property and sequence (``deep4d_root_rotation['walk']``) and the reason, never a numpy
+    message: the values come from ID properties a person or a script may have changed.
     """
-    again = "; load the model again"
     if latents is None:
-        raise Deep4DError("no latents baked on this character; train or load a model")
-    tables = {"deep4d_latents": latents, "deep4d_root_position": root_position,
-              "deep4d_root_rotation": root_rotation}
+        raise Deep4DError("no latents baked on this character (no deep4d_latents); train or load a model")
+    tables = dict(zip(BAKED_PROPERTIES, (latents, root_position, root_rotation)))
     for prop, table in tables.items():
         if table is None:
-            raise Deep4DError(f"the character has baked latents but no {prop}{again}")
+            raise Deep4DError(f"{prop} is missing (the character has deep4d_latents){AGAIN}")
         if not isinstance(table, dict):
-            raise Deep4DError(f"{prop} is not a table of sequences (it is a {type(table).__name__}){again}")
-    if isinstance(latent_dim, bool) or not isinstance(latent_dim, (int, np.integer)) or int(latent_dim) <= 0:
-        raise Deep4DError(f"deep4d_latent_dim is {latent_dim!r}, expected a positive whole number{again}")
+            raise Deep4DError(f"{prop} is {describe_value(table)}, not a table of sequences{AGAIN}")
+    if not latents:
+        raise Deep4DError(f"deep4d_latents holds no sequence{AGAIN}")
+    if latent_dim is None:
+        raise Deep4DError(f"deep4d_latent_dim is missing (the character has deep4d_latents){AGAIN}")
+    problem = checks.number_problem(latent_dim, integer=True, minimum=1)
+    if problem:
+        shown = repr(latent_dim) if isinstance(latent_dim, (numbers.Number, str)) else describe_value(latent_dim)
+        raise Deep4DError(f"deep4d_latent_dim {problem}, got {shown}{AGAIN}")
     dim = int(latent_dim)
     out = {}
     for seq in latents:
-        arrays = []
-        for prop, width in (("deep4d_latents", dim), ("deep4d_root_position", 3), ("deep4d_root_rotation", 4)):
-            value = tables[prop].get(seq)
-            if value is None:
-                raise Deep4DError(f"sequence {seq!r}: no {prop} baked{again}")
-            try:
-                a = np.asarray(value, dtype=np.float32)
-            except (TypeError, ValueError):
-                raise Deep4DError(f"sequence {seq!r}: {prop} is not an array of numbers{again}") from None
-            if a.ndim != 1:
-                a = a.reshape(-1) if a.ndim == 2 and a.shape[1] == width else a
-            if a.ndim != 1 or a.size % width:
-                raise Deep4DError(f"sequence {seq!r}: {prop} holds {a.size:,} values, not whole frames of "
-                                  f"{width}{again}")
-            if not np.isfinite(a).all():
-                raise Deep4DError(f"sequence {seq!r}: {prop} holds NaN or infinite values{again}")
-            arrays.append(a.reshape(-1, width))
-        mu, pos, rot = arrays
+        T = (frames or {}).get(seq)
+        T = int(T) if T is not None else None
+        mu, pos, rot = (_baked_numbers(tables[prop].get(seq), f"{prop}[{seq!r}]", width, T, unit)
+                        for prop, width, unit in (("deep4d_latents", dim, " (deep4d_latent_dim)"),
+                                                  ("deep4d_root_position", 3, ""),
+                                                  ("deep4d_root_rotation", 4, "")))
         if not (len(mu) == len(pos) == len(rot)):
-            raise Deep4DError(f"sequence {seq!r}: {len(mu)} baked latents, {len(pos)} root positions and "
-                              f"{len(rot)} root rotations{again}")
-        if len(mu) == 0:
-            raise Deep4DError(f"sequence {seq!r}: no frames baked{again}")
-        if frames is not None and seq in frames and int(frames[seq]) != len(mu):
-            raise Deep4DError(f"sequence {seq!r}: {len(mu)} frames baked, the character's sequence has "
-                              f"{int(frames[seq])}{again}")
-        out[seq] = (np.ascontiguousarray(mu), np.ascontiguousarray(pos), np.ascontiguousarray(rot))
+            raise Deep4DError(f"sequence {seq!r}: {len(mu)} frames in deep4d_latents, {len(pos)} in "
+                              f"deep4d_root_position and {len(rot)} in deep4d_root_rotation{AGAIN}")
+        off = np.abs(np.linalg.norm(rot.astype(np.float64), axis=1) - 1.0) > 1e-3
+        if off.any():
+            raise Deep4DError(f"deep4d_root_rotation[{seq!r}]: frame {int(np.argmax(off))} is not a unit "
+                              f"quaternion (w, x, y, z){AGAIN}")
+        out[seq] = (mu, pos, rot)
     return out
 
 

@@ -185,10 +185,10 @@ def _damage(what):
         rot = 7
     elif what == "sequence missing":
         pos = {}
-    elif what == "partial frame":
-        mu["walk"] = mu["walk"][:-1]
+    elif what == "partial frame":       # (no sequence table: the table's frame count would be named instead)
+        mu["walk"], frames = mu["walk"][:-1], None
     elif what == "frame counts":
-        pos["walk"] = pos["walk"][:-3]
+        pos["walk"], frames = pos["walk"][:-3], None
     elif what == "sequence table":
         frames = {"walk": 7}
     elif what == "dim zero":
@@ -203,29 +203,52 @@ def _damage(what):
         rot["walk"] = "1, 0, 0, 0"
     elif what == "empty":
         mu["walk"], pos["walk"], rot["walk"] = (np.zeros(0, np.float32),) * 3
+        frames = None
+    elif what == "beyond float32":
+        pos["walk"] = pos["walk"].astype(np.float64)
+        pos["walk"][5] = 1e39
+    elif what == "not unit":
+        rot["walk"][8:12] = (0.0, 0.0, 0.0, 0.0)
+    elif what == "wrong width":
+        mu["walk"] = np.zeros((6, 5), np.float32)
+    elif what == "true/false":
+        pos["walk"] = np.ones(18, dtype=bool)
+    elif what == "table in a table":
+        mu["walk"] = {"mu": mu["walk"]}
     return mu, pos, rot, dim, frames
 
 
 @pytest.mark.parametrize("what, message", [
-    ("no latents", r"no latents baked on this character; train or load a model"),
-    ("no positions", r"no deep4d_root_position; load the model again"),
-    ("not a table", r"deep4d_root_rotation is not a table of sequences \(it is a int\)"),
-    ("sequence missing", r"sequence 'walk': no deep4d_root_position baked"),
-    ("partial frame", r"sequence 'walk': deep4d_latents holds 23 values, not whole frames of 4"),
-    ("frame counts", r"sequence 'walk': 6 baked latents, 5 root positions and 6 root rotations"),
-    ("sequence table", r"sequence 'walk': 6 frames baked, the character's sequence has 7"),
-    ("dim zero", r"deep4d_latent_dim is 0, expected a positive whole number"),
-    ("dim text", r"deep4d_latent_dim is '128'"),
-    ("dim missing", r"deep4d_latent_dim is None"),
-    ("nan", r"sequence 'walk': deep4d_latents holds NaN or infinite values"),
-    ("text", r"sequence 'walk': deep4d_root_rotation is not an array of numbers"),
-    ("empty", r"sequence 'walk': no frames baked"),
+    ("no latents", "no latents baked on this character (no deep4d_latents); train or load a model"),
+    ("no positions", "deep4d_root_position is missing (the character has deep4d_latents); load the model again"),
+    ("not a table", "deep4d_root_rotation is the single number 7, not a table of sequences; load the model again"),
+    ("sequence missing", "deep4d_root_position['walk'] is missing; load the model again"),
+    ("partial frame", "deep4d_latents['walk'] holds 23 numbers, not whole frames of 4 (deep4d_latent_dim); load "
+                      "the model again"),
+    ("frame counts", "sequence 'walk': 6 frames in deep4d_latents, 5 in deep4d_root_position and 6 in "
+                     "deep4d_root_rotation; load the model again"),
+    ("sequence table", "deep4d_latents['walk'] holds 24 numbers; the character's sequence has 7 frames of 4 "
+                       "(deep4d_latent_dim), 28 numbers; load the model again"),
+    ("dim zero", "deep4d_latent_dim must be a whole number of at least 1, got 0; load the model again"),
+    ("dim text", "deep4d_latent_dim must be a whole number of at least 1, got '128'; load the model again"),
+    ("dim missing", "deep4d_latent_dim is missing (the character has deep4d_latents); load the model again"),
+    ("nan", "deep4d_latents['walk']: frame 0 holds nan (number 3), not a finite float32; load the model again"),
+    ("text", "deep4d_root_rotation['walk'] is text, not an array of numbers; load the model again"),
+    ("empty", "deep4d_latents['walk'] holds no frames; load the model again"),
+    ("beyond float32", "deep4d_root_position['walk']: frame 1 holds 1e+39 (number 2), not a finite float32; load "
+                       "the model again"),
+    ("not unit", "deep4d_root_rotation['walk']: frame 2 is not a unit quaternion (w, x, y, z); load the model "
+                 "again"),
+    ("wrong width", "deep4d_latents['walk'] is an array of shape (6, 5), expected 4 numbers per frame; load the "
+                    "model again"),
+    ("true/false", "deep4d_root_position['walk'] holds true/false values, not numbers; load the model again"),
+    ("table in a table", "deep4d_latents['walk'] is a table, not an array of numbers; load the model again"),
 ])
 def test_every_mismatch_in_baked_latents_is_named(what, message):
     mu, pos, rot, dim, frames = _damage(what)
-    with pytest.raises(Deep4DError, match=message) as e:
+    with pytest.raises(Deep4DError) as e:
         baked_tracks(mu, pos, rot, dim, frames=frames)
-    assert "load the model again" in str(e.value) or what == "no latents"
+    assert str(e.value) == message
 
 
 def test_a_sequence_without_baked_latents_or_of_another_size_is_named():
@@ -357,4 +380,27 @@ def test_the_captured_sequence_is_a_source_with_its_meshes_and_pngs(tiny_capture
     assert src.lods == (max(cap.texture_size),)
     np.testing.assert_array_equal(src.texture(frame.key, src.lods[0]), to_blender_pixels(cap.texture("wave", 3)))
     assert src.at(5 + T + 10).key == ("wave", T - 1)
+    src.close()
+
+
+def test_a_captured_sequence_names_its_folder_on_every_frame_while_the_folder_is_gone(tiny_capture, tmp_path):
+    """Frames decoded ahead and files still open must not hide that the capture went away (item 14)."""
+    import shutil
+    root = tmp_path / "cap"
+    shutil.copytree(tiny_capture, root)
+    cap = Capture.open(root)
+    src = CapturedSequence(cap, "walk", timing=Timing(start=1))
+    motion = MotionBuffers(src.num_vertices, ahead=8)
+    for f in (1, 2):                            # forward: the next 8 shapes and textures are read ahead
+        frame = src.at(f)
+        motion.load(src, frame, 30.0)
+        src.texture(frame.key, src.lods[0])
+    root.rename(tmp_path / "away")
+    for f in (3, 4):
+        with pytest.raises(Deep4DError) as e:
+            src.at(f)
+        assert str(e.value) == f"capture folder not found: {root}"
+    (tmp_path / "away").rename(root)
+    motion.load(src, src.at(3), 30.0)
+    np.testing.assert_array_equal(motion.co, cap.vertices("walk")[2])
     src.close()
