@@ -38,8 +38,57 @@ def store_path(path: str) -> str:
     return path
 
 
-def resolve_path(stored: str) -> str:
-    return os.path.normpath(bpy.path.abspath(stored)) if stored else ""
+def resolve_path(stored: str, obj=None) -> str:
+    """A stored path as an absolute one: ``//`` is the folder of the .blend that holds ``obj`` (its library's
+    for a linked character or a library override, whose paths were stored there), else the open .blend's."""
+    if not stored:
+        return ""
+    lib = library_of(obj) if obj is not None else None
+    return os.path.normpath(bpy.path.abspath(stored, library=lib) if lib is not None else bpy.path.abspath(stored))
+
+
+# -- linked characters -----------------------------------------------------------------------------------
+def library_of(obj):
+    """The Library a character comes from: its own for a linked object, its reference's for a library
+    override; None for local data."""
+    if obj.library is not None:
+        return obj.library
+    override = obj.override_library
+    if override is not None and override.reference is not None:
+        return override.reference.library
+    return None
+
+
+def _library_name(lib) -> str:
+    """A library as shown in messages: its absolute path."""
+    return os.path.normpath(bpy.path.abspath(lib.filepath)) if lib.filepath else lib.name
+
+
+def read_only_reason(obj) -> str:
+    """Why the frame handler cannot play this character here ("" where it can): playing writes the mesh's
+    positions and the object's transform, and library data keeps none of it (a linked or overridden mesh
+    does not even take the write)."""
+    how = "Object > Relations > Make Local > Selected Objects and Data"
+    if obj.library is not None:
+        return (f"linked from {_library_name(obj.library)}: library data is read-only, so it is not played here; "
+                f"make it local ({how}), or make a library override with a local mesh, to play it")
+    mesh = obj.data
+    if mesh is not None and (mesh.library is not None or mesh.override_library is not None):
+        lib = library_of(mesh)
+        return (f"its mesh {mesh.name!r} is linked from {_library_name(lib) if lib else 'a library'}: library "
+                f"data is read-only, so it is not played here; make the mesh local ({how}) to play it")
+    return ""
+
+
+def check_local(obj) -> None:
+    """Deep4DError where ``obj`` is not local data: a bake written into it would not be saved."""
+    lib = library_of(obj)
+    if lib is None:
+        return
+    kind = "linked from" if obj.library is not None else "a library override of a character in"
+    raise Deep4DError(f"{obj.name} is {kind} {_library_name(lib)}: a bake would not be saved with this file; "
+                      f"load the model in {_library_name(lib)}, or make the character local (Object > Relations "
+                      "> Make Local > Selected Objects and Data)")
 
 
 def build_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None) -> bpy.types.Mesh:
@@ -140,34 +189,91 @@ def build_character(context, capture_dir: str, *, name: str | None = None) -> bp
     return obj
 
 
+def mesh_topology_digest(mesh) -> str | None:
+    """The topology digest (:func:`modelfile.topology_digest`) of a mesh's triangles, None where it has a
+    face that is not a triangle."""
+    from .deep4d_addon import modelfile
+    F = len(mesh.polygons)
+    sizes = np.empty(F, dtype=np.int32)
+    mesh.polygons.foreach_get("loop_total", sizes)
+    if F and (sizes != 3).any():
+        return None
+    loops = np.empty(len(mesh.loops), dtype=np.int32)
+    mesh.loops.foreach_get("vertex_index", loops)
+    starts = np.empty(F, dtype=np.int32)
+    mesh.polygons.foreach_get("loop_start", starts)
+    faces = loops[starts[:, None] + np.arange(3)] if F else np.zeros((0, 3), np.int32)
+    return modelfile.topology_digest(faces)
+
+
+def check_model_fits(obj, model, model_dir: str) -> None:
+    """Deep4DError naming the first difference between what a model was trained on (model.json's
+    ``capture``) and this character: the capture's skeleton, landmarks and triangles
+    (``ModelFolder.check_capture``) when the capture folder is here; the mesh's vertex count and triangles;
+    each sequence's frame count against the character's sequence table; and, when the capture is here, the
+    checksum of its files (another capture of the same body, or this one changed since the training)."""
+    from .deep4d_addon import modelfile
+    recorded = model.manifest["capture"]
+    s = obj.deep4d
+    cap_path = resolve_path(s.capture_dir, obj)
+    cap = None
+    if os.path.isfile(os.path.join(cap_path, "capture.json")):
+        cap = Capture.open(cap_path)
+        model.check_capture(cap)
+    V = len(obj.data.vertices)
+    if model.num_vertices != V:
+        raise Deep4DError(f"{model_dir}: model trained on {model.num_vertices:,} vertices, {obj.name} has {V:,}")
+    digest = recorded.get("topology")
+    if digest is not None and mesh_topology_digest(obj.data) != digest:
+        raise Deep4DError(f"{model_dir}: model trained on another face list than {obj.name}'s mesh "
+                          f"({int(recorded['faces']):,} faces trained on, the mesh has {len(obj.data.polygons):,})")
+    trained = {q.get("name"): q.get("frames") for q in recorded["sequences"] if isinstance(q, dict)}
+    missing = [q.name for q in s.sequences if q.name not in trained]
+    if missing:
+        raise Deep4DError(f"{model_dir}: no latents for sequence(s) {', '.join(missing)} of {obj.name} (the model "
+                          f"was trained on {', '.join(map(str, trained)) or 'none'}); train it on this capture")
+    for q in s.sequences:
+        if trained[q.name] != q.frames:
+            raise Deep4DError(f"{model_dir}: model trained on {trained[q.name]} frames of sequence {q.name!r}, "
+                              f"{obj.name}'s has {q.frames}; train it on this capture")
+    if cap is not None and recorded.get("checksum") and modelfile.capture_checksum(cap) != recorded["checksum"]:
+        raise Deep4DError(f"{model_dir}: model trained on another capture than {cap_path} (the checksum of its "
+                          "files differs: another capture of the same body, or this one changed since); train "
+                          "it on this capture")
+
+
+_bakes_issued: dict = {}        # session_uid -> the highest bake_version given out this session
+
+
+def next_bake_version(obj) -> int:
+    """A bake_version this character has never had in this session: after an undo brought back an earlier
+    number, the next bake must not reuse one whose latents playback still holds."""
+    n = max(obj.deep4d.bake_version, _bakes_issued.get(obj.session_uid, 0)) + 1
+    _bakes_issued[obj.session_uid] = n
+    return n
+
+
 def bake_model(obj, model_dir: str) -> str:
     """Attach a trained model folder to a character and bake the latent code of every captured frame.
 
-    Everything is read and checked before the object is touched, so a failure leaves the previous bake
-    (and model) as they were.  Returns a one-line description of the model.
+    Everything is read and checked before the object is touched (the model's files and decoders, and that
+    it was trained on this character: :func:`check_model_fits`), so a refusal says why and leaves the
+    previous bake (and model) as they were.  Returns a one-line description of the model.
     """
     from .deep4d_addon import decoding, modelfile
+    check_local(obj)
     check_schema(obj)
     model = modelfile.ModelFolder.open(model_dir)
     decoding.ShapeDecoder(model)        # a missing or corrupted decoder fails here, not at the next frame
     if model.has_appearance:
         decoding.AppearanceDecoder(model)
+    check_model_fits(obj, model, model_dir)
     s = obj.deep4d
-    cap_path = resolve_path(s.capture_dir)
-    if os.path.isfile(os.path.join(cap_path, "capture.json")):
-        model.check_capture(Capture.open(cap_path))
-    if model.num_vertices != len(obj.data.vertices):
-        raise Deep4DError(f"{model_dir}: model trained on {model.num_vertices:,} vertices, "
-                          f"{obj.name} has {len(obj.data.vertices):,}")
-    names = [q.name for q in s.sequences]
     baked = {}
     for name in model.sequence_names:
         mu, pos, rot = model.latents(name)
         baked[name] = (np.ascontiguousarray(mu, np.float32), np.ascontiguousarray(pos, np.float32),
                        np.ascontiguousarray(rot, np.float32))
-    missing = [n for n in names if n not in baked]
-    if missing:
-        raise Deep4DError(f"{model_dir}: no latents for sequence(s) {', '.join(missing)} of {obj.name}")
     dim = int(next(iter(baked.values()))[0].shape[1])
     obj[LATENTS] = {n: b[0].ravel() for n, b in baked.items()}
     obj[ROOT_POSITION] = {n: b[1].ravel() for n, b in baked.items()}
@@ -176,7 +282,7 @@ def bake_model(obj, model_dir: str) -> str:
     obj[SCHEMA] = SCHEMA_VERSION
     s.model_dir = store_path(model_dir)
     s.model_info = describe_model(model)
-    s.bake_version += 1
+    s.bake_version = next_bake_version(obj)
     return s.model_info
 
 
@@ -201,10 +307,11 @@ def migrate_character(obj) -> bool:
 
     Runs from the ``load_post`` handler on every character of the opened file.  Each schema step, when one
     comes, goes here as ``if v < N: <change>; v = N``.  Today the only step stamps the version.  Characters
-    of a newer schema and linked (read-only) ones are left as they are.
+    of a newer schema, linked ones and library overrides (whose properties are their library's) are
+    left as they are.
     """
     v = schema_version(obj)
-    if v < 0 or v >= SCHEMA_VERSION or obj.library is not None:
+    if v < 0 or v >= SCHEMA_VERSION or library_of(obj) is not None:
         return False
     # v == 0 -> 1: the unstamped layout is schema 1's; nothing to change but the stamp.
     obj[SCHEMA] = SCHEMA_VERSION

@@ -2,6 +2,10 @@
 
 ``Object.deep4d`` marks a Deep4D character and says what it plays; ``Scene.deep4d`` holds the progress of
 the running background job (import, synthesis, later training) for the panel.
+
+What a character plays (playback, sequence, start frame, texture sizes) can be overridden: a library override
+of a character linked from another .blend keeps its own choice, saved with the file that holds the override.
+Everything else (the capture, the model, the bake) is the library's.
 """
 from __future__ import annotations
 
@@ -9,6 +13,7 @@ import bpy
 
 # Blender 4.5+ wants path properties that may hold "//" paths to say so; 4.2-4.4 lack the option.
 PATH_OPTIONS = {'PATH_SUPPORTS_BLEND_RELATIVE'} if bpy.app.version >= (4, 5, 0) else set()
+OVERRIDABLE = {'LIBRARY_OVERRIDABLE'}
 
 
 class Deep4DSequence(bpy.types.PropertyGroup):
@@ -43,7 +48,7 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
                 "Decode each frame of a captured sequence from its baked latent code with the model"),
                ('CAPTURE', "Captured Frames", "Play the captured meshes and textures of a sequence as they are"),
                ('NONE', "Off", "Keep the current mesh")],
-        default='CAPTURE', update=_tag_redraw)
+        default='CAPTURE', update=_tag_redraw, override=OVERRIDABLE)
     model_dir: bpy.props.StringProperty(
         name="Model", description="Trained model folder (relative to the .blend when saved)",
         subtype='DIR_PATH', options=PATH_OPTIONS)
@@ -52,19 +57,21 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
         name="Bake Version", description="Changes whenever latents are baked, so playback reloads them", min=0)
     sequence: bpy.props.StringProperty(
         name="Sequence", description="Captured sequence to play", search=_sequence_search,
-        update=_tag_redraw)
+        update=_tag_redraw, override=OVERRIDABLE)
     frame_start: bpy.props.IntProperty(
         name="Start Frame", description="Scene frame that shows the sequence's first frame", default=1,
-        update=_tag_redraw)
+        update=_tag_redraw, override=OVERRIDABLE)
     texture: bpy.props.PointerProperty(type=bpy.types.Image, name="Texture",
                                        description="Image the frame handler writes each frame's texture into")
     viewport_texture: bpy.props.EnumProperty(
         name="Viewport Texture", description="Texture size decoded for the viewport (the largest level of detail "
-        "the model has that is no larger)", items=_texture_items, default='512', update=_tag_redraw)
+        "the model has that is no larger)", items=_texture_items, default='512', update=_tag_redraw,
+        override=OVERRIDABLE)
     render_texture: bpy.props.EnumProperty(
         name="Render Texture", description="Texture size decoded while rendering and in background mode",
-        items=_texture_items, default='FULL', update=_tag_redraw)
-    status: bpy.props.StringProperty(name="Status", description="Why playback is not updating, if it is not")
+        items=_texture_items, default='FULL', update=_tag_redraw, override=OVERRIDABLE)
+    status: bpy.props.StringProperty(name="Status", description="Why playback is not updating (or what it "
+                                     "cannot show, such as a shape-only model's textures), if anything")
 
 
 class Deep4DSceneSettings(bpy.types.PropertyGroup):
@@ -80,7 +87,7 @@ classes = (Deep4DSequence, Deep4DObjectSettings, Deep4DSceneSettings)
 def register():
     for c in classes:
         bpy.utils.register_class(c)
-    bpy.types.Object.deep4d = bpy.props.PointerProperty(type=Deep4DObjectSettings)
+    bpy.types.Object.deep4d = bpy.props.PointerProperty(type=Deep4DObjectSettings, override=OVERRIDABLE)
     bpy.types.Scene.deep4d = bpy.props.PointerProperty(type=Deep4DSceneSettings)
 
 

@@ -37,14 +37,14 @@ def _run_job(op, context, label: str, argv: list[str], capture_dir: str, refresh
 def _character_of(scene, capture_dir: str):
     want = os.path.normpath(os.path.abspath(capture_dir))
     for obj in scene.objects:
-        if obj.deep4d.is_character and character.resolve_path(obj.deep4d.capture_dir) == want:
+        if obj.deep4d.is_character and character.resolve_path(obj.deep4d.capture_dir, obj) == want:
             return obj
     return None
 
 
 def _refresh_sequences(obj) -> None:
     from ..deep4d_addon.capture import Capture
-    cap = Capture.open(character.resolve_path(obj.deep4d.capture_dir))
+    cap = Capture.open(character.resolve_path(obj.deep4d.capture_dir, obj))
     s = obj.deep4d
     s.sequences.clear()
     for seq in cap.sequences:

@@ -51,7 +51,11 @@ class DEEP4D_OT_train(bpy.types.Operator):
         obj = _active_character(context)
         if obj is None:
             return _fail(self, "Select a Deep4D character")
-        capture = character.resolve_path(obj.deep4d.capture_dir)
+        try:
+            character.check_local(obj)      # refused before hours of training, not after
+        except Deep4DError as e:
+            return _fail(self, str(e))
+        capture = character.resolve_path(obj.deep4d.capture_dir, obj)
         if not os.path.isfile(os.path.join(capture, "capture.json")):
             return _fail(self, f"{obj.name}: capture folder not found: {capture}")
         python = training_python(context)
@@ -140,6 +144,8 @@ class DEEP4D_OT_play_sequence(bpy.types.Operator):
         obj = _active_character(context)
         if obj is None:
             return _fail(self, "Select a Deep4D character")
+        if obj.library is not None:         # its settings cannot be saved, and it does not play
+            return _fail(self, f"{obj.name}: {character.read_only_reason(obj)}")
         s = obj.deep4d
         names = [q.name for q in s.sequences]
         if self.sequence not in names:
