@@ -7,18 +7,29 @@ the texture at the level of detail asked for.  This module only copies those arr
 the ``position`` and ``velocity`` attributes with ``foreach_set``, ``matrix_basis``, and the pixels of the
 character's one reused Image.  Buffers are allocated once per character and reused.  The Image gets the
 viewport level of detail while working and the render one while rendering (``render_init`` /
-``render_complete``) and in background mode.  Errors never escape a handler: the object keeps its last mesh
-and ``Object.deep4d.status`` says why.
+``render_complete``) and in background mode.
+
+No exception escapes a handler, whatever the character's properties, files or data hold: a frame that fails
+leaves the object's last mesh, ``Object.deep4d.status`` says why (a Deep4DError's message, or the type and
+message of an unexpected error, whose traceback goes to the console) and the console gets the message once
+per change.  After a failure the character's frame source is built again on the next frame, so what was put
+right in the meantime (a capture folder back in place, a property repaired) plays again by itself.
+
+A character whose data would not keep what the handler writes is not played, and its status says why
+(:func:`.character.read_only_reason`): one linked from another .blend (library data is read-only) or whose
+mesh is linked.  A library override of a character with a local mesh plays, from its library's bake, with
+its own playback settings (they are overridable).
 """
 from __future__ import annotations
 
 import os
+import traceback
 
 import bpy
 from bpy.app.handlers import persistent
 from mathutils import Matrix
 
-from . import sources
+from . import character, sources
 from .deep4d_addon.errors import Deep4DError
 from .deep4d_addon.playback import MotionBuffers, pick_lod
 
@@ -34,6 +45,7 @@ class Player:
         self.motion = None              # MotionBuffers: this frame's vertices and velocity
         self.shown = None               # (source, key, mesh pointer) of the vertices written last
         self.shown_texture = None       # (source, key, level of detail, image pointer) of the pixels written last
+        self.printed = None             # the last message printed to the console for this character
 
     @property
     def source(self):
@@ -67,6 +79,13 @@ class Player:
                 self.shown_texture = None
                 write_pixels(image, source.texture(frame.key, lod))
                 self.shown_texture = shown
+
+    def after_error(self) -> None:
+        """A frame failed: nothing written is trusted and the source is built again on the next frame."""
+        self.shown = self.shown_texture = None
+        if self.motion is not None:
+            self.motion.forget()
+        self.sources.after_error()
 
     def close_textures(self) -> None:
         """Stop decoding ahead and drop decoded textures (the next frame decodes its texture again)."""
@@ -128,21 +147,72 @@ def player_for(obj) -> Player:
     return p
 
 
-def refresh_object(scene, obj) -> None:
-    """Write the current frame into one character now, recording success or the reason it failed."""
+def failure_text(e: BaseException) -> str:
+    """What the status says for an exception: a Deep4DError's (or an OSError's) own message; for any other
+    type, its type and message as an unexpected error (its traceback goes to the console)."""
+    if isinstance(e, (Deep4DError, OSError)):
+        return str(e) or type(e).__name__
+    text = str(e).splitlines()[0][:300] if str(e) else ""
+    return f"unexpected {type(e).__name__}{': ' + text if text else ''} (see the console; please report it)"
+
+
+def _report(obj, player: Player, message: str, error: BaseException | None = None) -> None:
+    """Set the character's status to ``message`` ("" when it played) and print a new message once."""
     s = obj.deep4d
-    if not s.is_character or s.playback == 'NONE' or obj.type != 'MESH':
-        return
+    if s.status != message:
+        s.status = message
+    if message and message != player.printed:
+        print(f"Deep4D: {obj.name}: {message}")
+        if error is not None and not isinstance(error, (Deep4DError, OSError)):
+            traceback.print_exception(error)
+    player.printed = message or None
+
+
+def refresh_object(scene, obj) -> None:
+    """Write the current frame into one character now, recording success or the reason it failed.  Never
+    raises."""
     try:
-        player_for(obj).apply(scene, obj)
-    except (Deep4DError, OSError, ValueError) as e:
-        msg = str(e)
-        if s.status != msg:
-            s.status = msg
-            print(f"Deep4D: {obj.name}: {msg}")
+        s = obj.deep4d
+        if not s.is_character or s.playback == 'NONE' or obj.type != 'MESH':
+            return
+        player = player_for(obj)
+        reason = character.read_only_reason(obj)
+        if reason:
+            _report(obj, player, reason)
+            return
+        try:
+            player.apply(scene, obj)
+        except Exception as e:
+            player.after_error()
+            _report(obj, player, failure_text(e), e)
+            return
+        _report(obj, player, getattr(player.source, "note", ""))
+    except Exception as e:              # even the status could not be written (a removed object, ...)
+        _print_once(f"{getattr(obj, 'name_full', '?')}: {failure_text(e)}", e)
+
+
+_printed: set = set()
+
+
+def _print_once(message: str, error: BaseException | None = None) -> None:
+    if message in _printed:
         return
-    if s.status:
-        s.status = ""
+    _printed.add(message)
+    print(f"Deep4D: {message}")
+    if error is not None and not isinstance(error, (Deep4DError, OSError)):
+        traceback.print_exception(error)
+
+
+def guarded(fn):
+    """A handler that never raises: what escapes ``fn`` is printed once (traceback included), not raised
+    into Blender."""
+    def handler(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except Exception as e:
+            _print_once(f"{fn.__name__}: {failure_text(e)}", e)
+    handler.__name__, handler.__qualname__, handler.__doc__ = fn.__name__, fn.__qualname__, fn.__doc__
+    return persistent(handler)
 
 
 def refresh_scene(scene) -> None:
@@ -151,12 +221,12 @@ def refresh_scene(scene) -> None:
             refresh_object(scene, obj)
 
 
-@persistent
+@guarded
 def on_frame_change_pre(scene, depsgraph=None):
     refresh_scene(scene)
 
 
-@persistent
+@guarded
 def on_render_init(scene, *_args):
     """Final renders get the render texture size: rewrite the characters' textures before Cycles syncs."""
     global _rendering
@@ -164,7 +234,7 @@ def on_render_init(scene, *_args):
     refresh_scene(scene)            # a no-op where the Image already has that size (background mode)
 
 
-@persistent
+@guarded
 def on_render_end(scene, *_args):
     """Back to the viewport texture size once the render is done or cancelled."""
     global _rendering
@@ -172,25 +242,28 @@ def on_render_end(scene, *_args):
     refresh_scene(scene)
 
 
-@persistent
+@guarded
 def on_load_post_migrate(*_args):
     """Bring characters saved by an older Deep4D up to the current character schema (before they play)."""
-    from .character import migrate_character
     for obj in bpy.data.objects:
-        if obj.deep4d.is_character and migrate_character(obj):
-            print(f"Deep4D: {obj.name}: brought up to character schema {obj['deep4d_schema']}")
+        try:
+            if obj.deep4d.is_character and character.migrate_character(obj):
+                print(f"Deep4D: {obj.name}: brought up to character schema {obj['deep4d_schema']}")
+        except Exception as e:
+            _print_once(f"{obj.name_full}: not migrated: {failure_text(e)}", e)
 
 
-@persistent
+@guarded
 def on_load_post(*_args):
     clear_players()
     for scene in bpy.data.scenes:
         if any(o.deep4d.is_character for o in scene.objects):
-            scene.render.use_lock_interface = True
+            if scene.library is None:
+                scene.render.use_lock_interface = True
             refresh_scene(scene)
 
 
-@persistent
+@guarded
 def on_save_pre(filepath=None, *_args):
     """Store capture and model paths relative to the .blend being saved, so the folder can move (and go to a farm)."""
     blend = filepath if isinstance(filepath, str) and filepath else bpy.data.filepath
@@ -199,8 +272,8 @@ def on_save_pre(filepath=None, *_args):
     base = os.path.dirname(os.path.abspath(blend))
     for obj in bpy.data.objects:
         s = obj.deep4d
-        if not s.is_character:
-            continue
+        if not s.is_character or character.library_of(obj) is not None:
+            continue        # a linked character's paths are relative to its library and not saved here
         for prop in ("capture_dir", "model_dir"):
             value = getattr(s, prop)
             if not value or value.startswith("//"):

@@ -140,12 +140,11 @@ def test_damaged_baked_latents_are_named_on_the_character_not_raised(blender, ch
     obj["deep4d_root_position"] = dict(positions, walk=np.zeros(3 * (T - 1), np.float32))
     obj.deep4d.bake_version += 1
     scene.frame_set(6)
-    assert obj.deep4d.status == (f"sequence 'walk': {T} baked latents, {T - 1} root positions and {T} root "
-                                 "rotations; load the model again")
+    assert obj.deep4d.status == (f"deep4d_root_position['walk'] holds {3 * (T - 1)} numbers; the character's "
+                                 f"sequence has {T} frames of 3, {3 * T} numbers; load the model again")
     del obj["deep4d_latent_dim"]
-    obj.deep4d.bake_version += 1
     scene.frame_set(7)
-    assert obj.deep4d.status.startswith("deep4d_latent_dim is None")
+    assert obj.deep4d.status == "deep4d_latent_dim is missing (the character has deep4d_latents); load the model again"
 
 
 @pytest.mark.slow
