@@ -10,8 +10,8 @@ folder, whose name (``mktemp -d`` gives ``tmp.XXXXXXXXXX``) need not be a valid 
 
 
 def _modules():
-    from . import handlers, operators, panels, preferences, properties
-    return (preferences, properties, operators, panels, handlers)
+    from . import handlers, jobs, operators, panels, preferences, properties
+    return (preferences, properties, operators, panels, handlers, jobs)   # unregistered in reverse: jobs first
 
 
 def register():

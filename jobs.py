@@ -12,6 +12,11 @@ child could not save anything): the child runs with ``DEEP4D_CANCEL_ON_STDIN=1``
 :meth:`Job.cancel` writes ``cancel`` on it, the child stops at its next step (training saves a checkpoint)
 and exits.  Only a child still running ``cancel_grace_s`` later is terminated, and killed
 ``terminate_grace_s`` after that.  Closing Blender closes the pipe, which the child takes as a cancel too.
+
+Disabling the add-on (or Blender unregistering it) while a job runs leaves no orphan child:
+:func:`unregister` sends the same cancel message, waits ``unregister_grace_s`` for the child to save and
+exit, then terminates it (and kills it ``terminate_grace_s`` later); the job's completion callback does not run
+(the add-on is gone), its timer is removed, and the console says what became of the work.
 """
 from __future__ import annotations
 
@@ -35,6 +40,7 @@ ENGINE_ROOT = os.path.dirname(os.path.abspath(__file__))  # the folder that hold
 class Job:
     cancel_grace_s = 60.0      # after the cancel message: time to finish the step and save a checkpoint
     terminate_grace_s = 10.0   # after terminate(): then kill()
+    unregister_grace_s = 5.0   # add-on disabled: the UI waits this long for the child to stop on the message
 
     def __init__(self, label: str, argv: list[str], *, python: str | None = None, on_done=None, scene=None,
                  json_flag: str | None = "--json-progress"):
@@ -174,6 +180,30 @@ class Job:
         elif now - self._terminate_time >= self.terminate_grace_s:
             self.proc.kill()
 
+    def stop_now(self) -> int | None:
+        """End the child before returning (the add-on is being disabled): the cancel message, up to
+        ``unregister_grace_s`` for it to save and exit, then terminate() and, ``terminate_grace_s`` later,
+        kill().  Returns its exit status (None: it could not be reaped)."""
+        proc = self.proc
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            self.cancel()
+            for grace, escalate in ((self.unregister_grace_s, proc.terminate), (self.terminate_grace_s, proc.kill),
+                                    (self.terminate_grace_s, None)):
+                try:
+                    proc.wait(timeout=grace)
+                    break
+                except subprocess.TimeoutExpired:
+                    if escalate is None:
+                        break
+                    try:
+                        escalate()
+                    except OSError:
+                        pass
+        self._close_stdin()
+        return proc.poll()
+
     def _close_stdin(self) -> None:
         stdin = self.proc.stdin if self.proc is not None else None
         if stdin is not None and not stdin.closed:
@@ -267,3 +297,29 @@ def cancel_current() -> bool:
         return False
     job.cancel()
     return True
+
+
+def register():
+    pass                    # jobs start from operators; nothing to set up
+
+
+def unregister():
+    """The add-on is being disabled: stop the running job's child (message, short wait, terminate) so none
+    is left running, and forget the job (its completion callback belongs to the add-on being removed)."""
+    global _current
+    job, _current = _current, None
+    if bpy.app.timers.is_registered(_timer):
+        bpy.app.timers.unregister(_timer)
+    if job is None:
+        return
+    rc = job.stop_now()
+    job._drain(block=True)              # the child's last lines: its ``cancelled`` event, if it printed one
+    kept = f": {events.progress_text(job.cancelled_event)}" if job.cancelled_event else ""
+    print(f"Deep4D: {job.label}: stopped because the add-on was disabled{kept} (exit status {rc})")
+    try:
+        s = _scene_settings(job)
+        if s is not None:
+            s.job_running = False
+            s.job_message = f"{job.label}: stopped because the add-on was disabled"
+    except (AttributeError, ReferenceError):    # Blender is quitting: no scene to tell
+        pass
