@@ -43,7 +43,7 @@ def _image_sequence_dir(obj) -> str | None:
     """Folder of an image-sequence texture used by the object's material, if there is one."""
     for slot in obj.material_slots:
         mat = slot.material
-        if mat is None or not mat.use_nodes:
+        if mat is None or mat.node_tree is None:    # (Material.use_nodes goes away in Blender 6)
             continue
         for node in mat.node_tree.nodes:
             if node.type == 'TEX_IMAGE' and node.image is not None and node.image.source == 'SEQUENCE':
