@@ -131,12 +131,14 @@ def animation_playing() -> bool:
 
 
 _players: dict[int, Player] = {}
+_printed: set = set()               # messages printed by _print_once (outside any one character's status)
 
 
 def clear_players() -> None:
     for p in _players.values():
         p.sources.close()
     _players.clear()
+    _printed.clear()                # a file opened afresh reports its messages again
 
 
 def player_for(obj) -> Player:
@@ -189,9 +191,6 @@ def refresh_object(scene, obj) -> None:
         _report(obj, player, getattr(player.source, "note", ""))
     except Exception as e:              # even the status could not be written (a removed object, ...)
         _print_once(f"{getattr(obj, 'name_full', '?')}: {failure_text(e)}", e)
-
-
-_printed: set = set()
 
 
 def _print_once(message: str, error: BaseException | None = None) -> None:
