@@ -31,9 +31,11 @@ def _cli_error(r):
 
 @pytest.fixture(scope="session")
 def both(tiny_capture, tmp_path_factory):
-    """Both parts trained by one command (the default for a capture with textures)."""
+    """Both parts trained by one command (the default for a capture with textures), on the 80/20 split without
+    test frames: what is checked here is the appearance pipeline, with as many training frames as the tiny
+    capture has (the protocol is tests/test_protocol.py's)."""
     out = tmp_path_factory.mktemp("app_cli") / "model"
-    r = _cli("train", tiny_capture, out, "--epochs", SHAPE_EPOCHS)
+    r = _cli("train", tiny_capture, out, "--epochs", SHAPE_EPOCHS, "--test-fraction", "0")
     assert r.returncode == 0, r.stderr[-3000:]
     return out, _events(r.stdout)
 
@@ -89,7 +91,7 @@ def test_decoded_textures_match_the_capture_in_blenders_layout(both, tiny_captur
     val = model.split[name]["val"]
     mu = model.latents(name)[0]
     mean = np.mean([cap.texture(name, t).astype(np.float64) for t in model.split[name]["train"]], axis=0) / 255
-    errs, base = [], []
+    errs, base, flipped = [], [], []
     for t in val[:4]:
         truth = cap.texture(name, t)
         px = dec.decode(mu[t])
@@ -98,13 +100,17 @@ def test_decoded_textures_match_the_capture_in_blenders_layout(both, tiny_captur
         d = px - appearance.to_blender_pixels(truth)
         errs.append(float((d[..., :3] ** 2).mean()))
         base.append(float(((mean - truth / 255.0) ** 2).mean()))
+        flipped.append(float(((px[..., :3] - truth / 255.0) ** 2).mean()))     # rows taken top-down instead
         # ... and flipped back to the capture's top-down layout.
         assert metrics.psnr(float(((appearance.to_rgb8(px) / 255.0 - truth / 255.0) ** 2).mean())) > 30
         # A lower level is the texture at that size (the box-filtered capture).
         small = dec.decode(mu[t], lod=32)
         ref = appearance.box_down(truth[::-1], 2) / 255.0
         assert metrics.psnr(float(((small[..., :3] - ref) ** 2).mean())) > 30
-    assert np.mean(errs) < 0.5 * np.mean(base)                 # better than the mean texture, and not flipped
+    # Better than the mean texture on these frames (the margin over it on every frame is the eval test's), and
+    # far closer to the capture in Blender's bottom-up layout than to the rows taken the other way round.
+    assert np.mean(errs) < np.mean(base)
+    assert np.mean(errs) < 0.2 * np.mean(flipped)
 
 
 def test_eval_reports_texture_figures_and_the_mean_texture_baseline(both, tiny_capture):

@@ -116,20 +116,25 @@ class AppearancePart(Part):
         """Every frame's latent (the shape part's mu), its split, and the textures read once."""
         from ..appearance import TextureStore
         capture, split = self.capture, self.shape.split
-        frames, latents, is_train = [], [], []
+        # The shape part's split: training frames train, validation frames choose the epoch, test frames are
+        # never looked at (a model from before test splits has none: every other frame validates, as then).
+        frames, latents, role = [], [], []
         for s in capture.sequences:
             mu = self.shape.latents(s.name)[0]
             sp = split.get(s.name, {"train": list(range(s.frames)), "val": []})
             tr = set(int(i) for i in sp["train"])
+            te = set(int(i) for i in sp.get("test", []))
             for t in range(s.frames):
                 frames.append((s.name, t))
                 latents.append(mu[t])
-                is_train.append(t in tr)
+                role.append("train" if t in tr else "test" if t in te else "val")
         self.frames = frames
         self.Z = np.asarray(latents, dtype=np.float32)
-        is_train = np.asarray(is_train)
+        role = np.asarray(role)
+        is_train = role == "train"
         self.tr_idx = np.flatnonzero(is_train)
-        self.va_idx = np.flatnonzero(~is_train)
+        self.va_idx = np.flatnonzero(role == "val")
+        self.te_idx = np.flatnonzero(role == "test")
         if len(self.tr_idx) < 2:
             raise Deep4DError(f"{capture.root}: only {len(self.tr_idx)} training frame(s); a model needs more "
                               "frames")
@@ -312,9 +317,11 @@ class AppearancePart(Part):
         self.dev = self.torch.device("cpu")
         train_mse = self.mse(self.tr_idx, self.S, 1.0)
         val_mse = self.mse(self.va_idx, self.S, 1.0) if len(self.va_idx) else None
+        test_mse = self.mse(self.te_idx, self.S, 1.0) if len(self.te_idx) else None
         summary = {"widths": self.widths, "arch": self.config["arch"], "texture_size": self.S, "lods": self.lods,
                    "train_mse": train_mse, "val_mse": val_mse, "train_psnr": psnr(train_mse),
-                   "val_psnr": psnr(val_mse), "best_epoch": loop.best_epoch, "epochs_run": loop.epoch,
+                   "val_psnr": psnr(val_mse), "test_mse": test_mse, "test_psnr": psnr(test_mse),
+                   "best_epoch": loop.best_epoch, "epochs_run": loop.epoch,
                    "stopped": loop.stopped, "seconds": round(loop.seconds, 2), "parameters": self.n_params}
         files = write_appearance_part(self.torch, self.model_dir, self.shape_dir, self.model,
                                       self.section(loop, train_mse, val_mse), self.Z[:4])
