@@ -462,3 +462,47 @@ def test_eval_on_the_models_own_capture_has_no_warning(tiny_capture, tiny_shape_
     report = _eval_json(tiny_shape_cli[0], tiny_capture)
     assert report["capture_match"]["same_capture"] is True and report["capture_match"]["warnings"] == []
     assert {v["evaluated_as"] for v in report["capture_match"]["sequences"].values()} == {"split"}
+
+
+# -- 15: a checkpoint that is a pickle of code is refused in our words, and never run ------------------------
+
+class _Runs:
+    """Pickled, this asks the unpickler to call ``open(marker, "w")``: proof of running if the marker appears."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_checkpoint_holding_code_is_refused_without_running_it(tiny_capture, tmp_path, unchanged):
+    import torch
+    from deep4d_addon import modelfile as mf
+    from deep4d_addon.fileio import write_json_atomic
+    model_dir = tmp_path / "model"
+    model_dir.mkdir()
+    write_json_atomic(model_dir / mf.TRAINING_JSON, {"format": mf.TRAINING_FORMAT, "version": 1})
+    marker = tmp_path / "ran"
+    torch.save({"format": "deep4d-train-checkpoint", "payload": _Runs(marker)}, model_dir / "checkpoint.pt")
+    unchanged()
+    r = cli("train", tiny_capture, model_dir, "--resume", *SHAPE)
+    assert one_error(r) == (f"error: {model_dir / 'checkpoint.pt'}: refused: the file holds Python objects "
+                            "(io.open), not only tensors and plain values; Deep4D never loads code from a "
+                            "checkpoint (train without --resume)")
+    assert not marker.exists()
+    unchanged()
+
+
+def test_a_checkpoint_that_is_no_pickle_is_named_without_torchs_advice(tiny_capture, tmp_path, unchanged):
+    from deep4d_addon import modelfile as mf
+    from deep4d_addon.fileio import write_json_atomic
+    model_dir = tmp_path / "model"
+    model_dir.mkdir()
+    write_json_atomic(model_dir / mf.TRAINING_JSON, {"format": mf.TRAINING_FORMAT, "version": 1})
+    (model_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    unchanged()
+    r = cli("train", tiny_capture, model_dir, "--resume", *SHAPE)
+    assert one_error(r) == (f"error: {model_dir / 'checkpoint.pt'}: unreadable checkpoint (not a PyTorch checkpoint: "
+                            "Unsupported operand 110)")
+    unchanged()

@@ -59,8 +59,21 @@ def save(torch, obj: dict, path: Path) -> None:
 
 
 def _read(torch, path: Path):
+    import pickle
+    import re
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        # torch's own text advises loading the file unsafely: say in our words what is wrong with it.
+        text = str(e)
+        found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", text)
+        if found:
+            raise Deep4DError(f"{path}: refused: the file holds Python objects ({found.group(1)}), not only tensors "
+                              "and plain values; Deep4D never loads code from a checkpoint (train without --resume)") \
+                from None
+        detail = re.search(r"WeightsUnpickler error:\s*(.+?)\s*(?:\n\s*\n|Check the documentation|$)", text, re.S)
+        reason = " ".join(detail.group(1).split())[:160] if detail else (text.splitlines() or ["not a pickle"])[0][:160]
+        raise Deep4DError(f"{path}: unreadable checkpoint (not a PyTorch checkpoint: {reason})") from None
     except Exception as e:
         raise Deep4DError(f"{path}: unreadable checkpoint ({(str(e).splitlines() or [type(e).__name__])[0][:160]})") \
             from None
