@@ -26,6 +26,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import shutil
 import uuid
 from pathlib import Path
@@ -276,12 +277,56 @@ def check_writable(folder) -> None:
             os.unlink(probe)
 
 
+def _host_tag() -> str:
+    import socket
+    return re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:16] or "host"
+
+
+def _temp_name(target: Path, tag: str) -> str:
+    """``.<name>.<tag>-<host>-p<pid>-<random>``: whose it is, so a later run can tell a leftover from work."""
+    return f".{target.name}.{tag}-{_host_tag()}-p{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True          # it exists (someone else's), or we cannot tell: keep its folder
+    return True
+
+
+def sweep_leftovers(target) -> list:
+    """Remove the temporary folders beside ``target`` that a process of this host left when it was killed
+    outright (SIGKILL, a power cut: no clean-up ran): names this module gives (:func:`_temp_name`) whose pid is
+    no longer running here.  Another host's folders, and running processes', are never touched.  Returns
+    what was removed."""
+    target = Path(target).absolute()
+    pattern = re.compile(r"^\." + re.escape(target.name) + r"\.[a-z0-9]+-" + re.escape(_host_tag()) +
+                         r"-p(\d+)-[0-9a-f]{8}$")
+    removed = []
+    try:
+        entries = list(target.parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        m = pattern.match(entry.name)
+        if m and int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))) and entry.is_dir() \
+                and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry)
+    return removed
+
+
 def build_dir_beside(target, tag: str = "build") -> Path:
-    """A new empty hidden folder ``.<name>.<tag>-<random>`` beside ``target`` (created with its parents)."""
+    """A new empty hidden folder ``.<name>.<tag>-<host>-p<pid>-<random>`` beside ``target`` (created with its
+    parents), after removing what killed runs of this host left there (:func:`sweep_leftovers`)."""
     target = Path(target).absolute()
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
-        build = target.parent / f".{target.name}.{tag}-{uuid.uuid4().hex[:8]}"
+        sweep_leftovers(target)
+        build = target.parent / _temp_name(target, tag)
         build.mkdir()
     except OSError as e:
         raise _write_error(target.parent, e) from None
@@ -294,7 +339,7 @@ def replace_folder(build, target) -> None:
     build, target = Path(build), Path(target)
     try:
         if target.exists():
-            trash = target.parent / f".{target.name}.old-{uuid.uuid4().hex[:8]}"
+            trash = target.parent / _temp_name(target, "old")
             os.rename(target, trash)
             try:
                 os.rename(build, target)

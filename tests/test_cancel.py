@@ -261,3 +261,42 @@ def test_training_cancelled_by_message_saves_a_checkpoint_then_resume_finishes(t
     assert resumed[0]["start_epoch"] == stopped_at
     assert [e["epoch"] for e in resumed if e["event"] == "epoch"] == [stopped_at + 1, stopped_at + 2]
     assert json.loads((model_dir / "model.json").read_text())["training"]["epochs_run"] == stopped_at + 2
+
+
+# -- killed outright: no clean-up can run, so the next run removes what was left ------------------------------
+
+def test_a_killed_import_leaves_a_folder_that_the_next_run_removes(tmp_path):
+    """SIGKILL (or a power cut) runs no handler: the half-built folder stays until the next write beside the
+    same target, which removes it because its owner (named in the folder's name) is gone."""
+    src = write_mesh_folder(tmp_path / "src", frames=1000)
+    out = tmp_path / "cap"
+    p = cli_start(["import", src, out, "--json-progress"])
+    for line in p.stdout:
+        if json.loads(line).get("event") == "progress":
+            break
+    p.kill()
+    p.wait()
+    left = [q.name for q in tmp_path.iterdir() if q.name.startswith(".cap.")]
+    assert len(left) == 1 and f"-p{p.pid}-" in left[0], left
+    r = cli("import", write_mesh_folder(tmp_path / "src2", frames=3), out)
+    assert r.returncode == 0, r.stderr
+    assert not [q.name for q in tmp_path.iterdir() if q.name.startswith(".")]
+    assert (out / "capture.json").is_file()
+
+
+def test_the_sweep_keeps_running_processes_and_other_hosts_folders(tmp_path):
+    from deep4d_addon import fileio
+    target = tmp_path / "cap"
+    host = fileio._host_tag()
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    names = {f".cap.deep4d-{host}-p{dead.pid}-0123abcd": False,         # ours, its process gone: removed
+             f".cap.deep4d-{host}-p{os.getpid()}-0123abcd": True,       # this running process's own
+             f".cap.deep4d-{host}-p{os.getppid()}-0123abcd": True,      # a running process's
+             f".cap.deep4d-elsewhere-p{dead.pid}-0123abcd": True,       # another host's: never judged here
+             ".cap.deep4d-0123abcd": True,                              # an older name without an owner
+             f".other.deep4d-{host}-p{dead.pid}-0123abcd": True}        # beside another target
+    for n in names:
+        (tmp_path / n).mkdir()
+    fileio.sweep_leftovers(target)
+    assert {n for n in names if (tmp_path / n).exists()} == {n for n, keep in names.items() if keep}
