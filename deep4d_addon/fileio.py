@@ -278,8 +278,8 @@ def check_writable(folder) -> None:
 
 
 def _host_tag() -> str:
-    import socket
-    return re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:16] or "host"
+    import platform
+    return re.sub(r"[^A-Za-z0-9]", "", platform.node())[:16] or "host"
 
 
 def _temp_name(target: Path, tag: str) -> str:
