@@ -164,9 +164,7 @@ def _report(obj, player: Player, message: str, error: BaseException | None = Non
     if s.status != message:
         s.status = message
     if message and message != player.printed:
-        print(f"Deep4D: {obj.name}: {message}")
-        if error is not None and not isinstance(error, (Deep4DError, OSError)):
-            traceback.print_exception(error)
+        _print(f"{obj.name}: {message}", error)
     player.printed = message or None
 
 
@@ -193,13 +191,17 @@ def refresh_object(scene, obj) -> None:
         _print_once(f"{getattr(obj, 'name_full', '?')}: {failure_text(e)}", e)
 
 
-def _print_once(message: str, error: BaseException | None = None) -> None:
-    if message in _printed:
-        return
-    _printed.add(message)
+def _print(message: str, error: BaseException | None = None) -> None:
+    """A message on the console, with the traceback of an error that is not one a person can act on."""
     print(f"Deep4D: {message}")
     if error is not None and not isinstance(error, (Deep4DError, OSError)):
         traceback.print_exception(error)
+
+
+def _print_once(message: str, error: BaseException | None = None) -> None:
+    if message not in _printed:
+        _printed.add(message)
+        _print(message, error)
 
 
 def guarded(fn):
