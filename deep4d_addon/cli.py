@@ -181,8 +181,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                     help="auto picks CUDA where torch has it")
     tr.add_argument("--resume", action="store_true", help="continue from MODEL_DIR/checkpoint.pt")
-    tr.add_argument("--variant", choices=("deep4d+", "paper"), default=None,
-                    help="deep4d+ (default: velocities + PCA decoder) or the paper's plain Pose2Shape")
+    tr.add_argument("--variant", choices=("corrective", "deep4d+", "paper"), default=None,
+                    help="corrective (default: a skinned or linear base + a learnt corrective that fades "
+                         "away from the training poses), deep4d+ (velocities + PCA decoder) or the paper's plain "
+                         "Pose2Shape")
     tr.add_argument("--epochs", type=int, default=None,
                     help="total shape epochs (upper bound; early stopping)")
     tr.add_argument("--seed", type=int, default=0, help="initialisation seed, and the split's unless --split-seed")

@@ -155,7 +155,8 @@ class ShapeDecoder:
         path, self.model = _model_path(model, "decoder")
         self.path = path
         self.session = open_session(path, threads)
-        self.latent_dim = self.model.latent_dim
+        # What decode takes per frame: the latent (+ the pose code of a corrective model; model.code_dim).
+        self.latent_dim = int(getattr(self.model, "code_dim", self.model.latent_dim))
         self.num_vertices = self.model.num_vertices
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         if len(inputs) != 1 or inputs[0].shape[-1] != self.latent_dim or outputs[0].shape[-2:] != [
@@ -234,7 +235,11 @@ class AppearanceDecoder:
     def decode(self, latent, lod=None, out: np.ndarray | None = None) -> np.ndarray:
         """(L,) -> (s, s, 4) or (N, L) -> (N, s, s, 4) float32 RGBA, rows bottom-up, at level ``lod``
         (default: the full size).  The result is a reused buffer unless ``out`` is given (C-contiguous
-        float32 with N*s*s*4 values, e.g. the array given to ``Image.pixels.foreach_set``)."""
+        float32 with N*s*s*4 values, e.g. the array given to ``Image.pixels.foreach_set``).  A corrective
+        model's code (the latent followed by the pose code) may be given: its first L values are used."""
+        z = np.asarray(latent)
+        if z.ndim in (1, 2) and z.shape[-1] > self.latent_dim:
+            latent = z[..., :self.latent_dim]
         s = self._check_lod(lod)
         self.session(s)
         return self._runs[s].decode(latent, out)
@@ -255,22 +260,38 @@ class ShapeEncoder:
             raise Deep4DError(f"{path}: takes {inputs[0].shape}; model.json says (N, {self.pose_input.dim}) "
                               "pose features -> mu")
         self.in_name = inputs[0].name
-        self._run = _Bound(self.session, self.in_name, ["mu", "logvar"], self.pose_input.dim,
-                           [(self.latent_dim,), (self.latent_dim,)], path)
+        # Corrective models also give each pose's distance from the nearest training pose (metres).
+        self.has_distance = "distance" in outs
+        names, shapes = ["mu", "logvar"], [(self.latent_dim,), (self.latent_dim,)]
+        if self.has_distance:
+            names, shapes = names + ["distance"], shapes + [()]
+        self._run = _Bound(self.session, self.in_name, names, self.pose_input.dim, shapes, path)
 
-    def encode_features(self, features: np.ndarray, chunk: int = 1024) -> np.ndarray:
-        """Raw pose features (N, D) -> mu (N, L) float32 (a new array)."""
+    def encode_features(self, features: np.ndarray, chunk: int = 1024, *, distance: bool = False):
+        """Raw pose features (N, D) -> mu (N, L) float32 (a new array); with ``distance``, (mu, distance (N,)
+        in metres from the nearest training pose, or None where the model does not measure it)."""
         features = np.asarray(features, dtype=np.float32)
         mu = np.empty((features.shape[0], self.latent_dim), dtype=np.float32)
+        dist = np.empty(features.shape[0], dtype=np.float32) if self.has_distance else None
         for s in range(0, features.shape[0], chunk):
-            mu[s:s + chunk] = self._run.run(features[s:s + chunk])[0]
-        return mu
+            outs = self._run.run(features[s:s + chunk])
+            mu[s:s + chunk] = outs[0]
+            if dist is not None:
+                dist[s:s + chunk] = outs[2]
+        return (mu, dist) if distance else mu
 
-    def encode_motion(self, joints, rotations=None):
-        """A motion (T, J, 3) world joints [+ (T, J, 4) rotations] -> (mu, root_position, root_rotation)."""
+    def encode_motion(self, joints, rotations=None, *, distance: bool = False):
+        """A motion (T, J, 3) world joints [+ (T, J, 4) rotations] -> (code, root_position, root_rotation)
+        [, distance].  The code is what the shape decoder takes: mu, followed by the pose code for corrective
+        models; ``distance`` adds each frame's distance from the nearest training pose (None: not measured)."""
         pos, rot = self.pose_input.roots(joints, rotations)
         feats = self.pose_input.features(joints, rotations, roots=(pos, rot))
-        return self.encode_features(feats), pos.astype(np.float32), rot.astype(np.float32)
+        mu, dist = self.encode_features(feats, distance=True)
+        if self.pose_input.code_dim:
+            mu = np.ascontiguousarray(np.concatenate([mu, self.pose_input.code(joints, rotations, roots=(pos, rot))],
+                                                     axis=1), dtype=np.float32)
+        out = (mu, pos.astype(np.float32), rot.astype(np.float32))
+        return out + (dist,) if distance else out
 
 
 def to_rgb8(decoded: np.ndarray) -> np.ndarray:

@@ -259,6 +259,8 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
         finite.check_features(feats, capture, s.name, pose.fps)
         mu = encoder.encode_features(feats)
         _check_output(mu, encoder.path, s.name)
+        if pose.code_dim:        # a corrective model decodes [mu | pose code] (model.latents gives the same)
+            mu = np.concatenate([mu, pose.code(joints, rots, roots=(pos, rot))], axis=1)
         if s.name in model.split:
             baked, _, _ = model.latents(s.name)
             if baked.shape == mu.shape:

@@ -37,9 +37,13 @@ Layout (schema version 1; readers ignore keys they don't know)::
                                           "metrics": {"train_mse", "val_mse", "train_psnr", "val_psnr", ...},
                                           "textures": {"digest", "frames"}}}
       shape_encoder.onnx  raw pose features (N, D) float32 -> "mu" (N, 128), "logvar" (N, 128)
-      shape_decoder.onnx  "latent" (N, 128) float32 -> "vertices" (N, V, 3), root-relative (see below)
+      shape_decoder.onnx  "latent" (N, C) float32 -> "vertices" (N, V, 3), root-relative (see below); C is the
+                          code width: 128 (the latent), or for the ``corrective`` variant 128 + the pose code
+                          (``input.code.dim``: what the base needs, see ``deep4d_addon.shapebase``)
       latents.npz         per sequence: "<seq>.mu" (T, 128) float32, "<seq>.root_position" (T, 3) float32,
-                          "<seq>.root_rotation" (T, 4) float32 (w, x, y, z)
+                          "<seq>.root_rotation" (T, 4) float32 (w, x, y, z); corrective models also
+                          "<seq>.pose_code" (T, P) float32.  ``ModelFolder.latents`` gives the code the
+                          decoder takes ([mu | pose_code]), ``ModelFolder.mu`` the latent alone
       shape.pt            final torch weights (tensors and plain containers only; torch.load(weights_only=True))
       checkpoint.pt       training state for ``train --resume``
       appearance_decoder.onnx   (appearance part) "latent" (N, 128) float32 -> one output per level of detail,
@@ -289,6 +293,25 @@ class PoseInput:
     def roots(self, joints, rotations=None):
         return root_transforms(self.root, joints, rotations)
 
+    @property
+    def code_kind(self) -> str | None:
+        """The base of a corrective model ("lbs" or "linear"), None for the other variants."""
+        code = self.spec.get("code")
+        return None if not code else code.get("kind")
+
+    @property
+    def code_dim(self) -> int:
+        """Floats of the pose code that follow the latent in the decoder's input (0: none)."""
+        from .shapebase import pose_code_dim
+        return 0 if self.code_kind is None else pose_code_dim(self.code_kind, self.num_joints)
+
+    def code(self, joints, rotations=None, roots=None) -> np.ndarray:
+        """The pose code (T, P) float32 of a corrective model (``deep4d_addon.shapebase.pose_code``)."""
+        from .shapebase import pose_code
+        joints = np.asarray(joints, dtype=np.float64)
+        pos, rot = roots if roots is not None else self.roots(joints, rotations)
+        return pose_code(self.code_kind, joints, rotations, pos, rot)
+
     def features(self, joints, rotations=None, roots=None) -> np.ndarray:
         """Raw features (T, D) float32 for a contiguous run of frames of one motion."""
         joints = np.asarray(joints, dtype=np.float64)
@@ -366,6 +389,11 @@ class ModelFolder:
         return int(self.manifest["latent_dim"])
 
     @property
+    def code_dim(self) -> int:
+        """Width of what shape_decoder.onnx takes per frame: the latent, then the pose code (corrective)."""
+        return self.latent_dim + self.pose_input.code_dim
+
+    @property
     def num_vertices(self) -> int:
         return int(self.manifest["capture"]["vertices"])
 
@@ -416,11 +444,11 @@ class ModelFolder:
                 data = {k: np.asarray(z[k]) for k in z.files}
         except (OSError, ValueError, EOFError) as e:
             raise Deep4DError(f"{p}: unreadable ({e})") from None
-        L = self.latent_dim
+        L, P = self.latent_dim, self.pose_input.code_dim
         for s in self.manifest["capture"]["sequences"]:
             name, T = s["name"], int(s["frames"])
             for key, shape in ((f"{name}.mu", (T, L)), (f"{name}.root_position", (T, 3)),
-                               (f"{name}.root_rotation", (T, 4))):
+                               (f"{name}.root_rotation", (T, 4))) + (((f"{name}.pose_code", (T, P)),) if P else ()):
                 if key not in data:
                     raise Deep4DError(f"{p}: array {key!r} missing")
                 a = data[key]
@@ -431,12 +459,23 @@ class ModelFolder:
         self._latents = data
 
     def latents(self, sequence: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(mu (T, 128), root_position (T, 3), root_rotation (T, 4 w,x,y,z)) of a captured sequence."""
+        """(code (T, C), root_position (T, 3), root_rotation (T, 4 w,x,y,z)) of a captured sequence: the code
+        is what shape_decoder.onnx takes (``code_dim``): mu, followed by the pose code for corrective models."""
+        d = self._latents
+        mu = self.mu(sequence)
+        if self.pose_input.code_dim:
+            key = f"{sequence}.code"
+            if key not in d:
+                d[key] = np.ascontiguousarray(np.concatenate([mu, d[f"{sequence}.pose_code"]], axis=1))
+            mu = d[key]
+        return mu, d[f"{sequence}.root_position"], d[f"{sequence}.root_rotation"]
+
+    def mu(self, sequence: str) -> np.ndarray:
+        """(T, 128) the latent of each frame of a captured sequence (what the appearance decoder takes)."""
         if f"{sequence}.mu" not in self._latents:
             raise Deep4DError(f"{self.file('latents')}: no sequence named {sequence!r} (has "
                               f"{', '.join(self.sequence_names)})")
-        d = self._latents
-        return d[f"{sequence}.mu"], d[f"{sequence}.root_position"], d[f"{sequence}.root_rotation"]
+        return self._latents[f"{sequence}.mu"]
 
     # -- compatibility ----------------------------------------------------------------------------------
     def check_capture(self, capture) -> None:

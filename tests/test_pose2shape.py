@@ -146,9 +146,11 @@ def test_model_folder_reads_latents_and_matches_its_capture(quick_model, tiny):
     model = mf.ModelFolder.open(quick_model)
     assert model.manifest["format"] == "deep4d-model" and model.latent_dim == 128
     for s in tiny.sequences:
-        mu, pos, rot = model.latents(s.name)
+        code, pos, rot = model.latents(s.name)
+        mu = model.mu(s.name)
         assert mu.shape == (s.frames, 128) and pos.shape == (s.frames, 3) and rot.shape == (s.frames, 4)
-        assert mu.nbytes / s.frames <= 1024
+        assert code.shape == (s.frames, model.code_dim) and np.array_equal(code[:, :128], mu)
+        assert code.nbytes / s.frames <= 2048      # a frame's code, against 44 KB of mesh
         np.testing.assert_allclose(pos, np.asarray(tiny.joints(s.name))[:, 0], atol=1e-6)
     model.check_capture(tiny)
     with pytest.raises(Deep4DError, match="no sequence named 'dance'"):

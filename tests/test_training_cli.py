@@ -51,15 +51,17 @@ def test_train_prints_json_lines_and_writes_the_model_folder(trained, tiny):
         assert e["best_val_rmse"] <= e["val_rmse"] + 1e-12
     assert "checkpoint" in kinds
     result = events[-1]
-    assert result["model_dir"] == str(out) and result["val_rmse"] == pytest.approx(
-        min(e["val_rmse"] for e in epochs))
+    # The best epoch's validation RMSE; a corrective model's gate, chosen after training, may give up to 0.2%
+    # of it for a gate that falls back to the base sooner (training/shape.py ShapePart.choose_gate).
+    best = min(e["val_rmse"] for e in epochs)
+    assert result["model_dir"] == str(out) and best * 0.98 <= result["val_rmse"] <= best * 1.002 + 1e-9
 
     names = {p.name for p in out.iterdir()}
     assert {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "shape.pt", "checkpoint.pt",
             "latents.npz"} <= names
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]     # no temporary folders left
     m = json.loads((out / "model.json").read_text())
-    assert m["format"] == "deep4d-model" and m["version"] == 1 and m["variant"] == "deep4d+"
+    assert m["format"] == "deep4d-model" and m["version"] == 1 and m["variant"] == "corrective"
     assert m["torch"] and m["deep4d"] and len(m["capture"]["checksum"]) == 64
     assert m["capture"]["joints"] == 22 and m["metrics"]["val_rmse"] == pytest.approx(result["val_rmse"])
     assert len(m["input"]["mean"]) == len(m["input"]["std"]) == m["network"]["in_dim"]

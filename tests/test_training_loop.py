@@ -180,7 +180,7 @@ def test_a_checkpoint_that_does_not_fit_is_refused(part, case, cancelled, tiny_c
 
 @pytest.mark.slow
 @pytest.mark.parametrize("part, key, value, expected", [
-    ("shape", "variant", "paper", "the checkpoint is of the 'deep4d+' variant, not 'paper'"),
+    ("shape", "variant", "paper", "the checkpoint is of the 'corrective' variant, not 'paper'"),
     ("appearance", "widths", "paper", "the checkpoint is of the 'basis' widths, not 'paper'"),
     ("appearance", "texture_digest", None, "the checkpoint was trained on a different capture"),
 ])

@@ -16,6 +16,13 @@ N(0, I), trained with vertex error + omega * KL):
     plus the constant part of the frame outside the basis: training runs on K numbers per frame instead of
     3V, and the exported decoder is small and fast.
 
+``corrective`` (default since issue 13; see :mod:`deep4d_addon.shapebase`)
+    The deep4d+ network, trained on what a base misses: a skinned base driven by the joint rotations where
+    the capture has them (each vertex's corrective in the frame of the joint it moves with), else a ridge
+    from the landmark positions.  The corrective is zero at a zero latent, and the encoder scales its latent
+    by a gate that falls to zero away from the training poses, so unseen motion decodes to the base.  The
+    decoder takes the latent followed by the frame's pose code (what the base needs).
+
 Both are exported to ONNX by :func:`export_onnx` straight from the weights (``onnx.helper``; no tracing), so
 the export does not depend on torch's exporter of the day.
 """
@@ -27,7 +34,7 @@ from torch import nn
 
 from .onnxgraph import Graph
 
-VARIANTS = ("deep4d+", "paper")
+VARIANTS = ("corrective", "deep4d+", "paper")
 
 
 class Pose2Shape(nn.Module):
@@ -42,6 +49,7 @@ class Pose2Shape(nn.Module):
         self.latent_dim = L
         self.num_vertices = V
         self.pca = config["decoder"] == "pca"
+        self.corrective = bool(config.get("corrective"))
         dims = [D] + [int(h) for h in config["enc_hidden"]]
         self.enc = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.head = nn.Linear(dims[-1], 2 * L)
@@ -60,6 +68,17 @@ class Pose2Shape(nn.Module):
             self.register_buffer("basis", torch.zeros(out_dim, 3 * V))   # rows: components scaled by sigma
         else:
             self.register_buffer("out_scale", torch.ones(()))
+        if self.corrective:     # the gate (shapebase.gate) and the training poses it measures distance to
+            self.register_buffer("gate_table", torch.zeros(int(config["gate_frames"]), int(config["gate_dims"])))
+            self.register_buffer("gate_params", torch.tensor([1.0, 0.0, 0.0]))    # scale, start, 1 / width
+            base, J = config["base"], int(config["base_joints"])
+            if base == "lbs":
+                self.register_buffer("base_coefficients", torch.zeros(4 * J, V))
+                self.register_buffer("base_constant", torch.zeros(V, 3))
+                self.register_buffer("base_frame", torch.zeros(V, dtype=torch.long))
+            else:
+                self.register_buffer("base_W", torch.zeros(3 * J, out_dim))
+                self.register_buffer("base_b", torch.zeros(out_dim))
 
     @staticmethod
     def act(x):
@@ -75,8 +94,34 @@ class Pose2Shape(nn.Module):
             mu = mu + self.enc_skip(x)
         return mu, logvar
 
+    def distance(self, raw_features: torch.Tensor) -> torch.Tensor:
+        """(N,) RMS over joints of the distance from the nearest training pose (corrective models)."""
+        D = self.gate_table.shape[1]
+        x = raw_features[:, :D]
+        d2 = (x * x).sum(dim=1, keepdim=True) - 2.0 * x @ self.gate_table.T + (self.gate_table ** 2).sum(dim=1)
+        return torch.sqrt(torch.clamp(d2.min(dim=1).values, min=0.0) / (D // 3))
+
+    def gate(self, raw_features: torch.Tensor) -> torch.Tensor:
+        scale, start, inv_width = self.gate_params
+        if float(inv_width) == 0.0:
+            return scale.expand(raw_features.shape[0])
+        x = torch.relu(self.distance(raw_features) - start) * inv_width
+        return scale * torch.exp(-0.5 * x * x)
+
+    def encode_gated(self, raw_features: torch.Tensor) -> torch.Tensor:
+        """mu as the exported encoder gives it: scaled by the gate for corrective models."""
+        mu, _ = self.encode(raw_features)
+        return mu * self.gate(raw_features)[:, None] if self.corrective else mu
+
     def outputs(self, z: torch.Tensor) -> torch.Tensor:
-        """PCA coefficients (in units of each component's sigma) or normalised coordinates."""
+        """PCA coefficients (in units of each component's sigma) or normalised coordinates; for corrective
+        models minus those of a zero latent, so a zero latent adds nothing to the base."""
+        if not self.corrective:
+            return self._outputs(z)
+        o = self._outputs(torch.cat([z, torch.zeros_like(z[:1])]))       # one pass: the frames and a zero
+        return o[:-1] - o[-1:]
+
+    def _outputs(self, z: torch.Tensor) -> torch.Tensor:
         h = z
         for lin in self.dec:
             h = self.act(lin(h))
@@ -114,6 +159,7 @@ def encoder_onnx(model: Pose2Shape):
     L = model.latent_dim
     D = int(model.config["in_dim"])
     g = Graph("pose2shape_encoder")
+    mu_out = "mu_raw" if model.corrective else "mu"       # a corrective model's mu goes through the gate
     x = g.op("Sub", ["pose", g.const(w["in_mean"], "in_mean")])
     x = g.op("Mul", [x, g.const((1.0 / w["in_std"]).astype(np.float32), "in_inv_std")])
     xn = x
@@ -122,10 +168,15 @@ def encoder_onnx(model: Pose2Shape):
     if model.enc_skip is not None:      # one Gemm for [h, x] @ [W_mu | W_skip]
         hx = g.op("Concat", [x, xn], axis=1)
         g.gemm(hx, np.concatenate([w["head.weight"][:L], w["enc_skip.weight"]], axis=1), w["head.bias"][:L],
-               "mu", out="mu")
+               "mu", out=mu_out)
     else:
-        g.gemm(x, w["head.weight"][:L], w["head.bias"][:L], "mu", out="mu")
+        g.gemm(x, w["head.weight"][:L], w["head.bias"][:L], "mu", out=mu_out)
     g.gemm(x, w["head.weight"][L:], w["head.bias"][L:], "logvar", out="logvar")
+    if model.corrective:
+        _gate_onnx(g, w, "mu_raw", int(w["gate_table"].shape[1]))
+        return g.model([("pose", ["N", D])], [("mu", ["N", L]), ("logvar", ["N", L]), ("distance", ["N"])],
+                       "Deep4D Pose2Shape encoder: raw pose features -> gated latent (mu, logvar), distance (m) "
+                       "from the nearest training pose")
     return g.model([("pose", ["N", D])], [("mu", ["N", L]), ("logvar", ["N", L])],
                    "Deep4D Pose2Shape encoder: raw pose features -> latent Gaussian (mu, logvar)")
 
@@ -155,9 +206,118 @@ def decoder_onnx(model: Pose2Shape):
                    "Deep4D Pose2Shape decoder: latent code -> root-frame mesh vertices (metres)")
 
 
+def _gate_onnx(g: Graph, w: dict, mu: str, D3: int) -> str:
+    """Scale ``mu`` by the gate; adds the "distance" output (N,)."""
+    table = w["gate_table"].astype(np.float32)
+    scale, start, inv_width = (float(v) for v in w["gate_params"])
+    pos = g.op("Slice", ["pose", g.const(np.array([0], np.int64), "s0"), g.const(np.array([D3], np.int64), "s1"),
+                         g.const(np.array([1], np.int64), "ax")])
+    xx = g.op("ReduceSum", [g.op("Mul", [pos, pos]), g.const(np.array([1], np.int64), "ax1")], keepdims=1)
+    cross = g.gemm(pos, -2.0 * table, (table.astype(np.float64) ** 2).sum(axis=1).astype(np.float32), "gate_pp")
+    d2 = g.op("ReduceMin", [g.op("Add", [cross, xx])], axes=[1], keepdims=1)
+    d2 = g.op("Max", [d2, g.const(np.array(0.0, np.float32), "zero")])
+    dist = g.op("Sqrt", [g.op("Mul", [d2, g.const(np.array(3.0 / D3, np.float32), "inv_j")])])
+    g.op("Reshape", [dist, g.const(np.array([-1], np.int64), "flat")], out="distance")
+    if inv_width == 0.0:
+        gate = g.const(np.array(scale, np.float32), "gate")
+    else:
+        x = g.op("Relu", [g.op("Sub", [dist, g.const(np.array(start, np.float32), "start")])])
+        x = g.op("Mul", [x, g.const(np.array(inv_width, np.float32), "inv_width")])
+        e = g.op("Exp", [g.op("Mul", [g.op("Mul", [x, x]), g.const(np.array(-0.5, np.float32), "half")])])
+        gate = g.op("Mul", [e, g.const(np.array(scale, np.float32), "scale")])
+    return g.op("Mul", [mu, gate], out="mu")
+
+
+def _quat_matrices(g: Graph, q: str) -> str:
+    """(N, J, 4) quaternions (w, x, y, z; any length) -> (N, J, 3, 3) rotation matrices."""
+    w, x, y, z = (g.op("Slice", [q, g.const(np.array([i], np.int64), "a"), g.const(np.array([i + 1], np.int64), "b"),
+                                 g.const(np.array([-1], np.int64), "ax")]) for i in range(4))
+    n = g.op("Add", [g.op("Add", [g.op("Mul", [w, w]), g.op("Mul", [x, x])]),
+                     g.op("Add", [g.op("Mul", [y, y]), g.op("Mul", [z, z])])])
+    s = g.op("Div", [g.const(np.array(2.0, np.float32), "two"),
+                     g.op("Max", [n, g.const(np.array(1e-12, np.float32), "eps")])])
+    one = g.const(np.array(1.0, np.float32), "one")
+
+    def m(a, b):
+        return g.op("Mul", [a, b])
+
+    def add(a, b):
+        return g.op("Add", [a, b])
+
+    def sub(a, b):
+        return g.op("Sub", [a, b])
+    xx, yy, zz, xy, xz, yz, wx, wy, wz = (m(x, x), m(y, y), m(z, z), m(x, y), m(x, z), m(y, z), m(w, x), m(w, y),
+                                          m(w, z))
+    entries = [sub(one, m(s, add(yy, zz))), m(s, sub(xy, wz)), m(s, add(xz, wy)),
+               m(s, add(xy, wz)), sub(one, m(s, add(xx, zz))), m(s, sub(yz, wx)),
+               m(s, sub(xz, wy)), m(s, add(yz, wx)), sub(one, m(s, add(xx, yy)))]
+    flat = g.op("Concat", entries, axis=-1)                                       # (N, J, 9)
+    return g.op("Reshape", [flat, g.const(np.array([0, 0, 3, 3], np.int64), "r33")])
+
+
+def _slice_cols(g: Graph, x: str, a: int, b: int) -> str:
+    return g.op("Slice", [x, g.const(np.array([a], np.int64), "c0"), g.const(np.array([b], np.int64), "c1"),
+                          g.const(np.array([1], np.int64), "ax")])
+
+
+def corrective_decoder_onnx(model: Pose2Shape):
+    """code = [latent (L) | pose code (P)] -> vertices: base(pose code) + corrective(latent) (shapebase)."""
+    w = _weights(model)
+    L, V = model.latent_dim, model.num_vertices
+    J = int(model.config["base_joints"])
+    kind = model.config["base"]
+    P = 7 * J if kind == "lbs" else 3 * J
+    g = Graph("pose2shape_corrective_decoder")
+    z = _slice_cols(g, "latent", 0, L)
+    pc = _slice_cols(g, "latent", L, L + P)
+    h, h0 = z, np.zeros((1, L), np.float64)
+    for i in range(len(model.dec)):
+        W_, b_ = w[f"dec.{i}.weight"], w[f"dec.{i}.bias"]
+        h = g.op("Elu", [g.gemm(h, W_, b_, f"dec{i}")], alpha=1.0)
+        a = h0 @ W_.T.astype(np.float64) + b_
+        h0 = np.where(a > 0, a, np.expm1(np.minimum(a, 0.0)))
+    W, ins = w["out.weight"], [h, z]
+    bias = -(h0 @ W.T.astype(np.float64))[0]                  # the corrective of a zero latent, taken off
+    Wcat = [W, w["skip.weight"]]
+    if kind == "linear":                                      # the base's coefficients, in sigma units
+        sigma = np.sqrt((w["basis"].astype(np.float64) ** 2).sum(axis=1))
+        Wcat.append((w["base_W"] / sigma).T)
+        bias = bias + w["base_b"] / sigma
+        ins.append(pc)
+    coeff = g.gemm(g.op("Concat", ins, axis=1), np.concatenate(Wcat, axis=1), bias.astype(np.float32), "coeff")
+    flat = g.gemm(coeff, w["basis"], w["out_mean"], "pca", trans_b=0)
+    shape = g.const(np.array([-1, V, 3], dtype=np.int64), "shape")
+    if kind == "linear":
+        g.op("Reshape", [flat, shape], out="vertices")
+    else:
+        local = g.op("Reshape", [flat, shape])
+        q = g.op("Reshape", [_slice_cols(g, pc, 0, 4 * J), g.const(np.array([0, J, 4], np.int64), "qj")])
+        p = g.op("Reshape", [_slice_cols(g, pc, 4 * J, 7 * J), g.const(np.array([0, J, 3, 1], np.int64), "pj")])
+        R = _quat_matrices(g, q)                                                    # (N, J, 3, 3)
+        M = g.op("Transpose", [g.op("Concat", [R, p], axis=-1)], perm=[0, 2, 1, 3])  # (N, 3, J, 4)
+        design = g.op("Reshape", [M, g.const(np.array([-1, 4 * J], np.int64), "design")])
+        skin = g.op("MatMul", [design, g.const(w["base_coefficients"].astype(np.float32), "skin")])   # (3N, V)
+        skin = g.op("Transpose", [g.op("Reshape", [skin, g.const(np.array([-1, 3, V], np.int64), "n3v")])],
+                    perm=[0, 2, 1])
+        base = g.op("Add", [skin, g.const(w["base_constant"].astype(np.float32), "constant")])
+        n = g.op("Slice", [g.op("Shape", ["latent"]), g.const(np.array([0], np.int64), "n0"),
+                           g.const(np.array([1], np.int64), "n1")])
+        eye = g.op("Expand", [g.const(np.eye(3, dtype=np.float32).reshape(1, 1, 3, 3), "eye"),
+                              g.op("Concat", [n, g.const(np.array([1, 3, 3], np.int64), "e133")], axis=0)])
+        Ra = g.op("Concat", [R, eye], axis=1)                                      # (N, J + 1, 3, 3)
+        Rv = g.op("Gather", [Ra, g.const(w["base_frame"].astype(np.int64), "frame")], axis=1)   # (N, V, 3, 3)
+        rot = g.op("MatMul", [Rv, g.op("Unsqueeze", [local, g.const(np.array([-1], np.int64), "u")])])
+        rot = g.op("Reshape", [rot, shape])
+        g.op("Add", [base, rot], out="vertices")
+    C = L + P
+    return g.model([("latent", ["N", C])], [("vertices", ["N", V, 3])],
+                   "Deep4D Pose2Shape corrective decoder: [latent | pose code] -> root-frame mesh vertices (metres)")
+
+
 def export_onnx(model: Pose2Shape, encoder_path, decoder_path) -> None:
     import onnx
-    for m, path in ((encoder_onnx(model), encoder_path), (decoder_onnx(model), decoder_path)):
+    dec = corrective_decoder_onnx(model) if model.corrective else decoder_onnx(model)
+    for m, path in ((encoder_onnx(model), encoder_path), (dec, decoder_path)):
         onnx.save_model(m, str(path))
 
 
@@ -172,3 +332,36 @@ def random_model(config: dict, seed: int = 0) -> Pose2Shape:
         else:
             m.out_scale.fill_(0.05)
     return m.eval()
+
+
+# -- corrective models: the base, and the whole decode in numpy (export checks, tests) --------------------
+
+def corrective_base(model: Pose2Shape):
+    """The base of a corrective model (``shapebase.LbsBase`` or ``LinearBase``) from its buffers."""
+    from .. import shapebase
+    w = _weights(model)
+    J = int(model.config["base_joints"])
+    if model.config["base"] == "lbs":
+        return shapebase.LbsBase(w["base_coefficients"].astype(np.float64), w["base_constant"].astype(np.float64),
+                                 w["base_frame"].astype(np.int64), J)
+    basis = w["basis"].astype(np.float64)
+    sigma = np.sqrt((basis ** 2).sum(axis=1))
+    return shapebase.LinearBase(w["base_W"].astype(np.float64), w["base_b"].astype(np.float64),
+                                w["out_mean"].astype(np.float64), basis / sigma[:, None],
+                                float(model.config.get("base_lambda", 0.0)))
+
+
+def corrective_vertices(model: Pose2Shape, mu: torch.Tensor, codes: np.ndarray) -> np.ndarray:
+    """(N, V, 3) float64 root-frame vertices of a corrective model for latents ``mu`` and pose codes."""
+    w = _weights(model)
+    V = model.num_vertices
+    with torch.no_grad():
+        o = model.outputs(mu).double().cpu().numpy()
+    basis = w["basis"].astype(np.float64)
+    base = corrective_base(model)
+    if model.config["base"] == "lbs":
+        local = (w["out_mean"] + o @ basis).reshape(len(o), V, 3)
+        return base.predict(codes) + base.from_local(codes, local)
+    sigma = np.sqrt((basis ** 2).sum(axis=1))
+    coeff = o + base.coefficients_of(codes) / sigma
+    return (w["out_mean"] + coeff @ basis).reshape(len(o), V, 3)

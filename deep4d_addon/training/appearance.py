@@ -120,7 +120,7 @@ class AppearancePart(Part):
         # never looked at (a model from before test splits has none: every other frame validates, as then).
         frames, latents, role = [], [], []
         for s in capture.sequences:
-            mu = self.shape.latents(s.name)[0]
+            mu = self.shape.mu(s.name)
             sp = split.get(s.name, {"train": list(range(s.frames)), "val": []})
             tr = set(int(i) for i in sp["train"])
             te = set(int(i) for i in sp.get("test", []))

@@ -38,13 +38,20 @@ PRESETS = {
 # 23 MB); KL weight (400-epoch runs) 1e-6: 4.49 mm, 1e-5: 4.65 mm, 1e-4: 5.95 mm.  Baselines: ridge from
 # the same input 4.91 mm, fitted LBS 16.55 mm.
 # K = 128 = the latent size lets the start at the ridge solution be exact.
+# corrective (issue 13): deep4d+ trained on what a base misses (deep4d_addon/shapebase.py); the velocity lags
+# are chosen on the validation frames among ``lag_choices`` (a ridge from each input to the residual), and the
+# skinned base's principal components are ``pca_scale`` of the preset's, so the decoder (base coefficients
+# included) is no larger than deep4d+'s.
 VARIANT_SETTINGS = {
+    "corrective": {"velocity_lags": [1, 4, 8, 16], "lag_choices": [[], [1, 4, 8, 16]], "decoder": "pca",
+                   "skip": True, "enc_skip": True, "linear_init": True, "lr_schedule": "plateau", "kl_weight": 1e-6,
+                   "corrective": True, "pca_scale": 0.75},
     "deep4d+": {"velocity_lags": [1, 4, 8, 16], "decoder": "pca", "skip": True, "enc_skip": True,
                 "linear_init": True, "lr_schedule": "plateau", "kl_weight": 1e-6},
     "paper": {"velocity_lags": [], "decoder": "vertices", "skip": False, "enc_skip": False, "linear_init": False,
               "lr_schedule": "constant", "kl_weight": 1e-6},
 }
-DEFAULT_VARIANT = "deep4d+"
+DEFAULT_VARIANT = "corrective"
 
 # Per growth phase, in epochs (an epoch is one pass over the training frames, or several passes adding up
 # to at least ``min_epoch_samples`` images on a small capture): every resolution from 4x4 up is faded in

@@ -17,27 +17,34 @@ def _onnxruntime():
     return ort
 
 
-def export_shape(torch, model, folder: Path, features: np.ndarray) -> None:
-    """shape_encoder.onnx and shape_decoder.onnx in ``folder``, checked on ``features`` (a few frames)."""
+def export_shape(torch, model, folder: Path, features: np.ndarray, codes: np.ndarray | None = None) -> None:
+    """shape_encoder.onnx and shape_decoder.onnx in ``folder``, checked on ``features`` (a few frames; with
+    their pose ``codes`` for a corrective model)."""
     from ..models.pose2shape import export_onnx
     enc_path, dec_path = folder / mf.ENCODER_ONNX, folder / mf.DECODER_ONNX
     export_onnx(model, enc_path, dec_path)
-    verify_shape(torch, model, enc_path, dec_path, features)
+    verify_shape(torch, model, enc_path, dec_path, features, codes)
 
 
-def verify_shape(torch, model, enc_path: Path, dec_path: Path, features: np.ndarray) -> None:
+def verify_shape(torch, model, enc_path: Path, dec_path: Path, features: np.ndarray,
+                 codes: np.ndarray | None = None) -> None:
     """The exported parts must give what torch gives (skipped where onnxruntime is not installed)."""
     ort = _onnxruntime()
     if ort is None:
         return
+    from ..models.pose2shape import corrective_vertices
     x = np.ascontiguousarray(features, dtype=np.float32)
     with torch.no_grad():
-        mu_t, lv_t = model.encode(torch.as_tensor(x))
-        v_t = model.decode(mu_t).numpy().reshape(len(x), -1, 3)
+        mu_t = model.encode_gated(torch.as_tensor(x))
+        if model.corrective:
+            v_t = corrective_vertices(model, mu_t, codes).astype(np.float32)
+        else:
+            v_t = model.decode(mu_t).numpy().reshape(len(x), -1, 3)
     enc = ort.InferenceSession(str(enc_path), providers=["CPUExecutionProvider"])
     dec = ort.InferenceSession(str(dec_path), providers=["CPUExecutionProvider"])
     mu_o, lv_o = enc.run(["mu", "logvar"], {"pose": x})
-    v_o = dec.run(["vertices"], {"latent": mu_o})[0]
+    z = mu_o if codes is None else np.concatenate([mu_o, np.asarray(codes, np.float32)], axis=1)
+    v_o = dec.run(["vertices"], {"latent": z})[0]
     tol_mu = 1e-4 * (1.0 + float(np.abs(mu_t.numpy()).max()))
     tol_v = 1e-5 + 1e-4 * float(np.abs(v_t).max())
     if np.abs(mu_o - mu_t.numpy()).max() > tol_mu or np.abs(v_o - v_t).max() > tol_v:

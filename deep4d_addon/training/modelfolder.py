@@ -71,6 +71,8 @@ def _latents(data, mu_all: np.ndarray) -> dict:
     for k, (name, T) in enumerate(data.sequences):
         o = data.offsets[name]
         out[f"{name}.mu"] = np.ascontiguousarray(mu_all[o:o + T], dtype=np.float32)
+        if data.codes is not None:      # a corrective model's pose codes: the rest of what its decoder takes
+            out[f"{name}.pose_code"] = np.ascontiguousarray(data.codes[o:o + T], dtype=np.float32)
         out[f"{name}.root_position"] = data.root_position[k]
         out[f"{name}.root_rotation"] = data.root_rotation[k]
     return out
@@ -84,7 +86,7 @@ def write_shape_folder(torch, model_dir: Path, model, manifest: dict, data, mu_a
     with _writing(model_dir):
         build = build_dir_beside(model_dir, "build")
         try:
-            export_shape(torch, model, build, data.features[:8])
+            export_shape(torch, model, build, data.features[:8], None if data.codes is None else data.codes[:8])
             np.savez(build / mf.LATENTS, **_latents(data, mu_all))
             _save_torch(torch, {"format": "deep4d-pose2shape-weights", "config": model.config,
                                 "state_dict": state_to_cpu(model.state_dict())}, build / mf.WEIGHTS)

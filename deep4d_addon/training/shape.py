@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__, finite, metrics
+from .. import __version__, finite, metrics, shapebase
 from .. import modelfile as mf
 from ..capture import Capture
 from ..errors import Deep4DError
@@ -28,7 +28,7 @@ class Data:
     array is checked as it enters (finite, within ``finite.CEILING``; see ``deep4d_addon.finite``)."""
 
     def __init__(self, capture: Capture, pose: mf.PoseInput, split: dict):
-        feats, verts, roots_p, roots_r = [], [], [], []
+        feats, verts, roots_p, roots_r, codes = [], [], [], [], []
         self.sequences = []
         for s in capture.sequences:
             finite.check_sequence(capture, s.name)
@@ -39,11 +39,15 @@ class Data:
             feats.append(pose.features(joints, rots, roots=(pos, rot)))
             finite.check_features(feats[-1], capture, s.name, pose.fps)
             verts.append(mf.to_root_frame(capture.vertices(s.name), pos, rot).reshape(s.frames, -1))
+            if pose.code_kind:
+                codes.append(pose.code(joints, rots, roots=(pos, rot)))
             roots_p.append(pos.astype(np.float32))
             roots_r.append(rot.astype(np.float32))
             self.sequences.append((s.name, s.frames))
         self.features = np.concatenate(feats)
         self.vertices = np.concatenate(verts)             # (N, 3V) float32, root frame
+        self.codes = np.concatenate(codes) if codes else None   # (N, P) pose codes (corrective models)
+        self.targets = self.vertices      # what the network's outputs decode to (a corrective: the residual)
         self.root_position = roots_p
         self.root_rotation = roots_r
         offsets = np.cumsum([0] + [T for _, T in self.sequences])
@@ -132,23 +136,47 @@ def linear_init(torch, model, X: np.ndarray, C: np.ndarray, sigma: np.ndarray) -
     return {"ridge_lambda": r.lam, "rank": int(k)}
 
 
+def _features_text(lags) -> str:
+    return "root-relative joint positions" + (" + joint velocities (m/s, root frame) over lags " + str(list(lags))
+                                              if lags else "")
+
+
+def _has_rotations(capture: Capture) -> bool:
+    return capture.has_skeleton and all(capture.rotations(s.name) is not None for s in capture.sequences)
+
+
 def _pose_spec(capture: Capture, cfg: dict) -> dict:
     lags = list(cfg["velocity_lags"])
-    return {"root": mf.root_spec_for(capture), "joints": capture.num_joints, "velocity_lags": lags,
-            "velocity_start": "one-sided", "fps": capture.fps, "features": "root-relative joint positions" + (
-                " + joint velocities (m/s, root frame) over lags " + str(lags) if lags else "")}
+    spec = {"root": mf.root_spec_for(capture), "joints": capture.num_joints, "velocity_lags": lags,
+            "velocity_start": "one-sided", "fps": capture.fps, "features": _features_text(lags)}
+    if cfg.get("corrective"):
+        kind = shapebase.base_kind(_has_rotations(capture))
+        spec["code"] = {"kind": kind, "dim": shapebase.pose_code_dim(kind, capture.num_joints),
+                        "layout": ("root-frame joint rotations (w, x, y, z) then positions (m)" if kind == "lbs"
+                                   else "root-frame landmark positions (m)")}
+    return spec
 
 
 def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarray, Ytr: np.ndarray, V: int,
-               seed: int):
-    """A fresh Pose2Shape: normalisation and PCA from the training frames, then (deep4d+) the ridge start."""
+               seed: int, corrective: dict | None = None):
+    """A fresh Pose2Shape: normalisation and PCA from the training frames, then (deep4d+) the ridge start.
+    ``corrective``: {"base", "pca"} fitted by :meth:`ShapePart._fit_base` (``Ytr`` is then the residual)."""
     from ..models.pose2shape import Pose2Shape
     config = {"variant": variant, "in_dim": pose.dim, "latent_dim": LATENT_DIM, "num_vertices": V,
               "enc_hidden": list(cfg["enc_hidden"]), "dec_hidden": list(cfg["dec_hidden"]),
               "decoder": cfg["decoder"], "skip": bool(cfg["skip"]), "enc_skip": bool(cfg.get("enc_skip")),
               "pca_k": int(cfg["pca_k"])}
+    if corrective is not None:
+        base = corrective["base"]
+        config.update({"corrective": True, "base": base.kind, "base_joints": pose.num_joints,
+                       "gate_frames": int(len(Xtr)), "gate_dims": 3 * pose.num_joints})
+        if base.kind == "linear":
+            config["base_lambda"] = float(base.ridge_lambda)
     torch.manual_seed(seed)
-    if config["decoder"] == "pca":
+    if corrective is not None:
+        pmean, comps, sigma, total_var = corrective["pca"]
+        config["pca_k"] = int(len(sigma))
+    elif config["decoder"] == "pca":
         pmean, comps, sigma, total_var = fit_pca(Ytr, int(cfg["pca_k"]))
         config["pca_k"] = int(len(sigma))
     else:
@@ -164,10 +192,42 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
             model.basis.copy_(torch.as_tensor(comps * sigma[:, None], dtype=torch.float32))
         else:
             model.out_scale.fill_(math.sqrt(total_var / (3 * V)))
+        if corrective is not None:
+            _set_base(torch, model, corrective["base"], Xtr[:, :3 * pose.num_joints])
     if cfg.get("linear_init") and model.pca and model.skip is not None and model.enc_skip is not None:
         config["linear_init"] = linear_init(torch, model, pose.normalise(Xtr),
                                             ((Ytr.astype(np.float64) - pmean) @ comps.T) / sigma, sigma)
     return model, config
+
+
+def _set_base(torch, model, base, gate_table: np.ndarray) -> None:
+    """A corrective model's buffers: its base and the training poses its gate measures distance to."""
+    def put(name, value, dtype=torch.float32):
+        getattr(model, name).copy_(torch.as_tensor(np.asarray(value), dtype=dtype))
+    put("gate_table", gate_table)
+    if base.kind == "lbs":
+        put("base_coefficients", base.coefficients)
+        put("base_constant", base.constant)
+        put("base_frame", base.frame, torch.long)
+    else:
+        put("base_W", base.W)
+        put("base_b", base.b)
+
+
+def _residual(base, data) -> np.ndarray:
+    """(N, 3V) float32 what the corrective learns: lbs, each vertex's offset from the base in its frame;
+    linear, the mesh less the base's component coefficients (the mean stays: it is the PCA's)."""
+    V = data.num_vertices
+    out = np.empty_like(data.vertices)
+    for s in range(0, len(out), 256):
+        sl = slice(s, s + 256)
+        code = data.codes[sl]
+        if base.kind == "lbs":
+            y = data.vertices[sl].reshape(-1, V, 3)
+            out[sl] = base.to_local(code, y - base.predict(code)).reshape(len(y), -1)
+        else:
+            out[sl] = data.vertices[sl] - base.coefficients_of(code) @ base.components
+    return out
 
 
 class ShapePart(Part):
@@ -211,10 +271,13 @@ class ShapePart(Part):
             self.pose_spec = _pose_spec(capture, self.cfg)
         self.pose = mf.PoseInput(self.pose_spec)
         self.data = data = Data(capture, self.pose, self.split)
+        self.base = self.pca = self.input_choice = self.gate_choice = None
         self.split_report = split_report(data)
         if len(data.train_idx) < 2:
             raise Deep4DError(f"{capture.root}: only {len(data.train_idx)} training frame(s); a model needs more "
                               "frames")
+        if self.pose.code_kind and ckpt is None:
+            self._fit_base()
         self.V = data.num_vertices
         self.Xtr_np = data.features[data.train_idx]
         if ckpt is None:
@@ -223,17 +286,69 @@ class ShapePart(Part):
             self.pose_spec["std"] = [float(v) for v in np.where(std < 1e-6, 1.0, std)]
             self.pose = mf.PoseInput(self.pose_spec)
 
+    def _fit_base(self) -> None:
+        """The base on the training frames, the residual the network learns, and the velocity lags chosen on
+        the validation frames (a ridge from each candidate input to the residual's components)."""
+        data, cfg, J = self.data, self.cfg, self.capture.num_joints
+        tr, V = data.train_idx, data.num_vertices
+        if self.pose.code_kind == "lbs":
+            self.base = shapebase.fit_lbs_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J)
+            data.targets = _residual(self.base, data)
+            k = max(1, int(round(int(cfg["pca_k"]) * float(cfg.get("pca_scale", 1.0)))))
+            self.pca = fit_pca(data.targets[tr], k)
+        else:
+            self.pca = fit_pca(data.vertices[tr], int(cfg["pca_k"]))
+            mean, comps = self.pca[:2]
+            self.base = shapebase.fit_linear_base(data.codes[tr], mean, comps,
+                                                  (data.vertices[tr].astype(np.float64) - mean) @ comps.T)
+            data.targets = _residual(self.base, data)
+        self._choose_lags()
+
+    def _choose_lags(self) -> None:
+        data, cfg, J3 = self.data, self.cfg, 3 * self.capture.num_joints
+        lags = [int(k) for k in self.pose_spec["velocity_lags"]]
+        choices = [list(c) for c in cfg.get("lag_choices") or [lags] if set(c) <= set(lags)]
+        if len(data.val_idx) == 0 or len(choices) < 2:
+            return
+        from ..evaluation import RidgeCV
+        mean, comps = self.pca[:2]
+        Y = {k: data.targets[i].astype(np.float64) - mean for k, i in (("tr", data.train_idx), ("va", data.val_idx))}
+        C = {k: y @ comps.T for k, y in Y.items()}
+        rest = float(np.maximum((Y["va"] ** 2).sum(axis=1) - (C["va"] ** 2).sum(axis=1), 0.0).mean())
+        figures = []
+        for c in choices:
+            cols = np.concatenate([np.arange(J3)] + [np.arange(J3 * (1 + lags.index(k)), J3 * (2 + lags.index(k)))
+                                                     for k in c])
+            r = RidgeCV().fit(data.features[data.train_idx][:, cols], C["tr"])
+            err = ((r.predict(data.features[data.val_idx][:, cols]) - C["va"]) ** 2).sum(axis=1).mean()
+            figures.append((math.sqrt((err + rest) / data.num_vertices), c, cols))
+        best = min(figures, key=lambda f: f[0])
+        self.input_choice = {"velocity_lags": best[1], "candidates": [f[1] for f in figures],
+                             "val_rmse": [f[0] for f in figures],
+                             "how": "ridge from each input to the corrective's components, on the validation frames"}
+        if best[1] != lags:
+            self.pose_spec["velocity_lags"] = best[1]
+            self.pose_spec["features"] = _features_text(best[1])
+            self.pose = mf.PoseInput(self.pose_spec)
+            data.features = np.ascontiguousarray(data.features[:, best[2]])
+
     def _model(self, ckpt) -> None:
         """A new model or the checkpoint's; under torchrun rank 0's buffers and weights on every rank."""
         torch = self.torch
         if ckpt is None:
+            corrective = None if self.base is None else {"base": self.base, "pca": self.pca}
             self.model, self.config = _new_model(torch, self.cfg, self.variant, self.pose, self.Xtr_np,
-                                                 self.data.vertices[self.data.train_idx], self.V, self.seed)
+                                                 self.data.targets[self.data.train_idx], self.V, self.seed,
+                                                 corrective)
         else:
-            from ..models.pose2shape import Pose2Shape
+            from ..models.pose2shape import Pose2Shape, corrective_base
             self.config = dict(ckpt["config"])
             self.model = Pose2Shape(self.config)
             self.model.load_state_dict(ckpt["model"])
+            if self.model.corrective:
+                self.base = corrective_base(self.model)
+                self.data.targets = _residual(self.base, self.data)
+                self.input_choice, self.gate_choice = ckpt.get("input_choice"), None
         self.shape_var = float(self.config["shape_variance"])
         # Broadcast what rank 0 computed so every rank trains on identical buffers (on the device: nccl needs it).
         self.model.to(self.dev)
@@ -248,7 +363,7 @@ class ShapePart(Part):
     def _target_of(self, idx):
         """(outputs the network should give, squared error outside them) for frames ``idx``: PCA coefficients in
         sigma units plus the per-frame remainder outside the basis, or the normalised coordinates."""
-        Yc = self.data.vertices[idx].astype(np.float64) - self.out_mean
+        Yc = self.data.targets[idx].astype(np.float64) - self.out_mean
         if self.model.pca:
             C = (Yc @ self.B.T) / self.sig2
             rest = np.maximum((Yc ** 2).sum(axis=1) - ((C ** 2) * self.sig2).sum(axis=1), 0.0)
@@ -362,15 +477,47 @@ class ShapePart(Part):
         means = sums.cpu().numpy() / max(n_seen, 1)
         return {"loss": float(means[0]), "recon": float(means[1]), "kl": float(means[2])}
 
-    def rmse(self, X, T, rest) -> float:
-        """Vertex RMSE (metres) of the frames ``X`` with targets ``T`` and remainders ``rest``."""
+    def rmse(self, X, T, rest, mu=None) -> float:
+        """Vertex RMSE (metres) of the frames ``X`` (or latents ``mu``) with targets ``T`` and remainders
+        ``rest``.  A corrective model's latents go through its gate, as the exported encoder's do."""
         model = self.model
         model.eval()
         with self.torch.no_grad():
-            mu, _ = model.encode(X)
+            if mu is None:
+                mu = model.encode_gated(X)
             err = (((model.outputs(mu) - T) ** 2) * self.weight).sum(dim=1).double().cpu().numpy()
         model.train()
         return float(math.sqrt((err + rest).mean() / self.V))
+
+    def choose_gate(self, Xva, Tva) -> None:
+        """A corrective model's gate, chosen on the validation frames among ``shapebase.gate_candidates``:
+        the lowest RMSE, and among those within 0.2% of it the one that falls back to the base soonest."""
+        torch, model = self.torch, self.model
+        J = self.capture.num_joints
+        table = model.gate_table.double().cpu().numpy().reshape(-1, J, 3)
+        loo = shapebase.leave_one_out_distance(table)
+        if Xva is None:
+            start = max(float(loo.max()), 1e-4)
+            params, tried = {"scale": 1.0, "start": start, "width": start}, []
+        else:
+            model.eval()
+            with torch.no_grad():
+                mu_raw = model.encode(Xva)[0]
+                dist = model.distance(Xva).double().cpu().numpy()
+            tried = []
+            for c in shapebase.gate_candidates(loo):
+                g = torch.as_tensor(shapebase.gate(dist, c), dtype=mu_raw.dtype)[:, None]
+                tried.append((self.rmse(None, Tva, self.rest_va, mu=mu_raw * g), c))
+            best = min(e for e, _ in tried)
+            params = min((c for e, c in tried if e <= best * 1.002 + 1e-9), key=shapebase.conservative_rank)
+        width = params.get("width")
+        with torch.no_grad():
+            model.gate_params.copy_(torch.tensor([float(params["scale"]), float(params.get("start", 0.0)),
+                                                  0.0 if width is None else 1.0 / float(width)]))
+        self.gate_choice = {**params, "chosen_on": "validation" if tried else "none (no validation frames)",
+                            "training_pose_spacing_m": {"median": float(np.median(loo)) if len(loo) else None,
+                                                        "max": float(loo.max()) if len(loo) else None},
+                            "tried": [{"val_rmse": e, **c} for e, c in tried]}
 
     def validate(self, e: int, means: dict) -> float:
         if self.Xva is not None:
@@ -389,7 +536,7 @@ class ShapePart(Part):
         return {"format": CHECKPOINT_FORMAT, "version": checkpoint.VERSION, "deep4d": __version__,
                 "variant": self.variant, "preset": self.preset, "settings": self.cfg, "seed": self.seed,
                 "capture_checksum": self.checksum, "split": self.split, "protocol": self.protocol,
-                "input": self.pose_spec,
+                "input": self.pose_spec, "input_choice": self.input_choice,
                 "config": self.config}
 
     # -- the model folder ------------------------------------------------------------------------------------
@@ -403,6 +550,8 @@ class ShapePart(Part):
         Xtr, Ttr = self.Xtr.cpu(), self.Ttr.cpu()
         Xva = self.Xva.cpu() if self.Xva is not None else None
         Tva = self.Tva.cpu() if self.Tva is not None else None
+        if model.corrective:
+            self.choose_gate(Xva, Tva)
         train_rmse = self.rmse(Xtr, Ttr, self.rest_tr)
         val_rmse = self.rmse(Xva, Tva, self.rest_va) if Xva is not None else None
         test_rmse = None
@@ -412,7 +561,7 @@ class ShapePart(Part):
                                   rest_te)
         model.eval()
         with torch.no_grad():
-            mu_all = model.encode(torch.as_tensor(self.data.features))[0].numpy().astype(np.float32)
+            mu_all = model.encode_gated(torch.as_tensor(self.data.features)).numpy().astype(np.float32)
         final_ckpt = loop.checkpoint()
         manifest = self.manifest(loop, train_rmse, val_rmse, test_rmse)
         files = write_shape_folder(torch, self.model_dir, model, manifest, self.data, mu_all, final_ckpt,
@@ -422,6 +571,20 @@ class ShapePart(Part):
                 "best_epoch": loop.best_epoch, "epochs_run": loop.epoch, "stopped": loop.stopped,
                 "seconds": round(loop.elapsed(), 2), "variant": self.variant, "preset": self.preset,
                 "device": "cuda" if self.cuda else "cpu", "files": files}
+
+    def corrective_section(self) -> dict:
+        """model.json ``corrective``: the base, the input chosen on validation and the gate."""
+        base = self.base
+        info = {"kind": base.kind, "fitted_on": "training frames"}
+        if base.kind == "lbs":
+            info["frames"] = {"joints": [int(n) for n in np.bincount(base.frame, minlength=base.joints + 1)[:-1]],
+                              "root": int((base.frame == base.joints).sum()),
+                              "meaning": "vertices whose corrective lives in each joint's frame (the root frame)"}
+            info["model"] = "free-weight linear blend skinning in the root frame, with a constant per vertex"
+        else:
+            info["model"] = "ridge from root-frame landmark positions to the training meshes' principal components"
+            info["ridge_lambda"] = float(base.ridge_lambda)
+        return {"base": info, "input_choice": self.input_choice, "gate": self.gate_choice}
 
     def manifest(self, loop: Loop, train_rmse: float, val_rmse, test_rmse=None) -> dict:
         capture, config, cfg, data = self.capture, self.config, self.cfg, self.data
@@ -438,7 +601,9 @@ class ShapePart(Part):
                         "sequences": [{"name": n, "frames": int(T), "digest": digests[n]} for n, T in data.sequences]},
             "input": self.pose_spec,
             "network": {k: config[k] for k in ("in_dim", "latent_dim", "enc_hidden", "dec_hidden", "decoder",
-                                               "skip", "pca_k") if k in config} | {"activation": "elu"},
+                                               "skip", "pca_k", "corrective", "base") if k in config}
+            | {"activation": "elu", "code_dim": LATENT_DIM + self.pose.code_dim},
+            **({"corrective": self.corrective_section()} if self.model.corrective else {}),
             "training": {"preset": self.preset, "epochs": self.epochs, "epochs_run": loop.epoch,
                          "stopped": loop.stopped, "batch": int(cfg["batch"]), "optimizer": "adam",
                          "lr": LEARNING_RATE, "lr_schedule": cfg.get("lr_schedule"), "kl_weight": self.omega,

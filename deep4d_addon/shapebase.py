@@ -1,0 +1,265 @@
+"""The base of the ``corrective`` Pose2Shape: the mesh a frame's pose gives before anything is learnt, and the
+frames the learnt corrective lives in (numpy only: training, export checks, eval and tests share it).
+
+A corrective model decodes a frame from its **code**: the 128-d latent ``mu`` followed by the **pose code**,
+what the base needs (see :func:`pose_code`):
+
+``lbs`` (captures with joint rotations)
+    The pose code is every joint's rotation (w, x, y, z) and position in the root frame of the frame, 7J
+    floats.  The base is the free-weight linear blend skinning of :mod:`deep4d_addon.lbs` fitted on the
+    training frames *in the root frame*, with a constant per vertex (a pseudo-joint that never moves):
+    ``base_i = sum_j (R_j a_ij + p_j b_ij) + c_i``.  In the root frame the base does not depend on where the
+    character stands, so it carries over to motions the capture never had.  Every vertex is given a frame,
+    the joint it moves most rigidly with on the training frames (or the root frame itself), and the learnt
+    corrective is an offset in that frame: ``v_i = base_i + R_k(i) (m_i + d_i(mu))``.  A sleeve's fold
+    follows the forearm it hangs from whatever the arm does.
+``linear`` (landmark captures: the pose is captured vertices, there are no rotations)
+    The pose code is the root-frame landmark positions, 3J floats.  The base is ridge regression from them to
+    the coefficients of the training meshes' principal components (penalty by cross-validation on the
+    training frames), and the corrective adds to those coefficients.
+
+The corrective is zero at ``mu = 0`` by construction, and the encoder scales ``mu`` by a **gate** that falls
+from 1 to 0 with the distance of the pose from the nearest training pose (:func:`gate`), so far from what
+was captured a corrective model decodes its base instead of inventing shape.  The gate's parameters are
+chosen on the validation frames after training.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import lbs, quat
+from .errors import Deep4DError
+
+KINDS = ("lbs", "linear")
+_CHUNK = 2_000_000          # float values handled at once
+
+
+def base_kind(has_rotations: bool) -> str:
+    return "lbs" if has_rotations else "linear"
+
+
+def root_frame_pose(joints, rotations, root_position, root_rotation):
+    """World joints (T, J, 3) [and rotations (T, J, 4)] -> root-frame positions (T, J, 3) [and rotations]."""
+    joints = np.asarray(joints, dtype=np.float64)
+    R = quat.to_matrix(np.asarray(root_rotation, dtype=np.float64))            # (T, 3, 3)
+    p = np.einsum("tji,tik->tjk", joints - np.asarray(root_position, dtype=np.float64)[:, None, :], R)
+    if rotations is None:
+        return p, None
+    h = quat.conjugate(np.asarray(root_rotation, dtype=np.float64))[:, None, :]
+    q = quat.multiply(np.broadcast_to(h, np.shape(rotations)), np.asarray(rotations, dtype=np.float64))
+    q = q * np.where(q[..., :1] < 0, -1.0, 1.0)                               # one hemisphere: w >= 0
+    return p, q
+
+
+def pose_code_dim(kind: str, joints: int) -> int:
+    if kind not in KINDS:
+        raise Deep4DError(f"pose code: unknown base {kind!r} (this Deep4D knows {', '.join(KINDS)})")
+    return 7 * joints if kind == "lbs" else 3 * joints
+
+
+def pose_code(kind: str, joints, rotations, root_position, root_rotation) -> np.ndarray:
+    """(T, P) float32: what the base of a ``kind`` model needs of each frame (module docstring)."""
+    if kind == "lbs" and rotations is None:
+        raise Deep4DError("pose code: this model's base is skinned and needs joint rotations, which the motion "
+                          "lacks")
+    p, q = root_frame_pose(joints, rotations if kind == "lbs" else None, root_position, root_rotation)
+    T = len(p)
+    parts = ([q.reshape(T, -1)] if kind == "lbs" else []) + [p.reshape(T, -1)]
+    return np.ascontiguousarray(np.concatenate(parts, axis=1), dtype=np.float32)
+
+
+def split_code(kind: str, code: np.ndarray, joints: int):
+    """Pose code (T, P) -> (rotations (T, J, 4) or None, positions (T, J, 3)), float64."""
+    code = np.asarray(code, dtype=np.float64)
+    T = len(code)
+    if kind == "lbs":
+        q = code[:, :4 * joints].reshape(T, joints, 4)
+        q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+        return q, code[:, 4 * joints:].reshape(T, joints, 3)
+    return None, code.reshape(T, joints, 3)
+
+
+# -- the skinned base -----------------------------------------------------------------------------------
+
+def _augmented(q, p):
+    """The pose with the pseudo-joint appended (identity rotation, at the root): its ``a`` is the constant."""
+    T = len(p)
+    qa = np.concatenate([q, np.broadcast_to(quat.identity((1, 1)), (T, 1, 4))], axis=1)
+    pa = np.concatenate([p, np.zeros((T, 1, 3))], axis=1)
+    return qa, pa
+
+
+@dataclass
+class LbsBase:
+    """``coefficients`` (4J, V) of the real joints, ``constant`` (V, 3), and ``frame`` (V,) int: the joint
+    whose frame holds each vertex's corrective (J: the root frame)."""
+    coefficients: np.ndarray
+    constant: np.ndarray
+    frame: np.ndarray
+    joints: int
+
+    kind = "lbs"
+
+    def predict(self, code) -> np.ndarray:
+        q, p = split_code("lbs", code, self.joints)
+        qa, pa = _augmented(q, p)
+        C = np.concatenate([self.coefficients, np.zeros((4, self.coefficients.shape[1]))], axis=0)
+        C[-4:-1] = self.constant.T
+        return lbs.LbsModel(C).predict(qa, pa)
+
+    def frame_rotations(self, code) -> np.ndarray:
+        """(T, V, 3, 3) the rotation of each vertex's frame."""
+        q, _ = split_code("lbs", code, self.joints)
+        R = quat.to_matrix(q)
+        Ra = np.concatenate([R, np.broadcast_to(np.eye(3), (len(R), 1, 3, 3))], axis=1)
+        return Ra[:, self.frame]
+
+    def to_local(self, code, offsets) -> np.ndarray:
+        """World-minus-base offsets (T, V, 3) in the root frame -> each vertex's frame."""
+        R = self.frame_rotations(code)
+        return np.einsum("tvji,tvj->tvi", R, np.asarray(offsets, dtype=np.float64))
+
+    def from_local(self, code, local) -> np.ndarray:
+        R = self.frame_rotations(code)
+        return np.einsum("tvij,tvj->tvi", R, np.asarray(local, dtype=np.float64))
+
+
+def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int) -> LbsBase:
+    """Fit the skinned base on training frames: ``code`` (T, 7J) pose codes, ``vertices`` (T, V, 3) root frame."""
+    q, p = split_code("lbs", code, joints)
+    qa, pa = _augmented(q, p)
+    fit = lbs.fit_lbs(qa, pa, vertices)
+    C = fit.coefficients
+    base = LbsBase(np.ascontiguousarray(C[:-4]), np.ascontiguousarray(C[-4:-1].T), np.zeros(C.shape[1], np.int64),
+                   joints)
+    base.frame = rigid_frames(q, p, vertices)
+    return base
+
+
+def rigid_frames(q, p, vertices) -> np.ndarray:
+    """(V,) for each vertex the joint (or J: the root frame) in whose frame it moves least over the frames:
+    the smallest variance of ``R_j^T (v_i - p_j)``.
+
+    That variance is ``sum_t |v_i - p_j|^2 - |sum_t R_j^T (v_i - p_j)|^2 / T`` (a rotation keeps lengths), so
+    every vertex and joint comes from a few matrix products over the frames."""
+    q = np.asarray(q, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    T, J = q.shape[:2]
+    V = np.shape(vertices)[1]
+    R = quat.to_matrix(q)                                                    # (T, J, 3, 3)
+    Rs = np.ascontiguousarray(R.transpose(0, 2, 1, 3)).reshape(3 * T, 3 * J)  # [(t, k), (j, i)] = R[t, j, k, i]
+    Ps = np.ascontiguousarray(p.transpose(0, 2, 1)).reshape(3 * T, J)       # [(t, k), j] = p[t, j, k]
+    c = np.einsum("tjki,tjk->ji", R, p)                                      # sum_t R_j^T p_j
+    spp = (p * p).sum(axis=(0, 2))                                           # sum_t |p_j|^2
+    var = np.empty((J + 1, V))
+    step = max(1, _CHUNK // max(3 * T, 1))
+    for s in range(0, V, step):
+        v = np.asarray(vertices[:, s:s + step], dtype=np.float64)               # (T, n, 3)
+        vf = np.ascontiguousarray(v.transpose(1, 0, 2)).reshape(v.shape[1], 3 * T)
+        a = (vf @ Rs).reshape(-1, J, 3) - c                                  # sum_t R_j^T (v - p_j)
+        dist2 = (vf * vf).sum(axis=1)[:, None] - 2.0 * vf @ Ps + spp          # sum_t |v - p_j|^2
+        var[:J, s:s + step] = (dist2 - (a * a).sum(axis=-1) / T).T
+        var[J, s:s + step] = v.var(axis=0).sum(axis=-1) * T
+    return np.argmin(var, axis=0).astype(np.int64)
+
+
+# -- the linear base -----------------------------------------------------------------------------------
+
+@dataclass
+class LinearBase:
+    """Ridge from the root-frame landmark positions (3J) to principal-component coefficients (K, metres):
+    ``coefficients = code @ W + b``; the mesh is ``mean + coefficients @ components``."""
+    W: np.ndarray
+    b: np.ndarray
+    mean: np.ndarray
+    components: np.ndarray
+    ridge_lambda: float
+
+    kind = "linear"
+
+    def coefficients_of(self, code) -> np.ndarray:
+        return np.asarray(code, dtype=np.float64) @ self.W + self.b
+
+    def predict(self, code) -> np.ndarray:
+        c = self.coefficients_of(code)
+        return (self.mean + c @ self.components).reshape(len(c), -1, 3)
+
+
+def fit_linear_base(code: np.ndarray, mean: np.ndarray, components: np.ndarray, coefficients: np.ndarray) -> LinearBase:
+    """``coefficients`` (T, K) of the training meshes on ``components`` (K, 3V, orthonormal) about ``mean``."""
+    from .evaluation import RIDGE_BIAS, RidgeCV
+    r = RidgeCV().fit(np.asarray(code, dtype=np.float64), np.asarray(coefficients, dtype=np.float64))
+    return LinearBase(r.W[:-1], r.W[-1] * RIDGE_BIAS, np.asarray(mean, np.float64), np.asarray(components, np.float64),
+                      r.lam)
+
+
+# -- the gate -------------------------------------------------------------------------------------------
+
+def nearest_distance(query, table, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """For root-frame joint positions ``query`` (N, J, 3) the RMS over joints of the distance to the nearest
+    pose of ``table`` (M, J, 3) (metres) and its index."""
+    Q = np.asarray(query, dtype=np.float64).reshape(len(query), -1)
+    P = np.asarray(table, dtype=np.float64).reshape(len(table), -1)
+    J = max(np.shape(query)[1], 1)
+    pp = (P * P).sum(axis=1)
+    dist = np.empty(len(Q))
+    idx = np.empty(len(Q), np.int64)
+    for s in range(0, len(Q), chunk):
+        q = Q[s:s + chunk]
+        d2 = (q * q).sum(axis=1)[:, None] - 2.0 * q @ P.T + pp[None, :]
+        k = np.argmin(d2, axis=1)
+        idx[s:s + chunk] = k
+        dist[s:s + chunk] = np.sqrt(np.maximum(d2[np.arange(len(q)), k], 0.0) / J)
+    return dist, idx
+
+
+def leave_one_out_distance(table) -> np.ndarray:
+    """(M,) each training pose's distance to the nearest *other* training pose."""
+    P = np.asarray(table, dtype=np.float64)
+    M = len(P)
+    out = np.empty(M)
+    flat = P.reshape(M, -1)
+    pp = (flat * flat).sum(axis=1)
+    J = max(P.shape[1], 1)
+    for s in range(0, M, 1024):
+        q = flat[s:s + 1024]
+        d2 = pp[s:s + 1024, None] - 2.0 * q @ flat.T + pp[None, :]
+        d2[np.arange(len(q)), np.arange(s, s + len(q))] = np.inf
+        out[s:s + 1024] = np.sqrt(np.maximum(d2.min(axis=1), 0.0) / J) if M > 1 else 0.0
+    return out
+
+
+def gate(distance, params: dict) -> np.ndarray:
+    """The corrective's weight for poses at ``distance`` (metres) from the nearest training pose:
+    ``scale * exp(-0.5 * (max(d - start, 0) / width)^2)`` (``width`` None: no fall-off)."""
+    d = np.asarray(distance, dtype=np.float64)
+    scale = float(params.get("scale", 1.0))
+    width = params.get("width")
+    if width is None:
+        return np.full(d.shape, scale)
+    x = np.maximum(d - float(params.get("start", 0.0)), 0.0) / float(width)
+    return scale * np.exp(-0.5 * x * x)
+
+
+def gate_candidates(loo: np.ndarray) -> list:
+    """Gates worth trying on the validation frames, from the training poses' leave-one-out distances: no
+    fall-off, and fall-offs starting at the median and the largest of those distances with widths of a half,
+    one and two times that start; each at full and half strength, and the base alone (scale 0)."""
+    loo = np.asarray(loo, dtype=np.float64)
+    out = [{"scale": 1.0, "width": None}, {"scale": 0.5, "width": None}, {"scale": 0.0, "width": None}]
+    if len(loo) and np.isfinite(loo).all():
+        for start in sorted({float(np.median(loo)), float(loo.max())}):
+            start = max(start, 1e-4)
+            for w in (0.5, 1.0, 2.0):
+                for scale in (1.0, 0.5):
+                    out.append({"scale": scale, "start": start, "width": w * start})
+    return out
+
+
+def conservative_rank(params: dict) -> tuple:
+    """Sort key among gates of (about) the same validation error: the one that falls back to the base soonest."""
+    width = params.get("width")
+    reach = np.inf if width is None else float(params.get("start", 0.0)) + float(width)
+    return (reach, -0.0 if params.get("scale", 1.0) == 0 else 1.0 / max(params.get("scale", 1.0), 1e-9))

@@ -1,0 +1,181 @@
+"""The corrective Pose2Shape (issues 12 and 13): a base from the pose (skinned where the capture has joint
+rotations, linear on landmarks) plus a learnt corrective that is zero at a zero latent and fades away from the
+training poses."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from deep4d_addon import modelfile as mf
+from deep4d_addon import quat, shapebase
+from deep4d_addon.capture import Capture, CaptureWriter
+
+from _support import cli
+
+
+def _rms_mm(a, b) -> float:
+    return float(np.sqrt(((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2).sum(-1).mean()) * 1000)
+
+
+def _skinned_capture(src, out):
+    """The tiny capture's skeleton with vertices exactly skinned to it (no cloth): each vertex follows a blend
+    of its two nearest joints, rigidly from frame 0 of the first sequence.  Its sequences: the tiny capture's
+    (walk, wave), and "poses", 120 frames in which every joint turns by up to 45 degrees about a random axis
+    from the walk's pose (so that training on it sees every joint move on its own)."""
+    from deep4d_addon.skeleton import Motion, Skeleton, forward_kinematics
+    cap = Capture.open(src)
+    s0 = cap.sequences[0].name
+    j0 = np.asarray(cap.joints(s0)[0], np.float64)
+    q0 = np.asarray(cap.rotations(s0)[0], np.float64)
+    r0 = quat.to_matrix(q0)
+    v0 = np.asarray(cap.vertices(s0)[0], np.float64)
+    V = len(v0)
+    d = np.linalg.norm(v0[:, None] - j0[None], axis=-1)
+    near = np.argsort(d, axis=1)[:, :2]
+    w = 1.0 / (d[np.arange(V)[:, None], near] + 0.02)
+    w /= w.sum(axis=1, keepdims=True)
+    local = np.einsum("vkji,vkj->vki", r0[near], v0[:, None] - j0[near])
+
+    parents = list(cap.parents)
+    offsets = np.array([np.zeros(3) if p < 0 else r0[p].T @ (j0[j] - j0[p]) for j, p in enumerate(parents)])
+    skel = Skeleton(list(cap.joint_names), parents, offsets)
+    walk_q = np.asarray(cap.rotations(s0), np.float64)
+    rng = np.random.default_rng(3)
+    T = 120
+    base_local = np.array([q0[j] if p < 0 else quat.multiply(quat.conjugate(q0[p]), q0[j]) for j, p in enumerate(parents)])
+    axis = rng.normal(size=(T, len(parents), 3))
+    turn = quat.from_axis_angle(axis / np.linalg.norm(axis, axis=-1, keepdims=True),
+                                rng.uniform(0, np.pi / 4, size=(T, len(parents))))
+    local_q = quat.multiply(np.broadcast_to(base_local, turn.shape), turn)
+    root = parents.index(-1)
+    pj, pq = forward_kinematics(skel, Motion(root_positions=np.broadcast_to(j0[root], (T, 3)).copy(),
+                                             local_rotations=local_q, fps=cap.fps))
+    assert walk_q.shape[1] == len(parents)
+
+    motions = [(s.name, np.asarray(cap.joints(s.name), np.float64), np.asarray(cap.rotations(s.name), np.float64))
+               for s in cap.sequences] + [("poses", pj, pq)]
+    with CaptureWriter(out, fps=cap.fps, joints=cap.joint_names, parents=cap.parents, faces=cap.faces, uv=cap.uv,
+                       texture_size=(0, 0)) as wr:
+        for name, J, Q in motions:
+            R = quat.to_matrix(Q)
+            seq = wr.add_sequence(name, len(J), with_rotations=True)
+            for t in range(len(J)):
+                v = np.einsum("vk,vkij,vkj->vi", w, R[t][near], local) + np.einsum("vk,vki->vi", w, J[t][near])
+                seq.write_frame(t, vertices=v.astype(np.float32), joints=J[t].astype(np.float32),
+                                rotations=Q[t].astype(np.float32))
+    return out
+
+
+@pytest.fixture(scope="module")
+def skinned_model(tiny_capture, tmp_path_factory):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    base = tmp_path_factory.mktemp("skinned")
+    cap = _skinned_capture(tiny_capture, base / "capture")
+    r = cli("train", cap, base / "model", "--parts", "shape", "--preset", "tiny", "--split", "sequence:wave",
+            "--threads", "1")
+    assert r.returncode == 0, r.stderr
+    return cap, base / "model"
+
+
+def test_pose_code_is_root_frame_rotations_then_positions(tiny_capture):
+    cap = Capture.open(tiny_capture)
+    j = np.asarray(cap.joints("walk"))
+    r = np.asarray(cap.rotations("walk"))
+    spec = {"root": mf.root_spec_for(cap), "joints": cap.num_joints}
+    pos, rot = mf.root_transforms(spec["root"], j, r)
+    code = shapebase.pose_code("lbs", j, r, pos, rot)
+    J = cap.num_joints
+    assert code.shape == (len(j), 7 * J)
+    q, p = shapebase.split_code("lbs", code, J)
+    np.testing.assert_allclose(p, mf.to_root_frame(j, pos, rot), atol=1e-5)
+    # the root-frame rotation, turned back by the heading, is the world rotation (up to sign)
+    back = quat.multiply(np.broadcast_to(rot[:, None], q.shape), q)
+    assert np.allclose(np.abs((back * r).sum(-1)), 1.0, atol=1e-5)
+    assert shapebase.pose_code("linear", j, None, pos, rot).shape == (len(j), 3 * J)
+    with pytest.raises(Exception, match="needs joint rotations"):
+        shapebase.pose_code("lbs", j, None, pos, rot)
+
+
+def test_rigid_frames_find_the_joint_a_vertex_rides_on():
+    rng = np.random.default_rng(1)
+    T, J = 30, 3
+    q = quat.normalize(rng.normal(size=(T, J, 4)))
+    p = rng.normal(size=(T, J, 3))
+    local = rng.normal(size=(4, 3)) * 0.1
+    owner = np.array([2, 0, 1, 2])
+    verts = np.einsum("tvij,vj->tvi", quat.to_matrix(q)[:, owner], local) + p[:, owner]
+    verts = np.concatenate([verts, np.full((T, 1, 3), 0.3)], axis=1)       # a vertex that never moves
+    assert shapebase.rigid_frames(q, p, verts).tolist() == [2, 0, 1, 2, J]
+
+
+def test_gate_falls_from_its_scale_to_zero():
+    g = shapebase.gate(np.array([0.0, 0.01, 0.02, 0.05, 1.0]), {"scale": 0.5, "start": 0.01, "width": 0.01})
+    np.testing.assert_allclose(g[:2], 0.5)
+    assert g[2] == pytest.approx(0.5 * np.exp(-0.5))
+    assert g[-1] < 1e-12
+    assert shapebase.gate(np.array([5.0]), {"scale": 1.0, "width": None})[0] == 1.0
+    d, i = shapebase.nearest_distance(np.zeros((1, 2, 3)) + [0.0, 0.0, 0.3], np.zeros((2, 2, 3)))
+    assert d[0] == pytest.approx(0.3) and i[0] == 0
+
+
+def test_exactly_skinned_capture_is_reproduced_on_an_unseen_motion(skinned_model):
+    from deep4d_addon.decoding import ShapeDecoder, ShapeEncoder, to_world
+    cap_dir, model_dir = skinned_model
+    model = mf.ModelFolder.open(model_dir)
+    manifest = json.loads((model_dir / "model.json").read_text())
+    assert manifest["variant"] == "corrective" and manifest["corrective"]["base"]["kind"] == "lbs"
+    assert manifest["split"]["wave"]["train"] == [] and manifest["split"]["wave"]["val"] == []
+    cap = Capture.open(cap_dir)
+    code, pos, rot = ShapeEncoder(model).encode_motion(np.asarray(cap.joints("wave")), np.asarray(cap.rotations("wave")))
+    assert code.shape[1] == model.code_dim == 128 + 7 * cap.num_joints
+    world = to_world(ShapeDecoder(model).decode(code), pos, rot)
+    assert _rms_mm(world, cap.vertices("wave")) < 1.0
+    assert manifest["metrics"]["test_rmse"] < 1e-3
+
+
+def test_corrective_is_zero_far_from_the_training_poses(tiny_model, tiny_capture):
+    """Far from anything captured the model decodes its base: the latent is gated to zero, and a zero latent
+    adds nothing.  Near the training poses the corrective is active."""
+    from deep4d_addon.decoding import ShapeDecoder, ShapeEncoder
+    model = mf.ModelFolder.open(tiny_model)
+    assert model.variant == "corrective"
+    enc, dec = ShapeEncoder(model), ShapeDecoder(model)
+    cap = Capture.open(tiny_capture)
+    j, r = np.asarray(cap.joints("walk")), np.asarray(cap.rotations("walk"))
+    pose = model.pose_input
+    roots = pose.roots(j, r)
+    feats = pose.features(j, r, roots=roots)
+    code = pose.code(j, r, roots=roots)
+    mu, dist = enc.encode_features(feats, distance=True)
+    train = np.asarray(model.split["walk"]["train"])
+    assert float(np.abs(dist[train]).max()) < 1e-3          # a training pose is at distance 0 (float32: ~0.3 mm)
+    L = model.latent_dim
+    zero = np.concatenate([np.zeros_like(mu), code], axis=1)
+    near = dec.decode(np.concatenate([mu, code], axis=1)).copy()
+    assert _rms_mm(near[train], dec.decode(zero)[train].copy()) > 0.1      # the corrective is doing something
+    far = feats.copy()
+    far[:, :3 * cap.num_joints] *= 2.0                                      # limbs twice as long
+    mu_far, dist_far = enc.encode_features(far, distance=True)
+    assert float(dist_far.min()) > 0.1
+    assert float(np.abs(mu_far).max()) < 1e-6
+    a = dec.decode(np.concatenate([mu_far, code], axis=1)).copy()
+    np.testing.assert_allclose(a, dec.decode(zero), atol=1e-6)
+    assert model.code_dim == L + 7 * cap.num_joints
+
+
+def test_model_json_records_base_input_choice_and_gate(tiny_model):
+    m = json.loads((tiny_model / "model.json").read_text())
+    c = m["corrective"]
+    assert c["base"]["kind"] == "lbs" and c["base"]["fitted_on"] == "training frames"
+    assert sum(c["base"]["frames"]["joints"]) + c["base"]["frames"]["root"] == m["capture"]["vertices"]
+    assert c["input_choice"]["velocity_lags"] in c["input_choice"]["candidates"]
+    assert c["input_choice"]["velocity_lags"] == m["input"]["velocity_lags"]
+    gate = c["gate"]
+    assert gate["chosen_on"] == "validation" and gate["tried"]
+    best = min(t["val_rmse"] for t in gate["tried"])
+    chosen = [t for t in gate["tried"] if all(t.get(k) == gate.get(k) for k in ("scale", "start", "width"))]
+    assert chosen and chosen[0]["val_rmse"] <= best * 1.002 + 1e-9
+    assert m["network"]["code_dim"] == 128 + m["input"]["code"]["dim"]
