@@ -51,10 +51,11 @@ def test_train_prints_json_lines_and_writes_the_model_folder(trained, tiny):
         assert e["best_val_rmse"] <= e["val_rmse"] + 1e-12
     assert "checkpoint" in kinds
     result = events[-1]
-    # The best epoch's validation RMSE; a corrective model's gate, chosen after training, may give up to 0.2%
-    # of it for a gate that falls back to the base sooner (training/shape.py ShapePart.choose_gate).
+    # The best epoch's validation RMSE, or better: a corrective model's gate, chosen on the validation frames after
+    # training, may lower it, or give up to 0.2% of it for a gate that falls back to the base sooner
+    # (training/shape.py ShapePart.choose_gate).
     best = min(e["val_rmse"] for e in epochs)
-    assert result["model_dir"] == str(out) and best * 0.98 <= result["val_rmse"] <= best * 1.002 + 1e-9
+    assert result["model_dir"] == str(out) and 0 < result["val_rmse"] <= best * 1.002 + 1e-9
 
     names = {p.name for p in out.iterdir()}
     assert {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "shape.pt", "checkpoint.pt",

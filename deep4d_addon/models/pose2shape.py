@@ -285,7 +285,11 @@ def corrective_decoder_onnx(model: Pose2Shape):
         bias = bias + w["base_b"] / sigma
         ins.append(pc)
     coeff = g.gemm(g.op("Concat", ins, axis=1), np.concatenate(Wcat, axis=1), bias.astype(np.float32), "coeff")
-    flat = g.gemm(coeff, w["basis"], w["out_mean"], "pca", trans_b=0)
+    if kind == "lbs":      # the residual's components are float16 values (training rounds them so): half the size
+        basis = g.op("Cast", [g.const(w["basis"].astype(np.float16), "basis_f16")], to=1)
+        flat = g.op("Gemm", [coeff, basis, g.const(w["out_mean"].astype(np.float32), "pca_b")])
+    else:
+        flat = g.gemm(coeff, w["basis"], w["out_mean"], "pca", trans_b=0)
     shape = g.const(np.array([-1, V, 3], dtype=np.int64), "shape")
     if kind == "linear":
         g.op("Reshape", [flat, shape], out="vertices")

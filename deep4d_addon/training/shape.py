@@ -189,7 +189,10 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
         model.in_std.copy_(torch.as_tensor(pose.std))
         model.out_mean.copy_(torch.as_tensor(pmean, dtype=torch.float32))
         if model.pca:
-            model.basis.copy_(torch.as_tensor(comps * sigma[:, None], dtype=torch.float32))
+            basis = comps * sigma[:, None]
+            if corrective is not None and corrective["base"].kind == "lbs":
+                basis = basis.astype(np.float16)       # as the exported decoder stores it (float16)
+            model.basis.copy_(torch.as_tensor(basis.astype(np.float32)))
         else:
             model.out_scale.fill_(math.sqrt(total_var / (3 * V)))
         if corrective is not None:
@@ -293,6 +296,8 @@ class ShapePart(Part):
         tr, V = data.train_idx, data.num_vertices
         if self.pose.code_kind == "lbs":
             self.base = shapebase.fit_lbs_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J)
+            if cfg.get("corrective_frames") == "root":        # every vertex's corrective in the root frame
+                self.base.frame[:] = J
             data.targets = _residual(self.base, data)
             k = max(1, int(round(int(cfg["pca_k"]) * float(cfg.get("pca_scale", 1.0)))))
             self.pca = fit_pca(data.targets[tr], k)
