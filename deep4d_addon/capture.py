@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import checks
+from . import checks, describe
 from .fileio import (atomic_open, build_dir_beside, check_output_folder, first_nonfinite_field,  # noqa: F401
                      inside_folder, merge_into, read_json, remove_tree, replace_folder, save_npy_atomic,
                      write_json_atomic)
@@ -449,7 +449,8 @@ class Capture:
         return total
 
     def summary(self) -> dict:
-        """What ``python -m deep4d_addon inspect`` prints."""
+        """What ``python -m deep4d_addon inspect`` prints; ``pose_input`` says whether mocap can drive a model
+        trained on it (see :mod:`deep4d_addon.describe`)."""
         return {
             "path": str(self.root),
             "format": FORMAT,
@@ -462,6 +463,7 @@ class Capture:
             "faces": int(len(self.faces)),
             "joints": self.num_joints,
             "skeleton": "landmarks" if not self.has_skeleton else "joints",
+            "pose_input": describe.capture_pose_input(self),
             "texture_size": list(self.texture_size),
             "bytes_on_disk": self.bytes_on_disk(),
         }

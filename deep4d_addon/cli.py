@@ -55,10 +55,14 @@ def _progress(args):
 
 def cmd_import(args) -> dict:
     from . import importers
-    return importers.import_source(
+    result = importers.import_source(
         args.source_dir, args.capture_dir, skeleton=args.skeleton, texture_dir=args.texture_dir, name=args.name,
         append=args.append, overwrite=args.overwrite, up_axis=args.up, scale=args.scale, fps=args.fps,
         landmarks=args.landmarks, progress=_progress(args))
+    if not args.json_progress:          # for people: the notes (a landmark capture's limits above all) in words
+        for note in result.get("notes", ()):
+            print(f"note: {note}", file=sys.stderr)
+    return result
 
 
 def cmd_synth(args) -> dict:
@@ -68,7 +72,13 @@ def cmd_synth(args) -> dict:
 
 
 def cmd_inspect(args) -> dict:
-    from .capture import Capture
+    from pathlib import Path
+    from .capture import CAPTURE_JSON, Capture
+    from .modelfile import MODEL_JSON
+    folder = Path(args.capture)
+    if (folder / MODEL_JSON).is_file() and not (folder / CAPTURE_JSON).is_file():
+        from . import describe
+        return describe.model_summary(args.capture)
     return Capture.open(args.capture).summary()
 
 
@@ -151,7 +161,11 @@ def build_parser() -> argparse.ArgumentParser:
     syn.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     syn.set_defaults(func=cmd_synth)
 
-    ins = sub.add_parser("inspect", help="print a JSON summary of a capture")
+    ins = sub.add_parser("inspect", help="print a JSON summary of a capture or a model folder",
+                         description="Print a JSON summary of CAPTURE (sequences, frames, vertices, joints, "
+                                     "texture size, bytes, and pose_input: landmarks or a skeleton, whether mocap "
+                                     "can drive a model of it) or of a model folder (its parts, sequences, "
+                                     "metrics and input).")
     ins.add_argument("capture", metavar="CAPTURE")
     ins.set_defaults(func=cmd_inspect)
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from . import capture as capfmt
-from . import checks, imageio, meshio, quat
+from . import checks, describe, imageio, meshio, quat
 from .errors import Deep4DError
 
 MESH_EXTENSIONS = (".obj", ".ply")
@@ -264,7 +264,9 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
     existing capture keeps its own.  ``source`` names the whole input ("walk", "Sphere") in messages;
     ``inputs`` are the files and folders the frames are read from, which the capture must not overlap
     (see :func:`fileio.check_output_folder`, checked before anything is read).
-    ``progress("import", done, count)`` after each frame.  Returns the summary the CLI prints.
+    ``progress("import", done, count)`` after each frame.  Returns the summary the CLI prints, with
+    ``pose_input`` (:func:`describe.pose_input`: landmarks or skeleton, and whether mocap can drive a model of
+    it); a landmark capture's ``notes`` say in words that it cannot be driven by mocap.
     """
     progress = progress or (lambda *a: None)
     name = capfmt.check_sequence_name(name)
@@ -303,10 +305,8 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
     if track is None:
         if existing is not None and existing.meta.get("landmarks"):
             lm = np.asarray(existing.meta["landmarks"], dtype=np.int64)
-            notes.append(f"no skeleton: the capture's {len(lm)} landmark vertices are the pose input")
         else:
             lm = select_landmarks(first.vertices, landmarks)
-            notes.append(f"no skeleton: {len(lm)} landmark vertices are the pose input")
         joint_names, parents = landmark_names(lm), [-1] * len(lm)
     else:
         joint_names, parents = track.names, track.parents
@@ -351,9 +351,12 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
             progress("import", done, n)
         if done < n:
             raise Deep4DError(f"{source}: {done} frames, {n} were announced")
+    pose = describe.pose_input(landmarks=track is None, joints=len(joint_names))
+    if not pose["mocap"]:
+        notes.append(pose["note"])
     return {"capture": str(Path(capture_dir)), "sequence": name, "frames": n, "vertices": int(V),
             "faces": int(len(faces)), "joints": len(joint_names), "texture_size": list(tex_size),
-            "fps": fps, "notes": notes}
+            "fps": fps, "pose_input": pose, "notes": notes}
 
 
 def _existing_capture(capture_dir):
@@ -490,7 +493,9 @@ def import_capture_folder(source_dir, capture_dir, *, name=None, append: bool = 
                                 texture_file=src.texture_path(n, t) if src.has_textures else None)
                 done += 1
                 progress("copy", done, total)
-    return {"capture": str(Path(capture_dir)), "sequences": names, "frames": total}
+    pose = describe.capture_pose_input(src)
+    return {"capture": str(Path(capture_dir)), "sequences": names, "frames": total, "pose_input": pose,
+            "notes": [] if pose["mocap"] else [pose["note"]]}
 
 
 def import_source(source_dir, capture_dir, **kw) -> dict:
