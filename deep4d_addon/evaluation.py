@@ -297,12 +297,20 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
         _texture_figures(result, model, capture, groups, per_seq, baselines, progress)
     elif textures and model.has_appearance:
         result["textures"] = {"skipped": "the capture has no textures"}
+    _add_input_summary(result, model)
     result["seconds"] = round(time.monotonic() - t0, 2)
     bad = first_nonfinite_field(result)
     if bad:
         raise Deep4DError(f"{model.path}: the figure {bad!r} is not a finite number; nothing is reported "
                           "(please report this)")
     return result
+
+
+def _add_input_summary(result: dict, model: ModelFolder) -> None:
+    """``input``: which pose input the model takes (landmarks or skeleton joints, how many, its velocity
+    lags and root mode, whether mocap can drive it; :func:`deep4d_addon.describe.model_input`)."""
+    from .describe import model_input
+    result["input"] = model_input(model.manifest)
 
 
 def _check_output(values: np.ndarray, path, sequence: str, frames=None) -> None:
