@@ -10,6 +10,7 @@ import os
 import bpy
 import numpy as np
 
+from .deep4d_addon import describe
 from .deep4d_addon.capture import Capture
 from .deep4d_addon.errors import Deep4DError
 
@@ -19,9 +20,12 @@ from .deep4d_addon.errors import Deep4DError
 #   obj["deep4d_root_rotation"][seq]  float32 array, T x 4 (w, x, y, z)
 #   obj["deep4d_latent_dim"]          int
 #   obj["deep4d_schema"]              int, the version of this layout (and of ``obj.deep4d``) it was saved with
+# and the capture's facts (set when the character is built): deep4d_joint_names, deep4d_fps and
+#   obj["deep4d_pose_input"]          {"kind": "landmarks" | "skeleton", "joints": N, "mocap": 0 | 1}
 LATENTS, ROOT_POSITION, ROOT_ROTATION, LATENT_DIM = (
     "deep4d_latents", "deep4d_root_position", "deep4d_root_rotation", "deep4d_latent_dim")
 SCHEMA = "deep4d_schema"
+POSE_INPUT = "deep4d_pose_input"
 # History of the character schema; each step says what :func:`migrate_character` changes to reach it.
 #   1  the first stamped version.  Characters saved before the stamp hold the same properties: nothing to change.
 SCHEMA_VERSION = 1
@@ -172,6 +176,8 @@ def build_character(context, capture_dir: str, *, name: str | None = None) -> bp
         # A self-describing .blend for other tools: the capture's facts as plain ID properties too.
         obj["deep4d_joint_names"] = ",".join(cap.joint_names)
         obj["deep4d_fps"] = cap.fps
+        pose = describe.capture_pose_input(cap)
+        obj[POSE_INPUT] = {"kind": pose["kind"], "joints": pose["joints"], "mocap": int(pose["mocap"])}
         obj[SCHEMA] = SCHEMA_VERSION
         context.collection.objects.link(obj)
     except BaseException:
@@ -319,7 +325,9 @@ def migrate_character(obj) -> bool:
 
 
 def describe_model(model) -> str:
-    """One line for the panel: the variant and its validation error."""
+    """The panel's model summary: the variant and its validation error; the textures; the pose input (landmarks
+    or skeleton joints, and whether mocap can drive it).  Parts are separated by "; " (the panel shows one a
+    line)."""
     val = (model.metrics or {}).get("val_rmse")
     text = f"Pose2Shape ({model.variant}), {model.num_vertices:,} vertices, {model.latent_dim}-d latent"
     text += f", validation RMSE {1000 * float(val):.1f} mm" if val is not None else ""
@@ -327,4 +335,29 @@ def describe_model(model) -> str:
         size = model.texture_size
         psnr = (model.appearance.get("metrics") or {}).get("val_psnr")
         text += f"; textures {size}x{size}" + (f", validation PSNR {float(psnr):.1f} dB" if psnr is not None else "")
-    return text
+    return text + "; " + describe.model_input_text(describe.model_input(model.manifest))
+
+
+def pose_input(obj) -> dict | None:
+    """The capture's pose input as recorded on the character, ``{"kind", "joints", "mocap"}``; None for a
+    character built before it was recorded (or whose record a script damaged)."""
+    pose = obj.get(POSE_INPUT)
+    try:
+        kind, joints = str(pose["kind"]), int(pose["joints"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if kind not in (describe.LANDMARKS, describe.SKELETON):
+        return None
+    return {"kind": kind, "joints": joints, "mocap": kind == describe.SKELETON}
+
+
+def pose_input_note(pose) -> str:
+    """What an import operator adds to its report: for a capture whose models mocap cannot drive (``pose``: an
+    import summary's ``pose_input`` or :func:`pose_input`), the sentence that says so in Blender's words; else
+    ""."""
+    try:
+        if pose["mocap"]:
+            return ""
+        return describe.capture_note(str(pose["kind"]), int(pose["joints"]), describe.BLENDER_REMEDY)
+    except (KeyError, TypeError, ValueError):
+        return ""

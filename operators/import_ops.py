@@ -29,9 +29,19 @@ def _run_job(op, context, label: str, argv: list[str], capture_dir: str, refresh
         except Deep4DError as e:
             job.error = f"{label}: {e}"
             print(f"Deep4D: {job.error}")
+            return
+        note = character.pose_input_note((job.result or {}).get("pose_input"))
+        if note and not bpy.app.background:     # the operator has reported already; the panel says it too
+            print(f"Deep4D: {label}: {note}")
 
     job = jobs.Job(label, argv, on_done=on_done, scene=context.scene)
-    return launch(op, job, lambda: f"{label}: done ({capture_dir})")
+    return launch(op, job, lambda: _with_note(f"{label}: done ({capture_dir})", job.result))
+
+
+def _with_note(text: str, summary) -> str:
+    """A report, and the note of a capture whose models mocap cannot drive (see deep4d_addon/describe.py)."""
+    note = character.pose_input_note((summary or {}).get("pose_input"))
+    return f"{text}; {note}" if note else text
 
 
 def _character_of(scene, capture_dir: str):
@@ -74,7 +84,8 @@ class DEEP4D_OT_import_capture(bpy.types.Operator):
             obj = character.build_character(context, bpy.path.abspath(self.directory))
         except Deep4DError as e:
             return _fail(self, str(e))
-        self.report({'INFO'}, f"Imported {obj.name}: {len(obj.deep4d.sequences)} sequence(s)")
+        self.report({'INFO'}, _with_note(f"Imported {obj.name}: {len(obj.deep4d.sequences)} sequence(s)",
+                                         {"pose_input": character.pose_input(obj)}))
         return {'FINISHED'}
 
 
@@ -94,7 +105,8 @@ class DEEP4D_OT_import_mesh_folder(bpy.types.Operator):
         name="Capture Folder", subtype='DIR_PATH',
         description="Where the capture is written (empty: beside the mesh folder, named <folder>_capture)")
     skeleton: bpy.props.StringProperty(name="Skeleton", subtype='FILE_PATH',
-                                       description="BVH file or joints array (.npy, .csv); empty: landmarks")
+                                       description="BVH file or joints array (.npy, .csv); empty: landmark vertices of "
+                                                   "the mesh, and no mocap can drive its models")
     texture_dir: bpy.props.StringProperty(name="Texture Folder", subtype='DIR_PATH',
                                           description="One image per frame (empty: from the OBJ materials "
                                                       "or images named like the meshes)")
@@ -175,7 +187,8 @@ class DEEP4D_OT_import_scene_sequence(bpy.types.Operator):
         name="Texture Folder", subtype='DIR_PATH',
         description="Image sequence, one image per frame (empty: the object's image-sequence texture, if any)")
     skeleton: bpy.props.StringProperty(name="Skeleton", subtype='FILE_PATH',
-                                       description="BVH or joints array in the object's space; empty: landmarks")
+                                       description="BVH or joints array in the object's space; empty: landmark "
+                                                   "vertices of the mesh, and no mocap can drive its models")
     frame_start: bpy.props.IntProperty(name="Start", default=1)
     frame_end: bpy.props.IntProperty(name="End", default=250)
     append: bpy.props.BoolProperty(name="Append", description="Add the sequence to an existing capture")
@@ -211,7 +224,7 @@ class DEEP4D_OT_import_scene_sequence(bpy.types.Operator):
                     character.build_character(context, out)
         except Deep4DError as e:
             return _fail(self, str(e))
-        self.report({'INFO'}, f"Captured {summary['frames']} frames of {obj.name} into {out}")
+        self.report({'INFO'}, _with_note(f"Captured {summary['frames']} frames of {obj.name} into {out}", summary))
         return {'FINISHED'}
 
 

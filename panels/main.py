@@ -1,7 +1,8 @@
 """The Deep4D sidebar: importing captures, the active character's playback, the running job."""
 import bpy
 
-from .. import jobs
+from .. import character, jobs
+from ..deep4d_addon import describe
 
 
 class DEEP4D_PT_main(bpy.types.Panel):
@@ -48,6 +49,15 @@ class DEEP4D_PT_character(bpy.types.Panel):
         layout.prop(s, "capture_dir")
         layout.label(text=f"{len(s.sequences)} sequence(s), {sum(q.frames for q in s.sequences)} frames, "
                           f"{s.num_vertices} vertices")
+        pose = character.pose_input(context.active_object)
+        if pose is not None:
+            lines = describe.panel_lines(pose["kind"], pose["joints"])
+            if pose["mocap"]:
+                layout.label(text=lines[0])
+            else:                   # a landmark capture: what its models cannot do, said beside the character
+                col = layout.box().column(align=True)
+                for i, line in enumerate(lines):
+                    col.label(text=line, icon='INFO' if i == 0 else 'BLANK1')
         layout.prop(s, "playback")
         if s.playback != 'NONE':
             layout.prop(s, "sequence")
@@ -63,7 +73,8 @@ class DEEP4D_PT_character(bpy.types.Panel):
         box.label(text="Model", icon='NETWORK_DRIVE')
         if s.model_dir:
             box.prop(s, "model_dir", text="")
-            box.label(text=s.model_info)
+            for line in s.model_info.split("; "):      # describe_model: one part a line
+                box.label(text=line)
         else:
             box.label(text="No model yet: train one or load a model folder")
         row = box.row(align=True)
