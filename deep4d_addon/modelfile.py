@@ -6,7 +6,7 @@ Layout (schema version 1; readers ignore keys they don't know)::
 
     MODEL_DIR/
       model.json          manifest: {"format": "deep4d-model", "version": 1, "deep4d": "0.1.0", "torch": "2.13.0",
-                           "kind": "pose2shape", "variant": "deep4d+" | "paper",
+                           "kind": "pose2shape", "variant": "corrective" | "deep4d+" | "paper",
                            "capture": {"path", "checksum" (sha256 of the capture's files), "topology" (sha256 of
                                        the faces), "vertices", "faces", "joints", "joint_names", "parents",
                                        "landmarks", "fps", "sequences": [{"name", "frames", "digest" (sha256
@@ -22,6 +22,13 @@ Layout (schema version 1; readers ignore keys they don't know)::
                                         make_split},
                            "split_report": {"near_duplicates": test frames whose nearest training pose is
                                             within "threshold_m", ... (see metrics.near_duplicates)},
+                           "network": {..., "code_dim": what shape_decoder.onnx takes per frame},
+                           "corrective": {only the corrective variant: "base" {"kind": "lbs" | "linear",
+                                          "fitted_on", "frames" (lbs: vertices per joint frame)},
+                                          "input_choice" {"velocity_lags", "candidates", "val_rmse"},
+                                          "gate" {"scale", "start", "width" (m; width null: no fall-off),
+                                                  "chosen_on", "tried": [...]}}; its "input" has "code":
+                                          {"kind", "dim", "layout"} (see deep4d_addon.shapebase),
                            "files": {"encoder": "shape_encoder.onnx", "decoder": "shape_decoder.onnx",
                                      "latents": "latents.npz", "weights": "shape.pt",
                                      "checkpoint": "checkpoint.pt",

@@ -255,6 +255,12 @@ def _quat_matrices(g: Graph, q: str) -> str:
     return g.op("Reshape", [flat, g.const(np.array([0, 0, 3, 3], np.int64), "r33")])
 
 
+def _slice_cols3(g: Graph, x: str, k: int) -> str:
+    """(N, V, 3) -> (N, V, 1): coordinate k."""
+    return g.op("Slice", [x, g.const(np.array([k], np.int64), "c0"), g.const(np.array([k + 1], np.int64), "c1"),
+                          g.const(np.array([2], np.int64), "ax")])
+
+
 def _slice_cols(g: Graph, x: str, a: int, b: int) -> str:
     return g.op("Slice", [x, g.const(np.array([a], np.int64), "c0"), g.const(np.array([b], np.int64), "c1"),
                           g.const(np.array([1], np.int64), "ax")])
@@ -304,14 +310,27 @@ def corrective_decoder_onnx(model: Pose2Shape):
         skin = g.op("Transpose", [g.op("Reshape", [skin, g.const(np.array([-1, 3, V], np.int64), "n3v")])],
                     perm=[0, 2, 1])
         base = g.op("Add", [skin, g.const(w["base_constant"].astype(np.float32), "constant")])
+        if (w["base_frame"] == J).all():                 # every corrective in the root frame: nothing to turn
+            g.op("Add", [base, local], out="vertices")
+            return g.model([("latent", ["N", L + P])], [("vertices", ["N", V, 3])],
+                           "Deep4D Pose2Shape corrective decoder: [latent | pose code] -> root-frame mesh vertices "
+                           "(metres)")
         n = g.op("Slice", [g.op("Shape", ["latent"]), g.const(np.array([0], np.int64), "n0"),
                            g.const(np.array([1], np.int64), "n1")])
         eye = g.op("Expand", [g.const(np.eye(3, dtype=np.float32).reshape(1, 1, 3, 3), "eye"),
                               g.op("Concat", [n, g.const(np.array([1, 3, 3], np.int64), "e133")], axis=0)])
         Ra = g.op("Concat", [R, eye], axis=1)                                      # (N, J + 1, 3, 3)
-        Rv = g.op("Gather", [Ra, g.const(w["base_frame"].astype(np.int64), "frame")], axis=1)   # (N, V, 3, 3)
-        rot = g.op("MatMul", [Rv, g.op("Unsqueeze", [local, g.const(np.array([-1], np.int64), "u")])])
-        rot = g.op("Reshape", [rot, shape])
+        # R_v @ local_v for every vertex as three scaled columns (V tiny matrix products are slow in
+        # onnxruntime): the columns of each frame's rotation, gathered per vertex, (N, V, 3 columns, 3)
+        cols = g.op("Transpose", [Ra], perm=[0, 1, 3, 2])
+        Cv = g.op("Gather", [cols, g.const(w["base_frame"].astype(np.int64), "frame")], axis=1)
+        rot = None
+        for k in range(3):
+            ck = g.op("Reshape", [g.op("Slice", [Cv, g.const(np.array([k], np.int64), "k0"),
+                                                 g.const(np.array([k + 1], np.int64), "k1"),
+                                                 g.const(np.array([2], np.int64), "ax2")]), shape])
+            term = g.op("Mul", [ck, _slice_cols3(g, local, k)])
+            rot = term if rot is None else g.op("Add", [rot, term])
         g.op("Add", [base, rot], out="vertices")
     C = L + P
     return g.model([("latent", ["N", C])], [("vertices", ["N", V, 3])],

@@ -35,6 +35,12 @@ What it does
    The network starts at the ridge regression from the pose input (factored through the latent code by
    the linear skip paths of encoder and decoder, see :func:`linear_init`), so it only learns what is not
    linear in the pose.
+   ``corrective`` (the default): first a base is fitted on the training frames (``deep4d_addon.shapebase``:
+   skinning in the root frame where the capture has joint rotations, else a ridge from the landmarks), and
+   the network above learns what the base misses (each vertex's offset in the frame of the joint it rides
+   on), with the velocity lags chosen on the validation frames; after training the gate that fades the
+   corrective away from the training poses is chosen on the validation frames too (``model.json:
+   corrective``).
 4. Adam (lr 1e-3), loss = mean squared vertex error / the capture's shape variance + omega * KL; validation
    RMSE every epoch; the best epoch's weights are kept; stops when validation has not improved for
    ``patience`` epochs (early stopping) or at ``--epochs``.  ``deep4d+`` also halves the learning rate
@@ -57,7 +63,7 @@ CUDA) and a DistributedSampler; only rank 0 prints and writes files, and the app
 
 JSON lines on stdout (one object a line; the Blender side reads them)
 --------------------------------------------------------------------
-``{"event": "start", "capture": path, "model_dir": path, "variant": "deep4d+", "preset": "tiny",
+``{"event": "start", "capture": path, "model_dir": path, "variant": "corrective", "preset": "tiny",
    "device": "cpu", "world_size": 1, "epochs": E, "start_epoch": 0, "frames": {"train": n, "val": n},
    "vertices": V, "joints": J, "pca_components": K or null, "deep4d": version, "torch": version}``
 

@@ -40,14 +40,19 @@ PRESETS = {
 # K = 128 = the latent size lets the start at the ridge solution be exact.
 # corrective (issue 13): deep4d+ trained on what a base misses (deep4d_addon/shapebase.py); the velocity lags
 # are chosen on the validation frames among ``lag_choices`` (a ridge from each input to the residual).  The
-# skinned base's residual takes ``pca_scale`` times the preset's principal components, stored as float16 (the
-# decoder, base coefficients included, stays the size of deep4d+'s): on the demo capture (seed 1, 390 training
-# frames) the components' floor on the test frames is 2.15 mm at K = 96, 1.96 at 128, 1.74 at 192, 1.64 at 256;
-# the longest lag of 32 frames took the linear corrective's test RMSE from 4.24 to 3.98 mm.
+# skinned base's residual takes ``pca_scale`` times the preset's principal components, stored as float16.
+# Measured on the demo capture (seed 1, 390 training frames, 2 busy cores): the components' floor on the test
+# frames is 2.15 mm at K = 96, 1.96 at 128, 1.74 at 192, 1.64 at 256, but a decode reads the whole basis (in
+# float32 once loaded), so its time grows with K: K = 192 gave 2.94 mm test at 1.7-1.9x deep4d+'s decode time,
+# K = 96 3.03 mm (deep4d+ 3.08).  ``corrective_frames``: "root" (every corrective in the root frame) or "joint"
+# (in the frame of the joint each vertex rides on, shapebase.rigid_frames); joint frames measured no better
+# (2.94 against 2.97 mm test at K = 192, the same within 1% on five unseen mocap motions) and cost a further
+# 1.2-1.4x in decode time.  The longest lag of 32 frames took the linear corrective's test RMSE from 4.24 to
+# 3.98 mm.
 VARIANT_SETTINGS = {
     "corrective": {"velocity_lags": [1, 2, 4, 8, 16, 32], "lag_choices": [[], [1, 4, 8, 16], [1, 2, 4, 8, 16, 32]],
                    "decoder": "pca", "skip": True, "enc_skip": True, "linear_init": True, "lr_schedule": "plateau",
-                   "kl_weight": 1e-6, "corrective": True, "pca_scale": 1.5},
+                   "kl_weight": 1e-6, "corrective": True, "pca_scale": 0.75, "corrective_frames": "root"},
     "deep4d+": {"velocity_lags": [1, 4, 8, 16], "decoder": "pca", "skip": True, "enc_skip": True,
                 "linear_init": True, "lr_schedule": "plateau", "kl_weight": 1e-6},
     "paper": {"velocity_lags": [], "decoder": "vertices", "skip": False, "enc_skip": False, "linear_init": False,

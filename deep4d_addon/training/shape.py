@@ -296,7 +296,7 @@ class ShapePart(Part):
         tr, V = data.train_idx, data.num_vertices
         if self.pose.code_kind == "lbs":
             self.base = shapebase.fit_lbs_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J)
-            if cfg.get("corrective_frames") == "root":        # every vertex's corrective in the root frame
+            if cfg.get("corrective_frames", "joint") == "root":   # every vertex's corrective in the root frame
                 self.base.frame[:] = J
             data.targets = _residual(self.base, data)
             k = max(1, int(round(int(cfg["pca_k"]) * float(cfg.get("pca_scale", 1.0)))))
