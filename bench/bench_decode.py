@@ -90,6 +90,8 @@ def main():
         from deep4d_addon.modelfile import ModelFolder
         from deep4d_addon.models.pose2shape import Pose2Shape
         mf = ModelFolder.open(args.model_dir)
+        if not mf.file("weights").is_file():
+            sys.exit(f"{args.model_dir}: no shape.pt (a finished training keeps it only with --keep-checkpoint)")
         ck = torch.load(mf.file("weights"), map_location="cpu", weights_only=True)
         m = Pose2Shape(ck["config"])
         m.load_state_dict(ck["state_dict"])

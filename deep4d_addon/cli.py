@@ -88,7 +88,7 @@ def cmd_train(args) -> dict:
                             seed=args.seed, kl_weight=args.kl_weight, threads=args.threads,
                             appearance_widths=args.appearance_widths, appearance_epochs=args.appearance_epochs,
                             texture_cache_mb=args.texture_cache_mb, emit=events.emit,
-                            split=_split_arg(args))
+                            split=_split_arg(args), keep_checkpoint=args.keep_checkpoint)
     if not result:          # a torchrun worker other than rank 0: rank 0 reports
         sys.exit(0)
     return result
@@ -180,7 +180,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="epochs, batch and widths (default auto: tiny below 300 frames, else demo)")
     tr.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                     help="auto picks CUDA where torch has it")
-    tr.add_argument("--resume", action="store_true", help="continue from MODEL_DIR/checkpoint.pt")
+    tr.add_argument("--resume", action="store_true",
+                    help="continue from MODEL_DIR/checkpoint.pt: a cancelled or interrupted training, or a finished "
+                         "one trained with --keep-checkpoint (give a larger --epochs)")
+    tr.add_argument("--keep-checkpoint", action="store_true",
+                    help="keep the training files in the finished MODEL_DIR (checkpoint.pt, shape.pt, "
+                         "appearance.pt); by default it holds only what playback reads")
     tr.add_argument("--variant", choices=("deep4d+", "paper"), default=None,
                     help="deep4d+ (default: velocities + PCA decoder) or the paper's plain Pose2Shape")
     tr.add_argument("--epochs", type=int, default=None,

@@ -22,11 +22,12 @@ Layout (schema version 1; readers ignore keys they don't know)::
                                         make_split},
                            "split_report": {"near_duplicates": test frames whose nearest training pose is
                                             within "threshold_m", ... (see metrics.near_duplicates)},
-                           "files": {"encoder": "shape_encoder.onnx", "decoder": "shape_decoder.onnx",
-                                     "latents": "latents.npz", "weights": "shape.pt",
-                                     "checkpoint": "checkpoint.pt",
-                                     + with an appearance part: "appearance_decoder": "appearance_decoder.onnx",
-                                     "appearance_weights": "appearance.pt"},
+                           "files": {the files the folder holds: "encoder": "shape_encoder.onnx",
+                                     "decoder": "shape_decoder.onnx", "latents": "latents.npz"
+                                     + with an appearance part: "appearance_decoder": "appearance_decoder.onnx"
+                                     + only when trained with ``--keep-checkpoint`` (TRAINING_FILES):
+                                     "weights": "shape.pt", "checkpoint": "checkpoint.pt",
+                                     "appearance_weights": "appearance.pt"; absent: DEFAULT_FILES},
                            "parts": ["shape"] or ["shape", "appearance"] (absent: ["shape"]),
                            "appearance": {Pose2Appearance, only with that part:
                                           "kind": "pose2appearance", "widths": "basis" | "paper",
@@ -40,14 +41,23 @@ Layout (schema version 1; readers ignore keys they don't know)::
       shape_decoder.onnx  "latent" (N, 128) float32 -> "vertices" (N, V, 3), root-relative (see below)
       latents.npz         per sequence: "<seq>.mu" (T, 128) float32, "<seq>.root_position" (T, 3) float32,
                           "<seq>.root_rotation" (T, 4) float32 (w, x, y, z)
-      shape.pt            final torch weights (tensors and plain containers only; torch.load(weights_only=True))
-      checkpoint.pt       training state for ``train --resume``
       appearance_decoder.onnx   (appearance part) "latent" (N, 128) float32 -> one output per level of detail,
                           "lod_<s>" (N, s, s, 4) float32 for s = 16, 32, ..., texture size: RGBA, rows from the
                           BOTTOM row to the top (Blender's Image.pixels order), RGB = 8-bit sRGB value / 255
                           clipped to [0, 1], alpha 1
-      appearance.pt       its torch weights
-      appearance_checkpoint.pt  only while an appearance training is unfinished (``train --resume``)
+    training files, none of which playback reads:
+      checkpoint.pt       the shape part's training state for ``train --resume``: there while a training is
+                          unfinished (cancelled, interrupted); a finished training removes it unless
+                          ``train --keep-checkpoint`` (then ``--resume --epochs N`` trains on from it)
+      shape.pt            final torch weights (tensors and plain containers only; torch.load(weights_only=True)),
+                          kept with ``--keep-checkpoint`` only
+      appearance.pt       the appearance part's torch weights, likewise
+      appearance_checkpoint.pt  only while an appearance training is unfinished (``train --resume``); a
+                          finished appearance part is not resumed, so it goes even with ``--keep-checkpoint``
+
+What playback, ``eval`` and ``train --parts appearance`` on an existing model read: model.json, the ONNX
+files and latents.npz (the appearance part trains on the latents and checks the decoder and latents it
+builds on), never a .pt file.  ``--parts appearance`` leaves the shape part's files as it finds them.
 
 An unfinished folder (a first training cancelled or interrupted before it wrote its model) holds
 ``training.json`` ({"format": "deep4d-training", "version": 1, ...}) instead of model.json, beside
@@ -84,8 +94,11 @@ DECODER_ONNX = "shape_decoder.onnx"
 LATENTS = "latents.npz"
 WEIGHTS = "shape.pt"
 CHECKPOINT = "checkpoint.pt"
-DEFAULT_FILES = {"encoder": ENCODER_ONNX, "decoder": DECODER_ONNX, "latents": LATENTS, "weights": WEIGHTS,
-                 "checkpoint": CHECKPOINT}
+PLAYBACK_FILES = {"encoder": ENCODER_ONNX, "decoder": DECODER_ONNX, "latents": LATENTS}
+# The shape part's training files: written only with ``train --keep-checkpoint`` (and while unfinished).
+TRAINING_FILES = {"weights": WEIGHTS, "checkpoint": CHECKPOINT}
+# What a manifest without ``files`` (folders from before it) holds.
+DEFAULT_FILES = {**PLAYBACK_FILES, **TRAINING_FILES}
 APPEARANCE_ONNX = "appearance_decoder.onnx"
 APPEARANCE_WEIGHTS = "appearance.pt"
 APPEARANCE_CHECKPOINT = "appearance_checkpoint.pt"

@@ -67,9 +67,9 @@ def test_both_parts_print_json_lines_per_stage_and_write_one_folder(both, tiny_c
     assert result["appearance"]["val_psnr"] > 30
 
     names = {p.name for p in out.iterdir()}
-    assert {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "latents.npz", "appearance_decoder.onnx",
-            "appearance.pt"} <= names
-    assert ".pending-shape" not in names and "appearance_checkpoint.pt" not in names
+    # What playback reads: no checkpoint, no torch weights (those only with --keep-checkpoint).
+    assert names == {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "latents.npz",
+                     "appearance_decoder.onnx"}
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]       # nothing temporary left
     m = json.loads((out / "model.json").read_text())
     assert m["parts"] == ["shape", "appearance"]

@@ -261,6 +261,7 @@ def test_training_cancelled_by_message_saves_a_checkpoint_then_resume_finishes(t
     assert resumed[0]["start_epoch"] == stopped_at
     assert [e["epoch"] for e in resumed if e["event"] == "epoch"] == [stopped_at + 1, stopped_at + 2]
     assert json.loads((model_dir / "model.json").read_text())["training"]["epochs_run"] == stopped_at + 2
+    assert not ckpt.exists()            # kept while unfinished only: the finished training removed it
 
 
 # -- killed outright: no clean-up can run, so the next run removes what was left ------------------------------

@@ -142,6 +142,7 @@ def test_a_first_training_cancelled_leaves_a_marked_folder_that_resume_finishes(
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in model_dir.iterdir())
     assert "model.json" in names and "training.json" not in names and ".pending-shape" not in names
+    assert not {"checkpoint.pt", "appearance_checkpoint.pt", "shape.pt", "appearance.pt"} & set(names)
     assert json.loads((model_dir / "model.json").read_text())["format"] == "deep4d-model"
 
 

@@ -55,8 +55,9 @@ def test_train_prints_json_lines_and_writes_the_model_folder(trained, tiny):
         min(e["val_rmse"] for e in epochs))
 
     names = {p.name for p in out.iterdir()}
-    assert {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "shape.pt", "checkpoint.pt",
-            "latents.npz"} <= names
+    # What playback reads, no training file (those stay only with --keep-checkpoint).
+    assert names == {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "latents.npz",
+                     "appearance_decoder.onnx"}
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]     # no temporary folders left
     m = json.loads((out / "model.json").read_text())
     assert m["format"] == "deep4d-model" and m["version"] == 1 and m["variant"] == "deep4d+"
@@ -70,10 +71,6 @@ def test_train_prints_json_lines_and_writes_the_model_folder(trained, tiny):
         assert sorted(sp["train"] + sp["val"] + sp["test"]) == list(range(s.frames))
         assert abs(len(sp["val"]) - 0.2 * s.frames) <= 1 and abs(len(sp["test"]) - 0.15 * s.frames) <= 1
     assert m["protocol"]["kind"] == "random" and "near_duplicates" in m["split_report"]
-    import torch
-    weights = torch.load(out / "shape.pt", weights_only=True)
-    assert weights["config"]["latent_dim"] == 128
-    torch.load(out / "checkpoint.pt", weights_only=True)
     model = mf.ModelFolder.open(out)
     assert model.file("decoder").stat().st_size < 20e6
 
@@ -133,8 +130,11 @@ def test_bad_train_input(tiny, tmp_path):
     assert r.returncode == 2 and "capture folder not found" in r.stderr
 
 
-def test_resume_refuses_another_capture(trained, tmp_path):
-    model_dir = shutil.copytree(trained[0], tmp_path / "model")
+def test_resume_refuses_another_capture(tiny, tmp_path):
+    model_dir = tmp_path / "model"          # a finished model that kept its checkpoint
+    r = _cli("train", tiny, model_dir, "--parts", "shape", "--preset", "tiny", "--epochs", "1", "--threads", "1",
+             "--keep-checkpoint")
+    assert r.returncode == 0, r.stderr
     other = tmp_path / "tiny1"
     synth.generate(other, "tiny", seed=1)
     r = _cli("train", other, model_dir, "--resume")

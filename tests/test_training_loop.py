@@ -134,7 +134,7 @@ def test_resume_finishes_from_the_checkpoint(part, cancelled, tiny_capture, tmp_
     m = mf.ModelFolder.open(model_dir)
     if part == "shape":
         assert result["epochs_run"] == E and m.manifest["training"]["epochs_run"] == E
-        assert torch.load(model_dir / mf.CHECKPOINT, weights_only=True)["epoch"] == E
+        assert not (model_dir / mf.CHECKPOINT).exists()          # finished: the checkpoint goes
     else:
         assert result["parts"] == ["appearance"] and result["appearance"]["epochs_run"] == E
         assert m.has_appearance and not (model_dir / mf.APPEARANCE_CHECKPOINT).exists()

@@ -40,8 +40,9 @@ What it does
    ``patience`` epochs (early stopping) or at ``--epochs``.  ``deep4d+`` also halves the learning rate
    when validation stalls.
 5. Writes MODEL_DIR atomically (built beside it under a temporary name, then renamed into place; the
-   previous model stays until the new one is complete): model.json, shape_encoder.onnx,
-   shape_decoder.onnx, shape.pt, checkpoint.pt and latents.npz (see ``deep4d_addon.modelfile``).
+   previous model stays until the new one is complete) with what playback reads: model.json,
+   shape_encoder.onnx, shape_decoder.onnx and latents.npz (see ``deep4d_addon.modelfile``); with
+   ``--keep-checkpoint`` also the training files shape.pt and checkpoint.pt.
 
 Checkpoints (``MODEL_DIR/checkpoint.pt`` for the shape part, ``MODEL_DIR/appearance_checkpoint.pt`` for the
 appearance part, written temp-then-rename) are saved every few epochs and when the process is asked to stop
@@ -51,6 +52,10 @@ appearance part, written temp-then-rename) are saved every few epochs and when t
 model files already in MODEL_DIR are left as they were.  ``--resume`` continues from the checkpoint (same
 capture, and for the appearance the same textures, required; a checkpoint of another format, version or
 variant is refused); ``--epochs`` is the total number of epochs, counted from the start of the first run.
+A finished training removes its checkpoints (the folder that replaces MODEL_DIR has none) unless
+``--keep-checkpoint``, which keeps the shape part's, so ``--resume --epochs N`` can train a finished model on;
+``--resume`` on a finished model without one says so and what to do.  A finished appearance part is never
+resumed (its checkpoint always goes; train ``--parts appearance`` again).
 
 Under ``torchrun`` (WORLD_SIZE > 1) the shape part trains with DistributedDataParallel (gloo on CPU, nccl on
 CUDA) and a DistributedSampler; only rank 0 prints and writes files, and the appearance part runs on rank 0.

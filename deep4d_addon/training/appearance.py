@@ -308,7 +308,7 @@ class AppearancePart(Part):
 
     # -- the model folder ------------------------------------------------------------------------------------
 
-    def finish(self, loop: Loop) -> dict:
+    def finish(self, loop: Loop, keep_checkpoint: bool = False) -> dict:
         """The best final-phase weights on the CPU, their figures at full size, the model folder with both parts."""
         if loop.best_state is not None:
             self.model.load_state_dict(loop.best_state)
@@ -324,7 +324,8 @@ class AppearancePart(Part):
                    "best_epoch": loop.best_epoch, "epochs_run": loop.epoch,
                    "stopped": loop.stopped, "seconds": round(loop.seconds, 2), "parameters": self.n_params}
         files = write_appearance_part(self.torch, self.model_dir, self.shape_dir, self.model,
-                                      self.section(loop, train_mse, val_mse), self.Z[:4])
+                                      self.section(loop, train_mse, val_mse), self.Z[:4],
+                                      keep_checkpoint=keep_checkpoint)
         return {"summary": summary, "files": files}
 
     def section(self, loop: Loop, train_mse: float, val_mse) -> dict:
@@ -356,9 +357,10 @@ class AppearancePart(Part):
 def train_appearance(capture: Capture, model_dir: Path, shape_dir: Path, *, resume: bool = False, widths=None,
                      preset: str = "auto", epochs: int | None = None, seed: int = 0, device: str = "auto",
                      threads: int | None = None, emit=None, settings: dict | None = None,
-                     cache_mb: int | None = None) -> dict:
+                     cache_mb: int | None = None, keep_checkpoint: bool = False) -> dict:
     """Pose2Appearance on the shape part's latents (the shape model in ``shape_dir``); writes MODEL_DIR with both
-    parts (atomically).  Returns {"summary": ..., "files": {name: bytes}}.
+    parts (atomically; the torch weights only with ``keep_checkpoint``, see ``write_appearance_part``).  Returns
+    {"summary": ..., "files": {name: bytes}}.
 
     JSON lines (``"part": "appearance"``): ``progress`` while the textures are read; ``start``; per epoch
     ``{"event": "epoch", "part": "appearance", "epoch": e, "epochs": E (of the whole appearance training),
@@ -384,11 +386,11 @@ def train_appearance(capture: Capture, model_dir: Path, shape_dir: Path, *, resu
         check_model_writable(model_dir)
         return _train_appearance(torch, capture, model_dir, shape_dir, say, t_start, cuda, resume=resume,
                                  widths=widths, preset=preset, epochs=epochs, seed=seed, emit=emit,
-                                 settings=settings, cache_mb=cache_mb)
+                                 settings=settings, cache_mb=cache_mb, keep_checkpoint=keep_checkpoint)
 
 
 def _train_appearance(torch, capture, model_dir, shape_dir, say, t_start, cuda, *, resume, widths, preset, epochs,
-                      seed, emit, settings, cache_mb) -> dict:
+                      seed, emit, settings, cache_mb, keep_checkpoint=False) -> dict:
     from ..appearance import check_textures, texture_digest
     S = check_textures(capture)
     source = {"texture_size": S, "shape": check_shape_source(shape_dir, capture),
@@ -409,4 +411,4 @@ def _train_appearance(torch, capture, model_dir, shape_dir, say, t_start, cuda, 
     part = AppearancePart(torch, capture, model_dir, shape_dir, ckpt, source=source, widths=widths, cfg=cfg,
                           schedule=schedule, seed=seed, cuda=cuda, cache_mb=cache_mb, say=say, t_start=t_start)
     loop = Loop(part, emit, ckpt).run()
-    return part.finish(loop)
+    return part.finish(loop, keep_checkpoint)

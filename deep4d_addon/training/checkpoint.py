@@ -5,6 +5,11 @@ part needs to rebuild its model and data, the capture checksum it was trained on
 state (:func:`loop_state`: epoch, weights, optimiser, scheduler, best weights so far, random states, ...).
 Formats: ``deep4d-train-checkpoint`` (``MODEL_DIR/checkpoint.pt``, the shape part) and
 ``deep4d-appearance-checkpoint`` (``MODEL_DIR/appearance_checkpoint.pt``).
+
+A checkpoint lives while its training is unfinished (cancelled, interrupted, failed): a finished training
+replaces MODEL_DIR with a folder that holds only what playback reads, the checkpoints going with the old
+folder, unless ``train --keep-checkpoint`` (the shape part's checkpoint.pt then stays, for ``--resume
+--epochs N``; a finished appearance part is never resumed).
 """
 from __future__ import annotations
 
@@ -87,7 +92,7 @@ def load(torch, path: Path, fmt: str, *, what: str, capture_root, checksum: str,
     ``what`` names the kind in the message ("training checkpoint")."""
     path = Path(path)
     if not path.is_file():
-        raise Deep4DError(f"{path}: no checkpoint to resume from (train without --resume)")
+        raise Deep4DError(f"{path}: no checkpoint to resume from" + _why_none(path.parent))
     ckpt = _read(torch, path)
     if not isinstance(ckpt, dict) or ckpt.get("format") != fmt:
         raise Deep4DError(f"{path}: not a Deep4D {what}")
@@ -101,6 +106,15 @@ def load(torch, path: Path, fmt: str, *, what: str, capture_root, checksum: str,
         if value is not None and value != ckpt.get(key):
             raise Deep4DError(f"{path}: the checkpoint is of the {ckpt.get(key)!r} {key}, not {value!r}")
     return ckpt
+
+
+def _why_none(folder: Path) -> str:
+    """What to do when ``--resume`` finds no checkpoint in ``folder``."""
+    if deep4d_folder_kind(folder) == mf.FORMAT:
+        return (f": the training of the model in {folder} finished, and a finished training removes its checkpoint "
+                "unless trained with --keep-checkpoint; train without --resume to train it again from the start "
+                "(with --keep-checkpoint to be able to continue it later with --resume --epochs N)")
+    return " (train without --resume)"
 
 
 def peek(torch, path: Path, fmt: str):

@@ -77,18 +77,25 @@ def _latents(data, mu_all: np.ndarray) -> dict:
 
 
 def write_shape_folder(torch, model_dir: Path, model, manifest: dict, data, mu_all: np.ndarray, checkpoint: dict,
-                       pending: bool = False) -> dict:
+                       pending: bool = False, keep_checkpoint: bool = False) -> dict:
     """Build the folder beside MODEL_DIR, check the ONNX parts against torch, then swap it into place (or, with
     ``pending``, into MODEL_DIR/.pending-shape, where the appearance training picks it up).  Returns
-    {file name: bytes}."""
+    {file name: bytes}.
+
+    The training files (shape.pt, checkpoint.pt) go in with ``keep_checkpoint`` only, and always into the
+    pending folder (the run that finishes the appearance part decides, :func:`write_appearance_part`).  The
+    checkpoints written while training are in the folder this one replaces, so they go with it."""
+    training_files = pending or keep_checkpoint
+    manifest = {**manifest, "files": {**mf.PLAYBACK_FILES, **(mf.TRAINING_FILES if training_files else {})}}
     with _writing(model_dir):
         build = build_dir_beside(model_dir, "build")
         try:
             export_shape(torch, model, build, data.features[:8])
             np.savez(build / mf.LATENTS, **_latents(data, mu_all))
-            _save_torch(torch, {"format": "deep4d-pose2shape-weights", "config": model.config,
-                                "state_dict": state_to_cpu(model.state_dict())}, build / mf.WEIGHTS)
-            _save_torch(torch, checkpoint, build / mf.CHECKPOINT)
+            if training_files:
+                _save_torch(torch, {"format": "deep4d-pose2shape-weights", "config": model.config,
+                                    "state_dict": state_to_cpu(model.state_dict())}, build / mf.WEIGHTS)
+                _save_torch(torch, checkpoint, build / mf.CHECKPOINT)
             write_json_atomic(build / mf.MODEL_JSON, manifest)
             files = _files(build)
             if pending:
@@ -102,32 +109,42 @@ def write_shape_folder(torch, model_dir: Path, model, manifest: dict, data, mu_a
     return files
 
 
-def write_appearance_part(torch, model_dir: Path, shape_dir: Path, model, section: dict, z_check: np.ndarray) -> dict:
+def write_appearance_part(torch, model_dir: Path, shape_dir: Path, model, section: dict, z_check: np.ndarray,
+                          keep_checkpoint: bool = False) -> dict:
     """The shape part's files + the appearance part, built beside MODEL_DIR and swapped into place.
 
     The appearance training checkpoint is not kept in the finished folder (a finished appearance training is
-    not resumed; ``appearance.pt`` holds the weights), so the old folder's goes with it."""
+    not resumed), so the old folder's goes with it; ``appearance.pt`` is written with ``keep_checkpoint`` only.
+    The shape part's training files come along when its training was this run's (the pending folder) and
+    ``keep_checkpoint``, or when they were already in MODEL_DIR (``--parts appearance`` leaves them alone)."""
     manifest = read_json(shape_dir / mf.MODEL_JSON, what="Deep4D model.json")
     with _writing(model_dir):
-        return _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check, manifest)
+        return _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check, manifest,
+                                      keep_checkpoint)
 
 
-def _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check, manifest) -> dict:
+def _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check, manifest, keep) -> dict:
     build = build_dir_beside(model_dir, "build")
     try:
+        files = {}
         for key, name in {**mf.DEFAULT_FILES, **manifest.get("files", {})}.items():
             if key.startswith("appearance"):
+                continue
+            if key in mf.TRAINING_FILES and shape_dir.name == PENDING_SHAPE and not keep:
                 continue
             src = shape_dir / name
             if src.is_file():
                 shutil.copy2(src, build / name)
+                files[key] = name
         export_appearance(torch, model, build, z_check)
-        _save_torch(torch, {"format": "deep4d-pose2appearance-weights", "config": model.config,
-                            "state_dict": state_to_cpu(model.state_dict())}, build / mf.APPEARANCE_WEIGHTS)
+        files["appearance_decoder"] = mf.APPEARANCE_ONNX
+        if keep:
+            _save_torch(torch, {"format": "deep4d-pose2appearance-weights", "config": model.config,
+                                "state_dict": state_to_cpu(model.state_dict())}, build / mf.APPEARANCE_WEIGHTS)
+            files["appearance_weights"] = mf.APPEARANCE_WEIGHTS
         manifest["parts"] = ["shape", "appearance"]
         manifest["appearance"] = section
-        manifest["files"] = {**{k: v for k, v in manifest.get("files", {}).items() if not k.startswith("appearance")},
-                             **mf.APPEARANCE_FILES}
+        manifest["files"] = files
         write_json_atomic(build / mf.MODEL_JSON, manifest)
         files = _files(build)
         replace_folder(build, model_dir)

@@ -7,6 +7,7 @@ from pathlib import Path
 from .. import modelfile as mf
 from ..capture import Capture
 from ..errors import Deep4DError
+from ..fileio import read_json
 from . import checkpoint, lock
 from .appearance import train_appearance
 from .config import APPEARANCE_CHECKPOINT_FORMAT, DEFAULT_APPEARANCE_WIDTHS, PARTS, PENDING_SHAPE, check_widths, \
@@ -43,11 +44,22 @@ def resumable_appearance(model_dir: Path, capture: Capture):
     return shape_dir
 
 
+def _why_no_appearance(model_dir: Path) -> str:
+    try:
+        finished = "appearance" in read_json(model_dir / mf.MODEL_JSON).get("parts", ())
+    except Deep4DError:
+        finished = False
+    if finished:
+        return (f"(the appearance part of {model_dir} is finished, and a finished part is not continued: train "
+                "--parts appearance without --resume to train it again)")
+    return "(train without --resume)"
+
+
 def train(capture_path, model_dir, *, parts=None, preset: str = "auto", device: str = "auto", resume: bool = False,
           variant: str | None = None, epochs: int | None = None, seed: int = 0, kl_weight: float | None = None,
           threads: int | None = None, emit=None, settings: dict | None = None, appearance_widths: str | None = None,
           appearance_epochs: int | None = None, appearance_settings: dict | None = None,
-          texture_cache_mb: int | None = None, split: dict | None = None) -> dict:
+          texture_cache_mb: int | None = None, split: dict | None = None, keep_checkpoint: bool = False) -> dict:
     """Train the parts of a Deep4D model on a capture and write MODEL_DIR atomically; returns the result dict.
 
     ``parts``: "shape", "appearance" or both (default: both when the capture has textures).  With both, the
@@ -57,6 +69,10 @@ def train(capture_path, model_dir, *, parts=None, preset: str = "auto", device: 
     shape part alone drops an appearance part (it decodes the old shape latents).
 
     ``split``: how the shape part splits the frames into train / validation / test (``train_shape``).
+
+    The finished MODEL_DIR holds what playback reads; ``keep_checkpoint`` keeps the training files too
+    (checkpoint.pt, for a later ``--resume --epochs N``, and the torch weights).  An unfinished training keeps
+    its checkpoint whatever this says.
 
     ``--resume`` continues the part that was interrupted: the appearance part when MODEL_DIR holds an
     unfinished appearance checkpoint whose shape part is still there, else the shape part (as before).
@@ -78,12 +94,12 @@ def train(capture_path, model_dir, *, parts=None, preset: str = "auto", device: 
                       resume=resume, variant=variant, epochs=epochs, seed=seed, kl_weight=kl_weight,
                       threads=threads, emit=emit, settings=settings, appearance_widths=appearance_widths,
                       appearance_epochs=appearance_epochs, appearance_settings=appearance_settings,
-                      texture_cache_mb=texture_cache_mb, split=split)
+                      texture_cache_mb=texture_cache_mb, split=split, keep_checkpoint=keep_checkpoint)
 
 
 def _train(capture, capture_path, model_dir, rank, *, parts, preset, device, resume, variant, epochs, seed,
            kl_weight, threads, emit, settings, appearance_widths, appearance_epochs, appearance_settings,
-           texture_cache_mb, split=None) -> dict:
+           texture_cache_mb, split=None, keep_checkpoint=False) -> dict:
     parts = resolve_parts(parts, capture)
     if "appearance" in parts:
         from ..appearance import check_textures
@@ -97,7 +113,8 @@ def _train(capture, capture_path, model_dir, rank, *, parts, preset, device, res
     if "shape" in parts and app_resume is None:
         result = train_shape(capture_path, model_dir, preset=preset, device=device, resume=resume, variant=variant,
                              epochs=epochs, seed=seed, kl_weight=kl_weight, threads=threads, emit=emit,
-                             settings=settings, pending="appearance" in parts, split=split)
+                             settings=settings, pending="appearance" in parts, split=split,
+                             keep_checkpoint=keep_checkpoint)
         if not result:                     # a torchrun worker other than rank 0
             return {}
         if "appearance" in parts:
@@ -106,7 +123,7 @@ def _train(capture, capture_path, model_dir, rank, *, parts, preset, device, res
         shape_dir = app_resume
     elif resume:
         raise Deep4DError(f"{model_dir / mf.APPEARANCE_CHECKPOINT}: no unfinished appearance training to resume "
-                          "(train without --resume)")
+                          + _why_no_appearance(model_dir))
     if "appearance" not in parts:
         result["parts"] = list(parts)
         return result
@@ -114,7 +131,8 @@ def _train(capture, capture_path, model_dir, rank, *, parts, preset, device, res
         return {}
     app = train_appearance(capture, model_dir, shape_dir, resume=app_resume is not None, widths=appearance_widths,
                            preset=preset, epochs=appearance_epochs, seed=seed, device=device, threads=threads,
-                           emit=emit, settings=appearance_settings, cache_mb=texture_cache_mb)
+                           emit=emit, settings=appearance_settings, cache_mb=texture_cache_mb,
+                           keep_checkpoint=keep_checkpoint)
     if not result:
         result = {"model_dir": str(model_dir)}
     result.update({"parts": list(parts) if app_resume is None else

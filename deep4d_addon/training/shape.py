@@ -394,8 +394,9 @@ class ShapePart(Part):
 
     # -- the model folder ------------------------------------------------------------------------------------
 
-    def finish(self, loop: Loop, pending: bool) -> dict:
-        """The best epoch's weights on the CPU, their figures, the model folder; returns the result dict."""
+    def finish(self, loop: Loop, pending: bool, keep_checkpoint: bool = False) -> dict:
+        """The best epoch's weights on the CPU, their figures, the model folder (with the training files only
+        with ``keep_checkpoint``, see ``write_shape_folder``); returns the result dict."""
         torch, model = self.torch, self.model
         model.load_state_dict(loop.best_state)
         model.to("cpu").eval()
@@ -416,7 +417,7 @@ class ShapePart(Part):
         final_ckpt = loop.checkpoint()
         manifest = self.manifest(loop, train_rmse, val_rmse, test_rmse)
         files = write_shape_folder(torch, self.model_dir, model, manifest, self.data, mu_all, final_ckpt,
-                                   pending=pending)
+                                   pending=pending, keep_checkpoint=keep_checkpoint)
         return {"model_dir": str(self.model_dir), "val_rmse": val_rmse, "train_rmse": train_rmse,
                 "test_rmse": test_rmse, "split": self.protocol, "split_report": self.split_report,
                 "best_epoch": loop.best_epoch, "epochs_run": loop.epoch, "stopped": loop.stopped,
@@ -451,14 +452,14 @@ class ShapePart(Part):
             "split": self.split,
             **({"protocol": self.protocol} if self.protocol else {}),
             "split_report": self.split_report,
-            "files": dict(mf.DEFAULT_FILES),
+            "files": dict(mf.PLAYBACK_FILES),         # + the training files where kept (write_shape_folder)
         }
 
 
 def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = "auto", resume: bool = False,
                 variant: str | None = None, epochs: int | None = None, seed: int = 0, kl_weight: float | None = None,
                 threads: int | None = None, emit=None, settings: dict | None = None, pending: bool = False,
-                split: dict | None = None) -> dict:
+                split: dict | None = None, keep_checkpoint: bool = False) -> dict:
     """Train Pose2Shape on a capture and write MODEL_DIR.  Returns the result dict (see the package docstring;
     {} on a torchrun worker other than rank 0).
 
@@ -466,6 +467,7 @@ def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = 
     shape part goes to MODEL_DIR/.pending-shape (an appearance part follows, see ``train``) instead of
     replacing MODEL_DIR.  ``split``: how to split the frames, ``{"kind", "held_out", "seed" (default: ``seed``),
     "val_fraction", "test_fraction"}`` (see ``modelfile.make_split``); a resumed training keeps its own.
+    ``keep_checkpoint``: the finished folder keeps checkpoint.pt and shape.pt (else only what playback reads).
     """
     torch = import_torch()
     t_start = time.monotonic()
@@ -482,11 +484,12 @@ def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = 
             check_model_writable(model_dir)
         return _train_shape(torch, capture, model_dir, ranks, cuda, dev, t_start, preset=preset, resume=resume,
                             variant=variant, epochs=epochs, seed=seed, kl_weight=kl_weight, threads=threads,
-                            emit=emit, settings=settings, pending=pending, split=split)
+                            emit=emit, settings=settings, pending=pending, split=split,
+                            keep_checkpoint=keep_checkpoint)
 
 
 def _train_shape(torch, capture, model_dir, ranks, cuda, dev, t_start, *, preset, resume, variant, epochs, seed,
-                 kl_weight, threads, emit, settings, pending, split=None) -> dict:
+                 kl_weight, threads, emit, settings, pending, split=None, keep_checkpoint=False) -> dict:
     ckpt = None
     if resume:
         ckpt = checkpoint.load(torch, model_dir / mf.CHECKPOINT, CHECKPOINT_FORMAT, what="training checkpoint",
@@ -505,4 +508,4 @@ def _train_shape(torch, capture, model_dir, ranks, cuda, dev, t_start, *, preset
     loop = Loop(part, emit, ckpt, ranks).run()
     if ranks.rank != 0:
         return {}
-    return part.finish(loop, pending)
+    return part.finish(loop, pending, keep_checkpoint)
