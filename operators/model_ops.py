@@ -38,7 +38,13 @@ class DEEP4D_OT_train(bpy.types.Operator):
         ('shape,appearance', "Shape and Appearance", "Pose2Shape, then Pose2Appearance on its latent codes"),
         ('shape', "Shape", "Pose2Shape only"),
         ('appearance', "Appearance", "Pose2Appearance only, added to the shape model already in the folder")])
-    resume: bpy.props.BoolProperty(name="Resume", description="Continue from the last checkpoint in the folder")
+    resume: bpy.props.BoolProperty(
+        name="Resume", description="Continue a cancelled training from the checkpoint in the folder (or a finished "
+                                   "one trained with Keep Checkpoint)")
+    keep_checkpoint: bpy.props.BoolProperty(
+        name="Keep Checkpoint", default=False,
+        description="Keep the training files (checkpoint and torch weights) in the finished model folder, to "
+                    "train it on later with Resume; by default it holds only what playback needs")
 
     @classmethod
     def poll(cls, context):
@@ -67,6 +73,8 @@ class DEEP4D_OT_train(bpy.types.Operator):
             argv += ["--parts", self.parts]
         if self.resume:
             argv.append("--resume")
+        if self.keep_checkpoint:
+            argv.append("--keep-checkpoint")
         obj_name = obj.name
 
         def on_done(job):

@@ -166,6 +166,18 @@ def test_training_python_without_torch_is_reported(blender, tiny_capture, tmp_pa
     assert not (tmp_path / "m").exists()
 
 
+@pytest.mark.parametrize("keep", [False, True])
+def test_train_dialog_keep_checkpoint_is_passed_to_the_child(blender, tiny_capture, tmp_path, keep):
+    import bpy
+    argv = tmp_path / "argv.txt"
+    py = fake_python(tmp_path / "python-argv", f'echo "$@" > "{argv}"; echo "error: stop here" >&2; exit 2')
+    bpy.context.preferences.addons["deep4d"].preferences.training_python = py
+    bpy.ops.deep4d.import_capture(directory=str(tiny_capture))
+    with pytest.raises(RuntimeError, match="stop here"):
+        bpy.ops.deep4d.train(model_dir=str(tmp_path / "m"), preset='tiny', keep_checkpoint=keep)
+    assert ("--keep-checkpoint" in argv.read_text().split()) == keep
+
+
 def test_crash_of_the_child_is_reported_with_its_last_lines(blender, tiny_capture, tmp_path):
     import bpy
     py = fake_python(tmp_path / "python-crash",
