@@ -177,7 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--texture-cache-mb", type=int, default=None,
                     help="decoded textures kept in memory while training the appearance (default 2048 MiB)")
     tr.add_argument("--preset", choices=("auto", "tiny", "demo", "full"), default="auto",
-                    help="epochs, batch and widths (default auto: tiny below 300 frames, else demo)")
+                    help="epochs, batch and widths (default auto: demo at any capture size; tiny, for tests, is no "
+                         "faster on small captures; full is for a GPU)")
     tr.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                     help="auto picks CUDA where torch has it")
     tr.add_argument("--resume", action="store_true",

@@ -16,8 +16,8 @@ from deep4d_addon import appearance, imageio, metrics, modelfile as mf  # noqa: 
 from deep4d_addon.capture import Capture, CaptureWriter  # noqa: E402
 from deep4d_addon.decoding import AppearanceDecoder  # noqa: E402
 
-# The shared model gets the tiny preset's appearance budget (24 epochs); a shorter one where only the mechanics
-# matter (64^2 grows through 9 phases, one epoch each at least).
+# The shared model gets the default preset's appearance budget (auto is demo: 52 epochs at most); a shorter one
+# where only the mechanics matter (64^2 grows through 9 phases, one epoch each at least).
 SHORT_APP_EPOCHS = "10"
 SHAPE_EPOCHS = "20"
 

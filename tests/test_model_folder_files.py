@@ -1,16 +1,18 @@
 """What a finished model folder holds (issue 12, item 5): what playback reads and no training file, unless
 ``train --keep-checkpoint``; an unfinished training keeps its checkpoint; ``--resume`` on a finished model
-without one says what to do; a short capture's model is smaller than the capture."""
+without one says what to do; a short capture's model is smaller than the capture; ``--preset auto``."""
 import json
 import shutil
+from types import SimpleNamespace
 
 import pytest
 
 from _support import cli, events as _events
 from deep4d_addon import modelfile as mf
+from deep4d_addon.errors import Deep4DError
+from deep4d_addon.training import config
 
 PLAYBACK = {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "latents.npz"}
-TRAINING = {"checkpoint.pt", "shape.pt", "appearance.pt", "appearance_checkpoint.pt"}
 SHAPE = ["--parts", "shape", "--preset", "tiny", "--threads", "1"]
 
 
@@ -165,3 +167,18 @@ def test_resume_into_a_new_folder_still_says_train_without_resume(tiny_capture, 
     msg = one_error(cli("train", tiny_capture, tmp_path / "new", "--resume", *SHAPE))
     assert msg == f"error: {tmp_path / 'new' / 'checkpoint.pt'}: no checkpoint to resume from (train without --resume)"
 
+
+# -- --preset auto ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("frames", [2, 80, 180, 299, 300, 600, 1800, 100_000])
+def test_auto_preset_is_demo_at_every_capture_size(frames):
+    # tiny was no faster than demo below 300 frames, full slower everywhere (measured beside choose_preset).
+    assert config.choose_preset(SimpleNamespace(total_frames=frames), "auto") == "demo"
+
+
+def test_a_named_preset_is_kept_and_an_unknown_one_refused():
+    capture = SimpleNamespace(total_frames=80)
+    for preset in config.PRESETS:
+        assert config.choose_preset(capture, preset) == preset
+    with pytest.raises(Deep4DError, match=r"--preset 'huge': choose auto, tiny, demo, full"):
+        config.choose_preset(capture, "huge")

@@ -89,12 +89,31 @@ def import_torch():
     return torch
 
 
+# ``--preset auto`` is ``demo`` at every capture size.  It used to be ``tiny`` below 300 frames, where ``tiny`` is
+# no faster than ``demo`` (within +-20 %, either way, run to run) and no more accurate: its
+# ``min_epoch_samples`` makes an epoch of a small capture several passes at batch 16 (>= 16 steps) against
+# ``demo``'s one pass at batch 32, so each epoch costs 2.5-3.5x more, which its shorter patience only evens
+# out; the fewer the frames, the more passes (a 48-frame capture: 9).  ``tiny`` is much faster only on large
+# captures, where it is worse.  Measured on 2 shared CPU cores, ``train CAPTURE OUT --parts shape --preset P
+# --threads 1``: the result's seconds (tiny and demo alternated, two runs each, load 2.6-3.8), epochs run
+# until early stopping, test RMSE:
+#     capture (frames, vertices)       tiny                        demo                        full
+#     synth tiny (80, 935)             2.7, 3.0 s; 44; 12.5 mm     1.8, 3.2 s; 99; 12.7 mm     7.1 s; 183; 12.1 mm
+#     synth demo "run" (120, 3,731)    7.0, 6.0 s; 141; 4.14 mm    8.7, 6.7 s; 408; 4.14 mm    -
+#     synth demo "walk" (180, 3,731)   6.0, 6.3 s; 68; 2.17 mm     5.0, 4.9 s; 134; 2.08 mm    8.2 s; 194; 2.08 mm
+#     synth demo (600, 3,731)          11.3 s; 134; 3.80 mm        60.7 s; 691; 3.25 mm        -
+# (the 600-frame row and ``full`` in an earlier session at load 3-4.6, where demo took 3.3 s and 5.8 s on the
+# first and third captures).  The appearance part of synth tiny (``--parts appearance --threads 1``): tiny
+# 13.1 s, 10.4 s CPU, test 38.9 dB; demo 10.7 s, 7.5 s CPU, 39.0 dB.  ``full`` (512-wide layers, patience
+# 120) was slower than ``demo`` wherever it ran, so auto never picks it.
 def choose_preset(capture: Capture, preset: str) -> str:
+    """The preset a training runs with: ``preset``, or for ``auto`` the one measured no slower than ``demo`` at
+    the capture's size, which is ``demo`` itself (see above)."""
     if preset != "auto":
         if preset not in PRESETS:
             raise Deep4DError(f"--preset {preset!r}: choose auto, {', '.join(PRESETS)}")
         return preset
-    return "tiny" if capture.total_frames < 300 else "demo"
+    return "demo"
 
 
 def use_cuda(torch, device: str) -> bool:
