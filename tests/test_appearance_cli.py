@@ -16,8 +16,8 @@ from deep4d_addon import appearance, imageio, metrics, modelfile as mf  # noqa: 
 from deep4d_addon.capture import Capture, CaptureWriter  # noqa: E402
 from deep4d_addon.decoding import AppearanceDecoder  # noqa: E402
 
-# The shared model gets the tiny preset's appearance budget (24 epochs); a shorter one where only the mechanics
-# matter (64^2 grows through 9 phases, one epoch each at least).
+# The shared model gets the default preset's appearance budget (auto is demo: 52 epochs at most); a shorter one
+# where only the mechanics matter (64^2 grows through 9 phases, one epoch each at least).
 SHORT_APP_EPOCHS = "10"
 SHAPE_EPOCHS = "20"
 
@@ -67,9 +67,9 @@ def test_both_parts_print_json_lines_per_stage_and_write_one_folder(both, tiny_c
     assert result["appearance"]["val_psnr"] > 30
 
     names = {p.name for p in out.iterdir()}
-    assert {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "latents.npz", "appearance_decoder.onnx",
-            "appearance.pt"} <= names
-    assert ".pending-shape" not in names and "appearance_checkpoint.pt" not in names
+    # What playback reads: no checkpoint, no torch weights (those only with --keep-checkpoint).
+    assert names == {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "latents.npz",
+                     "appearance_decoder.onnx"}
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]       # nothing temporary left
     m = json.loads((out / "model.json").read_text())
     assert m["parts"] == ["shape", "appearance"]
