@@ -64,6 +64,12 @@ _ROOTS = {"centroid": "the landmarks' centroid, no heading", "hips": "the root j
           "twist": "the root joint, heading from its rotation", "joint": "the root joint, no heading"}
 
 
+_BASES = {"lbs": "linear blend skinning of the joint rotations, fitted on the training frames, plus a learnt "
+                  "corrective",
+          "linear": "a ridge from the landmark positions, fitted on the training frames, plus a learnt corrective",
+          None: None}
+
+
 def model_input(manifest: dict) -> dict:
     """The ``input`` record of a model from its manifest (``model.json``: ``input`` and ``capture``).
 
@@ -85,8 +91,9 @@ def model_input(manifest: dict) -> dict:
     else:
         note = (f"the model's pose input is the {joints} joints of its skeleton ({how}): motion capture of that "
                 "skeleton, or motion retargeted onto it, can drive it")
-    return {"kind": kind, "joints": joints, "mocap": kind == SKELETON, "root": root,
-            "root_meaning": _ROOTS.get(root, root), "velocity_lags": lags,
+    base = (spec.get("code") or {}).get("kind")      # corrective models: what the decoder starts from
+    return {"kind": kind, "joints": joints, "mocap": kind == SKELETON, "root": root, "base": base,
+            "base_meaning": _BASES.get(base), "root_meaning": _ROOTS.get(root, root), "velocity_lags": lags,
             "velocity_start": spec.get("velocity_start", "repeat"), "fps": float(spec.get("fps", 30.0)),
             "features": joints * 3 * (1 + len(lags)), "note": note}
 
@@ -95,6 +102,7 @@ def model_input_text(info: dict) -> str:
     """One short phrase for a model summary line: "input 32 landmark vertices + velocities (mocap cannot
     drive it)"."""
     text = f"input {_joints(info['joints'], info['kind'])}" + (" + velocities" if info["velocity_lags"] else "")
+    text += {"lbs": ", skinned base", "linear": ", linear base"}.get(info.get("base"), "")
     return text + (" (mocap can drive it)" if info["mocap"] else " (mocap cannot drive it)")
 
 

@@ -228,31 +228,37 @@ def _gate_onnx(g: Graph, w: dict, mu: str, D3: int) -> str:
     return g.op("Mul", [mu, gate], out="mu")
 
 
+def _quat_products() -> np.ndarray:
+    """(16, 9): the rotation matrix of a unit quaternion q (w, x, y, z) is ``(q q^T).ravel() @ this``, row-major."""
+    M = np.zeros((4, 4, 3, 3))
+    w, x, y, z = range(4)
+
+    def put(c, k, terms):
+        for a, b, v in terms:
+            M[a, b, c, k] += v / 2.0
+            M[b, a, c, k] += v / 2.0
+    put(0, 0, [(w, w, 1), (x, x, 1), (y, y, -1), (z, z, -1)])
+    put(0, 1, [(x, y, 2), (w, z, -2)])
+    put(0, 2, [(x, z, 2), (w, y, 2)])
+    put(1, 0, [(x, y, 2), (w, z, 2)])
+    put(1, 1, [(w, w, 1), (x, x, -1), (y, y, 1), (z, z, -1)])
+    put(1, 2, [(y, z, 2), (w, x, -2)])
+    put(2, 0, [(x, z, 2), (w, y, -2)])
+    put(2, 1, [(y, z, 2), (w, x, 2)])
+    put(2, 2, [(w, w, 1), (x, x, -1), (y, y, -1), (z, z, 1)])
+    return M.reshape(16, 9)
+
+
 def _quat_matrices(g: Graph, q: str) -> str:
-    """(N, J, 4) quaternions (w, x, y, z; any length) -> (N, J, 3, 3) rotation matrices."""
-    w, x, y, z = (g.op("Slice", [q, g.const(np.array([i], np.int64), "a"), g.const(np.array([i + 1], np.int64), "b"),
-                                 g.const(np.array([-1], np.int64), "ax")]) for i in range(4))
-    n = g.op("Add", [g.op("Add", [g.op("Mul", [w, w]), g.op("Mul", [x, x])]),
-                     g.op("Add", [g.op("Mul", [y, y]), g.op("Mul", [z, z])])])
-    s = g.op("Div", [g.const(np.array(2.0, np.float32), "two"),
-                     g.op("Max", [n, g.const(np.array(1e-12, np.float32), "eps")])])
-    one = g.const(np.array(1.0, np.float32), "one")
-
-    def m(a, b):
-        return g.op("Mul", [a, b])
-
-    def add(a, b):
-        return g.op("Add", [a, b])
-
-    def sub(a, b):
-        return g.op("Sub", [a, b])
-    xx, yy, zz, xy, xz, yz, wx, wy, wz = (m(x, x), m(y, y), m(z, z), m(x, y), m(x, z), m(y, z), m(w, x), m(w, y),
-                                          m(w, z))
-    entries = [sub(one, m(s, add(yy, zz))), m(s, sub(xy, wz)), m(s, add(xz, wy)),
-               m(s, add(xy, wz)), sub(one, m(s, add(xx, zz))), m(s, sub(yz, wx)),
-               m(s, sub(xz, wy)), m(s, add(yz, wx)), sub(one, m(s, add(xx, yy)))]
-    flat = g.op("Concat", entries, axis=-1)                                       # (N, J, 9)
-    return g.op("Reshape", [flat, g.const(np.array([0, 0, 3, 3], np.int64), "r33")])
+    """(N, J, 4) quaternions (w, x, y, z; any length) -> (N, J, 3, 3) rotation matrices, in a few nodes: the
+    products of the normalised quaternion's components times a constant (16, 9) matrix."""
+    n = g.op("Max", [g.op("ReduceL2", [q], axes=[-1], keepdims=1), g.const(np.array(1e-12, np.float32), "eps")])
+    u = g.op("Div", [q, n])
+    outer = g.op("Mul", [g.op("Unsqueeze", [u, g.const(np.array([-1], np.int64), "u1")]),
+                         g.op("Unsqueeze", [u, g.const(np.array([-2], np.int64), "u2")])])       # (N, J, 4, 4)
+    flat = g.op("Reshape", [outer, g.const(np.array([0, 0, 16], np.int64), "r16")])
+    R = g.op("MatMul", [flat, g.const(_quat_products().astype(np.float32), "qprod")])            # (N, J, 9)
+    return g.op("Reshape", [R, g.const(np.array([0, 0, 3, 3], np.int64), "r33")])
 
 
 def _slice_cols3(g: Graph, x: str, k: int) -> str:
