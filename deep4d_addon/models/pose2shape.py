@@ -297,8 +297,12 @@ def corrective_decoder_onnx(model: Pose2Shape):
         bias = bias + w["base_b"] / sigma
         ins.append(pc)
     coeff = g.gemm(g.op("Concat", ins, axis=1), np.concatenate(Wcat, axis=1), bias.astype(np.float32), "coeff")
-    if kind == "lbs":      # the residual's components are float16 values (training rounds them so): half the size
-        basis = g.op("Cast", [g.const(w["basis"].astype(np.float16), "basis_f16")], to=1)
+    if kind == "lbs":      # unit components stored as float16 (training rounds them so), times their sigma
+        B = w["basis"].astype(np.float64)
+        sigma = np.sqrt((B ** 2).sum(axis=1))
+        unit = (B / np.maximum(sigma, 1e-30)[:, None]).astype(np.float16)
+        basis = g.op("Mul", [g.op("Cast", [g.const(unit, "basis_f16")], to=1),
+                             g.const(sigma.astype(np.float32)[:, None], "sigma")])
         flat = g.op("Gemm", [coeff, basis, g.const(w["out_mean"].astype(np.float32), "pca_b")])
     else:
         flat = g.gemm(coeff, w["basis"], w["out_mean"], "pca", trans_b=0)

@@ -189,9 +189,11 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
         model.in_std.copy_(torch.as_tensor(pose.std))
         model.out_mean.copy_(torch.as_tensor(pmean, dtype=torch.float32))
         if model.pca:
-            basis = comps * sigma[:, None]
             if corrective is not None and corrective["base"].kind == "lbs":
-                basis = basis.astype(np.float16)       # as the exported decoder stores it (float16)
+                # as the exported decoder stores it: unit components in float16, times their sigma
+                basis = comps.astype(np.float16).astype(np.float64) * sigma[:, None]
+            else:
+                basis = comps * sigma[:, None]
             model.basis.copy_(torch.as_tensor(basis.astype(np.float32)))
         else:
             model.out_scale.fill_(math.sqrt(total_var / (3 * V)))
@@ -514,6 +516,9 @@ class ShapePart(Part):
                 g = torch.as_tensor(shapebase.gate(dist, c), dtype=mu_raw.dtype)[:, None]
                 tried.append((self.rmse(None, Tva, self.rest_va, mu=mu_raw * g), c))
             best = min(e for e, _ in tried)
+            if not math.isfinite(best):
+                raise Deep4DError(f"{self.model_dir}: the validation error is not a finite number; please report "
+                                  "this")
             params = min((c for e, c in tried if e <= best * 1.002 + 1e-9), key=shapebase.conservative_rank)
         width = params.get("width")
         with torch.no_grad():
