@@ -6,20 +6,38 @@ vertex order:
 * ``mesh_rmse``: ``sqrt(mean over frames and vertices of |p_v - q_v|^2)``;
 * ``mesh_std``: the standard deviation of the per-vertex Euclidean errors ``|p_v - q_v|`` over the same set;
 * ``mesh_hausdorff``: per frame the symmetric Hausdorff distance between the two vertex sets
-  ``max(max_p min_q |p - q|, max_q min_p |p - q|)`` (no correspondence assumed), averaged over the frames.
+  ``max(max_p min_q |p - q|, max_q min_p |p - q|)`` (no correspondence assumed), averaged over the frames;
+* per part (``ErrorStats(parts=...)``, :meth:`ErrorStats.part_results`): ``mesh_rmse`` over the part's
+  vertices only.
 
-The Hausdorff distance is exact.  It is found quickly through an upper bound per point: the distance to the
-nearest of a few candidate vertices (the vertices nearest to the point's own index on a reference shape);
-only points whose bound exceeds the largest exact distance found so far are searched exhaustively (in
-chunks, float64), so most frames cost a few milliseconds at 4k vertices.
+The Hausdorff distance is exact (float64, distances computed as differences, never through the Gram form).
+Each point's distance to its own-index vertex of the other set bounds its nearest-neighbour distance from
+above; the points are taken in decreasing order of that bound, in growing chunks, and only those whose bound
+exceeds the largest exact distance found so far are looked up in a spatial index of the other set
+(:class:`PointIndex`: scipy's ``cKDTree`` where scipy is installed, else a uniform grid in numpy with the same
+answers).  A frame of 3,700 vertices costs about 1 ms.
+
+Poses (:func:`nearest_pose_distance`): the distance between two poses is the RMS over joints of the Euclidean
+distance between their root-frame joint positions, ``sqrt(mean_j |a_j - b_j|^2)`` (metres).
 """
 from __future__ import annotations
 
 import numpy as np
 
+try:                                 # optional: Blender's Python has numpy only, and gets the grid below
+    from scipy.spatial import cKDTree as _KDTree
+except ImportError:                  # pragma: no cover - depends on the environment
+    _KDTree = None
+
+BACKENDS = ("auto", "kdtree", "grid")
+_BRUTE_BLOCK = 1 << 20               # distances computed at once by the exhaustive search
+
 
 def neighbour_table(reference: np.ndarray, k: int = 8, chunk: int = 1024) -> np.ndarray:
-    """(V, k) indices of the k nearest vertices of each vertex on a reference shape (itself included)."""
+    """(V, k) indices of the k nearest vertices of each vertex on a reference shape (itself included).
+
+    Optional for :func:`hausdorff` (a tighter bound per point than its own-index vertex; it costs more than it
+    saves on meshes of a few thousand vertices, so ``eval`` does not use it)."""
     ref = np.asarray(reference, dtype=np.float64)
     V = len(ref)
     k = min(k, V)
@@ -32,33 +50,213 @@ def neighbour_table(reference: np.ndarray, k: int = 8, chunk: int = 1024) -> np.
     return out
 
 
-def _exact_nn(points: np.ndarray, cloud: np.ndarray, cloud_sq: np.ndarray) -> np.ndarray:
-    d = np.einsum("ij,ij->i", points, points)[:, None] + cloud_sq[None, :] - 2.0 * points @ cloud.T
-    return np.sqrt(np.maximum(d.min(axis=1), 0.0))
+def nearest_distances_bruteforce(points: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """(N,) exact distance of each point to the nearest point of ``cloud`` by exhaustive search (chunked)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    c = np.asarray(cloud, dtype=np.float64).reshape(-1, 3)
+    out = np.empty(len(p))
+    rows = max(1, _BRUTE_BLOCK // max(len(c), 1))
+    for s in range(0, len(p), rows):
+        d = p[s:s + rows, None, :] - c[None, :, :]
+        out[s:s + rows] = np.sqrt(np.einsum("ijk,ijk->ij", d, d).min(axis=1))
+    return out
 
 
-def directed_hausdorff(a: np.ndarray, b: np.ndarray, table: np.ndarray, chunk: int = 256) -> float:
-    """max over points of ``a`` of the distance to the nearest point of ``b`` (exact)."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    # Upper bound per point of a: nearest among b's candidate vertices for that index.
-    cand = b[table]                                   # (V, k, 3)
-    ub = np.sqrt(((cand - a[:, None, :]) ** 2).sum(axis=2).min(axis=1))
-    order = np.argsort(-ub)
-    b_sq = np.einsum("ij,ij->i", b, b)
-    best = 0.0
-    for s in range(0, len(order), chunk):
-        idx = order[s:s + chunk]
+class _Grid:
+    """One uniform grid over a point set: the points hashed into cubic cells of side ``h``.
+
+    Every point within ``h`` of a query lies in the 3 x 3 x 3 cells around the query's cell, so a nearest
+    point found there closer than ``h`` is the nearest of all (:meth:`nearest`: inf where none is)."""
+
+    _OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=np.int64)
+    _CANDIDATES = 1 << 21            # candidate pairs examined at once
+
+    def __init__(self, P: np.ndarray, h: float):
+        self.h = float(h)
+        self.lo = P.min(axis=0)
+        ijk = np.floor((P - self.lo) / self.h).astype(np.int64) + 1     # +1: the cells around stay >= 0
+        self.dims = ijk.max(axis=0) + 2
+        key = self._key(ijk)
+        order = np.argsort(key, kind="stable")
+        self.points = P[order]
+        self.keys, self.starts, self.counts = np.unique(key[order], return_index=True, return_counts=True)
+
+    def _key(self, ijk: np.ndarray) -> np.ndarray:
+        return (ijk[..., 0] * self.dims[1] + ijk[..., 1]) * self.dims[2] + ijk[..., 2]
+
+    def certain(self, d: np.ndarray) -> np.ndarray:
+        return d < self.h * (1.0 - 1e-9)         # a margin for the rounding of the cell of a point at h
+
+    def nearest(self, Q: np.ndarray) -> np.ndarray:
+        """(N,) distance to the nearest point of the 27 cells around each query (inf where they are empty):
+        the nearest of all where it is below ``h`` (:meth:`certain`), an upper bound on it elsewhere."""
+        # The cells of each query's neighbourhood: start and count of their points, (N, 27).
+        cell = np.clip(np.floor((Q - self.lo) / self.h), -2, self.dims.max() + 2).astype(np.int64) + 1
+        nb = cell[:, None, :] + self._OFFSETS[None, :, :]       # a far query (clipped) has no cell at all
+        valid = ((nb >= 0) & (nb < self.dims)).all(axis=2)
+        key = np.where(valid, self._key(nb), -1)
+        pos = np.minimum(np.searchsorted(self.keys, key), len(self.keys) - 1)
+        hit = valid & (self.keys[pos] == key)
+        counts = np.where(hit, self.counts[pos], 0)
+        starts = np.where(hit, self.starts[pos], 0)
+        per_query = counts.sum(axis=1)
+        best = np.full(len(Q), np.inf)
+        # Queries in batches of at most _CANDIDATES candidate pairs (a dense cell never blows the memory).
+        edges = np.cumsum(per_query)
+        s = 0
+        while s < len(Q):
+            base = edges[s - 1] if s else 0
+            e = max(int(np.searchsorted(edges, base + self._CANDIDATES, side="right")), s + 1)
+            cnt = counts[s:e].ravel()
+            total = int(cnt.sum())
+            if total:
+                first = np.cumsum(cnt) - cnt
+                pidx = np.repeat(starts[s:e].ravel() - first, cnt) + np.arange(total)
+                qidx = np.repeat(np.arange(s, e), per_query[s:e])
+                d = Q[qidx] - self.points[pidx]
+                d2 = np.einsum("ij,ij->i", d, d)
+                has = per_query[s:e] > 0
+                seg = (np.cumsum(per_query[s:e]) - per_query[s:e])[has]
+                best[s:e][has] = np.minimum.reduceat(d2, seg)
+            s = e
+        return np.sqrt(best)
+
+
+class _GridIndex:
+    """Exact nearest-neighbour distances with numpy alone: uniform grids (:class:`_Grid`) of growing cells.
+
+    The finest has cells of twice the spacing of points spread over a surface as large as the bounding box (a
+    few points per cell on a mesh); a query with no point closer than its cell side goes to a grid of cells 4x
+    larger (made when first needed), up to one cell as large as the set; a query further still (far outside
+    the set) is searched exhaustively (``nearest_distances_bruteforce``)."""
+
+    def __init__(self, cloud: np.ndarray):
+        self.points = np.ascontiguousarray(cloud, dtype=np.float64).reshape(-1, 3)
+        if not len(self.points):
+            raise ValueError("PointIndex: no points")
+        self.extent = max(float((self.points.max(axis=0) - self.points.min(axis=0)).max()), 1e-9)
+        self.h0 = max(2.0 * self.extent / np.sqrt(len(self.points)), 1e-9)
+        self.grids = []
+
+    def _grid(self, level: int):
+        """The grid of ``level`` (cells of h0 * 4**level), or None past one cell four times the set's size."""
+        h = self.h0 * 4.0 ** level
+        if h > 4.0 * self.extent:
+            return None
+        if level == len(self.grids):
+            self.grids.append(_Grid(self.points, h))
+        return self.grids[level]
+
+    def distances(self, points: np.ndarray) -> np.ndarray:
+        Q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        out = np.full(len(Q), np.inf)
+        todo = np.arange(len(Q))
+        level = 0
+        while len(todo):
+            grid = self._grid(level)
+            if grid is None:
+                out[todo] = nearest_distances_bruteforce(Q[todo], self.points)
+                break
+            d = grid.nearest(Q[todo])
+            sure = grid.certain(d)
+            out[todo[sure]] = d[sure]
+            todo = todo[~sure]
+            level += 1
+        return out
+
+    def max_distance(self, points: np.ndarray, floor: float = 0.0) -> float:
+        """``max(floor, largest nearest distance of the points)``, exact.  A query whose neighbourhood holds a
+        point within the largest distance known is settled there even where that point is not its nearest
+        (its nearest is closer still), so only the farthest queries go on to the coarser grids."""
+        Q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        best = float(floor)
+        level = 0
+        while len(Q):
+            grid = self._grid(level)
+            if grid is None:
+                return max(best, float(nearest_distances_bruteforce(Q, self.points).max()))
+            d = grid.nearest(Q)
+            sure = grid.certain(d)
+            if sure.any():
+                best = max(best, float(d[sure].max()))
+            Q = Q[~sure & (d > best)]
+            level += 1
+        return best
+
+
+class PointIndex:
+    """Exact distances from query points to the nearest point of a fixed set (metres, float64).
+
+    ``backend``: "kdtree" (scipy's cKDTree), "grid" (:class:`_GridIndex`, numpy only) or "auto" (the k-d tree
+    where scipy is installed).  Both give the same distances (each is the Euclidean norm of one difference)."""
+
+    def __init__(self, cloud: np.ndarray, backend: str = "auto"):
+        if backend not in BACKENDS:
+            raise ValueError(f"PointIndex: backend {backend!r}, expected one of {', '.join(BACKENDS)}")
+        if backend == "auto":
+            backend = "kdtree" if _KDTree is not None else "grid"
+        if backend == "kdtree" and _KDTree is None:
+            raise ValueError("PointIndex: scipy is not installed (backend 'grid' needs numpy only)")
+        self.backend = backend
+        cloud = np.ascontiguousarray(cloud, dtype=np.float64).reshape(-1, 3)
+        self._index = _KDTree(cloud, balanced_tree=False, compact_nodes=False) if backend == "kdtree" \
+            else _GridIndex(cloud)
+
+    def distances(self, points: np.ndarray) -> np.ndarray:
+        if self.backend == "kdtree":
+            d, _ = self._index.query(np.asarray(points, dtype=np.float64).reshape(-1, 3), k=1)
+            return np.asarray(d, dtype=np.float64)
+        return self._index.distances(points)
+
+    def max_distance(self, points: np.ndarray, floor: float = 0.0) -> float:
+        """``max(floor, max of distances(points))`` (the grid skips the queries that cannot exceed ``floor``)."""
+        if self.backend == "kdtree":
+            return max(float(floor), float(self.distances(points).max())) if len(points) else float(floor)
+        return self._index.max_distance(points, floor)
+
+
+def directed_hausdorff(a: np.ndarray, b: np.ndarray, table: np.ndarray | None = None, *,
+                       backend: str = "auto", first: int = 64) -> float:
+    """max over points of ``a`` of the distance to the nearest point of ``b`` (exact).
+
+    Points of ``a`` are looked up in a :class:`PointIndex` of ``b`` in decreasing order of an upper bound on
+    their distance (to ``b``'s vertex of the same index when ``a`` and ``b`` have as many points; with
+    ``table`` (:func:`neighbour_table`), to the nearest of ``b``'s vertices listed for that index): the
+    ``first`` largest bounds, then the points whose bound exceeds the largest distance found, in chunks of 4,
+    16, ... ``first``, skipping those whose bound no longer exceeds it."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
+    if not len(a):
+        return 0.0
+    if len(a) != len(b):
+        return float(PointIndex(b, backend).distances(a).max())
+    d = a - b
+    ub = np.sqrt(np.einsum("ij,ij->i", d, d))
+    if table is not None:
+        cand = b[table] - a[:, None, :]
+        ub = np.minimum(ub, np.sqrt(np.einsum("ijk,ijk->ij", cand, cand).min(axis=1)))
+    index = PointIndex(b, backend)
+    k = min(first, len(a))
+    top = np.argpartition(-ub, k - 1)[:k] if k < len(a) else np.arange(len(a))
+    best = index.max_distance(a[top], 0.0)
+    ub[top] = -1.0                                   # done
+    rest = np.flatnonzero(ub > best)
+    rest = rest[np.argsort(-ub[rest], kind="stable")]
+    s, size = 0, 4 * first
+    while s < len(rest):
+        idx = rest[s:s + size]
         idx = idx[ub[idx] > best]
-        if len(idx) == 0:
+        if not len(idx):
             break
-        best = max(best, float(_exact_nn(a[idx], b, b_sq).max()))
+        best = index.max_distance(a[idx], best)
+        s, size = s + size, size * 4
     return best
 
 
-def hausdorff(a: np.ndarray, b: np.ndarray, table: np.ndarray) -> float:
-    """Symmetric Hausdorff distance between two vertex sets of the same mesh (V, 3)."""
-    return max(directed_hausdorff(a, b, table), directed_hausdorff(b, a, table))
+def hausdorff(a: np.ndarray, b: np.ndarray, table: np.ndarray | None = None, *, backend: str = "auto") -> float:
+    """Symmetric Hausdorff distance between two vertex sets (V, 3) (exact; ``table``: see
+    :func:`directed_hausdorff`)."""
+    return max(directed_hausdorff(a, b, table, backend=backend), directed_hausdorff(b, a, table, backend=backend))
 
 
 def hausdorff_bruteforce(a: np.ndarray, b: np.ndarray) -> float:
@@ -70,29 +268,40 @@ def hausdorff_bruteforce(a: np.ndarray, b: np.ndarray) -> float:
 
 
 class ErrorStats:
-    """Accumulates the figures above over chunks of frames."""
+    """Accumulates the figures above over chunks of frames.
 
-    def __init__(self, table: np.ndarray | None = None):
-        self.table = table
+    ``hausdorff``: False or None (no Hausdorff distance), True, or a :func:`neighbour_table` (the distance
+    with that table's bound).  ``parts``: {name: (first vertex, end vertex)} whose RMSE is accumulated too
+    (:meth:`part_results`)."""
+
+    def __init__(self, hausdorff=None, parts: dict | None = None, backend: str = "auto"):
+        self.with_hausdorff = hausdorff is not None and hausdorff is not False
+        self.table = hausdorff if isinstance(hausdorff, np.ndarray) else None
+        self.backend = backend
+        self.parts = {k: (int(a), int(b)) for k, (a, b) in (parts or {}).items()}
         self.n = 0            # vertex samples
         self.sum = 0.0        # of |e|
         self.sumsq = 0.0      # of |e|^2
         self.frames = 0
         self.haus_sum = 0.0
         self.frame_ms = []    # per frame: mean over vertices of |e|^2 (the spread of the per-frame error)
+        self.part_sumsq = dict.fromkeys(self.parts, 0.0)
 
     def add(self, pred: np.ndarray, target: np.ndarray) -> None:
         pred = np.asarray(pred, dtype=np.float64).reshape(-1, *np.shape(target)[-2:])
         target = np.asarray(target, dtype=np.float64).reshape(pred.shape)
-        e = np.sqrt(((pred - target) ** 2).sum(axis=-1))
-        self.n += e.size
-        self.sum += float(e.sum())
-        self.sumsq += float((e ** 2).sum())
+        d = pred - target
+        e2 = np.einsum("...k,...k->...", d, d)
+        self.n += e2.size
+        self.sum += float(np.sqrt(e2).sum())
+        self.sumsq += float(e2.sum())
         self.frames += pred.shape[0]
-        self.frame_ms.extend(float(v) for v in (e ** 2).reshape(pred.shape[0], -1).mean(axis=1))
-        if self.table is not None:
+        self.frame_ms.extend(float(v) for v in e2.reshape(pred.shape[0], -1).mean(axis=1))
+        for name, (a, b) in self.parts.items():
+            self.part_sumsq[name] += float(e2[..., a:b].sum())
+        if self.with_hausdorff:
             for p, q in zip(pred, target):
-                self.haus_sum += hausdorff(p, q, self.table)
+                self.haus_sum += hausdorff(p, q, self.table, backend=self.backend)
 
     def merge(self, other: "ErrorStats") -> None:
         self.n += other.n
@@ -101,6 +310,8 @@ class ErrorStats:
         self.frames += other.frames
         self.haus_sum += other.haus_sum
         self.frame_ms.extend(other.frame_ms)
+        for name in self.part_sumsq:
+            self.part_sumsq[name] += other.part_sumsq.get(name, 0.0)
 
     def result(self) -> dict:
         if self.n == 0:
@@ -111,9 +322,18 @@ class ErrorStats:
             "frames": int(self.frames),
             "mesh_rmse": float(np.sqrt(self.sumsq / self.n)),
             "mesh_std": float(np.sqrt(var)),
-            "mesh_hausdorff": float(self.haus_sum / self.frames) if self.table is not None else None,
+            "mesh_hausdorff": float(self.haus_sum / self.frames) if self.with_hausdorff else None,
             "frame_rmse": frame_spread(self.frame_ms),
         }
+
+    def part_results(self) -> dict:
+        """{part: {"frames", "mesh_rmse"}}: the RMSE over each part's vertices (None for an empty part)."""
+        out = {}
+        for name, (a, b) in self.parts.items():
+            n = self.frames * (b - a)
+            out[name] = {"frames": int(self.frames),
+                         "mesh_rmse": float(np.sqrt(self.part_sumsq[name] / n)) if n else None}
+        return out
 
 
 def frame_spread(frame_ms, resamples: int = 400, seed: int = 0) -> dict:
@@ -134,22 +354,43 @@ def frame_spread(frame_ms, resamples: int = 400, seed: int = 0) -> dict:
 NEAR_DUPLICATE_M = 1e-3      # a test frame whose nearest training pose is closer than this is a near-duplicate
 
 
-def nearest_poses(query: np.ndarray, pool: np.ndarray, chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
-    """For each pose of ``query`` (N, J, 3), the nearest of ``pool`` (M, J, 3): (indices (N,), distances (N,))
-    where the distance is the RMS over joints of the Euclidean joint distance (metres)."""
+def nearest_pose_distance(query: np.ndarray, train: np.ndarray, chunk: int | None = None,
+                          candidates: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """For each pose of ``query`` (N, J, 3) its distance to the nearest pose of ``train`` (M, J, 3) and that
+    pose's index: (distance (N,) metres, index (N,)).
+
+    The distance is the RMS over joints of the Euclidean joint distance, ``sqrt(mean_j |q_j - t_j|^2)``, of
+    root-frame joint positions (:func:`deep4d_addon.modelfile.to_root_frame`).  Exact: the ``candidates``
+    nearest by the Gram form (fast, float64) are compared by their differences, so a query equal to a
+    training pose is at distance 0.  Chunked: at most about 4 M distances in memory at once."""
     q = np.asarray(query, dtype=np.float64).reshape(len(query), -1)
-    p = np.asarray(pool, dtype=np.float64).reshape(len(pool), -1)
+    p = np.asarray(train, dtype=np.float64).reshape(len(train), -1)
+    if q.shape[1] != p.shape[1]:
+        raise ValueError(f"nearest_pose_distance: poses of {q.shape[1] // 3} and {p.shape[1] // 3} joints")
+    if not len(p):
+        raise ValueError("nearest_pose_distance: no training pose")
     J = max(q.shape[1] // 3, 1)
+    k = min(int(candidates), len(p))
+    rows = chunk or max(1, (1 << 22) // len(p))
     psq = np.einsum("ij,ij->i", p, p)
     idx = np.empty(len(q), dtype=np.int64)
     dist = np.empty(len(q))
-    for s in range(0, len(q), chunk):
-        qs = q[s:s + chunk]
-        d = np.einsum("ij,ij->i", qs, qs)[:, None] + psq[None, :] - 2.0 * qs @ p.T
-        i = np.argmin(d, axis=1)
-        idx[s:s + chunk] = i
-        # Exact for the chosen one (the Gram form loses precision at small distances).
-        dist[s:s + chunk] = np.sqrt(((qs - p[i]) ** 2).sum(axis=1) / J)
+    for s in range(0, len(q), rows):
+        qs = q[s:s + rows]
+        g = np.einsum("ij,ij->i", qs, qs)[:, None] + psq[None, :] - 2.0 * qs @ p.T
+        cand = np.argpartition(g, k - 1, axis=1)[:, :k] if k < len(p) else np.broadcast_to(np.arange(len(p)),
+                                                                                              g.shape)
+        d = qs[:, None, :] - p[cand]                       # (n, k, 3J): exact among the candidates
+        d2 = np.einsum("ijk,ijk->ij", d, d)
+        j = np.argmin(d2, axis=1)
+        idx[s:s + rows] = cand[np.arange(len(qs)), j]
+        dist[s:s + rows] = np.sqrt(d2[np.arange(len(qs)), j] / J)
+    return dist, idx
+
+
+def nearest_poses(query: np.ndarray, pool: np.ndarray, chunk: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`nearest_pose_distance` in the other order: (indices (N,), distances (N,))."""
+    dist, idx = nearest_pose_distance(query, pool, chunk)
     return idx, dist
 
 
@@ -161,7 +402,7 @@ def near_duplicates(query_poses, pool_poses, query_meshes=None, pool_meshes=None
     ``threshold`` (a replayed loop, or a capture sampled faster than its motion changes)."""
     if len(query_poses) == 0 or len(pool_poses) == 0:
         return {"frames": int(len(query_poses)), "near_duplicates": 0, "threshold_m": threshold}
-    idx, dist = nearest_poses(query_poses, pool_poses)
+    dist, idx = nearest_pose_distance(query_poses, pool_poses)
     out = {"frames": int(len(dist)), "near_duplicates": int((dist < threshold).sum()), "threshold_m": threshold,
            "nearest_pose_distance_m": {"min": float(dist.min()), "p50": float(np.median(dist)),
                                        "max": float(dist.max())}}
