@@ -15,7 +15,8 @@ Each point's distance to its own-index vertex of the other set bounds its neares
 above; the points are taken in decreasing order of that bound, in growing chunks, and only those whose bound
 exceeds the largest exact distance found so far are looked up in a spatial index of the other set
 (:class:`PointIndex`: scipy's ``cKDTree`` where scipy is installed, else a uniform grid in numpy with the same
-answers).  A frame of 3,700 vertices costs about 1 ms.
+answers).  A frame of the demo (3,731 vertices, a model or a baseline against the capture) costs 1-2 ms with
+the k-d tree, 2-7 ms with the grid (2 loaded cores), against 8-23 ms for the exhaustive search.
 
 Poses (:func:`nearest_pose_distance`): the distance between two poses is the RMS over joints of the Euclidean
 distance between their root-frame joint positions, ``sqrt(mean_j |a_j - b_j|^2)`` (metres).
