@@ -204,14 +204,18 @@ def build_parser() -> argparse.ArgumentParser:
                                      "baselines",
                         description="Decode every frame of CAPTURE through MODEL_DIR's ONNX encoder and "
                                     "decoders and report RMSE, spread and Hausdorff distance per sequence "
-                                    "and split, beside the LBS and ridge baselines, and the texture MSE, PSNR "
-                                    "and SSIM beside the mean texture (JSON on stdout).")
+                                    "and split (train, val, test; novel for sequences the model was not "
+                                    "trained on) and per body part, beside the LBS, ridge, nearest-pose and "
+                                    "mean-shape baselines fitted on the model's training frames, each frame's "
+                                    "distance to the nearest training pose, and the texture MSE, PSNR and SSIM "
+                                    "beside the mean texture (JSON on stdout). CAPTURE may be another capture "
+                                    "of the same character; another character is refused.")
     ev.add_argument("model_dir", metavar="MODEL_DIR")
     ev.add_argument("capture", metavar="CAPTURE")
     ev.add_argument("--json", action="store_true", help="JSON on stdout (the default output)")
     ev.add_argument("--no-hausdorff", action="store_true", help="skip the Hausdorff distances (faster)")
-    ev.add_argument("--no-baselines", action="store_true", help="skip the baselines (LBS, ridge, mean shape, "
-                    "mean texture)")
+    ev.add_argument("--no-baselines", action="store_true", help="skip the baselines (LBS, ridge, nearest pose, "
+                    "mean shape, mean texture)")
     ev.add_argument("--no-textures", action="store_true",
                     help="skip the texture figures of a model with an appearance part")
     ev.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")

@@ -15,7 +15,7 @@ and any model saved before are byte-identical afterwards (and that no temporary 
   file (ENOTDIR).
 * 8: captures that open but hold non-finite or absurd numbers, and models whose own numbers are not finite.
 * 12: ``eval`` on a capture other than the model's: another character refused; the same character with other
-  frames evaluated in full and said so (``capture_match``).
+  frames evaluated in full, under ``novel``, and said so (``capture_match``).
 """
 import json
 import os
@@ -422,13 +422,13 @@ def test_eval_on_another_capture_of_the_same_character_says_so(tiny_shape_cli, t
     reason = "other frames than the sequence of this name the model was trained on"
     assert report["capture_match"] == {
         "same_capture": False, "trained_on": trained_on, "missing": [],
-        "sequences": {n: {"frames": 40, "trained_frames": 40, "evaluated_as": "test", "reason": reason}
+        "sequences": {n: {"frames": 40, "trained_frames": 40, "evaluated_as": "novel", "reason": reason}
                       for n in ("walk", "wave")},
         "warnings": [f"the capture is not the one the model was trained on ({trained_on}; the checksums differ): "
                      "only sequences holding exactly the frames it was trained on are grouped by its split",
-                     f"sequence 'walk': {reason}; all 40 frames are evaluated as unseen ('test')",
-                     f"sequence 'wave': {reason}; all 40 frames are evaluated as unseen ('test')"]}
-    assert set(report["overall"]) == {"test"} and report["overall"]["test"]["frames"] == 80
+                     f"sequence 'walk': {reason}; all 40 frames are evaluated as novel motion ('novel')",
+                     f"sequence 'wave': {reason}; all 40 frames are evaluated as novel motion ('novel')"]}
+    assert set(report["overall"]) == {"novel"} and report["overall"]["novel"]["frames"] == 80
 
 
 @pytest.mark.slow
@@ -448,12 +448,12 @@ def test_eval_of_a_model_trained_on_fewer_frames_evaluates_every_frame_and_says_
     match = report["capture_match"]
     assert match["same_capture"] is False
     assert match["sequences"] == {
-        "walk": {"frames": 40, "trained_frames": 20, "evaluated_as": "test",
+        "walk": {"frames": 40, "trained_frames": 20, "evaluated_as": "novel",
                  "reason": "40 frames; the model was trained on 20 frames of a sequence of this name"},
         "wave": {"frames": 40, "trained_frames": 40, "evaluated_as": "split"}}
     assert match["warnings"][1:] == ["sequence 'walk': 40 frames; the model was trained on 20 frames of a sequence "
-                                     "of this name; all 40 frames are evaluated as unseen ('test')"]
-    assert {k: v["frames"] for k, v in report["sequences"]["walk"].items()} == {"test": 40}
+                                     "of this name; all 40 frames are evaluated as novel motion ('novel')"]
+    assert {k: v["frames"] for k, v in report["sequences"]["walk"].items()} == {"novel": 40}
     assert sum(v["frames"] for v in report["overall"].values()) == 80       # every frame, none left out
 
 
