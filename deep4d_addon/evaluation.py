@@ -580,17 +580,18 @@ def _training_capture(model, capture, need) -> Capture | str:
     root = Path(path)
     if not root.is_dir():
         return f"the model's training capture {path} is not available (not found: moved or deleted?); {what}"
-    try:
-        other = Capture.open(root)
-    except Deep4DError as e:
-        return f"the model's training capture cannot be opened ({e}); {what}"
     names = ", ".join(repr(n) for n in need)
     if os.path.realpath(root) == os.path.realpath(capture.root):
-        return (f"the model's training capture {path} is the capture evaluated, and it changed since training "
-                f"(sequences {names}); {what}")
-    if capture_checksum(other) != c.get("checksum"):
+        return (f"the model's training capture {path} is the capture evaluated, whose sequences {names} are no "
+                f"longer those the model was trained on; {what}")
+    try:
+        other = Capture.open(root)
+        same = capture_checksum(other) == c.get("checksum")
+        digests = {} if same else sequence_digests(other)
+    except (Deep4DError, OSError) as e:
+        return f"the model's training capture cannot be read ({e}); {what}"
+    if not same:
         trained = {t["name"]: t.get("digest") for t in c["sequences"]}
-        digests = sequence_digests(other)
         bad = [n for n in need if trained.get(n) is None or trained[n] != digests.get(n)]
         if bad:
             return (f"the capture at {path} is no longer the one the model was trained on (sequences "
