@@ -259,7 +259,9 @@ def gate_candidates(loo: np.ndarray) -> list:
 
 
 def conservative_rank(params: dict) -> tuple:
-    """Sort key among gates of (about) the same validation error: the one that falls back to the base soonest."""
+    """Sort key among gates of (about) the same validation error: the one that falls back to the base soonest
+    (the base alone first, then the shortest reach, then the weaker corrective)."""
+    scale = float(params.get("scale", 1.0))
     width = params.get("width")
     reach = np.inf if width is None else float(params.get("start", 0.0)) + float(width)
-    return (reach, -0.0 if params.get("scale", 1.0) == 0 else 1.0 / max(params.get("scale", 1.0), 1e-9))
+    return (scale != 0.0, reach, scale)

@@ -92,8 +92,10 @@ def test_without_an_appearance_part_the_captured_texture_plays(blender, tiny_cap
     m = json.loads((shape_only / "model.json").read_text())
     m.pop("appearance")
     m["parts"] = ["shape"]
-    for key in ("appearance_decoder", "appearance_weights"):
-        (shape_only / m["files"].pop(key)).unlink()
+    for key in ("appearance_decoder", "appearance_weights"):     # the weights only with --keep-checkpoint
+        name = m["files"].pop(key, None)
+        if name:
+            (shape_only / name).unlink()
     (shape_only / "model.json").write_text(json.dumps(m))
     bpy.ops.deep4d.import_capture(directory=str(tiny_capture))
     obj = bpy.context.active_object

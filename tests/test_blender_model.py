@@ -50,9 +50,9 @@ def test_train_operator_end_to_end(blender, tiny_capture, tmp_path):
     assert "textures 64x64" in s.model_info, "the default parts train appearance too on a textured capture"
     cap = Capture.open(cap_dir)
     for q in cap.sequences:
-        assert len(obj["deep4d_latents"][q.name]) == q.frames * 128
+        assert len(obj["deep4d_latents"][q.name]) == q.frames * (128 + 7 * 22)   # latent + pose code
         assert len(obj["deep4d_root_position"][q.name]) == q.frames * 3
-    assert obj["deep4d_latent_dim"] == 128
+    assert obj["deep4d_latent_dim"] == 128 + 7 * 22
     # The handler moves the mesh between frames, and it matches the capture.
     bpy.ops.deep4d.play_sequence(sequence="walk", frame_start=1)
     scene = bpy.context.scene

@@ -111,6 +111,14 @@ def test_rigid_frames_find_the_joint_a_vertex_rides_on():
     assert shapebase.rigid_frames(q, p, verts).tolist() == [2, 0, 1, 2, J]
 
 
+def test_the_gate_chosen_among_equals_falls_back_soonest():
+    a = {"scale": 1.0, "width": None}
+    b = {"scale": 1.0, "start": 0.01, "width": 0.02}
+    c = {"scale": 0.5, "start": 0.01, "width": 0.02}
+    z = {"scale": 0.0, "width": None}
+    assert sorted([a, b, c, z], key=shapebase.conservative_rank) == [z, c, b, a]
+
+
 def test_gate_falls_from_its_scale_to_zero():
     g = shapebase.gate(np.array([0.0, 0.01, 0.02, 0.05, 1.0]), {"scale": 0.5, "start": 0.01, "width": 0.01})
     np.testing.assert_allclose(g[:2], 0.5)

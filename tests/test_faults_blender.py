@@ -47,7 +47,7 @@ pytest.importorskip("onnxruntime")
 TESTS = Path(__file__).resolve().parent
 ODD = "Dossier été ✓"           # a folder name with spaces and non-ASCII characters, used throughout
 T = 40                          # frames per sequence of the tiny capture
-DIM = 128                       # its model's latent size
+DIM = 128 + 7 * 22              # its model's code width: the latent, then the pose code (7 floats a joint)
 AGAIN = "; load the model again"
 BAKED = ("deep4d_latents", "deep4d_root_position", "deep4d_root_rotation")
 
@@ -104,7 +104,7 @@ def copy_model(tiny_model, tmp_path, name="model") -> Path:
 def cut_sequence(model: Path, sequence: str, frames: int | None) -> None:
     """Make ``model`` a model trained on the first ``frames`` frames of ``sequence`` (None: without it)."""
     z = dict(np.load(model / "latents.npz"))
-    keys = [f"{sequence}.{k}" for k in ("mu", "root_position", "root_rotation")]
+    keys = [f"{sequence}.{k}" for k in ("mu", "root_position", "root_rotation", "pose_code") if f"{sequence}.{k}" in z]
     for k in keys:
         if frames is None:
             del z[k]
@@ -126,7 +126,9 @@ def decode(model_dir, sequence, frame, shift=0.0):
     from deep4d_addon.decoding import ShapeDecoder
     from deep4d_addon.modelfile import ModelFolder
     model = ModelFolder.open(model_dir)
-    return ShapeDecoder(model).decode(model.latents(sequence)[0][frame] + np.float32(shift)).copy()
+    code = model.latents(sequence)[0][frame].copy()
+    code[:model.latent_dim] += np.float32(shift)          # the latent; a corrective model's pose code follows
+    return ShapeDecoder(model).decode(code).copy()
 
 
 @pytest.fixture
@@ -274,16 +276,16 @@ HOSTILE = [
     ("walk latents are rows of 5", lambda o: _set_in(o, "deep4d_latents", "walk", [[1.0] * 5] * 7),
      f"deep4d_latents['walk'] is an array of shape (7, 5), expected {DIM} numbers per frame{AGAIN}"),
     ("walk latents one short", lambda o: _replace_in(o, "deep4d_latents", "walk", np.zeros(T * DIM - 1)),
-     f"deep4d_latents['walk'] holds 5,119 numbers; the character's sequence has 40 frames of {DIM} "
-     f"(deep4d_latent_dim), 5,120 numbers{AGAIN}"),
+     f"deep4d_latents['walk'] holds {T * DIM - 1:,} numbers; the character's sequence has 40 frames of {DIM} "
+     f"(deep4d_latent_dim), {T * DIM:,} numbers{AGAIN}"),
     ("walk latents empty", lambda o: _replace_in(o, "deep4d_latents", "walk", np.zeros(0, np.float32)),
      f"deep4d_latents['walk'] holds 0 numbers; the character's sequence has 40 frames of {DIM} "
-     f"(deep4d_latent_dim), 5,120 numbers{AGAIN}"),
+     f"(deep4d_latent_dim), {T * DIM:,} numbers{AGAIN}"),
     ("walk latents NaN", lambda o: _replace_in(o, "deep4d_latents", "walk", np.full(T * DIM, np.nan, np.float32)),
      f"deep4d_latents['walk']: frame 0 holds nan (number 0), not a finite float32{AGAIN}"),
     ("walk latents beyond float32", lambda o: _replace_in(o, "deep4d_latents", "walk",
                                                           np.r_[np.zeros(300), 1e39, np.zeros(T * DIM - 301)]),
-     f"deep4d_latents['walk']: frame 2 holds 1e+39 (number 44), not a finite float32{AGAIN}"),
+     f"deep4d_latents['walk']: frame {300 // DIM} holds 1e+39 (number {300 % DIM}), not a finite float32{AGAIN}"),
     ("walk root rotations zero", lambda o: _replace_in(o, "deep4d_root_rotation", "walk", np.zeros(T * 4)),
      f"deep4d_root_rotation['walk']: frame 0 is not a unit quaternion (w, x, y, z){AGAIN}"),
     ("walk root positions short", lambda o: _replace_in(o, "deep4d_root_position", "walk", np.zeros(3 * (T - 1))),
@@ -298,16 +300,16 @@ HOSTILE = [
     ("latent size 0", lambda o: _set(o, "deep4d_latent_dim", 0),
      f"deep4d_latent_dim must be a whole number of at least 1, got 0{AGAIN}"),
     ("latent size 64", lambda o: _set(o, "deep4d_latent_dim", 64),
-     f"deep4d_latents['walk'] holds 5,120 numbers; the character's sequence has 40 frames of 64 "
+     f"deep4d_latents['walk'] holds {T * DIM:,} numbers; the character's sequence has 40 frames of 64 "
      f"(deep4d_latent_dim), 2,560 numbers{AGAIN}"),
     ("latent size huge", lambda o: _set(o, "deep4d_latent_dim", 2 ** 31 - 1),
-     f"deep4d_latents['walk'] holds 5,120 numbers; the character's sequence has 40 frames of 2147483647 "
+     f"deep4d_latents['walk'] holds {T * DIM:,} numbers; the character's sequence has 40 frames of 2147483647 "
      f"(deep4d_latent_dim), 85,899,345,880 numbers{AGAIN}"),
     ("schema text", lambda o: _set(o, "deep4d_schema", "1"), "tiny: deep4d_schema is '1', expected a whole number"),
     ("schema newer", lambda o: _set(o, "deep4d_schema", 99),
      "tiny was saved by a newer Deep4D (character schema 99, this one reads up to 1); update the add-on"),
     ("sequence table says 0 frames", lambda o: _sequence_frames(o, 0),
-     f"deep4d_latents['walk'] holds 5,120 numbers; the character's sequence has 0 frames of {DIM} "
+     f"deep4d_latents['walk'] holds {T * DIM:,} numbers; the character's sequence has 0 frames of {DIM} "
      f"(deep4d_latent_dim), 0 numbers{AGAIN}"),
     ("sequence table emptied", lambda o: o.deep4d.sequences.clear(), "sequence 'walk' is not one of this character's"),
     ("sequence that is not one", lambda o: setattr(o.deep4d, "sequence", "nope"),
