@@ -23,6 +23,12 @@ from .loop import Loop, Part, Ranks
 from .modelfolder import check_model_dir, check_model_writable, write_shape_folder
 
 
+# Frames kept between a block split's validation/test blocks and the sequence ends: the longest velocity lag of
+# any variant (corrective's lags reach 32 frames), the same for every variant so that their block splits, and
+# so their figures, are of the same frames.
+SPLIT_MARGIN = 32
+
+
 class Data:
     """Every frame of the capture as the network sees it: raw pose features and root-frame vertices.  Every
     array is checked as it enters (finite, within ``finite.CEILING``; see ``deep4d_addon.finite``)."""
@@ -272,7 +278,7 @@ class ShapePart(Part):
                 seed=self.seed if sp.get("seed") is None else int(sp["seed"]), held_out=sp.get("held_out", ()),
                 val_fraction=mf.VAL_FRACTION if sp.get("val_fraction") is None else float(sp["val_fraction"]),
                 test_fraction=mf.TEST_FRACTION if sp.get("test_fraction") is None else float(sp["test_fraction"]),
-                margin=max(self.cfg["velocity_lags"], default=0))
+                margin=SPLIT_MARGIN)
             self.pose_spec = _pose_spec(capture, self.cfg)
         self.pose = mf.PoseInput(self.pose_spec)
         self.data = data = Data(capture, self.pose, self.split)
