@@ -197,26 +197,9 @@ def fit_linear_base(code: np.ndarray, mean: np.ndarray, components: np.ndarray, 
 
 # -- the gate -------------------------------------------------------------------------------------------
 
-def nearest_distance(query, table, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
-    """For root-frame joint positions ``query`` (N, J, 3) the RMS over joints of the distance to the nearest
-    pose of ``table`` (M, J, 3) (metres) and its index."""
-    Q = np.asarray(query, dtype=np.float64).reshape(len(query), -1)
-    P = np.asarray(table, dtype=np.float64).reshape(len(table), -1)
-    J = max(np.shape(query)[1], 1)
-    pp = (P * P).sum(axis=1)
-    dist = np.empty(len(Q))
-    idx = np.empty(len(Q), np.int64)
-    for s in range(0, len(Q), chunk):
-        q = Q[s:s + chunk]
-        d2 = (q * q).sum(axis=1)[:, None] - 2.0 * q @ P.T + pp[None, :]
-        k = np.argmin(d2, axis=1)
-        idx[s:s + chunk] = k
-        dist[s:s + chunk] = np.sqrt(np.maximum(d2[np.arange(len(q)), k], 0.0) / J)
-    return dist, idx
-
-
 def leave_one_out_distance(table) -> np.ndarray:
-    """(M,) each training pose's distance to the nearest *other* training pose."""
+    """(M,) each training pose's distance to the nearest *other* training pose (the distance of
+    ``metrics.nearest_pose_distance``: RMS over joints of root-frame joint positions, metres)."""
     P = np.asarray(table, dtype=np.float64)
     M = len(P)
     out = np.empty(M)

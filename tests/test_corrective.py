@@ -125,8 +125,10 @@ def test_gate_falls_from_its_scale_to_zero():
     assert g[2] == pytest.approx(0.5 * np.exp(-0.5))
     assert g[-1] < 1e-12
     assert shapebase.gate(np.array([5.0]), {"scale": 1.0, "width": None})[0] == 1.0
-    d, i = shapebase.nearest_distance(np.zeros((1, 2, 3)) + [0.0, 0.0, 0.3], np.zeros((2, 2, 3)))
-    assert d[0] == pytest.approx(0.3) and i[0] == 0
+    table = np.zeros((3, 2, 3))
+    table[1] += 0.1
+    table[2] += [0.0, 0.0, 0.5]
+    np.testing.assert_allclose(shapebase.leave_one_out_distance(table), np.sqrt([0.03, 0.03, 0.18]))
 
 
 def test_exactly_skinned_capture_is_reproduced_on_an_unseen_motion(skinned_model):
