@@ -9,10 +9,11 @@ what the base needs (see :func:`pose_code`):
     floats.  The base is the free-weight linear blend skinning of :mod:`deep4d_addon.lbs` fitted on the
     training frames *in the root frame*, with a constant per vertex (a pseudo-joint that never moves):
     ``base_i = sum_j (R_j a_ij + p_j b_ij) + c_i``.  In the root frame the base does not depend on where the
-    character stands, so it carries over to motions the capture never had.  Every vertex is given a frame,
-    the joint it moves most rigidly with on the training frames (or the root frame itself), and the learnt
-    corrective is an offset in that frame: ``v_i = base_i + R_k(i) (m_i + d_i(mu))``.  A sleeve's fold
-    follows the forearm it hangs from whatever the arm does.
+    character stands, so it carries over to motions the capture never had.  The learnt corrective is an
+    offset per vertex in a frame: ``v_i = base_i + R_k(i) (m_i + d_i(mu))``, by default the root frame
+    (``R = I``); with the training setting ``corrective_frames: "joint"`` the frame of the joint the vertex
+    moves most rigidly with on the training frames (:func:`rigid_frames`), so that a sleeve's fold follows
+    the forearm it hangs from (measured no better on the demo, and slower to decode: training/config.py).
 ``linear`` (landmark captures: the pose is captured vertices, there are no rotations)
     The pose code is the root-frame landmark positions, 3J floats.  The base is ridge regression from them to
     the coefficients of the training meshes' principal components (penalty by cross-validation on the

@@ -18,8 +18,8 @@ N(0, I), trained with vertex error + omega * KL):
 
 ``corrective`` (default since issue 13; see :mod:`deep4d_addon.shapebase`)
     The deep4d+ network, trained on what a base misses: a skinned base driven by the joint rotations where
-    the capture has them (each vertex's corrective in the frame of the joint it moves with), else a ridge
-    from the landmark positions.  The corrective is zero at a zero latent, and the encoder scales its latent
+    the capture has them (each vertex's corrective in the root frame, or in the frame of the joint it moves
+    with), else a ridge from the landmark positions.  The corrective is zero at a zero latent, and the encoder scales its latent
     by a gate that falls to zero away from the training poses, so unseen motion decodes to the base.  The
     decoder takes the latent followed by the frame's pose code (what the base needs).
 
