@@ -37,8 +37,8 @@ What it does
    linear in the pose.
    ``corrective`` (the default): first a base is fitted on the training frames (``deep4d_addon.shapebase``:
    skinning in the root frame where the capture has joint rotations, else a ridge from the landmarks), and
-   the network above learns what the base misses (each vertex's offset in the frame of the joint it rides
-   on), with the velocity lags chosen on the validation frames; after training the gate that fades the
+   the network above learns what the base misses (each vertex's offset, in the root frame by default),
+   with the velocity lags chosen on the validation frames; after training the gate that fades the
    corrective away from the training poses is chosen on the validation frames too (``model.json:
    corrective``).
 4. Adam (lr 1e-3), loss = mean squared vertex error / the capture's shape variance + omega * KL; validation
