@@ -131,6 +131,7 @@ def test_gate_falls_from_its_scale_to_zero():
     np.testing.assert_allclose(shapebase.leave_one_out_distance(table), np.sqrt([0.03, 0.03, 0.18]))
 
 
+@pytest.mark.slow
 def test_exactly_skinned_capture_is_reproduced_on_an_unseen_motion(skinned_model):
     from deep4d_addon.decoding import ShapeDecoder, ShapeEncoder, to_world
     cap_dir, model_dir = skinned_model
@@ -189,3 +190,49 @@ def test_model_json_records_base_input_choice_and_gate(tiny_model):
     chosen = [t for t in gate["tried"] if all(t.get(k) == gate.get(k) for k in ("scale", "start", "width"))]
     assert chosen and chosen[0]["val_rmse"] <= best * 1.002 + 1e-9
     assert m["network"]["code_dim"] == 128 + m["input"]["code"]["dim"]
+
+
+def _landmark_capture(src, out, landmarks=(0, 100, 200, 300, 400, 500, 600, 700, 800, 900)):
+    """The tiny capture's meshes with landmark vertices as the pose input (no skeleton, no rotations)."""
+    cap = Capture.open(src)
+    lm = list(landmarks)
+    with CaptureWriter(out, fps=cap.fps, joints=[f"vertex_{i}" for i in lm], parents=[-1] * len(lm),
+                       faces=cap.faces, uv=cap.uv, texture_size=(0, 0), extra={"landmarks": lm}) as wr:
+        for s in cap.sequences:
+            seq = wr.add_sequence(s.name, s.frames)
+            for t in range(s.frames):
+                v = np.asarray(cap.vertices(s.name)[t])
+                seq.write_frame(t, vertices=v, joints=v[lm])
+    return out
+
+
+@pytest.mark.slow
+def test_a_landmark_model_has_a_linear_base_that_its_decoder_reproduces(tiny_capture, tmp_path):
+    """Without rotations the base is the ridge from the landmarks; the exported decoder of [0 | pose code] is
+    that base, and the trained model is no worse than it on the validation frames."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    from deep4d_addon.decoding import ShapeDecoder, ShapeEncoder
+    from deep4d_addon.models.pose2shape import Pose2Shape, corrective_base
+    cap_dir = _landmark_capture(tiny_capture, tmp_path / "landmarks")
+    model_dir = tmp_path / "model"
+    r = cli("train", cap_dir, model_dir, "--parts", "shape", "--preset", "tiny", "--threads", "1",
+            "--keep-checkpoint")
+    assert r.returncode == 0, r.stderr
+    m = json.loads((model_dir / "model.json").read_text())
+    assert m["corrective"]["base"]["kind"] == "linear" and m["input"]["code"]["dim"] == 30
+    model = mf.ModelFolder.open(model_dir)
+    cap = Capture.open(cap_dir)
+    joints = np.asarray(cap.joints("walk"))
+    code, pos, rot = ShapeEncoder(model).encode_motion(joints)
+    assert code.shape[1] == 128 + 30
+    weights = torch.load(model_dir / "shape.pt", weights_only=True)
+    net = Pose2Shape(weights["config"])
+    net.load_state_dict(weights["state_dict"])
+    base = corrective_base(net).predict(code[:, 128:])
+    zero = code.copy()
+    zero[:, :128] = 0
+    np.testing.assert_allclose(ShapeDecoder(model).decode(zero), base, atol=2e-5)
+    tried = m["corrective"]["gate"]["tried"]
+    base_alone = next(t["val_rmse"] for t in tried if t["scale"] == 0.0)
+    assert m["metrics"]["val_rmse"] <= base_alone * 1.002 + 1e-9
