@@ -303,7 +303,9 @@ class ShapePart(Part):
         data, cfg, J = self.data, self.cfg, self.capture.num_joints
         tr, V = data.train_idx, data.num_vertices
         if self.pose.code_kind == "lbs":
-            self.base = shapebase.fit_lbs_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J)
+            seq_of = np.searchsorted(np.cumsum([T for _, T in data.sequences]), tr, side="right")
+            folds = seq_of if len(np.unique(seq_of)) >= 2 else None     # held-out motions, or blocks of one
+            self.base = shapebase.fit_lbs_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J, folds)
             if cfg.get("corrective_frames", "joint") == "root":   # every vertex's corrective in the root frame
                 self.base.frame[:] = J
             data.targets = _residual(self.base, data)
@@ -597,7 +599,12 @@ class ShapePart(Part):
             info["frames"] = {"joints": [int(n) for n in np.bincount(base.frame, minlength=base.joints + 1)[:-1]],
                               "root": int((base.frame == base.joints).sum()),
                               "meaning": "vertices whose corrective lives in each joint's frame (the root frame)"}
-            info["model"] = "free-weight linear blend skinning in the root frame, with a constant per vertex"
+            info["model"] = ("free-weight linear blend skinning in the root frame, with a constant per vertex; each "
+                             "vertex's ridge penalty chosen by cross-validation over the training sequences "
+                             "(contiguous blocks for one sequence), shrinking towards its mean position")
+            if base.penalty is not None:
+                grid, counts = np.unique(base.penalty, return_counts=True)
+                info["penalty"] = {"relative": [float(g) for g in grid], "vertices": [int(c) for c in counts]}
         else:
             info["model"] = "ridge from root-frame landmark positions to the training meshes' principal components"
             info["ridge_lambda"] = float(base.ridge_lambda)
