@@ -236,3 +236,35 @@ def test_a_landmark_model_has_a_linear_base_that_its_decoder_reproduces(tiny_cap
     tried = m["corrective"]["gate"]["tried"]
     base_alone = next(t["val_rmse"] for t in tried if t["scale"] == 0.0)
     assert m["metrics"]["val_rmse"] <= base_alone * 1.002 + 1e-9
+
+
+def test_the_base_skins_what_rides_a_bone_and_keeps_what_does_not_near_its_mean():
+    """Each vertex's penalty is chosen by cross-validation over the training motions: a vertex rigidly on a
+    joint gets a weak one (skinned exactly on new poses), a vertex the pose does not explain (noise about a
+    mean, as loose cloth is on unseen motion) a strong one (it stays near its mean on new poses)."""
+    rng = np.random.default_rng(4)
+    T, J = 80, 3
+    q = quat.normalize(rng.normal(size=(2 * T, J, 4)))
+    p = rng.normal(size=(2 * T, J, 3))
+    local = rng.normal(size=(5, 3)) * 0.1
+    rigid = np.einsum("tij,vj->tvi", quat.to_matrix(q)[:, 0], local) + p[:, None, 0]
+    loose = rng.normal(size=(4, 3)) + rng.normal(size=(2 * T, 4, 3)) * 0.05
+    verts = np.concatenate([rigid, loose], axis=1)
+    code = np.concatenate([q.reshape(2 * T, -1), p.reshape(2 * T, -1)], axis=1)
+    base = shapebase.fit_lbs_base(code[:T], verts[:T], J, folds=np.repeat([0, 1], T // 2))
+    assert base.penalty[:5].max() <= 1e-5 < 1e-2 <= base.penalty[5:].min()
+    pred = base.predict(code[T:])
+    assert _rms_mm(pred[:, :5], verts[T:, :5]) < 0.01
+    # the free fit moves the loose vertices with the new poses; the base keeps them at their mean
+    free = shapebase.LbsBase(*_free_fit(code[:T], verts[:T], J), np.zeros(9, np.int64), J).predict(code[T:])
+    at_mean = np.broadcast_to(verts[:T, 5:].mean(axis=0), pred[:, 5:].shape)      # their training mean
+    assert _rms_mm(pred[:, 5:], at_mean) < 0.5 * _rms_mm(free[:, 5:], at_mean)
+
+
+def _free_fit(code, verts, J):
+    from deep4d_addon import lbs
+    q, p = shapebase.split_code("lbs", code, J)
+    qa = np.concatenate([q, np.broadcast_to(quat.identity((1, 1)), (len(q), 1, 4))], axis=1)
+    pa = np.concatenate([p, np.zeros((len(p), 1, 3))], axis=1)
+    C = lbs.fit_lbs(qa, pa, verts).coefficients
+    return C[:-4], C[-4:-1].T
