@@ -24,7 +24,8 @@ Layout (schema version 1; readers ignore keys they don't know)::
                                             within "threshold_m", ... (see metrics.near_duplicates)},
                            "network": {..., "code_dim": what shape_decoder.onnx takes per frame},
                            "corrective": {only the corrective variant: "base" {"kind": "lbs" | "linear",
-                                          "fitted_on", "frames" (lbs: vertices per joint frame)},
+                                          "fitted_on", "frames" (lbs: vertices per joint frame), "penalty"
+                                          (lbs: vertices per ridge penalty chosen)},
                                           "input_choice" {"velocity_lags", "candidates", "val_rmse"},
                                           "gate" {"scale", "start", "width" (m; width null: no fall-off),
                                                   "chosen_on", "tried": [...]}}; its "input" has "code":

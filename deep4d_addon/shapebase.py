@@ -8,7 +8,8 @@ what the base needs (see :func:`pose_code`):
     The pose code is every joint's rotation (w, x, y, z) and position in the root frame of the frame, 7J
     floats.  The base is the free-weight linear blend skinning of :mod:`deep4d_addon.lbs` fitted on the
     training frames *in the root frame*, with a constant per vertex (a pseudo-joint that never moves):
-    ``base_i = sum_j (R_j a_ij + p_j b_ij) + c_i``.  In the root frame the base does not depend on where the
+    ``base_i = sum_j (R_j a_ij + p_j b_ij) + c_i``, each vertex with its own ridge penalty chosen by
+    cross-validation over the training motions (:func:`fit_lbs_base`).  In the root frame the base does not depend on where the
     character stands, so it carries over to motions the capture never had.  The learnt corrective is an
     offset per vertex in a frame: ``v_i = base_i + R_k(i) (m_i + d_i(mu))``, by default the root frame
     (``R = I``); with the training setting ``corrective_frames: "joint"`` the frame of the joint the vertex
