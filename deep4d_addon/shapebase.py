@@ -148,35 +148,40 @@ def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int, folds=None
     A = lbs._design(q, p)                                                   # (T, 3, n)
     n = A.shape[-1]
     A_mean = A.mean(axis=0)                                                 # (3, n)
-    Y = np.asarray(vertices, dtype=np.float64).transpose(0, 2, 1)           # (T, 3, V)
-    Y_mean = Y.mean(axis=0)                                                 # (3, V)
     Ac = (A - A_mean).reshape(3 * T, n)
-    Yc = (Y - Y_mean).reshape(3 * T, V)
-    G, B = Ac.T @ Ac, Ac.T @ Yc
+    G = Ac.T @ Ac
     scale = max(float(np.trace(G)) / n, 1e-12)
     folds = _folds(T) if folds is None else np.asarray(folds)
     labels = np.unique(folds)
-    err = np.zeros((len(RIDGE_GRID), V))
+    held = []                 # per fold: its rows, the design's eigenvectors without it, and its design in them
     if len(labels) >= 2:
         for f in labels:
             rows = np.repeat(folds == f, 3)
-            Af, Yf = Ac[rows], Yc[rows]
-            evals, Q = np.linalg.eigh(G - Af.T @ Af)
-            QB = Q.T @ (B - Af.T @ Yf)
-            AQ = Af @ Q
-            for k, lam in enumerate(RIDGE_GRID):
-                pred = AQ @ (QB / (np.maximum(evals, 0.0) + lam * scale)[:, None])
-                err[k] += ((Yf - pred) ** 2).sum(axis=0)
-        choice = np.argmin(err, axis=0)
-    else:
-        choice = np.zeros(V, dtype=np.int64)
+            evals, Q = np.linalg.eigh(G - Ac[rows].T @ Ac[rows])
+            held.append((rows, np.maximum(evals, 0.0), Q, Ac[rows] @ Q))
     evals, Q = np.linalg.eigh(G)
-    QB = Q.T @ B
+    evals = np.maximum(evals, 0.0)
     X = np.empty((n, V))
-    for k in np.unique(choice):
-        cols = choice == k
-        X[:, cols] = Q @ (QB[:, cols] / (np.maximum(evals, 0.0) + RIDGE_GRID[k] * scale)[:, None])
-    constant = (Y_mean - np.einsum("cn,nv->cv", A_mean, X)).T               # (V, 3)
+    constant = np.empty((V, 3))
+    choice = np.zeros(V, dtype=np.int64)
+    step = max(1, _CHUNK // max(3 * T, 1))
+    for s in range(0, V, step):         # vertices a chunk at a time: a paper-scale capture is never copied whole
+        Y = np.asarray(vertices[:, s:s + step], dtype=np.float64).transpose(0, 2, 1)     # (T, 3, v)
+        Y_mean = Y.mean(axis=0)
+        Yc = (Y - Y_mean).reshape(3 * T, -1)
+        B = Ac.T @ Yc
+        if held:
+            err = np.zeros((len(RIDGE_GRID), Yc.shape[1]))
+            for rows, ev, Qf, AQ in held:
+                QB = Qf.T @ (B - Ac[rows].T @ Yc[rows])
+                for k, lam in enumerate(RIDGE_GRID):
+                    err[k] += ((Yc[rows] - AQ @ (QB / (ev + lam * scale)[:, None])) ** 2).sum(axis=0)
+            choice[s:s + step] = np.argmin(err, axis=0)
+        QB = Q.T @ B
+        for k in np.unique(choice[s:s + step]):
+            cols = np.flatnonzero(choice[s:s + step] == k)
+            X[:, s + cols] = Q @ (QB[:, cols] / (evals + RIDGE_GRID[k] * scale)[:, None])
+        constant[s:s + step] = (Y_mean - A_mean @ X[:, s:s + step]).T
     return LbsBase(np.ascontiguousarray(X), np.ascontiguousarray(constant), rigid_frames(q, p, vertices), joints,
                    RIDGE_GRID[choice])
 
