@@ -121,10 +121,14 @@ class LbsBase:
 
     def to_local(self, code, offsets) -> np.ndarray:
         """World-minus-base offsets (T, V, 3) in the root frame -> each vertex's frame."""
+        if (self.frame == self.joints).all():          # every vertex in the root frame
+            return np.asarray(offsets, dtype=np.float64)
         R = self.frame_rotations(code)
         return np.einsum("tvji,tvj->tvi", R, np.asarray(offsets, dtype=np.float64))
 
     def from_local(self, code, local) -> np.ndarray:
+        if (self.frame == self.joints).all():
+            return np.asarray(local, dtype=np.float64)
         R = self.frame_rotations(code)
         return np.einsum("tvij,tvj->tvi", R, np.asarray(local, dtype=np.float64))
 
@@ -132,12 +136,14 @@ class LbsBase:
 RIDGE_GRID = np.logspace(-7, 1, 9)      # penalties tried per vertex, relative to the design's mean eigenvalue
 
 
-def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int, folds=None) -> LbsBase:
+def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int, folds=None, joint_frames: bool = True
+                 ) -> LbsBase:
     """Fit the skinned base on training frames: ``code`` (T, 7J) pose codes, ``vertices`` (T, V, 3) root frame.
 
     Each vertex gets its own ridge penalty, chosen by cross-validation over ``folds`` (T,) (the training
     frames' sequences, or contiguous blocks: held-out motion, not held-out frames), centred so that a strong
-    penalty shrinks the vertex towards its mean position rather than to zero.  A vertex that rides on a bone
+    penalty shrinks the vertex towards its mean position rather than to zero.  ``joint_frames``: give every
+    vertex the frame of the joint it rides on (:func:`rigid_frames`), else the root frame.  A vertex that rides on a bone
     keeps a weak penalty and is skinned; loose cloth, which free skinning weights fit on the training poses
     but throw about on others, gets a strong one and stays near its mean shape in the root frame (measured on
     the demo's tunic under unseen mocap: 59-112 mm from the mean against 205-358 mm from the free fit).
@@ -182,8 +188,8 @@ def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int, folds=None
             cols = np.flatnonzero(choice[s:s + step] == k)
             X[:, s + cols] = Q @ (QB[:, cols] / (evals + RIDGE_GRID[k] * scale)[:, None])
         constant[s:s + step] = (Y_mean - A_mean @ X[:, s:s + step]).T
-    return LbsBase(np.ascontiguousarray(X), np.ascontiguousarray(constant), rigid_frames(q, p, vertices), joints,
-                   RIDGE_GRID[choice])
+    frames = rigid_frames(q, p, vertices) if joint_frames else np.full(V, joints, dtype=np.int64)
+    return LbsBase(np.ascontiguousarray(X), np.ascontiguousarray(constant), frames, joints, RIDGE_GRID[choice])
 
 
 def _folds(T: int, k: int = 5) -> np.ndarray:

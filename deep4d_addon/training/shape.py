@@ -305,9 +305,8 @@ class ShapePart(Part):
         if self.pose.code_kind == "lbs":
             seq_of = np.searchsorted(np.cumsum([T for _, T in data.sequences]), tr, side="right")
             folds = seq_of if len(np.unique(seq_of)) >= 2 else None     # held-out motions, or blocks of one
-            self.base = shapebase.fit_lbs_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J, folds)
-            if cfg.get("corrective_frames", "joint") == "root":   # every vertex's corrective in the root frame
-                self.base.frame[:] = J
+            self.base = shapebase.fit_lbs_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J, folds,
+                                               joint_frames=cfg.get("corrective_frames", "joint") == "joint")
             data.targets = _residual(self.base, data)
             k = max(1, int(round(int(cfg["pca_k"]) * float(cfg.get("pca_scale", 1.0)))))
             self.pca = fit_pca(data.targets[tr], k)
