@@ -102,6 +102,7 @@ class LbsBase:
     frame: np.ndarray
     joints: int
     penalty: np.ndarray | None = None      # (V,) the ridge penalty each vertex was fitted with (relative)
+    support: np.ndarray | None = None      # (V, k) the joints a vertex is skinned to (coefficients zero elsewhere)
 
     kind = "lbs"
 
@@ -136,14 +137,17 @@ class LbsBase:
 RIDGE_GRID = np.logspace(-7, 1, 9)      # penalties tried per vertex, relative to the design's mean eigenvalue
 
 
-def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int, folds=None, joint_frames: bool = True
-                 ) -> LbsBase:
+def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int, folds=None, joint_frames: bool = True,
+                 skin_joints: int | None = None) -> LbsBase:
     """Fit the skinned base on training frames: ``code`` (T, 7J) pose codes, ``vertices`` (T, V, 3) root frame.
 
     Each vertex gets its own ridge penalty, chosen by cross-validation over ``folds`` (T,) (the training
     frames' sequences, or contiguous blocks: held-out motion, not held-out frames), centred so that a strong
     penalty shrinks the vertex towards its mean position rather than to zero.  ``joint_frames``: give every
-    vertex the frame of the joint it rides on (:func:`rigid_frames`), else the root frame.  A vertex that rides on a bone
+    vertex the frame of the joint it rides on (:func:`rigid_frames`), else the root frame.  ``skin_joints``
+    k: each vertex is then refitted on its k nearest joints (with the penalty chosen for it), as skinning
+    usually is: measured on the demo under five unseen mocap clips (the whole model, k = 4 against all
+    joints), 18-66 mm per motion against 33-86 mm, hands 0.0-0.8 mm against 11-25 mm.  A vertex that rides on a bone
     keeps a weak penalty and is skinned; loose cloth, which free skinning weights fit on the training poses
     but throw about on others, gets a strong one and stays near its mean shape in the root frame (measured on
     the demo's tunic under unseen mocap: 59-112 mm from the mean against 205-358 mm from the free fit).
@@ -170,6 +174,9 @@ def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int, folds=None
     X = np.empty((n, V))
     constant = np.empty((V, 3))
     choice = np.zeros(V, dtype=np.int64)
+    k_skin = min(int(skin_joints), joints) if skin_joints else None
+    skin_joints = k_skin
+    support = np.zeros((V, k_skin or 1), dtype=np.int64)
     step = max(1, _CHUNK // max(3 * T, 1))
     for s in range(0, V, step):         # vertices a chunk at a time: a paper-scale capture is never copied whole
         Y = np.asarray(vertices[:, s:s + step], dtype=np.float64).transpose(0, 2, 1)     # (T, 3, v)
@@ -187,9 +194,32 @@ def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int, folds=None
         for k in np.unique(choice[s:s + step]):
             cols = np.flatnonzero(choice[s:s + step] == k)
             X[:, s + cols] = Q @ (QB[:, cols] / (evals + RIDGE_GRID[k] * scale)[:, None])
+        if skin_joints:
+            near = np.linalg.norm(Y_mean.T[:, None, :] - p.mean(axis=0)[None], axis=-1)      # (v, J)
+            support[s:s + step] = _refit_sparse(G, B, X[:, s:s + step], RIDGE_GRID[choice[s:s + step]] * scale,
+                                                int(skin_joints), near)
         constant[s:s + step] = (Y_mean - A_mean @ X[:, s:s + step]).T
     frames = rigid_frames(q, p, vertices) if joint_frames else np.full(V, joints, dtype=np.int64)
-    return LbsBase(np.ascontiguousarray(X), np.ascontiguousarray(constant), frames, joints, RIDGE_GRID[choice])
+    return LbsBase(np.ascontiguousarray(X), np.ascontiguousarray(constant), frames, joints, RIDGE_GRID[choice],
+                   support if skin_joints else None)
+
+
+def _refit_sparse(G, B, X, lam, k: int, near: np.ndarray) -> np.ndarray:
+    """Refit the vertices of ``X`` (n, v) (in place) on the k joints nearest to each one's mean position
+    (``near`` (v, J) distances), with its penalty ``lam`` (v,); returns those joints (v, k), sorted.
+
+    Not the joints the full fit leans on most: a child joint's position is its parent's plus a turned offset,
+    so the full (minimum-norm) fit spreads a vertex over joints that stand in for each other on the training
+    poses and not on others (an exactly skinned capture: 11 mm on an unseen motion that way, 0.0 mm this way).
+    """
+    sup = np.sort(np.argsort(near, axis=1)[:, :k], axis=1)                     # (v, k)
+    cols = (sup[:, :, None] * 4 + np.arange(4)).reshape(len(sup), -1)          # (v, 4k)
+    Gs = G[cols[:, :, None], cols[:, None, :]] + lam[:, None, None] * np.eye(4 * k)
+    Bs = np.take_along_axis(B.T, cols, axis=1)
+    Xs = np.linalg.solve(Gs, Bs[..., None])[..., 0]
+    X[:] = 0.0
+    X[cols, np.arange(len(sup))[:, None]] = Xs
+    return sup
 
 
 def _folds(T: int, k: int = 5) -> np.ndarray:

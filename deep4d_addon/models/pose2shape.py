@@ -76,6 +76,9 @@ class Pose2Shape(nn.Module):
                 self.register_buffer("base_coefficients", torch.zeros(4 * J, V))
                 self.register_buffer("base_constant", torch.zeros(V, 3))
                 self.register_buffer("base_frame", torch.zeros(V, dtype=torch.long))
+                if config.get("base_skin_joints"):
+                    self.register_buffer("base_support", torch.zeros(V, int(config["base_skin_joints"]),
+                                                                     dtype=torch.long))
             else:
                 self.register_buffer("base_W", torch.zeros(3 * J, out_dim))
                 self.register_buffer("base_b", torch.zeros(out_dim))
@@ -314,6 +317,8 @@ def corrective_decoder_onnx(model: Pose2Shape):
         q = g.op("Reshape", [_slice_cols(g, pc, 0, 4 * J), g.const(np.array([0, J, 4], np.int64), "qj")])
         p = g.op("Reshape", [_slice_cols(g, pc, 4 * J, 7 * J), g.const(np.array([0, J, 3, 1], np.int64), "pj")])
         R = _quat_matrices(g, q)                                                    # (N, J, 3, 3)
+        # One product with every joint's coefficients (zero outside a vertex's support where it has one): a
+        # gather of each vertex's k joints measured 2.7x slower in onnxruntime than this dense product.
         M = g.op("Transpose", [g.op("Concat", [R, p], axis=-1)], perm=[0, 2, 1, 3])  # (N, 3, J, 4)
         design = g.op("Reshape", [M, g.const(np.array([-1, 4 * J], np.int64), "design")])
         skin = g.op("MatMul", [design, g.const(w["base_coefficients"].astype(np.float32), "skin")])   # (3N, V)
@@ -376,7 +381,8 @@ def corrective_base(model: Pose2Shape):
     J = int(model.config["base_joints"])
     if model.config["base"] == "lbs":
         return shapebase.LbsBase(w["base_coefficients"].astype(np.float64), w["base_constant"].astype(np.float64),
-                                 w["base_frame"].astype(np.int64), J)
+                                 w["base_frame"].astype(np.int64), J,
+                                 support=w["base_support"].astype(np.int64) if "base_support" in w else None)
     basis = w["basis"].astype(np.float64)
     sigma = np.sqrt((basis ** 2).sum(axis=1))
     return shapebase.LinearBase(w["base_W"].astype(np.float64), w["base_b"].astype(np.float64),

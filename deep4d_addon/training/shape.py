@@ -176,6 +176,8 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
         base = corrective["base"]
         config.update({"corrective": True, "base": base.kind, "base_joints": pose.num_joints,
                        "gate_frames": int(len(Xtr)), "gate_dims": 3 * pose.num_joints})
+        if getattr(base, "support", None) is not None:
+            config["base_skin_joints"] = int(base.support.shape[1])
         if base.kind == "linear":
             config["base_lambda"] = float(base.ridge_lambda)
     torch.manual_seed(seed)
@@ -220,6 +222,8 @@ def _set_base(torch, model, base, gate_table: np.ndarray) -> None:
         put("base_coefficients", base.coefficients)
         put("base_constant", base.constant)
         put("base_frame", base.frame, torch.long)
+        if base.support is not None:
+            put("base_support", base.support, torch.long)
     else:
         put("base_W", base.W)
         put("base_b", base.b)
@@ -306,7 +310,8 @@ class ShapePart(Part):
             seq_of = np.searchsorted(np.cumsum([T for _, T in data.sequences]), tr, side="right")
             folds = seq_of if len(np.unique(seq_of)) >= 2 else None     # held-out motions, or blocks of one
             self.base = shapebase.fit_lbs_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J, folds,
-                                               joint_frames=cfg.get("corrective_frames", "joint") == "joint")
+                                               joint_frames=cfg.get("corrective_frames", "joint") == "joint",
+                                               skin_joints=cfg.get("skin_joints"))
             data.targets = _residual(self.base, data)
             k = max(1, int(round(int(cfg["pca_k"]) * float(cfg.get("pca_scale", 1.0)))))
             self.pca = fit_pca(data.targets[tr], k)
@@ -600,7 +605,9 @@ class ShapePart(Part):
                               "meaning": "vertices whose corrective lives in each joint's frame (the root frame)"}
             info["model"] = ("free-weight linear blend skinning in the root frame, with a constant per vertex; each "
                              "vertex's ridge penalty chosen by cross-validation over the training sequences "
-                             "(contiguous blocks for one sequence), shrinking towards its mean position")
+                             "(contiguous blocks for one sequence), shrinking towards its mean position"
+                             + (f"; each vertex on the {base.support.shape[1]} joints contributing most to it"
+                                if base.support is not None else ""))
             if base.penalty is not None:
                 grid, counts = np.unique(base.penalty, return_counts=True)
                 info["penalty"] = {"relative": [float(g) for g in grid], "vertices": [int(c) for c in counts]}
