@@ -48,7 +48,7 @@ PRESETS = {
 # (in the frame of the joint each vertex rides on, shapebase.rigid_frames); joint frames measured no better
 # (2.94 against 2.97 mm test at K = 192, the same within 1% on five unseen mocap motions) and cost a further
 # 1.2-1.4x in decode time.  The longest lag of 32 frames took the linear corrective's test RMSE from 4.24 to
-# 3.98 mm.
+# 3.98 mm.  ``skin_joints``: each vertex of the skinned base on its 4 nearest joints (shapebase.fit_lbs_base).
 VARIANT_SETTINGS = {
     "corrective": {"velocity_lags": [1, 2, 4, 8, 16, 32], "lag_choices": [[], [1, 4, 8, 16], [1, 2, 4, 8, 16, 32]],
                    "decoder": "pca", "skip": True, "enc_skip": True, "linear_init": True, "lr_schedule": "plateau",
