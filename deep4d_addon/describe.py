@@ -66,8 +66,7 @@ _ROOTS = {"centroid": "the landmarks' centroid, no heading", "hips": "the root j
 
 _BASES = {"lbs": "linear blend skinning of the joint rotations, fitted on the training frames, plus a learnt "
                   "corrective",
-          "linear": "a ridge from the landmark positions, fitted on the training frames, plus a learnt corrective",
-          None: None}
+          "linear": "a ridge from the landmark positions, fitted on the training frames, plus a learnt corrective"}
 
 
 def model_input(manifest: dict) -> dict:

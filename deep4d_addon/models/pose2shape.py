@@ -213,8 +213,7 @@ def _gate_onnx(g: Graph, w: dict, mu: str, D3: int) -> str:
     """Scale ``mu`` by the gate; adds the "distance" output (N,)."""
     table = w["gate_table"].astype(np.float32)
     scale, start, inv_width = (float(v) for v in w["gate_params"])
-    pos = g.op("Slice", ["pose", g.const(np.array([0], np.int64), "s0"), g.const(np.array([D3], np.int64), "s1"),
-                         g.const(np.array([1], np.int64), "ax")])
+    pos = _slice(g, "pose", 0, D3, 1)
     xx = g.op("ReduceSum", [g.op("Mul", [pos, pos]), g.const(np.array([1], np.int64), "ax1")], keepdims=1)
     cross = g.gemm(pos, -2.0 * table, (table.astype(np.float64) ** 2).sum(axis=1).astype(np.float32), "gate_pp")
     d2 = g.op("ReduceMin", [g.op("Add", [cross, xx])], axes=[1], keepdims=1)
@@ -264,27 +263,39 @@ def _quat_matrices(g: Graph, q: str) -> str:
     return g.op("Reshape", [R, g.const(np.array([0, 0, 3, 3], np.int64), "r33")])
 
 
-def _slice_cols3(g: Graph, x: str, k: int) -> str:
-    """(N, V, 3) -> (N, V, 1): coordinate k."""
-    return g.op("Slice", [x, g.const(np.array([k], np.int64), "c0"), g.const(np.array([k + 1], np.int64), "c1"),
-                          g.const(np.array([2], np.int64), "ax")])
+def _slice(g: Graph, x: str, a: int, b: int, axis: int) -> str:
+    """``x[..., a:b, ...]`` along ``axis``."""
+    return g.op("Slice", [x, g.const(np.array([a], np.int64), "s0"), g.const(np.array([b], np.int64), "s1"),
+                          g.const(np.array([axis], np.int64), "ax")])
 
 
-def _slice_cols(g: Graph, x: str, a: int, b: int) -> str:
-    return g.op("Slice", [x, g.const(np.array([a], np.int64), "c0"), g.const(np.array([b], np.int64), "c1"),
-                          g.const(np.array([1], np.int64), "ax")])
+def _turned(g: Graph, R: str, local: str, frame: np.ndarray, shape: str) -> str:
+    """Each vertex's corrective ``local`` (N, V, 3) turned by the rotation of its frame: ``R`` (N, J, 3, 3) of
+    the joints, ``frame`` (V,) (J: the root frame).  As three scaled columns: V tiny matrix products are slow
+    in onnxruntime."""
+    n = _slice(g, g.op("Shape", ["latent"]), 0, 1, 0)
+    eye = g.op("Expand", [g.const(np.eye(3, dtype=np.float32).reshape(1, 1, 3, 3), "eye"),
+                          g.op("Concat", [n, g.const(np.array([1, 3, 3], np.int64), "e133")], axis=0)])
+    cols = g.op("Transpose", [g.op("Concat", [R, eye], axis=1)], perm=[0, 1, 3, 2])    # (N, J + 1, col, 3)
+    Cv = g.op("Gather", [cols, g.const(frame.astype(np.int64), "frame")], axis=1)        # (N, V, col, 3)
+    rot = None
+    for k in range(3):
+        term = g.op("Mul", [g.op("Reshape", [_slice(g, Cv, k, k + 1, 2), shape]), _slice(g, local, k, k + 1, 2)])
+        rot = term if rot is None else g.op("Add", [rot, term])
+    return rot
 
 
 def corrective_decoder_onnx(model: Pose2Shape):
     """code = [latent (L) | pose code (P)] -> vertices: base(pose code) + corrective(latent) (shapebase)."""
+    from ..shapebase import pose_code_dim
     w = _weights(model)
     L, V = model.latent_dim, model.num_vertices
     J = int(model.config["base_joints"])
     kind = model.config["base"]
-    P = 7 * J if kind == "lbs" else 3 * J
+    P = pose_code_dim(kind, J)
     g = Graph("pose2shape_corrective_decoder")
-    z = _slice_cols(g, "latent", 0, L)
-    pc = _slice_cols(g, "latent", L, L + P)
+    z = _slice(g, "latent", 0, L, 1)
+    pc = _slice(g, "latent", L, L + P, 1)
     h, h0 = z, np.zeros((1, L), np.float64)
     for i in range(len(model.dec)):
         W_, b_ = w[f"dec.{i}.weight"], w[f"dec.{i}.bias"]
@@ -294,28 +305,26 @@ def corrective_decoder_onnx(model: Pose2Shape):
     W, ins = w["out.weight"], [h, z]
     bias = -(h0 @ W.T.astype(np.float64))[0]                  # the corrective of a zero latent, taken off
     Wcat = [W, w["skip.weight"]]
+    B = w["basis"].astype(np.float64)
+    sigma = np.sqrt((B ** 2).sum(axis=1))
     if kind == "linear":                                      # the base's coefficients, in sigma units
-        sigma = np.sqrt((w["basis"].astype(np.float64) ** 2).sum(axis=1))
         Wcat.append((w["base_W"] / sigma).T)
         bias = bias + w["base_b"] / sigma
         ins.append(pc)
     coeff = g.gemm(g.op("Concat", ins, axis=1), np.concatenate(Wcat, axis=1), bias.astype(np.float32), "coeff")
-    if kind == "lbs":      # unit components stored as float16 (training rounds them so), times their sigma
-        B = w["basis"].astype(np.float64)
-        sigma = np.sqrt((B ** 2).sum(axis=1))
+    shape = g.const(np.array([-1, V, 3], dtype=np.int64), "shape")
+    if kind == "linear":
+        flat = g.gemm(coeff, w["basis"], w["out_mean"], "pca", trans_b=0)
+        g.op("Reshape", [flat, shape], out="vertices")
+    else:
+        # unit components stored as float16 (training rounds them so), times their sigma
         unit = (B / np.maximum(sigma, 1e-30)[:, None]).astype(np.float16)
         basis = g.op("Mul", [g.op("Cast", [g.const(unit, "basis_f16")], to=1),
                              g.const(sigma.astype(np.float32)[:, None], "sigma")])
-        flat = g.op("Gemm", [coeff, basis, g.const(w["out_mean"].astype(np.float32), "pca_b")])
-    else:
-        flat = g.gemm(coeff, w["basis"], w["out_mean"], "pca", trans_b=0)
-    shape = g.const(np.array([-1, V, 3], dtype=np.int64), "shape")
-    if kind == "linear":
-        g.op("Reshape", [flat, shape], out="vertices")
-    else:
-        local = g.op("Reshape", [flat, shape])
-        q = g.op("Reshape", [_slice_cols(g, pc, 0, 4 * J), g.const(np.array([0, J, 4], np.int64), "qj")])
-        p = g.op("Reshape", [_slice_cols(g, pc, 4 * J, 7 * J), g.const(np.array([0, J, 3, 1], np.int64), "pj")])
+        local = g.op("Reshape", [g.op("Gemm", [coeff, basis, g.const(w["out_mean"].astype(np.float32), "pca_b")]),
+                                 shape])
+        q = g.op("Reshape", [_slice(g, pc, 0, 4 * J, 1), g.const(np.array([0, J, 4], np.int64), "qj")])
+        p = g.op("Reshape", [_slice(g, pc, 4 * J, 7 * J, 1), g.const(np.array([0, J, 3, 1], np.int64), "pj")])
         R = _quat_matrices(g, q)                                                    # (N, J, 3, 3)
         # One product with every joint's coefficients (zero outside a vertex's support where it has one): a
         # gather of each vertex's k joints measured 2.7x slower in onnxruntime than this dense product.
@@ -325,30 +334,10 @@ def corrective_decoder_onnx(model: Pose2Shape):
         skin = g.op("Transpose", [g.op("Reshape", [skin, g.const(np.array([-1, 3, V], np.int64), "n3v")])],
                     perm=[0, 2, 1])
         base = g.op("Add", [skin, g.const(w["base_constant"].astype(np.float32), "constant")])
-        if (w["base_frame"] == J).all():                 # every corrective in the root frame: nothing to turn
-            g.op("Add", [base, local], out="vertices")
-            return g.model([("latent", ["N", L + P])], [("vertices", ["N", V, 3])],
-                           "Deep4D Pose2Shape corrective decoder: [latent | pose code] -> root-frame mesh vertices "
-                           "(metres)")
-        n = g.op("Slice", [g.op("Shape", ["latent"]), g.const(np.array([0], np.int64), "n0"),
-                           g.const(np.array([1], np.int64), "n1")])
-        eye = g.op("Expand", [g.const(np.eye(3, dtype=np.float32).reshape(1, 1, 3, 3), "eye"),
-                              g.op("Concat", [n, g.const(np.array([1, 3, 3], np.int64), "e133")], axis=0)])
-        Ra = g.op("Concat", [R, eye], axis=1)                                      # (N, J + 1, 3, 3)
-        # R_v @ local_v for every vertex as three scaled columns (V tiny matrix products are slow in
-        # onnxruntime): the columns of each frame's rotation, gathered per vertex, (N, V, 3 columns, 3)
-        cols = g.op("Transpose", [Ra], perm=[0, 1, 3, 2])
-        Cv = g.op("Gather", [cols, g.const(w["base_frame"].astype(np.int64), "frame")], axis=1)
-        rot = None
-        for k in range(3):
-            ck = g.op("Reshape", [g.op("Slice", [Cv, g.const(np.array([k], np.int64), "k0"),
-                                                 g.const(np.array([k + 1], np.int64), "k1"),
-                                                 g.const(np.array([2], np.int64), "ax2")]), shape])
-            term = g.op("Mul", [ck, _slice_cols3(g, local, k)])
-            rot = term if rot is None else g.op("Add", [rot, term])
-        g.op("Add", [base, rot], out="vertices")
-    C = L + P
-    return g.model([("latent", ["N", C])], [("vertices", ["N", V, 3])],
+        frame = w["base_frame"]
+        turned = local if (frame == J).all() else _turned(g, R, local, frame, shape)   # root frame: nothing to turn
+        g.op("Add", [base, turned], out="vertices")
+    return g.model([("latent", ["N", L + P])], [("vertices", ["N", V, 3])],
                    "Deep4D Pose2Shape corrective decoder: [latent | pose code] -> root-frame mesh vertices (metres)")
 
 
