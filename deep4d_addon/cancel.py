@@ -8,7 +8,8 @@ checks :attr:`CancelWatch.requested` between steps, saves what it has and exits)
 * a line ``cancel`` on the child's stdin, when the child was started with ``DEEP4D_CANCEL_ON_STDIN=1`` in its
   environment (the Blender add-on's jobs do this);
 * the end of that stdin (the parent closed the pipe or died: Blender was closed), treated as a cancel request
-  so no orphan child keeps training.
+  so no orphan child keeps training; so is, for such a child, a write to stdout that finds nobody reading
+  (:func:`parent_gone`, from ``events.emit``), which can come first.
 
 A cancelled command exits with status 128 + the signal number; a request by message (or the end of stdin)
 counts as SIGTERM (143).  The first request wins; a second SIGINT (Ctrl-C twice) raises KeyboardInterrupt at
@@ -154,6 +155,14 @@ def _deliver(note: str) -> None:
         w = _outermost
     if w is not None:
         w.request(note=note)
+
+
+def parent_gone(note: str) -> None:
+    """The parent stopped reading our output (``events.emit`` saw the pipe break): for a child the parent
+    manages (``STDIN_ENV`` set), the same request as the end of stdin; otherwise nothing (a shell pipe into
+    ``head`` does not stop a training)."""
+    if os.environ.get(STDIN_ENV) == "1":
+        _deliver(note)
 
 
 def _read_stdin() -> None:

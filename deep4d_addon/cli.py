@@ -15,7 +15,6 @@ Every command runs inside one :class:`~deep4d_addon.cancel.CancelWatch`: SIGTERM
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from . import __version__, checks, events
@@ -245,6 +244,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _tell(text: str) -> None:
+    """One line on stderr; nothing when nobody reads it any more (the parent process is gone)."""
+    try:
+        print(text, file=sys.stderr)
+    except BrokenPipeError:
+        pass
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     json_progress = getattr(args, "json_progress", False)
@@ -255,20 +262,20 @@ def main(argv=None) -> int:
     except Cancelled as e:
         if json_progress and not getattr(args, "prints_cancelled", False):     # training prints its own
             events.emit({"event": "cancelled", "signal": watch.requested or "SIGTERM"})
-        print(f"error: {e}", file=sys.stderr)
+        _tell(f"error: {e}")
         return e.exit_status
     except Deep4DError as e:
-        print(f"error: {e}", file=sys.stderr)
+        _tell(f"error: {e}")
         return EXIT_BAD_INPUT
     except OSError as e:                # a read or write no engine code turned into a Deep4DError: still one line
         where = f"{e.filename}: " if e.filename else ""
-        print(f"error: {where}{e.strerror or e}", file=sys.stderr)
+        _tell(f"error: {where}{e.strerror or e}")
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
+        _tell("error: interrupted")
         return 130
     if json_progress:
         events.emit({"event": "result", **result})
     else:
-        print(json.dumps(result, indent=1))
+        events.emit(result, indent=1)
     return 0

@@ -32,6 +32,7 @@ and the one line of text that the CLI's console output, Blender's console and th
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 PARTS = ("shape", "appearance")
@@ -85,11 +86,34 @@ SCHEMA = {
 EVENTS = tuple(SCHEMA)
 
 
-def emit(obj: dict, stream=None) -> None:
-    """Print one event as a JSON line (stdout by default) and flush, so a reading parent sees it now."""
+def emit(obj: dict, stream=None, indent: int | None = None) -> None:
+    """Print one event as a JSON line (stdout by default; ``indent``: a JSON document for people) and flush, so a
+    reading parent sees it now.
+
+    When nobody reads stdout any more (the parent died: its end of the pipe is closed), the line is dropped and
+    stdout goes to the null device from then on, and a child that its parent manages (``cancel.STDIN_ENV``)
+    stops at its next cancel point, with its checkpoint, as when its stdin ends: the two pipes close together
+    when Blender is closed, and whichever the child notices first must not lose the training."""
     stream = stream or sys.stdout
-    stream.write(json.dumps(obj) + "\n")
-    stream.flush()
+    try:
+        stream.write(json.dumps(obj, indent=indent) + "\n")
+        stream.flush()
+    except BrokenPipeError:
+        if stream is not sys.stdout:
+            raise
+        from . import cancel
+        _silence_stdout()
+        cancel.parent_gone("by the end of stdout (the parent process is gone)")
+
+
+def _silence_stdout() -> None:
+    """Point file descriptor 1 at the null device, so later writes (and the flush at exit) do not fail."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
 
 
 def _is_kind(value, kind: str) -> bool:

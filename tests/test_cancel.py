@@ -301,3 +301,31 @@ def test_the_sweep_keeps_running_processes_and_other_hosts_folders(tmp_path):
         (tmp_path / n).mkdir()
     fileio.sweep_leftovers(target)
     assert {n for n in names if (tmp_path / n).exists()} == {n for n, keep in names.items() if keep}
+
+
+@pytest.mark.slow
+def test_a_managed_training_whose_stdout_reader_is_gone_stops_with_its_checkpoint(tiny_capture, tmp_path):
+    """Blender closed: the child's stdout and stdin pipes close together. When the next JSON line finds nobody
+    reading (before the stdin reader has seen the end), the child still stops at its next step with its
+    checkpoint, instead of dying of the broken pipe with nothing saved. Stdin stays open here, so only the
+    stdout path can stop it."""
+    pytest.importorskip("torch")
+    model_dir = tmp_path / "model"
+    p = popen(["train", tiny_capture, model_dir, "--preset", "tiny", "--epochs", "5000", "--parts", "shape"],
+              stdin_cancel=True)
+    try:
+        for line in p.stdout:
+            if json.loads(line)["event"] == "epoch":
+                break
+        p.stdout.close()                                    # the reader is gone; the writer's next line breaks
+        err = p.stderr.read()
+        p.wait(timeout=300)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.stdin.close()
+    assert p.returncode == 143, err
+    assert "cancel requested by the end of stdout (the parent process is gone)" in err
+    assert "Traceback" not in err
+    assert (model_dir / "checkpoint.pt").is_file() and (model_dir / "training.json").is_file()
+    assert not (model_dir / "model.json").exists()
