@@ -110,6 +110,7 @@ def test_block_means_not_samples():
     (np.full((16, 16), np.inf), SEQS, "not finite"),
     (np.zeros((15, 15)), SEQS, "16 frames in all but the dissimilarity matrix is 15 x 15"),
     (np.zeros((16, 16)), [("a", 16), ("b", 0)], "positive whole number"),
+    (np.zeros((16, 16)), [("a", "16")], "positive whole number"),
     (np.zeros((16, 16)), [], "no sequences"),
 ])
 def test_bad_matrix_raises(S, seqs, message):

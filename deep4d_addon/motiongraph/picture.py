@@ -109,7 +109,8 @@ def _sequence_frames(sequences) -> list[tuple[str, int]]:
     out = []
     for i, item in enumerate(sequences):
         name, frames = (item["name"], item["frames"]) if hasattr(item, "keys") else item
-        if isinstance(frames, bool) or int(frames) != frames or frames < 1:
+        if isinstance(frames, bool) or not isinstance(frames, (int, np.integer, float)) or int(frames) != frames \
+                or frames < 1:
             raise Deep4DError(f"similarity image: sequence {i} ({name}) has {frames!r} frames; "
                               "a frame count must be a positive whole number")
         out.append((str(name), int(frames)))
