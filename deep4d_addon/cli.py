@@ -125,6 +125,81 @@ def cmd_eval(args) -> dict:
                                progress=_progress(args))
 
 
+def _new_output(path: str, what: str, *, overwrite: bool, inputs=(), keep_kind=None):
+    """An output file that may be written: not inside an input folder, and an existing file only replaced
+    when it is of ``keep_kind`` (a motion graph) or with ``--overwrite``."""
+    from pathlib import Path
+    out = Path(path)
+    real = out.resolve()
+    for folder in inputs:
+        f = Path(folder).resolve()
+        if real == f or f in real.parents:
+            raise Deep4DError(f"{out}: {what} may not be written inside {folder}; choose a path outside it")
+    if out.is_dir():
+        raise Deep4DError(f"{out}: is a folder; give a file name for the {what}")
+    if out.exists() and not overwrite and not (keep_kind and keep_kind(out)):
+        raise Deep4DError(f"{out}: exists and is not a {what} written by Deep4D; give another name or --overwrite")
+    if not out.parent.is_dir():
+        raise Deep4DError(f"{out.parent}: folder not found (for the {what})")
+    return out
+
+
+def _is_graph_file(path) -> bool:
+    from .fileio import read_json
+    from .motiongraph import FORMAT
+    try:
+        return read_json(path).get("format") == FORMAT
+    except Deep4DError:
+        return False
+
+
+def cmd_graph(args) -> dict:
+    from .modelfile import ModelFolder
+    from .motiongraph import build, graph as mg
+    out = _new_output(args.out, "motion graph", overwrite=False, inputs=[args.model_dir],
+                      keep_kind=_is_graph_file)
+    model = ModelFolder.open(args.model_dir)
+    g, S = build.build_graph(model, theta=args.theta, alpha=args.alpha, b_min_s=args.b_min, b_max_s=args.b_max,
+                             appearance_size=args.appearance_size, candidates_mode=args.candidates,
+                             progress=_progress(args))
+    mg.write_graph(out, g)
+    result = {"graph": str(out), **g.stats}
+    if args.image:
+        from .motiongraph import picture
+        result["images"] = picture.write_images(args.image, g.to_dict(), S)
+    return result
+
+
+def cmd_animate(args) -> dict:
+    import numpy as np
+    from .fileio import save_npy_atomic
+    from .modelfile import ModelFolder
+    from .motiongraph import graph as mg, plan
+    out = _new_output(args.out, "latent track", overwrite=args.overwrite, inputs=[args.model_dir])
+    roots = _new_output(args.roots, "root track", overwrite=args.overwrite, inputs=[args.model_dir]) \
+        if args.roots else None
+    requests = [plan.parse_request(r) for r in args.request or ()]
+    model = ModelFolder.open(args.model_dir)
+    g = mg.read_graph(args.graph)
+    g.check_model(model)
+    tracks = {name: model.latents(name) for name in model.sequence_names}
+    p = plan.performance(g, tracks, requests, args.frames, start_motion=args.start)
+    save_npy_atomic(out, p.codes)
+    if roots is not None:
+        save_npy_atomic(roots, np.concatenate([p.root_position, p.root_rotation], axis=1).astype(np.float32))
+    return {"track": str(out), "roots": str(roots) if roots else None, "frames": p.frames,
+            "code_dim": int(p.codes.shape[1]), "requests": p.requests, "segments": p.segments,
+            "warnings": p.warnings, "plan_ms": p.plan_ms}
+
+
+def fraction_closed(text: str) -> float:
+    """A flag's value: a finite number from 0 to 1."""
+    problem = checks.number_problem(text, text=True)
+    if problem or not 0 <= float(text) <= 1:
+        raise argparse.ArgumentTypeError(f"{problem or 'give a number from 0 to 1'}, got {text!r}")
+    return float(text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m deep4d_addon",
                                 description="Deep4D engine: import captures, make synthetic ones, inspect them, "
@@ -241,6 +316,42 @@ def build_parser() -> argparse.ArgumentParser:
                     help="skip the texture figures of a model with an appearance part")
     ev.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     ev.set_defaults(func=cmd_eval)
+    gr = sub.add_parser("graph", help="build the motion graph of a trained model",
+                        description="Build the Deep4D motion graph of MODEL_DIR's captured frames (similarity of "
+                                    "decoded shapes and textures, DTW-costed transitions, pruned to the union of "
+                                    "all-pairs shortest-path trees) and write it to OUT.json; prints its "
+                                    "statistics as JSON.")
+    gr.add_argument("model_dir", metavar="MODEL_DIR")
+    gr.add_argument("out", metavar="OUT.json")
+    gr.add_argument("--theta", type=fraction_closed, default=None,
+                    help="weight of shape against appearance similarity, 0-1 (default 0.5)")
+    gr.add_argument("--alpha", type=positive_number, default=None,
+                    help="cost of a second of transition or playback against a full dissimilarity (default 0.5)")
+    gr.add_argument("--b-min", type=positive_number, default=None, help="shortest blend, seconds (default 1/3)")
+    gr.add_argument("--b-max", type=positive_number, default=None, help="longest blend, seconds (default 2)")
+    gr.add_argument("--appearance-size", type=at_least_one, default=None,
+                    help="texture size the appearance similarity is computed at (default 16)")
+    gr.add_argument("--candidates", choices=("auto", "all", "minima"), default=None,
+                    help="transitions costed: every pair of frames (all), local minima of a pre-cost (minima) or "
+                         "all below 160 nodes (auto, default)")
+    gr.add_argument("--image", metavar="PREFIX", help="also write PREFIX_graph.png and PREFIX_similarity.png")
+    gr.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    gr.set_defaults(func=cmd_graph)
+    an = sub.add_parser("animate", help="plan a performance through a motion graph and write its latent track",
+                        description="Plan the performance asked for by --request FRAME:MOTION (frames from 0) "
+                                    "through GRAPH.json and write the latent track (frames x code, float32) to "
+                                    "OUT.npy; prints the plan as JSON.")
+    an.add_argument("model_dir", metavar="MODEL_DIR")
+    an.add_argument("graph", metavar="GRAPH.json")
+    an.add_argument("out", metavar="OUT.npy")
+    an.add_argument("--request", action="append", metavar="FRAME:MOTION",
+                    help="from frame FRAME go to MOTION (repeat the flag, in frame order)")
+    an.add_argument("--frames", type=at_least_one, required=True, help="frames of the performance")
+    an.add_argument("--start", metavar="MOTION", help="the motion it starts in (default the first)")
+    an.add_argument("--roots", metavar="ROOTS.npy", help="also write the root track (frames x 7: x y z, w x y z)")
+    an.add_argument("--overwrite", action="store_true", help="replace OUT.npy / ROOTS.npy if they exist")
+    an.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    an.set_defaults(func=cmd_animate)
     return p
 
 

@@ -4,7 +4,6 @@ Positions come from the module's own layout (``graph_layout``, ``boundary_pixels
 that the pixels agree with it: boundary lines on the right rows and columns, arcs between their two nodes
 and nowhere else, loops thicker, cost colours ordered, big matrices reduced by block means.
 """
-import time
 
 import numpy as np
 import pytest
@@ -254,8 +253,8 @@ def test_font():
     assert ["".join("#" if v else "." for v in row) for row in P.text_mask("a")] == letter_a
 
 
-def test_big_graph_is_fast():
-    """2,000 frames, 500 transitions: numpy stamping, not per-pixel Python loops."""
+def test_big_graph_draws():
+    """2,000 frames, 500 transitions (its time is in bench/bench_graph.py, not asserted here)."""
     rng = np.random.default_rng(1)
     n, k = 20, 500
     g = {"sequences": [{"name": f"s{i}", "frames": 100, "core_start": 4, "core_end": 95, "loop": i}
@@ -264,10 +263,7 @@ def test_big_graph_is_fast():
                          "source_frame": rng.integers(0, 100, k).tolist(),
                          "target_sequence": rng.integers(0, n, k).tolist(),
                          "target_frame": rng.integers(0, 100, k).tolist(), "cost": rng.random(k).tolist()}}
-    P.graph_image(g)
-    start = time.perf_counter()
     img = P.graph_image(g)
-    assert time.perf_counter() - start < 1.0
     assert drawn(img).mean() > 0.1
 
 
