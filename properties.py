@@ -3,6 +3,10 @@
 ``Object.deep4d`` marks a Deep4D character and says what it plays; ``Scene.deep4d`` holds the progress of
 the running background job (import, synthesis, later training) for the panel.
 
+A character's motion graph is the ID property ``deep4d_graph`` (the engine's dict form, see
+``deep4d_addon/motiongraph``); ``Object.deep4d.motion_requests`` lists what the planned performance must
+reach (scene frame, target motion) and the graph build settings live beside them.
+
 What a character plays (playback, sequence, start frame, texture sizes) can be overridden: a library override
 of a character linked from another .blend keeps its own choice, saved with the file that holds the override.
 Everything else (the capture, the model, the bake) is the library's.
@@ -30,6 +34,20 @@ def _tag_redraw(self, context):
     handlers.refresh_object(context.scene, self.id_data)
 
 
+def _request_motion_search(self, context, edit_text):
+    """The character's sequences (the graph's motions are the model's sequences, which are the capture's)."""
+    return [s.name for s in self.id_data.deep4d.sequences if edit_text.lower() in s.name.lower()]
+
+
+class Deep4DMotionRequest(bpy.types.PropertyGroup):
+    """One entry of a character's motion requests: from scene frame ``frame`` on, the performance goes to
+    ``motion`` (through the motion graph, at its next planned transition)."""
+    frame: bpy.props.IntProperty(name="Frame", description="Scene frame from which the character heads for the "
+                                 "motion", update=_tag_redraw)
+    motion: bpy.props.StringProperty(name="Motion", description="Captured sequence to go to",
+                                     search=_request_motion_search, update=_tag_redraw)
+
+
 _texture_items = [('FULL', "Full", "The model's full texture size", 0)] + [
     (v, f"{v} px", f"At most {v} x {v} texels", i) for i, v in enumerate(
         ('4096', '2048', '1024', '512', '256', '128', '64', '32', '16'), start=1)]
@@ -47,7 +65,9 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
         items=[('MODEL', "Decoded Sequence",
                 "Decode each frame of a captured sequence from its baked latent code with the model"),
                ('CAPTURE', "Captured Frames", "Play the captured meshes and textures of a sequence as they are"),
-               ('NONE', "Off", "Keep the current mesh")],
+               ('NONE', "Off", "Keep the current mesh"),
+               ('GRAPH', "Motion Graph", "Play a performance planned through the character's motion graph: it "
+                "starts in the chosen sequence and goes to each requested motion from its frame on")],
         default='CAPTURE', update=_tag_redraw, override=OVERRIDABLE)
     model_dir: bpy.props.StringProperty(
         name="Model", description="Trained model folder (relative to the .blend when saved)",
@@ -70,6 +90,24 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
     render_texture: bpy.props.EnumProperty(
         name="Render Texture", description="Texture size decoded while rendering and in background mode",
         items=_texture_items, default='FULL', update=_tag_redraw, override=OVERRIDABLE)
+    # -- motion graph ------------------------------------------------------------------------------------
+    motion_requests: bpy.props.CollectionProperty(type=Deep4DMotionRequest, name="Motion Requests")
+    motion_requests_index: bpy.props.IntProperty(name="Active Motion Request", min=0)
+    graph_version: bpy.props.IntProperty(
+        name="Graph Version", description="Changes whenever the motion graph is stored, so playback plans again",
+        min=0)
+    graph_theta: bpy.props.FloatProperty(
+        name="Shape vs Appearance", description="Weight of the shape against the appearance in the frame "
+        "dissimilarity (1: shape only, 0: appearance only)", default=0.5, min=0.0, max=1.0, subtype='FACTOR')
+    graph_alpha: bpy.props.FloatProperty(
+        name="Duration Weight", description="Cost of each second a path through the graph lasts, against "
+        "the dissimilarity of its blends (higher: shorter transitions)", default=1.0, min=0.0, soft_max=10.0)
+    graph_b_min: bpy.props.FloatProperty(
+        name="Blend Min", description="Shortest blend of a transition", default=1.0 / 3.0, min=0.0, soft_max=2.0,
+        subtype='TIME_ABSOLUTE', unit='TIME_ABSOLUTE')
+    graph_b_max: bpy.props.FloatProperty(
+        name="Blend Max", description="Longest blend of a transition", default=2.0, min=0.0, soft_max=5.0,
+        subtype='TIME_ABSOLUTE', unit='TIME_ABSOLUTE')
     status: bpy.props.StringProperty(name="Status", description="Why playback is not updating (or what it "
                                      "cannot show, such as a shape-only model's textures), if anything")
 
@@ -81,7 +119,7 @@ class Deep4DSceneSettings(bpy.types.PropertyGroup):
     job_message: bpy.props.StringProperty(default="")
 
 
-classes = (Deep4DSequence, Deep4DObjectSettings, Deep4DSceneSettings)
+classes = (Deep4DSequence, Deep4DMotionRequest, Deep4DObjectSettings, Deep4DSceneSettings)
 
 
 def register():

@@ -7,7 +7,14 @@ them and builds the source.  Per playback setting:
 
   * ``MODEL`` (*Decoded Sequence*): a LatentTrack of the sequence's baked latents, decoded by the attached
     model (textures from its appearance part, else the capture's PNGs when the capture is here);
-  * ``CAPTURE`` (*Captured Frames*): a CapturedSequence of the capture's meshes and PNGs.
+  * ``CAPTURE`` (*Captured Frames*): a CapturedSequence of the capture's meshes and PNGs;
+  * ``GRAPH`` (*Motion Graph*): a LatentTrack of the performance the engine plans (:func:`.deep4d_addon.
+    motiongraph.plan.performance`) through the character's stored graph (the ID property ``deep4d_graph``)
+    from its sequence to each of its motion requests (scene frame, motion), decoded by the attached model.
+    It lasts to the scene's end frame, or :data:`AFTER_LAST_REQUEST_S` past the last request, and holds its
+    last frame after that.  Planned again when the requests, the graph, the Start Frame, the scene's range
+    or the bake change; a missing graph, one built for another state of the model (its ``model_digest``)
+    or a bad request is a Deep4DError (the character's Status), and nothing stored is touched.
 
 A script can play any other source (a motion-graph performance or a mocap drive built as a LatentTrack of
 its own arrays) with :func:`attach`; it plays through the same handler until :func:`detach`.  It is not
@@ -27,6 +34,9 @@ from .character import LATENT_DIM, LATENTS, ROOT_POSITION, ROOT_ROTATION, check_
 from .deep4d_addon import playback
 from .deep4d_addon.capture import CAPTURE_JSON, Capture
 from .deep4d_addon.errors import Deep4DError
+from .deep4d_addon.motiongraph import ID_PROPERTY as GRAPH
+
+AFTER_LAST_REQUEST_S = 5.0      # a performance lasts at least this long after its last request
 
 
 def read_id_table(obj, key: str):
@@ -81,6 +91,87 @@ def read_baked(obj) -> dict:
                                  frames={q.name: q.frames for q in obj.deep4d.sequences})
 
 
+# -- the motion graph ---------------------------------------------------------------------------------
+def motion_requests(obj) -> tuple:
+    """The character's motion requests as ((scene frame, motion), ...), sorted by frame: part of the
+    performance's signature, asked on every frame."""
+    return tuple(sorted((int(r.frame), str(r.motion)) for r in obj.deep4d.motion_requests))
+
+
+def graph_layout(obj) -> tuple | None:
+    """A cheap fingerprint of the stored graph (its model digest, transition count and build time), asked on
+    every frame: a graph replaced or deleted by a script, without a new ``graph_version``, is read again."""
+    g = obj.get(GRAPH)
+    if g is None:
+        return None
+    if not hasattr(g, "keys"):
+        return (type(g).__name__,)
+    out = []
+    for path in (("model", "digest"), ("stats", "build_seconds"), ("stats", "transitions")):
+        v = g
+        for key in path:
+            v = v.get(key) if hasattr(v, "get") else None
+        out.append(v if isinstance(v, (str, int, float)) else type(v).__name__)
+    try:
+        out.append(len(g["transitions"]["cost"]))
+    except (KeyError, TypeError):
+        out.append(None)
+    return tuple(out)
+
+
+def stored_graph_dict(obj) -> dict:
+    """The stored graph as a plain dict, or a Deep4DError saying how to get one."""
+    g = obj.get(GRAPH)
+    if g is None:
+        raise Deep4DError(f"{obj.name} has no motion graph ({GRAPH}); build it (Motion Graph > Build)")
+    if not hasattr(g, "to_dict"):
+        raise Deep4DError(f"{GRAPH} is {playback.describe_value(g)}, expected the motion graph's properties; "
+                          "build it again")
+    return g.to_dict()
+
+
+def read_graph(obj):
+    """The character's stored motion graph (:class:`MotionGraph`), checked by the engine."""
+    from .deep4d_addon.motiongraph import graph as mg_graph
+    return mg_graph.MotionGraph.from_dict(stored_graph_dict(obj), where=GRAPH)
+
+
+def graph_motions(obj) -> list[str]:
+    """The stored graph's motions (its sequence names) without parsing all of it; [] without a graph."""
+    try:
+        return [str(q["name"]) for q in obj[GRAPH]["sequences"]]
+    except (KeyError, TypeError, ValueError):
+        return []
+
+
+_digests: dict = {}          # model folder -> (stamp of its model.json, digest of its playback files)
+
+
+def model_digest(path: str) -> str:
+    """:func:`motiongraph.graph.model_digest` of a model folder, hashed again only when its model.json is
+    another file (a model folder is replaced whole when it is trained again) or was changed."""
+    from .deep4d_addon.motiongraph import graph as mg_graph
+    try:
+        st = os.stat(os.path.join(path, "model.json"))
+    except OSError:
+        raise Deep4DError(f"model folder not found: {path or '(none)'}") from None
+    stamp = (st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size)
+    hit = _digests.get(path)
+    if hit is not None and hit[0] == stamp:
+        return hit[1]
+    digest = mg_graph.model_digest(path)
+    _digests[path] = (stamp, digest)
+    return digest
+
+
+def stored_graph_digest(obj):
+    """The model digest the stored graph was built for (None without a graph)."""
+    try:
+        return str(obj[GRAPH]["model"]["digest"])
+    except (KeyError, TypeError):
+        return None
+
+
 def capture_stamp(path: str):
     """Which capture.json is at ``path`` now (device, inode, modification time), None where there is none:
     part of the source's signature, so a capture that goes away, comes back or is replaced by a copy is
@@ -99,6 +190,7 @@ class ObjectSources:
         self.capture = self.capture_path = None
         self.decoders = self.model_path = None
         self.baked = self.baked_key = None
+        self.graph_cache = None
         self.source = None
         self.signature = None
         self.attached = None
@@ -111,6 +203,10 @@ class ObjectSources:
         if source is None:
             signature = (s.playback, s.sequence, s.capture_dir, s.model_dir, s.bake_version, bake_layout(obj),
                          capture_stamp(resolve_path(s.capture_dir, obj)), bpy.data.filepath)
+            if s.playback == 'GRAPH':
+                scene = bpy.context.scene
+                signature += (s.graph_version, graph_layout(obj), motion_requests(obj), s.frame_start,
+                              scene.frame_end if scene is not None else None)
             if self.source is None or signature != self.signature:
                 self.drop_source()
                 self.source = self.build(obj)
@@ -127,6 +223,8 @@ class ObjectSources:
         if seq is None:
             raise Deep4DError(f"sequence {s.sequence!r} is not one of this character's")
         timing = playback.Timing(s.frame_start)
+        if s.playback == 'GRAPH':
+            return self.build_performance(obj, timing)
         if s.playback == 'MODEL':
             decoders = self.open_model(resolve_path(s.model_dir, obj))
             textures, note = None, ""
@@ -143,6 +241,52 @@ class ObjectSources:
             return track
         cap = self.open_capture(resolve_path(s.capture_dir, obj))
         return playback.CapturedSequence(cap, seq.name, timing=timing)
+
+    def build_performance(self, obj, timing: playback.Timing) -> playback.LatentTrack:
+        """The performance planned through the stored graph from the character's sequence to its requests."""
+        from .deep4d_addon.motiongraph import plan as mg_plan
+        s = obj.deep4d
+        model_path = resolve_path(s.model_dir, obj)
+        decoders = self.open_model(model_path)
+        graph = self.graph(obj)
+        if graph.model_digest != model_digest(model_path):
+            raise Deep4DError("the motion graph is out of date: the model changed since it was built; build it "
+                              "again (Motion Graph > Build)")
+        names = list(graph.sequence_names)
+        if s.sequence not in names:
+            raise Deep4DError(f"sequence {s.sequence!r} is not in the motion graph (it has {', '.join(names)}); "
+                              "build it again")
+        requests = []
+        for frame, motion in motion_requests(obj):
+            where = f"motion request at frame {frame} ({motion or 'no motion'})"
+            if motion not in names:
+                raise Deep4DError(f"{where}: not a motion of the graph (it has {', '.join(names)})")
+            if frame < s.frame_start:
+                raise Deep4DError(f"{where} is before the character's Start Frame {s.frame_start}")
+            if requests and requests[-1].frame == frame - s.frame_start:
+                raise Deep4DError(f"two motion requests at frame {frame}; remove one")
+            requests.append(mg_plan.Request(frame - s.frame_start, motion))
+        scene = bpy.context.scene
+        frames = scene.frame_end - s.frame_start + 1 if scene is not None else 1
+        if requests:        # a frame of the performance a scene frame: the graph's own rate says how many
+            frames = max(frames, requests[-1].frame + int(np.ceil(AFTER_LAST_REQUEST_S * graph.fps)))
+        frames = max(frames, 1)
+        requests = mg_plan.check_requests(graph, requests, frames)
+        perf = mg_plan.performance(graph, self.baked_latents(obj), requests, frames, start_motion=s.sequence)
+        track = playback.LatentTrack(perf.codes, perf.root_position, perf.root_rotation, decoders,
+                                     name="motion graph performance", timing=timing)
+        track.segments = perf.segments
+        if decoders.appearance is None:
+            track.note = "the model has no appearance part: the performance plays without textures"
+        return track
+
+    def graph(self, obj):
+        """The stored motion graph, parsed once while its ``graph_version`` and layout stay the same."""
+        key = (obj.session_uid, obj.deep4d.graph_version, graph_layout(obj))
+        if self.graph_cache is None or self.graph_cache[0] != key:
+            self.graph_cache = None
+            self.graph_cache = (key, read_graph(obj))
+        return self.graph_cache[1]
 
     def attach(self, source: playback.FrameSource) -> None:
         if self.attached is not None and self.attached is not source:

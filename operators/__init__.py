@@ -1,16 +1,18 @@
 """Operators: gather settings, call the engine, report errors.  One ``classes`` tuple for the package."""
 import bpy
 
-from . import import_ops, job_ops, model_ops
+from . import graph_ops, import_ops, job_ops, model_ops
 
-classes = (*import_ops.classes, *model_ops.classes, *job_ops.classes)
+classes = (*import_ops.classes, *model_ops.classes, *job_ops.classes, *graph_ops.classes)
 
 
 def register():
     for c in classes:
         bpy.utils.register_class(c)
+    graph_ops.register_keymap()
 
 
 def unregister():
+    graph_ops.unregister_keymap()
     for c in reversed(classes):
         bpy.utils.unregister_class(c)

@@ -1,8 +1,10 @@
-"""The Deep4D sidebar: importing captures, the active character's playback, the running job."""
+"""The Deep4D sidebar: importing captures, the active character's playback, its motion graph, the running
+job."""
 import bpy
 
-from .. import character, jobs
+from .. import character, sources
 from ..deep4d_addon import describe
+from ..operators.graph_ops import graph_stats_text
 
 
 class DEEP4D_PT_main(bpy.types.Panel):
@@ -80,6 +82,72 @@ class DEEP4D_PT_character(bpy.types.Panel):
         row = box.row(align=True)
         row.operator("deep4d.train", icon='PLAY')
         row.operator("deep4d.load_model", icon='FILE_FOLDER')
+        if s.model_dir:
+            draw_motion_graph(layout.box(), context, context.active_object)
 
 
-classes = (DEEP4D_PT_main, DEEP4D_PT_character)
+def _graph_out_of_date(obj) -> bool:
+    """True when the stored graph was built for another state of the model (the model's digest is cached
+    while its model.json stays the same file: no hashing on redraw)."""
+    stored = sources.stored_graph_digest(obj)
+    if stored is None:
+        return False
+    try:
+        return stored != sources.model_digest(character.resolve_path(obj.deep4d.model_dir, obj))
+    except Exception:                   # no model folder: the Status says so
+        return False
+
+
+def draw_motion_graph(box, context, obj) -> None:
+    s = obj.deep4d
+    box.label(text="Motion Graph", icon='GRAPH')
+    stats = graph_stats_text(obj)
+    row = box.row(align=True)
+    if stats:
+        col = box.column(align=True)
+        col.label(text=stats)
+        if _graph_out_of_date(obj):
+            col.label(text="Out of date: the model changed; build it again", icon='ERROR')
+            row.operator("deep4d.build_motion_graph", text="Build Again", icon='FILE_REFRESH')
+        else:
+            op = row.operator("deep4d.build_motion_graph", text="Rebuild", icon='FILE_REFRESH')
+            op.force = True
+    else:
+        row.operator("deep4d.build_motion_graph", icon='GRAPH')
+    col = box.column(align=True)
+    col.use_property_split = True
+    col.prop(s, "graph_theta")
+    col.prop(s, "graph_alpha")
+    col.prop(s, "graph_b_min")
+    col.prop(s, "graph_b_max")
+    if not stats:
+        return
+    box.label(text="Motion Requests")
+    row = box.row()
+    row.template_list("DEEP4D_UL_motion_requests", "", s, "motion_requests", s, "motion_requests_index", rows=3)
+    side = row.column(align=True)
+    side.operator("deep4d.add_motion_request", text="", icon='ADD')
+    side.operator("deep4d.remove_motion_request", text="", icon='REMOVE')
+    side.separator()
+    side.operator("deep4d.clear_motion_requests", text="", icon='X')
+    motions = sources.graph_motions(obj)
+    if motions:
+        box.label(text="Request Now (Ctrl+Alt+1..9)")
+        grid = box.grid_flow(columns=3, even_columns=True, align=True)
+        for i, name in enumerate(motions, start=1):
+            op = grid.operator("deep4d.request_motion_now", text=f"{i}: {name}" if i <= 9 else name)
+            op.motion = name
+    if s.playback != 'GRAPH':
+        box.label(text="Playback is not Motion Graph: the requests play once it is", icon='INFO')
+
+
+class DEEP4D_UL_motion_requests(bpy.types.UIList):
+    """A character's motion requests: scene frame and motion."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
+        row = layout.row(align=True)
+        row.prop(item, "frame", text="", emboss=False)
+        row.prop(item, "motion", text="", emboss=False, icon='ARMATURE_DATA')
+
+
+classes = (DEEP4D_PT_main, DEEP4D_PT_character, DEEP4D_UL_motion_requests)
