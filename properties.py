@@ -101,12 +101,12 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
         "dissimilarity (1: shape only, 0: appearance only)", default=0.5, min=0.0, max=1.0, subtype='FACTOR')
     graph_alpha: bpy.props.FloatProperty(
         name="Duration Weight", description="Cost of each second a path through the graph lasts, against "
-        "the dissimilarity of its blends (higher: shorter transitions)", default=1.0, min=0.0, soft_max=10.0)
+        "the dissimilarity of its blends (higher: shorter transitions)", default=0.5, min=0.001, soft_max=10.0)
     graph_b_min: bpy.props.FloatProperty(
-        name="Blend Min", description="Shortest blend of a transition", default=1.0 / 3.0, min=0.0, soft_max=2.0,
+        name="Blend Min", description="Shortest blend of a transition", default=1.0 / 3.0, min=0.01, soft_max=2.0,
         subtype='TIME_ABSOLUTE', unit='TIME_ABSOLUTE')
     graph_b_max: bpy.props.FloatProperty(
-        name="Blend Max", description="Longest blend of a transition", default=2.0, min=0.0, soft_max=5.0,
+        name="Blend Max", description="Longest blend of a transition", default=2.0, min=0.01, soft_max=5.0,
         subtype='TIME_ABSOLUTE', unit='TIME_ABSOLUTE')
     status: bpy.props.StringProperty(name="Status", description="Why playback is not updating (or what it "
                                      "cannot show, such as a shape-only model's textures), if anything")

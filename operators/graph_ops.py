@@ -128,9 +128,10 @@ class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
             return {'FINISHED'}
         work = tempfile.mkdtemp(prefix="deep4d_graph_")
         out = os.path.join(work, "graph.json")
-        argv = ["graph", model_dir, out, "--theta", repr(float(s.graph_theta)),
-                "--alpha", repr(float(s.graph_alpha)), "--b-min", repr(float(s.graph_b_min)),
-                "--b-max", repr(float(s.graph_b_max))]
+        argv = ["graph", model_dir, out]
+        for flag, value in (("--theta", s.graph_theta), ("--alpha", s.graph_alpha), ("--b-min", s.graph_b_min),
+                            ("--b-max", s.graph_b_max)):
+            argv += [flag, repr(round(float(value), 6))]      # float32 settings: 0.333333, not 0.3333333432
         obj_name = obj.name
 
         def on_done(job):

@@ -354,6 +354,6 @@ def test_headless_renders_across_a_transition_are_the_same_in_two_fresh_processe
         images.append([imageio.read_png(tmp_path / run / f"f_{f:04d}.png") for f in frames])
     (a0, a1), (b0, b1) = images
     assert a0.shape[:2] == (32, 32)
-    assert np.abs(a0.astype(int) - a1.astype(int)).max() > 0, "the two frames look the same"
+    assert np.abs(a0.astype(int) - a1.astype(int)).mean() > 0.5, "the walk and the wave look the same"
     np.testing.assert_array_equal(a1, b1)
     np.testing.assert_array_equal(a0, b0)
