@@ -123,7 +123,8 @@ def stored_graph_dict(obj) -> dict:
     """The stored graph as a plain dict, or a Deep4DError saying how to get one."""
     g = obj.get(GRAPH)
     if g is None:
-        raise Deep4DError(f"{obj.name} has no motion graph ({GRAPH}); build it (Motion Graph > Build)")
+        raise Deep4DError(f"{obj.name} has no motion graph ({GRAPH}); build it (Build Motion Graph, in the "
+                          "Character panel)")
     if not hasattr(g, "to_dict"):
         raise Deep4DError(f"{GRAPH} is {playback.describe_value(g)}, expected the motion graph's properties; "
                           "build it again")
@@ -251,7 +252,7 @@ class ObjectSources:
         graph = self.graph(obj)
         if graph.model_digest != model_digest(model_path):
             raise Deep4DError("the motion graph is out of date: the model changed since it was built; build it "
-                              "again (Motion Graph > Build)")
+                              "again (Build Motion Graph, in the Character panel)")
         names = list(graph.sequence_names)
         if s.sequence not in names:
             raise Deep4DError(f"sequence {s.sequence!r} is not in the motion graph (it has {', '.join(names)}); "

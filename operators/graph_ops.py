@@ -324,7 +324,8 @@ class DEEP4D_OT_request_motion_now(bpy.types.Operator):
             return _fail(self, why)
         s = obj.deep4d
         if ID_PROPERTY not in obj:
-            return _fail(self, f"{obj.name} has no motion graph yet: build it first (Motion Graph > Build)")
+            return _fail(self, f"{obj.name} has no motion graph yet: build it first (Build Motion Graph, in "
+                               "the Character panel)")
         motion = self.motion
         if not motion and self.slot:
             motions = sources.graph_motions(obj)
