@@ -6,8 +6,6 @@ The graph is stored on the character as the ID property ``deep4d_graph`` (the en
 *Motion Graph* plans a performance through it (see ``sources.py``).  Errors are reported and cancel the
 operator; from Python they raise RuntimeError.
 """
-from __future__ import annotations
-
 import os
 import shutil
 import tempfile
