@@ -214,6 +214,8 @@ def render_clip(blend: Path, seq: str, frames: int, out_dir: Path, force: bool) 
         print(f"reusing {out_dir}")
         return pngs
     scene = bpy.context.scene
+    scene.camera = bpy.data.objects["Camera"]
+    scene.frame_step = 1
     bpy.ops.deep4d.play_sequence(sequence=seq, frame_start=1)
     scene.frame_start, scene.frame_end = 1, frames
     scene.render.filepath = str(out_dir) + "/"
@@ -224,6 +226,76 @@ def render_clip(blend: Path, seq: str, frames: int, out_dir: Path, force: bool) 
     print(f"rendered {frames} frames with Cycles in {time.monotonic() - t0:.0f} s -> {out_dir}")
     assert first.is_file()
     return pngs
+
+
+GRAPH_SHOT = ((1, "walk"), (40, "run"), (130, "jump"))     # scene frame: motion asked for
+GRAPH_FRAMES, GRAPH_STEP = 220, 3
+
+
+def render_graph_shot(blend: Path, model_dir: Path, out: Path, force: bool) -> list:
+    """The motion-graph shot: the graph built and stored on the character, then walk, run and jump asked for
+    as motion requests; the planned performance rendered with Cycles (every third frame) and the .blend saved
+    with its graph and requests, so `blender -b demo.blend -a` renders the same shot on a farm."""
+    import subprocess
+    import bpy
+    out_dir = out / "graph_clip"
+    pngs = [out_dir / f"{f:04d}.png" for f in range(1, GRAPH_FRAMES + 1, GRAPH_STEP)]
+    if not force and all(p.is_file() and p.stat().st_mtime >= (model_dir / "model.json").stat().st_mtime
+                         for p in pngs):
+        print(f"reusing {out_dir}")
+        return pngs
+    # The pictures: the engine's command line (the operator below builds the same graph in a child process).
+    r = subprocess.run([sys.executable, "-m", "deep4d_addon", "graph", str(model_dir), str(out / "motion_graph.json"),
+                        "--image", str(out / "motion_graph")], cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"graph failed: {r.stderr.strip().splitlines()[-1]}")
+    stats = json.loads(r.stdout)
+    print(json.dumps({k: stats[k] for k in ("nodes", "edges", "transitions", "strongly_connected",
+                                            "build_seconds")}))
+    obj = next(o for o in bpy.context.scene.objects if o.deep4d.is_character)
+    bpy.context.view_layer.objects.active = obj
+    if bpy.ops.deep4d.build_motion_graph(force=True) != {'FINISHED'}:
+        raise SystemExit("build_motion_graph failed")
+    bpy.ops.deep4d.clear_motion_requests()
+    obj.deep4d.sequence, obj.deep4d.frame_start = GRAPH_SHOT[0][1], 1
+    for frame, motion in GRAPH_SHOT[1:]:
+        if bpy.ops.deep4d.add_motion_request(frame=frame, motion=motion) != {'FINISHED'}:
+            raise SystemExit(f"add_motion_request {frame}:{motion} failed")
+    obj.deep4d.playback = 'GRAPH'
+    scene = bpy.context.scene
+    scene.camera = _follow_camera(scene, obj)
+    scene.frame_start, scene.frame_end, scene.frame_step = 1, GRAPH_FRAMES, GRAPH_STEP
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend), relative_remap=True)
+    scene.render.filepath = str(out_dir) + "/"
+    scene.cycles.samples = 8
+    scene.render.resolution_x = scene.render.resolution_y = 320
+    t0 = time.monotonic()
+    bpy.ops.render.render(animation=True)
+    if obj.deep4d.status:
+        raise SystemExit(f"the character could not play its performance: {obj.deep4d.status}")
+    print(f"rendered {len(pngs)} frames of the planned performance in {time.monotonic() - t0:.0f} s -> {out_dir}")
+    return pngs
+
+
+def _follow_camera(scene, obj):
+    """A copy of the demo's camera that keeps its offset from the character and looks at it (the planned
+    performance runs far from where the walk starts); the floor is made large enough for it."""
+    import bpy
+    cam = bpy.data.objects.get("Graph Camera")
+    if cam is None:
+        base = bpy.data.objects["Camera"]
+        cam = bpy.data.objects.new("Graph Camera", base.data)
+        scene.collection.objects.link(cam)
+        scene.frame_set(1)
+        cam.location = base.location - obj.matrix_world.translation
+        follow = cam.constraints.new('COPY_LOCATION')
+        follow.target, follow.use_offset = obj, True
+        look = cam.constraints.new('TRACK_TO')
+        look.target, look.track_axis, look.up_axis = obj, 'TRACK_NEGATIVE_Z', 'UP_Y'
+        floor = bpy.data.objects.get("Floor")
+        if floor is not None:
+            floor.scale = (4.0, 4.0, 1.0)
+    return cam
 
 
 def render_frame(blend: Path, frame: int, png: Path, force: bool):
@@ -250,28 +322,31 @@ def main(argv=None) -> int:
     out = Path(args.out).absolute()
     out.mkdir(parents=True, exist_ok=True)
 
-    step(f"1/5 synthetic capture (preset {args.preset}, seed {args.seed})")
+    step(f"1/6 synthetic capture (preset {args.preset}, seed {args.seed})")
     cap = make_capture(out, args.preset, args.seed, args.force)
     summary = cap.summary()
     print(json.dumps({k: summary[k] for k in ("frames", "vertices", "joints", "texture_size", "bytes_on_disk")}))
 
-    step("2/5 .blend with the Deep4D character")
+    step("2/6 .blend with the Deep4D character")
     blend = out / "demo.blend"
     seq = build_blend(cap, blend, args.force, args.clip_frames)
 
-    step("3/5 still frame of the captured sequence (Cycles)")
+    step("3/6 still frame of the captured sequence (Cycles)")
     frame = 1 + min(cap.sequence(seq).frames, args.clip_frames) // 2
     png = out / f"frame_{frame:04d}.png"
     render_frame(blend, frame, png, args.force)
 
-    step(f"4/5 Pose2Shape + Pose2Appearance training (preset {args.preset}) and baking")
+    step(f"4/6 Pose2Shape + Pose2Appearance training (preset {args.preset}) and baking")
     model_dir = out / "model"
     train_model(cap, model_dir, args.preset, args.force)
     evaluate(cap, model_dir, out, args.force)
 
-    step("5/5 Cycles clip played from latents (decoded mesh and texture)")
+    step("5/6 Cycles clip played from latents (decoded mesh and texture)")
     clip_frames = min(cap.sequence(seq).frames, args.clip_frames)
     pngs = render_clip(blend, seq, clip_frames, out / "clip", args.force)
+
+    step("6/6 motion graph: walk, then run, then jump, planned from motion requests (Cycles)")
+    shot = render_graph_shot(blend, model_dir, out, args.force)
 
     print("\nDemo made:")
     print(f"  capture   {cap.root}  ({summary['frames']} frames, {summary['vertices']} vertices, "
@@ -280,6 +355,8 @@ def main(argv=None) -> int:
     print(f"  render    {png}")
     print(f"  model     {model_dir}  (eval: {out / 'eval.json'})")
     print(f"  clip      {pngs[0].parent}/  ({len(pngs)} frames of {seq!r}, mesh and texture decoded from latents)")
+    print(f"  graph     {out / 'motion_graph_graph.png'}, {out / 'motion_graph_similarity.png'}")
+    print(f"  shot      {shot[0].parent}/  ({len(shot)} frames: walk, run at frame 40, jump at frame 130)")
     print(f"  open it:  blender {blend}")
     return 0
 
