@@ -277,8 +277,10 @@ class ObjectSources:
         track = playback.LatentTrack(perf.codes, perf.root_position, perf.root_rotation, decoders,
                                      name="motion graph performance", timing=timing)
         track.segments = perf.segments
+        notes = list(perf.warnings)     # e.g. a request that came before the last one was reached
         if decoders.appearance is None:
-            track.note = "the model has no appearance part: the performance plays without textures"
+            notes.append("the model has no appearance part: the performance plays without textures")
+        track.note = "; ".join(notes)
         return track
 
     def graph(self, obj):
