@@ -46,6 +46,9 @@ class Deep4DMotionRequest(bpy.types.PropertyGroup):
                                  "motion", update=_tag_redraw)
     motion: bpy.props.StringProperty(name="Motion", description="Captured sequence to go to",
                                      search=_request_motion_search, update=_tag_redraw)
+    speed: bpy.props.FloatProperty(
+        name="Speed", description="0: the motion as captured; else its speed in m/s, blended with the motion the "
+        "graph pairs it with (a walk with a run)", min=0.0, soft_max=10.0, unit='VELOCITY', update=_tag_redraw)
 
 
 _texture_items = [('FULL', "Full", "The model's full texture size", 0)] + [

@@ -93,9 +93,10 @@ def read_baked(obj) -> dict:
 
 # -- the motion graph ---------------------------------------------------------------------------------
 def motion_requests(obj) -> tuple:
-    """The character's motion requests as ((scene frame, motion), ...), sorted by frame: part of the
-    performance's signature, asked on every frame."""
-    return tuple(sorted((int(r.frame), str(r.motion)) for r in obj.deep4d.motion_requests))
+    """The character's motion requests as ((scene frame, motion, speed or 0), ...), sorted by frame: part of
+    the performance's signature, asked on every frame."""
+    return tuple(sorted((int(r.frame), str(r.motion), round(float(r.speed), 6))
+                        for r in obj.deep4d.motion_requests))
 
 
 def graph_layout(obj) -> tuple | None:
@@ -258,7 +259,7 @@ class ObjectSources:
             raise Deep4DError(f"sequence {s.sequence!r} is not in the motion graph (it has {', '.join(names)}); "
                               "build it again")
         requests = []
-        for frame, motion in motion_requests(obj):
+        for frame, motion, speed in motion_requests(obj):
             where = f"motion request at frame {frame} ({motion or 'no motion'})"
             if motion not in names:
                 raise Deep4DError(f"{where}: not a motion of the graph (it has {', '.join(names)})")
@@ -266,7 +267,7 @@ class ObjectSources:
                 raise Deep4DError(f"{where} is before the character's Start Frame {s.frame_start}")
             if requests and requests[-1].frame == frame - s.frame_start:
                 raise Deep4DError(f"two motion requests at frame {frame}; remove one")
-            requests.append(mg_plan.Request(frame - s.frame_start, motion))
+            requests.append(mg_plan.Request(frame - s.frame_start, motion, speed or None))
         scene = bpy.context.scene
         frames = scene.frame_end - s.frame_start + 1 if scene is not None else 1
         if requests:        # a frame of the performance a scene frame: the graph's own rate says how many

@@ -344,8 +344,9 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("model_dir", metavar="MODEL_DIR")
     an.add_argument("graph", metavar="GRAPH.json")
     an.add_argument("out", metavar="OUT.npy")
-    an.add_argument("--request", action="append", metavar="FRAME:MOTION",
-                    help="from frame FRAME go to MOTION (repeat the flag, in frame order)")
+    an.add_argument("--request", action="append", metavar="FRAME:MOTION[@SPEED]",
+                    help="from frame FRAME go to MOTION (repeat the flag, in frame order); @SPEED (m/s) plays the "
+                         "motion's parametric blend at that speed, e.g. 40:walk@1.6")
     an.add_argument("--frames", type=at_least_one, required=True, help="frames of the performance")
     an.add_argument("--start", metavar="MOTION", help="the motion it starts in (default the first)")
     an.add_argument("--roots", metavar="ROOTS.npy", help="also write the root track (frames x 7: x y z, w x y z)")

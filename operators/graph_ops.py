@@ -57,10 +57,10 @@ def graph_stats_text(obj) -> str:
     return text
 
 
-def _insert_sorted(requests, frame: int, motion: str) -> int:
+def _insert_sorted(requests, frame: int, motion: str, speed: float = 0.0) -> int:
     """Add a request and move it where the list stays sorted by frame; its index."""
     item = requests.add()
-    item.frame, item.motion = frame, motion
+    item.frame, item.motion, item.speed = frame, motion, speed
     at = sum(1 for r in requests if r.frame < frame) if len(requests) > 1 else 0
     last = len(requests) - 1
     if at != last:
@@ -69,7 +69,7 @@ def _insert_sorted(requests, frame: int, motion: str) -> int:
 
 
 def _describe_requests(obj) -> list[str]:
-    return [f"frame {f}: {m}" for f, m in sources.motion_requests(obj)]
+    return [f"frame {f}: {m}" + (f" at {v:g} m/s" if v else "") for f, m, v in sources.motion_requests(obj)]
 
 
 def _check_motion(obj, motion: str) -> str:
@@ -180,6 +180,9 @@ class DEEP4D_OT_add_motion_request(bpy.types.Operator):
     motion: bpy.props.StringProperty(
         name="Motion", description="A motion of the graph (a captured sequence)",
         search=_motion_search)
+    speed: bpy.props.FloatProperty(
+        name="Speed", description="0: the motion as captured; else its speed in m/s, blended with the motion the "
+        "graph pairs it with (a walk with a run)", min=0.0, soft_max=10.0, unit='VELOCITY')
 
     @classmethod
     def poll(cls, context):
@@ -210,9 +213,17 @@ class DEEP4D_OT_add_motion_request(bpy.types.Operator):
         if same is not None:
             return _fail(self, f"{obj.name} already has a request at frame {self.frame} ({same.motion}); remove "
                                "it first")
-        s.motion_requests_index = _insert_sorted(s.motion_requests, self.frame, self.motion)
+        if self.speed > 0 and ID_PROPERTY in obj:    # a speed the motion's blend cannot reach: say so now
+            from ..deep4d_addon.motiongraph import plan as mg_plan
+            try:
+                mg_plan.check_requests(sources.read_graph(obj), [(0, self.motion, self.speed)])
+            except Deep4DError as e:
+                return _fail(self, f"{obj.name}: frame {self.frame}: {self.motion} at {self.speed:g} m/s: "
+                                   f"{str(e).split('): ', 1)[-1]}")
+        s.motion_requests_index = _insert_sorted(s.motion_requests, self.frame, self.motion, self.speed)
         _refresh(context, obj)
-        self.report({'INFO'}, f"{obj.name}: frame {self.frame}: {self.motion}")
+        self.report({'INFO'}, f"{obj.name}: frame {self.frame}: {self.motion}" +
+                    (f" at {self.speed:g} m/s" if self.speed else ""))
         return {'FINISHED'}
 
 

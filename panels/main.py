@@ -148,6 +148,7 @@ class DEEP4D_UL_motion_requests(bpy.types.UIList):
         row = layout.row(align=True)
         row.prop(item, "frame", text="", emboss=False)
         row.prop(item, "motion", text="", emboss=False, icon='ARMATURE_DATA')
+        row.prop(item, "speed", text="", emboss=False)
 
 
 classes = (DEEP4D_PT_main, DEEP4D_PT_character, DEEP4D_UL_motion_requests)

@@ -255,6 +255,22 @@ def test_request_now_adds_a_request_at_the_next_frame_and_keeps_it(blender, char
     assert obj.deep4d.status == ""
 
 
+def test_a_speed_needs_a_parametric_blend_and_is_listed(blender, character, tiny_graph, capsys):
+    """The tiny capture's walk has no run to blend with: a speed for it is refused naming why; without a
+    graph it is kept and listed with its speed."""
+    import bpy
+    obj = character
+    assert bpy.ops.deep4d.add_motion_request(frame=20, motion="walk", speed=1.5) == {'FINISHED'}
+    capsys.readouterr()
+    bpy.ops.deep4d.list_motion_requests()
+    assert "frame 20: walk at 1.5 m/s" in capsys.readouterr().out
+    bpy.ops.deep4d.clear_motion_requests()
+    store_graph(blender, obj, tiny_graph[0])
+    with pytest.raises(RuntimeError, match=r"frame 20: walk at 1.5 m/s: 'walk' has no parametric blend"):
+        bpy.ops.deep4d.add_motion_request(frame=20, motion="walk", speed=1.5)
+    assert requests_of(obj) == []
+
+
 def test_a_stale_graph_is_named_on_the_character(blender, character, tiny_graph):
     import bpy
     obj = character

@@ -10,6 +10,7 @@ Modules
 ``graph``       :class:`graph.MotionGraph`, its dict / JSON / ID-property form and its checks.
 ``plan``        performances: least-cost paths to requested motions, latent blending (eq. 5), root motion;
                 :func:`plan.performance`.
+``parametric``  two cyclic motions (a walk and a run) blended by a speed parameter, aligned by DTW.
 ``picture``     the graph and the similarity matrix drawn as images.
 
 Nodes, edges, timing
@@ -38,7 +39,12 @@ The dict form (what ``graph`` writes as JSON and what a character stores as the 
                      "target_frame": [int], "la": [int], "lb": [int], "frames": [int] (L),
                      "cost": [float] (D'), "dissimilarity": [float] (D), "warp_start": [int],
                      "warp": [int] (all warps' steps concatenated: 0 both advance, 1 A only, 2 B only)},
-     "stats": {"nodes", "edges", "transitions", "candidates", "build_seconds", "strongly_connected", ...}}
+     "stats": {"nodes", "edges", "transitions", "candidates", "build_seconds", "strongly_connected", ...},
+     "parametric": [{"slow", "fast" (motion indices), "slow_start", "slow_period", "fast_start", "fast_period",
+                     "slow_length", "fast_length" (m of root path a cycle), "slow_speed", "fast_speed" (m/s),
+                     "dissimilarity", "warp": [int] (steps from both cycles' first frame to one period on)}]}
+
+``parametric`` is optional (graphs without it have no speed blends).
 """
 from __future__ import annotations
 

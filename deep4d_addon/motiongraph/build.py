@@ -33,6 +33,7 @@ import numpy as np
 
 from ..errors import Deep4DError
 from . import graph as mg
+from .parametric import find_pairs
 from .similarity import decode_frames, dissimilarity
 
 DEFAULTS = dict(theta=0.5, alpha=0.5, b_min_s=1.0 / 3.0, b_max_s=2.0, appearance_size=16, candidates="auto")
@@ -327,6 +328,7 @@ def build_graph(model, *, theta=None, alpha=None, b_min_s=None, b_max_s=None, ap
                 res[k, 0], res[k, 1] = fitted[k][4], fitted[k][3]
     kept = sorted(set(kept.tolist()) | {k for k in loops if k >= 0})
     g = _assemble(model, frames, core, cands, fitted, kept, loops, o, fps, b_min, b_max)
+    g.parametric = find_pairs(S, frames, offsets, b_min, fps, dtw_path)
     strongly = bool(np.isfinite(dist).all())
     g.stats.update({"nodes": int(node0[-1]), "edges": int(len(nat_src) + len(kept)), "natural_edges":
                     int(len(nat_src)), "transitions": len(kept), "candidates": len(cands),
@@ -334,6 +336,8 @@ def build_graph(model, *, theta=None, alpha=None, b_min_s=None, b_max_s=None, ap
                     "frames": int(sum(lengths)), "motions": len(frames),
                     "loops": sum(1 for k in loops if k >= 0), "similarity": sim_info,
                     "smoothness": smooth.report(fitted, kept), "pruning_rounds": rounds,
+                    "parametric": [f"{frames[q['slow']]['name']} {q['slow_speed']:.2f} m/s + "
+                                   f"{frames[q['fast']]['name']} {q['fast_speed']:.2f} m/s" for q in g.parametric],
                     "build_seconds": round(time.perf_counter() - t0, 3)})
     if len(frames) == 1:
         g.stats["warning"] = (f"one motion ({frames[0]['name']!r}): the graph can only loop it; import more "

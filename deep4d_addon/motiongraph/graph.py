@@ -46,6 +46,7 @@ class MotionGraph:
     sequences: list
     transitions: dict                      # name -> np.ndarray (see TRANSITION_INT/FLOAT, "warp")
     stats: dict = field(default_factory=dict)
+    parametric: list = field(default_factory=list)   # pairs of motions blended by speed (parametric.py)
 
     # -- the dict form --------------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -54,7 +55,8 @@ class MotionGraph:
         return {"format": FORMAT, "version": VERSION, "model": dict(self.model), "settings": dict(self.settings),
                 "sequences": [dict(name=s.name, frames=s.frames, core_start=s.core_start, core_end=s.core_end,
                                    loop=s.loop) for s in self.sequences],
-                "transitions": t, "stats": dict(self.stats)}
+                "transitions": t, "stats": dict(self.stats),
+                "parametric": [dict(q, warp=[int(x) for x in q["warp"]]) for q in self.parametric]}
 
     @classmethod
     def from_dict(cls, d, *, where: str = "motion graph") -> "MotionGraph":
@@ -85,7 +87,8 @@ class MotionGraph:
                                   f"{seq.core_end} do not lie inside its {seq.frames} frames")
             sequences.append(seq)
         t = _transitions(d["transitions"], sequences, where)
-        g = cls(dict(d["model"]), dict(d["settings"]), sequences, t, dict(d.get("stats") or {}))
+        g = cls(dict(d["model"]), dict(d["settings"]), sequences, t, dict(d.get("stats") or {}),
+                _parametric(d.get("parametric") or [], sequences, where))
         for i, s in enumerate(sequences):
             if s.loop >= g.num_transitions or s.loop < -1:
                 raise Deep4DError(f"{where}: sequences[{i}] ({s.name!r}): loop {s.loop} is not a transition")
@@ -206,6 +209,38 @@ def _transitions(t: dict, sequences: list, where: str) -> dict:
         a = sequences[out["source_sequence"][e]]
         if out["source_frame"][e] + la > a.frames or out["target_frame"][e] - lb + 1 < 0:
             raise Deep4DError(f"{where}: transition {e}: its blend window runs past the ends of its motions")
+    return out
+
+
+PAIR_INT = ("slow", "fast", "slow_start", "slow_period", "fast_start", "fast_period")
+PAIR_FLOAT = ("slow_length", "fast_length", "slow_speed", "fast_speed", "dissimilarity")
+
+
+def _parametric(pairs, sequences: list, where: str) -> list:
+    """The stored parametric pairs, checked (optional: graphs built before them have none)."""
+    out = []
+    for k, q in enumerate(pairs):
+        at = f"{where}: parametric[{k}]"
+        try:
+            p = {key: int(q[key]) for key in PAIR_INT}
+            p.update({key: float(q[key]) for key in PAIR_FLOAT})
+            p["warp"] = [int(x) for x in q["warp"]]
+        except (KeyError, TypeError, ValueError):
+            raise Deep4DError(f"{at}: lacks {', '.join(PAIR_INT + PAIR_FLOAT)} or warp, or holds a non-number") \
+                from None
+        for side in ("slow", "fast"):
+            if not 0 <= p[side] < len(sequences):
+                raise Deep4DError(f"{at}: {side} names a motion the graph lacks")
+            seq = sequences[p[side]]
+            if p[f"{side}_period"] < 1 or not 2 <= p[f"{side}_start"] <= seq.frames - 1 - p[f"{side}_period"]:
+                raise Deep4DError(f"{at}: the {side} cycle does not lie inside {seq.name!r}")
+        w = np.asarray(p["warp"])
+        if ((w < 0) | (w > 2)).any() or 1 + np.count_nonzero(w != STEP_B) != p["slow_period"] + 1 or \
+                1 + np.count_nonzero(w != STEP_A) != p["fast_period"] + 1:
+            raise Deep4DError(f"{at}: its warp does not span both cycles")
+        if not all(np.isfinite(p[key]) and p[key] > 0 for key in PAIR_FLOAT if key != "dissimilarity"):
+            raise Deep4DError(f"{at}: lengths and speeds must be positive numbers")
+        out.append(p)
     return out
 
 

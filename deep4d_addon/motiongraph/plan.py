@@ -22,26 +22,34 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .. import quat
+from .. import checks, quat
 from ..errors import Deep4DError
-from . import graph as mg
+from . import graph as mg, parametric
 
 
 class Request(NamedTuple):
     frame: int
     motion: str
+    speed: float | None = None      # m/s: the motion's parametric blend at this speed (None: as captured)
 
 
 def parse_request(text: str) -> Request:
-    """``FRAME:MOTION`` (the CLI's ``--request``)."""
+    """``FRAME:MOTION`` or ``FRAME:MOTION@SPEED`` (m/s; the CLI's ``--request``)."""
     frame, sep, motion = str(text).partition(":")
     if not sep or not motion:
-        raise Deep4DError(f"request {text!r}: give FRAME:MOTION, e.g. 40:run")
+        raise Deep4DError(f"request {text!r}: give FRAME:MOTION, e.g. 40:run, or FRAME:MOTION@SPEED, e.g. "
+                          "40:walk@1.6")
     try:
         f = int(frame)
     except ValueError:
         raise Deep4DError(f"request {text!r}: {frame!r} is not a whole frame number") from None
-    return Request(f, motion)
+    motion, at, speed = motion.partition("@")
+    if not at:
+        return Request(f, motion)
+    problem = checks.number_problem(speed, positive=True, text=True)
+    if problem:
+        raise Deep4DError(f"request {text!r}: the speed {problem}, got {speed!r}")
+    return Request(f, motion, float(speed))
 
 
 def check_requests(graph: mg.MotionGraph, requests, frames: int | None = None) -> list:
@@ -50,10 +58,20 @@ def check_requests(graph: mg.MotionGraph, requests, frames: int | None = None) -
     out = []
     names = graph.sequence_names
     for n, r in enumerate(requests):
-        r = Request(int(r[0]), str(r[1]))
-        where = f"request {n + 1} (frame {r.frame}: {r.motion})"
+        r = Request(int(r[0]), str(r[1]), None if len(r) < 3 or r[2] is None else float(r[2]))
+        where = f"request {n + 1} (frame {r.frame}: {_what(r)})"
         if r.motion not in names:
             raise Deep4DError(f"{where}: no motion {r.motion!r} in the motion graph (it has {', '.join(names)})")
+        if r.speed is not None:
+            pair = _pair_for(graph, graph.index(r.motion), r.speed)
+            if pair is None:
+                have = ", ".join(f"{names[q['slow']]} + {names[q['fast']]}" for q in graph.parametric) or "none"
+                raise Deep4DError(f"{where}: {r.motion!r} has no parametric blend to set its speed (the graph's "
+                                  f"blends: {have})")
+            try:
+                parametric.Blend(graph.parametric[pair], graph.fps).beta_for(r.speed)
+            except Deep4DError as e:
+                raise Deep4DError(f"{where}: {e}") from None
         if r.frame < 0 or (frames is not None and r.frame >= frames):
             raise Deep4DError(f"{where}: the frame lies outside the performance's frames 0-{(frames or 1) - 1}")
         if out and r.frame < out[-1].frame:
@@ -194,74 +212,187 @@ def performance(graph: mg.MotionGraph, tracks: dict, requests, frames: int, *, s
     if frames < 1:
         raise Deep4DError(f"a performance needs at least one frame, got {frames}")
     reqs = check_requests(graph, requests, frames)
-    planner = planner or Planner(graph)
-    tr = _Tracks.for_graph(graph, tracks)
-    seqs = graph.sequences
-    s = graph.index(start_motion) if start_motion else 0
-    sources = []                       # per output frame: (a, fa, b, fb, w)
-    segments, warnings, plan_ms, resolved = [], [], [], []
-    f = 0                               # the frame of motion s the character is on
-    plan = []                           # moves still to make
-    pending = None                      # the request being carried out: (index, request)
+    p = _Performer(graph, planner or Planner(graph), graph.index(start_motion) if start_motion else 0)
     r_next = 0
-    sources.append((s, 0, s, 0, 0.0, 0, 0))
-    while len(sources) < frames:
-        t = len(sources) - 1             # the output frame just emitted: the character stands on (s, f)
-        node = (s, f) if seqs[s].core_start <= f <= seqs[s].core_end else None
-        while r_next < len(reqs) and reqs[r_next].frame <= t and node is not None:
-            r = reqs[r_next]
-            if pending is not None:
-                warnings.append(f"request at frame {r.frame} ({r.motion}) came before the character reached "
-                                f"{pending[1].motion} (requested at frame {pending[1].frame}); planned again from "
-                                f"frame {t}")
-                resolved[-1]["reached"] = None
-            elif resolved and resolved[-1]["reached"] is not None and resolved[-1]["reached"] > r.frame:
-                warnings.append(f"request at frame {r.frame} ({r.motion}) came while the character was still "
-                                f"going to {resolved[-1]['motion']} (reached at frame {resolved[-1]['reached']}); "
-                                f"carried out from frame {t}")
-            target = graph.index(r.motion)
-            t0 = time.perf_counter()
-            if s == target:
-                plan = []
-                pending = None
-                resolved.append({"frame": r.frame, "motion": r.motion, "planned_at": t, "reached": t, "cost": 0.0})
-            else:
-                plan, cost = planner.path(node, lambda x, target=target: x[0] == target)
-                pending = (len(resolved), r)
-                resolved.append({"frame": r.frame, "motion": r.motion, "planned_at": t, "reached": None,
-                                 "cost": round(float(cost), 6)})
-            plan_ms.append(round(1000 * (time.perf_counter() - t0), 3))
+    while len(p.sources) < frames:
+        t = len(p.sources) - 1           # the output frame just emitted
+        while r_next < len(reqs) and reqs[r_next].frame <= t and p.can_plan():
+            p.request(reqs[r_next], t)
             r_next += 1
-        if not plan and node is not None and f == seqs[s].core_end:       # idle: loop the motion
-            loop = seqs[s].loop
-            if loop >= 0 and int(graph.transitions["source_frame"][loop]) == f:
-                plan = [("transition", loop)]
-            else:
-                plan, _ = planner.path(node, lambda x, s=s: x == (s, seqs[s].core_start) or
-                                       (x[0] == s and x[1] < f - graph.settings.get("b_min", 2)))
-        if plan:
-            kind, what = plan.pop(0)
+        p.step(t)
+    sources = np.array(p.sources[:frames], dtype=np.float64)
+    codes, pos, rot = _render(_Tracks.for_graph(graph, tracks), sources)
+    return Performance(codes, pos, rot, sources[:, :5].copy(), p.segments, p.resolved, p.warnings, p.plan_ms)
+
+
+class _Performer:
+    """The character's state while a performance is laid out, one output frame at a time: on a captured
+    frame (motion ``s``, frame ``f``), following ``plan``, or in a parametric blend (``param``)."""
+
+    def __init__(self, graph, planner, s: int):
+        self.g, self.planner, self.seqs = graph, planner, graph.sequences
+        self.s, self.f = s, 0
+        self.plan = []
+        self.pending = None               # (index in resolved, request) not reached yet
+        self.param = None                 # in a blend: dict(pair, blend, tau, beta, target, leave)
+        self.want = None                  # a speed asked for, to enter once in one of its motions
+        self.after_blend = None           # (motion, request entry) to plan for once a blend is left
+        self.sources = [(s, 0, s, 0, 0.0, 0, 0)]
+        self.segments, self.warnings, self.plan_ms, self.resolved = [], [], [], []
+        self.blends = [parametric.Blend(q, graph.fps) for q in graph.parametric]
+
+    def node(self):
+        s, f = self.s, self.f
+        return (s, f) if self.seqs[s].core_start <= f <= self.seqs[s].core_end else None
+
+    def can_plan(self) -> bool:
+        return self.node() is not None or self.param is not None
+
+    # -- requests ---------------------------------------------------------------------------------------
+    def request(self, r: Request, t: int) -> None:
+        last = self.resolved[-1] if self.resolved else None
+        if self.pending is not None:
+            self.warnings.append(f"request at frame {r.frame} ({_what(r)}) came before the character reached "
+                                 f"{_what(self.pending[1])} (requested at frame {self.pending[1].frame}); planned "
+                                 f"again from frame {t}")
+            last["reached"] = None
+        elif last is not None and last["reached"] is not None and last["reached"] > r.frame:
+            self.warnings.append(f"request at frame {r.frame} ({_what(r)}) came while the character was still "
+                                 f"going to {last['motion']} (reached at frame {last['reached']}); carried out "
+                                 f"from frame {t}")
+        t0 = time.perf_counter()
+        entry = {"frame": r.frame, "motion": r.motion, "planned_at": t, "reached": None, "cost": 0.0}
+        if r.speed is not None:
+            entry["speed"] = float(r.speed)
+        self.resolved.append(entry)
+        self.pending = (len(self.resolved) - 1, r)
+        target = self.g.index(r.motion)
+        pair = _pair_for(self.g, target, r.speed) if r.speed is not None else None
+        self.want = None
+        if self.param is not None:
+            same = pair is not None and pair == self.param["pair"]
+            if same:
+                self.param.update(target=self.blends[pair].beta_for(r.speed), leave=None)
+            else:                         # leave the blend on the side nearest the motion asked for
+                q = self.g.parametric[self.param["pair"]]
+                self.param.update(target=1.0 if target == q["fast"] else 0.0,
+                                  leave="fast" if target == q["fast"] else "slow")
+                self.after_blend = (target, entry)          # planned once the blend is left
+                if pair is not None:
+                    self.want = (pair, self.blends[pair].beta_for(r.speed))
         else:
-            kind, what = "natural", (s, f + 1)
+            if pair is not None:
+                self.want = (pair, self.blends[pair].beta_for(r.speed))
+            self.plan_to(target, entry)
+        self.plan_ms.append(round(1000 * (time.perf_counter() - t0), 3))
+        self.check_reached()
+
+    def plan_to(self, target: int, entry: dict) -> None:
+        if self.s == target:
+            self.plan = []
+        else:
+            self.plan, cost = self.planner.path(self.node(), lambda x, target=target: x[0] == target)
+            entry["cost"] = round(float(cost), 6)
+
+    def check_reached(self) -> None:
+        if self.pending is None:
+            return
+        k, r = self.pending
+        if r.speed is None:
+            done = self.param is None and self.s == self.g.index(r.motion)
+        else:
+            done = self.param is not None and self.want is None and self.param["leave"] is None and \
+                abs(self.param["beta"] - self.param["target"]) < 1e-9
+        if done:
+            self.resolved[k]["reached"] = len(self.sources) - 1
+            self.pending = None
+
+    # -- one more frame ---------------------------------------------------------------------------------
+    def step(self, t: int) -> None:
+        if self.param is not None:
+            self.blend_step(t)
+        elif self.want is not None and not self.plan and self.enter_blend():
+            self.blend_step(t)
+        else:
+            self.graph_step(t)
+        self.check_reached()
+
+    def graph_step(self, t: int) -> None:
+        s, f, seqs = self.s, self.f, self.seqs
+        node = self.node()
+        if self.after_blend is not None and node is not None:      # a request that came during a blend
+            self.plan_to(*self.after_blend)
+            self.after_blend = None
+        if not self.plan and node is not None and f == seqs[s].core_end:       # idle: loop the motion
+            loop = seqs[s].loop
+            if loop >= 0 and int(self.g.transitions["source_frame"][loop]) == f:
+                self.plan = [("transition", loop)]
+            else:
+                self.plan, _ = self.planner.path(node, lambda x, s=s: x == (s, seqs[s].core_start) or
+                                                 (x[0] == s and x[1] < f - self.g.settings.get("b_min", 2)))
+        kind, what = self.plan.pop(0) if self.plan else ("natural", (s, f + 1))
         if kind == "natural":
             if f + 1 >= seqs[s].frames:
                 raise Deep4DError(f"motion {seqs[s].name!r} ended at frame {f} with nowhere to go; build the "
                                   "motion graph again")
-            f += 1
-            sources.append((s, f, s, f, 0.0, f - 1, f - 1))
-            _segment(segments, "natural", t + 1, seqs[s].name)
+            self.f = f + 1
+            self.sources.append((s, self.f, s, self.f, 0.0, f, f))
+            _segment(self.segments, "natural", t + 1, seqs[s].name)
         else:
-            e = what
-            b, v, added = _transition(graph, e, sources)
-            segments.append({"kind": "transition", "start": t + 1, "frames": added, "edge": int(e),
-                             "from": seqs[s].name, "from_frame": int(f), "to": seqs[b].name, "to_frame": int(v)})
-            s, f = b, v
-        if pending is not None and s == graph.index(pending[1].motion):
-            resolved[pending[0]]["reached"] = len(sources) - 1
-            pending = None
-    sources = np.array(sources[:frames], dtype=np.float64)
-    codes, pos, rot = _render(tr, sources)
-    return Performance(codes, pos, rot, sources[:, :5].copy(), segments, resolved, warnings, plan_ms)
+            b, v, added = _transition(self.g, what, self.sources)
+            self.segments.append({"kind": "transition", "start": t + 1, "frames": added, "edge": int(what),
+                                  "from": seqs[s].name, "from_frame": int(f), "to": seqs[b].name,
+                                  "to_frame": int(v)})
+            self.s, self.f = b, v
+
+    def enter_blend(self) -> bool:
+        """Start the parametric blend asked for if the character is in one of its motions, inside its cycle."""
+        pair, target = self.want
+        q = self.g.parametric[pair]
+        side = "slow" if self.s == q["slow"] else ("fast" if self.s == q["fast"] else None)
+        if side is None:
+            return False
+        tau = self.blends[pair].phase_of(side, self.f)
+        if tau is None:
+            return False
+        self.param = dict(pair=pair, tau=tau, beta=0.0 if side == "slow" else 1.0, target=target, leave=None)
+        self.want = None
+        return True
+
+    def blend_step(self, t: int) -> None:
+        P = self.param
+        blend = self.blends[P["pair"]]
+        q = self.g.parametric[P["pair"]]
+        ramp = 1.0 / max(2.0, self.g.fps)          # beta moves by at most this a frame (a second end to end)
+        P["beta"] += float(np.clip(P["target"] - P["beta"], -ramp, ramp))
+        before = blend.at(P["tau"])
+        tau = blend.advance(P["tau"], P["beta"])
+        if tau >= 1.0:
+            tau -= 1.0
+            before = blend.at(P["tau"] - 1.0)
+        P["tau"] = tau
+        a, b = blend.at(tau)
+        self.sources.append((q["slow"], a, q["fast"], b, P["beta"], before[0], before[1]))
+        _segment(self.segments, "blend", t + 1, f"{self.seqs[q['slow']].name}+{self.seqs[q['fast']].name}")
+        if P["leave"] is not None and abs(P["beta"] - P["target"]) < 1e-9:
+            side = P["leave"]
+            self.s = q[side]
+            self.f = int(round(a if side == "slow" else b))
+            self.param = None
+
+
+def _what(r: Request) -> str:
+    return r.motion if r.speed is None else f"{r.motion} at {r.speed:g} m/s"
+
+
+def _pair_for(graph, motion: int, speed: float | None = None):
+    """The stored parametric pair of a motion whose speeds hold ``speed`` (else its first pair), or None."""
+    mine = [k for k, q in enumerate(graph.parametric) if motion in (q["slow"], q["fast"])]
+    for k in mine:
+        q = graph.parametric[k]
+        if speed is not None and q["slow_speed"] * 0.999 <= speed <= q["fast_speed"] * 1.001:
+            return k
+    return mine[0] if mine else None
 
 
 def _segment(segments, kind, start, motion):
@@ -290,20 +421,29 @@ def _transition(graph, e, sources):
 
 
 def _gather(arrays: list, motion: np.ndarray, frame: np.ndarray) -> np.ndarray:
-    """Row t: ``arrays[motion[t]][frame[t]]``."""
+    """Row t: ``arrays[motion[t]]`` at ``frame[t]``, linearly between frames where it is fractional (a
+    parametric blend plays motions at fractional frames)."""
     out = np.empty((len(motion),) + arrays[0].shape[1:])
+    frame = np.asarray(frame, dtype=np.float64)
     for m in np.unique(motion):
         rows = motion == m
-        out[rows] = arrays[int(m)][frame[rows]]
+        arr, x = arrays[int(m)], frame[rows]
+        i0 = np.clip(np.floor(x).astype(np.int64), 0, len(arr) - 1)
+        t = np.clip(x - i0, 0.0, 1.0)
+        if not t.any():
+            out[rows] = arr[i0]
+            continue
+        i1 = np.minimum(i0 + 1, len(arr) - 1)
+        t = t.reshape((-1,) + (1,) * (arr.ndim - 1))
+        out[rows] = (1.0 - t) * arr[i0] + t * arr[i1]
     return out
 
 
 def _render(tr: _Tracks, sources: np.ndarray):
     """Codes and root of every output frame; ``sources`` rows are (a, fa, b, fb, w, fa_prev, fb_prev): the
     frames of both sides and where each side was on the frame before."""
-    a, fa, b, fb = (sources[:, k].astype(np.int64) for k in range(4))
-    w = sources[:, 4]
-    pa, pb = sources[:, 5].astype(np.int64), sources[:, 6].astype(np.int64)
+    a, b = sources[:, 0].astype(np.int64), sources[:, 2].astype(np.int64)
+    fa, fb, w, pa, pb = (sources[:, k] for k in (1, 3, 4, 5, 6))
     za, zb = _gather(tr.codes, a, fa), _gather(tr.codes, b, fb)
     codes = (1.0 - w)[:, None] * za + w[:, None] * zb
     q = tr.quats
