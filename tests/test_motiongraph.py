@@ -335,3 +335,24 @@ def test_commands_refuse_bad_input_and_keep_files(tiny_model, tmp_path):
     assert r.returncode == 2 and "format" in r.stderr
     r = cli("animate", tiny_model, mine, "--request", "walk", "--frames", "10", tmp_path / "t.npy")
     assert r.returncode == 2 and "FRAME:MOTION" in r.stderr
+
+
+def test_graph_stops_on_a_cancel_message_and_writes_nothing(tiny_model, tmp_path):
+    """Cancelled like every command (the Blender build's Cancel): status 143, one error line, no file."""
+    import os
+    import subprocess
+    from _support import cli_start
+    from deep4d_addon import cancel
+    env = dict(os.environ, **{cancel.STDIN_ENV: "1"})
+    out = tmp_path / "graph.json"
+    p = cli_start(["graph", tiny_model, out, "--json-progress", "--candidates", "all"], env=env,
+                  stdin=subprocess.PIPE)
+    for line in p.stdout:                      # wait for the work to start, then ask it to stop
+        if '"progress"' in line:
+            p.stdin.write("cancel\n")
+            p.stdin.flush()
+            break
+    p.stdout.read()
+    err = p.stderr.read()
+    assert p.wait(timeout=120) == 143, err
+    assert "cancelled" in err and not out.exists() and list(tmp_path.iterdir()) == []

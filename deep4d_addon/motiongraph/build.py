@@ -320,7 +320,9 @@ def build_graph(model, *, theta=None, alpha=None, b_min_s=None, b_max_s=None, ap
         todo = [k for k in list(kept) + [k for k in loops if k >= 0] if k not in fitted]
         if not todo:
             break
-        for k in todo:
+        for n, k in enumerate(todo):
+            if progress is not None and n % 64 == 0:
+                progress("checking blends", len(fitted), len(cands))      # also a cancel point
             fitted[k] = smooth.fit(cands[k], int(res[k, 2]), int(res[k, 3]))
             if fitted[k] is None:
                 alive[k] = False
