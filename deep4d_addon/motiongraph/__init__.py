@@ -42,7 +42,8 @@ The dict form (what ``graph`` writes as JSON and what a character stores as the 
      "stats": {"nodes", "edges", "transitions", "candidates", "build_seconds", "strongly_connected", ...},
      "parametric": [{"slow", "fast" (motion indices), "slow_start", "slow_period", "fast_start", "fast_period",
                      "slow_length", "fast_length" (m of root path a cycle), "slow_speed", "fast_speed" (m/s),
-                     "dissimilarity", "warp": [int] (steps from both cycles' first frame to one period on)}]}
+                     "dissimilarity" (mean along the warp), "unaligned" (mean over the two cycles' frames),
+                     "warp": [int] (steps from both cycles' first frame to one period on)}]}
 
 ``parametric`` is optional (graphs without it have no speed blends).
 """

@@ -213,7 +213,7 @@ def _transitions(t: dict, sequences: list, where: str) -> dict:
 
 
 PAIR_INT = ("slow", "fast", "slow_start", "slow_period", "fast_start", "fast_period")
-PAIR_FLOAT = ("slow_length", "fast_length", "slow_speed", "fast_speed", "dissimilarity")
+PAIR_FLOAT = ("slow_length", "fast_length", "slow_speed", "fast_speed", "dissimilarity", "unaligned")
 
 
 def _parametric(pairs, sequences: list, where: str) -> list:
@@ -238,7 +238,7 @@ def _parametric(pairs, sequences: list, where: str) -> list:
         if ((w < 0) | (w > 2)).any() or 1 + np.count_nonzero(w != STEP_B) != p["slow_period"] + 1 or \
                 1 + np.count_nonzero(w != STEP_A) != p["fast_period"] + 1:
             raise Deep4DError(f"{at}: its warp does not span both cycles")
-        if not all(np.isfinite(p[key]) and p[key] > 0 for key in PAIR_FLOAT if key != "dissimilarity"):
+        if not all(np.isfinite(p[key]) and p[key] > 0 for key in PAIR_FLOAT[:4]):
             raise Deep4DError(f"{at}: lengths and speeds must be positive numbers")
         out.append(p)
     return out

@@ -8,9 +8,9 @@ Found at build time, for every pair of motions that are both cyclic and move:
 * its **speed** is the ground-plane path length of the root over one cycle, per second;
 * the two cycles are **aligned** by the same DTW warp as transitions (least-sum path through the frame
   dissimilarity from the slow cycle's first frame and the fast motion's frame most like it, to one period
-  later on both), and the pair is kept when the mean dissimilarity along that warp is at most the lowest
-  quarter of all frame pairs' (the two motions are alike phase by phase: a walk and a run, not a walk and a
-  jump).
+  later on both), and the pair is kept when the mean dissimilarity along that warp is at most 0.8 of its
+  mean over every pair of frames of the two cycles: the motions are alike phase by phase, not merely alike
+  (on the demo a walk and a run gain 0.63-0.73, a walk and a jump 0.90-0.94).
 
 A blend with weight ``beta`` (0 the slow motion, 1 the fast one) plays the warp at a uniform rate, one
 cycle in ``n(beta) = (1 - beta) P_slow + beta P_fast`` frames, the codes of both sides blended by beta (the
@@ -29,7 +29,7 @@ CYCLE_NEAR_BEST = 1.5     # the first dip within this factor of the deepest one 
 MIN_SPEED = 0.3           # m/s: a motion slower than this does not take part (standing, waving)
 MIN_RATIO = 1.2           # the fast motion at least this much faster
 START = 2                 # first frame of a cycle at the earliest
-COMPATIBLE_PERCENTILE = 25   # a pair's warp at most this percentile of all frame pairs' dissimilarity
+ALIGNED_GAIN = 0.8        # a pair's warp at most this fraction of the mean over all pairs of their cycles' frames
 
 
 def find_cycles(S_aa: np.ndarray, b_min: int) -> list[tuple[int, float]]:
@@ -71,14 +71,13 @@ def find_pairs(S: np.ndarray, frames: list, offsets: list, b_min: int, fps: floa
         cycle = find_cycle(S[sl, sl], b_min)
         info.append(None if cycle is None else dict(
             period=cycle[0], speed=cycle_speed(f["root_position"], START, cycle[0], fps)[1]))
-    limit = float(np.percentile(S, COMPATIBLE_PERCENTILE))
     pairs = []
     for a, ca in enumerate(info):
         for b, cb in enumerate(info):
             if a == b or ca is None or cb is None or ca["speed"] < MIN_SPEED or cb["speed"] < ca["speed"] * MIN_RATIO:
                 continue
             best = _align(S, frames, offsets, a, b, ca["period"], cb["period"], dtw_path)
-            if best is None or best["dissimilarity"] > limit:
+            if best is None or best["dissimilarity"] > ALIGNED_GAIN * best["unaligned"]:
                 continue
             for side, m in (("slow", a), ("fast", b)):
                 best[f"{side}_length"], best[f"{side}_speed"] = cycle_speed(
@@ -100,7 +99,8 @@ def _align(S, frames, offsets, a, b, pa, pb, dtw_path):
     steps = dtw_path(sub)
     cells = cells_of(steps)
     return {"slow": a, "fast": b, "slow_start": a0, "slow_period": pa, "fast_start": b0, "fast_period": pb,
-            "dissimilarity": float(sub[cells[:, 0], cells[:, 1]].mean()), "warp": [int(x) for x in steps]}
+            "dissimilarity": float(sub[cells[:, 0], cells[:, 1]].mean()), "unaligned": float(sub.mean()),
+            "warp": [int(x) for x in steps]}
 
 
 def cells_of(steps) -> np.ndarray:
