@@ -285,6 +285,48 @@ def _turned(g: Graph, R: str, local: str, frame: np.ndarray, shape: str) -> str:
     return rot
 
 
+def _unit_basis(g: Graph, B: np.ndarray, sigma: np.ndarray, V: int, c_major: bool) -> str:
+    """The PCA basis (K, 3V): unit components stored as float16 (training rounds them so) times their sigma
+    (folded into one float32 constant when the session loads); ``c_major``: columns x of every vertex, then y,
+    then z."""
+    unit = (B / np.maximum(sigma, 1e-30)[:, None]).astype(np.float16)
+    if c_major:
+        unit = np.ascontiguousarray(unit.reshape(len(unit), V, 3).transpose(0, 2, 1).reshape(len(unit), 3 * V))
+    return g.op("Mul", [g.op("Cast", [g.const(unit, "basis_f16")], to=1),
+                        g.const(sigma.astype(np.float32)[:, None], "sigma")])
+
+
+def _skinned_root(g: Graph, w: dict, coeff: str, pc: str, B: np.ndarray, sigma: np.ndarray, J: int, V: int) -> None:
+    """"vertices" = skinned base + corrective, every corrective in the root frame, in as few nodes as found
+    fastest (issue 13; 5-8% less decode time than the former graph at batch 1 on the demo): the PCA computed
+    per coordinate (x of every vertex, then y, then z) with the base's constant in its bias, the skinning
+    product accumulated onto it in one Gemm, one Transpose to (N, V, 3).  The rotations come from the
+    normalised outer product of each quaternion with itself (||q q^T|| = |q|^2) times one (19, 12) matrix per
+    joint that also passes the positions through: one product for the whole design."""
+    QP = _quat_products()
+    W19 = np.zeros((19, 12), np.float32)                      # [q q^T (16) | p (3)] -> rows c of [R | p]
+    for c in range(3):
+        for a in range(3):
+            W19[:16, 4 * c + a] = QP[:, 3 * c + a]
+        W19[16 + c, 4 * c + 3] = 1.0
+    const = (w["out_mean"].astype(np.float64).reshape(V, 3) + w["base_constant"]).T.ravel().astype(np.float32)
+    pca = g.op("Gemm", [coeff, _unit_basis(g, B, sigma, V, True), g.const(const, "pca_b")])   # (N, 3V) x, y, z
+    q = _slice(g, pc, 0, 4 * J, 1)
+    outer = g.op("Mul", [g.op("Reshape", [q, g.const(np.array([0, J, 4, 1], np.int64), "qa")]),
+                         g.op("Reshape", [q, g.const(np.array([0, J, 1, 4], np.int64), "qb")])])
+    outer = g.op("LpNormalization", [g.op("Reshape", [outer, g.const(np.array([0, J, 16], np.int64), "q16")])],
+                 axis=-1, p=2)
+    p = g.op("Reshape", [_slice(g, pc, 4 * J, 7 * J, 1), g.const(np.array([0, J, 3], np.int64), "pj")])
+    M = g.op("MatMul", [g.op("Concat", [outer, p], axis=2), g.const(W19, "w19")])            # (N, J, 12)
+    M = g.op("Transpose", [g.op("Reshape", [M, g.const(np.array([0, J, 3, 4], np.int64), "j34")])],
+             perm=[0, 2, 1, 3])                                                               # (N, 3, J, 4)
+    design = g.op("Reshape", [M, g.const(np.array([-1, 4 * J], np.int64), "design")])       # (3N, 4J)
+    s = g.op("Gemm", [design, g.const(w["base_coefficients"].astype(np.float32), "skin"),
+                      g.op("Reshape", [pca, g.const(np.array([-1, V], np.int64), "nv")])])    # (3N, V)
+    g.op("Transpose", [g.op("Reshape", [s, g.const(np.array([-1, 3, V], np.int64), "n3v")])], perm=[0, 2, 1],
+         out="vertices")
+
+
 def corrective_decoder_onnx(model: Pose2Shape):
     """code = [latent (L) | pose code (P)] -> vertices: base(pose code) + corrective(latent) (shapebase)."""
     from ..shapebase import pose_code_dim
@@ -312,31 +354,28 @@ def corrective_decoder_onnx(model: Pose2Shape):
         bias = bias + w["base_b"] / sigma
         ins.append(pc)
     coeff = g.gemm(g.op("Concat", ins, axis=1), np.concatenate(Wcat, axis=1), bias.astype(np.float32), "coeff")
-    shape = g.const(np.array([-1, V, 3], dtype=np.int64), "shape")
     if kind == "linear":
+        shape = g.const(np.array([-1, V, 3], dtype=np.int64), "shape")
         flat = g.gemm(coeff, w["basis"], w["out_mean"], "pca", trans_b=0)
         g.op("Reshape", [flat, shape], out="vertices")
     else:
-        # unit components stored as float16 (training rounds them so), times their sigma
-        unit = (B / np.maximum(sigma, 1e-30)[:, None]).astype(np.float16)
-        basis = g.op("Mul", [g.op("Cast", [g.const(unit, "basis_f16")], to=1),
-                             g.const(sigma.astype(np.float32)[:, None], "sigma")])
-        local = g.op("Reshape", [g.op("Gemm", [coeff, basis, g.const(w["out_mean"].astype(np.float32), "pca_b")]),
-                                 shape])
-        q = g.op("Reshape", [_slice(g, pc, 0, 4 * J, 1), g.const(np.array([0, J, 4], np.int64), "qj")])
-        p = g.op("Reshape", [_slice(g, pc, 4 * J, 7 * J, 1), g.const(np.array([0, J, 3, 1], np.int64), "pj")])
-        R = _quat_matrices(g, q)                                                    # (N, J, 3, 3)
-        # One product with every joint's coefficients (zero outside a vertex's support where it has one): a
-        # gather of each vertex's k joints measured 2.7x slower in onnxruntime than this dense product.
-        M = g.op("Transpose", [g.op("Concat", [R, p], axis=-1)], perm=[0, 2, 1, 3])  # (N, 3, J, 4)
-        design = g.op("Reshape", [M, g.const(np.array([-1, 4 * J], np.int64), "design")])
-        skin = g.op("MatMul", [design, g.const(w["base_coefficients"].astype(np.float32), "skin")])   # (3N, V)
-        skin = g.op("Transpose", [g.op("Reshape", [skin, g.const(np.array([-1, 3, V], np.int64), "n3v")])],
-                    perm=[0, 2, 1])
-        base = g.op("Add", [skin, g.const(w["base_constant"].astype(np.float32), "constant")])
         frame = w["base_frame"]
-        turned = local if (frame == J).all() else _turned(g, R, local, frame, shape)   # root frame: nothing to turn
-        g.op("Add", [base, turned], out="vertices")
+        if (frame == J).all():              # every corrective in the root frame (the default)
+            _skinned_root(g, w, coeff, pc, B, sigma, J, V)
+        else:
+            shape = g.const(np.array([-1, V, 3], dtype=np.int64), "shape")
+            local = g.op("Reshape", [g.op("Gemm", [coeff, _unit_basis(g, B, sigma, V, False),
+                                                   g.const(w["out_mean"].astype(np.float32), "pca_b")]), shape])
+            q = g.op("Reshape", [_slice(g, pc, 0, 4 * J, 1), g.const(np.array([0, J, 4], np.int64), "qj")])
+            p = g.op("Reshape", [_slice(g, pc, 4 * J, 7 * J, 1), g.const(np.array([0, J, 3, 1], np.int64), "pj")])
+            R = _quat_matrices(g, q)                                                    # (N, J, 3, 3)
+            M = g.op("Transpose", [g.op("Concat", [R, p], axis=-1)], perm=[0, 2, 1, 3])  # (N, 3, J, 4)
+            design = g.op("Reshape", [M, g.const(np.array([-1, 4 * J], np.int64), "design")])
+            skin = g.op("MatMul", [design, g.const(w["base_coefficients"].astype(np.float32), "skin")])  # (3N, V)
+            skin = g.op("Transpose", [g.op("Reshape", [skin, g.const(np.array([-1, 3, V], np.int64), "n3v")])],
+                        perm=[0, 2, 1])
+            base = g.op("Add", [skin, g.const(w["base_constant"].astype(np.float32), "constant")])
+            g.op("Add", [base, _turned(g, R, local, frame, shape)], out="vertices")
     return g.model([("latent", ["N", L + P])], [("vertices", ["N", V, 3])],
                    "Deep4D Pose2Shape corrective decoder: [latent | pose code] -> root-frame mesh vertices (metres)")
 
