@@ -76,7 +76,7 @@ def test_dtw_path_follows_the_cheap_cells():
         cost[i, j] = 0.0
     steps = build.dtw_path(cost)
     assert steps.tolist() == [mg.STEP_A, 0, 0]
-    assert build._cells(steps).tolist() == [[0, 0], [1, 0], [2, 1], [3, 2]]
+    assert mg.warp_cells(steps).tolist() == [[0, 0], [1, 0], [2, 1], [3, 2]]
 
 
 def test_vectorised_dtw_agrees_with_the_path_search():
@@ -90,12 +90,12 @@ def test_vectorised_dtw_agrees_with_the_path_search():
         sub = S[u:u + la, v - lb + 1:v + 1]
         steps = build.dtw_path(sub)
         assert len(steps) + 1 == L
-        assert sub[tuple(build._cells(steps).T)].mean() == pytest.approx(mean)
+        assert sub[tuple(mg.warp_cells(steps).T)].mean() == pytest.approx(mean)
         assert cost == pytest.approx(mean + 0.01 * (L - 1))
         for la2 in range(3, min(5, 30 - u) + 1):        # nothing shorter or longer on A is cheaper for this lb
             sub2 = S[u:u + la2, v - lb + 1:v + 1]
             s2 = build.dtw_path(sub2)
-            alt = sub2[tuple(build._cells(s2).T)].mean() + 0.01 * len(s2)
+            alt = sub2[tuple(mg.warp_cells(s2).T)].mean() + 0.01 * len(s2)
             assert alt >= cost - 1e-9
 
 

@@ -381,7 +381,7 @@ class Smoothness:
     def ratio(self, cand, la, lb, steps) -> float:
         """The transition's largest step against its motions' (latent and world-space mesh, RMS)."""
         A, u, B, v = cand
-        cells = _cells(steps)
+        cells = mg.warp_cells(steps)
         fa, fb = u + cells[:, 0], v - lb + 1 + cells[:, 1]
         n = len(cells)
         rows = np.zeros((n, 7))
@@ -410,7 +410,7 @@ class Smoothness:
             steps = dtw_path(sub)
             r = self.ratio(cand, la, lb, steps)
             if r <= 1.0:
-                mean = float(sub[tuple(_cells(steps).T)].mean())
+                mean = float(sub[tuple(mg.warp_cells(steps).T)].mean())
                 self.worst[cand] = r
                 return la, lb, steps, mean, mean + self.alpha_frame * len(steps)
         return None
@@ -458,10 +458,3 @@ def _assemble(model, frames, core, cands, fitted, kept, loops, o, fps, b_min, b_
                 "appearance_size": int(o["appearance_size"]), "candidates": str(o["candidates"])}
     arrays = {k: np.asarray(t[k], dtype=np.float64 if k in mg.TRANSITION_FLOAT else np.int64) for k in t}
     return mg.MotionGraph(meta, settings, seqs, arrays, {})
-
-
-def _cells(steps: np.ndarray) -> np.ndarray:
-    """The (i, j) cells a warp visits, from (0, 0)."""
-    di = np.concatenate([[0], (steps != mg.STEP_B).astype(np.int64)])
-    dj = np.concatenate([[0], (steps != mg.STEP_A).astype(np.int64)])
-    return np.stack([np.cumsum(di), np.cumsum(dj)], axis=1)

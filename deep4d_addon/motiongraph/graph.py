@@ -18,6 +18,14 @@ TRANSITION_FLOAT = ("cost", "dissimilarity")
 STEP_A, STEP_B = 1, 2            # warp steps: 0 both advance, 1 A only, 2 B only
 
 
+def warp_cells(steps) -> np.ndarray:
+    """The (i, j) cells a warp visits from (0, 0): (steps + 1, 2) int64."""
+    steps = np.asarray(steps, dtype=np.int64)
+    di = np.concatenate([[0], (steps != STEP_B).astype(np.int64)])
+    dj = np.concatenate([[0], (steps != STEP_A).astype(np.int64)])
+    return np.stack([np.cumsum(di), np.cumsum(dj)], axis=1)
+
+
 def model_digest(model) -> str:
     """What a graph was built from: the model's baked codes and its decoders (sha256 over their bytes)."""
     from ..modelfile import ModelFolder, _hash_file

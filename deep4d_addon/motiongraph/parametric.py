@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import Deep4DError
+from .graph import warp_cells
 
 CYCLE_DIP = 0.35          # a cycle's score is at most this fraction of the largest score at shorter periods
 CYCLE_NEAR_BEST = 1.5     # the first dip within this factor of the deepest one (not a multiple of it)
@@ -97,18 +98,10 @@ def _align(S, frames, offsets, a, b, pa, pb, dtw_path):
     b0 = START + int(np.argmin(row))
     sub = S[offsets[a] + a0:offsets[a] + a0 + pa + 1, offsets[b] + b0:offsets[b] + b0 + pb + 1]
     steps = dtw_path(sub)
-    cells = cells_of(steps)
+    cells = warp_cells(steps)
     return {"slow": a, "fast": b, "slow_start": a0, "slow_period": pa, "fast_start": b0, "fast_period": pb,
             "dissimilarity": float(sub[cells[:, 0], cells[:, 1]].mean()), "unaligned": float(sub.mean()),
             "warp": [int(x) for x in steps]}
-
-
-def cells_of(steps) -> np.ndarray:
-    """The (i, j) cells a warp visits from (0, 0) (0 both advance, 1 the first only, 2 the second only)."""
-    steps = np.asarray(steps, dtype=np.int64)
-    di = np.concatenate([[0], (steps != 2).astype(np.int64)])
-    dj = np.concatenate([[0], (steps != 1).astype(np.int64)])
-    return np.stack([np.cumsum(di), np.cumsum(dj)], axis=1)
 
 
 class Blend:
@@ -117,7 +110,7 @@ class Blend:
     def __init__(self, pair: dict, fps: float):
         self.p = pair
         self.fps = float(fps)
-        cells = cells_of(pair["warp"]).astype(np.float64)
+        cells = warp_cells(pair["warp"]).astype(np.float64)
         self.s = np.linspace(0.0, 1.0, len(cells))
         self.i, self.j = cells[:, 0], cells[:, 1]
 
