@@ -200,6 +200,34 @@ def fraction_closed(text: str) -> float:
     return float(text)
 
 
+def cmd_drive(args) -> dict:
+    import numpy as np
+    from .decoding import ShapeDecoder, to_world
+    from .drive import drive
+    from .fileio import save_npy_atomic
+    from .modelfile import ModelFolder
+    outs = {key: _new_output(path, what, overwrite=args.overwrite, inputs=[args.model_dir])
+            for key, path, what in (("codes", args.out, "latent track"), ("roots", args.roots, "root track"),
+                                    ("meshes", args.meshes, "mesh track")) if path}
+    from pathlib import Path
+    if not Path(args.mocap).is_file():
+        raise Deep4DError(f"{args.mocap}: mocap file not found")
+    model = ModelFolder.open(args.model_dir)
+    d = drive(model, args.mocap, joint_map=args.map, scale=args.scale if args.scale else "auto",
+              in_place=args.in_place, progress=_progress(args))
+    save_npy_atomic(outs["codes"], d["codes"])
+    if "roots" in outs:
+        save_npy_atomic(outs["roots"], np.concatenate([d["root_position"], d["root_rotation"]], axis=1))
+    if "meshes" in outs:
+        local = ShapeDecoder(model).decode(d["codes"])
+        save_npy_atomic(outs["meshes"], to_world(local, d["root_position"], d["root_rotation"]))
+    dist = d["distance"]
+    return {"track": str(outs["codes"]), **{k: str(v) for k, v in outs.items() if k != "codes"},
+            "frames": d["frames"], "fps": d["fps"], "code_dim": int(d["codes"].shape[1]),
+            "distance_m": None if dist is None else {"mean": round(float(np.mean(dist)), 5),
+                                                     "max": round(float(np.max(dist)), 5)}}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m deep4d_addon",
                                 description="Deep4D engine: import captures, make synthetic ones, inspect them, "
@@ -353,6 +381,26 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--overwrite", action="store_true", help="replace OUT.npy / ROOTS.npy if they exist")
     an.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     an.set_defaults(func=cmd_animate)
+    dr = sub.add_parser("drive", help="drive a trained model with BVH mocap and write its latent track",
+                        description="Retarget MOCAP.bvh onto the capture's skeleton (its bone lengths; the pelvis "
+                                    "scaled by leg length), resample it to the capture's frame rate, encode every "
+                                    "frame with the Pose2Shape encoder and write the codes (frames x code, "
+                                    "float32) to OUT.npy; prints JSON with each frame's distance from the "
+                                    "captured poses summarised.")
+    dr.add_argument("model_dir", metavar="MODEL_DIR")
+    dr.add_argument("mocap", metavar="MOCAP.bvh")
+    dr.add_argument("out", metavar="OUT.npy")
+    dr.add_argument("--map", default="auto", metavar="PRESET",
+                    help="joint naming of the mocap: auto (default, detected), canonical (Mixamo and the synthetic "
+                         "skeleton), cmu_motionbuilder, daz, reallusion_cc")
+    dr.add_argument("--scale", type=positive_number, default=None,
+                    help="metres per BVH unit (default: guessed from the figure's height)")
+    dr.add_argument("--in-place", action="store_true", help="keep the root where it starts on the ground")
+    dr.add_argument("--roots", metavar="ROOTS.npy", help="also write the root track (frames x 7: x y z, w x y z)")
+    dr.add_argument("--meshes", metavar="MESHES.npy", help="also write the decoded meshes (frames x V x 3, world)")
+    dr.add_argument("--overwrite", action="store_true", help="replace the output files if they exist")
+    dr.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    dr.set_defaults(func=cmd_drive)
     return p
 
 
