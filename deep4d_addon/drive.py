@@ -79,9 +79,21 @@ def preset_map(skeleton: Skeleton, preset: str, source_name: str) -> dict | None
 
 
 def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = False, progress=None) -> dict:
-    """Codes of a mocap clip for a model folder (a path or a ModelFolder): {"codes" (T, C), "root_position",
-    "root_rotation", "distance" (T,) m or None, "joints" (T, J, 3), "rotations" (T, J, 4), "fps", "frames"}."""
+    """Codes of a BVH clip for a model folder (a path or a ModelFolder): see :func:`drive_motion`."""
     from .bvh import load_bvh
+    name = Path(bvh_path).name
+    if progress is not None:
+        progress("retarget", 0, 1)
+    src_skel, src_motion, _ = load_bvh(bvh_path, scale=scale)
+    return drive_motion(model, src_skel, src_motion, joint_map=joint_map, in_place=in_place, name=name,
+                        progress=progress)
+
+
+def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="auto", in_place: bool = False,
+                 name: str = "mocap", progress=None) -> dict:
+    """Codes of any source motion (Blender space: Z up, metres; e.g. a BVH, or an armature's action sampled
+    into a Skeleton and a Motion): {"codes" (T, C), "root_position", "root_rotation", "distance" (T,) m or
+    None, "joints" (T, J, 3), "rotations" (T, J, 4), "fps", "frames"}."""
     from .decoding import ShapeEncoder
     from .modelfile import ModelFolder
     from .retarget import retarget_motion
@@ -89,10 +101,6 @@ def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = F
     if not hasattr(model, "file"):
         model = ModelFolder.open(model)
     target = capture_skeleton(model)
-    name = Path(bvh_path).name
-    if progress is not None:
-        progress("retarget", 0, 1)
-    src_skel, src_motion, _ = load_bvh(bvh_path, scale=scale)
     if src_motion.num_frames < 2:
         raise Deep4DError(f"{name}: needs at least 2 frames of motion, has {src_motion.num_frames}")
     if isinstance(joint_map, str):
