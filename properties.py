@@ -70,7 +70,9 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
                ('CAPTURE', "Captured Frames", "Play the captured meshes and textures of a sequence as they are"),
                ('NONE', "Off", "Keep the current mesh"),
                ('GRAPH', "Motion Graph", "Play a performance planned through the character's motion graph: it "
-                "starts in the chosen sequence and goes to each requested motion from its frame on")],
+                "starts in the chosen sequence and goes to each requested motion from its frame on"),
+               ('MOCAP', "Mocap Drive", "Play the codes baked from an armature's action (Drive from Armature): "
+                "the mocap retargeted onto the capture's skeleton and decoded by the model")],
         default='CAPTURE', update=_tag_redraw, override=OVERRIDABLE)
     model_dir: bpy.props.StringProperty(
         name="Model", description="Trained model folder (relative to the .blend when saved)",
@@ -111,6 +113,15 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
     graph_b_max: bpy.props.FloatProperty(
         name="Blend Max", description="Longest blend of a transition", default=2.0, min=0.01, soft_max=5.0,
         subtype='TIME_ABSOLUTE', unit='TIME_ABSOLUTE')
+    # -- mocap drive (operators/drive_ops.py bakes it: the deep4d_mocap_* ID properties) ---------------------
+    mocap_armature: bpy.props.StringProperty(
+        name="Mocap Armature", description="Armature whose action the mocap drive was baked from")
+    mocap_frame_start: bpy.props.IntProperty(
+        name="Mocap Start Frame", description="Scene frame that shows the mocap drive's first frame", default=1,
+        update=_tag_redraw)
+    mocap_version: bpy.props.IntProperty(
+        name="Mocap Version", description="Changes whenever a mocap drive is baked, so playback reloads it",
+        min=0)
     status: bpy.props.StringProperty(name="Status", description="Why playback is not updating (or what it "
                                      "cannot show, such as a shape-only model's textures), if anything")
 

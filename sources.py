@@ -16,6 +16,12 @@ them and builds the source.  Per playback setting:
     or the bake change; a missing graph, one built for another state of the model (its ``model_digest``)
     or a bad request is a Deep4DError (the character's Status), and nothing stored is touched.
 
+  * ``MOCAP`` (*Mocap Drive*): a LatentTrack of the codes baked from an armature's action (``Drive from
+    Armature``, :mod:`.operators.drive_ops`: the ID properties ``deep4d_mocap_latents``, ``_root_position``,
+    ``_root_rotation``), decoded by the attached model, from the scene frame ``mocap_frame_start`` on (its
+    first and last frames held outside).  Read again when ``mocap_version`` or the bake's layout changes;
+    the armature itself is not evaluated, so a farm renders the bake alone.
+
 A script can play any other source (a motion-graph performance or a mocap drive built as a LatentTrack of
 its own arrays) with :func:`attach`; it plays through the same handler until :func:`detach`.  It is not
 saved with the .blend.  Opened captures and model decoders are kept while their paths stay the same (and,
@@ -37,6 +43,11 @@ from .deep4d_addon.errors import Deep4DError
 from .deep4d_addon.motiongraph import ID_PROPERTY as GRAPH
 
 AFTER_LAST_REQUEST_S = 5.0      # a performance lasts at least this long after its last request
+
+# The mocap drive's bake (operators/drive_ops.py writes it): flat float32 arrays, T frames each.
+MOCAP_LATENTS, MOCAP_ROOT_POSITION, MOCAP_ROOT_ROTATION, MOCAP_DISTANCE = (
+    "deep4d_mocap_latents", "deep4d_mocap_root_position", "deep4d_mocap_root_rotation", "deep4d_mocap_distance")
+MOCAP_AGAIN = "; drive it again (Drive from Armature, in the Character panel)"
 
 
 def read_id_table(obj, key: str):
@@ -89,6 +100,50 @@ def read_baked(obj) -> dict:
     return playback.baked_tracks(read_id_table(obj, LATENTS), read_id_table(obj, ROOT_POSITION),
                                  read_id_table(obj, ROOT_ROTATION), obj.get(LATENT_DIM),
                                  frames={q.name: q.frames for q in obj.deep4d.sequences})
+
+
+# -- the mocap drive ----------------------------------------------------------------------------------
+def mocap_layout(obj) -> tuple:
+    """A cheap fingerprint of the mocap bake (each property's length or type), asked on every frame: a bake
+    replaced or deleted by a script without a new ``mocap_version`` is read again."""
+    out = []
+    for key in (MOCAP_LATENTS, MOCAP_ROOT_POSITION, MOCAP_ROOT_ROTATION):
+        value = obj.get(key)
+        try:
+            out.append(len(value) if not isinstance(value, (str, bytes)) and not hasattr(value, "keys")
+                       else type(value).__name__)
+        except TypeError:
+            out.append(type(value).__name__)
+    return tuple(out)
+
+
+def read_mocap(obj, latent_dim: int) -> tuple:
+    """The mocap bake as float32 (codes (T, D), root positions (T, 3), root rotations (T, 4)), checked."""
+    if MOCAP_LATENTS not in obj:
+        raise Deep4DError(f"{obj.name} has no mocap drive baked ({MOCAP_LATENTS}); drive it from an armature "
+                          "(Drive from Armature, in the Character panel)")
+    try:
+        arrays = [playback._baked_numbers(obj.get(key), key, width, None, unit) for key, width, unit in (
+            (MOCAP_LATENTS, latent_dim, " (the model's code size)"), (MOCAP_ROOT_POSITION, 3, ""),
+            (MOCAP_ROOT_ROTATION, 4, ""))]
+    except Deep4DError as e:
+        raise Deep4DError(str(e).replace(playback.AGAIN, MOCAP_AGAIN)) from None
+    if len({len(a) for a in arrays}) != 1:
+        raise Deep4DError(f"the mocap bake's arrays differ in frames ({', '.join(str(len(a)) for a in arrays)} in "
+                          f"{MOCAP_LATENTS}, {MOCAP_ROOT_POSITION}, {MOCAP_ROOT_ROTATION}){MOCAP_AGAIN}")
+    return tuple(arrays)
+
+
+def mocap_distance(obj):
+    """The baked distances from the captured poses (T,) in metres, None where there are none."""
+    value = obj.get(MOCAP_DISTANCE)
+    if value is None or isinstance(value, (str, bytes, int, float)) or hasattr(value, "keys"):
+        return None
+    try:
+        d = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    return d if d.size and np.isfinite(d).all() else None
 
 
 # -- the motion graph ---------------------------------------------------------------------------------
@@ -209,18 +264,23 @@ class ObjectSources:
                 scene = bpy.context.scene
                 signature += (s.graph_version, graph_layout(obj), motion_requests(obj), s.frame_start,
                               scene.frame_end if scene is not None else None)
+            elif s.playback == 'MOCAP':
+                signature += (s.mocap_version, mocap_layout(obj))
             if self.source is None or signature != self.signature:
                 self.drop_source()
                 self.source = self.build(obj)
                 self.signature = signature
             source = self.source
-        if source.timing.start != s.frame_start:
-            source.timing = playback.Timing(s.frame_start, source.timing.mode)
+        start = s.mocap_frame_start if s.playback == 'MOCAP' and source is self.source else s.frame_start
+        if source.timing.start != start:
+            source.timing = playback.Timing(start, source.timing.mode)
         return source
 
     def build(self, obj) -> playback.FrameSource:
         s = obj.deep4d
         check_schema(obj)
+        if s.playback == 'MOCAP':
+            return self.build_mocap(obj, playback.Timing(s.mocap_frame_start))
         seq = s.sequences.get(s.sequence)
         if seq is None:
             raise Deep4DError(f"sequence {s.sequence!r} is not one of this character's")
@@ -282,6 +342,16 @@ class ObjectSources:
         if decoders.appearance is None:
             notes.append("the model has no appearance part: the performance plays without textures")
         track.note = "; ".join(notes)
+        return track
+
+    def build_mocap(self, obj, timing: playback.Timing) -> playback.LatentTrack:
+        """The codes baked from an armature's action, played through the attached model."""
+        decoders = self.open_model(resolve_path(obj.deep4d.model_dir, obj))
+        codes, pos, rot = read_mocap(obj, decoders.latent_dim)
+        name = f"mocap drive ({obj.deep4d.mocap_armature or 'armature'})"
+        track = playback.LatentTrack(codes, pos, rot, decoders, name=name, timing=timing)
+        track.note = "" if decoders.appearance is not None else \
+            "the model has no appearance part: the mocap drive plays without textures"
         return track
 
     def graph(self, obj):

@@ -61,7 +61,7 @@ class DEEP4D_PT_character(bpy.types.Panel):
                 for i, line in enumerate(lines):
                     col.label(text=line, icon='INFO' if i == 0 else 'BLANK1')
         layout.prop(s, "playback")
-        if s.playback != 'NONE':
+        if s.playback not in ('NONE', 'MOCAP'):
             layout.prop(s, "sequence")
             layout.prop(s, "frame_start")
         if s.playback == 'MODEL' and s.texture is not None:
@@ -84,6 +84,7 @@ class DEEP4D_PT_character(bpy.types.Panel):
         row.operator("deep4d.load_model", icon='FILE_FOLDER')
         if s.model_dir:
             draw_motion_graph(layout.box(), context, context.active_object)
+            draw_mocap(layout.box(), context, context.active_object)
 
 
 def _graph_out_of_date(obj) -> bool:
@@ -139,6 +140,33 @@ def draw_motion_graph(box, context, obj) -> None:
             op.motion = name
     if s.playback != 'GRAPH':
         box.label(text="Playback is not Motion Graph: the requests play once it is", icon='INFO')
+
+
+def draw_mocap(box, context, obj) -> None:
+    """The mocap drive: what it was baked from, its frames and how far it is from the captured poses."""
+    s = obj.deep4d
+    box.label(text="Mocap Drive", icon='ARMATURE_DATA')
+    row = box.row(align=True)
+    op = row.operator("deep4d.drive_from_armature", icon='ARMATURE_DATA')
+    if s.mocap_armature and bpy.data.objects.get(s.mocap_armature) is not None:
+        op.armature = s.mocap_armature
+    if sources.MOCAP_LATENTS not in obj:
+        box.label(text="Nothing baked yet: drive the character from an armature with an action")
+        return
+    col = box.column(align=True)
+    gone = "" if bpy.data.objects.get(s.mocap_armature) is not None else " (not in this file: plays the bake)"
+    col.label(text=f"Armature: {s.mocap_armature or '?'}{gone}")
+    try:
+        frames = len(obj[sources.MOCAP_ROOT_POSITION]) // 3
+        col.label(text=f"Frames {s.mocap_frame_start}-{s.mocap_frame_start + frames - 1} ({frames})")
+    except (KeyError, TypeError):
+        pass
+    col.prop(s, "mocap_frame_start")
+    d = sources.mocap_distance(obj)
+    if d is not None:
+        col.label(text=f"From the captured poses: mean {d.mean() * 1000:.0f} mm, max {d.max() * 1000:.0f} mm")
+    if s.playback != 'MOCAP':
+        box.label(text="Playback is not Mocap Drive: the bake plays once it is", icon='INFO')
 
 
 class DEEP4D_UL_motion_requests(bpy.types.UIList):
