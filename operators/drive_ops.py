@@ -125,6 +125,14 @@ def sample_armature(arm, scene, frames: tuple[int, int] | None = None) -> tuple[
     world = np.empty((T, J, 4, 4))
     frame, subframe = scene.frame_current, scene.frame_subframe
     depsgraph = bpy.context.evaluated_depsgraph_get()
+    # The characters are not played while the armature is sampled (10x faster: no decode each frame); the
+    # scene's frame is set back with the handler in place, so they show that frame again.
+    from .. import handlers
+    pre = bpy.app.handlers.frame_change_pre
+    player = handlers.on_frame_change_pre
+    had = player in pre
+    if had:
+        pre.remove(player)
     try:
         for t, f in enumerate(range(start, end + 1)):
             scene.frame_set(f)
@@ -136,6 +144,8 @@ def sample_armature(arm, scene, frames: tuple[int, int] | None = None) -> tuple[
             for j, n in enumerate(names):
                 world[t, j] = w @ np.array(pose[n].matrix)
     finally:
+        if had and player not in pre:
+            pre.append(player)
         scene.frame_set(frame, subframe=subframe)
     rest_rot = _rotation(w0[:3, :3] @ rest_local[:, :3, :3])                     # (J, 3, 3) world, at rest
     offsets = np.zeros((J, 3))

@@ -62,13 +62,14 @@ def test_the_sampled_armature_is_the_bvh_files_motion(blender, walk, tiny_captur
     drive_ops = blender.operators.drive_ops
     skel, motion = drive_ops.sample_armature(walk, scene)
     assert scene.frame_current == 7, "the scene's frame is set back"
+    assert blender.handlers.on_frame_change_pre in bpy.app.handlers.frame_change_pre, "the player is back"
     file_skel, file_motion, scale = load_bvh(tiny_capture / "bvh" / "walk.bvh")
     assert scale == 1.0 and motion.num_frames == file_motion.num_frames == 40
     assert abs(motion.fps - file_motion.fps) < 1e-6
     got, _ = forward_kinematics(skel, motion)
     want, _ = forward_kinematics(file_skel, file_motion)
     cols = [skel.names.index(n) for n in file_skel.names]
-    assert np.abs(got[:, cols] - want).max() < 1e-3
+    assert np.abs(got[:, cols] - want).max() < 1e-5      # 1.6e-7 m measured
     # and the armature's own bone heads, read back at one frame
     scene.frame_set(12)
     heads = np.array([tuple(walk.matrix_world @ walk.pose.bones[n].head) for n in skel.names])
@@ -89,8 +90,8 @@ def test_driving_from_the_imported_walk_bakes_the_engines_codes_and_plays_them(b
     got = baked(obj)
     T, C = want["codes"].shape
     assert got["deep4d_mocap_latents"].shape == (T * C,)
-    np.testing.assert_allclose(got["deep4d_mocap_latents"].reshape(T, C), want["codes"], atol=2e-3)
-    np.testing.assert_allclose(got["deep4d_mocap_root_position"].reshape(T, 3), want["root_position"], atol=1e-3)
+    np.testing.assert_allclose(got["deep4d_mocap_latents"].reshape(T, C), want["codes"], atol=1e-4)    # 1.8e-5
+    np.testing.assert_allclose(got["deep4d_mocap_root_position"].reshape(T, 3), want["root_position"], atol=1e-5)
     np.testing.assert_allclose(got["deep4d_mocap_distance"], want["distance"], atol=1e-3)
     np.testing.assert_array_equal(np.array(obj["deep4d_latents"]["walk"]), latents_before)
     # The mesh follows the root: the object sits on the BVH root, the mesh is the decoded code.
@@ -115,6 +116,12 @@ def test_driving_from_the_imported_walk_bakes_the_engines_codes_and_plays_them(b
     assert bpy.ops.deep4d.drive_from_armature(armature="WalkMocap", in_place=True) == {'FINISHED'}
     pos = np.array(obj["deep4d_mocap_root_position"]).reshape(-1, 3)
     assert np.abs(pos[:, :2] - pos[0, :2]).max() < 1e-5
+    # Another scene rate: the action's keys are scene frames, so one code a scene frame whatever the
+    # capture's rate (the engine resamples to 30 fps, the bake back to 24).
+    scene.render.fps = 24
+    assert bpy.ops.deep4d.drive_from_armature(armature="WalkMocap") == {'FINISHED'}
+    assert len(obj["deep4d_mocap_root_position"]) == 40 * 3
+    scene.render.fps = 30
     # The panel draws the box.
     drawn = []
 
