@@ -432,6 +432,8 @@ class ShapePart(Part):
             self.sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
                 self.opt, mode="min", factor=0.5, patience=max(3, int(cfg["patience"]) // 3), min_lr=1e-5)
         self.omega = float(cfg["kl_weight"])
+        # The gradient's norm is clipped to this before each step (0: not clipped; see config.VARIANT_SETTINGS).
+        self.grad_clip = float(cfg.get("grad_clip") or 0.0)
         self.batch = int(cfg["batch"])
         self.passes = max(1, math.ceil(int(cfg.get("min_epoch_samples", 0)) / max(1, len(self.Xtr))))
         self.best_state = checkpoint.state_to_cpu(model.state_dict())
@@ -487,6 +489,8 @@ class ShapePart(Part):
             loss = recon + self.omega * kl
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
+            if self.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.grad_clip)
             self.opt.step()
             with torch.no_grad():
                 sums += len(idx) * torch.stack([loss.detach(), recon.detach(), kl.detach()]).double()
@@ -637,6 +641,7 @@ class ShapePart(Part):
             "training": {"preset": self.preset, "epochs": self.epochs, "epochs_run": loop.epoch,
                          "stopped": loop.stopped, "batch": int(cfg["batch"]), "optimizer": "adam",
                          "lr": LEARNING_RATE, "lr_schedule": cfg.get("lr_schedule"), "kl_weight": self.omega,
+                         "grad_clip": self.grad_clip or None,
                          "patience": self.patience, "seed": self.seed, "device": "cuda" if self.cuda else "cpu",
                          "world_size": self.ranks.world, "threads": int(self.torch.get_num_threads()),
                          "seconds": round(loop.seconds, 2)},
