@@ -268,3 +268,42 @@ def _free_fit(code, verts, J):
     pa = np.concatenate([p, np.zeros((len(p), 1, 3))], axis=1)
     C = lbs.fit_lbs(qa, pa, verts).coefficients
     return C[:-4], C[-4:-1].T
+
+
+def test_model_json_records_the_gradient_clip(tiny_model):
+    from deep4d_addon.training.config import VARIANT_SETTINGS
+    m = json.loads((tiny_model / "model.json").read_text())
+    assert m["training"]["grad_clip"] == VARIANT_SETTINGS["corrective"]["grad_clip"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("clip", [1e-4, 0])
+def test_every_step_is_clipped_to_the_gradient_norm_setting(tiny_capture, tmp_path, monkeypatch, clip):
+    """With ``grad_clip`` each Adam step sees a gradient of norm <= grad_clip (the demo's seed 4 diverged at the
+    full rate without it); with 0 no step is clipped."""
+    torch = pytest.importorskip("torch")
+    from deep4d_addon import training
+    norms, clipped = [], []
+    real_step, real_clip = torch.optim.Adam.step, torch.nn.utils.clip_grad_norm_
+
+    def step(self, *a, **k):
+        grads = [p.grad for g in self.param_groups for p in g["params"] if p.grad is not None]
+        norms.append(float(torch.sqrt(sum((g.double() ** 2).sum() for g in grads))))
+        return real_step(self, *a, **k)
+
+    def clip_spy(params, max_norm, *a, **k):
+        clipped.append(max_norm)
+        return real_clip(params, max_norm, *a, **k)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", step)
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", clip_spy)
+    training.train_shape(tiny_capture, tmp_path / "model", preset="tiny", epochs=2, threads=1, emit=lambda e: None,
+                         settings={"grad_clip": clip})
+    assert norms
+    if clip:
+        assert len(clipped) == len(norms) and set(clipped) == {clip}
+        assert max(norms) <= clip * (1 + 1e-3)
+    else:
+        assert not clipped and max(norms) > 1e-4
+    m = json.loads((tmp_path / "model" / "model.json").read_text())
+    assert m["training"]["grad_clip"] == (clip or None)

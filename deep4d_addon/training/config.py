@@ -49,11 +49,19 @@ PRESETS = {
 # (2.94 against 2.97 mm test at K = 192, the same within 1% on five unseen mocap motions) and cost a further
 # 1.2-1.4x in decode time.  The longest lag of 32 frames took the linear corrective's test RMSE from 4.24 to
 # 3.98 mm.  ``skin_joints``: each vertex of the skinned base on its 4 nearest joints (shapebase.fit_lbs_base).
+# ``grad_clip``: the gradient's norm is clipped to 2 before each Adam step.  Without it, random split seed 4 of
+# that capture diverged at the full rate (epoch 103: gradient norm 1-3 a step, then 8e4, then 1e12; the loss
+# 0.05 -> 1.6e9), so the best epoch stayed 78 and the run stopped at 158 (test 3.44 mm against the ridge's 2.98);
+# the learning rate had not been lowered yet (the plateau schedule was not the cause).  Chosen on the validation
+# frames of 5 random and 5 block splits (mean validation RMSE): no clip 3.770 mm, clip 10 3.792, 5 3.772,
+# 2 3.755 (test, random split: 2.73 +- 0.08 mm against the ridge's 3.38, per seed 0.70-0.91x; was 2.90 +- 0.31,
+# 0.71-1.15x).  On the landmark captures (crane, horse; 5 random + 5 block splits each) no step's norm
+# exceeds 0.34, so it never clips there and their models are unchanged.
 VARIANT_SETTINGS = {
     "corrective": {"velocity_lags": [1, 2, 4, 8, 16, 32], "lag_choices": [[], [1, 4, 8, 16], [1, 2, 4, 8, 16, 32]],
                    "decoder": "pca", "skip": True, "enc_skip": True, "linear_init": True, "lr_schedule": "plateau",
                    "kl_weight": 1e-6, "corrective": True, "pca_scale": 0.75, "corrective_frames": "root",
-                   "skin_joints": 4},
+                   "skin_joints": 4, "grad_clip": 2.0},
     "deep4d+": {"velocity_lags": [1, 4, 8, 16], "decoder": "pca", "skip": True, "enc_skip": True,
                 "linear_init": True, "lr_schedule": "plateau", "kl_weight": 1e-6},
     "paper": {"velocity_lags": [], "decoder": "vertices", "skip": False, "enc_skip": False, "linear_init": False,
