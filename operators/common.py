@@ -6,6 +6,26 @@ import bpy
 from .. import jobs
 
 
+def active_character(context):
+    """The active object when it is a Deep4D character, else None."""
+    obj = context.active_object
+    return obj if obj is not None and obj.type == 'MESH' and obj.deep4d.is_character else None
+
+
+class OnCharacter:
+    """Mixin: the operator runs on the active Deep4D character."""
+
+    @classmethod
+    def poll(cls, context):
+        return active_character(context) is not None
+
+
+def refresh(context, obj) -> None:
+    """Show what the character plays now (after its settings changed)."""
+    from .. import handlers
+    handlers.refresh_object(context.scene, obj)
+
+
 def fail(op, message: str):
     """Report an error the way Blender shows it and cancel (never FINISHED after an error)."""
     op.report({'ERROR'}, message)

@@ -25,7 +25,7 @@ from .. import character, sources
 from ..deep4d_addon import quat
 from ..deep4d_addon.errors import Deep4DError
 from ..deep4d_addon.skeleton import Motion, Skeleton
-from .common import fail as _fail
+from .common import active_character, refresh, fail as _fail
 
 PRESETS = {'AUTO': "auto", 'CANONICAL': "canonical", 'CMU': "cmu_motionbuilder", 'DAZ': "daz",
            'CC': "reallusion_cc"}
@@ -39,11 +39,6 @@ _PRESET_ITEMS = [
 MIN_BONE_LENGTH = 1e-6          # metres (armature space): a bone shorter than this has no direction
 
 _versions_issued: dict = {}     # session_uid -> the highest mocap_version given out this session
-
-
-def _active_character(context):
-    obj = context.active_object
-    return obj if obj is not None and obj.type == 'MESH' and obj.deep4d.is_character else None
 
 
 def _armature_search(self, context, edit_text):
@@ -255,12 +250,12 @@ class DEEP4D_OT_drive_from_armature(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         return obj is not None and bool(obj.deep4d.model_dir)
 
     def invoke(self, context, event):
         if not self.armature:
-            obj = _active_character(context)
+            obj = active_character(context)
             picked = [o for o in context.selected_objects if o.type == 'ARMATURE']
             known = obj.deep4d.mocap_armature if obj is not None else ""
             if known and bpy.data.objects.get(known) is not None:
@@ -272,7 +267,7 @@ class DEEP4D_OT_drive_from_armature(bpy.types.Operator):
         return context.window_manager.invoke_props_dialog(self)
 
     def execute(self, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         if obj is None:
             return _fail(self, "Select a Deep4D character")
         try:
@@ -280,8 +275,7 @@ class DEEP4D_OT_drive_from_armature(bpy.types.Operator):
                                    in_place=self.in_place, scene=context.scene)
         except Deep4DError as e:
             return _fail(self, str(e))
-        from .. import handlers
-        handlers.refresh_object(context.scene, obj)
+        refresh(context, obj)
         self.report({'INFO'}, text)
         return {'FINISHED'}
 

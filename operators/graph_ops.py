@@ -16,17 +16,7 @@ from .. import character, jobs, sources
 from ..deep4d_addon.errors import Deep4DError
 from ..deep4d_addon.motiongraph import ID_PROPERTY
 from ..preferences import training_python
-from .common import fail as _fail, launch
-
-
-def _active_character(context):
-    obj = context.active_object
-    return obj if obj is not None and obj.type == 'MESH' and obj.deep4d.is_character else None
-
-
-def _refresh(context, obj) -> None:
-    from .. import handlers
-    handlers.refresh_object(context.scene, obj)
+from .common import OnCharacter, active_character, refresh, fail as _fail, launch
 
 
 def _editable(obj):
@@ -82,7 +72,7 @@ def _check_motion(obj, motion: str) -> str:
 
 
 def _motion_search(self, context, edit_text):
-    obj = _active_character(context)
+    obj = active_character(context)
     return [m for m in motions_of(obj) if edit_text.lower() in m.lower()] if obj is not None else []
 
 
@@ -98,11 +88,11 @@ class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         return obj is not None and bool(obj.deep4d.model_dir) and jobs.current() is None
 
     def execute(self, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         if obj is None:
             return _fail(self, "Select a Deep4D character")
         try:
@@ -120,7 +110,7 @@ class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
             return _fail(self, f"{obj.name}: {e}")
         if not self.force and ID_PROPERTY in obj and sources.stored_graph_digest(obj) == digest:
             s.playback = 'GRAPH'
-            _refresh(context, obj)
+            refresh(context, obj)
             self.report({'INFO'}, f"{obj.name}: the motion graph is up to date ({graph_stats_text(obj)}); "
                                   "Force builds it again")
             return {'FINISHED'}
@@ -168,7 +158,7 @@ class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
 
 
 # -- the requests list --------------------------------------------------------------------------------------
-class DEEP4D_OT_add_motion_request(bpy.types.Operator):
+class DEEP4D_OT_add_motion_request(OnCharacter, bpy.types.Operator):
     """Ask the active character's performance to go to a motion from a scene frame on (through the motion
     graph, at its next planned transition)"""
     bl_idname = "deep4d.add_motion_request"
@@ -184,12 +174,8 @@ class DEEP4D_OT_add_motion_request(bpy.types.Operator):
         name="Speed", description="0: the motion as captured; else its speed in m/s, blended with the motion the "
         "graph pairs it with (a walk with a run)", min=0.0, soft_max=10.0, unit='VELOCITY')
 
-    @classmethod
-    def poll(cls, context):
-        return _active_character(context) is not None
-
     def invoke(self, context, event):
-        obj = _active_character(context)
+        obj = active_character(context)
         if not self.properties.is_property_set("frame"):
             self.frame = context.scene.frame_current
         if not self.motion and obj is not None:
@@ -198,7 +184,7 @@ class DEEP4D_OT_add_motion_request(bpy.types.Operator):
         return context.window_manager.invoke_props_dialog(self)
 
     def execute(self, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         why = _editable(obj)
         if why:
             return _fail(self, why)
@@ -221,7 +207,7 @@ class DEEP4D_OT_add_motion_request(bpy.types.Operator):
                 return _fail(self, f"{obj.name}: frame {self.frame}: {self.motion} at {self.speed:g} m/s: "
                                    f"{str(e).split('): ', 1)[-1]}")
         s.motion_requests_index = _insert_sorted(s.motion_requests, self.frame, self.motion, self.speed)
-        _refresh(context, obj)
+        refresh(context, obj)
         self.report({'INFO'}, f"{obj.name}: frame {self.frame}: {self.motion}" +
                     (f" at {self.speed:g} m/s" if self.speed else ""))
         return {'FINISHED'}
@@ -239,11 +225,11 @@ class DEEP4D_OT_remove_motion_request(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         return obj is not None and len(obj.deep4d.motion_requests) > 0
 
     def execute(self, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         why = _editable(obj)
         if why:
             return _fail(self, why)
@@ -261,45 +247,37 @@ class DEEP4D_OT_remove_motion_request(bpy.types.Operator):
         gone = f"frame {requests[i].frame}: {requests[i].motion}"
         requests.remove(i)
         s.motion_requests_index = min(s.motion_requests_index, max(len(requests) - 1, 0))
-        _refresh(context, obj)
+        refresh(context, obj)
         self.report({'INFO'}, f"{obj.name}: removed {gone}")
         return {'FINISHED'}
 
 
-class DEEP4D_OT_clear_motion_requests(bpy.types.Operator):
+class DEEP4D_OT_clear_motion_requests(OnCharacter, bpy.types.Operator):
     """Remove every motion request of the active character (the performance plays its sequence)"""
     bl_idname = "deep4d.clear_motion_requests"
     bl_label = "Clear Motion Requests"
     bl_options = {'REGISTER', 'UNDO'}
 
-    @classmethod
-    def poll(cls, context):
-        return _active_character(context) is not None
-
     def execute(self, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         why = _editable(obj)
         if why:
             return _fail(self, why)
         n = len(obj.deep4d.motion_requests)
         obj.deep4d.motion_requests.clear()
         obj.deep4d.motion_requests_index = 0
-        _refresh(context, obj)
+        refresh(context, obj)
         self.report({'INFO'}, f"{obj.name}: {n} motion request(s) removed")
         return {'FINISHED'}
 
 
-class DEEP4D_OT_list_motion_requests(bpy.types.Operator):
+class DEEP4D_OT_list_motion_requests(OnCharacter, bpy.types.Operator):
     """Print the active character's motion requests, one a line ("frame F: motion"), and report them"""
     bl_idname = "deep4d.list_motion_requests"
     bl_label = "List Motion Requests"
 
-    @classmethod
-    def poll(cls, context):
-        return _active_character(context) is not None
-
     def execute(self, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         if obj is None:
             return _fail(self, "Select a Deep4D character")
         lines = _describe_requests(obj)
@@ -311,7 +289,7 @@ class DEEP4D_OT_list_motion_requests(bpy.types.Operator):
 
 
 # -- live control ---------------------------------------------------------------------------------------------
-class DEEP4D_OT_request_motion_now(bpy.types.Operator):
+class DEEP4D_OT_request_motion_now(OnCharacter, bpy.types.Operator):
     """Send the active character to a motion now: a request at the next scene frame (kept in the list, so the
     live performance plays the same way again and renders as it was played)"""
     bl_idname = "deep4d.request_motion_now"
@@ -322,12 +300,8 @@ class DEEP4D_OT_request_motion_now(bpy.types.Operator):
     slot: bpy.props.IntProperty(name="Slot", description="Else the graph's motion at this place (1: its first)",
                                 default=0, min=0)
 
-    @classmethod
-    def poll(cls, context):
-        return _active_character(context) is not None
-
     def execute(self, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         why = _editable(obj)
         if why:
             return _fail(self, why)
@@ -354,7 +328,7 @@ class DEEP4D_OT_request_motion_now(bpy.types.Operator):
             s.motion_requests_index = _insert_sorted(s.motion_requests, frame, motion)
         if s.playback != 'GRAPH':
             s.playback = 'GRAPH'
-        _refresh(context, obj)
+        refresh(context, obj)
         self.report({'INFO'}, f"{obj.name}: frame {frame}: {motion}")
         return {'FINISHED'}
 

@@ -8,12 +8,7 @@ import bpy
 from .. import character, jobs
 from ..deep4d_addon.errors import Deep4DError
 from ..preferences import training_python
-from .common import fail as _fail, launch
-
-
-def _active_character(context):
-    obj = context.active_object
-    return obj if obj is not None and obj.type == 'MESH' and obj.deep4d.is_character else None
+from .common import OnCharacter, active_character, refresh, fail as _fail, launch
 
 
 _PRESETS = [('tiny', "Tiny", "A few epochs, small networks: seconds (tests)"),
@@ -48,13 +43,13 @@ class DEEP4D_OT_train(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _active_character(context) is not None and jobs.current() is None
+        return active_character(context) is not None and jobs.current() is None
 
     def invoke(self, context, event):
         return context.window_manager.invoke_props_dialog(self)
 
     def execute(self, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         if obj is None:
             return _fail(self, "Select a Deep4D character")
         try:
@@ -98,7 +93,7 @@ class DEEP4D_OT_train(bpy.types.Operator):
         return launch(self, job, lambda: f"Trained {model_dir}: {obj.deep4d.model_info}")
 
 
-class DEEP4D_OT_load_model(bpy.types.Operator):
+class DEEP4D_OT_load_model(OnCharacter, bpy.types.Operator):
     """Attach a trained model folder to the active character and bake the latent code of every frame"""
     bl_idname = "deep4d.load_model"
     bl_label = "Load Model"
@@ -108,16 +103,12 @@ class DEEP4D_OT_load_model(bpy.types.Operator):
                                         description="Folder holding model.json")
     filter_folder: bpy.props.BoolProperty(default=True, options={'HIDDEN'})
 
-    @classmethod
-    def poll(cls, context):
-        return _active_character(context) is not None
-
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
         return {'RUNNING_MODAL'}
 
     def execute(self, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         if obj is None:
             return _fail(self, "Select a Deep4D character")
         if not self.directory:
@@ -127,13 +118,12 @@ class DEEP4D_OT_load_model(bpy.types.Operator):
         except Deep4DError as e:
             return _fail(self, str(e))
         obj.deep4d.playback = 'MODEL'
-        from .. import handlers
-        handlers.refresh_object(context.scene, obj)
+        refresh(context, obj)
         self.report({'INFO'}, f"{obj.name}: {info}")
         return {'FINISHED'}
 
 
-class DEEP4D_OT_play_sequence(bpy.types.Operator):
+class DEEP4D_OT_play_sequence(OnCharacter, bpy.types.Operator):
     """Play a captured sequence on the active character from a scene frame (decoded by the model when one is
     attached): scene frame F + k shows captured frame k"""
     bl_idname = "deep4d.play_sequence"
@@ -144,12 +134,8 @@ class DEEP4D_OT_play_sequence(bpy.types.Operator):
     frame_start: bpy.props.IntProperty(name="Start Frame", default=1,
                                        description="Scene frame that shows the sequence's first frame")
 
-    @classmethod
-    def poll(cls, context):
-        return _active_character(context) is not None
-
     def execute(self, context):
-        obj = _active_character(context)
+        obj = active_character(context)
         if obj is None:
             return _fail(self, "Select a Deep4D character")
         if obj.library is not None:         # its settings cannot be saved, and it does not play
@@ -161,8 +147,7 @@ class DEEP4D_OT_play_sequence(bpy.types.Operator):
         s.sequence = self.sequence
         s.frame_start = self.frame_start
         s.playback = 'MODEL' if "deep4d_latents" in obj and s.model_dir else 'CAPTURE'
-        from .. import handlers
-        handlers.refresh_object(context.scene, obj)
+        refresh(context, obj)
         if s.status:
             return _fail(self, s.status)
         return {'FINISHED'}

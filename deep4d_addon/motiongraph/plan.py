@@ -409,15 +409,12 @@ def _transition(graph, e, sources):
     t = graph.transitions
     a, u = int(t["source_sequence"][e]), int(t["source_frame"][e])
     b, v, lb = int(t["target_sequence"][e]), int(t["target_frame"][e]), int(t["lb"][e])
-    steps = graph.warp(e)
-    L = len(steps) + 1
-    fa, fb = u, v - lb + 1
-    for k, st in enumerate(steps, start=1):
-        pa, pb = fa, fb
-        fa += st != mg.STEP_B
-        fb += st != mg.STEP_A
-        sources.append((a, fa, b, fb, k / (L - 1), pa, pb))
-    return b, v, len(steps)
+    cells = mg.warp_cells(graph.warp(e))
+    fa, fb = u + cells[:, 0], v - lb + 1 + cells[:, 1]
+    L = len(cells)
+    for k in range(1, L):
+        sources.append((a, int(fa[k]), b, int(fb[k]), k / (L - 1), int(fa[k - 1]), int(fb[k - 1])))
+    return b, v, L - 1
 
 
 def _gather(arrays: list, motion: np.ndarray, frame: np.ndarray) -> np.ndarray:
