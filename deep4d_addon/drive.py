@@ -23,9 +23,8 @@ from .errors import Deep4DError
 from .skeleton import Motion, Skeleton, forward_kinematics
 
 
-def capture_skeleton(model) -> Skeleton:
+def capture_skeleton(model, capture=None) -> Skeleton:
     """The rest skeleton of the capture a model was trained on (module docstring)."""
-    from .capture import Capture
     c = model.manifest["capture"]
     names, parents = list(c["joint_names"]), c.get("parents")
     if parents is None:
@@ -35,12 +34,7 @@ def capture_skeleton(model) -> Skeleton:
     if pose.code_kind == "linear" or c.get("landmarks"):
         raise Deep4DError(f"{model.path}: this model's pose input is landmark vertices of the captured mesh, not a "
                           "skeleton: mocap cannot drive it (import the capture with --skeleton FILE and train again)")
-    path = c.get("path")
-    if not path or not (Path(path) / "capture.json").is_file():
-        raise Deep4DError(f"{model.path}: the training capture ({path or 'not recorded'}) is not there; its "
-                          "skeleton's bone lengths are needed to retarget mocap onto the character")
-    cap = Capture.open(path)
-    model.check_capture(cap)
+    cap = capture if capture is not None else training_capture(model)
     offsets = []
     for s in cap.sequences:
         rot = cap.rotations(s.name)
@@ -56,6 +50,18 @@ def capture_skeleton(model) -> Skeleton:
     offsets = np.median(np.concatenate(offsets), axis=0)
     offsets[[j for j, p in enumerate(parents) if p < 0]] = 0.0
     return Skeleton(names, [int(p) for p in parents], offsets)
+
+
+def training_capture(model):
+    """The capture a model was trained on, opened and checked against the model."""
+    from .capture import Capture
+    path = model.manifest["capture"].get("path")
+    if not path or not (Path(path) / "capture.json").is_file():
+        raise Deep4DError(f"{model.path}: the training capture ({path or 'not recorded'}) is not there; its "
+                          "skeleton's bone lengths are needed to retarget mocap onto the character")
+    cap = Capture.open(path)
+    model.check_capture(cap)
+    return cap
 
 
 def preset_map(skeleton: Skeleton, preset: str, source_name: str) -> dict | None:
@@ -90,17 +96,22 @@ def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = F
 
 
 def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="auto", in_place: bool = False,
-                 name: str = "mocap", progress=None) -> dict:
+                 name: str = "mocap", progress=None, learnt_space: float | None = None) -> dict:
     """Codes of any source motion (Blender space: Z up, metres; e.g. a BVH, or an armature's action sampled
     into a Skeleton and a Motion): {"codes" (T, C), "root_position", "root_rotation", "distance" (T,) m or
-    None, "joints" (T, J, 3), "rotations" (T, J, 4), "fps", "frames"}."""
+    None, "joints" (T, J, 3), "rotations" (T, J, 4), "fps", "frames"}.
+
+    ``learnt_space`` (0..1, None: not computed): also "nearest" (T, latent size), each frame's blend of the
+    latents of the captured frames nearest its pose (:class:`LearntSpace`), and the codes pulled towards it
+    by that strength (:func:`pull`; 0 leaves them as encoded)."""
     from .decoding import ShapeEncoder
     from .modelfile import ModelFolder
     from .retarget import retarget_motion
     from .synth.mocap import resample
     if not hasattr(model, "file"):
         model = ModelFolder.open(model)
-    target = capture_skeleton(model)
+    cap = training_capture(model)
+    target = capture_skeleton(model, cap)
     if src_motion.num_frames < 2:
         raise Deep4DError(f"{name}: needs at least 2 frames of motion, has {src_motion.num_frames}")
     if isinstance(joint_map, str):
@@ -118,5 +129,194 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
     if progress is not None:
         progress("encode", 0, 1)
     codes, pos, rot, dist = ShapeEncoder(model).encode_motion(joints, rotations, distance=True)
-    return {"codes": codes, "root_position": pos, "root_rotation": rot, "distance": dist, "joints": joints,
-            "rotations": rotations, "fps": fps, "frames": int(len(codes))}
+    out = {"codes": codes, "root_position": pos, "root_rotation": rot, "distance": dist, "joints": joints,
+           "rotations": rotations, "fps": fps, "frames": int(len(codes))}
+    if learnt_space is not None:
+        out["nearest"] = LearntSpace(model, cap).targets(joints, rotations)
+        out["codes"] = pull(codes, out["nearest"], learnt_space)
+    return out
+
+
+# -- staying in the learnt space ------------------------------------------------------------------------
+NEAREST = 4             # captured frames blended for a pose's learnt-space target
+
+
+class LearntSpace:
+    """The latents of every captured frame with their poses, to keep a driven latent near what was captured.
+
+    A pose's target is the blend of the latents of the ``k`` captured frames nearest it (root-frame joint
+    positions, RMS over joints as everywhere in the project), weighted by inverse distance, so a captured
+    pose gets its own latent back.  Only the latent is pulled: a corrective model's pose code (the joint
+    rotations that skin its base) stays the mocap's, so the limbs keep following the mocap while the
+    corrective (cloth, hair) keeps to what the capture showed."""
+
+    def __init__(self, model, capture=None, k: int = NEAREST):
+        from .modelfile import to_root_frame
+        cap = capture if capture is not None else training_capture(model)
+        self.pose_input = model.pose_input
+        poses, latents = [], []
+        for name in model.sequence_names:
+            joints = np.asarray(cap.joints(name), dtype=np.float64)
+            rot = cap.rotations(name)
+            pos, r = self.pose_input.roots(joints, None if rot is None else np.asarray(rot, np.float64))
+            poses.append(to_root_frame(joints, pos, r).reshape(len(joints), -1).astype(np.float64))
+            latents.append(np.asarray(model.mu(name), dtype=np.float64))
+        self.poses = np.concatenate(poses)
+        self.latents = np.concatenate(latents)
+        self.k = max(1, min(int(k), len(self.poses)))
+        self._sq = np.einsum("ij,ij->i", self.poses, self.poses)
+
+    @property
+    def latent_dim(self) -> int:
+        return int(self.latents.shape[1])
+
+    def targets(self, joints, rotations=None) -> np.ndarray:
+        """(T, latent size) float32: each frame's blend of its nearest captured frames' latents."""
+        from .modelfile import to_root_frame
+        joints = np.asarray(joints, dtype=np.float64)
+        pos, r = self.pose_input.roots(joints, None if rotations is None else np.asarray(rotations, np.float64))
+        q = to_root_frame(joints, pos, r).reshape(len(joints), -1).astype(np.float64)
+        J = max(q.shape[1] // 3, 1)
+        out = np.empty((len(q), self.latent_dim), dtype=np.float32)
+        rows = max(1, (1 << 22) // len(self.poses))
+        for s in range(0, len(q), rows):
+            qs = q[s:s + rows]
+            g = np.einsum("ij,ij->i", qs, qs)[:, None] + self._sq[None, :] - 2.0 * qs @ self.poses.T
+            idx = np.argpartition(g, self.k - 1, axis=1)[:, :self.k] if self.k < len(self.poses) else \
+                np.broadcast_to(np.arange(len(self.poses)), g.shape)
+            d = qs[:, None, :] - self.poses[idx]                   # exact distances among the candidates
+            dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d) / J)
+            w = 1.0 / (dist + 1e-4)                                # 0.1 mm: a captured pose is its own target
+            w /= w.sum(axis=1, keepdims=True)
+            out[s:s + rows] = np.einsum("ij,ijk->ik", w, self.latents[idx])
+        return out
+
+
+def pull(codes, targets, strength: float) -> np.ndarray:
+    """Codes with their latent (the first ``targets.shape[1]`` columns) moved ``strength`` (0..1) of the way
+    to ``targets``; the rest of each code (a corrective model's pose code) unchanged.  A new float32 array."""
+    s = float(strength)
+    if not 0.0 <= s <= 1.0:
+        raise Deep4DError(f"learnt-space strength {strength} is outside 0..1")
+    codes = np.array(codes, dtype=np.float32)
+    targets = np.asarray(targets, dtype=np.float32)
+    if targets.shape[0] != codes.shape[0] or targets.shape[1] > codes.shape[1]:
+        raise Deep4DError(f"learnt-space targets of shape {targets.shape} do not fit codes of shape {codes.shape}")
+    L = targets.shape[1]
+    if s > 0.0:
+        codes[:, :L] += np.float32(s) * (targets - codes[:, :L])
+    return codes
+
+
+# -- one frame at a time (a live drive) ------------------------------------------------------------------
+class LiveDrive:
+    """The drive computed frame by frame, for a handler that evaluates an armature at each scene frame.
+
+    Each scene frame's source pose (``pose``) is retargeted once and kept, so the velocity features of a
+    frame see the frames before it, sampled at the capture's frame rate, as the bake's do: played forward
+    from the first frame, frame for frame the same codes as :func:`drive_motion` at the same frame rate.
+    Where the frames before are not known yet (a jump in the timeline) the window starts at the first known
+    one, as a sequence start does (no motion invented).  ``forget`` drops them (the action was edited)."""
+
+    KEEP = 4096                 # retargeted frames kept (oldest dropped first)
+
+    def __init__(self, model, src_skel: Skeleton, fps: float, *, joint_map="auto", in_place_origin=None,
+                 name: str = "mocap", learnt_space: bool = True):
+        from .decoding import ShapeEncoder
+        from .modelfile import ModelFolder
+        from .retarget import _resolve_map, detect_joint_map
+        if not hasattr(model, "file"):
+            model = ModelFolder.open(model)
+        self.model, self.src_skel, self.name = model, src_skel, name
+        cap = training_capture(model)
+        self.target = capture_skeleton(model, cap)
+        if isinstance(joint_map, str):
+            joint_map = preset_map(src_skel, joint_map, name)
+        self.joint_map = (detect_joint_map(src_skel, source_name=name) if joint_map is None
+                          else _resolve_map(src_skel, joint_map, name))
+        self.src_fps = float(fps)
+        if not self.src_fps > 0:
+            raise Deep4DError(f"{name}: frame rate {fps} is not positive")
+        self.fps = float(model.manifest["capture"].get("fps") or 30.0)
+        self.step = self.src_fps / self.fps                 # scene frames per capture frame
+        if abs(self.step - round(self.step)) < 1e-6:        # a BVH's frame time is rounded (0.033333 s)
+            self.step = float(round(self.step))
+        self.lag = max([int(k) for k in model.pose_input.lags] or [0])
+        self.encoder = ShapeEncoder(model)
+        self.learnt = LearntSpace(model, cap) if learnt_space else None
+        self._poses: dict = {}
+        self._origin = None
+        if in_place_origin is not None:
+            root, local = in_place_origin
+            self._origin = self._retarget(np.asarray(root, np.float64), np.asarray(local, np.float64))[0][:2]
+
+    def _retarget(self, root: np.ndarray, local: np.ndarray):
+        from .retarget import retarget_motion
+        m = retarget_motion(self.target, self.src_skel, Motion(root[None], local[None], self.src_fps),
+                            self.joint_map, source_name=self.name)
+        return m.root_positions[0], m.local_rotations[0]
+
+    def forget(self) -> None:
+        self._poses.clear()
+
+    def known(self, frame: int) -> bool:
+        return int(frame) in self._poses
+
+    def pose(self, frame: int, local_rotations, root_position) -> None:
+        """The source's pose at scene frame ``frame``: local rotations (J, 4) w x y z, root (3,), Blender
+        space, the armature's joints in the source skeleton's order."""
+        local = np.asarray(local_rotations, dtype=np.float64)
+        root = np.asarray(root_position, dtype=np.float64)
+        if local.shape != (self.src_skel.num_joints, 4) or root.shape != (3,):
+            raise Deep4DError(f"{self.name}: a pose of {local.shape} rotations and {root.shape} root, expected "
+                              f"({self.src_skel.num_joints}, 4) and (3,)")
+        if not (np.isfinite(local).all() and np.isfinite(root).all()):
+            raise Deep4DError(f"{self.name}: the pose at frame {frame} holds NaN or infinite values")
+        r, q = self._retarget(root, quat.normalize(local))
+        if self._origin is not None:
+            r = r.copy()
+            r[:2] = self._origin
+        self._poses.pop(int(frame), None)
+        self._poses[int(frame)] = (r, q)
+        while len(self._poses) > self.KEEP:
+            self._poses.pop(next(iter(self._poses)))
+
+    def _at(self, t: float):
+        """The retargeted pose at scene time ``t`` (between known frames), None where one is not known."""
+        f0 = int(np.floor(t + 1e-9))
+        a = self._poses.get(f0)
+        w = t - f0
+        if a is None:
+            return None
+        if w < 1e-9:
+            return a
+        b = self._poses.get(f0 + 1)
+        if b is None:
+            return None
+        return ((1 - w) * a[0] + w * b[0], quat.slerp(a[1], b[1], np.full(a[1].shape[:-1], w)))
+
+    def code(self, frame: int, strength: float = 0.0) -> dict:
+        """The code of scene frame ``frame`` (its pose given first): {"code" (C,), "root_position" (3,),
+        "root_rotation" (4,), "distance" metres or None, "nearest" (latent size,) or None, "history": capture
+        frames of motion before it that the code saw}."""
+        frame = int(frame)
+        if frame not in self._poses:
+            raise Deep4DError(f"{self.name}: no pose given for frame {frame}")
+        window = []
+        for n in range(self.lag + 1):
+            p = self._at(frame - n * self.step)
+            if p is None:
+                break
+            window.append(p)
+        window.reverse()
+        m = Motion(np.array([p[0] for p in window]), np.array([p[1] for p in window]), self.fps)
+        joints, rotations = forward_kinematics(self.target, m)
+        codes, pos, rot, dist = self.encoder.encode_motion(joints, rotations, distance=True)
+        nearest = None
+        if self.learnt is not None:
+            nearest = self.learnt.targets(joints[-1:], rotations[-1:])
+            codes = pull(codes[-1:], nearest, strength)
+            nearest = nearest[0]
+        return {"code": codes[-1], "root_position": pos[-1], "root_rotation": rot[-1],
+                "distance": None if dist is None else float(dist[-1]), "nearest": nearest,
+                "history": len(window) - 1}
