@@ -390,9 +390,10 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("model_dir", metavar="MODEL_DIR")
     dr.add_argument("mocap", metavar="MOCAP.bvh")
     dr.add_argument("out", metavar="OUT.npy")
-    dr.add_argument("--map", default="auto", metavar="PRESET",
-                    help="joint naming of the mocap: auto (default, detected), canonical (Mixamo and the synthetic "
-                         "skeleton), cmu_motionbuilder, daz, reallusion_cc")
+    dr.add_argument("--map", default="auto", metavar="PRESET|FILE.json",
+                    help="joint naming of the mocap: auto (default, detected), canonical (the synthetic skeleton), "
+                         "mixamo (canonical names, any namespace prefix), cmu_motionbuilder, cmu_3dsmax, daz, "
+                         "reallusion_cc, or a joint map preset file (*.json, format deep4d-joint-map)")
     dr.add_argument("--scale", type=positive_number, default=None,
                     help="metres per BVH unit (default: guessed from the figure's height)")
     dr.add_argument("--in-place", action="store_true", help="keep the root where it starts on the ground")

@@ -59,23 +59,14 @@ def capture_skeleton(model) -> Skeleton:
 
 
 def preset_map(skeleton: Skeleton, preset: str, source_name: str) -> dict | None:
-    """Canonical joint -> the mocap's joint name under a naming convention of
-    :data:`deep4d_addon.retarget.JOINT_MAPS` ("auto": detected, None)."""
-    from .retarget import JOINT_MAPS, _lookup, _normal
+    """Canonical joint -> the mocap's joint name: "auto" (detected by the retarget, None), a preset name of
+    :data:`deep4d_addon.jointmap.PRESETS` ("mixamo", or a convention of :data:`deep4d_addon.retarget.
+    JOINT_MAPS`) or a preset file (``*.json``); see :func:`deep4d_addon.jointmap.resolve`.  A map leaving
+    required joints unmapped is refused, naming them."""
+    from . import jointmap
     if preset == "auto":
         return None
-    if preset not in JOINT_MAPS:
-        raise Deep4DError(f"joint map {preset!r} unknown (auto, {', '.join(JOINT_MAPS)})")
-    names = _lookup(skeleton)
-    found = {}
-    for c, alts in JOINT_MAPS[preset].items():
-        hit = next((names[_normal(a)] for a in alts if _normal(a) in names), None)
-        if hit is not None:
-            found[c] = hit
-    if not found:
-        raise Deep4DError(f"{source_name}: none of its joints has a {preset} name (its joints include "
-                          f"{', '.join(skeleton.names[:6])})")
-    return found
+    return jointmap.resolve(skeleton.names, preset, source_name=source_name)
 
 
 def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = False, progress=None) -> dict:
