@@ -51,6 +51,28 @@ class Deep4DMotionRequest(bpy.types.PropertyGroup):
         "graph pairs it with (a walk with a run)", min=0.0, soft_max=10.0, unit='VELOCITY', update=_tag_redraw)
 
 
+def _joint_map_bone_search(self, context, edit_text):
+    """The bones of the armature the character's joint map is for (else of every armature in the file)."""
+    s = self.id_data.deep4d
+    arm = bpy.data.objects.get(s.joint_map_armature or s.mocap_armature)
+    arms = [arm] if arm is not None and arm.type == 'ARMATURE' else [
+        o for o in bpy.data.objects if o.type == 'ARMATURE']
+    names = dict.fromkeys(b.name for a in arms for b in a.data.bones)
+    return [n for n in names if edit_text.lower() in n.lower()]
+
+
+def _armature_search(self, context, edit_text):
+    return [o.name for o in bpy.data.objects if o.type == 'ARMATURE' and edit_text.lower() in o.name.lower()]
+
+
+class Deep4DJointMapItem(bpy.types.PropertyGroup):
+    """One row of a character's joint map: the capture's canonical joint ``target`` (also the item's ``name``)
+    is driven by the armature bone ``source`` (empty: unmapped)."""
+    target: bpy.props.StringProperty(name="Joint", description="Canonical joint of the capture's skeleton")
+    source: bpy.props.StringProperty(name="Bone", description="Bone of the driving armature that drives the "
+                                     "joint (empty: unmapped)", search=_joint_map_bone_search)
+
+
 _texture_items = [('FULL', "Full", "The model's full texture size", 0)] + [
     (v, f"{v} px", f"At most {v} x {v} texels", i) for i, v in enumerate(
         ('4096', '2048', '1024', '512', '256', '128', '64', '32', '16'), start=1)]
@@ -113,6 +135,13 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
     graph_b_max: bpy.props.FloatProperty(
         name="Blend Max", description="Longest blend of a transition", default=2.0, min=0.01, soft_max=5.0,
         subtype='TIME_ABSOLUTE', unit='TIME_ABSOLUTE')
+    # -- joint map (operators/jointmap_ops.py fills, imports and exports it; drive preset 'CUSTOM' uses it) ---
+    joint_map: bpy.props.CollectionProperty(type=Deep4DJointMapItem, name="Joint Map")
+    joint_map_index: bpy.props.IntProperty(name="Active Joint", min=0)
+    joint_map_armature: bpy.props.StringProperty(
+        name="Bones Of", description="Armature whose bones the joint map names", search=_armature_search)
+    joint_map_name: bpy.props.StringProperty(name="Preset Name", description="Name of the joint map (kept in "
+                                             "its preset file)")
     # -- mocap drive (operators/drive_ops.py bakes it: the deep4d_mocap_* ID properties) ---------------------
     mocap_armature: bpy.props.StringProperty(
         name="Mocap Armature", description="Armature whose action the mocap drive was baked from")
@@ -133,7 +162,7 @@ class Deep4DSceneSettings(bpy.types.PropertyGroup):
     job_message: bpy.props.StringProperty(default="")
 
 
-classes = (Deep4DSequence, Deep4DMotionRequest, Deep4DObjectSettings, Deep4DSceneSettings)
+classes = (Deep4DSequence, Deep4DMotionRequest, Deep4DJointMapItem, Deep4DObjectSettings, Deep4DSceneSettings)
 
 
 def register():

@@ -28,13 +28,15 @@ from ..deep4d_addon.skeleton import Motion, Skeleton
 from .common import active_character, refresh, fail as _fail
 
 PRESETS = {'AUTO': "auto", 'CANONICAL': "canonical", 'CMU': "cmu_motionbuilder", 'DAZ': "daz",
-           'CC': "reallusion_cc"}
+           'CC': "reallusion_cc", 'MIXAMO': "mixamo", 'CUSTOM': "custom"}     # CUSTOM: jointmap_ops.resolve_preset
 _PRESET_ITEMS = [
     ('AUTO', "Automatic", "Detect the naming convention from the bone names"),
     ('CANONICAL', "Mixamo / Deep4D", "Mixamo names and the project's own synthetic skeleton"),
     ('CMU', "CMU (MotionBuilder)", "The CMU database as converted for MotionBuilder (cgspeed)"),
     ('DAZ', "Daz", "Daz Studio figures"),
     ('CC', "Character Creator", "Reallusion Character Creator / iClone"),
+    ('MIXAMO', "Mixamo", "Mixamo rigs (the canonical names behind a namespace prefix such as mixamorig:)"),
+    ('CUSTOM', "Custom (Joint Map)", "The character's own joint map list (Joint Map in its Mocap Drive box)"),
 ]
 MIN_BONE_LENGTH = 1e-6          # metres (armature space): a bone shorter than this has no direction
 
@@ -199,11 +201,13 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
                           "train or load one")
     if preset not in PRESETS:
         raise Deep4DError(f"joint map preset {preset!r} unknown ({', '.join(PRESETS)})")
+    from .jointmap_ops import resolve_preset
+    joint_map = resolve_preset(obj, preset)          # CUSTOM: the list, refused here when it lacks joints
     arm = find_armature(arm_name)
     start, end = action_frames(arm)
     skel, motion = sample_armature(arm, scene, (start, end))
     model = modelfile.ModelFolder.open(model_dir)
-    res = drive.drive_motion(model, skel, motion, joint_map=PRESETS[preset], in_place=in_place,
+    res = drive.drive_motion(model, skel, motion, joint_map=joint_map, in_place=in_place,
                              name=f"armature {arm.name!r}")
     res = to_rate(res, motion.fps)
     codes = np.ascontiguousarray(res["codes"], np.float32)

@@ -150,6 +150,7 @@ def draw_mocap(box, context, obj) -> None:
     op = row.operator("deep4d.drive_from_armature", icon='ARMATURE_DATA')
     if s.mocap_armature and bpy.data.objects.get(s.mocap_armature) is not None:
         op.armature = s.mocap_armature
+    draw_joint_map(box, context, obj)
     if sources.MOCAP_LATENTS not in obj:
         box.label(text="Nothing baked yet: drive the character from an armature with an action")
         return
@@ -169,6 +170,37 @@ def draw_mocap(box, context, obj) -> None:
         box.label(text="Playback is not Mocap Drive: the bake plays once it is", icon='INFO')
 
 
+def draw_joint_map(box, context, obj) -> None:
+    """The character's joint map list (Joint Names: Custom drives with it) and what it leaves unmapped."""
+    from ..operators.jointmap_ops import panel_lines
+    s = obj.deep4d
+    row = box.row(align=True)
+    row.label(text=f"Joint Map{': ' + s.joint_map_name if s.joint_map_name else ''}", icon='BONE_DATA')
+    row.operator("deep4d.fill_joint_map", text="", icon='FILE_REFRESH')
+    row.operator("deep4d.import_joint_map", text="", icon='IMPORT')
+    row.operator("deep4d.export_joint_map", text="", icon='EXPORT')
+    if not len(s.joint_map):
+        box.label(text="No joint map: fill it from a preset, or import a preset file")
+        return
+    box.prop(s, "joint_map_armature")
+    box.template_list("DEEP4D_UL_joint_map", "", s, "joint_map", s, "joint_map_index", rows=4)
+    col = box.column(align=True)
+    for icon, text in panel_lines(obj):
+        col.label(text=text, icon=icon)
+
+
+class DEEP4D_UL_joint_map(bpy.types.UIList):
+    """A character's joint map: capture joint and the armature bone that drives it (required ones marked)."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
+        from ..deep4d_addon.retarget import ESSENTIAL_JOINTS
+        row = layout.row(align=True)
+        missing = not item.source.strip()
+        row.alert = missing and item.target in ESSENTIAL_JOINTS
+        row.label(text=item.target, icon='ERROR' if row.alert else ('BLANK1' if missing else 'BONE_DATA'))
+        row.prop(item, "source", text="")
+
+
 class DEEP4D_UL_motion_requests(bpy.types.UIList):
     """A character's motion requests: scene frame and motion."""
 
@@ -179,4 +211,4 @@ class DEEP4D_UL_motion_requests(bpy.types.UIList):
         row.prop(item, "speed", text="", emboss=False)
 
 
-classes = (DEEP4D_PT_main, DEEP4D_PT_character, DEEP4D_UL_motion_requests)
+classes = (DEEP4D_PT_main, DEEP4D_PT_character, DEEP4D_UL_motion_requests, DEEP4D_UL_joint_map)
