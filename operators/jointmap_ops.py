@@ -18,6 +18,7 @@ from ..deep4d_addon import jointmap
 from ..deep4d_addon.errors import Deep4DError
 from ..deep4d_addon.retarget import CANONICAL_JOINTS
 from .common import OnCharacter, active_character, fail as _fail
+from .drive_ops import PRESETS, _PRESET_ITEMS
 
 
 def list_map(obj) -> dict:
@@ -39,7 +40,6 @@ def set_map(obj, joints: dict) -> None:
 def resolve_preset(obj, preset: str):
     """What ``drive_motion(joint_map=)`` takes for a drive preset of ``drive_ops.PRESETS``: its engine name,
     or for 'CUSTOM' the character's list (a Deep4DError naming the required joints it leaves unmapped)."""
-    from .drive_ops import PRESETS
     if preset != 'CUSTOM':
         return PRESETS[preset]
     if not len(obj.deep4d.joint_map):
@@ -90,9 +90,7 @@ def _pick_armature(context, obj) -> str:
     return next((o.name for o in context.scene.objects if o.type == 'ARMATURE'), "")
 
 
-def _fill_items(self, context):
-    from .drive_ops import _PRESET_ITEMS
-    return [it for it in _PRESET_ITEMS if it[0] != 'CUSTOM']
+_FILL_ITEMS = [it for it in _PRESET_ITEMS if it[0] != 'CUSTOM']
 
 
 def _armature_search(self, context, edit_text):
@@ -102,7 +100,6 @@ def _armature_search(self, context, edit_text):
 def fill_joint_map(obj, arm_name: str, preset: str = 'AUTO') -> str:
     """Fill the list from ``preset`` and the armature's bones; a one-line report.  Raises Deep4DError,
     changing nothing."""
-    from .drive_ops import PRESETS
     if preset not in PRESETS or preset == 'CUSTOM':
         raise Deep4DError(f"joint map preset {preset!r} unknown ({', '.join(p for p in PRESETS if p != 'CUSTOM')})")
     bones = armature_bones(arm_name)
@@ -130,7 +127,7 @@ class DEEP4D_OT_fill_joint_map(OnCharacter, bpy.types.Operator):
     armature: bpy.props.StringProperty(name="Armature", description="Armature whose bones the map names",
                                        search=_armature_search)
     preset: bpy.props.EnumProperty(name="Joint Names", description="Naming convention to fill the list from",
-                                   items=_fill_items)
+                                   items=_FILL_ITEMS, default='AUTO')
 
     def invoke(self, context, event):
         if not self.armature:
