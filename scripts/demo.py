@@ -1,6 +1,7 @@
 """The demo (``make demo``): synthetic capture -> .blend with the character -> Cycles frame -> Pose2Shape and
 Pose2Appearance training -> evaluation against fitted LBS and the mean texture -> a Cycles clip of a captured
-sequence played from latents (mesh and texture decoded every frame).
+sequence played from latents (mesh and texture decoded every frame) -> the motion-graph shot -> a shot driven
+by BVH mocap imported with Blender's own importer (``demo_mocap.blend``).
 
 Run with the project's venv Python (Blender as a module).  Each step is skipped when its result is already
 there and up to date, so re-running is quick; ``--force`` redoes everything.  Writes to ``out/demo/``.
@@ -277,6 +278,96 @@ def render_graph_shot(blend: Path, model_dir: Path, out: Path, force: bool) -> l
     return pngs
 
 
+MOCAP_REAL = ("mixamo_ganimator", "Walk-In-Circle.bvh", 0.01)    # Mixamo, centimetres; used where present
+MOCAP_FRAMES, MOCAP_STEP = 96, 8                                  # scene frames driven, every 8th rendered
+MOCAP_SLOWER = 1.35                                               # the generated walk: slower than any trained
+
+
+def write_generated_bvh(cap: Capture, path: Path) -> Path:
+    """A BVH the project makes itself, of a motion the demo model never saw: a procedural walk of another
+    seed (its own speed, turn and arm swing), played 1.35x slower (resampled to the capture's rate), on the
+    capture's own skeleton, Y up in metres as BVH files usually are."""
+    import numpy as np
+    from deep4d_addon.bvh import write_bvh
+    from deep4d_addon.skeleton import Motion
+    from deep4d_addon.synth import mocap, rig
+    skel = rig.make_skeleton()
+    frames = int(np.ceil(MOCAP_FRAMES / MOCAP_SLOWER)) + 2
+    clip = mocap.make_clip("walk", skel, np.random.default_rng(2024), frames, 0, cap.fps).captured()
+    slow = mocap.resample(Motion(clip.root_positions, clip.local_rotations, cap.fps / MOCAP_SLOWER), cap.fps)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bvh(path, skel, slow)
+    return path
+
+
+def mocap_source(cap: Capture, out: Path) -> tuple[Path, float, str]:
+    """(BVH file, Blender importer scale, label): a real mocap file from ../shared/data/bvh/ where that folder
+    is there, else the generated one (which is always written, so a fresh machine has it too)."""
+    generated = write_generated_bvh(cap, out / "mocap" / "slow_walk.bvh")
+    folder, name, scale = MOCAP_REAL
+    real = ROOT.parent / "shared" / "data" / "bvh" / folder / name
+    if real.is_file():
+        return real, scale, f"{name} (Mixamo, from ../shared/data/bvh)"
+    return generated, 1.0, f"{generated.name} (generated: a procedural walk of another seed, 1.35x slower)"
+
+
+def render_mocap_shot(blend: Path, cap: Capture, model_dir: Path, out: Path, force: bool,
+                      bvh: str | None = None) -> tuple[Path, list]:
+    """The mocap shot, in its own file ``demo_mocap.blend`` (the character has one playback mode, so driving
+    it in demo.blend would replace the graph shot saved there): demo.blend opened, a BVH imported with
+    Blender's importer at the scene's frame rate, the character driven by that armature
+    (``bpy.ops.deep4d.drive_from_armature``: retargeted onto its skeleton, encoded and baked; playback Mocap
+    Drive), the armature shown beside it, saved, and every 8th of the first 96 frames rendered with Cycles."""
+    import bpy
+    mocap_blend = out / "demo_mocap.blend"
+    out_dir = out / "mocap_clip"
+    pngs = [out_dir / f"{f:04d}.png" for f in range(1, MOCAP_FRAMES + 1, MOCAP_STEP)]
+    if bvh:
+        path, scale, label = Path(bvh).absolute(), 1.0, Path(bvh).name
+        if not path.is_file():
+            raise SystemExit(f"{path}: BVH file not found")
+    else:
+        path, scale, label = mocap_source(cap, out)
+    if not force and mocap_blend.is_file() and all(
+            p.is_file() and p.stat().st_mtime >= max(blend.stat().st_mtime, path.stat().st_mtime) for p in pngs):
+        print(f"reusing {out_dir}")
+        return mocap_blend, pngs
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    scene = bpy.context.scene
+    before = set(bpy.data.objects)
+    t0 = time.monotonic()
+    if bpy.ops.import_anim.bvh(filepath=str(path), axis_forward='-Z', axis_up='Y', global_scale=scale,
+                               update_scene_fps=False, use_fps_scale=True) != {'FINISHED'}:
+        raise SystemExit(f"Blender's BVH importer failed on {path}")
+    arm = next(o for o in bpy.data.objects if o not in before and o.type == 'ARMATURE')
+    arm.name = "Mocap"
+    obj = next(o for o in scene.objects if o.deep4d.is_character)
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    if bpy.ops.deep4d.drive_from_armature(armature=arm.name, preset='AUTO', frame_offset=1 - int(
+            arm.animation_data.action.frame_range[0])) != {'FINISHED'}:
+        raise SystemExit(f"drive_from_armature failed: {obj.deep4d.status}")
+    arm.location.x += 1.2                        # the mocap skeleton walks beside the character
+    arm.show_in_front = True
+    print(f"drove {obj.name!r} with {label}: {obj.deep4d.mocap_frame_start}.."
+          f"{obj.deep4d.mocap_frame_start + len(obj['deep4d_mocap_root_position']) // 3 - 1} "
+          f"in {time.monotonic() - t0:.1f} s")
+    scene.camera = _follow_camera(scene, obj)
+    scene.frame_start, scene.frame_end, scene.frame_step = 1, MOCAP_FRAMES, MOCAP_STEP
+    bpy.ops.wm.save_as_mainfile(filepath=str(mocap_blend), relative_remap=True)
+    scene.render.filepath = str(out_dir) + "/"
+    scene.cycles.samples = 8
+    scene.render.resolution_x = scene.render.resolution_y = 320
+    t0 = time.monotonic()
+    bpy.ops.render.render(animation=True)
+    if obj.deep4d.status:
+        raise SystemExit(f"the character could not play the mocap drive: {obj.deep4d.status}")
+    print(f"rendered {len(pngs)} frames of the mocap drive in {time.monotonic() - t0:.0f} s -> {out_dir}")
+    return mocap_blend, pngs
+
+
 def _follow_camera(scene, obj):
     """A copy of the demo's camera that keeps its offset from the character and looks at it (the planned
     performance runs far from where the walk starts); the floor is made large enough for it."""
@@ -318,35 +409,50 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "out" / "demo"))
     ap.add_argument("--force", action="store_true", help="redo every step")
     ap.add_argument("--clip-frames", type=int, default=24, help="frames in the clip (default 24)")
+    ap.add_argument("--mocap", metavar="FILE.bvh", help="BVH for the mocap shot (default: ../shared/data/bvh's "
+                                                        "Mixamo walk where present, else one the demo writes)")
+    ap.add_argument("--only-mocap", action="store_true",
+                    help="only step 7, on the demo already made in --out (its demo.blend and model)")
     args = ap.parse_args(argv)
     out = Path(args.out).absolute()
     out.mkdir(parents=True, exist_ok=True)
 
-    step(f"1/6 synthetic capture (preset {args.preset}, seed {args.seed})")
+    if args.only_mocap:
+        cap = Capture.open(out / "capture")
+        enable_addon()
+        step("7/7 mocap drive: a BVH imported with Blender's importer drives the character (Cycles)")
+        mocap_blend, mshot = render_mocap_shot(out / "demo.blend", cap, out / "model", out, True, args.mocap)
+        print(f"  mocap     {mocap_blend}, {mshot[0].parent}/  ({len(mshot)} frames)")
+        return 0
+
+    step(f"1/7 synthetic capture (preset {args.preset}, seed {args.seed})")
     cap = make_capture(out, args.preset, args.seed, args.force)
     summary = cap.summary()
     print(json.dumps({k: summary[k] for k in ("frames", "vertices", "joints", "texture_size", "bytes_on_disk")}))
 
-    step("2/6 .blend with the Deep4D character")
+    step("2/7 .blend with the Deep4D character")
     blend = out / "demo.blend"
     seq = build_blend(cap, blend, args.force, args.clip_frames)
 
-    step("3/6 still frame of the captured sequence (Cycles)")
+    step("3/7 still frame of the captured sequence (Cycles)")
     frame = 1 + min(cap.sequence(seq).frames, args.clip_frames) // 2
     png = out / f"frame_{frame:04d}.png"
     render_frame(blend, frame, png, args.force)
 
-    step(f"4/6 Pose2Shape + Pose2Appearance training (preset {args.preset}) and baking")
+    step(f"4/7 Pose2Shape + Pose2Appearance training (preset {args.preset}) and baking")
     model_dir = out / "model"
     train_model(cap, model_dir, args.preset, args.force)
     evaluate(cap, model_dir, out, args.force)
 
-    step("5/6 Cycles clip played from latents (decoded mesh and texture)")
+    step("5/7 Cycles clip played from latents (decoded mesh and texture)")
     clip_frames = min(cap.sequence(seq).frames, args.clip_frames)
     pngs = render_clip(blend, seq, clip_frames, out / "clip", args.force)
 
-    step("6/6 motion graph: walk, then run, then jump, planned from motion requests (Cycles)")
+    step("6/7 motion graph: walk, then run, then jump, planned from motion requests (Cycles)")
     shot = render_graph_shot(blend, model_dir, out, args.force)
+
+    step("7/7 mocap drive: a BVH imported with Blender's importer drives the character (Cycles)")
+    mocap_blend, mshot = render_mocap_shot(blend, cap, model_dir, out, args.force, args.mocap)
 
     print("\nDemo made:")
     print(f"  capture   {cap.root}  ({summary['frames']} frames, {summary['vertices']} vertices, "
@@ -357,6 +463,8 @@ def main(argv=None) -> int:
     print(f"  clip      {pngs[0].parent}/  ({len(pngs)} frames of {seq!r}, mesh and texture decoded from latents)")
     print(f"  graph     {out / 'motion_graph_graph.png'}, {out / 'motion_graph_similarity.png'}")
     print(f"  shot      {shot[0].parent}/  ({len(shot)} frames: walk, run at frame 40, jump at frame 130)")
+    print(f"  mocap     {mocap_blend}, {mshot[0].parent}/  ({len(mshot)} frames: the character driven by "
+          "the armature 'Mocap', walking beside it)")
     print(f"  open it:  blender {blend}")
     return 0
 
