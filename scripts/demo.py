@@ -279,7 +279,7 @@ def render_graph_shot(blend: Path, model_dir: Path, out: Path, force: bool) -> l
 
 
 MOCAP_REAL = ("mixamo_ganimator", "Walk-In-Circle.bvh", 0.01)    # Mixamo, centimetres; used where present
-MOCAP_FRAMES, MOCAP_STEP = 96, 8                                  # scene frames driven, every 8th rendered
+MOCAP_FRAMES, MOCAP_STEP = 96, 12                                 # scene frames driven, every 12th rendered
 MOCAP_SLOWER = 1.35                                               # the generated walk: slower than any trained
 
 
@@ -317,7 +317,7 @@ def render_mocap_shot(blend: Path, cap: Capture, model_dir: Path, out: Path, for
     it in demo.blend would replace the graph shot saved there): demo.blend opened, a BVH imported with
     Blender's importer at the scene's frame rate, the character driven by that armature
     (``bpy.ops.deep4d.drive_from_armature``: retargeted onto its skeleton, encoded and baked; playback Mocap
-    Drive), the armature shown beside it, saved, and every 8th of the first 96 frames rendered with Cycles."""
+    Drive), the armature shown beside it, saved, and every 12th of the first 96 frames rendered with Cycles."""
     import bpy
     mocap_blend = out / "demo_mocap.blend"
     out_dir = out / "mocap_clip"
