@@ -34,7 +34,8 @@ show what the retarget itself leaves: the two retargets differ only in the targe
 drive: the one recovered from the training capture's joints and rotations).
 
 Printed: per motion the mesh RMSE (mm) of the model and of LBS through the drive, their ratio, the same pair
-fed the truth's joints (eval), the retarget's joint error and the mean distance from the training poses; then
+fed the truth's joints (eval), the retarget's joint error, the mean distance from the training poses, the
+90th percentile of the model's per-frame RMSE and the share of frames where it is at or below LBS's; then
 per body part (the capture's ``source.parts``) model and LBS through the drive.  Metres in ``--json``.  Timings
 are not reported (the figures do not depend on load), but the load average is printed.
 """
@@ -218,6 +219,11 @@ def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "aut
     for name, row in rows.items():
         row["model"] = seqs[name]["drive"]["mesh_rmse"]
         row["lbs"] = bseqs[name]["drive"]["mesh_rmse"]
+        row["model_frame_rmse"] = seqs[name]["drive"]["frame_rmse"]
+        row["lbs_frame_rmse"] = bseqs[name]["drive"]["frame_rmse"]
+        fm = np.sqrt(ours.per[(name, "drive")].frame_ms)
+        fb = np.sqrt(base.per[(name, "drive")].frame_ms)
+        row["frames_at_or_below_lbs"] = float(np.mean(fm <= fb))
         row["ratio"] = row["model"] / row["lbs"]
         row["eval_model"] = ref["sequences"][name]["novel"]["mesh_rmse"]
         row["eval_lbs"] = ref_lbs.get("sequences", {}).get(name, {}).get("novel", {}).get("mesh_rmse")
@@ -244,19 +250,29 @@ def _ratio(a, b) -> str:
     return "-" if a is None or not b else f"{a / b:.2f}x"
 
 
+def _p90(spread) -> str:
+    return "-" if not spread or spread.get("p90") is None else _mm(spread["p90"])
+
+
+def _share(v) -> str:
+    return "-" if v is None else f"{100 * v:.0f}%"
+
+
 def table(result: dict) -> str:
     head = (f"{'motion':<22} {'frames':>6} {'drive model':>11} {'drive LBS':>9} {'ratio':>6} | "
             f"{'truth model':>11} {'truth LBS':>9} {'ratio':>6} | {'joints':>6} {'root':>6} {'rot':>5} "
-            f"{'dist':>6}")
+            f"{'dist':>6} {'p90':>6} {'<=LBS':>6}")
     out = ["mesh RMSE (mm): through the retarget (drive) and fed the truth's joints (eval novel); retarget error "
-           "of the joints and root (mm), rotations (deg), mean distance from the training poses (mm)", head,
+           "of the joints and root (mm), rotations (deg), mean distance from the training poses (mm); per-frame RMSE of "
+           "the model through the drive: 90th percentile (mm) and the share of frames at or below LBS's", head,
            "-" * len(head)]
     for name, r in result["motions"].items():
         dist = "-" if r["distance_mm"] is None else f"{r['distance_mm']:.0f}"
         out.append(f"{name[:22]:<22} {r['frames']:>6} {_mm(r['model']):>11} {_mm(r['lbs']):>9} "
                    f"{_ratio(r['model'], r['lbs']):>6} | {_mm(r['eval_model']):>11} {_mm(r['eval_lbs']):>9} "
                    f"{_ratio(r['eval_model'], r['eval_lbs']):>6} | {r['joints_mm']:>6.1f} {r['root_mm']:>6.1f} "
-                   f"{r['rotation_deg']:>5.1f} {dist:>6}")
+                   f"{r['rotation_deg']:>5.1f} {dist:>6} {_p90(r.get('model_frame_rmse')):>6} "
+                   f"{_share(r.get('frames_at_or_below_lbs')):>6}")
     o = result["overall"]
     out.append(f"{'all':<22} {o['frames']:>6} {_mm(o['model']):>11} {_mm(o['lbs']):>9} "
                f"{_ratio(o['model'], o['lbs']):>6} | {_mm(o['eval_model']):>11} {_mm(o['eval_lbs']):>9} "
