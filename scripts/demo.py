@@ -296,7 +296,12 @@ def write_generated_bvh(cap: Capture, path: Path) -> Path:
     clip = mocap.make_clip("walk", skel, np.random.default_rng(2024), frames, 0, cap.fps).captured()
     slow = mocap.resample(Motion(clip.root_positions, clip.local_rotations, cap.fps / MOCAP_SLOWER), cap.fps)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_bvh(path, skel, slow)
+    fresh = path.with_name(path.stem + ".new.bvh")
+    write_bvh(fresh, skel, slow)
+    if path.is_file() and path.read_bytes() == fresh.read_bytes():
+        fresh.unlink()                      # unchanged: keep its time, so a finished step 7 is reused
+    else:
+        os.replace(fresh, path)
     return path
 
 
