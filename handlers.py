@@ -22,6 +22,7 @@ its own playback settings (they are overridable).
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import traceback
 
@@ -34,7 +35,28 @@ from .deep4d_addon.errors import Deep4DError
 from .deep4d_addon.playback import MotionBuffers, pick_lod
 
 _rendering = False
+_paused = 0
 _IDENTITY = Matrix.Identity(4)
+
+
+@contextlib.contextmanager
+def paused():
+    """No character is played inside this block: frame changes write nothing (an operator stepping the scene
+    through an armature's action to sample it).  The caller sets the scene's frame back afterwards, which
+    shows the characters that frame again."""
+    global _paused
+    _paused += 1
+    try:
+        yield
+    finally:
+        _paused -= 1
+
+
+def is_live(obj) -> bool:
+    """The character is driven live by an armature: it is written after the depsgraph evaluated the frame
+    (``frame_change_post``), when the armature's pose for that frame is known."""
+    s = obj.deep4d
+    return s.playback == 'MOCAP' and s.mocap_live
 
 
 class Player:
@@ -52,8 +74,11 @@ class Player:
         """The frame source played last (None before the first frame)."""
         return self.sources.attached or self.sources.source
 
-    def apply(self, scene, obj) -> None:
+    def apply(self, scene, obj, depsgraph=None) -> None:
         source = self.sources.current(obj)
+        evaluate = getattr(source, "evaluate", None)        # a live drive: the armature's pose at this frame
+        if evaluate is not None:
+            evaluate(scene, depsgraph)
         mesh = obj.data
         V = len(mesh.vertices)
         if source.num_vertices != V:
@@ -149,6 +174,11 @@ def player_for(obj) -> Player:
     return p
 
 
+def existing_player(obj):
+    """The character's Player when it has played in this session (for the panel: no Player is made)."""
+    return _players.get(obj.session_uid)
+
+
 def failure_text(e: BaseException) -> str:
     """What the status says for an exception: a Deep4DError's (or an OSError's) own message; for any other
     type, its type and message as an unexpected error (its traceback goes to the console)."""
@@ -168,9 +198,10 @@ def _report(obj, player: Player, message: str, error: BaseException | None = Non
     player.printed = message or None
 
 
-def refresh_object(scene, obj) -> None:
+def refresh_object(scene, obj, depsgraph=None) -> None:
     """Write the current frame into one character now, recording success or the reason it failed.  Never
-    raises."""
+    raises.  ``depsgraph``: evaluated for this frame (a live drive reads its armature from it; None: the
+    context's)."""
     try:
         s = obj.deep4d
         if not s.is_character or s.playback == 'NONE' or obj.type != 'MESH':
@@ -181,7 +212,7 @@ def refresh_object(scene, obj) -> None:
             _report(obj, player, reason)
             return
         try:
-            player.apply(scene, obj)
+            player.apply(scene, obj, depsgraph)
         except Exception as e:
             player.after_error()
             _report(obj, player, failure_text(e), e)
@@ -216,15 +247,49 @@ def guarded(fn):
     return persistent(handler)
 
 
-def refresh_scene(scene) -> None:
+def refresh_scene(scene, live=None, depsgraph=None) -> None:
+    """Write every character's frame (``live`` True / False: only those driven live / the others)."""
     for obj in scene.objects:
-        if obj.type == 'MESH' and obj.deep4d.is_character:
-            refresh_object(scene, obj)
+        if obj.type == 'MESH' and obj.deep4d.is_character and (live is None or is_live(obj) == live):
+            refresh_object(scene, obj, depsgraph)
 
 
 @guarded
 def on_frame_change_pre(scene, depsgraph=None):
-    refresh_scene(scene)
+    if not _paused:
+        refresh_scene(scene, live=False)
+
+
+@guarded
+def on_frame_change_post(scene, depsgraph=None):
+    """Characters driven live: the armatures are evaluated for the new frame now.  What is written here is
+    evaluated in the frame change's second pass, so viewport and render (``-a`` too) show it."""
+    if not _paused:
+        refresh_scene(scene, live=True, depsgraph=depsgraph)
+
+
+@guarded
+def on_depsgraph_update_post(scene, depsgraph=None):
+    """A live drive's armature, its pose or action edited: forget its poses and show the edit."""
+    if _paused or depsgraph is None or not _players:
+        return
+    ids = None
+    for obj in scene.objects:
+        if obj.type != 'MESH' or not obj.deep4d.is_character or not is_live(obj):
+            continue
+        player = _players.get(obj.session_uid)
+        source = player.source if player is not None else None
+        if source is None or not hasattr(source, "watches"):
+            continue
+        if ids is None:
+            ids = {u.id.original for u in depsgraph.updates if u.id is not None}
+        try:
+            edited = source.watches(ids)
+        except Deep4DError:
+            edited = True           # the armature is gone: the frame says so
+        if edited:
+            source.forget()
+            refresh_object(scene, obj, depsgraph)
 
 
 @guarded
@@ -288,6 +353,8 @@ def on_save_pre(filepath=None, *_args):
 
 _handlers = (
     (bpy.app.handlers.frame_change_pre, on_frame_change_pre),
+    (bpy.app.handlers.frame_change_post, on_frame_change_post),
+    (bpy.app.handlers.depsgraph_update_post, on_depsgraph_update_post),
     (bpy.app.handlers.load_post, on_load_post_migrate),     # before on_load_post plays the characters
     (bpy.app.handlers.load_post, on_load_post),
     (bpy.app.handlers.save_pre, on_save_pre),

@@ -151,6 +151,22 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
     mocap_version: bpy.props.IntProperty(
         name="Mocap Version", description="Changes whenever a mocap drive is baked, so playback reloads it",
         min=0)
+    mocap_live: bpy.props.BoolProperty(
+        name="Live", description="Evaluate the armature at every frame (its action or pose edits show at once) "
+        "instead of playing the bake; a farm render plays the bake", update=_tag_redraw,
+        override=OVERRIDABLE)
+    mocap_learnt_space: bpy.props.FloatProperty(
+        name="Stay Near Captured", description="Pull the driven latent towards those of the captured frames "
+        "nearest each pose (0: as encoded; 1: their blend). The skeleton still follows the mocap; what is pulled "
+        "is the learnt detail (cloth, hair)", default=0.0, min=0.0, max=1.0, subtype='FACTOR',
+        update=_tag_redraw, override=OVERRIDABLE)
+    mocap_preset: bpy.props.StringProperty(
+        name="Mocap Joint Names", description="Joint-name preset the drive was set up with (drive_from_armature)")
+    mocap_in_place: bpy.props.BoolProperty(name="Mocap In Place", description="The drive keeps the root on its "
+                                           "spot")
+    mocap_model_digest: bpy.props.StringProperty(
+        name="Mocap Model", description="Digest of the model the mocap bake was encoded with (another model "
+        "cannot play its codes)")
     status: bpy.props.StringProperty(name="Status", description="Why playback is not updating (or what it "
                                      "cannot show, such as a shape-only model's textures), if anything")
 

@@ -19,8 +19,11 @@ them and builds the source.  Per playback setting:
   * ``MOCAP`` (*Mocap Drive*): a LatentTrack of the codes baked from an armature's action (``Drive from
     Armature``, :mod:`.operators.drive_ops`: the ID properties ``deep4d_mocap_latents``, ``_root_position``,
     ``_root_rotation``), decoded by the attached model, from the scene frame ``mocap_frame_start`` on (its
-    first and last frames held outside).  Read again when ``mocap_version`` or the bake's layout changes;
-    the armature itself is not evaluated, so a farm renders the bake alone.
+    first and last frames held outside), its latent pulled towards ``deep4d_mocap_nearest`` by *Stay Near
+    Captured* (``mocap_learnt_space``).  Read again when ``mocap_version`` or the bake's layout changes; the
+    armature itself is not evaluated, so a farm renders the bake alone, and a bake whose
+    ``mocap_model_digest`` is not the model's is refused.  With ``mocap_live``: a :class:`.mocap.LiveMocap`
+    that evaluates the armature at each frame (``handlers.on_frame_change_post``).
 
 A script can play any other source (a motion-graph performance or a mocap drive built as a LatentTrack of
 its own arrays) with :func:`attach`; it plays through the same handler until :func:`detach`.  It is not
@@ -45,8 +48,9 @@ from .deep4d_addon.motiongraph import ID_PROPERTY as GRAPH
 AFTER_LAST_REQUEST_S = 5.0      # a performance lasts at least this long after its last request
 
 # The mocap drive's bake (operators/drive_ops.py writes it): flat float32 arrays, T frames each.
-MOCAP_LATENTS, MOCAP_ROOT_POSITION, MOCAP_ROOT_ROTATION, MOCAP_DISTANCE = (
-    "deep4d_mocap_latents", "deep4d_mocap_root_position", "deep4d_mocap_root_rotation", "deep4d_mocap_distance")
+MOCAP_LATENTS, MOCAP_ROOT_POSITION, MOCAP_ROOT_ROTATION, MOCAP_DISTANCE, MOCAP_NEAREST = (
+    "deep4d_mocap_latents", "deep4d_mocap_root_position", "deep4d_mocap_root_rotation", "deep4d_mocap_distance",
+    "deep4d_mocap_nearest")
 MOCAP_AGAIN = "; drive it again (Drive from Armature, in the Character panel)"
 
 
@@ -107,7 +111,7 @@ def mocap_layout(obj) -> tuple:
     """A cheap fingerprint of the mocap bake (each property's length or type), asked on every frame: a bake
     replaced or deleted by a script without a new ``mocap_version`` is read again."""
     out = []
-    for key in (MOCAP_LATENTS, MOCAP_ROOT_POSITION, MOCAP_ROOT_ROTATION):
+    for key in (MOCAP_LATENTS, MOCAP_ROOT_POSITION, MOCAP_ROOT_ROTATION, MOCAP_NEAREST):
         value = obj.get(key)
         try:
             out.append(len(value) if not isinstance(value, (str, bytes)) and not hasattr(value, "keys")
@@ -122,12 +126,9 @@ def read_mocap(obj, latent_dim: int) -> tuple:
     if MOCAP_LATENTS not in obj:
         raise Deep4DError(f"{obj.name} has no mocap drive baked ({MOCAP_LATENTS}); drive it from an armature "
                           "(Drive from Armature, in the Character panel)")
-    try:
-        arrays = [playback._baked_numbers(obj.get(key), key, width, None, unit) for key, width, unit in (
-            (MOCAP_LATENTS, latent_dim, " (the model's code size)"), (MOCAP_ROOT_POSITION, 3, ""),
-            (MOCAP_ROOT_ROTATION, 4, ""))]
-    except Deep4DError as e:
-        raise Deep4DError(str(e).replace(playback.AGAIN, MOCAP_AGAIN)) from None
+    arrays = [playback.baked_numbers(obj.get(key), key, width, None, unit, MOCAP_AGAIN) for key, width, unit in (
+        (MOCAP_LATENTS, latent_dim, " (the model's code size)"), (MOCAP_ROOT_POSITION, 3, ""),
+        (MOCAP_ROOT_ROTATION, 4, ""))]
     if len({len(a) for a in arrays}) != 1:
         raise Deep4DError(f"the mocap bake's arrays differ in frames ({', '.join(str(len(a)) for a in arrays)} in "
                           f"{MOCAP_LATENTS}, {MOCAP_ROOT_POSITION}, {MOCAP_ROOT_ROTATION}){MOCAP_AGAIN}")
@@ -265,12 +266,16 @@ class ObjectSources:
                 signature += (s.graph_version, graph_layout(obj), motion_requests(obj), s.frame_start,
                               scene.frame_end if scene is not None else None)
             elif s.playback == 'MOCAP':
-                signature += (s.mocap_version, mocap_layout(obj))
+                signature += (s.mocap_version, s.mocap_live, s.mocap_armature, s.mocap_preset, s.mocap_in_place,
+                              None if s.mocap_live else s.mocap_learnt_space, mocap_layout(obj))
             if self.source is None or signature != self.signature:
                 self.drop_source()
                 self.source = self.build(obj)
                 self.signature = signature
             source = self.source
+            if getattr(source, "strength", None) not in (None, s.mocap_learnt_space):   # a live drive
+                source.strength = s.mocap_learnt_space
+                source.frame = None                 # the same frame, pulled otherwise: evaluated again
         start = s.mocap_frame_start if s.playback == 'MOCAP' and source is self.source else s.frame_start
         if source.timing.start != start:
             source.timing = playback.Timing(start, source.timing.mode)
@@ -344,14 +349,34 @@ class ObjectSources:
         track.note = "; ".join(notes)
         return track
 
-    def build_mocap(self, obj, timing: playback.Timing) -> playback.LatentTrack:
-        """The codes baked from an armature's action, played through the attached model."""
-        decoders = self.open_model(resolve_path(obj.deep4d.model_dir, obj))
-        codes, pos, rot = read_mocap(obj, decoders.latent_dim)
-        name = f"mocap drive ({obj.deep4d.mocap_armature or 'armature'})"
-        track = playback.LatentTrack(codes, pos, rot, decoders, name=name, timing=timing)
-        track.note = "" if decoders.appearance is not None else \
+    def build_mocap(self, obj, timing: playback.Timing) -> playback.FrameSource:
+        """The mocap drive: the armature evaluated each frame (Live), else the codes baked from its action,
+        pulled towards the captured latents by Stay Near Captured; played through the attached model."""
+        s = obj.deep4d
+        model_path = resolve_path(s.model_dir, obj)
+        decoders = self.open_model(model_path)
+        note = "" if decoders.appearance is not None else \
             "the model has no appearance part: the mocap drive plays without textures"
+        if s.mocap_live:
+            from . import mocap
+            from .operators.jointmap_ops import resolve_preset
+            track = mocap.LiveMocap(obj, decoders, decoders.model, s.mocap_armature,
+                                    resolve_preset(obj, s.mocap_preset or 'AUTO'), in_place=s.mocap_in_place,
+                                    strength=s.mocap_learnt_space)
+            track.note = note
+            return track
+        codes, pos, rot = read_mocap(obj, decoders.latent_dim)
+        if s.mocap_model_digest and s.mocap_model_digest != model_digest(model_path):
+            raise Deep4DError("the mocap bake was encoded with another model (the model changed since); drive "
+                              "it again (Drive from Armature, in the Character panel)")
+        if s.mocap_learnt_space > 0.0 and MOCAP_NEAREST in obj:
+            from .deep4d_addon.drive import pull
+            nearest = playback.baked_numbers(obj.get(MOCAP_NEAREST), MOCAP_NEAREST, decoders.model.latent_dim,
+                                             len(codes), " (the model's latent size)", MOCAP_AGAIN)
+            codes = pull(codes, nearest, s.mocap_learnt_space)
+        name = f"mocap drive ({s.mocap_armature or 'armature'})"
+        track = playback.LatentTrack(codes, pos, rot, decoders, name=name, timing=timing)
+        track.note = note
         return track
 
     def graph(self, obj):

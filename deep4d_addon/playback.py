@@ -496,6 +496,58 @@ class LatentTrack(FrameSource):
                                 self.root_rotation[i1], f, self._between)
 
 
+class LiveTrack(FrameSource):
+    """One code at a time, set by whoever computes it as the scene frame changes (the live mocap drive: a
+    frame handler evaluates an armature, retargets and encodes its pose): every scene frame shows the code
+    set last, through the model's decoders.
+
+    Nothing is known ahead, so nothing is decoded ahead and the point velocity is zero (bake the drive for
+    motion blur); a new code is a new key (shape and texture decoded again), the same code again is not."""
+
+    def __init__(self, decoders: ModelDecoders, *, name: str = "live track"):
+        super().__init__()
+        self.name = str(name)
+        self.decoders = decoders
+        self.frames = 1
+        self.num_vertices = decoders.num_vertices
+        self.latents = np.zeros((1, decoders.latent_dim), np.float32)
+        self.textures = decoders.textures(self.latents)
+        self.revision = 0
+        self.is_set = False
+        self._matrix = np.eye(4)
+
+    def set(self, code, root_position, root_rotation) -> None:
+        code = np.asarray(code, dtype=np.float32).reshape(-1)
+        if code.shape != (self.decoders.latent_dim,) or not np.isfinite(code).all():
+            raise Deep4DError(f"{self.name}: a code of shape {code.shape} (finite: "
+                              f"{bool(np.isfinite(code).all())}), the model takes ({self.decoders.latent_dim},)")
+        m = root_matrices(np.asarray(root_position, np.float64).reshape(1, 3),
+                          np.asarray(root_rotation, np.float64).reshape(1, 4))[0]
+        if self.is_set and np.array_equal(code, self.latents[0]) and np.array_equal(m, self._matrix):
+            return
+        self.latents[0] = code
+        self._matrix = m
+        self.revision += 1
+        self.is_set = True
+
+    def key(self, index: int):
+        return (self.name, 0, self.revision)
+
+    def at(self, frame: int, subframe: float = 0.0, *, playing: bool = False) -> Frame:
+        self.check()
+        if not self.is_set:
+            raise Deep4DError(f"{self.name}: no pose evaluated yet")
+        key = self.key(0)
+        self._asked = Frame(int(frame), key, key, self._matrix, False)
+        return self._asked
+
+    def upcoming(self, frame: int, n: int) -> list:
+        return [self.key(0)]
+
+    def shape(self, key, out: np.ndarray) -> None:
+        self.decoders.shape.decode(self.latents[0], out=out)
+
+
 class CapturedSequence(FrameSource):
     """A capture's sequence as it was captured: its meshes (world space: the root stays at the origin) and
     PNG textures."""
@@ -547,10 +599,11 @@ def describe_value(value) -> str:
         return f"a {type(value).__name__}"
 
 
-def _baked_numbers(value, where: str, width: int, frames: int | None, unit: str) -> np.ndarray:
-    """One baked array as float32 (T, width), or a Deep4DError naming ``where`` (property and sequence)."""
+def baked_numbers(value, where: str, width: int, frames: int | None, unit: str, again: str = AGAIN) -> np.ndarray:
+    """One baked array as float32 (T, width), or a Deep4DError naming ``where`` (property and sequence) and
+    ending with ``again`` (what to do about it)."""
     if value is None:
-        raise Deep4DError(f"{where} is missing{AGAIN}")
+        raise Deep4DError(f"{where} is missing{again}")
     a = None
     if not isinstance(value, (str, bytes, numbers.Number)) and not hasattr(value, "keys"):
         try:
@@ -558,30 +611,30 @@ def _baked_numbers(value, where: str, width: int, frames: int | None, unit: str)
         except (TypeError, ValueError):
             a = None
     if a is None or a.ndim == 0:
-        raise Deep4DError(f"{where} is {describe_value(value)}, not an array of numbers{AGAIN}")
+        raise Deep4DError(f"{where} is {describe_value(value)}, not an array of numbers{again}")
     if a.dtype.kind not in "fiu":
         what = "mixed items" if a.dtype.kind == "O" else ("true/false values" if a.dtype.kind == "b" else
                                                           f"{a.dtype} values")
-        raise Deep4DError(f"{where} holds {what}, not numbers{AGAIN}")
+        raise Deep4DError(f"{where} holds {what}, not numbers{again}")
     if a.ndim == 2 and a.shape[1] == width:
         a = a.reshape(-1)
     if a.ndim != 1:
-        raise Deep4DError(f"{where} is an array of shape {a.shape}, expected {width} numbers per frame{AGAIN}")
+        raise Deep4DError(f"{where} is an array of shape {a.shape}, expected {width} numbers per frame{again}")
     n = a.size
     if frames is not None and n != frames * width:
         raise Deep4DError(f"{where} holds {n:,} numbers; the character's sequence has {frames:,} frames of "
-                          f"{width}{unit}, {frames * width:,} numbers{AGAIN}")
+                          f"{width}{unit}, {frames * width:,} numbers{again}")
     if n % width:
-        raise Deep4DError(f"{where} holds {n:,} numbers, not whole frames of {width}{unit}{AGAIN}")
+        raise Deep4DError(f"{where} holds {n:,} numbers, not whole frames of {width}{unit}{again}")
     if n == 0:
-        raise Deep4DError(f"{where} holds no frames{AGAIN}")
+        raise Deep4DError(f"{where} holds no frames{again}")
     rows = a.reshape(-1, width)
     wide = rows.astype(np.float64, copy=False)
     bad = ~np.isfinite(wide) | (np.abs(wide) > _FLOAT32_MAX)
     if bad.any():
         k, j = divmod(int(np.argmax(bad.reshape(-1))), width)
         raise Deep4DError(f"{where}: frame {k} holds {float(wide[k, j])!r} (number {j}), not a finite float32"
-                          f"{AGAIN}")
+                          f"{again}")
     return np.ascontiguousarray(rows, dtype=np.float32)
 
 
@@ -616,7 +669,7 @@ def baked_tracks(latents, root_position, root_rotation, latent_dim, *, frames: d
     for seq in latents:
         T = (frames or {}).get(seq)
         T = int(T) if T is not None else None
-        mu, pos, rot = (_baked_numbers(tables[prop].get(seq), f"{prop}[{seq!r}]", width, T, unit)
+        mu, pos, rot = (baked_numbers(tables[prop].get(seq), f"{prop}[{seq!r}]", width, T, unit)
                         for prop, width, unit in (("deep4d_latents", dim, " (deep4d_latent_dim)"),
                                                   ("deep4d_root_position", 3, ""),
                                                   ("deep4d_root_rotation", 4, "")))

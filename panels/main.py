@@ -142,32 +142,76 @@ def draw_motion_graph(box, context, obj) -> None:
         box.label(text="Playback is not Motion Graph: the requests play once it is", icon='INFO')
 
 
+def current_distance(context, obj):
+    """How far the pose the character shows now is from the nearest captured pose (metres), None unknown."""
+    from .. import handlers
+    s = obj.deep4d
+    if s.mocap_live:
+        player = handlers.existing_player(obj)
+        return getattr(player.source, "distance", None) if player is not None else None
+    d = sources.mocap_distance(obj)
+    if d is None:
+        return None
+    return float(d[min(max(context.scene.frame_current - s.mocap_frame_start, 0), len(d) - 1)])
+
+
+def captured_spacing(obj):
+    """The largest distance between a training pose and its nearest other one (metres; model.json of the
+    model playing), None where the model does not record it: farther than that is outside what was captured."""
+    from .. import handlers
+    player = handlers.existing_player(obj)
+    decoders = player.sources.decoders if player is not None else None
+    model = getattr(decoders, "model", None)
+    try:
+        return float(model.manifest["corrective"]["gate"]["training_pose_spacing_m"]["max"])
+    except (AttributeError, KeyError, TypeError, ValueError):
+        return None
+
+
 def draw_mocap(box, context, obj) -> None:
-    """The mocap drive: what it was baked from, its frames and how far it is from the captured poses."""
+    """The mocap drive: live or baked, what from, its frames and how far it is from the captured poses."""
     s = obj.deep4d
     box.label(text="Mocap Drive", icon='ARMATURE_DATA')
     row = box.row(align=True)
     op = row.operator("deep4d.drive_from_armature", icon='ARMATURE_DATA')
-    if s.mocap_armature and bpy.data.objects.get(s.mocap_armature) is not None:
+    known = s.mocap_armature and bpy.data.objects.get(s.mocap_armature) is not None
+    if known:
         op.armature = s.mocap_armature
+    if known and s.mocap_live:
+        bake = row.operator("deep4d.drive_from_armature", text="Bake", icon='REC')
+        bake.armature, bake.live, bake.in_place = s.mocap_armature, False, s.mocap_in_place
+        if s.mocap_preset:
+            bake.preset = s.mocap_preset
     draw_joint_map(box, context, obj)
-    if sources.MOCAP_LATENTS not in obj:
-        box.label(text="Nothing baked yet: drive the character from an armature with an action")
+    if sources.MOCAP_LATENTS not in obj and not s.mocap_live:
+        box.label(text="Nothing driven yet: drive the character from an armature with an action")
         return
     col = box.column(align=True)
-    gone = "" if bpy.data.objects.get(s.mocap_armature) is not None else " (not in this file: plays the bake)"
+    gone = "" if known else " (not in this file: plays the bake)"
     col.label(text=f"Armature: {s.mocap_armature or '?'}{gone}")
-    try:
-        frames = len(obj[sources.MOCAP_ROOT_POSITION]) // 3
-        col.label(text=f"Frames {s.mocap_frame_start}-{s.mocap_frame_start + frames - 1} ({frames})")
-    except (KeyError, TypeError):
-        pass
-    col.prop(s, "mocap_frame_start")
+    row = col.row(align=True)
+    row.prop(s, "mocap_live")
+    row.prop(s, "mocap_learnt_space", slider=True)
+    if s.mocap_live:
+        col.label(text="Live: the armature is evaluated each frame; bake it for a farm render", icon='INFO')
+    else:
+        try:
+            frames = len(obj[sources.MOCAP_ROOT_POSITION]) // 3
+            col.label(text=f"Frames {s.mocap_frame_start}-{s.mocap_frame_start + frames - 1} ({frames})")
+        except (KeyError, TypeError):
+            pass
+        col.prop(s, "mocap_frame_start")
     d = sources.mocap_distance(obj)
-    if d is not None:
+    if d is not None and not s.mocap_live:
         col.label(text=f"From the captured poses: mean {d.mean() * 1000:.0f} mm, max {d.max() * 1000:.0f} mm")
+    now = current_distance(context, obj)
+    if now is not None:
+        spacing = captured_spacing(obj)
+        far = spacing is not None and now > spacing
+        col.label(text=f"This frame: {now * 1000:.0f} mm from the nearest captured pose"
+                  f"{' (farther than captured poses are apart)' if far else ''}", icon='ERROR' if far else 'NONE')
     if s.playback != 'MOCAP':
-        box.label(text="Playback is not Mocap Drive: the bake plays once it is", icon='INFO')
+        box.label(text="Playback is not Mocap Drive: the drive plays once it is", icon='INFO')
 
 
 def draw_joint_map(box, context, obj) -> None:

@@ -1,0 +1,219 @@
+"""An armature as a mocap source (issue 11), the Blender glue shared by the bake (``operators/drive_ops.py``)
+and the live drive (``sources.py`` plays it, ``handlers.py`` evaluates it each frame).
+
+* :class:`ArmatureRest`: the armature's largest bone hierarchy as a source :class:`Skeleton` (bone heads in
+  world space at rest, as the armature's object transform stands when it is read), and each evaluated pose
+  as local joint rotations and a root position: a joint's world rotation is its bone's world rotation
+  relative to the bone's rest rotation (so every joint frame is world-aligned at rest, as in a BVH), its
+  local rotation ``parent^-1 * world``.  Forward kinematics of that skeleton and motion gives back the bones'
+  world heads.
+* :func:`sample_armature`: the poses of an action's frame range (the bake), with the characters paused.
+* :class:`LiveMocap`: a frame source that evaluates the armature at the scene's frame (through the
+  depsgraph, after it was evaluated for that frame: ``frame_change_post``), retargets and encodes that pose
+  with the engine's :class:`..deep4d_addon.drive.LiveDrive` and shows its code.
+"""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from .deep4d_addon import quat
+from .deep4d_addon.errors import Deep4DError
+from .deep4d_addon.playback import LiveTrack
+from .deep4d_addon.skeleton import Motion, Skeleton
+
+MIN_BONE_LENGTH = 1e-6          # metres (armature space): a bone shorter than this has no direction
+
+
+def find_armature(name: str):
+    """The armature object called ``name`` with an action, or a Deep4DError saying what it is instead."""
+    if not name:
+        raise Deep4DError("no armature given: name an armature object with an action (a BVH imported with "
+                          "File > Import > Motion Capture, or an FBX mocap)")
+    arm = bpy.data.objects.get(name)
+    if arm is None:
+        have = [o.name for o in bpy.data.objects if o.type == 'ARMATURE']
+        raise Deep4DError(f"no object named {name!r} (armatures here: {', '.join(have) or 'none'})")
+    if arm.type != 'ARMATURE':
+        raise Deep4DError(f"{name!r} is a {arm.type.lower()} object, not an armature")
+    ad = arm.animation_data
+    if ad is None or ad.action is None:
+        raise Deep4DError(f"armature {name!r} has no action: nothing to drive the character with (import a BVH "
+                          "or FBX mocap, or give it an action)")
+    return arm
+
+
+def action_frames(arm) -> tuple[int, int]:
+    """The armature's action's frame range, whole frames."""
+    start, end = arm.animation_data.action.frame_range
+    start, end = int(round(start)), int(round(end))
+    if end <= start:
+        raise Deep4DError(f"armature {arm.name!r}: its action {arm.animation_data.action.name!r} spans one frame "
+                          f"({start}); mocap needs at least 2")
+    return start, end
+
+
+def _bone_order(arm) -> list:
+    """The bones of the armature's largest hierarchy, parents before children."""
+    bones = list(arm.data.bones)
+    if not bones:
+        raise Deep4DError(f"armature {arm.name!r} has no bones")
+    trees = []
+    for root in (b for b in bones if b.parent is None):
+        order, todo = [], [root]
+        while todo:
+            b = todo.pop(0)
+            order.append(b)
+            todo.extend(b.children)
+        trees.append(order)
+    return max(trees, key=len)
+
+
+def _rotation(m: np.ndarray) -> np.ndarray:
+    """The rotation of 3 x 3 matrices (..., 3, 3) whose columns may be scaled."""
+    return m / np.linalg.norm(m, axis=-2, keepdims=True)
+
+
+class ArmatureRest:
+    """An armature's rest skeleton and how to read its poses (module docstring)."""
+
+    def __init__(self, arm, world=None):
+        order = _bone_order(arm)
+        short = [b.name for b in order if b.length < MIN_BONE_LENGTH]
+        if short:
+            raise Deep4DError(f"armature {arm.name!r}: zero-length bone(s) {', '.join(short[:8])}: they have no "
+                              "direction to retarget; remove or lengthen them")
+        self.name = arm.name
+        self.names = [b.name for b in order]
+        index = {n: j for j, n in enumerate(self.names)}
+        self.parents = [index[b.parent.name] if b.parent is not None else -1 for b in order]
+        self.root = self.parents.index(-1)
+        w0 = np.array(world if world is not None else arm.matrix_world, dtype=np.float64)
+        rest_local = np.array([np.array(b.matrix_local) for b in order])        # (J, 4, 4) armature space
+        heads = np.array([tuple(b.head_local) for b in order])
+        self.rest_rot_t = np.swapaxes(_rotation(w0[:3, :3] @ rest_local[:, :3, :3]), -1, -2)   # world, at rest
+        offsets = np.zeros((len(order), 3))
+        for j, p in enumerate(self.parents):
+            offsets[j] = (w0[:3, :3] @ heads[j] + w0[:3, 3]) if p < 0 else w0[:3, :3] @ (heads[j] - heads[p])
+        if not np.isfinite(offsets).all():
+            raise Deep4DError(f"armature {arm.name!r}: its rest pose holds NaN or infinite values")
+        self.skeleton = Skeleton(self.names, self.parents, offsets)
+        self._pose_index = None
+        self._buf = None
+
+    def world_matrices(self, evaluated) -> np.ndarray:
+        """(J, 4, 4) world matrices of the bones of an evaluated armature object, in skeleton order."""
+        bones = evaluated.pose.bones
+        if self._pose_index is None or len(self._buf) != len(bones) * 16:
+            found = [bones.find(n) for n in self.names]
+            if min(found) < 0:
+                gone = [n for n, i in zip(self.names, found) if i < 0]
+                raise Deep4DError(f"armature {self.name!r}: bone(s) {', '.join(gone[:8])} are gone; drive it again")
+            self._pose_index = np.array(found)
+            self._buf = np.empty(len(bones) * 16, np.float32)
+        bones.foreach_get("matrix", self._buf)
+        mats = np.swapaxes(self._buf.reshape(-1, 4, 4), -1, -2)[self._pose_index].astype(np.float64)
+        return np.array(evaluated.matrix_world, dtype=np.float64) @ mats
+
+    def pose(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World matrices (..., J, 4, 4) -> (local rotations (..., J, 4) w x y z, root positions (..., 3))."""
+        q = quat.normalize(quat.from_matrix(_rotation(world[..., :3, :3]) @ self.rest_rot_t))
+        local = np.empty_like(q)
+        for j, p in enumerate(self.parents):
+            local[..., j, :] = q[..., j, :] if p < 0 else quat.multiply(quat.conjugate(q[..., p, :]), q[..., j, :])
+        root = world[..., self.root, :3, 3]
+        if not (np.isfinite(local).all() and np.isfinite(root).all()):
+            raise Deep4DError(f"armature {self.name!r}: its pose holds NaN or infinite values")
+        return quat.normalize(local), root
+
+
+def scene_fps(scene) -> float:
+    return scene.render.fps / scene.render.fps_base
+
+
+def sample_armature(arm, scene, frames: tuple[int, int] | None = None) -> tuple[Skeleton, Motion]:
+    """The armature's rest skeleton (its transform at the first frame) and its action's motion, Blender
+    space; the characters are not played meanwhile (``handlers.paused``: 10x faster, no decode each frame)
+    and the scene's frame is set back afterwards, which shows them that frame again."""
+    from . import handlers
+    start, end = frames if frames is not None else action_frames(arm)
+    frame, subframe = scene.frame_current, scene.frame_subframe
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    rest, world = None, []
+    try:
+        with handlers.paused():
+            for f in range(start, end + 1):
+                scene.frame_set(f)
+                ev = arm.evaluated_get(depsgraph)
+                if rest is None:
+                    rest = ArmatureRest(arm, ev.matrix_world)
+                world.append(rest.world_matrices(ev))
+    finally:
+        scene.frame_set(frame, subframe=subframe)
+    local, root = rest.pose(np.array(world))
+    flips = np.where((local[1:] * local[:-1]).sum(-1) < 0, -1.0, 1.0)        # one hemisphere frame to frame
+    local[1:] *= np.cumprod(flips, axis=0)[..., None]
+    return rest.skeleton, Motion(root, local, scene_fps(scene))
+
+
+class LiveMocap(LiveTrack):
+    """The armature evaluated at each scene frame, retargeted and encoded (module docstring).
+
+    ``evaluate`` is called before each frame is shown, with the depsgraph evaluated for that frame; the
+    armature's poses are kept per frame (the velocity features look back), dropped by ``forget`` when the
+    armature or its action was edited.  ``distance``: this frame's distance from the nearest captured pose
+    (metres; None where the model does not measure it)."""
+
+    def __init__(self, obj, decoders, model, arm_name: str, joint_map, *, in_place: bool, strength: float):
+        from .deep4d_addon.drive import LiveDrive
+        super().__init__(decoders, name=f"live mocap drive ({arm_name})")
+        arm = find_armature(arm_name)
+        self.arm_name = arm.name
+        self.rest = ArmatureRest(arm)
+        scene = bpy.context.scene
+        self.fps = scene_fps(scene)
+        origin = None
+        if in_place:            # the spot: the root at the action's first frame, as the bake keeps it
+            start, _ = action_frames(arm)
+            _skel, first = sample_armature(arm, scene, (start, start))
+            origin = (first.root_positions[0], first.local_rotations[0])
+        self.drive = LiveDrive(model, self.rest.skeleton, self.fps, joint_map=joint_map, in_place_origin=origin,
+                               name=f"armature {arm.name!r}")
+        self.strength = float(strength)
+        self.distance = None
+        self.frame = None
+        self.history = 0
+        if decoders.latent_dim != model.code_dim:
+            raise Deep4DError(f"{obj.name}: the model's decoder takes {decoders.latent_dim} floats, its encoder "
+                              f"gives {model.code_dim}")
+
+    def armature(self):
+        arm = bpy.data.objects.get(self.arm_name)
+        if arm is None or arm.type != 'ARMATURE':
+            raise Deep4DError(f"the live mocap drive's armature {self.arm_name!r} is not in this file; drive the "
+                              "character again, or play its bake")
+        return arm
+
+    def watches(self, ids) -> bool:
+        """Whether an update of these (original) IDs changes the armature's poses."""
+        arm = self.armature()
+        ad = arm.animation_data
+        mine = {arm, arm.data} | ({ad.action} if ad is not None and ad.action is not None else set())
+        return any(i in mine for i in ids)
+
+    def forget(self) -> None:
+        self.drive.forget()
+        self.frame = None
+
+    def evaluate(self, scene, depsgraph=None) -> None:
+        """Evaluate the armature at the scene's frame (``depsgraph`` evaluated for it; None: the context's)."""
+        frame = scene.frame_current
+        if self.frame == frame and self.is_set:
+            return
+        depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()
+        world = self.rest.world_matrices(self.armature().evaluated_get(depsgraph))
+        local, root = self.rest.pose(world)
+        self.drive.pose(frame, local, root)
+        res = self.drive.code(frame, self.strength)
+        self.set(res["code"], res["root_position"], res["root_rotation"])
+        self.distance, self.history, self.frame = res["distance"], res["history"], frame
