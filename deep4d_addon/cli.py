@@ -40,6 +40,16 @@ def positive_number(text: str) -> float:
     return float(text)
 
 
+def unit_fraction(text: str) -> float:
+    """A flag's value: a finite number from 0 to 1."""
+    problem = checks.number_problem(text, text=True)
+    if problem:
+        raise argparse.ArgumentTypeError(f"{problem}, got {text!r}")
+    if not 0.0 <= float(text) <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be from 0 to 1, got {text!r}")
+    return float(text)
+
+
 def at_least_one(text: str) -> int:
     """A flag's value: a whole number of at least 1."""
     problem = checks.number_problem(text, integer=True, minimum=1, text=True)
@@ -214,7 +224,7 @@ def cmd_drive(args) -> dict:
         raise Deep4DError(f"{args.mocap}: mocap file not found")
     model = ModelFolder.open(args.model_dir)
     d = drive(model, args.mocap, joint_map=args.map, scale=args.scale if args.scale else "auto",
-              in_place=args.in_place, progress=_progress(args))
+              in_place=args.in_place, progress=_progress(args), learnt_space=args.learnt_space)
     save_npy_atomic(outs["codes"], d["codes"])
     if "roots" in outs:
         save_npy_atomic(outs["roots"], np.concatenate([d["root_position"], d["root_rotation"]], axis=1))
@@ -222,7 +232,10 @@ def cmd_drive(args) -> dict:
         local = ShapeDecoder(model).decode(d["codes"])
         save_npy_atomic(outs["meshes"], to_world(local, d["root_position"], d["root_rotation"]))
     dist = d["distance"]
-    return {"track": str(outs["codes"]), **{k: str(v) for k, v in outs.items() if k != "codes"},
+    from .jointmap import describe
+    unmapped = describe(d["joint_map"], model.manifest["capture"]["joint_names"])
+    return {"joint_map": d["joint_map"], "unmapped": unmapped, "learnt_space": args.learnt_space,
+            "track": str(outs["codes"]), **{k: str(v) for k, v in outs.items() if k != "codes"},
             "frames": d["frames"], "fps": d["fps"], "code_dim": int(d["codes"].shape[1]),
             "distance_m": None if dist is None else {"mean": round(float(np.mean(dist)), 5),
                                                      "max": round(float(np.max(dist)), 5)}}
@@ -397,6 +410,9 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--scale", type=positive_number, default=None,
                     help="metres per BVH unit (default: guessed from the figure's height)")
     dr.add_argument("--in-place", action="store_true", help="keep the root where it starts on the ground")
+    dr.add_argument("--learnt-space", type=unit_fraction, default=None, metavar="S",
+                    help="pull each frame's latent S (0..1) of the way to the blend of the latents of the captured "
+                         "frames nearest its pose (the joint rotations still follow the mocap)")
     dr.add_argument("--roots", metavar="ROOTS.npy", help="also write the root track (frames x 7: x y z, w x y z)")
     dr.add_argument("--meshes", metavar="MESHES.npy", help="also write the decoded meshes (frames x V x 3, world)")
     dr.add_argument("--overwrite", action="store_true", help="replace the output files if they exist")

@@ -75,7 +75,8 @@ def preset_map(skeleton: Skeleton, preset: str, source_name: str) -> dict | None
     return jointmap.resolve(skeleton.names, preset, source_name=source_name)
 
 
-def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = False, progress=None) -> dict:
+def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = False, progress=None,
+          learnt_space: float | None = None) -> dict:
     """Codes of a BVH clip for a model folder (a path or a ModelFolder): see :func:`drive_motion`."""
     from .bvh import load_bvh
     name = Path(bvh_path).name
@@ -83,7 +84,7 @@ def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = F
         progress("retarget", 0, 1)
     src_skel, src_motion, _ = load_bvh(bvh_path, scale=scale)
     return drive_motion(model, src_skel, src_motion, joint_map=joint_map, in_place=in_place, name=name,
-                        progress=progress)
+                        progress=progress, learnt_space=learnt_space)
 
 
 def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="auto", in_place: bool = False,
@@ -107,6 +108,9 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
         raise Deep4DError(f"{name}: needs at least 2 frames of motion, has {src_motion.num_frames}")
     if isinstance(joint_map, str):
         joint_map = preset_map(src_skel, joint_map, name)
+    if joint_map is None:
+        from .retarget import detect_joint_map
+        joint_map = detect_joint_map(src_skel, source_name=name)
     m = retarget_motion(target, src_skel, src_motion, joint_map, source_name=name)
     fps = float(model.manifest["capture"].get("fps") or 30.0)
     m = resample(m, fps)
@@ -121,7 +125,7 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
         progress("encode", 0, 1)
     codes, pos, rot, dist = ShapeEncoder(model).encode_motion(joints, rotations, distance=True)
     out = {"codes": codes, "root_position": pos, "root_rotation": rot, "distance": dist, "joints": joints,
-           "rotations": rotations, "fps": fps, "frames": int(len(codes))}
+           "rotations": rotations, "fps": fps, "frames": int(len(codes)), "joint_map": dict(joint_map)}
     if learnt_space is not None:
         out["nearest"] = LearntSpace(model, cap).targets(joints, rotations)
         out["codes"] = pull(codes, out["nearest"], learnt_space)

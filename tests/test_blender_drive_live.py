@@ -158,3 +158,19 @@ def test_a_headless_render_shows_the_live_frames(blender, wave, character, tmp_p
     assert np.abs(rendered[6] - rendered[5]).max() > 1e-4, "the frames differ: the render is not frozen"
     for f in (5, 6, 7):
         np.testing.assert_allclose(rendered[f], want[f], atol=2e-3)
+
+
+def test_a_bake_is_not_played_through_another_model(blender, wave, character, tiny_shape_cli):
+    """The bake records its model: pointed at another model (same code size), the character says so instead
+    of decoding the old codes through it."""
+    import bpy
+    s = character.deep4d
+    assert bpy.ops.deep4d.drive_from_armature(armature="WaveMocap") == {'FINISHED'}
+    assert len(s.mocap_model_digest) > 8
+    own = s.model_dir
+    s.model_dir = str(tiny_shape_cli[0])
+    bpy.context.scene.frame_set(12)
+    assert "encoded with another model" in s.status, s.status
+    s.model_dir = own
+    bpy.context.scene.frame_set(13)
+    assert s.status == ""

@@ -99,3 +99,20 @@ def test_pull_moves_only_the_latent_by_the_strength(tiny_model, wave):
     assert np.allclose(pulled["codes"], full, atol=1e-6)
     with pytest.raises(Deep4DError, match="outside 0..1"):
         drive.pull(codes, near, 1.5)
+
+
+def test_the_cli_pulls_by_the_strength_and_reports_the_map(tiny_capture, tiny_model, tmp_path):
+    import json
+    from _support import cli
+    bvh = tiny_capture / "bvh" / "wave.bvh"
+    r0 = cli("drive", tiny_model, bvh, tmp_path / "free.npy")
+    r1 = cli("drive", tiny_model, bvh, tmp_path / "pulled.npy", "--learnt-space", "1")
+    assert r0.returncode == 0 and r1.returncode == 0, r1.stderr
+    out = json.loads(r1.stdout)
+    assert out["learnt_space"] == 1.0 and out["joint_map"]["LeftHand"] == "LeftHand"
+    assert out["unmapped"]["required"] == [] and isinstance(out["unmapped"]["optional"], dict)
+    free, pulled = np.load(tmp_path / "free.npy"), np.load(tmp_path / "pulled.npy")
+    L = ModelFolder.open(tiny_model).latent_dim
+    assert np.abs(free[:, :L] - pulled[:, :L]).max() > 1e-3 and np.array_equal(free[:, L:], pulled[:, L:])
+    r = cli("drive", tiny_model, bvh, tmp_path / "bad.npy", "--learnt-space", "1.5")
+    assert r.returncode == 2 and "must be from 0 to 1" in r.stderr and not (tmp_path / "bad.npy").exists()
