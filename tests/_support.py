@@ -135,3 +135,49 @@ def image_pixels(image):
     px = np.empty(w * h * 4, np.float32)
     image.pixels.foreach_get(px)
     return px.reshape(h, w, 4)
+
+
+def mesh_co(obj):
+    """A mesh object's vertex positions (object space) as float32 (V, 3), read from its position attribute."""
+    import numpy as np
+    co = np.empty(len(obj.data.vertices) * 3, np.float32)
+    obj.data.attributes["position"].data.foreach_get("vector", co)
+    return co.reshape(-1, 3)
+
+
+class FakeLayout:
+    """A stand-in for a panel's ``UILayout`` that records what is drawn, shared by every nested layout, and
+    checks that each property and operator drawn exists: ``drawn`` holds ("label", text, icon), ("prop",
+    name), ("operator", idname, text) and ("list", list type, property) tuples."""
+
+    def __init__(self, drawn=None):
+        self.drawn = [] if drawn is None else drawn
+        self.use_property_split = False
+
+    def __getattr__(self, name):                    # row(), column(), box(), split(), separator(), ...
+        return lambda *a, **k: FakeLayout(self.drawn)
+
+    def prop(self, data, name, **kw):
+        assert hasattr(data, name), name
+        self.drawn.append(("prop", name))
+
+    def operator(self, idname, **kw):
+        import bpy
+        assert getattr(bpy.ops.deep4d, idname.split(".")[1]).idname(), idname
+        self.drawn.append(("operator", idname, kw.get("text")))
+        return type("Props", (), {})()
+
+    def label(self, text="", **kw):
+        self.drawn.append(("label", text, kw.get("icon")))
+
+    def template_list(self, list_type, list_id, data, prop, active_data, active_prop, **kw):
+        import bpy
+        assert hasattr(bpy.types, list_type) and hasattr(data, prop) and hasattr(active_data, active_prop)
+        self.drawn.append(("list", list_type, prop))
+
+    def labels(self) -> list:
+        return [d[1] for d in self.drawn if d[0] == "label"]
+
+    def draw_panel(self, panel_type, context):
+        panel_type.draw(type("P", (), {"layout": self})(), context)
+        return self

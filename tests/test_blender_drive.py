@@ -5,7 +5,7 @@ process."""
 import numpy as np
 import pytest
 
-from _support import run_blender_script
+from _support import FakeLayout, run_blender_script
 
 pytest.importorskip("bpy")
 pytest.importorskip("onnxruntime")
@@ -123,22 +123,7 @@ def test_driving_from_the_imported_walk_bakes_the_engines_codes_and_plays_them(b
     assert len(obj["deep4d_mocap_root_position"]) == 40 * 3
     scene.render.fps = 30
     # The panel draws the box.
-    drawn = []
-
-    class Layout:
-        def __getattr__(self, name):
-            return lambda *a, **k: Layout()
-
-        def prop(self, data, name, **kw):
-            assert hasattr(data, name), name
-
-        def operator(self, idname, **kw):
-            assert bpy.ops.deep4d.__getattr__(idname.split(".")[1]).idname(), idname
-            return type("Props", (), {})()
-
-        def label(self, text="", **kw):
-            drawn.append(text)
-    bpy.types.DEEP4D_PT_character.draw(type("P", (), {"layout": Layout()})(), bpy.context)
+    drawn = FakeLayout().draw_panel(bpy.types.DEEP4D_PT_character, bpy.context).labels()
     assert "Armature: WalkMocap" in drawn and f"Frames 1-{T} ({T})" in drawn
     assert any(t.startswith("From the captured poses: mean ") for t in drawn), drawn
 

@@ -5,17 +5,11 @@ the latent; renders (a fresh process, as on a farm) show the live frames."""
 import numpy as np
 import pytest
 
-from _support import run_blender_script
+from _support import mesh_co, run_blender_script
 from test_blender_drive import activate, import_bvh
 
 pytest.importorskip("bpy")
 pytest.importorskip("onnxruntime")
-
-
-def local_mesh(obj):
-    co = np.empty(len(obj.data.vertices) * 3, np.float32)
-    obj.data.attributes["position"].data.foreach_get("vector", co)
-    return co.reshape(-1, 3)
 
 
 @pytest.fixture
@@ -32,7 +26,7 @@ def play(scene, frames):
         scene.frame_set(f)
         obj = next(o for o in scene.objects if o.deep4d.is_character)
         assert obj.deep4d.status == "", obj.deep4d.status
-        out.append((np.array(obj.matrix_world)[:3, 3].copy(), local_mesh(obj).copy()))
+        out.append((np.array(obj.matrix_world)[:3, 3].copy(), mesh_co(obj).copy()))
     return out
 
 
@@ -68,13 +62,13 @@ def test_a_pose_edit_shows_at_once_and_a_jump_does_not_invent_motion(blender, wa
     scene.frame_set(15)
     player = blender.handlers.existing_player(obj)
     assert player.source.history == 0               # nothing known before a jump: no velocity invented
-    before = local_mesh(obj).copy()
+    before = mesh_co(obj).copy()
     arm = bpy.data.objects["WaveMocap"]
     bone = next(b for b in arm.pose.bones if b.name.endswith("LeftArm"))
     bone.rotation_mode = 'XYZ'
     bone.rotation_euler = (bone.rotation_euler[0] + 1.2, bone.rotation_euler[1], bone.rotation_euler[2])
     bpy.context.view_layer.update()                 # what a pose edit in the viewport does
-    after = local_mesh(obj)
+    after = mesh_co(obj)
     assert np.abs(after - before).max() > 0.05, "the character follows the edited pose"
     assert obj.deep4d.status == ""
 
@@ -86,15 +80,15 @@ def test_stay_near_captured_pulls_the_latent(blender, wave, character):
         assert bpy.ops.deep4d.drive_from_armature(armature="WaveMocap", live=live) == {'FINISHED'}
         s.mocap_learnt_space = 0.0
         scene.frame_set(25)
-        free = local_mesh(obj).copy()
+        free = mesh_co(obj).copy()
         s.mocap_learnt_space = 1.0
         scene.frame_set(25)
-        pulled = local_mesh(obj).copy()
+        pulled = mesh_co(obj).copy()
         assert obj.deep4d.status == ""
         assert np.abs(pulled - free).max() > 1e-4, live
         s.mocap_learnt_space = 0.0
         scene.frame_set(25)
-        np.testing.assert_allclose(local_mesh(obj), free, atol=1e-6)
+        np.testing.assert_allclose(mesh_co(obj), free, atol=1e-6)
 
 
 def test_live_refusals_leave_the_drive_as_it_was(blender, wave, character):
@@ -154,7 +148,7 @@ def test_a_headless_render_shows_the_live_frames(blender, wave, character, tmp_p
     want = {}
     for f in (5, 6, 7):
         scene.frame_set(f)
-        want[f] = local_mesh(character)[:50, 2].copy()
+        want[f] = mesh_co(character)[:50, 2].copy()
     assert np.abs(rendered[6] - rendered[5]).max() > 1e-4, "the frames differ: the render is not frozen"
     for f in (5, 6, 7):
         np.testing.assert_allclose(rendered[f], want[f], atol=2e-3)

@@ -4,7 +4,7 @@ rendered headless, the same pixels in two fresh processes)."""
 import numpy as np
 import pytest
 
-from _support import cli, events, render_blend_in_fresh_process, run_blender_script
+from _support import FakeLayout, cli, events, render_blend_in_fresh_process, run_blender_script
 
 pytest.importorskip("bpy")
 
@@ -126,34 +126,9 @@ def test_the_panel_draws_the_motion_graph_box(blender, tiny_capture):
     bpy.ops.deep4d.add_motion_request(frame=5, motion="wave")
     obj["deep4d_graph"] = {"sequences": [{"name": "walk"}, {"name": "wave"}], "model": {"digest": "x"},
                            "stats": {"nodes": 40, "transitions": 6, "strongly_connected": 1}}
-    drawn = []
-
-    class Layout:
-        def __init__(self):
-            self.use_property_split = False
-
-        def __getattr__(self, name):
-            return lambda *a, **k: Layout()
-
-        def prop(self, data, name, **kw):
-            assert hasattr(data, name), name
-            drawn.append(("prop", name))
-
-        def operator(self, idname, **kw):
-            assert bpy.ops.deep4d.__getattr__(idname.split(".")[1]).idname(), idname
-            drawn.append(("operator", idname, kw.get("text")))
-            return type("Props", (), {})()
-
-        def label(self, text="", **kw):
-            drawn.append(("label", text))
-
-        def template_list(self, list_type, list_id, data, prop, active_data, active_prop, **kw):
-            assert hasattr(bpy.types, list_type) and hasattr(data, prop) and hasattr(active_data, active_prop)
-            drawn.append(("list", prop))
-    panel = type("P", (), {"layout": Layout()})()
-    bpy.types.DEEP4D_PT_character.draw(panel, bpy.context)
-    assert ("label", "40 nodes, 6 transitions, strongly connected") in drawn
-    assert ("list", "motion_requests") in drawn
+    drawn = FakeLayout().draw_panel(bpy.types.DEEP4D_PT_character, bpy.context).drawn
+    assert ("label", "40 nodes, 6 transitions, strongly connected", None) in drawn
+    assert ("list", "DEEP4D_UL_motion_requests", "motion_requests") in drawn
     assert ("operator", "deep4d.request_motion_now", "2: wave") in drawn
     for name in ("graph_theta", "graph_alpha", "graph_b_min", "graph_b_max"):
         assert ("prop", name) in drawn

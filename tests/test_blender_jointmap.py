@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from _support import FakeLayout
 from test_blender_drive import activate, baked, import_bvh
 from test_jointmap import STUDIO
 
@@ -96,31 +97,14 @@ def test_the_panel_draws_the_list(blender, capture_character, tiny_capture):
     activate(obj)
     assert bpy.ops.deep4d.fill_joint_map(armature="WalkMocap", preset='CANONICAL') == {'FINISHED'}
     obj.deep4d.joint_map["Head"].source = ""
-    drawn, lists = [], []
-
-    class Layout:
-        def __getattr__(self, name):
-            return lambda *a, **k: Layout()
-
-        def prop(self, data, name, **kw):
-            assert hasattr(data, name), name
-
-        def operator(self, idname, **kw):
-            assert getattr(bpy.ops.deep4d, idname.split(".")[1]).idname(), idname
-            return type("Props", (), {})()
-
-        def template_list(self, *a, **kw):
-            lists.append(a[0])
-
-        def label(self, text="", **kw):
-            drawn.append((kw.get("icon"), text))
-    blender.panels.main.draw_joint_map(Layout(), bpy.context, obj)
-    assert lists == ["DEEP4D_UL_joint_map"]
-    assert ('ERROR', "Required, unmapped: Head") in drawn, drawn
+    layout = FakeLayout()
+    blender.panels.main.draw_joint_map(layout, bpy.context, obj)
+    assert [d[1] for d in layout.drawn if d[0] == "list"] == ["DEEP4D_UL_joint_map"]
+    assert ("label", "Required, unmapped: Head", 'ERROR') in layout.drawn, layout.drawn
     # The list's rows draw too: a required joint without a bone is marked.
     ul = bpy.types.DEEP4D_UL_joint_map
     for it in obj.deep4d.joint_map:
-        ul.draw_item(None, bpy.context, Layout(), obj.deep4d, it, 0, obj.deep4d, "joint_map_index")
+        ul.draw_item(None, bpy.context, FakeLayout(), obj.deep4d, it, 0, obj.deep4d, "joint_map_index")
 
 
 def test_custom_and_mixamo_drive_like_the_preset_and_a_lacking_list_keeps_the_bake(blender, character,

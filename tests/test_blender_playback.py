@@ -4,7 +4,7 @@ the character, never raised from the handler."""
 import numpy as np
 import pytest
 
-from _support import run_blender_script, image_pixels
+from _support import image_pixels, mesh_co, run_blender_script
 from deep4d_addon import quat
 from deep4d_addon.decoding import AppearanceDecoder, ShapeDecoder
 from deep4d_addon.modelfile import ModelFolder
@@ -13,10 +13,6 @@ pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
 
-def mesh_co(obj):
-    co = np.empty(len(obj.data.vertices) * 3, np.float32)
-    obj.data.attributes["position"].data.foreach_get("vector", co)
-    return co.reshape(-1, 3)
 
 
 def velocity(obj):
