@@ -1,0 +1,230 @@
+"""Frames per second of the mocap drive through the frame handler, beside captured and decoded playback of
+the same character in the same run (issue 11's target: drive + decode at the frame rate of captured-sequence
+playback).
+
+    .venv/bin/python bench/bench_drive_handler.py [--demo out/demo] [--bvh FILE.bvh] [--frames 120]
+                                                  [--repeats 3]
+
+Opens a copy of ``make demo``'s demo.blend in a temporary folder (its capture and model linked beside it,
+nothing written into the demo), imports a BVH with Blender's importer (default: the demo's own procedural
+``capture/bvh/walk.bvh``; ``--bvh`` a real file, e.g. ../shared/data/bvh/mixamo_ganimator/Walk-In-Circle.bvh,
+skipped with a message when absent) and times ``scene.frame_set`` forward over the same frames, reading the
+evaluated vertices back (``bench_handler.timed_frames``), with the character's full texture:
+  * baselines: the captured sequence (playback 'CAPTURE') and its decoded latents (playback 'MODEL', with
+    decode-ahead, and without it: a live drive cannot decode ahead);
+  * mocap baked: ``drive_from_armature(preset='AUTO')``, a LatentTrack;
+  * mocap live: the same with ``live=True`` (the armature evaluated in ``frame_change_post``), Stay Near
+    Captured at 0 and at 0.5.
+Prints frames per second (median of ``--repeats`` passes, slowest-fastest), ms per frame and each row's
+frame time as a ratio to the captured and to the decoded playback; then the cost split of a live frame,
+timed directly around each piece (armature read, retarget = ``LiveDrive.pose``, window + forward kinematics,
+encode, learnt-space lookup, shape decode, texture decode, and the handler + Blender remainder).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "bench"))
+
+
+def load() -> str:
+    return "load average %.2f %.2f %.2f" % os.getloadavg()
+
+
+def open_demo_copy(demo: Path, tmp: Path):
+    """demo.blend copied into ``tmp`` with its capture and model linked beside it (its paths are relative)."""
+    import bpy
+    shutil.copyfile(demo / "demo.blend", tmp / "demo.blend")
+    for name in ("capture", "model"):
+        os.symlink(demo / name, tmp / name, target_is_directory=True)
+    bpy.ops.wm.open_mainfile(filepath=str(tmp / "demo.blend"), load_ui=False)
+    obj = next(o for o in bpy.data.objects if o.deep4d.is_character)
+    return obj
+
+
+def import_bvh(path: Path, name: str):
+    """Blender's importer as the tests call it (Y up to Z up, 1 m a unit, the scene at the file's rate)."""
+    import bpy
+    before = set(bpy.data.objects)
+    assert bpy.ops.import_anim.bvh(filepath=str(path), axis_forward='-Z', axis_up='Y', global_scale=1.0,
+                                   update_scene_fps=True) == {'FINISHED'}
+    arm = next(o for o in bpy.data.objects if o not in before and o.type == 'ARMATURE')
+    arm.name = name
+    return arm
+
+
+def activate(obj):
+    import bpy
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+
+
+class Split:
+    """Seconds spent in named pieces, by wrapping bound methods on their instances."""
+
+    def __init__(self):
+        self.t: dict[str, float] = {}
+
+    def wrap(self, owner, attr: str, name: str):
+        fn = getattr(owner, attr)
+        t = self.t
+        t.setdefault(name, 0.0)
+
+        def timed(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                t[name] += time.perf_counter() - t0
+        setattr(owner, attr, timed)
+        return lambda: delattr(owner, attr)
+
+
+def live_split(scene, obj, n: int, start: int):
+    """ms per frame of each piece of a live frame over ``n`` frames forward (one pass after a warm-up)."""
+    import bpy
+    import numpy as np
+    from deep4d import handlers
+    scene.frame_set(start)
+    source = handlers.existing_player(obj).source
+    drive = source.drive
+    split = Split()
+    undo = [split.wrap(source, "evaluate", "evaluate (all of the drive)"),
+            split.wrap(source.rest, "world_matrices", "armature read: bone matrices"),
+            split.wrap(source.rest, "pose", "armature read: local rotations"),
+            split.wrap(drive, "pose", "retarget (LiveDrive.pose)"),
+            split.wrap(drive, "code", "LiveDrive.code"),
+            split.wrap(drive.encoder, "encode_motion", "encode (Pose2Shape encoder)"),
+            split.wrap(source, "shape", "shape decode"),
+            split.wrap(source, "texture", "texture decode")]
+    if drive.learnt is not None:
+        undo.append(split.wrap(drive.learnt, "targets", "learnt-space lookup"))
+    dg = bpy.context.evaluated_depsgraph_get()
+    buf = np.empty(len(obj.data.vertices) * 3, np.float32)
+    t0 = time.perf_counter()
+    for k in range(n):
+        scene.frame_set(start + 1 + k)
+        obj.evaluated_get(dg).data.vertices.foreach_get("co", buf)
+    total = time.perf_counter() - t0
+    for u in undo:
+        u()
+    assert handlers.existing_player(obj).source is source, "the live source was rebuilt during the split"
+    t = {k: 1000 * v / n for k, v in split.t.items()}
+    learnt = t.get("learnt-space lookup", 0.0)
+    pieces = [
+        ("armature read: bone matrices", t["armature read: bone matrices"]),
+        ("armature read: local rotations", t["armature read: local rotations"]),
+        ("retarget (LiveDrive.pose)", t["retarget (LiveDrive.pose)"]),
+        ("window + forward kinematics + pull", t["LiveDrive.code"] - t["encode (Pose2Shape encoder)"] - learnt),
+        ("encode (Pose2Shape encoder)", t["encode (Pose2Shape encoder)"]),
+        ("learnt-space lookup", learnt),
+        ("shape decode", t["shape decode"]),
+        ("texture decode (+ cache)", t["texture decode"]),
+    ]
+    rest = 1000 * total / n - sum(v for _, v in pieces)
+    pieces.append(("handler + Blender (frame_set, writes, depsgraph)", rest))
+    other = t["evaluate (all of the drive)"] - sum(v for name, v in pieces[:6])
+    return pieces, 1000 * total / n, other
+
+
+def main(argv=None):
+    import bench_handler
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demo", default=str(ROOT / "out" / "demo"), help="what `make demo` made")
+    ap.add_argument("--bvh", default=None, help="the mocap (default: the demo's capture/bvh/walk.bvh)")
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--repeats", type=int, default=3, help="passes per case (the median is printed)")
+    args = ap.parse_args(argv)
+    bench_handler.REPEATS = max(1, args.repeats)
+    demo = Path(args.demo).resolve()
+    if not (demo / "demo.blend").is_file() or not (demo / "model" / "model.json").is_file():
+        raise SystemExit(f"{demo}: no demo.blend + model/: run `make demo` first, or pass --demo")
+    bvh = Path(args.bvh) if args.bvh else demo / "capture" / "bvh" / "walk.bvh"
+    if not bvh.is_file():
+        print(f"skipped: {bvh} is not here")
+        return 0
+
+    import bpy
+    from _support import enable_addon_from_source
+    print(f"{load()} at the start")
+    tmp = Path(tempfile.mkdtemp(prefix="bench_drive_handler_"))
+    enable_addon_from_source(tmp / "addon")
+    from deep4d import handlers
+    obj = open_demo_copy(demo, tmp)
+    scene = bpy.context.scene
+    arm = import_bvh(bvh, "BenchMocap")
+    activate(obj)
+    s = obj.deep4d
+    seq = s.sequence or "walk"
+    from deep4d_addon.capture import Capture
+    seq_frames = next(q.frames for q in Capture.open(demo / "capture").sequences if q.name == seq)
+    a0, a1 = (int(round(f)) for f in arm.animation_data.action.frame_range)
+    n = min(args.frames, seq_frames - 1, a1 - 1)
+    assert s.texture is not None, "the demo character has no Image: the full-frame rows need one"
+    start = 1
+
+    def row(name):
+        r = bench_handler.timed_frames(scene, obj, n, start)
+        assert s.status == "", f"{name}: {s.status}"
+        rows.append((name, r))
+        return r
+
+    rows = []
+    assert bpy.ops.deep4d.play_sequence(sequence=seq, frame_start=start) == {'FINISHED'}
+    s.playback = 'CAPTURE'
+    capture = row("CAPTURE: captured mesh + PNG texture")
+    s.playback = 'MODEL'
+    model = row("MODEL: decoded sequence (decode-ahead)")
+    src = handlers.player_for(obj).source
+    prefetch, src.prefetch = src.prefetch, 0
+    row("MODEL: decoded sequence, no decode-ahead")
+    src.prefetch = prefetch
+
+    s.mocap_learnt_space = 0.0
+    t0 = time.perf_counter()
+    assert bpy.ops.deep4d.drive_from_armature(armature=arm.name, preset='AUTO') == {'FINISHED'}
+    bake_s = time.perf_counter() - t0
+    assert s.playback == 'MOCAP' and not s.mocap_live
+    row("MOCAP baked (LatentTrack)")
+    assert bpy.ops.deep4d.drive_from_armature(armature=arm.name, preset='AUTO', live=True) == {'FINISHED'}
+    assert s.mocap_live
+    splits = {}
+    for strength in (0.0, 0.5):
+        s.mocap_learnt_space = strength
+        row(f"MOCAP live, Stay Near Captured {strength:g}")
+        splits[strength] = live_split(scene, obj, n, start)
+
+    # -- print ----------------------------------------------------------------------------------------
+    V = len(obj.data.vertices)
+    S = tuple(s.texture.size)
+    print(f"demo character: {V:,} vertices, texture {S[0]}x{S[1]}, sequence {seq!r}; mocap {bvh.name} "
+          f"({a1 - a0 + 1} frames, {arm.pose.bones.__len__()} bones); {n} frames from frame {start + 1}; "
+          f"bake took {bake_s:.2f} s")
+    print(f"median of {bench_handler.REPEATS} passes (slowest-fastest in brackets); ratios are frame times "
+          "(higher = slower)")
+    print(f"{'case':<44} {'frames/s':>9} {'(range)':>13} {'ms/frame':>9} {'/CAPTURE':>9} {'/MODEL':>7}")
+    for name, (fps, lo, hi) in rows:
+        print(f"{name:<44} {fps:9.0f} {f'({lo:.0f}-{hi:.0f})':>13} {1000 / fps:9.2f} "
+              f"{capture[0] / fps:9.2f} {model[0] / fps:7.2f}")
+    for strength, (pieces, total, other) in splits.items():
+        print(f"live frame, Stay Near Captured {strength:g}: {total:.2f} ms (one pass, pieces timed directly)")
+        for name, ms in pieces:
+            print(f"  {name:<50} {ms:7.3f} ms {100 * ms / total:5.1f} %")
+        print(f"  (evaluate's own glue, not above: {other:.3f} ms)")
+    print(f"{load()} at the end")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
