@@ -138,15 +138,57 @@ def live_split(scene, obj, n: int, start: int):
     return pieces, 1000 * total / n, other
 
 
+_QUAT = {}
+
+
+def _rotate(q, v):
+    """quat.rotate with the cross products written out (np.cross costs ~10 us a call on small arrays)."""
+    import numpy as np
+    q = np.asarray(q, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    w, x, y, z = q[..., 0:1], q[..., 1:2], q[..., 2:3], q[..., 3:4]
+    vx, vy, vz = v[..., 0:1], v[..., 1:2], v[..., 2:3]
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return v + np.concatenate([w * tx + y * tz - z * ty, w * ty + z * tx - x * tz, w * tz + x * ty - y * tx],
+                              axis=-1)
+
+
+def _multiply(a, b):
+    """quat.multiply into one preallocated array (no moveaxis + stack)."""
+    import numpy as np
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
+
+
+def quat_module(fast: bool) -> None:
+    """The add-on's quat module as shipped, or (``--what-if``) with the two functions above in place."""
+    q = sys.modules["deep4d.deep4d_addon.quat"]
+    if not _QUAT:
+        _QUAT.update(rotate=q.rotate, multiply=q.multiply)
+    q.rotate = _rotate if fast else _QUAT["rotate"]
+    q.multiply = _multiply if fast else _QUAT["multiply"]
+
+
 def main(argv=None):
     import bench_handler
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demo", default=str(ROOT / "out" / "demo"), help="what `make demo` made")
     ap.add_argument("--bvh", default=None, help="the mocap (default: the demo's capture/bvh/walk.bvh)")
     ap.add_argument("--frames", type=int, default=120)
-    ap.add_argument("--repeats", type=int, default=3, help="passes per case (the median is printed)")
+    ap.add_argument("--repeats", type=int, default=3, help="rounds: passes per case (the median is printed)")
+    ap.add_argument("--what-if", action="store_true",
+                    help="one more row: live with quat.rotate/multiply written without np.cross/moveaxis "
+                         "(patched in this process only; the change proposed for the live drive)")
     args = ap.parse_args(argv)
-    bench_handler.REPEATS = max(1, args.repeats)
+    repeats = max(1, args.repeats)
     demo = Path(args.demo).resolve()
     if not (demo / "demo.blend").is_file() or not (demo / "model" / "model.json").is_file():
         raise SystemExit(f"{demo}: no demo.blend + model/: run `make demo` first, or pass --demo")
@@ -174,36 +216,56 @@ def main(argv=None):
     assert s.texture is not None, "the demo character has no Image: the full-frame rows need one"
     start = 1
 
-    def row(name):
-        r = bench_handler.timed_frames(scene, obj, n, start)
-        assert s.status == "", f"{name}: {s.status}"
-        rows.append((name, r))
-        return r
-
-    rows = []
     assert bpy.ops.deep4d.play_sequence(sequence=seq, frame_start=start) == {'FINISHED'}
-    s.playback = 'CAPTURE'
-    capture = row("CAPTURE: captured mesh + PNG texture")
-    s.playback = 'MODEL'
-    model = row("MODEL: decoded sequence (decode-ahead)")
-    src = handlers.player_for(obj).source
-    prefetch, src.prefetch = src.prefetch, 0
-    row("MODEL: decoded sequence, no decode-ahead")
-    src.prefetch = prefetch
-
     s.mocap_learnt_space = 0.0
     t0 = time.perf_counter()
     assert bpy.ops.deep4d.drive_from_armature(armature=arm.name, preset='AUTO') == {'FINISHED'}
     bake_s = time.perf_counter() - t0
     assert s.playback == 'MOCAP' and not s.mocap_live
-    row("MOCAP baked (LatentTrack)")
     assert bpy.ops.deep4d.drive_from_armature(armature=arm.name, preset='AUTO', live=True) == {'FINISHED'}
-    assert s.mocap_live
+    assert s.mocap_live                                     # the bake is kept: mocap_live False plays it
+
+    def playing(playback, *, prefetch=True, live=False, strength=0.0, fast_quat=False):
+        def setup():
+            s.playback, s.mocap_live, s.mocap_learnt_space = playback, live, strength
+            quat_module(fast_quat)
+            scene.frame_set(start)                          # the source built for these settings
+            src = handlers.player_for(obj).source
+            src.prefetch = PREFETCH if prefetch else 0
+        return setup
+
+    from deep4d.deep4d_addon.playback import PREFETCH
+    cases = [("CAPTURE: captured mesh + PNG texture", playing('CAPTURE')),
+             ("MODEL: decoded sequence (decode-ahead)", playing('MODEL')),
+             ("MODEL: decoded sequence, no decode-ahead", playing('MODEL', prefetch=False)),
+             ("MOCAP baked (LatentTrack)", playing('MOCAP')),
+             ("MOCAP live, Stay Near Captured 0", playing('MOCAP', live=True)),
+             ("MOCAP live, Stay Near Captured 0.5", playing('MOCAP', live=True, strength=0.5))]
+    if args.what_if:
+        cases.append(("what-if: live 0.5, quat without np.cross", playing('MOCAP', live=True, strength=0.5,
+                                                                         fast_quat=True)))
+    # Rounds: one pass of every case per round, so a change of load on a shared machine falls on all rows.
+    rates = {name: [] for name, _ in cases}
+    bench_handler.REPEATS = 1
+    for _ in range(repeats):
+        for name, setup in cases:
+            setup()
+            rates[name].append(bench_handler.timed_frames(scene, obj, n, start)[0])
+            assert s.status == "", f"{name}: {s.status}"
+    quat_module(False)
+    rows = []
+    for name, r in rates.items():
+        r.sort()
+        rows.append((name, (r[len(r) // 2], r[0], r[-1])))
+    capture, model = rows[0][1], rows[1][1]
     splits = {}
     for strength in (0.0, 0.5):
-        s.mocap_learnt_space = strength
-        row(f"MOCAP live, Stay Near Captured {strength:g}")
-        splits[strength] = live_split(scene, obj, n, start)
+        playing('MOCAP', live=True, strength=strength)()
+        splits[f"Stay Near Captured {strength:g}"] = live_split(scene, obj, n, start)
+    if args.what_if:
+        playing('MOCAP', live=True, strength=0.5, fast_quat=True)()
+        splits["Stay Near Captured 0.5, what-if quat without np.cross"] = live_split(scene, obj, n, start)
+        quat_module(False)
 
     # -- print ----------------------------------------------------------------------------------------
     V = len(obj.data.vertices)
@@ -211,14 +273,14 @@ def main(argv=None):
     print(f"demo character: {V:,} vertices, texture {S[0]}x{S[1]}, sequence {seq!r}; mocap {bvh.name} "
           f"({a1 - a0 + 1} frames, {arm.pose.bones.__len__()} bones); {n} frames from frame {start + 1}; "
           f"bake took {bake_s:.2f} s")
-    print(f"median of {bench_handler.REPEATS} passes (slowest-fastest in brackets); ratios are frame times "
+    print(f"median of {repeats} rounds, one pass of each case a round (slowest-fastest in brackets); ratios are frame times "
           "(higher = slower)")
     print(f"{'case':<44} {'frames/s':>9} {'(range)':>13} {'ms/frame':>9} {'/CAPTURE':>9} {'/MODEL':>7}")
     for name, (fps, lo, hi) in rows:
         print(f"{name:<44} {fps:9.0f} {f'({lo:.0f}-{hi:.0f})':>13} {1000 / fps:9.2f} "
               f"{capture[0] / fps:9.2f} {model[0] / fps:7.2f}")
-    for strength, (pieces, total, other) in splits.items():
-        print(f"live frame, Stay Near Captured {strength:g}: {total:.2f} ms (one pass, pieces timed directly)")
+    for label, (pieces, total, other) in splits.items():
+        print(f"live frame, {label}: {total:.2f} ms (one pass, pieces timed directly)")
         for name, ms in pieces:
             print(f"  {name:<50} {ms:7.3f} ms {100 * ms / total:5.1f} %")
         print(f"  (evaluate's own glue, not above: {other:.3f} ms)")
