@@ -271,7 +271,7 @@ def main(argv=None):
     V = len(obj.data.vertices)
     S = tuple(s.texture.size)
     print(f"demo character: {V:,} vertices, texture {S[0]}x{S[1]}, sequence {seq!r}; mocap {bvh.name} "
-          f"({a1 - a0 + 1} frames, {arm.pose.bones.__len__()} bones); {n} frames from frame {start + 1}; "
+          f"({a1 - a0 + 1} frames, {len(arm.pose.bones)} bones); {n} frames from frame {start + 1}; "
           f"bake took {bake_s:.2f} s")
     print(f"median of {repeats} rounds, one pass of each case a round (slowest-fastest in brackets); ratios are frame times "
           "(higher = slower)")
