@@ -219,7 +219,7 @@ class LiveDrive:
                  name: str = "mocap", learnt_space: bool = True):
         from .decoding import ShapeEncoder
         from .modelfile import ModelFolder
-        from .retarget import _resolve_map, detect_joint_map
+        from .retarget import Retargeter, _resolve_map, detect_joint_map
         if not hasattr(model, "file"):
             model = ModelFolder.open(model)
         self.model, self.src_skel, self.name = model, src_skel, name
@@ -229,6 +229,7 @@ class LiveDrive:
             joint_map = preset_map(src_skel, joint_map, name)
         self.joint_map = (detect_joint_map(src_skel, source_name=name) if joint_map is None
                           else _resolve_map(src_skel, joint_map, name))
+        self.retargeter = Retargeter(self.target, src_skel, self.joint_map, source_name=name)
         self.src_fps = float(fps)
         if not self.src_fps > 0:
             raise Deep4DError(f"{name}: frame rate {fps} is not positive")
@@ -246,9 +247,7 @@ class LiveDrive:
             self._origin = self._retarget(np.asarray(root, np.float64), np.asarray(local, np.float64))[0][:2]
 
     def _retarget(self, root: np.ndarray, local: np.ndarray):
-        from .retarget import retarget_motion
-        m = retarget_motion(self.target, self.src_skel, Motion(root[None], local[None], self.src_fps),
-                            self.joint_map, source_name=self.name)
+        m = self.retargeter(Motion(root[None], local[None], self.src_fps))
         return m.root_positions[0], m.local_rotations[0]
 
     def forget(self) -> None:
@@ -271,8 +270,9 @@ class LiveDrive:
         if self._origin is not None:
             r = r.copy()
             r[:2] = self._origin
+        joints, rotations = forward_kinematics(self.target, Motion(r[None], q[None], self.fps))
         self._poses.pop(int(frame), None)
-        self._poses[int(frame)] = (r, q)
+        self._poses[int(frame)] = (r, q, joints[0], rotations[0])
         while len(self._poses) > self.KEEP:
             self._poses.pop(next(iter(self._poses)))
 
@@ -304,8 +304,11 @@ class LiveDrive:
                 break
             window.append(p)
         window.reverse()
-        m = Motion(np.array([p[0] for p in window]), np.array([p[1] for p in window]), self.fps)
-        joints, rotations = forward_kinematics(self.target, m)
+        if all(len(p) == 4 for p in window):        # frames as given: their forward kinematics is kept
+            joints, rotations = np.array([p[2] for p in window]), np.array([p[3] for p in window])
+        else:                                       # between frames (another frame rate): interpolated
+            m = Motion(np.array([p[0] for p in window]), np.array([p[1] for p in window]), self.fps)
+            joints, rotations = forward_kinematics(self.target, m)
         codes, pos, rot, dist = self.encoder.encode_motion(joints, rotations, distance=True)
         nearest = None
         if self.learnt is not None:

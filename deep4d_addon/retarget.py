@@ -33,7 +33,7 @@ from .errors import Deep4DError
 from .skeleton import Motion, Skeleton, forward_kinematics
 
 __all__ = ["CANONICAL_JOINTS", "CANONICAL_PARENTS", "ESSENTIAL_JOINTS", "JOINT_MAPS", "BONES",
-           "detect_joint_map", "leg_length", "retarget_motion"]
+           "Retargeter", "detect_joint_map", "leg_length", "retarget_motion"]
 
 CANONICAL_JOINTS = [
     "Hips", "Spine", "Spine1", "Spine2", "Neck", "Head",
@@ -236,6 +236,126 @@ def _continuous(q: np.ndarray) -> np.ndarray:
     return out
 
 
+class Retargeter:
+    """:func:`retarget_motion` with what depends on the two skeletons alone worked out once (the joint maps,
+    how each missing canonical joint is placed, the pelvis and chest frames, the target's leg length), for a
+    caller that retargets many short motions: the live mocap drive, one frame at each scene frame."""
+
+    def __init__(self, target_skeleton: Skeleton, source_skeleton: Skeleton, joint_map: dict | None = None, *,
+                 source_name: str = "source skeleton"):
+        self.target, self.source = target_skeleton, source_skeleton
+        smap = (detect_joint_map(source_skeleton, source_name=source_name) if joint_map is None
+                else _resolve_map(source_skeleton, joint_map, source_name))
+        tmap = detect_joint_map(target_skeleton, source_name="target skeleton")
+        self.t_index = t_index = {c: target_skeleton.index(n) for c, n in tmap.items()}
+        self.t_canon = {j: c for c, j in t_index.items()}
+        self.rest = rest = target_skeleton.rest_positions()
+        self.R = R = {c: rest[j] for c, j in t_index.items()}
+        self.s_index = s_index = {c: source_skeleton.index(n) for c, n in smap.items()}
+
+        # How each canonical joint the source lacks is placed: ("between", a, d, f) on the line from its
+        # nearest mapped ancestor a to its nearest mapped descendant d, or ("end", parent) at the End Site.
+        self.placed = []
+        present = set(s_index)
+        for c in CANONICAL_JOINTS:
+            if c in present:
+                continue
+            above = [c]
+            a = _PARENT_NAMES[c]
+            while a not in present:                # Hips is always mapped, so this stops
+                above.append(a)
+                a = _PARENT_NAMES[a]
+            below = []
+            d = _NEXT.get(c)
+            while d is not None and d not in s_index:
+                below.append(d)
+                d = _NEXT.get(d)
+            if d is not None:
+                chain = [a] + above[::-1] + below + [d]
+                if all(x in R for x in chain):
+                    seg = [np.linalg.norm(R[y] - R[x]) for x, y in zip(chain[:-1], chain[1:])]
+                else:
+                    seg = [1.0] * (len(chain) - 1)
+                cum = np.concatenate([[0.0], np.cumsum(seg)])
+                f = cum[chain.index(c)] / cum[-1] if cum[-1] > 0 else 0.5
+                self.placed.append((c, "between", a, d, f))
+                present.add(c)
+                continue
+            par = _PARENT_NAMES[c]
+            end = source_skeleton.end_sites.get(s_index[par]) if par in s_index and _NEXT.get(par) == c else None
+            if end is not None and np.linalg.norm(end) > 1e-9:
+                self.placed.append((c, "end", par, np.asarray(end, dtype=np.float64), None))
+                present.add(c)
+        self.present = present
+
+        # Frames for the pelvis and the chest: the joints where the legs and the arms branch.
+        self.frames = {}
+        for joint_pair in (("LeftUpLeg", "RightUpLeg"), ("LeftArm", "RightArm")):
+            lca = _lca(target_skeleton, t_index[joint_pair[0]], t_index[joint_pair[1]])
+            c = self.t_canon.get(lca)
+            if c is not None and c in present:
+                self.frames[c] = joint_pair
+        self.target_legs = leg_length(R)
+        # Per target joint: its canonical name and the canonical joint its bone points at (both present).
+        self.bones = {}
+        for j in range(target_skeleton.num_joints):
+            c = self.t_canon.get(j)
+            k = None if c is None else _next_in(c, R)
+            if c is not None and c in present and k is not None and k in present:
+                self.bones[j] = (c, k, R[k] - R[c])
+        hips = t_index["Hips"]
+        root = hips
+        while target_skeleton.parents[root] >= 0:
+            root = target_skeleton.parents[root]
+        self.hips = hips
+        self.mid_tgt = 0.5 * (R["LeftUpLeg"] + R["RightUpLeg"]) - R["Hips"]
+        self.root_offset = rest[hips] - rest[root]
+
+    def __call__(self, source_motion: Motion) -> Motion:
+        T = source_motion.num_frames
+        Jt = self.target.num_joints
+        if T == 0:
+            return Motion(np.zeros((0, 3)), np.zeros((0, Jt, 4)), source_motion.fps)
+        P, W = forward_kinematics(self.source, source_motion)
+        S = {c: P[:, j] for c, j in self.s_index.items()}
+        for c, how, a, d, f in self.placed:
+            if how == "between":
+                S[c] = (1.0 - f) * S[a] + f * S[d]
+            else:
+                S[c] = P[:, self.s_index[a]] + quat.rotate(W[:, self.s_index[a]], d)
+        scale = self.target_legs / max(leg_length(S), 1e-12)
+        R = self.R
+
+        world = np.empty((T, Jt, 4))
+        local = quat.identity((T, Jt))
+        for j, p in enumerate(self.target.parents):
+            wp = quat.identity((T,)) if p < 0 else world[:, p]
+            wj = wp
+            bone = self.bones.get(j)
+            if bone is not None:
+                c, k, rest_dir = bone
+                d_src = S[k] - S[c]
+                arc = quat.multiply(quat.between(quat.rotate(wp, rest_dir), d_src), wp)
+                wj = arc
+                if c in self.frames:
+                    left, right = self.frames[c]
+                    f_src, n_src = _frame(d_src, S[left] - S[right])
+                    f_tgt, n_tgt = _frame(rest_dir, R[left] - R[right])
+                    q = quat.from_matrix(f_src @ np.swapaxes(f_tgt, -1, -2))
+                    ok = (n_src > 1e-6 * np.linalg.norm(S[left] - S[right], axis=-1)) & (n_tgt > 1e-9)
+                    wj = np.where(ok[:, None], q, arc)
+            world[:, j] = wj
+            local[:, j] = quat.multiply(quat.conjugate(wp), wj)
+
+        # Root: the pelvis follows the source's, scaled.  Rigs put their hips joint at different heights
+        # relative to the hip joints proper (DAZ and Reallusion below the thighs, Mixamo above), so the point
+        # carried over is the midpoint of the two thigh joints; joints above the target hips keep their offsets.
+        mid_src = 0.5 * (S["LeftUpLeg"] + S["RightUpLeg"])
+        hips_pos = scale * mid_src - quat.rotate(world[:, self.hips], self.mid_tgt)
+        root_positions = hips_pos - self.root_offset
+        return Motion(root_positions, _continuous(quat.normalize(local)), source_motion.fps)
+
+
 def retarget_motion(target_skeleton: Skeleton, source_skeleton: Skeleton, source_motion: Motion,
                     joint_map: dict | None = None, *, source_name: str = "source skeleton") -> Motion:
     """Drive ``target_skeleton`` with ``source_motion``; a Motion with the source's frames and fps.
@@ -243,91 +363,4 @@ def retarget_motion(target_skeleton: Skeleton, source_skeleton: Skeleton, source
     ``joint_map`` is canonical joint -> source joint name, detected with :func:`detect_joint_map` when None;
     the target's own joints are found the same way (its names are normally the canonical ones).
     """
-    smap = (detect_joint_map(source_skeleton, source_name=source_name) if joint_map is None
-            else _resolve_map(source_skeleton, joint_map, source_name))
-    tmap = detect_joint_map(target_skeleton, source_name="target skeleton")
-    t_index = {c: target_skeleton.index(n) for c, n in tmap.items()}
-    t_canon = {j: c for c, j in t_index.items()}
-    rest = target_skeleton.rest_positions()
-    R = {c: rest[j] for c, j in t_index.items()}
-
-    T = source_motion.num_frames
-    Jt = target_skeleton.num_joints
-    if T == 0:
-        return Motion(np.zeros((0, 3)), np.zeros((0, Jt, 4)), source_motion.fps)
-    P, W = forward_kinematics(source_skeleton, source_motion)
-    s_index = {c: source_skeleton.index(n) for c, n in smap.items()}
-
-    # Source position of every canonical joint we can place.
-    S = {c: P[:, j] for c, j in s_index.items()}
-    for c in CANONICAL_JOINTS:
-        if c in S:
-            continue
-        above = [c]
-        a = _PARENT_NAMES[c]
-        while a not in S:                      # Hips is always mapped, so this stops
-            above.append(a)
-            a = _PARENT_NAMES[a]
-        below = []
-        d = _NEXT.get(c)
-        while d is not None and d not in s_index:
-            below.append(d)
-            d = _NEXT.get(d)
-        if d is not None:
-            chain = [a] + above[::-1] + below + [d]
-            if all(x in R for x in chain):
-                seg = [np.linalg.norm(R[y] - R[x]) for x, y in zip(chain[:-1], chain[1:])]
-            else:
-                seg = [1.0] * (len(chain) - 1)
-            cum = np.concatenate([[0.0], np.cumsum(seg)])
-            f = cum[chain.index(c)] / cum[-1] if cum[-1] > 0 else 0.5
-            S[c] = (1.0 - f) * S[a] + f * S[d]
-            continue
-        p = _PARENT_NAMES[c]
-        end = source_skeleton.end_sites.get(s_index[p]) if p in s_index and _NEXT.get(p) == c else None
-        if end is not None and np.linalg.norm(end) > 1e-9:
-            S[c] = P[:, s_index[p]] + quat.rotate(W[:, s_index[p]], np.asarray(end, dtype=np.float64))
-
-    # Frames for the pelvis and the chest: the joints where the legs and the arms branch.
-    frames = {}
-    for joint_pair in (("LeftUpLeg", "RightUpLeg"), ("LeftArm", "RightArm")):
-        lca = _lca(target_skeleton, t_index[joint_pair[0]], t_index[joint_pair[1]])
-        c = t_canon.get(lca)
-        if c is not None and c in S:
-            frames[c] = joint_pair
-
-    scale = leg_length(R) / max(leg_length(S), 1e-12)
-
-    world = np.empty((T, Jt, 4))
-    local = quat.identity((T, Jt))
-    for j, p in enumerate(target_skeleton.parents):
-        wp = quat.identity((T,)) if p < 0 else world[:, p]
-        wj = wp
-        c = t_canon.get(j)
-        k = None if c is None else _next_in(c, R)
-        if c is not None and c in S and k is not None and k in S:
-            d_src = S[k] - S[c]
-            arc = quat.multiply(quat.between(quat.rotate(wp, R[k] - R[c]), d_src), wp)
-            wj = arc
-            if c in frames:
-                left, right = frames[c]
-                f_src, n_src = _frame(d_src, S[left] - S[right])
-                f_tgt, n_tgt = _frame(R[k] - R[c], R[left] - R[right])
-                q = quat.from_matrix(f_src @ np.swapaxes(f_tgt, -1, -2))
-                ok = (n_src > 1e-6 * np.linalg.norm(S[left] - S[right], axis=-1)) & (n_tgt > 1e-9)
-                wj = np.where(ok[:, None], q, arc)
-        world[:, j] = wj
-        local[:, j] = quat.multiply(quat.conjugate(wp), wj)
-
-    # Root: the pelvis follows the source's, scaled.  Rigs put their hips joint at different heights relative
-    # to the hip joints proper (DAZ and Reallusion below the thighs, Mixamo above), so the point that is
-    # carried over is the midpoint of the two thigh joints; joints above the target hips keep their offsets.
-    hips = t_index["Hips"]
-    mid_src = 0.5 * (S["LeftUpLeg"] + S["RightUpLeg"])
-    mid_tgt = 0.5 * (R["LeftUpLeg"] + R["RightUpLeg"]) - R["Hips"]
-    hips_pos = scale * mid_src - quat.rotate(world[:, hips], mid_tgt)
-    root = hips
-    while target_skeleton.parents[root] >= 0:
-        root = target_skeleton.parents[root]
-    root_positions = hips_pos - (rest[hips] - rest[root])
-    return Motion(root_positions, _continuous(quat.normalize(local)), source_motion.fps)
+    return Retargeter(target_skeleton, source_skeleton, joint_map, source_name=source_name)(source_motion)

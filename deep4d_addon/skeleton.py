@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import functools
+
 import numpy as np
 
 from . import quat
@@ -86,22 +88,43 @@ class Motion:
         return len(self.root_positions)
 
 
+@functools.lru_cache(maxsize=64)
+def depth_levels(parents: tuple) -> tuple:
+    """The joints grouped by depth below their root: ((roots), (joints, their parents) per level), parents
+    before children (``parents`` as a tuple, -1 for a root)."""
+    depth = []
+    for j, p in enumerate(parents):
+        if p >= j:
+            raise Deep4DError(f"joint {j}'s parent {p} does not come before it")
+        depth.append(0 if p < 0 else depth[p] + 1)
+    levels = []
+    for d in range(1, max(depth, default=0) + 1):
+        js = np.array([j for j in range(len(parents)) if depth[j] == d])
+        levels.append((js, np.array([parents[j] for j in js])))
+    return np.array([j for j in range(len(parents)) if depth[j] == 0]), tuple(levels)
+
+
 def forward_kinematics(skeleton: Skeleton, motion: Motion) -> tuple[np.ndarray, np.ndarray]:
-    """World joint positions (T, J, 3) and world rotations (T, J, 4) for every frame."""
+    """World joint positions (T, J, 3) and world rotations (T, J, 4) for every frame.
+
+    One numpy product per depth level of the hierarchy, not per joint (the same arithmetic: a live mocap
+    drive runs this for a handful of frames at every scene frame, where per-call overhead is the cost)."""
     T = motion.num_frames
     J = skeleton.num_joints
     if motion.local_rotations.shape[1] != J:
         raise Deep4DError(f"motion has {motion.local_rotations.shape[1]} joints, skeleton has {J}")
     pos = np.zeros((T, J, 3))
     rot = np.zeros((T, J, 4))
-    for j, p in enumerate(skeleton.parents):
-        if p < 0:
-            rot[:, j] = motion.local_rotations[:, j]
-            pos[:, j] = motion.root_positions
-        else:
-            rot[:, j] = quat.multiply(rot[:, p], motion.local_rotations[:, j])
-            off = skeleton.offsets[j] if motion.local_translations is None else motion.local_translations[:, j]
-            pos[:, j] = pos[:, p] + quat.rotate(rot[:, p], off)
+    roots, levels = depth_levels(tuple(int(p) for p in skeleton.parents))
+    local = motion.local_rotations
+    rot[:, roots] = local[:, roots]
+    pos[:, roots] = motion.root_positions[:, None, :]
+    offsets = np.asarray(skeleton.offsets, dtype=np.float64)
+    for js, ps in levels:
+        rp = rot[:, ps]
+        rot[:, js] = quat.multiply(rp, local[:, js])
+        off = offsets[js] if motion.local_translations is None else motion.local_translations[:, js]
+        pos[:, js] = pos[:, ps] + quat.rotate(rp, off)
     return pos, quat.normalize(rot)
 
 
