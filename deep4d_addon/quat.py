@@ -134,7 +134,7 @@ def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
     b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
     d = np.sum(a * b, axis=-1, keepdims=True)
-    c = np.cross(a, b)
+    c = _cross(a, b)
     q = np.concatenate([1.0 + d, c], axis=-1)
     # Opposite directions: rotate 180 degrees about any axis perpendicular to a.
     opposite = (d[..., 0] < -1.0 + 1e-9)

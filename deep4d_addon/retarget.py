@@ -303,6 +303,16 @@ class Retargeter:
             k = None if c is None else _next_in(c, R)
             if c is not None and c in present and k is not None and k in present:
                 self.bones[j] = (c, k, R[k] - R[c])
+        self._rest_dirs = np.zeros((target_skeleton.num_joints, 3))
+        for j, (_, _, rest_dir) in self.bones.items():
+            self._rest_dirs[j] = rest_dir
+        from .skeleton import depth_levels
+        roots, levels = depth_levels(tuple(int(p) for p in target_skeleton.parents))
+        self._levels = []
+        for js, ps in [(roots, None)] + list(levels):
+            bones = [(i, self.bones[j][0], self.bones[j][1]) for i, j in enumerate(js) if j in self.bones]
+            framed = [(i, c) for i, c, _ in bones if c in self.frames]
+            self._levels.append((np.asarray(js), ps, bones, framed))
         hips = t_index["Hips"]
         root = hips
         while target_skeleton.parents[root] >= 0:
@@ -326,26 +336,27 @@ class Retargeter:
         scale = self.target_legs / max(leg_length(S), 1e-12)
         R = self.R
 
+        # Parents first, one depth level of the target at a time (one product for all its joints).
         world = np.empty((T, Jt, 4))
         local = quat.identity((T, Jt))
-        for j, p in enumerate(self.target.parents):
-            wp = quat.identity((T,)) if p < 0 else world[:, p]
-            wj = wp
-            bone = self.bones.get(j)
-            if bone is not None:
-                c, k, rest_dir = bone
-                d_src = S[k] - S[c]
-                arc = quat.multiply(quat.between(quat.rotate(wp, rest_dir), d_src), wp)
-                wj = arc
-                if c in self.frames:
+        for js, ps, bones, framed in self._levels:
+            wp = quat.identity((T, len(js))) if ps is None else world[:, ps]
+            wj = wp.copy()
+            if bones:
+                n = [i for i, _, _ in bones]
+                d_src = np.stack([S[k] - S[c] for _, c, k in bones], axis=1)             # (T, n, 3)
+                wb = wp[:, n]
+                wj[:, n] = quat.multiply(quat.between(quat.rotate(wb, self._rest_dirs[js[n]]), d_src), wb)
+                for i, c in framed:
                     left, right = self.frames[c]
-                    f_src, n_src = _frame(d_src, S[left] - S[right])
-                    f_tgt, n_tgt = _frame(rest_dir, R[left] - R[right])
+                    d = d_src[:, n.index(i)]
+                    f_src, n_src = _frame(d, S[left] - S[right])
+                    f_tgt, n_tgt = _frame(self._rest_dirs[js[i]], R[left] - R[right])
                     q = quat.from_matrix(f_src @ np.swapaxes(f_tgt, -1, -2))
                     ok = (n_src > 1e-6 * np.linalg.norm(S[left] - S[right], axis=-1)) & (n_tgt > 1e-9)
-                    wj = np.where(ok[:, None], q, arc)
-            world[:, j] = wj
-            local[:, j] = quat.multiply(quat.conjugate(wp), wj)
+                    wj[:, i] = np.where(ok[:, None], q, wj[:, i])
+            world[:, js] = wj
+            local[:, js] = quat.multiply(quat.conjugate(wp), wj)
 
         # Root: the pelvis follows the source's, scaled.  Rigs put their hips joint at different heights
         # relative to the hip joints proper (DAZ and Reallusion below the thighs, Mixamo above), so the point
