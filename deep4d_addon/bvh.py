@@ -245,10 +245,18 @@ def read_bvh(path) -> tuple[Skeleton, Motion, BvhInfo]:
         raw = path.read_bytes()
     except OSError as e:
         raise Deep4DError(f"{path}: cannot read ({e.strerror or e})") from None
-    text = raw.decode("utf-8", errors="replace").lstrip("\ufeff")
-    lines = text.splitlines()          # CRLF, LF and lone CR alike
+    if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):          # UTF-16 with its byte-order mark (some Windows tools)
+        text = raw.decode("utf-16", errors="replace")
+    else:
+        text = raw.decode("utf-8", errors="replace")
+    text = text.lstrip("\ufeff")
     if not text.strip():
         raise Deep4DError(f"{label}: the file is empty")
+    nul = text.find("\0")
+    if nul >= 0:                       # text files never hold NUL: an image, an archive, an FBX, a .blend ...
+        line = len((text[:nul] + "x").splitlines())
+        raise Deep4DError(f"{label} line {line}: binary data (a NUL byte), not a BVH text file")
+    lines = text.splitlines()          # CRLF, LF and lone CR alike
 
     motion_line = next((i for i, l in enumerate(lines) if l.strip().upper() == "MOTION"), None)
     head = lines if motion_line is None else lines[:motion_line]
@@ -267,6 +275,7 @@ def read_bvh(path) -> tuple[Skeleton, Motion, BvhInfo]:
         raise Deep4DError(f"{label} line {i + 1}: frame count {m.group(1)!r} is not a whole number") from None
     if num_frames < 0:
         raise Deep4DError(f"{label} line {i + 1}: negative frame count {num_frames}")
+    frames_line = i + 1
     i = _next_nonblank(lines, i + 1)
     m = _FTIME_RE.match(lines[i]) if i < len(lines) else None
     if m is None:
@@ -292,7 +301,16 @@ def read_bvh(path) -> tuple[Skeleton, Motion, BvhInfo]:
     counts = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
     row_lines = np.flatnonzero(counts > 0)            # offsets from first_data of the non-blank rows
     if len(row_lines) != num_frames:
-        raise Deep4DError(f"{label}: header says {num_frames} frames, MOTION has {len(row_lines)} rows")
+        header = f"line {frames_line} says {num_frames} frames"
+        if len(row_lines) < num_frames:
+            last = f"line {first_data + row_lines[-1] + 1}" if len(row_lines) else f"line {first_data}"
+            short = len(row_lines) and counts[row_lines[-1]] < num_channels
+            end = (f"{last} (frame {len(row_lines) - 1}) has {counts[row_lines[-1]]} of {num_channels} values"
+                   if short else f"the rows end at {last}")
+            raise Deep4DError(f"{label}: the file is truncated: {header}, MOTION has {len(row_lines)} rows and "
+                              f"{end}")
+        raise Deep4DError(f"{label}: {header}, MOTION has {len(row_lines)} rows (frame {num_frames} is on "
+                          f"line {first_data + row_lines[num_frames] + 1})")
     bad = np.flatnonzero(counts[row_lines] != num_channels)
     if len(bad):
         f = int(bad[0])

@@ -162,7 +162,7 @@ BAD = {
                       "MOTION\nFrames: 0\nFrame Time: 0.1\n", "line 5: CHANNELS of Hips says 6 but lists 3"),
     "frame count": ("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n}\n"
                     "MOTION\nFrames: 100\nFrame Time: 0.1\n" + "0 0 0\n" * 98,
-                    ": header says 100 frames, MOTION has 98 rows"),
+                    ": the file is truncated: line 8 says 100 frames, MOTION has 98 rows and the rows end at line 107"),
     "row length": ("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n}\n"
                    "MOTION\nFrames: 3\nFrame Time: 0.1\n0 0 0\n0 0\n0 0 0\n",
                    " frame 1 (line 11): 2 values, expected 3"),
