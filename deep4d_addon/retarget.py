@@ -32,8 +32,8 @@ from . import quat
 from .errors import Deep4DError
 from .skeleton import Motion, Skeleton, forward_kinematics
 
-__all__ = ["CANONICAL_JOINTS", "CANONICAL_PARENTS", "ESSENTIAL_JOINTS", "JOINT_MAPS", "BONES",
-           "detect_joint_map", "leg_length", "retarget_motion"]
+__all__ = ["CANONICAL_JOINTS", "CANONICAL_PARENTS", "ESSENTIAL_JOINTS", "JOINT_MAPS", "BONES", "MIN_BONE_LENGTH",
+           "detect_joint_map", "drop_zero_bones", "leg_length", "retarget_motion"]
 
 CANONICAL_JOINTS = [
     "Hips", "Spine", "Spine1", "Spine2", "Neck", "Head",
@@ -189,6 +189,39 @@ def _resolve_map(skeleton: Skeleton, joint_map: dict, source_name: str) -> dict[
     return out
 
 
+MIN_BONE_LENGTH = 1e-4          # metres: source joints closer than this in the rest pose give no bone direction
+
+
+def drop_zero_bones(skeleton: Skeleton, joint_map: dict[str, str], source_name: str) -> dict[str, str]:
+    """``joint_map`` without the joints that sit on the next mapped joint down their chain in the rest pose
+    (a zero-length bone: e.g. a toe joint with a zero OFFSET, or two canonical joints mapped to one joint).
+
+    Such a bone has no direction.  Where one of its two joints is optional (a spine joint, the neck, a
+    clavicle, a toe) it is dropped from the map and placed as a joint the source lacks (between its mapped
+    neighbours, or on the foot's End Site); where both are required (:data:`ESSENTIAL_JOINTS`: an arm or
+    leg bone) the source is refused naming the bone and its two joints."""
+    rest = skeleton.rest_positions()
+    out = dict(joint_map)
+    while True:
+        short = None
+        for c in CANONICAL_JOINTS:
+            d = _next_in(c, out) if c in out else None
+            if d is not None and np.linalg.norm(rest[skeleton.index(out[d])] - rest[skeleton.index(out[c])]) \
+                    < MIN_BONE_LENGTH:
+                short = (c, d)
+                break
+        if short is None:
+            return out
+        c, d = short
+        drop = d if d not in ESSENTIAL_JOINTS else c if c not in ESSENTIAL_JOINTS else None
+        if drop is None:
+            same = f"joint {out[c]!r}" if out[c] == out[d] else f"joints {out[c]!r} and {out[d]!r}"
+            raise Deep4DError(f"{source_name}: zero-length bone {c} -> {d} ({same} at the same place in the rest "
+                              "pose): it has no direction to retarget; lengthen it (a non-zero OFFSET) or map "
+                              "other joints")
+        del out[drop]
+
+
 def leg_length(positions: dict[str, np.ndarray]) -> float:
     """Mean over both sides of thigh + shin length, from canonical joint positions ((3,) or (T, 3))."""
     total = []
@@ -245,6 +278,7 @@ def retarget_motion(target_skeleton: Skeleton, source_skeleton: Skeleton, source
     """
     smap = (detect_joint_map(source_skeleton, source_name=source_name) if joint_map is None
             else _resolve_map(source_skeleton, joint_map, source_name))
+    smap = drop_zero_bones(source_skeleton, smap, source_name)
     tmap = detect_joint_map(target_skeleton, source_name="target skeleton")
     t_index = {c: target_skeleton.index(n) for c, n in tmap.items()}
     t_canon = {j: c for c, j in t_index.items()}
