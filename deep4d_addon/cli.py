@@ -214,7 +214,7 @@ def cmd_drive(args) -> dict:
         raise Deep4DError(f"{args.mocap}: mocap file not found")
     model = ModelFolder.open(args.model_dir)
     d = drive(model, args.mocap, joint_map=args.map, scale=args.scale if args.scale else "auto",
-              in_place=args.in_place, progress=_progress(args))
+              in_place=args.in_place, skip_lead_in=args.skip_lead_in, progress=_progress(args))
     save_npy_atomic(outs["codes"], d["codes"])
     if "roots" in outs:
         save_npy_atomic(outs["roots"], np.concatenate([d["root_position"], d["root_rotation"]], axis=1))
@@ -223,7 +223,8 @@ def cmd_drive(args) -> dict:
         save_npy_atomic(outs["meshes"], to_world(local, d["root_position"], d["root_rotation"]))
     dist = d["distance"]
     return {"track": str(outs["codes"]), **{k: str(v) for k, v in outs.items() if k != "codes"},
-            "frames": d["frames"], "fps": d["fps"], "code_dim": int(d["codes"].shape[1]),
+            "frames": d["frames"], "fps": d["fps"], "code_dim": int(d["codes"].shape[1]), "scale": d["scale"],
+            "skipped_frames": d["skipped"],
             "distance_m": None if dist is None else {"mean": round(float(np.mean(dist)), 5),
                                                      "max": round(float(np.max(dist)), 5)}}
 
@@ -397,6 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--scale", type=positive_number, default=None,
                     help="metres per BVH unit (default: guessed from the figure's height)")
     dr.add_argument("--in-place", action="store_true", help="keep the root where it starts on the ground")
+    dr.add_argument("--skip-lead-in", action="store_true",
+                    help="drop leading frames that snap into the take (the T-pose frame cgspeed CMU files start with)")
     dr.add_argument("--roots", metavar="ROOTS.npy", help="also write the root track (frames x 7: x y z, w x y z)")
     dr.add_argument("--meshes", metavar="MESHES.npy", help="also write the decoded meshes (frames x V x 3, world)")
     dr.add_argument("--overwrite", action="store_true", help="replace the output files if they exist")

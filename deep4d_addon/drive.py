@@ -75,15 +75,31 @@ def preset_map(skeleton: Skeleton, preset: str, source_name: str) -> dict | None
     return jointmap.resolve(skeleton.names, preset, source_name=source_name)
 
 
-def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = False, progress=None) -> dict:
-    """Codes of a BVH clip for a model folder (a path or a ModelFolder): see :func:`drive_motion`."""
+def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = False,
+          skip_lead_in: bool = False, progress=None) -> dict:
+    """Codes of a BVH clip for a model folder (a path or a ModelFolder): see :func:`drive_motion`; also
+    "scale" (metres per file unit, as given or guessed) and "skipped" (leading frames dropped).
+
+    ``skip_lead_in`` drops the frames before the take proper: a reference pose glued before it (the cgspeed
+    CMU files start with one T-pose frame) or a lead-in that snaps into the motion, found as
+    :func:`deep4d_addon.synth._lead_in` finds them for the synthetic capture's BVH motions.  Off by default:
+    the drive then has one code for every frame of the file."""
     from .bvh import load_bvh
     name = Path(bvh_path).name
     if progress is not None:
         progress("retarget", 0, 1)
-    src_skel, src_motion, _ = load_bvh(bvh_path, scale=scale)
-    return drive_motion(model, src_skel, src_motion, joint_map=joint_map, in_place=in_place, name=name,
-                        progress=progress)
+    src_skel, src_motion, scale = load_bvh(bvh_path, scale=scale)
+    skip = 0
+    if skip_lead_in:
+        from .synth import _lead_in
+        skip = _lead_in(src_motion)
+        if skip:
+            lt = src_motion.local_translations
+            src_motion = Motion(src_motion.root_positions[skip:], src_motion.local_rotations[skip:], src_motion.fps,
+                                None if lt is None else lt[skip:])
+    out = drive_motion(model, src_skel, src_motion, joint_map=joint_map, in_place=in_place, name=name,
+                       progress=progress)
+    return dict(out, scale=float(scale), skipped=int(skip))
 
 
 def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="auto", in_place: bool = False,
