@@ -103,14 +103,22 @@ def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = F
 
 
 def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="auto", in_place: bool = False,
-                 name: str = "mocap", progress=None, learnt_space: float | None = None) -> dict:
+                 name: str = "mocap", progress=None, learnt_space: float | None = None,
+                 fps: float | None = None) -> dict:
     """Codes of any source motion (Blender space: Z up, metres; e.g. a BVH, or an armature's action sampled
     into a Skeleton and a Motion): {"codes" (T, C), "root_position", "root_rotation", "distance" (T,) m or
     None, "joints" (T, J, 3), "rotations" (T, J, 4), "fps", "frames"}.
 
     ``learnt_space`` (0..1, None: not computed): also "nearest" (T, latent size), each frame's blend of the
     latents of the captured frames nearest its pose (:class:`LearntSpace`), and the codes pulled towards it
-    by that strength (:func:`pull`; 0 leaves them as encoded)."""
+    by that strength (:func:`pull`; 0 leaves them as encoded).
+
+    ``fps`` (None: the capture's rate): the rate of the result, e.g. a Blender scene's.  The motion is
+    encoded at the capture's rate (the rate the model's velocity features know) on a grid that reaches the
+    source's last frame (one shorter last step where the durations do not divide), then every output is
+    interpolated at ``fps``: ``floor(duration * fps) + 1`` frames, the source's own frame count when ``fps``
+    is the source's rate, the first and last at the source's first and last frames.  "joints" and
+    "rotations" stay at the capture's rate."""
     from .decoding import ShapeEncoder
     from .modelfile import ModelFolder
     from .retarget import retarget_motion
@@ -123,13 +131,22 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
         raise Deep4DError(f"{name}: needs at least 2 frames of motion, has {src_motion.num_frames}")
     if isinstance(joint_map, str):
         joint_map = preset_map(src_skel, joint_map, name)
+    if fps is not None and not (np.isfinite(fps) and fps > 0):
+        raise Deep4DError(f"{name}: output frame rate must be positive, got {fps}")
     m = retarget_motion(target, src_skel, src_motion, joint_map, source_name=name)
-    fps = float(model.manifest["capture"].get("fps") or 30.0)
-    m = resample(m, fps)
+    duration = (m.num_frames - 1) / m.fps
+    src = m
+    cap_fps = float(model.manifest["capture"].get("fps") or 30.0)
+    m = resample(m, cap_fps)
+    times = np.arange(m.num_frames) / cap_fps
+    if fps is not None and times[-1] < duration - 1e-6:       # reach the source's last frame
+        m = Motion(np.concatenate([m.root_positions, src.root_positions[-1:]]),
+                   np.concatenate([m.local_rotations, src.local_rotations[-1:]]), cap_fps)
+        times = np.append(times, duration)
     if in_place:
         root = m.root_positions.copy()
         root[:, :2] = root[:1, :2]
-        m = Motion(root, m.local_rotations, fps)
+        m = Motion(root, m.local_rotations, cap_fps)
     joints, rotations = forward_kinematics(target, m)
     if not (np.isfinite(joints).all() and np.isfinite(rotations).all()):
         raise Deep4DError(f"{name}: the retargeted motion holds NaN or infinite values")
@@ -137,11 +154,42 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
         progress("encode", 0, 1)
     codes, pos, rot, dist = ShapeEncoder(model).encode_motion(joints, rotations, distance=True)
     out = {"codes": codes, "root_position": pos, "root_rotation": rot, "distance": dist, "joints": joints,
-           "rotations": rotations, "fps": fps, "frames": int(len(codes))}
+           "rotations": rotations, "fps": cap_fps, "frames": int(len(codes))}
     if learnt_space is not None:
         out["nearest"] = LearntSpace(model, cap).targets(joints, rotations)
         out["codes"] = pull(codes, out["nearest"], learnt_space)
+    if fps is not None:
+        out = _at_rate(out, times, float(fps), duration)
     return out
+
+
+_PER_FRAME = ("codes", "root_position", "root_rotation", "distance", "nearest")
+
+
+def _at_rate(out: dict, times: np.ndarray, fps: float, duration: float) -> dict:
+    """``out``'s per-frame codes, root, distance and nearest latents (at ``times``, seconds) at ``fps``
+    (module docstring of :func:`drive_motion`): linear, root rotations normalised linear."""
+    n = int(np.floor(duration * fps + 1e-6)) + 1
+    if len(times) < 2:                                  # a source shorter than a millionth of a second
+        out = {k: (np.concatenate([v, v]) if k in _PER_FRAME and v is not None else v) for k, v in out.items()}
+        times = np.array([0.0, max(duration, 1e-9)])
+    at = np.minimum(np.arange(n) / fps, times[-1])
+    i1 = np.clip(np.searchsorted(times, at, side="right"), 1, len(times) - 1)
+    i0 = i1 - 1
+    w = np.clip((at - times[i0]) / np.maximum(times[i1] - times[i0], 1e-12), 0.0, 1.0)[:, None]
+
+    def lerp(a):
+        dtype = np.asarray(a).dtype
+        flat = np.asarray(a, np.float64).reshape(len(a), -1)
+        return ((1 - w) * flat[i0] + w * flat[i1]).reshape((n,) + np.shape(a)[1:]).astype(dtype)
+    rot = np.asarray(out["root_rotation"], np.float64)
+    r1 = rot[i1] * np.where((rot[i0] * rot[i1]).sum(-1, keepdims=True) < 0, -1.0, 1.0)
+    res = dict(out, codes=lerp(out["codes"]), root_position=lerp(out["root_position"]),
+               root_rotation=quat.normalize((1 - w) * rot[i0] + w * r1).astype(rot.dtype), fps=fps, frames=n)
+    for key in ("distance", "nearest"):
+        if out.get(key) is not None:
+            res[key] = lerp(out[key])
+    return res
 
 
 # -- staying in the learnt space ------------------------------------------------------------------------
