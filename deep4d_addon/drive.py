@@ -185,7 +185,8 @@ def _at_rate(out: dict, times: np.ndarray, fps: float, duration: float) -> dict:
     rot = np.asarray(out["root_rotation"], np.float64)
     r1 = rot[i1] * np.where((rot[i0] * rot[i1]).sum(-1, keepdims=True) < 0, -1.0, 1.0)
     res = dict(out, codes=lerp(out["codes"]), root_position=lerp(out["root_position"]),
-               root_rotation=quat.normalize((1 - w) * rot[i0] + w * r1).astype(rot.dtype), fps=fps, frames=n)
+               root_rotation=quat.normalize((1 - w) * rot[i0] + w * r1).astype(np.asarray(out["root_rotation"]).dtype),
+               fps=fps, frames=n)
     for key in ("distance", "nearest"):
         if out.get(key) is not None:
             res[key] = lerp(out[key])
