@@ -224,7 +224,8 @@ def cmd_drive(args) -> dict:
         raise Deep4DError(f"{args.mocap}: mocap file not found")
     model = ModelFolder.open(args.model_dir)
     d = drive(model, args.mocap, joint_map=args.map, scale=args.scale if args.scale else "auto",
-              in_place=args.in_place, progress=_progress(args), learnt_space=args.learnt_space)
+              in_place=args.in_place, skip_lead_in=args.skip_lead_in, progress=_progress(args),
+              learnt_space=args.learnt_space)
     save_npy_atomic(outs["codes"], d["codes"])
     if "roots" in outs:
         save_npy_atomic(outs["roots"], np.concatenate([d["root_position"], d["root_rotation"]], axis=1))
@@ -236,7 +237,8 @@ def cmd_drive(args) -> dict:
     unmapped = describe(d["joint_map"], model.manifest["capture"]["joint_names"])
     return {"joint_map": d["joint_map"], "unmapped": unmapped, "learnt_space": args.learnt_space,
             "track": str(outs["codes"]), **{k: str(v) for k, v in outs.items() if k != "codes"},
-            "frames": d["frames"], "fps": d["fps"], "code_dim": int(d["codes"].shape[1]),
+            "frames": d["frames"], "fps": d["fps"], "code_dim": int(d["codes"].shape[1]), "scale": d["scale"],
+            "skipped_frames": d["skipped"],
             "distance_m": None if dist is None else {"mean": round(float(np.mean(dist)), 5),
                                                      "max": round(float(np.max(dist)), 5)}}
 
@@ -413,6 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--learnt-space", type=unit_fraction, default=None, metavar="S",
                     help="pull each frame's latent S (0..1) of the way to the blend of the latents of the captured "
                          "frames nearest its pose (the joint rotations still follow the mocap)")
+    dr.add_argument("--skip-lead-in", action="store_true",
+                    help="drop leading frames that snap into the take (the T-pose frame cgspeed CMU files start with)")
     dr.add_argument("--roots", metavar="ROOTS.npy", help="also write the root track (frames x 7: x y z, w x y z)")
     dr.add_argument("--meshes", metavar="MESHES.npy", help="also write the decoded meshes (frames x V x 3, world)")
     dr.add_argument("--overwrite", action="store_true", help="replace the output files if they exist")

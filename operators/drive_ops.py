@@ -23,7 +23,6 @@ import bpy
 import numpy as np
 
 from .. import character, sources
-from ..deep4d_addon import quat
 from ..deep4d_addon.errors import Deep4DError
 from ..mocap import (MIN_BONE_LENGTH, ArmatureRest, action_frames, find_armature,  # noqa: F401  (public here too)
                      sample_armature)
@@ -54,34 +53,6 @@ def next_mocap_version(obj) -> int:
     return n
 
 
-def to_rate(result: dict, fps: float) -> dict:
-    """The engine's codes, root and distance (at the capture's frame rate) at ``fps``: one a scene frame
-    (linear codes, root positions and distances; normalised linear root rotations)."""
-    src = float(result["fps"])
-    codes = np.asarray(result["codes"], np.float64)
-    T = len(codes)
-    if abs(src - fps) < 1e-6 or T < 2:
-        return result
-    n = int(np.floor((T - 1) / src * fps + 1e-6)) + 1
-    at = np.arange(n) * (src / fps)
-    i0 = np.clip(np.floor(at).astype(int), 0, T - 1)
-    i1 = np.clip(i0 + 1, 0, T - 1)
-    w = (at - i0)[:, None]
-
-    def lerp(a):
-        a = np.asarray(a, np.float64).reshape(T, -1)
-        return (1 - w) * a[i0] + w * a[i1]
-    rot = np.asarray(result["root_rotation"], np.float64)
-    r1 = rot[i1] * np.where((rot[i0] * rot[i1]).sum(-1, keepdims=True) < 0, -1.0, 1.0)
-    out = dict(result, codes=lerp(codes), root_position=lerp(result["root_position"]),
-               root_rotation=quat.normalize((1 - w) * rot[i0] + w * r1), fps=fps, frames=n)
-    if result.get("distance") is not None:
-        out["distance"] = lerp(result["distance"])[:, 0]
-    if result.get("nearest") is not None:
-        out["nearest"] = lerp(result["nearest"])
-    return out
-
-
 def check_drivable(obj) -> str:
     """The character's model folder (absolute), or a Deep4DError saying why it cannot be driven."""
     character.check_local(obj)
@@ -109,6 +80,7 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
     arm = find_armature(arm_name)
     start, end = action_frames(arm)
     model = modelfile.ModelFolder.open(model_dir)
+    drive.capture_skeleton(model)                   # a model mocap cannot drive is refused before sampling
     if live:
         if frame_offset:
             raise Deep4DError("a live drive shows the armature's pose at the same scene frame: no frame offset "
@@ -119,8 +91,7 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
     else:
         skel, motion = sample_armature(arm, scene, (start, end))
         res = drive.drive_motion(model, skel, motion, joint_map=joint_map, in_place=in_place,
-                                 name=f"armature {arm.name!r}", learnt_space=0.0)
-        res = to_rate(res, motion.fps)
+                                 name=f"armature {arm.name!r}", learnt_space=0.0, fps=motion.fps)
         arrays = {key: np.ascontiguousarray(res[name], np.float32) for key, name in (
             (sources.MOCAP_LATENTS, "codes"), (sources.MOCAP_ROOT_POSITION, "root_position"),
             (sources.MOCAP_ROOT_ROTATION, "root_rotation"), (sources.MOCAP_NEAREST, "nearest"))}
