@@ -373,7 +373,15 @@ class LiveDrive:
         else:                                       # between frames (another frame rate): interpolated
             m = Motion(np.array([p[0] for p in window]), np.array([p[1] for p in window]), self.fps)
             joints, rotations = forward_kinematics(self.target, m)
-        codes, pos, rot, dist = self.encoder.encode_motion(joints, rotations, distance=True)
+        # Only the last frame is encoded (the window is there for its velocity features).
+        pose_input = self.encoder.pose_input
+        pos, rot = pose_input.roots(joints, rotations)
+        feats = pose_input.features(joints, rotations, roots=(pos, rot))[-1:]
+        codes, dist = self.encoder.encode_features(feats, distance=True)
+        if pose_input.code_dim:
+            codes = np.concatenate([codes, pose_input.code(joints[-1:], rotations[-1:],
+                                                           roots=(pos[-1:], rot[-1:]))], axis=1)
+        pos, rot = pos.astype(np.float32), rot.astype(np.float32)
         nearest = None
         if self.learnt is not None:
             nearest = self.learnt.targets(joints[-1:], rotations[-1:])
