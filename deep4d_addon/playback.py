@@ -501,8 +501,11 @@ class LiveTrack(FrameSource):
     frame handler evaluates an armature, retargets and encodes its pose): every scene frame shows the code
     set last, through the model's decoders.
 
-    Nothing is known ahead, so nothing is decoded ahead and the point velocity is zero (bake the drive for
-    motion blur); a new code is a new key (shape and texture decoded again), the same code again is not."""
+    Nothing is known ahead, so no shape is decoded ahead and the point velocity is zero (bake the drive for
+    motion blur); a new code is a new key (shape and texture decoded again), the same code again is not.
+    Its texture starts decoding on the decode-ahead worker as soon as the code is set (once a first frame
+    chose the level of detail), so it overlaps the shape's decode and write.  Codes alternate between two
+    slots, so a texture still decoding from the last code reads a slot that is not being written."""
 
     def __init__(self, decoders: ModelDecoders, *, name: str = "live track"):
         super().__init__()
@@ -510,11 +513,15 @@ class LiveTrack(FrameSource):
         self.decoders = decoders
         self.frames = 1
         self.num_vertices = decoders.num_vertices
-        self.latents = np.zeros((1, decoders.latent_dim), np.float32)
+        self.latents = np.zeros((2, decoders.latent_dim), np.float32)
         self.textures = decoders.textures(self.latents)
         self.revision = 0
         self.is_set = False
         self._matrix = np.eye(4)
+
+    @property
+    def slot(self) -> int:
+        return self.revision % 2
 
     def set(self, code, root_position, root_rotation) -> None:
         code = np.asarray(code, dtype=np.float32).reshape(-1)
@@ -523,15 +530,17 @@ class LiveTrack(FrameSource):
                               f"{bool(np.isfinite(code).all())}), the model takes ({self.decoders.latent_dim},)")
         m = root_matrices(np.asarray(root_position, np.float64).reshape(1, 3),
                           np.asarray(root_rotation, np.float64).reshape(1, 4))[0]
-        if self.is_set and np.array_equal(code, self.latents[0]) and np.array_equal(m, self._matrix):
+        if self.is_set and np.array_equal(code, self.latents[self.slot]) and np.array_equal(m, self._matrix):
             return
-        self.latents[0] = code
-        self._matrix = m
         self.revision += 1
+        self.latents[self.slot] = code
+        self._matrix = m
         self.is_set = True
+        if self.texture_cache is not None and self.prefetch > 0:
+            self.texture_cache.prefetch([self.key(0)])
 
     def key(self, index: int):
-        return (self.name, 0, self.revision)
+        return (self.name, self.slot, self.revision)
 
     def at(self, frame: int, subframe: float = 0.0, *, playing: bool = False) -> Frame:
         self.check()
@@ -545,7 +554,7 @@ class LiveTrack(FrameSource):
         return [self.key(0)]
 
     def shape(self, key, out: np.ndarray) -> None:
-        self.decoders.shape.decode(self.latents[0], out=out)
+        self.decoders.shape.decode(self.latents[key[1]], out=out)
 
 
 class CapturedSequence(FrameSource):

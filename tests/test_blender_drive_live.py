@@ -5,7 +5,7 @@ the latent; renders (a fresh process, as on a farm) show the live frames."""
 import numpy as np
 import pytest
 
-from _support import mesh_co, run_blender_script
+from _support import image_pixels, mesh_co, run_blender_script
 from test_blender_drive import activate, import_bvh
 
 pytest.importorskip("bpy")
@@ -49,6 +49,12 @@ def test_live_frames_are_the_bakes_once_the_frames_before_are_known(blender, wav
         np.testing.assert_allclose(live[k][1], baked[k][1], atol=2e-3)
     # The frame's distance from the captured poses is what the panel shows.
     assert player.source.distance is not None and player.source.distance >= 0
+    # The texture is the appearance decoder's for the code shown (decoded on the worker as the code was set).
+    src = player.source
+    want = src.decoders.appearance.decode(src.latents[src.slot], lod=max(src.lods))
+    got = image_pixels(obj.deep4d.texture)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, np.clip(want, 0, 1), atol=0.51 / 255)      # an 8-bit Image
     # Live off: the bake plays again.
     s.mocap_live = False
     again = play(scene, [20])
