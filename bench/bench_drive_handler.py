@@ -105,7 +105,7 @@ def live_split(scene, obj, n: int, start: int):
             split.wrap(source.rest, "pose", "armature read: local rotations"),
             split.wrap(drive, "pose", "retarget (LiveDrive.pose)"),
             split.wrap(drive, "code", "LiveDrive.code"),
-            split.wrap(drive.encoder, "encode_motion", "encode (Pose2Shape encoder)"),
+            split.wrap(drive.encoder, "encode_features", "encode (Pose2Shape encoder)"),
             split.wrap(source, "shape", "shape decode"),
             split.wrap(source, "texture", "texture decode")]
     if drive.learnt is not None:
@@ -126,7 +126,7 @@ def live_split(scene, obj, n: int, start: int):
         ("armature read: bone matrices", t["armature read: bone matrices"]),
         ("armature read: local rotations", t["armature read: local rotations"]),
         ("retarget (LiveDrive.pose)", t["retarget (LiveDrive.pose)"]),
-        ("window + forward kinematics + pull", t["LiveDrive.code"] - t["encode (Pose2Shape encoder)"] - learnt),
+        ("window + features + pull", t["LiveDrive.code"] - t["encode (Pose2Shape encoder)"] - learnt),
         ("encode (Pose2Shape encoder)", t["encode (Pose2Shape encoder)"]),
         ("learnt-space lookup", learnt),
         ("shape decode", t["shape decode"]),
@@ -138,45 +138,6 @@ def live_split(scene, obj, n: int, start: int):
     return pieces, 1000 * total / n, other
 
 
-_QUAT = {}
-
-
-def _rotate(q, v):
-    """quat.rotate with the cross products written out (np.cross costs ~10 us a call on small arrays)."""
-    import numpy as np
-    q = np.asarray(q, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
-    w, x, y, z = q[..., 0:1], q[..., 1:2], q[..., 2:3], q[..., 3:4]
-    vx, vy, vz = v[..., 0:1], v[..., 1:2], v[..., 2:3]
-    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    return v + np.concatenate([w * tx + y * tz - z * ty, w * ty + z * tx - x * tz, w * tz + x * ty - y * tx],
-                              axis=-1)
-
-
-def _multiply(a, b):
-    """quat.multiply into one preallocated array (no moveaxis + stack)."""
-    import numpy as np
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
-    return out
-
-
-def quat_module(fast: bool) -> None:
-    """The add-on's quat module as shipped, or (``--what-if``) with the two functions above in place."""
-    q = sys.modules["deep4d.deep4d_addon.quat"]
-    if not _QUAT:
-        _QUAT.update(rotate=q.rotate, multiply=q.multiply)
-    q.rotate = _rotate if fast else _QUAT["rotate"]
-    q.multiply = _multiply if fast else _QUAT["multiply"]
-
-
 def main(argv=None):
     import bench_handler
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -184,9 +145,6 @@ def main(argv=None):
     ap.add_argument("--bvh", default=None, help="the mocap (default: the demo's capture/bvh/walk.bvh)")
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--repeats", type=int, default=3, help="rounds: passes per case (the median is printed)")
-    ap.add_argument("--what-if", action="store_true",
-                    help="one more row: live with quat.rotate/multiply written without np.cross/moveaxis "
-                         "(patched in this process only; the change proposed for the live drive)")
     args = ap.parse_args(argv)
     repeats = max(1, args.repeats)
     demo = Path(args.demo).resolve()
@@ -225,10 +183,9 @@ def main(argv=None):
     assert bpy.ops.deep4d.drive_from_armature(armature=arm.name, preset='AUTO', live=True) == {'FINISHED'}
     assert s.mocap_live                                     # the bake is kept: mocap_live False plays it
 
-    def playing(playback, *, prefetch=True, live=False, strength=0.0, fast_quat=False):
+    def playing(playback, *, prefetch=True, live=False, strength=0.0):
         def setup():
             s.playback, s.mocap_live, s.mocap_learnt_space = playback, live, strength
-            quat_module(fast_quat)
             scene.frame_set(start)                          # the source built for these settings
             src = handlers.player_for(obj).source
             src.prefetch = PREFETCH if prefetch else 0
@@ -241,9 +198,6 @@ def main(argv=None):
              ("MOCAP baked (LatentTrack)", playing('MOCAP')),
              ("MOCAP live, Stay Near Captured 0", playing('MOCAP', live=True)),
              ("MOCAP live, Stay Near Captured 0.5", playing('MOCAP', live=True, strength=0.5))]
-    if args.what_if:
-        cases.append(("what-if: live 0.5, quat without np.cross", playing('MOCAP', live=True, strength=0.5,
-                                                                         fast_quat=True)))
     # Rounds: one pass of every case per round, so a change of load on a shared machine falls on all rows.
     rates = {name: [] for name, _ in cases}
     bench_handler.REPEATS = 1
@@ -252,7 +206,6 @@ def main(argv=None):
             setup()
             rates[name].append(bench_handler.timed_frames(scene, obj, n, start)[0])
             assert s.status == "", f"{name}: {s.status}"
-    quat_module(False)
     rows = []
     for name, r in rates.items():
         r.sort()
@@ -262,10 +215,6 @@ def main(argv=None):
     for strength in (0.0, 0.5):
         playing('MOCAP', live=True, strength=strength)()
         splits[f"Stay Near Captured {strength:g}"] = live_split(scene, obj, n, start)
-    if args.what_if:
-        playing('MOCAP', live=True, strength=0.5, fast_quat=True)()
-        splits["Stay Near Captured 0.5, what-if quat without np.cross"] = live_split(scene, obj, n, start)
-        quat_module(False)
 
     # -- print ----------------------------------------------------------------------------------------
     V = len(obj.data.vertices)
