@@ -164,7 +164,7 @@ class LiveMocap(LiveTrack):
     armature or its action was edited.  ``distance``: this frame's distance from the nearest captured pose
     (metres; None where the model does not measure it)."""
 
-    def __init__(self, obj, decoders, model, arm_name: str, joint_map, *, in_place: bool, strength: float):
+    def __init__(self, obj, decoders, model, arm_name: str, joint_map, *, in_place_xy=None, strength: float):
         from .deep4d_addon.drive import LiveDrive
         super().__init__(decoders, name=f"live mocap drive ({arm_name})")
         arm = find_armature(arm_name)
@@ -172,12 +172,9 @@ class LiveMocap(LiveTrack):
         self.rest = ArmatureRest(arm)
         scene = bpy.context.scene
         self.fps = scene_fps(scene)
-        origin = None
-        if in_place:            # the spot: the root at the action's first frame, as the bake keeps it
-            start, _ = action_frames(arm)
-            _skel, first = sample_armature(arm, scene, (start, start))
-            origin = (first.root_positions[0], first.local_rotations[0])
-        self.drive = LiveDrive(model, self.rest.skeleton, self.fps, joint_map=joint_map, in_place_origin=origin,
+        # In place: the spot was found when the drive was set up (the root at the action's first frame, as the
+        # bake keeps it; finding it here would step the scene's frame from inside a frame change).
+        self.drive = LiveDrive(model, self.rest.skeleton, self.fps, joint_map=joint_map, in_place_xy=in_place_xy,
                                name=f"armature {arm.name!r}")
         self.strength = float(strength)
         self.distance = None

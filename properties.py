@@ -164,6 +164,9 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
         name="Mocap Joint Names", description="Joint-name preset the drive was set up with (drive_from_armature)")
     mocap_in_place: bpy.props.BoolProperty(name="Mocap In Place", description="The drive keeps the root on its "
                                            "spot")
+    mocap_origin: bpy.props.FloatVectorProperty(
+        name="Mocap Spot", description="Where an in-place live drive keeps the root (x, y; the retargeted root at "
+        "the action's first frame)", size=2, subtype='TRANSLATION', unit='LENGTH')
     mocap_model_digest: bpy.props.StringProperty(
         name="Mocap Model", description="Digest of the model the mocap bake was encoded with (another model "
         "cannot play its codes)")

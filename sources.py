@@ -267,7 +267,8 @@ class ObjectSources:
                               scene.frame_end if scene is not None else None)
             elif s.playback == 'MOCAP':
                 signature += (s.mocap_version, s.mocap_live, s.mocap_armature, s.mocap_preset, s.mocap_in_place,
-                              None if s.mocap_live else s.mocap_learnt_space, mocap_layout(obj))
+                              tuple(s.mocap_origin), None if s.mocap_live else s.mocap_learnt_space,
+                              mocap_layout(obj))
             if self.source is None or signature != self.signature:
                 self.drop_source()
                 self.source = self.build(obj)
@@ -361,7 +362,8 @@ class ObjectSources:
             from . import mocap
             from .operators.jointmap_ops import resolve_preset
             track = mocap.LiveMocap(obj, decoders, decoders.model, s.mocap_armature,
-                                    resolve_preset(obj, s.mocap_preset or 'AUTO'), in_place=s.mocap_in_place,
+                                    resolve_preset(obj, s.mocap_preset or 'AUTO'),
+                                    in_place_xy=tuple(s.mocap_origin) if s.mocap_in_place else None,
                                     strength=s.mocap_learnt_space)
             track.note = note
             return track

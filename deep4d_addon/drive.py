@@ -275,12 +275,15 @@ class LiveDrive:
     frame see the frames before it, sampled at the capture's frame rate, as the bake's do: played forward
     from the first frame, frame for frame the same codes as :func:`drive_motion` at the same frame rate.
     Where the frames before are not known yet (a jump in the timeline) the window starts at the first known
-    one, as a sequence start does (no motion invented).  ``forget`` drops them (the action was edited)."""
+    one, as a sequence start does (no motion invented).  ``forget`` drops them (the action was edited).
+
+    In place: ``in_place_origin`` (the source's root and local rotations at the clip's first frame) or
+    ``in_place_xy`` (where the retargeted root stands then, :attr:`origin`) keeps the root over that spot."""
 
     KEEP = 4096                 # retargeted frames kept (oldest dropped first)
 
     def __init__(self, model, src_skel: Skeleton, fps: float, *, joint_map="auto", in_place_origin=None,
-                 name: str = "mocap", learnt_space: bool = True):
+                 in_place_xy=None, name: str = "mocap", learnt_space: bool = True):
         from .decoding import ShapeEncoder
         from .modelfile import ModelFolder
         from .retarget import Retargeter, _resolve_map, detect_joint_map
@@ -305,7 +308,7 @@ class LiveDrive:
         self.encoder = ShapeEncoder(model)
         self.learnt = LearntSpace(model, cap) if learnt_space else None
         self._poses: dict = {}
-        self._origin = None
+        self._origin = None if in_place_xy is None else np.asarray(in_place_xy, dtype=np.float64).reshape(2)
         if in_place_origin is not None:
             root, local = in_place_origin
             self._origin = self._retarget(np.asarray(root, np.float64), np.asarray(local, np.float64))[0][:2]
@@ -313,6 +316,11 @@ class LiveDrive:
     def _retarget(self, root: np.ndarray, local: np.ndarray):
         m = self.retargeter(Motion(root[None], local[None], self.src_fps))
         return m.root_positions[0], m.local_rotations[0]
+
+    @property
+    def origin(self):
+        """The ground-plane spot an in-place drive keeps its root on (x, y), None when it moves."""
+        return None if self._origin is None else tuple(float(v) for v in self._origin)
 
     def forget(self) -> None:
         self._poses.clear()

@@ -85,9 +85,15 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
         if frame_offset:
             raise Deep4DError("a live drive shows the armature's pose at the same scene frame: no frame offset "
                               "(move the action in the NLA editor, or bake the drive with an offset)")
-        # Everything a frame needs is checked now (the skeleton, the joint map, the model's capture).
-        drive.LiveDrive(model, ArmatureRest(arm).skeleton, scene.render.fps / scene.render.fps_base,
-                        joint_map=joint_map, name=f"armature {arm.name!r}", learnt_space=False)
+        # Everything a frame needs is checked now (the skeleton, the joint map, the model's capture), and an
+        # in-place drive's spot found (the root at the action's first frame, as the bake keeps it).
+        origin = None
+        if in_place:
+            _skel, first = sample_armature(arm, scene, (start, start))
+            origin = (first.root_positions[0], first.local_rotations[0])
+        live_drive = drive.LiveDrive(model, ArmatureRest(arm).skeleton, scene.render.fps / scene.render.fps_base,
+                                     joint_map=joint_map, in_place_origin=origin, name=f"armature {arm.name!r}",
+                                     learnt_space=False)
     else:
         skel, motion = sample_armature(arm, scene, (start, end))
         res = drive.drive_motion(model, skel, motion, joint_map=joint_map, in_place=in_place,
@@ -109,6 +115,8 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
             del obj[sources.MOCAP_DISTANCE]
         s.mocap_model_digest = digest
         s.mocap_frame_start = start + int(frame_offset)
+    if live:
+        s.mocap_origin = live_drive.origin or (0.0, 0.0)
     s.mocap_armature = arm.name
     s.mocap_preset = preset
     s.mocap_in_place = bool(in_place)

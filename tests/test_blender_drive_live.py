@@ -174,3 +174,20 @@ def test_a_bake_is_not_played_through_another_model(blender, wave, character, ti
     s.model_dir = own
     bpy.context.scene.frame_set(13)
     assert s.status == ""
+
+
+def test_live_in_place_keeps_the_bakes_spot(blender, wave, character):
+    """In place, the live root stands where the in-place bake's does (the spot found when the drive was set
+    up, not by stepping the scene from inside a frame change)."""
+    import bpy
+    obj, scene, s = character, bpy.context.scene, character.deep4d
+    assert bpy.ops.deep4d.drive_from_armature(armature="WaveMocap", in_place=True) == {'FINISHED'}
+    baked = play(scene, [1, 12, 30])
+    assert bpy.ops.deep4d.drive_from_armature(armature="WaveMocap", in_place=True, live=True) == {'FINISHED'}
+    assert s.mocap_in_place and tuple(s.mocap_origin) != (0.0, 0.0)
+    blender.handlers.player_for(obj).sources.drop_source()
+    scene.frame_set(20)                      # the source is built here, inside the frame change
+    assert s.status == "", s.status
+    live = play(scene, [1, 12, 30])
+    for (b, _), (l, _) in zip(baked, live):
+        np.testing.assert_allclose(l[:2], b[:2], atol=1e-4)
