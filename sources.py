@@ -269,6 +269,9 @@ class ObjectSources:
                 signature += (s.mocap_version, s.mocap_live, s.mocap_armature, s.mocap_preset, s.mocap_in_place,
                               tuple(s.mocap_origin), None if s.mocap_live else s.mocap_learnt_space,
                               mocap_layout(obj))
+                if s.mocap_live:                    # a live drive reads the armature at the scene's rate
+                    scene = bpy.context.scene
+                    signature += ((scene.render.fps, scene.render.fps_base) if scene is not None else None,)
             if self.source is None or signature != self.signature:
                 self.drop_source()
                 self.source = self.build(obj)
