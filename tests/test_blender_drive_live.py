@@ -5,7 +5,7 @@ the latent; renders (a fresh process, as on a farm) show the live frames."""
 import numpy as np
 import pytest
 
-from _support import image_pixels, mesh_co, run_blender_script
+from _support import FakeLayout, image_pixels, mesh_co, run_blender_script
 from test_blender_drive import activate, import_bvh
 
 pytest.importorskip("bpy")
@@ -55,6 +55,10 @@ def test_live_frames_are_the_bakes_once_the_frames_before_are_known(blender, wav
     got = image_pixels(obj.deep4d.texture)
     assert got.shape == want.shape
     np.testing.assert_allclose(got, np.clip(want, 0, 1), atol=0.51 / 255)      # an 8-bit Image
+    # The panel shows it live, with this frame's distance.
+    labels = FakeLayout().draw_panel(bpy.types.DEEP4D_PT_character, bpy.context).labels()
+    assert any(t.startswith("Live: the armature is evaluated each frame") for t in labels), labels
+    assert any(t.startswith("This frame: ") and "from the nearest captured pose" in t for t in labels), labels
     # Live off: the bake plays again.
     s.mocap_live = False
     again = play(scene, [20])
