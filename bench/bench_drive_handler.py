@@ -51,25 +51,6 @@ def open_demo_copy(demo: Path, tmp: Path):
     return obj
 
 
-def import_bvh(path: Path, name: str):
-    """Blender's importer as the tests call it (Y up to Z up, 1 m a unit, the scene at the file's rate)."""
-    import bpy
-    before = set(bpy.data.objects)
-    assert bpy.ops.import_anim.bvh(filepath=str(path), axis_forward='-Z', axis_up='Y', global_scale=1.0,
-                                   update_scene_fps=True) == {'FINISHED'}
-    arm = next(o for o in bpy.data.objects if o not in before and o.type == 'ARMATURE')
-    arm.name = name
-    return arm
-
-
-def activate(obj):
-    import bpy
-    for o in bpy.context.view_layer.objects:
-        o.select_set(False)
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
-
-
 class Split:
     """Seconds spent in named pieces, by wrapping bound methods on their instances."""
 
@@ -156,7 +137,7 @@ def main(argv=None):
         return 0
 
     import bpy
-    from _support import enable_addon_from_source
+    from _support import activate, enable_addon_from_source, import_bvh
     print(f"{load()} at the start")
     tmp = Path(tempfile.mkdtemp(prefix="bench_drive_handler_"))
     enable_addon_from_source(tmp / "addon")

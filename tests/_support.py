@@ -181,3 +181,25 @@ class FakeLayout:
     def draw_panel(self, panel_type, context):
         panel_type.draw(type("P", (), {"layout": self})(), context)
         return self
+
+
+def import_bvh(path, name, *, update_scene_fps=True, **kw):
+    """Blender's own BVH importer as the tests and benches call it: Y up to Z up at 1 m a unit (the engine
+    guesses the units itself), the scene at the file's rate unless asked otherwise; the new armature,
+    renamed ``name``."""
+    import bpy
+    before = set(bpy.data.objects)
+    assert bpy.ops.import_anim.bvh(filepath=str(path), axis_forward='-Z', axis_up='Y', global_scale=1.0,
+                                   update_scene_fps=update_scene_fps, **kw) == {'FINISHED'}
+    arm = next(o for o in bpy.data.objects if o not in before and o.type == 'ARMATURE')
+    arm.name = name
+    return arm
+
+
+def activate(obj):
+    """Make ``obj`` the only selected and the active object."""
+    import bpy
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)

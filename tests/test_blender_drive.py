@@ -5,7 +5,7 @@ process."""
 import numpy as np
 import pytest
 
-from _support import FakeLayout, run_blender_script
+from _support import FakeLayout, activate, import_bvh, run_blender_script
 
 pytest.importorskip("bpy")
 pytest.importorskip("onnxruntime")
@@ -19,26 +19,6 @@ def mesh_world(obj):
     obj.data.attributes["position"].data.foreach_get("vector", co)
     m = np.array(obj.matrix_world)
     return co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
-
-
-def import_bvh(path, name):
-    """Blender's own importer, Y up to Z up at 1 m a unit (the tiny capture's BVH is in metres, as
-    ``bvh.load_bvh`` guesses from its height), the scene at the file's 30 fps; the armature, renamed."""
-    import bpy
-    before = set(bpy.data.objects)
-    assert bpy.ops.import_anim.bvh(filepath=str(path), axis_forward='-Z', axis_up='Y', global_scale=1.0,
-                                   update_scene_fps=True) == {'FINISHED'}
-    arm = next(o for o in bpy.data.objects if o not in before and o.type == 'ARMATURE')
-    arm.name = name
-    return arm
-
-
-def activate(obj):
-    import bpy
-    for o in bpy.context.view_layer.objects:
-        o.select_set(False)
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
 
 
 def baked(obj):

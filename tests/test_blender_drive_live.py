@@ -5,8 +5,7 @@ the latent; renders (a fresh process, as on a farm) show the live frames."""
 import numpy as np
 import pytest
 
-from _support import FakeLayout, image_pixels, mesh_co, run_blender_script
-from test_blender_drive import activate, import_bvh
+from _support import FakeLayout, activate, image_pixels, import_bvh, mesh_co, run_blender_script
 
 pytest.importorskip("bpy")
 pytest.importorskip("onnxruntime")

@@ -5,7 +5,7 @@ root travels and the mesh keeps the character's own size.  Skipped without ``../
 import numpy as np
 import pytest
 
-from test_blender_drive import activate, import_bvh
+from _support import activate, import_bvh
 
 pytest.importorskip("bpy")
 pytest.importorskip("onnxruntime")

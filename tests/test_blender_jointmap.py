@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from _support import FakeLayout
-from test_blender_drive import activate, baked, import_bvh
+from _support import activate, import_bvh
+from test_blender_drive import baked
 from test_jointmap import STUDIO
 
 pytest.importorskip("bpy")

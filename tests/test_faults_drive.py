@@ -28,7 +28,7 @@ import json
 import numpy as np
 import pytest
 
-from _support import cli, tree_digest
+from _support import activate, cli, import_bvh, tree_digest
 from deep4d_addon import bvh, drive, importers
 from deep4d_addon.skeleton import Motion, Skeleton
 from deep4d_addon.synth.mocap import resample
@@ -330,23 +330,6 @@ def test_real_cmu_files_start_with_a_t_pose_that_skip_lead_in_drops(shared_data,
 
 
 # -- Blender: the operator --------------------------------------------------------------------------------
-def import_bvh(path, name, **kw):
-    import bpy
-    before = set(bpy.data.objects)
-    assert bpy.ops.import_anim.bvh(filepath=str(path), axis_forward='-Z', axis_up='Y', global_scale=1.0,
-                                   **kw) == {'FINISHED'}
-    arm = next(o for o in bpy.data.objects if o not in before and o.type == 'ARMATURE')
-    arm.name = name
-    return arm
-
-
-def activate(obj):
-    import bpy
-    for o in bpy.context.view_layer.objects:
-        o.select_set(False)
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
-
 
 def scene_state(blender, obj) -> dict:
     """What a refused drive must leave as it was."""
@@ -374,7 +357,7 @@ def baked(blender, character, tiny_capture):
     """The character driven once from the imported walk (the bake a refusal must keep), playing the model, at
     scene frame 7."""
     import bpy
-    import_bvh(walk_of(tiny_capture), "WalkMocap")
+    import_bvh(walk_of(tiny_capture), "WalkMocap", update_scene_fps=False)
     activate(character)
     assert bpy.ops.deep4d.drive_from_armature(armature="WalkMocap") == {'FINISHED'}
     character.deep4d.playback = 'MODEL'
@@ -388,7 +371,7 @@ def test_armatures_that_cannot_drive_are_refused_and_the_scene_kept(blender, bak
     drive_refused(blender, obj, "no armature given: name an armature object with an action (a BVH imported "
                   "with File > Import > Motion Capture, or an FBX mocap)", armature="")
     # An action of one key: one frame.
-    one = import_bvh(walk_of(tiny_capture), "OneKey")
+    one = import_bvh(walk_of(tiny_capture), "OneKey", update_scene_fps=False)
     one.animation_data.action = None
     activate(one)
     one.pose.bones["Hips"].keyframe_insert("location", frame=5)
@@ -408,7 +391,7 @@ def test_a_bone_shortened_to_nothing_is_refused_naming_it(blender, baked, tiny_c
     naming the bone.  The same from a BVH whose hand OFFSET is zero, imported by Blender."""
     import bpy
     obj = baked
-    arm = import_bvh(tiny_capture / "bvh" / "walk.bvh", "ShortArm")
+    arm = import_bvh(tiny_capture / "bvh" / "walk.bvh", "ShortArm", update_scene_fps=False)
     activate(arm)
     bpy.ops.object.mode_set(mode='EDIT')
     fore, hand = arm.data.edit_bones["LeftForeArm"], arm.data.edit_bones["LeftHand"]
@@ -425,7 +408,7 @@ def test_a_bone_shortened_to_nothing_is_refused_naming_it(blender, baked, tiny_c
     from pathlib import Path
     zero = Path(bpy.app.tempdir or "/tmp") / "deep4d_zero_hand.bvh"
     bvh.write_bvh(zero, zeroed(skel, "LeftHand"), motion)
-    import_bvh(zero, "ZeroHand")
+    import_bvh(zero, "ZeroHand", update_scene_fps=False)
     drive_refused(blender, obj, says.replace("ShortArm", "ZeroHand"), armature="ZeroHand")
 
 
@@ -439,7 +422,7 @@ def test_a_landmark_model_is_refused_by_the_operator_and_the_bake_kept(blender, 
     for k, n in zip(MOCAP_KEYS, (4 * 8, 4 * 3, 4 * 4, 4)):
         obj[k] = np.linspace(0.0, 1.0, n, dtype=np.float32)
     obj.deep4d.mocap_version, obj.deep4d.mocap_armature, obj.deep4d.mocap_frame_start = 3, "Earlier", 2
-    import_bvh(tiny_capture / "bvh" / "walk.bvh", "WalkMocap")
+    import_bvh(tiny_capture / "bvh" / "walk.bvh", "WalkMocap", update_scene_fps=False)
     drive_refused(blender, obj, f"{model}: {LANDMARK_REFUSAL}", armature="WalkMocap")
 
 
@@ -450,7 +433,8 @@ def test_a_24_fps_scene_gets_a_code_for_every_frame_of_the_action(blender, chara
     scene, obj = bpy.context.scene, character
     scene.render.fps = 24
     try:
-        arm = import_bvh(tiny_capture / "bvh" / "walk.bvh", "Walk24", use_fps_scale=True)
+        arm = import_bvh(tiny_capture / "bvh" / "walk.bvh", "Walk24", use_fps_scale=True,
+                         update_scene_fps=False)
         start, end = blender.operators.drive_ops.action_frames(arm)
         assert (start, end) == (1, 32)
         activate(obj)
