@@ -263,18 +263,8 @@ def render_graph_shot(blend: Path, model_dir: Path, out: Path, force: bool) -> l
         if bpy.ops.deep4d.add_motion_request(frame=frame, motion=motion) != {'FINISHED'}:
             raise SystemExit(f"add_motion_request {frame}:{motion} failed")
     obj.deep4d.playback = 'GRAPH'
-    scene = bpy.context.scene
-    scene.camera = _follow_camera(scene, obj)
-    scene.frame_start, scene.frame_end, scene.frame_step = 1, GRAPH_FRAMES, GRAPH_STEP
-    bpy.ops.wm.save_as_mainfile(filepath=str(blend), relative_remap=True)
-    scene.render.filepath = str(out_dir) + "/"
-    scene.cycles.samples = 8
-    scene.render.resolution_x = scene.render.resolution_y = 320
-    t0 = time.monotonic()
-    bpy.ops.render.render(animation=True)
-    if obj.deep4d.status:
-        raise SystemExit(f"the character could not play its performance: {obj.deep4d.status}")
-    print(f"rendered {len(pngs)} frames of the planned performance in {time.monotonic() - t0:.0f} s -> {out_dir}")
+    seconds = _render_shot(bpy.context.scene, obj, blend, out_dir, GRAPH_FRAMES, GRAPH_STEP, "its performance")
+    print(f"rendered {len(pngs)} frames of the planned performance in {seconds:.0f} s -> {out_dir}")
     return pngs
 
 
@@ -359,18 +349,26 @@ def render_mocap_shot(blend: Path, cap: Capture, model_dir: Path, out: Path, for
     print(f"drove {obj.name!r} with {label}: {obj.deep4d.mocap_frame_start}.."
           f"{obj.deep4d.mocap_frame_start + len(obj['deep4d_mocap_root_position']) // 3 - 1} "
           f"in {time.monotonic() - t0:.1f} s")
+    seconds = _render_shot(scene, obj, mocap_blend, out_dir, MOCAP_FRAMES, MOCAP_STEP, "the mocap drive")
+    print(f"rendered {len(pngs)} frames of the mocap drive in {seconds:.0f} s -> {out_dir}")
+    return mocap_blend, pngs
+
+
+def _render_shot(scene, obj, blend, out_dir, frames: int, step: int, what: str) -> float:
+    """Frames 1..``frames`` every ``step`` of the character through a camera that follows it: the .blend saved
+    first (as it renders), then Cycles at 320x320, 8 samples; the seconds it took."""
+    import bpy
     scene.camera = _follow_camera(scene, obj)
-    scene.frame_start, scene.frame_end, scene.frame_step = 1, MOCAP_FRAMES, MOCAP_STEP
-    bpy.ops.wm.save_as_mainfile(filepath=str(mocap_blend), relative_remap=True)
+    scene.frame_start, scene.frame_end, scene.frame_step = 1, frames, step
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend), relative_remap=True)
     scene.render.filepath = str(out_dir) + "/"
     scene.cycles.samples = 8
     scene.render.resolution_x = scene.render.resolution_y = 320
     t0 = time.monotonic()
     bpy.ops.render.render(animation=True)
     if obj.deep4d.status:
-        raise SystemExit(f"the character could not play the mocap drive: {obj.deep4d.status}")
-    print(f"rendered {len(pngs)} frames of the mocap drive in {time.monotonic() - t0:.0f} s -> {out_dir}")
-    return mocap_blend, pngs
+        raise SystemExit(f"the character could not play {what}: {obj.deep4d.status}")
+    return time.monotonic() - t0
 
 
 def _follow_camera(scene, obj):
