@@ -414,6 +414,50 @@ def near_duplicates(query_poses, pool_poses, query_meshes=None, pool_meshes=None
     return out
 
 
+def duplicate_groups(poses, threshold: float = NEAR_DUPLICATE_M, chunk: int | None = None) -> list:
+    """Groups of near-duplicate frames: ``poses`` (N, J, 3) root-frame joint (or landmark) positions; two frames
+    whose pose distance (as :func:`nearest_pose_distance` measures it) is below ``threshold`` are in one group,
+    and groups are closed under that relation (connected components).  Returns the groups of two or more
+    frames, each a sorted list of indices into ``poses``, ordered by their first frame (singletons are left
+    out: a capture without repeats gives ``[]``).  All pairs by the Gram form in float64 (chunked), each
+    candidate pair confirmed by its difference, so equal poses are at distance 0."""
+    p = np.asarray(poses, dtype=np.float64).reshape(len(poses), -1)
+    N = len(p)
+    if N < 2:
+        return []
+    J = max(p.shape[1] // 3, 1)
+    parent = np.arange(N)
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    psq = np.einsum("ij,ij->i", p, p)
+    loose = (2.0 * threshold) ** 2 * J + 1e-12 * (1.0 + psq.max())      # the Gram form's rounding, and some
+    rows = chunk or max(1, (1 << 22) // N)
+    for s in range(0, N, rows):
+        qs = p[s:s + rows]
+        g = psq[s:s + rows, None] + psq[None, :] - 2.0 * qs @ p.T
+        ii, jj = np.nonzero(g < loose)
+        ii = ii + s
+        keep = jj > ii
+        ii, jj = ii[keep], jj[keep]
+        if not len(ii):
+            continue
+        d = p[ii] - p[jj]
+        close = np.sqrt(np.einsum("ij,ij->i", d, d) / J) < threshold
+        for a, b in zip(ii[close], jj[close]):
+            ra, rb = find(int(a)), find(int(b))
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([find(i) for i in range(N)])
+    _, inverse, counts = np.unique(roots, return_inverse=True, return_counts=True)
+    groups = [np.flatnonzero(inverse == g) for g in np.flatnonzero(counts > 1)]
+    return sorted(([int(i) for i in grp] for grp in groups), key=lambda grp: grp[0])
+
+
 def duplicate_warning(report: dict, what: str = "test") -> str | None:
     """One sentence when ``report`` (:func:`near_duplicates`) found near-duplicates, else None."""
     n = int(report.get("near_duplicates", 0))
