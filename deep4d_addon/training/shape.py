@@ -33,7 +33,7 @@ class Data:
     """Every frame of the capture as the network sees it: raw pose features and root-frame vertices.  Every
     array is checked as it enters (finite, within ``finite.CEILING``; see ``deep4d_addon.finite``)."""
 
-    def __init__(self, capture: Capture, pose: mf.PoseInput, split: dict):
+    def __init__(self, capture: Capture, pose: mf.PoseInput, split: dict | None = None):
         feats, verts, roots_p, roots_r, codes = [], [], [], [], []
         self.sequences = []
         for s in capture.sequences:
@@ -58,6 +58,23 @@ class Data:
         self.root_rotation = roots_r
         offsets = np.cumsum([0] + [T for _, T in self.sequences])
         self.offsets = {name: int(o) for (name, _), o in zip(self.sequences, offsets)}
+        self.pose_dims = 3 * capture.num_joints        # the root-relative joint positions lead the features
+        self.num_vertices = capture.num_vertices
+        if split is not None:
+            self.set_split(split)
+
+    def poses(self) -> np.ndarray:
+        """(N, J, 3) root-frame joint (landmark) positions of every frame, as the split report compares them."""
+        return self.features[:, :self.pose_dims].reshape(len(self.features), self.pose_dims // 3, 3)
+
+    def duplicate_groups(self) -> list:
+        """Near-duplicate frames (``metrics.duplicate_groups`` on :meth:`poses`) as ``make_split`` takes them:
+        lists of ``[sequence, frame]``."""
+        where = [(name, t) for name, T in self.sequences for t in range(T)]
+        return [[list(where[i]) for i in g] for g in metrics.duplicate_groups(self.poses())]
+
+    def set_split(self, split: dict) -> None:
+        """The frame indices of ``split`` (per sequence ``train``/``val``/``test``) into the frame arrays."""
         self.train_idx = np.concatenate([self.offsets[n] + np.asarray(split[n]["train"], dtype=np.int64)
                                          for n, _ in self.sequences])
         self.val_idx = np.concatenate([self.offsets[n] + np.asarray(split[n]["val"], dtype=np.int64)
@@ -65,14 +82,14 @@ class Data:
         # Test frames: never looked at while training (nor by early stopping); figures once it is done.
         self.test_idx = np.concatenate([self.offsets[n] + np.asarray(split[n].get("test", []), dtype=np.int64)
                                         for n, _ in self.sequences])
-        self.pose_dims = 3 * capture.num_joints        # the root-relative joint positions lead the features
-        self.num_vertices = capture.num_vertices
 
 
-def split_report(data: Data) -> dict:
+def split_report(data: Data, protocol: dict | None = None) -> dict:
     """``split_report`` of model.json: for the test and validation frames, the nearest training frame by pose
     (root-frame joint positions) and its mesh (``metrics.near_duplicates``); ``near_duplicates`` at the top
-    counts the test frames (the validation frames when there is no test set)."""
+    counts the test frames (the validation frames when there is no test set).  ``duplicate_groups``: the
+    near-duplicate groups the split kept whole (``protocol.duplicate_groups``, see ``modelfile.make_split``;
+    zeros for a capture without repeats, or a split made before groups existed)."""
     J3 = data.pose_dims
     tr = data.features[data.train_idx, :J3].reshape(len(data.train_idx), J3 // 3, 3)
     vtr = data.vertices[data.train_idx]
@@ -84,6 +101,9 @@ def split_report(data: Data) -> dict:
     return {"near_duplicates": main["near_duplicates"], "threshold_m": metrics.NEAR_DUPLICATE_M,
             "pose_distance": "RMS over joints of the Euclidean distance of root-frame joint positions (m)",
             "mesh_distance": "RMSE of the root-frame vertices of the frame and of that nearest training frame (m)",
+            "duplicate_groups": dict((protocol or {}).get("duplicate_groups") or
+                                     {"groups": 0, "frames": 0, "largest": 0,
+                                      "moved": {"train": 0, "val": 0, "test": 0}, "split_across": 0}),
             **out}
 
 
@@ -276,18 +296,20 @@ class ShapePart(Part):
             self.split, self.pose_spec = ckpt["split"], ckpt["input"]
             self.protocol = ckpt.get("protocol")
         else:
+            self.pose_spec = _pose_spec(capture, self.cfg)
+        self.pose = mf.PoseInput(self.pose_spec)
+        self.data = data = Data(capture, self.pose)
+        if ckpt is None:        # the split needs every frame's pose: near-duplicate frames stay in one set
             sp = self.split_spec
             self.split, self.protocol = mf.make_split(
                 [(s.name, s.frames) for s in capture.sequences], kind=sp.get("kind", "random"),
                 seed=self.seed if sp.get("seed") is None else int(sp["seed"]), held_out=sp.get("held_out", ()),
                 val_fraction=mf.VAL_FRACTION if sp.get("val_fraction") is None else float(sp["val_fraction"]),
                 test_fraction=mf.TEST_FRACTION if sp.get("test_fraction") is None else float(sp["test_fraction"]),
-                margin=SPLIT_MARGIN)
-            self.pose_spec = _pose_spec(capture, self.cfg)
-        self.pose = mf.PoseInput(self.pose_spec)
-        self.data = data = Data(capture, self.pose, self.split)
+                margin=SPLIT_MARGIN, groups=data.duplicate_groups())
+        data.set_split(self.split)
         self.base = self.pca = self.input_choice = self.gate_choice = None
-        self.split_report = split_report(data)
+        self.split_report = split_report(data, self.protocol)
         if len(data.train_idx) < 2:
             raise Deep4DError(f"{capture.root}: only {len(data.train_idx)} training frame(s); a model needs more "
                               "frames")
