@@ -83,6 +83,74 @@ def test_near_duplicates_find_a_replayed_loop():
     assert np.array_equal(train[idx], test - 24)
 
 
+# -- near-duplicate groups kept whole by the split ---------------------------------------------------------
+
+def _replayed(seed=0):
+    """Two sequences of (T, J, 3) poses: ``loop`` a 24-frame loop played twice (the replay 1e-5 m off, as a
+    re-exported capture is), ``free`` a motion that never repeats; and their near-duplicate groups."""
+    rng = np.random.default_rng(seed)
+    loop = rng.normal(size=(24, 5, 3))
+    poses = {"loop": np.concatenate([loop, loop + 1e-5]), "free": rng.normal(size=(60, 5, 3))}
+    where = [(n, t) for n, P in poses.items() for t in range(len(P))]
+    groups = [[list(where[i]) for i in g] for g in metrics.duplicate_groups(np.concatenate(list(poses.values())))]
+    return poses, groups
+
+
+def test_duplicate_groups_are_the_loop_twins_and_close_under_chains():
+    poses, groups = _replayed()
+    assert groups == [[["loop", t], ["loop", t + 24]] for t in range(24)]
+    assert metrics.duplicate_groups(poses["free"]) == []
+    chain = np.zeros((4, 2, 3))
+    chain[:, 0, 0] = [0.0, 0.0009, 0.0018, 0.5]          # 0~1, 1~2 (0.9 mm apart), 0 and 2 are 1.8 mm apart
+    assert metrics.duplicate_groups(chain) == [[0, 1, 2]]
+
+
+@pytest.mark.parametrize("kind", ["random", "block"])
+def test_split_never_cuts_a_group_and_reports_it(kind):
+    poses, groups = _replayed()
+    seqs = [(n, len(P)) for n, P in poses.items()]
+    for seed in range(6):
+        split, proto = mf.make_split(seqs, kind=kind, seed=seed, margin=16, groups=groups)
+        where = {(n, t): k for n, sp in split.items() for k in sp for t in sp[k]}
+        assert len(where) == sum(T for _, T in seqs)                                  # every frame, once
+        assert all(len({where[tuple(m)] for m in g}) == 1 for g in groups), (kind, seed)
+        rep = proto["duplicate_groups"]
+        assert rep["groups"] == 24 and rep["frames"] == 48 and rep["split_across"] == 0
+        plain, _ = mf.make_split(seqs, kind=kind, seed=seed, margin=16)
+        moved = sum(where[(n, t)] != k for n, sp in plain.items() for k in sp for t in sp[k])
+        assert sum(rep["moved"].values()) == moved > 0
+        assert split["free"] == plain["free"]                        # the sequence without repeats keeps its split
+        assert mf.make_split(seqs, **mf.protocol_args(json.loads(json.dumps(proto)))) == (split, proto)
+        # The sets keep about their sizes (a block is cut to take its twins along).
+        for k in ("val", "test"):
+            assert abs(len(split["loop"][k]) - len(plain["loop"][k])) <= 1
+        if kind == "block":
+            b0, b1 = proto["blocks"]["loop"]["test"]
+            assert set(range(b0, b1)) <= set(split["loop"]["test"])
+            assert set(split["loop"]["test"]) == {t % 24 for t in range(b0, b1)} | {t % 24 + 24 for t in range(b0, b1)}
+    # The training report of a replayed loop: no test frame has a training twin any more.
+    split, proto = mf.make_split(seqs, kind=kind, seed=0, margin=16, groups=groups)
+    P = poses["loop"]
+    r = metrics.near_duplicates(P[split["loop"]["test"]], P[split["loop"]["train"]])
+    assert r["near_duplicates"] == 0
+
+
+# Splits stored before groups existed (this module's SEQS, seed 5, margin 16), as sha256 of the sorted JSON.
+STORED_SPLITS = {"random": "894ac4e422ffad4d", "block": "99429e36a88ab136"}
+
+
+@pytest.mark.parametrize("kind", ["random", "block"])
+def test_a_capture_without_repeats_keeps_its_stored_split(kind):
+    import hashlib
+    for groups in ((), [[["walk", 3]], [["run", 0]]]):            # none, or only single frames
+        split, proto = mf.make_split(SEQS, kind=kind, seed=5, margin=16, groups=groups)
+        assert hashlib.sha256(json.dumps(split, sort_keys=True).encode()).hexdigest()[:16] == STORED_SPLITS[kind]
+        assert "groups" not in proto and "duplicate_groups" not in proto
+    assert split["run"] == mf.make_split(SEQS, kind=kind, seed=5, margin=16)[0]["run"]
+    with pytest.raises(Deep4DError, match="not in the capture"):
+        mf.make_split(SEQS, kind=kind, groups=[[["walk", 3], ["walk", 120]]])
+
+
 def _hips_spec(lags, start="one-sided"):
     return {"root": {"mode": "hips", "joint": 0, "left": 1, "right": 2}, "joints": 3, "velocity_lags": lags,
             "fps": 30.0, "velocity_start": start}
@@ -175,13 +243,14 @@ def test_ridge_baselines_are_exact_on_a_linear_capture_and_the_loop_is_flagged(l
     frames = [(s["name"], s["frames"]) for s in m["capture"]["sequences"]]
     assert mf.make_split(frames, **mf.protocol_args(m["protocol"]))[0] == m["split"]     # stored split reproduces
     assert m["protocol"]["kind"] == kind and m["metrics"]["test_rmse"] == res["test_rmse"] is not None
-    # The replayed loop: its test frames have a training twin; the train command says so.
-    n_dup, loop_test = m["split_report"]["near_duplicates"], m["split"]["loop"]["test"]
-    assert n_dup > 0 and m["split_report"]["test"]["frames"] == m["protocol"]["frames"]["test"]
-    if kind == "block":              # the block's twins, a cycle away, are all training frames
-        assert n_dup == len(loop_test) > 0
-    warnings = [e for e in ev if e["event"] == "warning"]
-    assert warnings and warnings[0]["kind"] == "near_duplicates" and "replayed loop" in warnings[0]["message"]
+    # The replayed loop: each frame and its twin a cycle away are one group, kept in one set, so no test frame
+    # has a training twin and the train command has nothing to warn about.
+    rep, loop = m["split_report"], m["split"]["loop"]
+    assert rep["duplicate_groups"]["groups"] == 24 and rep["duplicate_groups"]["split_across"] == 0
+    assert m["protocol"]["duplicate_groups"] == rep["duplicate_groups"]
+    assert loop["test"] and all((t + 24) % 48 in loop["test"] for t in loop["test"])
+    assert rep["near_duplicates"] == 0 and rep["test"]["frames"] == m["protocol"]["frames"]["test"]
+    assert not [e for e in ev if e["event"] == "warning" and e.get("kind") == "near_duplicates"]
     r = evaluation.evaluate(out, linear_capture, hausdorff=False)
     assert r["overall"]["test"]["frames"] == m["protocol"]["frames"]["test"]
     assert r["split_report"]["near_duplicates"] == m["split_report"]["near_duplicates"]
@@ -190,7 +259,7 @@ def test_ridge_baselines_are_exact_on_a_linear_capture_and_the_loop_is_flagged(l
     assert scale > 1e-3
     assert base["ridge_joints"]["test"]["mesh_rmse"] < 1e-3 * scale
     assert base["ridge"]["test"]["mesh_rmse"] < 0.1 * scale     # 4x the inputs, so CV picks more penalty
-    if kind == "block":              # the loop's test frames are recalled exactly by their training twins
-        assert base["nearest"]["sequences"]["loop"]["test"]["mesh_rmse"] < 1e-4 * scale
+    # The loop's test frames have no training twin to recall (before groups: 1e-4 x the mean shape's error).
+    assert base["nearest"]["sequences"]["loop"]["test"]["mesh_rmse"] > 1e-2 * scale
     assert base["nearest"]["test"]["mesh_rmse"] < scale
     assert "frame_rmse" in r["overall"]["test"] and base["lbs"].get("skipped")
