@@ -18,10 +18,14 @@ Layout (schema version 1; readers ignore keys they don't know)::
                                     disjoint; "test" absent in folders trained before issue 12),
                            "protocol": {how the split was made: "kind" (random | block | sequence), "seed",
                                         "val_fraction", "test_fraction", "margin", "held_out", "frames",
-                                        "blocks" (block/sequence: [start, stop) per sequence); see
+                                        "blocks" (block/sequence: [start, stop) per sequence); with
+                                        near-duplicate frames also "groups" ([[sequence, frame], ...] each,
+                                        kept in one set) and "duplicate_groups" (the summary below); see
                                         make_split},
                            "split_report": {"near_duplicates": test frames whose nearest training pose is
-                                            within "threshold_m", ... (see metrics.near_duplicates)},
+                                            within "threshold_m", ... (see metrics.near_duplicates),
+                                            "duplicate_groups": {"groups", "frames", "largest", "moved"
+                                            {"train", "val", "test"}, "split_across"} (zeros without repeats)},
                            "network": {..., "code_dim": what shape_decoder.onnx takes per frame},
                            "corrective": {only the corrective variant: "base" {"kind": "lbs" | "linear",
                                           "fitted_on", "frames" (lbs: vertices per joint frame), "penalty"
