@@ -41,7 +41,8 @@ the model was not trained on: motion it never saw); ``protocol`` repeats how the
 Each group's figures carry ``frame_rmse`` (the spread of the per-frame RMSE: std, p10, p50, p90, max, and a
 bootstrap 95 % interval of ``mesh_rmse``).  ``split_report``: for the test (and validation) frames the
 nearest training frame by pose and its mesh distance, ``near_duplicates`` counting the test frames within
-1 mm, with a warning sentence (a replayed loop makes a random or block split leak).
+1 mm, with a warning sentence (a replayed loop makes a random or block split leak), and the model's
+``duplicate_groups`` (the near-duplicate groups its split kept in one set; model.json's, where it has them).
 
 The model's training frames (``training_set``), which the baselines are fitted on and the pose distance is
 measured to, are the frames of ``split.<seq>.train`` of every sequence the model was trained on, read from
@@ -418,6 +419,9 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
     train_set = _training_set(model, capture, match, per_seq, pose)
     result["training_set"] = train_set.summary() if isinstance(train_set, _TrainingSet) else {"skipped": train_set}
     result["split_report"] = _split_report(capture, groups, per_seq, pose, train_set)
+    dup_groups = (model.manifest.get("split_report") or {}).get("duplicate_groups")
+    if isinstance(dup_groups, dict):     # the near-duplicate groups the split kept whole (modelfile.make_split)
+        result["split_report"]["duplicate_groups"] = dup_groups
     result["pose_distance"] = _pose_distance(capture, groups, per_seq, pose, train_set)
     if baselines:
         result["baselines"] = _baselines(capture, groups, per_seq, hausdorff, (parts, part_info), pose, progress,

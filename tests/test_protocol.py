@@ -254,6 +254,7 @@ def test_ridge_baselines_are_exact_on_a_linear_capture_and_the_loop_is_flagged(l
     r = evaluation.evaluate(out, linear_capture, hausdorff=False)
     assert r["overall"]["test"]["frames"] == m["protocol"]["frames"]["test"]
     assert r["split_report"]["near_duplicates"] == m["split_report"]["near_duplicates"]
+    assert r["split_report"]["duplicate_groups"] == m["split_report"]["duplicate_groups"]
     base = r["baselines"]
     scale = base["mean"]["test"]["mesh_rmse"]
     assert scale > 1e-3
