@@ -238,7 +238,7 @@ def cmd_drive(args) -> dict:
     return {"joint_map": d["joint_map"], "unmapped": unmapped, "learnt_space": args.learnt_space,
             "track": str(outs["codes"]), **{k: str(v) for k, v in outs.items() if k != "codes"},
             "frames": d["frames"], "fps": d["fps"], "code_dim": int(d["codes"].shape[1]), "scale": d["scale"],
-            "skipped_frames": d["skipped"],
+            "skipped_frames": d["skipped"], "dropped_joints": d["dropped_joints"],
             "distance_m": None if dist is None else {"mean": round(float(np.mean(dist)), 5),
                                                      "max": round(float(np.max(dist)), 5)}}
 

@@ -107,7 +107,8 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
                  fps: float | None = None) -> dict:
     """Codes of any source motion (Blender space: Z up, metres; e.g. a BVH, or an armature's action sampled
     into a Skeleton and a Motion): {"codes" (T, C), "root_position", "root_rotation", "distance" (T,) m or
-    None, "joints" (T, J, 3), "rotations" (T, J, 4), "fps", "frames"}.
+    None, "joints" (T, J, 3), "rotations" (T, J, 4), "fps", "frames", "joint_map" (canonical -> source joint),
+    "dropped_joints" (canonical joints left out for a zero-length bone, placed as if the source lacked them)}.
 
     ``learnt_space`` (0..1, None: not computed): also "nearest" (T, latent size), each frame's blend of the
     latents of the captured frames nearest its pose (:class:`LearntSpace`), and the codes pulled towards it
@@ -121,7 +122,7 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
     "rotations" stay at the capture's rate."""
     from .decoding import ShapeEncoder
     from .modelfile import ModelFolder
-    from .retarget import retarget_motion
+    from .retarget import Retargeter
     from .synth.mocap import resample
     if not hasattr(model, "file"):
         model = ModelFolder.open(model)
@@ -136,7 +137,8 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
         joint_map = detect_joint_map(src_skel, source_name=name)
     if fps is not None and not (np.isfinite(fps) and fps > 0):
         raise Deep4DError(f"{name}: output frame rate must be positive, got {fps}")
-    m = retarget_motion(target, src_skel, src_motion, joint_map, source_name=name)
+    retargeter = Retargeter(target, src_skel, joint_map, source_name=name)
+    m = retargeter(src_motion)
     duration = (m.num_frames - 1) / m.fps
     src = m
     cap_fps = float(model.manifest["capture"].get("fps") or 30.0)
@@ -157,7 +159,8 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
         progress("encode", 0, 1)
     codes, pos, rot, dist = ShapeEncoder(model).encode_motion(joints, rotations, distance=True)
     out = {"codes": codes, "root_position": pos, "root_rotation": rot, "distance": dist, "joints": joints,
-           "rotations": rotations, "fps": cap_fps, "frames": int(len(codes)), "joint_map": dict(joint_map)}
+           "rotations": rotations, "fps": cap_fps, "frames": int(len(codes)), "joint_map": dict(joint_map),
+           "dropped_joints": list(retargeter.dropped)}
     if learnt_space is not None:
         out["nearest"] = LearntSpace(model, cap).targets(joints, rotations)
         out["codes"] = pull(codes, out["nearest"], learnt_space)

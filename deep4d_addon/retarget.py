@@ -279,7 +279,10 @@ class Retargeter:
         self.target, self.source = target_skeleton, source_skeleton
         smap = (detect_joint_map(source_skeleton, source_name=source_name) if joint_map is None
                 else _resolve_map(source_skeleton, joint_map, source_name))
-        smap = drop_zero_bones(source_skeleton, smap, source_name)
+        kept = drop_zero_bones(source_skeleton, smap, source_name)
+        # Canonical joints left out for a zero-length bone: placed as if the source lacked them.
+        self.dropped = [c for c in CANONICAL_JOINTS if c in smap and c not in kept]
+        smap = kept
         tmap = detect_joint_map(target_skeleton, source_name="target skeleton")
         self.t_index = t_index = {c: target_skeleton.index(n) for c, n in tmap.items()}
         self.t_canon = {j: c for c, j in t_index.items()}

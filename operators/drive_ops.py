@@ -130,6 +130,8 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
     if dist is not None:
         text += f"; distance from the captured poses mean {float(np.mean(dist)) * 1000:.0f} mm, max " \
                 f"{float(np.max(dist)) * 1000:.0f} mm"
+    if res["dropped_joints"]:
+        text += f"; {', '.join(res['dropped_joints'])} placed as if missing (a zero-length bone)"
     return text
 
 

@@ -205,9 +205,11 @@ def test_zero_length_optional_bones_are_placed_like_missing_joints(tiny_capture,
     every frame, the root where it was)."""
     skel, motion, _ = bvh.load_bvh(walk_of(tiny_capture))
     want = drive.drive_motion(tiny_model, skel, motion)
-    for joints in (("LeftToeBase",), ("Spine1",), ("Head",)):       # Head on the neck: the neck is dropped
+    assert want["dropped_joints"] == []
+    for joints, dropped in ((("LeftToeBase",), ["LeftToeBase"]), (("Spine1",), ["Spine1"]), (("Head",), ["Neck"])):
         got = drive.drive_motion(tiny_model, zeroed(skel, *joints), motion, name="zeroed")
         assert got["frames"] == want["frames"] and np.isfinite(got["codes"]).all(), joints
+        assert got["dropped_joints"] == dropped, (joints, got["dropped_joints"])     # said, not silent
         np.testing.assert_allclose(got["root_position"], want["root_position"], atol=0.05, err_msg=str(joints))
 
 
