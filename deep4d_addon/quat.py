@@ -19,7 +19,7 @@ def identity(shape=()) -> np.ndarray:
 
 def normalize(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    n = np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))      # np.linalg.norm's sum, without its overhead
     return q / np.where(n == 0.0, 1.0, n)
 
 
@@ -28,15 +28,26 @@ def conjugate(q: np.ndarray) -> np.ndarray:
     return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
+# The Hamilton product as a matrix: a * b == _LEFT(a) @ b, _LEFT(a)[i, j] = a[_L_INDEX[i, j]] * _L_SIGN[i, j].
+_L_INDEX = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+_L_SIGN = np.array([[1.0, -1.0, -1.0, -1.0], [1.0, 1.0, -1.0, 1.0], [1.0, 1.0, 1.0, -1.0],
+                    [1.0, -1.0, 1.0, 1.0]])
+_SMALL = 64             # quaternions: at most this many, the matrix form (3 numpy calls instead of ~20)
+
+
 def multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a * b`` (apply ``b`` first, then ``a``)."""
-    # Written out component by component into one array: the per-call overhead matters, as the live mocap
-    # drive calls this per joint on one frame (np.stack of four new arrays took most of the time).
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
+    if a.size <= 4 * _SMALL and b.size <= 4 * _SMALL:
+        # Small arrays (the live mocap drive retargets one frame per scene frame, joint level by level):
+        # per-call overhead is the cost, so one gather, one product and one matmul.  The sums are the same
+        # four products added in another order (equal to ~1e-16), so large arrays keep the form below.
+        return (a[..., _L_INDEX] * _L_SIGN @ b[..., :, None])[..., 0]
+    # Written out component by component into one array (np.stack of four new arrays took most of the time).
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out = np.empty(a.shape if a.shape == b.shape else np.broadcast_shapes(a.shape, b.shape))
     out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
     out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
     out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
@@ -44,15 +55,12 @@ def multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+_C1, _C2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``np.cross`` of (..., 3) arrays, the same products, without its axis juggling."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a1 * b2 - a2 * b1
-    out[..., 1] = a2 * b0 - a0 * b2
-    out[..., 2] = a0 * b1 - a1 * b0
-    return out
+    """``np.cross`` of (..., 3) arrays: the same products and differences, as two gathers each side."""
+    return a[..., _C1] * b[..., _C2] - a[..., _C2] * b[..., _C1]
 
 
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -245,7 +245,7 @@ def _frame(primary: np.ndarray, across: np.ndarray):
     a = across - np.sum(across * e1, axis=-1, keepdims=True) * e1
     n = np.linalg.norm(a, axis=-1)
     e2 = a / np.maximum(n, 1e-12)[..., None]
-    return np.stack([e1, e2, np.cross(e1, e2)], axis=-1), n
+    return np.stack([e1, e2, quat._cross(e1, e2)], axis=-1), n
 
 
 def _lca(skeleton: Skeleton, a: int, b: int) -> int:
