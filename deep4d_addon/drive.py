@@ -367,7 +367,8 @@ class LiveDrive:
 
     def code(self, frame: int, strength: float = 0.0) -> dict:
         """The code of scene frame ``frame`` (its pose given first): {"code" (C,), "root_position" (3,),
-        "root_rotation" (4,), "distance" metres or None, "nearest" (latent size,) or None, "history": capture
+        "root_rotation" (4,), "distance" metres or None, "nearest" (latent size,) or None (no learnt space, or
+        ``strength`` 0), "history": capture
         frames of motion before it that the code saw}."""
         frame = int(frame)
         if frame not in self._poses:
@@ -394,7 +395,7 @@ class LiveDrive:
                                                            roots=(pos[-1:], rot[-1:]))], axis=1)
         pos, rot = pos.astype(np.float32), rot.astype(np.float32)
         nearest = None
-        if self.learnt is not None:
+        if self.learnt is not None and strength > 0.0:        # at 0 nothing is pulled: no lookup
             nearest = self.learnt.targets(joints[-1:], rotations[-1:])
             codes = pull(codes[-1:], nearest, strength)
             nearest = nearest[0]
