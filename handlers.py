@@ -277,7 +277,7 @@ def on_depsgraph_update_post(scene, depsgraph=None):
     for obj in scene.objects:
         if obj.type != 'MESH' or not obj.deep4d.is_character or not is_live(obj):
             continue
-        player = _players.get(obj.session_uid)
+        player = existing_player(obj)
         source = player.source if player is not None else None
         if source is None or not hasattr(source, "watches"):
             continue

@@ -149,17 +149,8 @@ def detect_joint_map(skeleton: Skeleton, *, source_name: str = "skeleton") -> di
     A convention scores the joints it finds minus those it misses.  Raises :class:`Deep4DError` naming
     ``source_name`` and the essential joints (:data:`ESSENTIAL_JOINTS`) that cannot be found.
     """
-    names = _lookup(skeleton)
-    best, best_key, best_score = {}, None, None
-    for key, conv in JOINT_MAPS.items():
-        found = {}
-        for c, alts in conv.items():
-            hit = next((names[_normal(a)] for a in alts if _normal(a) in names), None)
-            if hit is not None:
-                found[c] = hit
-        score = 2 * len(found) - len(conv)
-        if best_score is None or score > best_score:
-            best, best_key, best_score = found, key, score
+    from .jointmap import detect            # the one scoring of the conventions (jointmap imports this module)
+    best_key, best = detect(skeleton.names)
     missing = [c for c in ESSENTIAL_JOINTS if c not in best]
     if missing:
         raise Deep4DError(f"{source_name}: cannot retarget, no joint found for {', '.join(missing)} "

@@ -25,7 +25,7 @@ import numpy as np
 from .. import character, sources
 from ..deep4d_addon.errors import Deep4DError
 from ..mocap import (MIN_BONE_LENGTH, ArmatureRest, action_frames, find_armature,  # noqa: F401  (public here too)
-                     sample_armature)
+                     sample_armature, scene_fps)
 from .common import active_character, refresh, fail as _fail
 
 PRESETS = {'AUTO': "auto", 'CANONICAL': "canonical", 'CMU': "cmu_motionbuilder", 'DAZ': "daz",
@@ -91,7 +91,7 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
         if in_place:
             _skel, first = sample_armature(arm, scene, (start, start))
             origin = (first.root_positions[0], first.local_rotations[0])
-        live_drive = drive.LiveDrive(model, ArmatureRest(arm).skeleton, scene.render.fps / scene.render.fps_base,
+        live_drive = drive.LiveDrive(model, ArmatureRest(arm).skeleton, scene_fps(scene),
                                      joint_map=joint_map, in_place_origin=origin, name=f"armature {arm.name!r}",
                                      learnt_space=False)
     else:
