@@ -88,6 +88,8 @@ class ArmatureRest:
         index = {n: j for j, n in enumerate(self.names)}
         self.parents = [index[b.parent.name] if b.parent is not None else -1 for b in order]
         self.root = self.parents.index(-1)
+        self._child = np.array([j for j, p in enumerate(self.parents) if p >= 0], dtype=np.intp)
+        self._parent = np.array([p for p in self.parents if p >= 0], dtype=np.intp)
         w0 = np.array(world if world is not None else arm.matrix_world, dtype=np.float64)
         rest_local = np.array([np.array(b.matrix_local) for b in order])        # (J, 4, 4) armature space
         heads = np.array([tuple(b.head_local) for b in order])
@@ -117,10 +119,12 @@ class ArmatureRest:
 
     def pose(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World matrices (..., J, 4, 4) -> (local rotations (..., J, 4) w x y z, root positions (..., 3))."""
-        q = quat.normalize(quat.from_matrix(_rotation(world[..., :3, :3]) @ self.rest_rot_t))
-        local = np.empty_like(q)
-        for j, p in enumerate(self.parents):
-            local[..., j, :] = q[..., j, :] if p < 0 else quat.multiply(quat.conjugate(q[..., p, :]), q[..., j, :])
+        rot = _rotation(world[..., :3, :3]) @ self.rest_rot_t            # (..., J, 3, 3) world, rest removed
+        # Local: parent^T * own, for every joint in one product (not one quaternion product per joint: the
+        # live drive reads one pose at each scene frame, where a per-joint loop was most of the read).
+        rel = rot.copy()
+        rel[..., self._child, :, :] = np.swapaxes(rot[..., self._parent, :, :], -1, -2) @ rot[..., self._child, :, :]
+        local = quat.from_matrix(rel)
         root = world[..., self.root, :3, 3]
         if not (np.isfinite(local).all() and np.isfinite(root).all()):
             raise Deep4DError(f"armature {self.name!r}: its pose holds NaN or infinite values")

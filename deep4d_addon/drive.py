@@ -20,7 +20,7 @@ import numpy as np
 
 from . import quat
 from .errors import Deep4DError
-from .skeleton import Motion, Skeleton, forward_kinematics
+from .skeleton import FrameKinematics, Motion, Skeleton, forward_kinematics
 
 
 def capture_skeleton(model, capture=None) -> Skeleton:
@@ -284,6 +284,7 @@ class LiveDrive:
     ``in_place_xy`` (where the retargeted root stands then, :attr:`origin`) keeps the root over that spot."""
 
     KEEP = 4096                 # retargeted frames kept (oldest dropped first)
+    KEEP_BETWEEN = 256          # scene frames whose interpolated poses are kept (a window spans ~20)
 
     def __init__(self, model, src_skel: Skeleton, fps: float, *, joint_map="auto", in_place_origin=None,
                  in_place_xy=None, name: str = "mocap", learnt_space: bool = True):
@@ -300,25 +301,29 @@ class LiveDrive:
         self.joint_map = (detect_joint_map(src_skel, source_name=name) if joint_map is None
                           else _resolve_map(src_skel, joint_map, name))
         self.retargeter = Retargeter(self.target, src_skel, self.joint_map, source_name=name)
+        self._fk = FrameKinematics(self.target)        # one frame at a time, in plain floats
         self.src_fps = float(fps)
         if not self.src_fps > 0:
             raise Deep4DError(f"{name}: frame rate {fps} is not positive")
         self.fps = float(model.manifest["capture"].get("fps") or 30.0)
         self.step = self.src_fps / self.fps                 # scene frames per capture frame
-        if abs(self.step - round(self.step)) < 1e-6:        # a BVH's frame time is rounded (0.033333 s)
+        # Whole scene frames per capture frame where the rates nearly divide: a BVH's frame time is rounded
+        # (0.033333 s), and Blender's importer stores 60 fps as 60 / 1.00002 (the window would otherwise
+        # fall between scene frames and be interpolated at every frame, for a 2e-5 change of velocity).
+        if round(self.step) >= 1 and abs(self.step - round(self.step)) < 1e-4 * self.step:
             self.step = float(round(self.step))
         self.lag = max([int(k) for k in model.pose_input.lags] or [0])
         self.encoder = ShapeEncoder(model)
         self.learnt = LearntSpace(model, cap) if learnt_space else None
         self._poses: dict = {}
+        self._between: dict = {}        # scene frame f -> {fraction w: the pose at f + w}, interpolated once
         self._origin = None if in_place_xy is None else np.asarray(in_place_xy, dtype=np.float64).reshape(2)
         if in_place_origin is not None:
             root, local = in_place_origin
             self._origin = self._retarget(np.asarray(root, np.float64), np.asarray(local, np.float64))[0][:2]
 
     def _retarget(self, root: np.ndarray, local: np.ndarray):
-        m = self.retargeter(Motion(root[None], local[None], self.src_fps))
-        return m.root_positions[0], m.local_rotations[0]
+        return self.retargeter.frame(root, local)
 
     @property
     def origin(self):
@@ -327,6 +332,7 @@ class LiveDrive:
 
     def forget(self) -> None:
         self._poses.clear()
+        self._between.clear()
 
     def known(self, frame: int) -> bool:
         return int(frame) in self._poses
@@ -345,11 +351,15 @@ class LiveDrive:
         if self._origin is not None:
             r = r.copy()
             r[:2] = self._origin
-        joints, rotations = forward_kinematics(self.target, Motion(r[None], q[None], self.fps))
+        joints, rotations = self._fk(r, q)
         self._poses.pop(int(frame), None)
-        self._poses[int(frame)] = (r, q, joints[0], rotations[0])
+        self._poses[int(frame)] = (r, q, np.array(joints), np.array(rotations))
+        self._between.pop(int(frame), None)             # interpolated from the pose this one replaces
+        self._between.pop(int(frame) - 1, None)
         while len(self._poses) > self.KEEP:
-            self._poses.pop(next(iter(self._poses)))
+            old = next(iter(self._poses))
+            self._poses.pop(old)
+            self._between.pop(old, None)
 
     def _at(self, t: float):
         """The retargeted pose at scene time ``t`` (between known frames), None where one is not known."""
@@ -363,7 +373,19 @@ class LiveDrive:
         b = self._poses.get(f0 + 1)
         if b is None:
             return None
-        return ((1 - w) * a[0] + w * b[0], quat.slerp(a[1], b[1], np.full(a[1].shape[:-1], w)))
+        cached = self._between.get(f0)
+        if cached is None:
+            cached = self._between[f0] = {}
+            while len(self._between) > self.KEEP_BETWEEN:
+                self._between.pop(next(iter(self._between)))
+        key = round(w, 9)
+        p = cached.get(key)
+        if p is None:       # a scene rate that is not a multiple of the capture's: each time comes back in
+            r = (1 - w) * a[0] + w * b[0]                    # the windows of later frames, solved once
+            q = quat.slerp(a[1], b[1], np.full(a[1].shape[:-1], w))
+            joints, rotations = self._fk(r, q)
+            p = cached[key] = (r, q, np.array(joints), np.array(rotations))
+        return p
 
     def code(self, frame: int, strength: float = 0.0) -> dict:
         """The code of scene frame ``frame`` (its pose given first): {"code" (C,), "root_position" (3,),
@@ -380,15 +402,11 @@ class LiveDrive:
                 break
             window.append(p)
         window.reverse()
-        if all(len(p) == 4 for p in window):        # frames as given: their forward kinematics is kept
-            joints, rotations = np.array([p[2] for p in window]), np.array([p[3] for p in window])
-        else:                                       # between frames (another frame rate): interpolated
-            m = Motion(np.array([p[0] for p in window]), np.array([p[1] for p in window]), self.fps)
-            joints, rotations = forward_kinematics(self.target, m)
+        joints, rotations = np.array([p[2] for p in window]), np.array([p[3] for p in window])
         # Only the last frame is encoded (the window is there for its velocity features).
         pose_input = self.encoder.pose_input
         pos, rot = pose_input.roots(joints, rotations)
-        feats = pose_input.features(joints, rotations, roots=(pos, rot))[-1:]
+        feats = pose_input.last_features(joints, rotations, roots=(pos, rot))
         codes, dist = self.encoder.encode_features(feats, distance=True)
         if pose_input.code_dim:
             codes = np.concatenate([codes, pose_input.code(joints[-1:], rotations[-1:],

@@ -364,6 +364,29 @@ class PoseInput:
             parts.append(np.einsum("tnj,tji->tni", d, R).reshape(len(joints), -1).astype(np.float32))
         return np.ascontiguousarray(np.concatenate(parts, axis=1), dtype=np.float32)
 
+    def last_features(self, joints, rotations=None, roots=None) -> np.ndarray:
+        """``features(joints, rotations, roots)[-1:]`` worked out for the last frame alone: a caller that
+        streams poses (the live mocap drive) keeps a window of ``max(lags) + 1`` frames and encodes its last."""
+        joints = np.asarray(joints, dtype=np.float64)
+        if joints.ndim != 3 or joints.shape[1:] != (self.num_joints, 3) or not len(joints):
+            raise Deep4DError(f"pose input: joints have shape {joints.shape}, the model takes (T, "
+                              f"{self.num_joints}, 3)")
+        pos, rot = roots if roots is not None else self.roots(joints, rotations)
+        t = len(joints) - 1
+        R = quat.to_matrix(np.asarray(rot[t:], dtype=np.float64))[0]
+        # As to_root_frame: float32 arithmetic.
+        parts = [((joints[t].astype(np.float32) - pos[t].astype(np.float32)) @ R.astype(np.float32)).reshape(-1)]
+        if self.lags:
+            a = np.array([max(t - k, 0) for k in self.lags])
+            if self.velocity_start == "repeat":
+                scale = np.array([self.fps / k for k in self.lags])
+            else:                                   # frame 0 alone: forward over min(k, T - 1) = 0 frames
+                lag = (t - a).astype(np.float64)
+                scale = np.where(lag > 0, self.fps / np.maximum(lag, 1.0), 0.0)
+            d = (joints[t][None] - joints[a]) * scale[:, None, None]           # (lags, J, 3)
+            parts.append((d @ R).astype(np.float32).reshape(-1))
+        return np.concatenate(parts)[None]
+
     def normalise(self, features: np.ndarray) -> np.ndarray:
         return (features - self.mean) / self.std
 

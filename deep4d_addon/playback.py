@@ -501,11 +501,12 @@ class LiveTrack(FrameSource):
     frame handler evaluates an armature, retargets and encodes its pose): every scene frame shows the code
     set last, through the model's decoders.
 
-    Nothing is known ahead, so no shape is decoded ahead and the point velocity is zero (bake the drive for
+    Nothing is known ahead, so nothing is decoded ahead and the point velocity is zero (bake the drive for
     motion blur); a new code is a new key (shape and texture decoded again), the same code again is not.
-    Its texture starts decoding on the decode-ahead worker as soon as the code is set (once a first frame
-    chose the level of detail), so it overlaps the shape's decode and write.  Codes alternate between two
-    slots, so a texture still decoding from the last code reads a slot that is not being written."""
+    The texture is decoded when it is shown, by the main decoder (two threads).  Starting it on the
+    one-thread decode-ahead worker as soon as the code was set, to overlap the shape's decode, was slower
+    on two cores (bench/bench_drive_handler.py: 0.97-1.19x the captured sequence's frame time, against
+    0.88-0.92x decoded where shown, in one run)."""
 
     def __init__(self, decoders: ModelDecoders, *, name: str = "live track"):
         super().__init__()
@@ -513,15 +514,13 @@ class LiveTrack(FrameSource):
         self.decoders = decoders
         self.frames = 1
         self.num_vertices = decoders.num_vertices
-        self.latents = np.zeros((2, decoders.latent_dim), np.float32)
+        self.latents = np.zeros((1, decoders.latent_dim), np.float32)
         self.textures = decoders.textures(self.latents)
+        self.prefetch = 0
+        self._texture_buffers = {}
         self.revision = 0
         self.is_set = False
         self._matrix = np.eye(4)
-
-    @property
-    def slot(self) -> int:
-        return self.revision % 2
 
     def set(self, code, root_position, root_rotation) -> None:
         code = np.asarray(code, dtype=np.float32).reshape(-1)
@@ -530,17 +529,15 @@ class LiveTrack(FrameSource):
                               f"{bool(np.isfinite(code).all())}), the model takes ({self.decoders.latent_dim},)")
         m = root_matrices(np.asarray(root_position, np.float64).reshape(1, 3),
                           np.asarray(root_rotation, np.float64).reshape(1, 4))[0]
-        if self.is_set and np.array_equal(code, self.latents[self.slot]) and np.array_equal(m, self._matrix):
+        if self.is_set and np.array_equal(code, self.latents[0]) and np.array_equal(m, self._matrix):
             return
         self.revision += 1
-        self.latents[self.slot] = code
+        self.latents[0] = code
         self._matrix = m
         self.is_set = True
-        if self.texture_cache is not None and self.prefetch > 0:
-            self.texture_cache.prefetch([self.key(0)])
 
     def key(self, index: int):
-        return (self.name, self.slot, self.revision)
+        return (self.name, 0, self.revision)
 
     def at(self, frame: int, subframe: float = 0.0, *, playing: bool = False) -> Frame:
         self.check()
@@ -554,7 +551,28 @@ class LiveTrack(FrameSource):
         return [self.key(0)]
 
     def shape(self, key, out: np.ndarray) -> None:
-        self.decoders.shape.decode(self.latents[key[1]], out=out)
+        self.decoders.shape.decode(self.latents[0], out=out)
+
+    def texture(self, key, lod: int) -> np.ndarray | None:
+        """The texture of the code set last (``key``), decoded into one buffer per level of detail that is
+        reused from frame to frame: a live code never comes back, so nothing is cached (a new 1 MiB array
+        a frame, kept until the cache is full, cost page faults; the buffer is the caller's to read, not
+        write, until the next code)."""
+        if self.textures is None:
+            return None
+        self.textures.check_lod(int(lod))
+        buf = self._texture_buffers.get(int(lod))
+        if buf is None:
+            buf = self._texture_buffers[int(lod)] = [None, np.empty((int(lod), int(lod), 4), np.float32)]
+        if buf[0] != key:
+            buf[0] = None                               # a failed decode leaves no stale key behind
+            self.decoders.appearance.decode(self.latents[0], lod=int(lod), out=buf[1])
+            buf[0] = key
+        return buf[1]
+
+    def close(self) -> None:
+        super().close()
+        self._texture_buffers = {}
 
 
 class CapturedSequence(FrameSource):

@@ -128,6 +128,49 @@ def forward_kinematics(skeleton: Skeleton, motion: Motion) -> tuple[np.ndarray, 
     return pos, quat.normalize(rot)
 
 
+class FrameKinematics:
+    """:func:`forward_kinematics` of one frame in plain floats (:mod:`.quatf`), for a caller that solves one
+    pose at a time (the live mocap drive), where numpy's per-call cost is most of the work; ``joints``: only
+    those joints and their ancestors are solved (the others are None), e.g. the bones a joint map reads.
+
+    ``self(root, local)`` takes the root position (3,) and local rotations (J, 4) (sequences or arrays) and
+    gives two lists of J entries: world positions (3-tuples) and world rotations (4-tuples, normalised as
+    :func:`forward_kinematics` normalises them)."""
+
+    def __init__(self, skeleton: Skeleton, joints=None):
+        self.num_joints = skeleton.num_joints
+        self.parents = [int(p) for p in skeleton.parents]
+        self.offsets = [tuple(float(x) for x in o) for o in np.asarray(skeleton.offsets, dtype=np.float64)]
+        if joints is None:
+            self.order = list(range(self.num_joints))
+        else:
+            keep = set()
+            for j in joints:
+                j = int(j)
+                while j >= 0 and j not in keep:
+                    keep.add(j)
+                    j = self.parents[j]
+            self.order = sorted(keep)            # parents come before children
+
+    def __call__(self, root, local):
+        from . import quatf
+        local = local.tolist() if hasattr(local, "tolist") else local
+        root = tuple(float(x) for x in root)
+        pos = [None] * self.num_joints
+        raw = [None] * self.num_joints
+        parents, offsets = self.parents, self.offsets
+        for j in self.order:
+            p = parents[j]
+            if p < 0:
+                raw[j] = tuple(local[j])
+                pos[j] = root
+            else:
+                rp = raw[p]
+                raw[j] = quatf.mul(rp, local[j])
+                pos[j] = quatf.add(pos[p], quatf.rotate(rp, offsets[j]))
+        return pos, [None if q is None else quatf.normalize(q) for q in raw]
+
+
 def convert_y_up_to_z_up(skeleton: Skeleton, motion: Motion, scale: float = 1.0) -> tuple[Skeleton, Motion]:
     """The same skeleton and motion expressed Z up (Blender) instead of Y up, lengths times ``scale``.
 

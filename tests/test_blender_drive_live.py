@@ -50,7 +50,7 @@ def test_live_frames_are_the_bakes_once_the_frames_before_are_known(blender, wav
     assert player.source.distance is not None and player.source.distance >= 0
     # The texture is the appearance decoder's for the code shown (decoded on the worker as the code was set).
     src = player.source
-    want = src.decoders.appearance.decode(src.latents[src.slot], lod=max(src.lods))
+    want = src.decoders.appearance.decode(src.latents[0], lod=max(src.lods))
     got = image_pixels(obj.deep4d.texture)
     assert got.shape == want.shape
     np.testing.assert_allclose(got, np.clip(want, 0, 1), atol=0.51 / 255)      # an 8-bit Image

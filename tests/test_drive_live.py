@@ -40,6 +40,67 @@ def test_frame_by_frame_gives_the_bakes_codes(tiny_model, wave):
     assert np.abs(dist[1:] - whole["distance"][1:]).max() < 5e-4   # float32 Gram form: sqrt of ~0 is noisy
 
 
+def _upsampled(motion, factor):
+    """The motion at ``factor`` times its rate: the original frames at every ``factor``-th frame, slerped between."""
+    from deep4d_addon import quat
+    T = (motion.num_frames - 1) * factor + 1
+    t = np.arange(T) / factor
+    f0 = np.minimum(np.floor(t).astype(int), motion.num_frames - 2)
+    w = t - f0
+    root = (1 - w)[:, None] * motion.root_positions[f0] + w[:, None] * motion.root_positions[f0 + 1]
+    local = quat.slerp(motion.local_rotations[f0], motion.local_rotations[f0 + 1],
+                       np.broadcast_to(w[:, None], (T, motion.local_rotations.shape[1])))
+    return root, local
+
+
+def test_a_rate_blender_rounds_is_taken_as_the_multiple_it_is(tiny_model, wave):
+    """Blender's BVH importer gives a 60 fps clip fps 60 / fps_base 1.00002: the live window still steps two
+    scene frames per capture frame (no interpolation), so each even frame has the 30 fps drive's code."""
+    skel, motion = wave
+    root, local = _upsampled(motion, 2)
+    at30 = drive.LiveDrive(tiny_model, skel, motion.fps, learnt_space=False)
+    at60 = drive.LiveDrive(tiny_model, skel, 2 * motion.fps / 1.00002, learnt_space=False)
+    assert at60.step == 2.0
+    for f in range(len(root)):
+        at60.pose(f, local[f], root[f])
+        c60 = at60.code(f)
+        if f % 2 == 0:
+            at30.pose(f // 2, motion.local_rotations[f // 2], motion.root_positions[f // 2])
+            assert np.abs(c60["code"] - at30.code(f // 2)["code"]).max() < 1e-4, f
+    assert not at60._between                               # nothing was interpolated
+    assert drive.LiveDrive(tiny_model, skel, 29.97, learnt_space=False).step == pytest.approx(29.97 / 30)
+
+
+def test_interpolated_windows_are_solved_once_and_dropped_with_their_frames(tiny_model, wave):
+    """A 24 fps scene on a 30 fps capture: the window falls between scene frames.  Each interpolated pose is
+    kept for later frames' windows; the codes are the ones solved afresh, and giving a frame's pose again
+    (or forgetting) drops what was interpolated from the old one."""
+    skel, motion = wave
+    times = np.arange(0, (motion.num_frames - 1) / motion.fps, 1 / 24)
+    root, local = _upsampled(motion, 4)                    # at 120 fps: frame k at time k / 120
+    pick = np.round(times * 120).astype(int)
+    live = drive.LiveDrive(tiny_model, skel, 24.0, learnt_space=False)
+    assert live.step == pytest.approx(0.8)
+    codes = []
+    for f, k in enumerate(pick):
+        live.pose(f, local[k], root[k])
+        codes.append(live.code(f)["code"])
+    assert live._between
+    for f in (5, 17, len(pick) - 1):
+        live._between.clear()
+        np.testing.assert_array_equal(live.code(f)["code"], codes[f])
+    f = 20
+    live.code(f + 1)
+    live.pose(f, local[pick[f]][::-1].copy(), root[pick[f]] + 0.3)             # another pose at frame 20
+    assert f not in live._between and f - 1 not in live._between
+    changed = live.code(f + 1)["code"]
+    live._between.clear()
+    np.testing.assert_array_equal(live.code(f + 1)["code"], changed)
+    assert np.abs(changed - codes[f + 1]).max() > 1e-3
+    live.forget()
+    assert not live._between
+
+
 def test_a_jump_in_the_timeline_starts_again_without_inventing_motion(tiny_model, wave):
     skel, motion = wave
     live = drive.LiveDrive(tiny_model, skel, motion.fps, learnt_space=False)

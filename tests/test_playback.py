@@ -404,3 +404,39 @@ def test_a_captured_sequence_names_its_folder_on_every_frame_while_the_folder_is
     motion.load(src, src.at(3), 30.0)
     np.testing.assert_array_equal(motion.co, cap.vertices("walk")[2])
     src.close()
+
+
+def test_a_live_track_decodes_each_code_once_on_the_calling_thread_into_one_buffer():
+    """LiveTrack (the live mocap drive's source): the texture of the code set last, decoded where it is asked
+    for (no worker), once per code, into one buffer per level of detail; a failed decode is not taken for
+    the next frame's texture."""
+    from deep4d_addon.playback import LiveTrack
+    app = FakeAppearanceDecoder(fail={9.0})
+    workers = [FakeAppearanceDecoder() for _ in range(2)]
+    src = LiveTrack(ModelDecoders(FakeShapeDecoder(), app, workers), name="live")
+    with pytest.raises(Deep4DError, match="no pose evaluated yet"):
+        src.at(1)
+    src.set([1, 2, 0, 5], np.zeros(3), [1, 0, 0, 0])
+    key = src.at(1).key
+    first = src.texture(key, 8)
+    assert first.shape == (8, 8, 4) and np.all(first == 5.0)
+    assert src.texture(key, 8) is first and len(app.threads) == 1          # the same code: not decoded again
+    src.set([1, 2, 0, 5], np.zeros(3), [1, 0, 0, 0])
+    assert src.at(2).key == key                                           # the same code again: the same key
+    src.set([1, 2, 0, 7], np.zeros(3), [1, 0, 0, 0])
+    key2 = src.at(3).key
+    assert key2 != key
+    second = src.texture(key2, 8)
+    assert second is first and np.all(second == 7.0)                       # one buffer, new pixels
+    assert np.all(src.texture(key2, 4) == 7.0)
+    assert set(app.threads) == {threading.get_ident()} and not worker_threads(src)
+    src.set([0, 0, 0, 9], np.zeros(3), [1, 0, 0, 0])
+    with pytest.raises(Deep4DError, match="cannot decode latent 9"):
+        src.texture(src.at(4).key, 8)
+    src.set([0, 0, 0, 3], np.zeros(3), [1, 0, 0, 0])
+    assert np.all(src.texture(src.at(5).key, 8) == 3.0)
+    with pytest.raises(Deep4DError, match="no 16x16 level"):
+        src.texture(src.at(5).key, 16)
+    out = np.empty((V, 3), np.float32)
+    src.shape(src.at(5).key, out)
+    np.testing.assert_array_equal(out, expected_shape([0, 0, 0, 3]))

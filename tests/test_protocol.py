@@ -178,6 +178,25 @@ def test_velocity_of_frame_zero_is_the_motion_not_rest():
         mf.PoseInput(_hips_spec(lags, start="mirror"))
 
 
+@pytest.mark.parametrize("start", ["one-sided", "repeat"])
+def test_last_frames_features_alone_equal_the_windows_last_row(start):
+    """PoseInput.last_features (the live drive's: one frame at a time) is features(...)[-1:] for every
+    window length, shorter than the longest lag or not, heading degenerate on some frames or not."""
+    rng = np.random.default_rng(3)
+    spec = _hips_spec([1, 4, 8, 16], start)
+    pin = mf.PoseInput(spec)
+    for T in (1, 2, 3, 5, 8, 9, 16, 17, 25):
+        joints = rng.normal(size=(T, 3, 3))
+        if T > 3:
+            joints[1, 1], joints[1, 2] = joints[1, 0] + [0, 0, 1], joints[1, 0] - [0, 0, 1]   # hips vertical
+        want = pin.features(joints)[-1:]
+        got = pin.last_features(joints)
+        assert got.dtype == np.float32 and got.shape == want.shape == (1, pin.dim)
+        np.testing.assert_array_equal(got, want)
+    with pytest.raises(Deep4DError, match="joints have shape"):
+        pin.last_features(np.zeros((0, 3, 3)))
+
+
 def test_frame_spread_of_error_stats():
     st = metrics.ErrorStats()
     truth = np.zeros((4, 10, 3))

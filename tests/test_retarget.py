@@ -278,3 +278,68 @@ def test_prefixed_and_extra_joints_in_target():
     want, _ = forward_kinematics(base, mo)
     np.testing.assert_allclose(got[:, 1:-1], want, atol=1e-6)
     np.testing.assert_allclose(out.local_rotations[:, [0, -1]], quat.identity((mo.num_frames, 2)), atol=1e-12)
+
+
+def _without(sk, drop, end_sites=()):
+    """``sk`` with the joints ``drop`` removed (their children re-hung from the joint above, offsets summed);
+    ``end_sites``: joints whose removed only child becomes their End Site (a toe the source lacks)."""
+    keep = [j for j, n in enumerate(sk.names) if n not in drop]
+    new = {j: i for i, j in enumerate(keep)}
+    rest = sk.rest_positions()
+    parents, offsets = [], []
+    for j in keep:
+        p = sk.parents[j]
+        while p >= 0 and p not in new:
+            p = sk.parents[p]
+        parents.append(new[p] if p >= 0 else -1)
+        offsets.append(rest[j] - rest[p] if p >= 0 else sk.offsets[j])
+    ends = {new[sk.index(n)]: sk.offsets[sk.index(child)] for n, child in end_sites}
+    return Skeleton([sk.names[j] for j in keep], parents, offsets, ends)
+
+
+def _one_frame_each(r, mo):
+    out = [r.frame(mo.root_positions[t], quat.normalize(mo.local_rotations[t])) for t in range(mo.num_frames)]
+    return np.array([o[0] for o in out]), np.array([o[1] for o in out])
+
+
+@pytest.mark.parametrize("case", ["itself", "a-pose, taller", "joints placed between and at an End Site",
+                                  "prefixed target"])
+def test_one_frame_in_plain_floats_gives_the_motion_paths_numbers(case):
+    """Retargeter.frame (the live drive's path, plain floats) against the numpy path over a motion, frame
+    by frame: the same numbers within 1e-12 (the sign continuity across frames aside)."""
+    rng = np.random.default_rng(11)
+    tgt = src = _target()
+    if case == "a-pose, taller":
+        src, tgt = _target(arm_drop_deg=40.0), _target(legs=1.15)
+    elif case == "joints placed between and at an End Site":
+        src = _without(_target(), ("Spine1", "LeftShoulder", "LeftToeBase"), [("LeftFoot", "LeftToeBase")])
+    elif case == "prefixed target":
+        tgt = Skeleton(["rig:" + n for n in src.names], src.parents, src.offsets)
+    mo = _motion(rng, src.num_joints, T=40)
+    r = rt.Retargeter(tgt, src)
+    if case.startswith("joints placed"):
+        assert {p[0] for p in r.placed} == {"Spine1", "LeftShoulder", "LeftToeBase"}
+        assert {p[1] for p in r.placed} == {"between", "end"}
+    want = r(mo)
+    root, local = _one_frame_each(r, mo)
+    np.testing.assert_allclose(root, want.root_positions, atol=1e-12)
+    sign = np.where(np.sum(local * want.local_rotations, axis=-1, keepdims=True) < 0, -1.0, 1.0)
+    np.testing.assert_allclose(sign * local, want.local_rotations, atol=1e-12)
+    # A motion flipped upside down puts bones opposite to the directions they inherit (the 180-degree arc).
+    flip = Motion(mo.root_positions, quat.multiply(quat.from_axis_angle(np.array([1.0, 0, 0]), np.pi),
+                                                   mo.local_rotations), mo.fps)
+    a, _ = _one_frame_each(r, flip)
+    np.testing.assert_allclose(a, r(flip).root_positions, atol=1e-12)
+
+
+@pytest.mark.parametrize("rel", REAL_FILES)
+def test_one_frame_in_plain_floats_on_real_files(shared_data, rel):
+    sk, mo, _ = _load(str(shared_data / "bvh" / rel))
+    tgt = _target()
+    r = rt.Retargeter(tgt, sk, source_name=rel)
+    mo = Motion(mo.root_positions[:30], mo.local_rotations[:30], mo.fps)
+    want = r(mo)
+    root, local = _one_frame_each(r, mo)
+    np.testing.assert_allclose(root, want.root_positions, atol=1e-12)
+    np.testing.assert_allclose(forward_kinematics(tgt, Motion(root, local, mo.fps))[0],
+                               forward_kinematics(tgt, want)[0], atol=1e-12)
