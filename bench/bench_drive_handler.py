@@ -23,6 +23,7 @@ encode, learnt-space lookup, shape decode, texture decode, and the handler + Ble
 from __future__ import annotations
 
 import argparse
+import atexit
 import os
 import shutil
 import sys
@@ -140,6 +141,7 @@ def main(argv=None):
     from _support import activate, enable_addon_from_source, import_bvh
     print(f"{load()} at the start")
     tmp = Path(tempfile.mkdtemp(prefix="bench_drive_handler_"))
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)     # the copies and links made here
     enable_addon_from_source(tmp / "addon")
     from deep4d import handlers
     obj = open_demo_copy(demo, tmp)

@@ -25,6 +25,8 @@ PNG sequence (target at most 1x).
 from __future__ import annotations
 
 import argparse
+import atexit
+import shutil
 import struct
 import sys
 import tempfile
@@ -129,6 +131,7 @@ def main(argv=None):
     seq = max(cap.sequences, key=lambda s: s.frames)
     n = min(args.frames, seq.frames - 1)
     tmp = Path(tempfile.mkdtemp())
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)     # the copies and links made here
 
     model = modelfile.ModelFolder.open(model_dir)
     dec = decoding.ShapeDecoder(model)
