@@ -2,7 +2,7 @@
 the same character in the same run (issue 11's target: drive + decode at the frame rate of captured-sequence
 playback).
 
-    .venv/bin/python bench/bench_drive_handler.py [--demo out/demo] [--bvh FILE.bvh] [--frames 120]
+    .venv/bin/python bench/bench_drive_handler.py [--demo out/demo] [--bvh FILE.bvh] [--frames 120] [--scene-fps F]
                                                   [--repeats 3]
 
 Opens a copy of ``make demo``'s demo.blend in a temporary folder (its capture and model linked beside it,
@@ -127,6 +127,9 @@ def main(argv=None):
     ap.add_argument("--bvh", default=None, help="the mocap (default: the demo's capture/bvh/walk.bvh)")
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--repeats", type=int, default=3, help="rounds: passes per case (the median is printed)")
+    ap.add_argument("--scene-fps", type=float, default=None,
+                    help="play the mocap in a scene at this rate (Blender's importer scales the action to it; "
+                         "e.g. 24 on the 30 fps demo: the live window falls between scene frames)")
     args = ap.parse_args(argv)
     repeats = max(1, args.repeats)
     demo = Path(args.demo).resolve()
@@ -146,7 +149,11 @@ def main(argv=None):
     from deep4d import handlers
     obj = open_demo_copy(demo, tmp)
     scene = bpy.context.scene
-    arm = import_bvh(bvh, "BenchMocap")
+    if args.scene_fps:
+        scene.render.fps, scene.render.fps_base = int(round(args.scene_fps)), 1.0
+        arm = import_bvh(bvh, "BenchMocap", update_scene_fps=False, use_fps_scale=True)
+    else:
+        arm = import_bvh(bvh, "BenchMocap")
     activate(obj)
     s = obj.deep4d
     seq = s.sequence or "walk"

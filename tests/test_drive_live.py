@@ -101,6 +101,45 @@ def test_interpolated_windows_are_solved_once_and_dropped_with_their_frames(tiny
     assert not live._between
 
 
+def test_interpolated_windows_decode_within_a_millimetre_of_solving_them_again(tiny_model, wave):
+    """Between two scene frames the window's joints are lerped and world rotations nlerped from the two
+    frames' solved poses, instead of slerping the local rotations and solving forward kinematics again: the
+    decoded meshes stay within 1 mm (RMS per frame) of that exact window's, on a fast wave at 24 fps."""
+    from deep4d_addon import quat
+    from deep4d_addon.decoding import ShapeDecoder
+    skel, motion = wave
+    root, local = _upsampled(motion, 4)
+    pick = np.round(np.arange(0, (motion.num_frames - 1) / motion.fps, 1 / 24) * 120).astype(int)
+
+    def codes(exact):
+        live = drive.LiveDrive(tiny_model, skel, 24.0, learnt_space=False)
+        if exact:
+            def solved(t, self=live):
+                f0 = int(np.floor(t + 1e-9))
+                a, b, w = self._poses.get(f0), self._poses.get(f0 + 1), t - f0
+                if a is None or (w > 1e-9 and b is None):
+                    return None
+                if w < 1e-9:
+                    return a
+                r = (1 - w) * a[0] + w * b[0]
+                q = quat.slerp(a[1], b[1], np.full(a[1].shape[:-1], w))
+                joints, rotations = self._fk(r, q)
+                return r, q, np.array(joints), np.array(rotations)
+            live._at = solved
+        out = []
+        for f, k in enumerate(pick):
+            live.pose(f, local[k], root[k])
+            out.append(live.code(f)["code"])
+        return np.array(out)
+
+    fast, exact = codes(False), codes(True)
+    assert np.abs(fast - exact).max() > 0                   # the windows do differ
+    dec = ShapeDecoder(tiny_model)
+    rms = [np.sqrt(np.mean(np.sum((dec.decode(a).copy() - dec.decode(b)) ** 2, axis=-1)))
+           for a, b in zip(fast, exact)]
+    assert max(rms) < 1e-3, max(rms)
+
+
 def test_a_jump_in_the_timeline_starts_again_without_inventing_motion(tiny_model, wave):
     skel, motion = wave
     live = drive.LiveDrive(tiny_model, skel, motion.fps, learnt_space=False)
