@@ -167,6 +167,9 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
     mocap_origin: bpy.props.FloatVectorProperty(
         name="Mocap Spot", description="Where an in-place live drive keeps the root (x, y; the retargeted root at "
         "the action's first frame)", size=2, subtype='TRANSLATION', unit='LENGTH')
+    mocap_dropped: bpy.props.StringProperty(
+        name="Mocap Joints Placed", description="Capture joints the drive placed as if the armature lacked them, "
+        "for a zero-length bone (two bone heads at one place); comma-separated, empty when none")
     mocap_model_digest: bpy.props.StringProperty(
         name="Mocap Model", description="Digest of the model the mocap bake was encoded with (another model "
         "cannot play its codes)")

@@ -117,22 +117,23 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
         s.mocap_frame_start = start + int(frame_offset)
     if live:
         s.mocap_origin = live_drive.origin or (0.0, 0.0)
+    dropped = list(live_drive.retargeter.dropped if live else res["dropped_joints"])
+    s.mocap_dropped = ", ".join(dropped)
     s.mocap_armature = arm.name
     s.mocap_preset = preset
     s.mocap_in_place = bool(in_place)
     s.mocap_live = bool(live)
     s.mocap_version = next_mocap_version(obj)
     s.playback = 'MOCAP'
+    placed = f"; {', '.join(dropped)} placed as if missing (a zero-length bone)" if dropped else ""
     if live:
-        return f"{obj.name}: driven live by {arm.name} (evaluated each frame; bake it for a farm render)"
+        return f"{obj.name}: driven live by {arm.name} (evaluated each frame; bake it for a farm render){placed}"
     frames = len(arrays[sources.MOCAP_LATENTS])
     text = f"{obj.name}: driven by {arm.name} ({frames} frames from frame {s.mocap_frame_start})"
     if dist is not None:
         text += f"; distance from the captured poses mean {float(np.mean(dist)) * 1000:.0f} mm, max " \
                 f"{float(np.max(dist)) * 1000:.0f} mm"
-    if res["dropped_joints"]:
-        text += f"; {', '.join(res['dropped_joints'])} placed as if missing (a zero-length bone)"
-    return text
+    return text + placed
 
 
 class DEEP4D_OT_drive_from_armature(bpy.types.Operator):

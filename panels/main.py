@@ -189,6 +189,8 @@ def draw_mocap(box, context, obj) -> None:
     col = box.column(align=True)
     gone = "" if known else " (not in this file: plays the bake)"
     col.label(text=f"Armature: {s.mocap_armature or '?'}{gone}")
+    if s.mocap_dropped:
+        col.label(text=f"Placed as if missing (a zero-length bone): {s.mocap_dropped}", icon='INFO')
     row = col.row(align=True)
     row.prop(s, "mocap_live")
     row.prop(s, "mocap_learnt_space", slider=True)

@@ -338,7 +338,7 @@ def scene_state(blender, obj) -> dict:
     import bpy
     s = obj.deep4d
     return {"bake": {k: np.array(obj[k]).tolist() for k in MOCAP_KEYS if k in obj},
-            "mocap": (s.mocap_version, s.mocap_armature, s.mocap_frame_start, s.playback),
+            "mocap": (s.mocap_version, s.mocap_armature, s.mocap_frame_start, s.playback, s.mocap_dropped),
             "frame": bpy.context.scene.frame_current,
             "handler": blender.handlers.on_frame_change_pre in bpy.app.handlers.frame_change_pre,
             "objects": sorted(o.name for o in bpy.data.objects)}
@@ -412,6 +412,32 @@ def test_a_bone_shortened_to_nothing_is_refused_naming_it(blender, baked, tiny_c
     bvh.write_bvh(zero, zeroed(skel, "LeftHand"), motion)
     import_bvh(zero, "ZeroHand", update_scene_fps=False)
     drive_refused(blender, obj, says.replace("ShortArm", "ZeroHand"), armature="ZeroHand")
+
+
+def test_a_toe_on_its_foot_is_placed_as_missing_and_the_panel_says_so(blender, baked, tiny_capture):
+    """A BVH whose toe OFFSET is zero, imported by Blender: baked and live drives go ahead, placing the toe
+    as if the armature lacked it, and the character records it (mocap_dropped) for the panel; a drive
+    from a whole armature clears it."""
+    import bpy
+    from pathlib import Path
+    from _support import FakeLayout
+    obj = baked
+    assert obj.deep4d.mocap_dropped == ""
+    skel, motion, _ = bvh.load_bvh(tiny_capture / "bvh" / "walk.bvh")
+    zero = Path(bpy.app.tempdir or "/tmp") / "deep4d_zero_toe.bvh"
+    bvh.write_bvh(zero, zeroed(skel, "LeftToeBase"), motion)
+    import_bvh(zero, "ZeroToe", update_scene_fps=False)
+    for live in (False, True):
+        activate(obj)
+        assert bpy.ops.deep4d.drive_from_armature(armature="ZeroToe", live=live) == {'FINISHED'}
+        assert obj.deep4d.mocap_dropped == "LeftToeBase", live
+        labels = FakeLayout().draw_panel(bpy.types.DEEP4D_PT_character, bpy.context).labels()
+        assert "Placed as if missing (a zero-length bone): LeftToeBase" in labels, labels
+    obj.deep4d.mocap_live = False
+    assert bpy.ops.deep4d.drive_from_armature(armature="WalkMocap") == {'FINISHED'}
+    assert obj.deep4d.mocap_dropped == ""
+    labels = FakeLayout().draw_panel(bpy.types.DEEP4D_PT_character, bpy.context).labels()
+    assert not any(t.startswith("Placed as if missing") for t in labels), labels
 
 
 def test_a_landmark_model_is_refused_by_the_operator_and_the_bake_kept(blender, landmark_model, tiny_capture):
