@@ -394,7 +394,6 @@ class Retargeter:
         root_positions = hips_pos - self.root_offset
         return Motion(root_positions, _continuous(quat.normalize(local)), source_motion.fps)
 
-
     # -- one frame in plain floats ---------------------------------------------------------------------------
 
     def _frame_plan(self):
@@ -412,7 +411,8 @@ class Retargeter:
             framed = None
             if bone is not None and bone[0] in self.frames:
                 left, right = self.frames[bone[0]]
-                f_tgt, n_tgt = quatf.frame(tuple(self._rest_dirs[j].tolist()), tuple((self.R[left] - self.R[right]).tolist()))
+                f_tgt, n_tgt = quatf.frame(tuple(self._rest_dirs[j].tolist()),
+                                           tuple((self.R[left] - self.R[right]).tolist()))
                 framed = (left, right, f_tgt, n_tgt > 1e-9)
             joints.append((j, p, None if bone is None else (bone[0], bone[1], tuple(self._rest_dirs[j].tolist())),
                            framed))
