@@ -2,7 +2,7 @@
 corrective model's decode through the handler within 20 % of the deep4d+ model's).
 
     .venv/bin/python bench/bench_variants.py [--capture out/demo/capture] [--model out/demo/model]
-                                             [--baseline DIR | --train-baseline] [--rounds 5] [--frames 179]
+                                             [--baseline DIR | --train-baseline] [--rounds 5] [--passes 3]
 
 ``--model`` is the model measured (default: what ``make demo`` made); ``--baseline`` the one it is compared
 with, or ``--train-baseline`` trains one in a temporary folder first (``train --parts shape --variant
@@ -10,7 +10,7 @@ deep4d+ --preset demo``, ~30 s on two cores).  Per round, each model in turn (so
 machine falls on both): bare shape decodes at batch 1 and batch 8 (per frame), and the frame handler with
 the shape alone (``frame_set`` forward over the capture's longest sequence reading the evaluated vertices
 back, ``bench_handler.timed_frames``: decode-ahead batches, foreach_set, root transform; the character's
-Image detached).  Both models are loaded onto the same character, one after the other, each round.
+Image detached; the median of ``--passes`` passes).  Both models are loaded onto the same character, one after the other, each round.
 
 Prints per model the median over rounds of each figure (and the range), and the ratios model / baseline of
 the medians and per round.
@@ -58,6 +58,8 @@ def main(argv=None) -> int:
     ap.add_argument("--train-baseline", action="store_true", help="train a deep4d+ shape model as the baseline")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--frames", type=int, default=179)
+    ap.add_argument("--passes", type=int, default=3,
+                    help="handler passes per model and round (their median is the round's figure)")
     args = ap.parse_args(argv)
     cap_dir, model_dir = Path(args.capture).resolve(), Path(args.model).resolve()
     if not (model_dir / "model.json").is_file() or not (cap_dir / "capture.json").is_file():
@@ -93,7 +95,7 @@ def main(argv=None) -> int:
     scene = bpy.context.scene
     assert bpy.ops.deep4d.import_capture(directory=str(cap_dir)) == {'FINISHED'}
     obj = bpy.context.active_object
-    bench_handler.REPEATS = 1
+    bench_handler.REPEATS = max(1, args.passes)
     figures = {label: {"bare batch 1": [], "bare batch 8": [], "handler, shape only": []} for label in models}
     for _ in range(max(1, args.rounds)):
         for label, (d, mf, dec, codes) in models.items():
