@@ -190,6 +190,15 @@ def test_model_json_records_base_input_choice_and_gate(tiny_model):
     chosen = [t for t in gate["tried"] if all(t.get(k) == gate.get(k) for k in ("scale", "start", "width"))]
     assert chosen and chosen[0]["val_rmse"] <= best * 1.002 + 1e-9
     assert m["network"]["code_dim"] == 128 + m["input"]["code"]["dim"]
+    if m["input"]["velocity_lags"]:         # the second gate, on the velocities, chosen by the same rule
+        vel = gate["velocity"]
+        assert vel["chosen_on"] == "validation" and vel["tried"][0]["width"] is None    # "none" is a candidate
+        best = min(t["val_rmse"] for t in vel["tried"])
+        chosen = [t for t in vel["tried"] if all(t.get(k) == vel.get(k) for k in ("scale", "start", "width"))]
+        assert chosen and chosen[0]["val_rmse"] <= best * 1.002 + 1e-9
+        assert vel["training_spacing"]["median"] <= vel["training_spacing"]["max"]
+    else:
+        assert "velocity" not in gate
 
 
 def _landmark_capture(src, out, landmarks=(0, 100, 200, 300, 400, 500, 600, 700, 800, 900)):
@@ -307,3 +316,48 @@ def test_every_step_is_clipped_to_the_gradient_norm_setting(tiny_capture, tmp_pa
         assert not clipped and max(norms) > 1e-4
     m = json.loads((tmp_path / "model" / "model.json").read_text())
     assert m["training"]["grad_clip"] == (clip or None)
+
+
+def test_the_velocity_gate_falls_off_with_unseen_velocities_and_exports_as_trained():
+    """The second gate: a frame whose velocity features are far from every training frame's (each feature
+    over its training spread) gets a weaker corrective, one whose velocities a training frame has keeps it;
+    the exported encoder computes the same gated mu and the pose distance, with the second gate or without."""
+    import onnxruntime as ort
+    import torch
+    from deep4d_addon.models.pose2shape import encoder_onnx, random_model
+    J, lags, M = 3, 2, 20
+    D3, Dv = 3 * J, 3 * J * lags
+    cfg = {"variant": "deep4d+", "in_dim": D3 + Dv, "latent_dim": 128, "num_vertices": 10, "enc_hidden": [16],
+           "dec_hidden": [16], "decoder": "pca", "skip": False, "enc_skip": False, "pca_k": 4, "corrective": True,
+           "base": "linear", "base_joints": J, "gate_frames": M, "gate_dims": D3, "vgate_dims": Dv}
+    m = random_model(cfg, seed=3)
+    rng = np.random.default_rng(0)
+    train = rng.normal(size=(M, D3 + Dv)).astype(np.float32)
+    spread = rng.uniform(0.5, 2.0, size=Dv).astype(np.float32)
+    with torch.no_grad():
+        m.gate_table.copy_(torch.as_tensor(train[:, :D3]))
+        m.vgate_inv_std.copy_(torch.as_tensor(1.0 / spread))
+        m.vgate_table.copy_(torch.as_tensor((train[:, D3:] / spread).astype(np.float16).astype(np.float32)))
+    seen = train[:4].copy()
+    unseen = seen.copy()
+    unseen[:, D3:] += 6.0 * spread                         # the same poses, velocities no training frame has
+    x = np.concatenate([seen, unseen])
+    X = torch.as_tensor(x)
+    vd = m.velocity_distance(X).numpy()
+    assert np.allclose(vd[:4], 0.0, atol=1e-3) and np.all(vd[4:] > 3.0)
+    np.testing.assert_allclose(m.distance(X).numpy()[:4], m.distance(X).numpy()[4:], atol=1e-6)
+    for params in ([1.0, 0.0, 0.0], [1.0, 1.0, 1.0]):       # no fall-off (the default), then one from 1 over 1
+        with torch.no_grad():
+            m.vgate_params.copy_(torch.tensor(params))
+            want = m.encode_gated(X).numpy()
+            mu_raw = m.encode(X)[0].numpy()
+        s = ort.InferenceSession(encoder_onnx(m).SerializeToString(), providers=["CPUExecutionProvider"])
+        mu, dist = s.run(["mu", "distance"], {"pose": x})
+        np.testing.assert_allclose(mu, want, atol=1e-5)
+        np.testing.assert_allclose(dist, m.distance(X).numpy(), atol=1e-5)
+        ratio = np.abs(want).sum(axis=1) / np.abs(mu_raw).sum(axis=1)
+        np.testing.assert_allclose(ratio[:4], 1.0, atol=1e-5)           # seen velocities: the corrective kept
+        if params[2]:
+            assert np.all(ratio[4:] < 1e-3)                               # unseen: back to the base
+        else:
+            np.testing.assert_allclose(ratio[4:], 1.0, atol=1e-5)

@@ -71,6 +71,13 @@ class Pose2Shape(nn.Module):
         if self.corrective:     # the gate (shapebase.gate) and the training poses it measures distance to
             self.register_buffer("gate_table", torch.zeros(int(config["gate_frames"]), int(config["gate_dims"])))
             self.register_buffer("gate_params", torch.tensor([1.0, 0.0, 0.0]))    # scale, start, 1 / width
+            # The second gate: the velocity features' distance (each feature over its training spread) from
+            # the nearest training frame's (models trained before have none: vgate_dims absent).
+            Dv = int(config.get("vgate_dims", 0))
+            if Dv:
+                self.register_buffer("vgate_table", torch.zeros(int(config["gate_frames"]), Dv))
+                self.register_buffer("vgate_inv_std", torch.ones(Dv))
+                self.register_buffer("vgate_params", torch.tensor([1.0, 0.0, 0.0]))
             base, J = config["base"], int(config["base_joints"])
             if base == "lbs":
                 self.register_buffer("base_coefficients", torch.zeros(4 * J, V))
@@ -104,12 +111,31 @@ class Pose2Shape(nn.Module):
         d2 = (x * x).sum(dim=1, keepdim=True) - 2.0 * x @ self.gate_table.T + (self.gate_table ** 2).sum(dim=1)
         return torch.sqrt(torch.clamp(d2.min(dim=1).values, min=0.0) / (D // 3))
 
-    def gate(self, raw_features: torch.Tensor) -> torch.Tensor:
-        scale, start, inv_width = self.gate_params
+    def velocity_distance(self, raw_features: torch.Tensor) -> torch.Tensor | None:
+        """(N,) RMS over the (joint, lag) 3-vectors of the velocity features, each over its training spread,
+        from the nearest training frame's; None without the second gate."""
+        if not hasattr(self, "vgate_table"):
+            return None
+        D, Dv = self.gate_table.shape[1], self.vgate_table.shape[1]
+        x = raw_features[:, D:D + Dv] * self.vgate_inv_std
+        t = self.vgate_table
+        d2 = (x * x).sum(dim=1, keepdim=True) - 2.0 * x @ t.T + (t ** 2).sum(dim=1)
+        return torch.sqrt(torch.clamp(d2.min(dim=1).values, min=0.0) / (Dv // 3))
+
+    @staticmethod
+    def _falloff(params, distance, n):
+        scale, start, inv_width = params
         if float(inv_width) == 0.0:
-            return scale.expand(raw_features.shape[0])
-        x = torch.relu(self.distance(raw_features) - start) * inv_width
+            return scale.expand(n)
+        x = torch.relu(distance() - start) * inv_width
         return scale * torch.exp(-0.5 * x * x)
+
+    def gate(self, raw_features: torch.Tensor) -> torch.Tensor:
+        n = raw_features.shape[0]
+        g = self._falloff(self.gate_params, lambda: self.distance(raw_features), n)
+        if hasattr(self, "vgate_params"):
+            g = g * self._falloff(self.vgate_params, lambda: self.velocity_distance(raw_features), n)
+        return g
 
     def encode_gated(self, raw_features: torch.Tensor) -> torch.Tensor:
         """mu as the exported encoder gives it: scaled by the gate for corrective models."""
@@ -220,14 +246,34 @@ def _gate_onnx(g: Graph, w: dict, mu: str, D3: int) -> str:
     d2 = g.op("Max", [d2, g.const(np.array(0.0, np.float32), "zero")])
     dist = g.op("Sqrt", [g.op("Mul", [d2, g.const(np.array(3.0 / D3, np.float32), "inv_j")])])
     g.op("Reshape", [dist, g.const(np.array([-1], np.int64), "flat")], out="distance")
-    if inv_width == 0.0:
-        gate = g.const(np.array(scale, np.float32), "gate")
-    else:
-        x = g.op("Relu", [g.op("Sub", [dist, g.const(np.array(start, np.float32), "start")])])
-        x = g.op("Mul", [x, g.const(np.array(inv_width, np.float32), "inv_width")])
-        e = g.op("Exp", [g.op("Mul", [g.op("Mul", [x, x]), g.const(np.array(-0.5, np.float32), "half")])])
-        gate = g.op("Mul", [e, g.const(np.array(scale, np.float32), "scale")])
+    gate = _falloff_onnx(g, dist, scale, start, inv_width, "")
+    if "vgate_params" in w and float(w["vgate_params"][2]) != 0.0:     # the second gate, where it falls off
+        # The table in float16 (training rounds it so: a short capture's model stays smaller than the capture).
+        vt16 = w["vgate_table"].astype(np.float16)
+        vt = vt16.astype(np.float32)
+        Dv = vt.shape[1]
+        vel = g.op("Mul", [_slice(g, "pose", D3, D3 + Dv, 1),
+                           g.const(w["vgate_inv_std"].astype(np.float32), "v_inv_std")])
+        vv = g.op("ReduceSum", [g.op("Mul", [vel, vel]), g.const(np.array([1], np.int64), "v_ax1")], keepdims=1)
+        table = g.op("Cast", [g.const(np.ascontiguousarray(vt16.T), "vgate_f16")], to=1)       # (Dv, M)
+        vcross = g.op("Add", [g.op("MatMul", [vel, g.op("Mul", [table, g.const(np.array(-2.0, np.float32), "v_m2")])]),
+                              g.const((vt.astype(np.float64) ** 2).sum(axis=1).astype(np.float32), "vgate_pp")])
+        vd2 = g.op("ReduceMin", [g.op("Add", [vcross, vv])], axes=[1], keepdims=1)
+        vd2 = g.op("Max", [vd2, g.const(np.array(0.0, np.float32), "v_zero")])
+        vdist = g.op("Sqrt", [g.op("Mul", [vd2, g.const(np.array(3.0 / Dv, np.float32), "v_inv_n")])])
+        vscale, vstart, vinv = (float(v) for v in w["vgate_params"])
+        gate = g.op("Mul", [gate, _falloff_onnx(g, vdist, vscale, vstart, vinv, "v_")])
     return g.op("Mul", [mu, gate], out="mu")
+
+
+def _falloff_onnx(g: Graph, dist: str, scale: float, start: float, inv_width: float, prefix: str) -> str:
+    """``scale * exp(-0.5 (relu(dist - start) * inv_width)^2)`` (a constant where ``inv_width`` is 0)."""
+    if inv_width == 0.0:
+        return g.const(np.array(scale, np.float32), prefix + "gate")
+    x = g.op("Relu", [g.op("Sub", [dist, g.const(np.array(start, np.float32), prefix + "start")])])
+    x = g.op("Mul", [x, g.const(np.array(inv_width, np.float32), prefix + "inv_width")])
+    e = g.op("Exp", [g.op("Mul", [g.op("Mul", [x, x]), g.const(np.array(-0.5, np.float32), prefix + "half")])])
+    return g.op("Mul", [e, g.const(np.array(scale, np.float32), prefix + "scale")])
 
 
 def _quat_products() -> np.ndarray:

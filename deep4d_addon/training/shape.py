@@ -196,6 +196,8 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
         base = corrective["base"]
         config.update({"corrective": True, "base": base.kind, "base_joints": pose.num_joints,
                        "gate_frames": int(len(Xtr)), "gate_dims": 3 * pose.num_joints})
+        if pose.dim > 3 * pose.num_joints:          # velocity features: the second gate measures them
+            config["vgate_dims"] = int(pose.dim - 3 * pose.num_joints)
         if getattr(base, "support", None) is not None:
             config["base_skin_joints"] = int(base.support.shape[1])
         if base.kind == "linear":
@@ -227,6 +229,11 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
             model.out_scale.fill_(math.sqrt(total_var / (3 * V)))
         if corrective is not None:
             _set_base(torch, model, corrective["base"], Xtr[:, :3 * pose.num_joints])
+            if config.get("vgate_dims"):
+                inv = 1.0 / np.maximum(np.asarray(pose.std, np.float64)[3 * pose.num_joints:], 1e-6)
+                model.vgate_inv_std.copy_(torch.as_tensor(inv, dtype=torch.float32))
+                table = (Xtr[:, 3 * pose.num_joints:] * inv).astype(np.float16)      # as the encoder stores it
+                model.vgate_table.copy_(torch.as_tensor(table.astype(np.float32)))
     if cfg.get("linear_init") and model.pca and model.skip is not None and model.enc_skip is not None:
         config["linear_init"] = linear_init(torch, model, pose.normalise(Xtr),
                                             ((Ytr.astype(np.float64) - pmean) @ comps.T) / sigma, sigma)
@@ -566,6 +573,40 @@ class ShapePart(Part):
                             "training_pose_spacing_m": {"median": float(np.median(loo)) if len(loo) else None,
                                                         "max": float(loo.max()) if len(loo) else None},
                             "tried": [{"val_rmse": e, **c} for e, c in tried]}
+        if hasattr(model, "vgate_params"):
+            self.gate_choice["velocity"] = self._choose_velocity_gate(Xva, Tva)
+
+    def _choose_velocity_gate(self, Xva, Tva) -> dict:
+        """The second gate (on the velocity features' distance), chosen on the validation frames with the pose
+        gate as chosen, by the same rule; without validation frames, none."""
+        torch, model = self.torch, self.model
+        vt = model.vgate_table.double().cpu().numpy()
+        loo = shapebase.leave_one_out_distance(vt.reshape(len(vt), -1, 3))
+        tried = []
+        params = {"scale": 1.0, "width": None}
+        if Xva is not None:
+            model.eval()
+            with torch.no_grad():
+                mu_raw = model.encode(Xva)[0]
+                g_pose = model.gate(Xva)                    # the second gate is still open (inv_width 0)
+                vdist = model.velocity_distance(Xva).double().cpu().numpy()
+            for c in shapebase.velocity_gate_candidates(loo):
+                g = g_pose * torch.as_tensor(shapebase.gate(vdist, c), dtype=mu_raw.dtype)
+                tried.append((self.rmse(None, Tva, self.rest_va, mu=mu_raw * g[:, None]), c))
+            best = min(e for e, _ in tried)
+            if math.isfinite(best):
+                params = min((c for e, c in tried if e <= best * 1.002 + 1e-9), key=shapebase.conservative_rank)
+        width = params.get("width")
+        with torch.no_grad():
+            model.vgate_params.copy_(torch.tensor([float(params["scale"]), float(params.get("start", 0.0)),
+                                                   0.0 if width is None else 1.0 / float(width)]))
+        return {**params, "chosen_on": "validation" if tried else "none (no validation frames)",
+                "measures": "RMS over the (joint, lag) velocity 3-vectors, each feature over its training spread, "
+                            "to the nearest training frame's",
+                "training_spacing": {"median": float(np.median(loo)) if len(loo) else None,
+                                     "p90": float(np.quantile(loo, 0.9)) if len(loo) else None,
+                                     "max": float(loo.max()) if len(loo) else None},
+                "tried": [{"val_rmse": e, **c} for e, c in tried]}
 
     def validate(self, e: int, means: dict) -> float:
         if self.Xva is not None:
