@@ -256,7 +256,8 @@ def _gate_onnx(g: Graph, w: dict, mu: str, D3: int) -> str:
                            g.const(w["vgate_inv_std"].astype(np.float32), "v_inv_std")])
         vv = g.op("ReduceSum", [g.op("Mul", [vel, vel]), g.const(np.array([1], np.int64), "v_ax1")], keepdims=1)
         table = g.op("Cast", [g.const(np.ascontiguousarray(vt16.T), "vgate_f16")], to=1)       # (Dv, M)
-        vcross = g.op("Add", [g.op("MatMul", [vel, g.op("Mul", [table, g.const(np.array(-2.0, np.float32), "v_m2")])]),
+        minus2 = g.op("Mul", [table, g.const(np.array(-2.0, np.float32), "v_m2")])
+        vcross = g.op("Add", [g.op("MatMul", [vel, minus2]),
                               g.const((vt.astype(np.float64) ** 2).sum(axis=1).astype(np.float32), "vgate_pp")])
         vd2 = g.op("ReduceMin", [g.op("Add", [vcross, vv])], axes=[1], keepdims=1)
         vd2 = g.op("Max", [vd2, g.const(np.array(0.0, np.float32), "v_zero")])

@@ -545,6 +545,9 @@ class ShapePart(Part):
         """A corrective model's gate, chosen on the validation frames among ``shapebase.gate_candidates``:
         the lowest RMSE, and among those within 0.2% of it the one that falls back to the base soonest."""
         torch, model = self.torch, self.model
+        if hasattr(model, "vgate_params"):      # chosen afresh after the pose gate (a resumed model had one)
+            with torch.no_grad():
+                model.vgate_params.copy_(torch.tensor([1.0, 0.0, 0.0]))
         J = self.capture.num_joints
         table = model.gate_table.double().cpu().numpy().reshape(-1, J, 3)
         loo = shapebase.leave_one_out_distance(table)
