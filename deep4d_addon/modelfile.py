@@ -352,17 +352,20 @@ class PoseInput:
         T = len(joints)
         t = np.arange(T)
         for k in self.lags:
-            if self.velocity_start == "repeat":
-                d = (joints - joints[np.maximum(t - k, 0)]) * (self.fps / k)
-            else:
-                a, b = np.maximum(t - k, 0), t.copy()
-                if T:
-                    b[0] = min(k, T - 1)            # frame 0: forward over the lag available
-                lag = (b - a).astype(np.float64)
-                scale = np.where(lag > 0, self.fps / np.maximum(lag, 1.0), 0.0)
-                d = (joints[b] - joints[a]) * scale[:, None, None]
+            a, b, scale = self._lag_frames(t, T, k)
+            d = (joints[b] - joints[a]) * scale[:, None, None]
             parts.append(np.einsum("tnj,tji->tni", d, R).reshape(len(joints), -1).astype(np.float32))
         return np.ascontiguousarray(np.concatenate(parts, axis=1), dtype=np.float32)
+
+    def _lag_frames(self, t: np.ndarray, T: int, k: int):
+        """For frames ``t`` of a T-frame motion, lag ``k``: the frames (a, b) whose displacement is the velocity
+        feature and its scale (per second), by ``velocity_start`` (class docstring)."""
+        a, b = np.maximum(t - k, 0), np.array(t, copy=True)
+        if self.velocity_start == "repeat":
+            return a, b, np.full(len(t), self.fps / k)
+        b[t == 0] = min(k, T - 1)                   # frame 0: forward over the lag available
+        lag = (b - a).astype(np.float64)
+        return a, b, np.where(lag > 0, self.fps / np.maximum(lag, 1.0), 0.0)
 
     def last_features(self, joints, rotations=None, roots=None) -> np.ndarray:
         """``features(joints, rotations, roots)[-1:]`` worked out for the last frame alone: a caller that
@@ -377,13 +380,10 @@ class PoseInput:
         # As to_root_frame: float32 arithmetic.
         parts = [((joints[t].astype(np.float32) - pos[t].astype(np.float32)) @ R.astype(np.float32)).reshape(-1)]
         if self.lags:
-            a = np.array([max(t - k, 0) for k in self.lags])
-            if self.velocity_start == "repeat":
-                scale = np.array([self.fps / k for k in self.lags])
-            else:                                   # frame 0 alone: forward over min(k, T - 1) = 0 frames
-                lag = (t - a).astype(np.float64)
-                scale = np.where(lag > 0, self.fps / np.maximum(lag, 1.0), 0.0)
-            d = (joints[t][None] - joints[a]) * scale[:, None, None]           # (lags, J, 3)
+            last = np.array([t])
+            pairs = [self._lag_frames(last, t + 1, k) for k in self.lags]
+            a, b, scale = (np.concatenate(x) for x in zip(*pairs))
+            d = (joints[b] - joints[a]) * scale[:, None, None]                 # (lags, J, 3)
             parts.append((d @ R).astype(np.float32).reshape(-1))
         return np.concatenate(parts)[None]
 

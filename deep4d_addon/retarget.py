@@ -30,7 +30,7 @@ import numpy as np
 
 from . import quat, quatf
 from .errors import Deep4DError
-from .skeleton import Motion, Skeleton, forward_kinematics
+from .skeleton import FrameKinematics, Motion, Skeleton, forward_kinematics
 
 __all__ = ["CANONICAL_JOINTS", "CANONICAL_PARENTS", "ESSENTIAL_JOINTS", "JOINT_MAPS", "BONES", "MIN_BONE_LENGTH",
            "Retargeter", "detect_joint_map", "drop_zero_bones", "leg_length", "retarget_motion"]
@@ -399,7 +399,6 @@ class Retargeter:
     def _frame_plan(self):
         """What :meth:`frame` walks, worked out on its first call: the source bones the map reads, and per
         target joint (parents first) its parent, its bone and, for the pelvis and chest, the target's frame."""
-        from .skeleton import FrameKinematics
         needed = list(self.s_index.values()) + [self.s_index[a] for _, how, a, _, _ in self.placed if how == "end"]
         src_fk = FrameKinematics(self.source, needed)
         placed = [(c, how, a, d if how == "between" else tuple(float(x) for x in d), f)

@@ -17,7 +17,7 @@ import functools
 
 import numpy as np
 
-from . import quat
+from . import quat, quatf
 from .errors import Deep4DError
 
 
@@ -153,7 +153,6 @@ class FrameKinematics:
             self.order = sorted(keep)            # parents come before children
 
     def __call__(self, root, local):
-        from . import quatf
         local = local.tolist() if hasattr(local, "tolist") else local
         root = tuple(float(x) for x in root)
         pos = [None] * self.num_joints

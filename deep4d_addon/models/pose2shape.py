@@ -37,6 +37,12 @@ from .onnxgraph import Graph
 VARIANTS = ("corrective", "deep4d+", "paper")
 
 
+def _nearest_rms(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """(N,) each row's distance to the nearest row of ``table``, RMS over its 3-vectors (a gate's distance)."""
+    d2 = (x * x).sum(dim=1, keepdim=True) - 2.0 * x @ table.T + (table ** 2).sum(dim=1)
+    return torch.sqrt(torch.clamp(d2.min(dim=1).values, min=0.0) / (table.shape[1] // 3))
+
+
 class Pose2Shape(nn.Module):
     """Encoder + decoder.  ``config`` is a plain dict (stored in shape.pt and model.json)."""
 
@@ -107,9 +113,7 @@ class Pose2Shape(nn.Module):
     def distance(self, raw_features: torch.Tensor) -> torch.Tensor:
         """(N,) RMS over joints of the distance from the nearest training pose (corrective models)."""
         D = self.gate_table.shape[1]
-        x = raw_features[:, :D]
-        d2 = (x * x).sum(dim=1, keepdim=True) - 2.0 * x @ self.gate_table.T + (self.gate_table ** 2).sum(dim=1)
-        return torch.sqrt(torch.clamp(d2.min(dim=1).values, min=0.0) / (D // 3))
+        return _nearest_rms(raw_features[:, :D], self.gate_table)
 
     def velocity_distance(self, raw_features: torch.Tensor) -> torch.Tensor | None:
         """(N,) RMS over the (joint, lag) 3-vectors of the velocity features, each over its training spread,
@@ -117,10 +121,7 @@ class Pose2Shape(nn.Module):
         if not hasattr(self, "vgate_table"):
             return None
         D, Dv = self.gate_table.shape[1], self.vgate_table.shape[1]
-        x = raw_features[:, D:D + Dv] * self.vgate_inv_std
-        t = self.vgate_table
-        d2 = (x * x).sum(dim=1, keepdim=True) - 2.0 * x @ t.T + (t ** 2).sum(dim=1)
-        return torch.sqrt(torch.clamp(d2.min(dim=1).values, min=0.0) / (Dv // 3))
+        return _nearest_rms(raw_features[:, D:D + Dv] * self.vgate_inv_std, self.vgate_table)
 
     @staticmethod
     def _falloff(params, distance, n):
@@ -240,11 +241,8 @@ def _gate_onnx(g: Graph, w: dict, mu: str, D3: int) -> str:
     table = w["gate_table"].astype(np.float32)
     scale, start, inv_width = (float(v) for v in w["gate_params"])
     pos = _slice(g, "pose", 0, D3, 1)
-    xx = g.op("ReduceSum", [g.op("Mul", [pos, pos]), g.const(np.array([1], np.int64), "ax1")], keepdims=1)
     cross = g.gemm(pos, -2.0 * table, (table.astype(np.float64) ** 2).sum(axis=1).astype(np.float32), "gate_pp")
-    d2 = g.op("ReduceMin", [g.op("Add", [cross, xx])], axes=[1], keepdims=1)
-    d2 = g.op("Max", [d2, g.const(np.array(0.0, np.float32), "zero")])
-    dist = g.op("Sqrt", [g.op("Mul", [d2, g.const(np.array(3.0 / D3, np.float32), "inv_j")])])
+    dist = _nearest_rms_onnx(g, pos, cross, D3, "")
     g.op("Reshape", [dist, g.const(np.array([-1], np.int64), "flat")], out="distance")
     gate = _falloff_onnx(g, dist, scale, start, inv_width, "")
     if "vgate_params" in w and float(w["vgate_params"][2]) != 0.0:     # the second gate, where it falls off
@@ -254,17 +252,22 @@ def _gate_onnx(g: Graph, w: dict, mu: str, D3: int) -> str:
         Dv = vt.shape[1]
         vel = g.op("Mul", [_slice(g, "pose", D3, D3 + Dv, 1),
                            g.const(w["vgate_inv_std"].astype(np.float32), "v_inv_std")])
-        vv = g.op("ReduceSum", [g.op("Mul", [vel, vel]), g.const(np.array([1], np.int64), "v_ax1")], keepdims=1)
         table = g.op("Cast", [g.const(np.ascontiguousarray(vt16.T), "vgate_f16")], to=1)       # (Dv, M)
         minus2 = g.op("Mul", [table, g.const(np.array(-2.0, np.float32), "v_m2")])
         vcross = g.op("Add", [g.op("MatMul", [vel, minus2]),
                               g.const((vt.astype(np.float64) ** 2).sum(axis=1).astype(np.float32), "vgate_pp")])
-        vd2 = g.op("ReduceMin", [g.op("Add", [vcross, vv])], axes=[1], keepdims=1)
-        vd2 = g.op("Max", [vd2, g.const(np.array(0.0, np.float32), "v_zero")])
-        vdist = g.op("Sqrt", [g.op("Mul", [vd2, g.const(np.array(3.0 / Dv, np.float32), "v_inv_n")])])
+        vdist = _nearest_rms_onnx(g, vel, vcross, Dv, "v_")
         vscale, vstart, vinv = (float(v) for v in w["vgate_params"])
         gate = g.op("Mul", [gate, _falloff_onnx(g, vdist, vscale, vstart, vinv, "v_")])
     return g.op("Mul", [mu, gate], out="mu")
+
+
+def _nearest_rms_onnx(g: Graph, x: str, cross: str, dims: int, prefix: str) -> str:
+    """:func:`_nearest_rms` in the graph, given ``cross`` = -2 x T^T + |T|^2 (N, M) for the table T."""
+    xx = g.op("ReduceSum", [g.op("Mul", [x, x]), g.const(np.array([1], np.int64), prefix + "ax1")], keepdims=1)
+    d2 = g.op("ReduceMin", [g.op("Add", [cross, xx])], axes=[1], keepdims=1)
+    d2 = g.op("Max", [d2, g.const(np.array(0.0, np.float32), prefix + "zero")])
+    return g.op("Sqrt", [g.op("Mul", [d2, g.const(np.array(3.0 / dims, np.float32), prefix + "inv_n")])])
 
 
 def _falloff_onnx(g: Graph, dist: str, scale: float, start: float, inv_width: float, prefix: str) -> str:

@@ -240,6 +240,21 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
     return model, config
 
 
+def _chosen(tried: list) -> dict:
+    """A gate's choice among ``tried`` [(validation RMSE, params)]: the lowest RMSE, and among those within
+    0.2 % of it the one that falls back to the base soonest (``shapebase.conservative_rank``)."""
+    best = min(e for e, _ in tried)
+    return min((c for e, c in tried if e <= best * 1.002 + 1e-9), key=shapebase.conservative_rank)
+
+
+def _set_gate(torch, buffer, params: dict) -> None:
+    """A gate's buffer (scale, start, 1 / width; 0: no fall-off) from its params."""
+    width = params.get("width")
+    with torch.no_grad():
+        buffer.copy_(torch.tensor([float(params["scale"]), float(params.get("start", 0.0)),
+                                   0.0 if width is None else 1.0 / float(width)]))
+
+
 def _set_base(torch, model, base, gate_table: np.ndarray) -> None:
     """A corrective model's buffers: its base and the training poses its gate measures distance to."""
     def put(name, value, dtype=torch.float32):
@@ -559,25 +574,29 @@ class ShapePart(Part):
             with torch.no_grad():
                 mu_raw = model.encode(Xva)[0]
                 dist = model.distance(Xva).double().cpu().numpy()
-            tried = []
-            for c in shapebase.gate_candidates(loo):
-                g = torch.as_tensor(shapebase.gate(dist, c), dtype=mu_raw.dtype)[:, None]
-                tried.append((self.rmse(None, Tva, self.rest_va, mu=mu_raw * g), c))
-            best = min(e for e, _ in tried)
-            if not math.isfinite(best):
+            tried = self._try_gates(mu_raw, None, dist, shapebase.gate_candidates(loo), Tva)
+            if not math.isfinite(min(e for e, _ in tried)):
                 raise Deep4DError(f"{self.model_dir}: the validation error is not a finite number; please report "
                                   "this")
-            params = min((c for e, c in tried if e <= best * 1.002 + 1e-9), key=shapebase.conservative_rank)
-        width = params.get("width")
-        with torch.no_grad():
-            model.gate_params.copy_(torch.tensor([float(params["scale"]), float(params.get("start", 0.0)),
-                                                  0.0 if width is None else 1.0 / float(width)]))
+            params = _chosen(tried)
+        _set_gate(torch, model.gate_params, params)
         self.gate_choice = {**params, "chosen_on": "validation" if tried else "none (no validation frames)",
                             "training_pose_spacing_m": {"median": float(np.median(loo)) if len(loo) else None,
                                                         "max": float(loo.max()) if len(loo) else None},
                             "tried": [{"val_rmse": e, **c} for e, c in tried]}
         if hasattr(model, "vgate_params"):
             self.gate_choice["velocity"] = self._choose_velocity_gate(Xva, Tva)
+
+    def _try_gates(self, mu_raw, outer, distance: np.ndarray, candidates: list, Tva) -> list:
+        """[(validation RMSE, candidate)]: the latents scaled by each candidate's gate at ``distance`` (and by
+        the ``outer`` gate already chosen, None: none)."""
+        tried = []
+        for c in candidates:
+            g = self.torch.as_tensor(shapebase.gate(distance, c), dtype=mu_raw.dtype)
+            if outer is not None:
+                g = outer * g
+            tried.append((self.rmse(None, Tva, self.rest_va, mu=mu_raw * g[:, None]), c))
+        return tried
 
     def _choose_velocity_gate(self, Xva, Tva) -> dict:
         """The second gate (on the velocity features' distance), chosen on the validation frames with the pose
@@ -593,16 +612,10 @@ class ShapePart(Part):
                 mu_raw = model.encode(Xva)[0]
                 g_pose = model.gate(Xva)                    # the second gate is still open (inv_width 0)
                 vdist = model.velocity_distance(Xva).double().cpu().numpy()
-            for c in shapebase.velocity_gate_candidates(loo):
-                g = g_pose * torch.as_tensor(shapebase.gate(vdist, c), dtype=mu_raw.dtype)
-                tried.append((self.rmse(None, Tva, self.rest_va, mu=mu_raw * g[:, None]), c))
-            best = min(e for e, _ in tried)
-            if math.isfinite(best):
-                params = min((c for e, c in tried if e <= best * 1.002 + 1e-9), key=shapebase.conservative_rank)
-        width = params.get("width")
-        with torch.no_grad():
-            model.vgate_params.copy_(torch.tensor([float(params["scale"]), float(params.get("start", 0.0)),
-                                                   0.0 if width is None else 1.0 / float(width)]))
+            tried = self._try_gates(mu_raw, g_pose, vdist, shapebase.velocity_gate_candidates(loo), Tva)
+            if math.isfinite(min(e for e, _ in tried)):
+                params = _chosen(tried)
+        _set_gate(torch, model.vgate_params, params)
         return {**params, "chosen_on": "validation" if tried else "none (no validation frames)",
                 "measures": "RMS over the (joint, lag) velocity 3-vectors, each feature over its training spread, "
                             "to the nearest training frame's",
