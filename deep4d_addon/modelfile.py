@@ -32,7 +32,10 @@ Layout (schema version 1; readers ignore keys they don't know)::
                                           (lbs: vertices per ridge penalty chosen)},
                                           "input_choice" {"velocity_lags", "candidates", "val_rmse"},
                                           "gate" {"scale", "start", "width" (m; width null: no fall-off),
-                                                  "chosen_on", "tried": [...]}}; its "input" has "code":
+                                                  "chosen_on", "tried": [...], "velocity" (the second gate,
+                                                  with velocity features: the same fields and "acts_on":
+                                                  "input" | "latent"; absent "acts_on": "latent")}}; its
+                                          "input" has "code":
                                           {"kind", "dim", "layout"} (see deep4d_addon.shapebase),
                            "files": {the files the folder holds: "encoder": "shape_encoder.onnx",
                                      "decoder": "shape_decoder.onnx", "latents": "latents.npz"

@@ -197,6 +197,8 @@ def test_model_json_records_base_input_choice_and_gate(tiny_model):
         chosen = [t for t in vel["tried"] if all(t.get(k) == vel.get(k) for k in ("scale", "start", "width"))]
         assert chosen and chosen[0]["val_rmse"] <= best * 1.002 + 1e-9
         assert vel["training_spacing"]["median"] <= vel["training_spacing"]["max"]
+        assert vel["acts_on"] == "input"                  # trained with velocity dropout (the default)
+        assert {"scale": 0.0, "width": None}.items() <= next(t for t in vel["tried"] if t["scale"] == 0.0).items()
     else:
         assert "velocity" not in gate
 
@@ -361,3 +363,93 @@ def test_the_velocity_gate_falls_off_with_unseen_velocities_and_exports_as_train
             assert np.all(ratio[4:] < 1e-3)                               # unseen: back to the base
         else:
             np.testing.assert_allclose(ratio[4:], 1.0, atol=1e-5)
+
+
+def test_a_velocity_gate_on_the_input_falls_back_to_the_pose_only_prediction_and_exports_as_trained():
+    """Where the velocity gate acts on the encoder's input (models trained with velocity dropout), a frame
+    with velocities no training frame has is encoded as if moving at the training mean velocity (its
+    normalised velocity features zero: what the dropout trained the network to predict from the pose alone),
+    not sent back to the base; a frame with seen velocities is encoded as it is.  The pose gate still scales
+    the latent, and the exported encoder gives the same mu and distance."""
+    import onnxruntime as ort
+    import torch
+    from deep4d_addon.models.pose2shape import encoder_onnx, random_model
+    J, lags, M = 3, 2, 20
+    D3, Dv = 3 * J, 3 * J * lags
+    cfg = {"variant": "deep4d+", "in_dim": D3 + Dv, "latent_dim": 128, "num_vertices": 10, "enc_hidden": [16],
+           "dec_hidden": [16], "decoder": "pca", "skip": False, "enc_skip": True, "pca_k": 4, "corrective": True,
+           "base": "linear", "base_joints": J, "gate_frames": M, "gate_dims": D3, "vgate_dims": Dv,
+           "vgate_on": "input"}
+    m = random_model(cfg, seed=4)
+    rng = np.random.default_rng(1)
+    train = rng.normal(size=(M, D3 + Dv)).astype(np.float32)
+    spread = rng.uniform(0.5, 2.0, size=Dv).astype(np.float32)
+    with torch.no_grad():
+        m.in_mean.copy_(torch.as_tensor(rng.normal(size=D3 + Dv).astype(np.float32)))
+        m.in_std.copy_(torch.as_tensor(np.concatenate([np.ones(D3, np.float32), spread])))
+        m.gate_table.copy_(torch.as_tensor(train[:, :D3]))
+        m.vgate_inv_std.copy_(torch.as_tensor(1.0 / spread))
+        m.vgate_table.copy_(torch.as_tensor((train[:, D3:] / spread).astype(np.float16).astype(np.float32)))
+    seen = train[:4].copy()
+    seen[:, :D3] += 0.1                                   # near, not at, training poses (a distance to compare)
+    unseen = seen.copy()
+    unseen[:, D3:] += 6.0 * spread
+    x = np.concatenate([seen, unseen])
+    X = torch.as_tensor(x)
+    at_mean = x.copy()
+    at_mean[:, D3:] = m.in_mean.numpy()[D3:]                   # the same poses at the training mean velocity
+    for pose_gate in ([1.0, 0.0, 0.0], [0.5, 0.2, 2.0]):
+        for params in ([1.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]):
+            with torch.no_grad():
+                m.gate_params.copy_(torch.tensor(pose_gate))
+                m.vgate_params.copy_(torch.tensor(params))
+                want = m.encode_gated(X).numpy()
+                g = m.gate(X).numpy()[:, None]
+                as_is = m.encode(X)[0].numpy() * g
+                pose_only = m.encode(torch.as_tensor(at_mean))[0].numpy() * g
+            s = ort.InferenceSession(encoder_onnx(m).SerializeToString(), providers=["CPUExecutionProvider"])
+            mu, dist = s.run(["mu", "distance"], {"pose": x})
+            np.testing.assert_allclose(mu, want, atol=1e-5)
+            np.testing.assert_allclose(dist, m.distance(X).numpy(), atol=1e-5)
+            assert np.abs(as_is - pose_only).max() > 1e-2           # the velocities do change this network's mu
+            if params[0] == 0.0:                                   # the gate shut: pose-only everywhere
+                np.testing.assert_allclose(want, pose_only, atol=1e-5)
+                continue
+            np.testing.assert_allclose(want[:4], as_is[:4], atol=1e-5)          # seen: encoded as they are
+            if params[2]:
+                np.testing.assert_allclose(want[4:], pose_only[4:], atol=1e-4)  # unseen: pose-only
+            else:
+                np.testing.assert_allclose(want[4:], as_is[4:], atol=1e-5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dropout", [0.25, 0.0])
+def test_velocity_dropout_trains_that_fraction_of_frames_at_the_mean_velocity(tiny_capture, tmp_path, monkeypatch,
+                                                                               dropout):
+    """With ``velocity_dropout`` p about p of the training frames are encoded with their normalised velocity
+    features zeroed (the training mean velocity), the rest as they are, and the model's velocity gate acts
+    on the input; with 0 every frame is encoded as it is and the gate acts on the latent (the earlier
+    models')."""
+    torch = pytest.importorskip("torch")
+    from deep4d_addon import training
+    from deep4d_addon.models.pose2shape import Pose2Shape
+    scales = []
+    real_forward = Pose2Shape.forward
+
+    def forward(self, raw, sample=True, velocity_scale=None):          # the training step's pass only
+        scales.append(None if velocity_scale is None else velocity_scale.detach().clone())
+        return real_forward(self, raw, sample, velocity_scale)
+
+    monkeypatch.setattr(Pose2Shape, "forward", forward)
+    training.train_shape(tiny_capture, tmp_path / "model", preset="tiny", epochs=3, threads=1, emit=lambda e: None,
+                         settings={"velocity_dropout": dropout, "velocity_lags": [1, 2], "lag_choices": [[1, 2]]})
+    m = json.loads((tmp_path / "model" / "model.json").read_text())
+    vel = m["corrective"]["gate"]["velocity"]
+    assert scales
+    if dropout:
+        assert vel["acts_on"] == "input" and all(v is not None for v in scales)
+        allv = torch.cat(scales)
+        assert set(allv.unique().tolist()) <= {0.0, 1.0}
+        assert abs(float((allv == 0).double().mean()) - dropout) < 0.08
+    else:
+        assert vel["acts_on"] == "latent" and all(v is None for v in scales)

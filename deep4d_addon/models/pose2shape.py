@@ -20,8 +20,12 @@ N(0, I), trained with vertex error + omega * KL):
     The deep4d+ network, trained on what a base misses: a skinned base driven by the joint rotations where
     the capture has them (each vertex's corrective in the root frame, or in the frame of the joint it moves
     with), else a ridge from the landmark positions.  The corrective is zero at a zero latent, and the encoder scales its latent
-    by a gate that falls to zero away from the training poses, so unseen motion decodes to the base.  The
-    decoder takes the latent followed by the frame's pose code (what the base needs).
+    by a gate that falls to zero away from the training poses, so unseen motion decodes to the base.  With
+    velocity features, a second gate measures their distance from the training frames'; it scales the latent
+    too (models trained before 2026-12-18, ``vgate_on`` absent) or, trained with velocity dropout
+    (``vgate_on: "input"``), the normalised velocity inputs, so unseen velocities fall back to the pose-only
+    prediction the network also learnt.  The decoder takes the latent followed by the frame's pose code (what
+    the base needs).
 
 Both are exported to ONNX by :func:`export_onnx` straight from the weights (``onnx.helper``; no tracing), so
 the export does not depend on torch's exporter of the day.
@@ -56,6 +60,10 @@ class Pose2Shape(nn.Module):
         self.num_vertices = V
         self.pca = config["decoder"] == "pca"
         self.corrective = bool(config.get("corrective"))
+        # Where the velocity gate acts: on the latent (models trained before, "latent": unseen velocities fall
+        # back to the base), or on the encoder's normalised velocity inputs ("input": they fall back to the
+        # pose-only prediction the network was also trained to give, see training.shape velocity_dropout).
+        self.vgate_input = config.get("vgate_on") == "input"
         dims = [D] + [int(h) for h in config["enc_hidden"]]
         self.enc = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.head = nn.Linear(dims[-1], 2 * L)
@@ -100,8 +108,14 @@ class Pose2Shape(nn.Module):
     def act(x):
         return nn.functional.elu(x)
 
-    def encode(self, raw_features: torch.Tensor):
+    def encode(self, raw_features: torch.Tensor, velocity_scale: torch.Tensor | None = None):
+        """(mu, logvar); ``velocity_scale`` (N,) scales each frame's normalised velocity features (0: the
+        frame as if moving at the training frames' mean velocity, which is how a velocity-gated model reads
+        velocities it has not seen)."""
         x = (raw_features - self.in_mean) / self.in_std
+        if velocity_scale is not None:
+            D = 3 * int(self.config["base_joints"])
+            x = torch.cat([x[:, :D], x[:, D:] * velocity_scale[:, None]], dim=1)
         h = x
         for lin in self.enc:
             h = self.act(lin(h))
@@ -131,17 +145,27 @@ class Pose2Shape(nn.Module):
         x = torch.relu(distance() - start) * inv_width
         return scale * torch.exp(-0.5 * x * x)
 
+    def velocity_gate(self, raw_features: torch.Tensor) -> torch.Tensor | None:
+        """(N,) the second gate's value, None without one."""
+        if not hasattr(self, "vgate_params"):
+            return None
+        return self._falloff(self.vgate_params, lambda: self.velocity_distance(raw_features), raw_features.shape[0])
+
     def gate(self, raw_features: torch.Tensor) -> torch.Tensor:
-        n = raw_features.shape[0]
-        g = self._falloff(self.gate_params, lambda: self.distance(raw_features), n)
-        if hasattr(self, "vgate_params"):
-            g = g * self._falloff(self.vgate_params, lambda: self.velocity_distance(raw_features), n)
+        """(N,) what the latent is scaled by: the pose gate, times the velocity gate where that acts on the
+        latent."""
+        g = self._falloff(self.gate_params, lambda: self.distance(raw_features), raw_features.shape[0])
+        if hasattr(self, "vgate_params") and not self.vgate_input:
+            g = g * self.velocity_gate(raw_features)
         return g
 
     def encode_gated(self, raw_features: torch.Tensor) -> torch.Tensor:
-        """mu as the exported encoder gives it: scaled by the gate for corrective models."""
-        mu, _ = self.encode(raw_features)
-        return mu * self.gate(raw_features)[:, None] if self.corrective else mu
+        """mu as the exported encoder gives it: scaled by the gate for corrective models (and, where the
+        velocity gate acts on the input, encoded with the velocity features it scales)."""
+        if not self.corrective:
+            return self.encode(raw_features)[0]
+        vs = self.velocity_gate(raw_features) if self.vgate_input else None
+        return self.encode(raw_features, vs)[0] * self.gate(raw_features)[:, None]
 
     def outputs(self, z: torch.Tensor) -> torch.Tensor:
         """PCA coefficients (in units of each component's sigma) or normalised coordinates; for corrective
@@ -167,8 +191,8 @@ class Pose2Shape(nn.Module):
             return self.out_mean + o @ self.basis
         return self.out_mean + self.out_scale * o
 
-    def forward(self, raw_features: torch.Tensor, sample: bool = True):
-        mu, logvar = self.encode(raw_features)
+    def forward(self, raw_features: torch.Tensor, sample: bool = True, velocity_scale=None):
+        mu, logvar = self.encode(raw_features, velocity_scale)
         z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu) if sample else mu
         return mu, logvar, z
 
@@ -192,6 +216,11 @@ def encoder_onnx(model: Pose2Shape):
     mu_out = "mu_raw" if model.corrective else "mu"       # a corrective model's mu goes through the gate
     x = g.op("Sub", ["pose", g.const(w["in_mean"], "in_mean")])
     x = g.op("Mul", [x, g.const((1.0 / w["in_std"]).astype(np.float32), "in_inv_std")])
+    if model.corrective and model.vgate_input:      # the velocity gate scales the normalised velocities
+        D3 = int(w["gate_table"].shape[1])
+        vg = _velocity_gate_onnx(g, w, D3)
+        if vg is not None:
+            x = g.op("Concat", [_slice(g, x, 0, D3, 1), g.op("Mul", [_slice(g, x, D3, D, 1), vg])], axis=1)
     xn = x
     for i in range(len(model.enc)):
         x = g.op("Elu", [g.gemm(x, w[f"enc.{i}.weight"], w[f"enc.{i}.bias"], f"enc{i}")], alpha=1.0)
@@ -203,7 +232,7 @@ def encoder_onnx(model: Pose2Shape):
         g.gemm(x, w["head.weight"][:L], w["head.bias"][:L], "mu", out=mu_out)
     g.gemm(x, w["head.weight"][L:], w["head.bias"][L:], "logvar", out="logvar")
     if model.corrective:
-        _gate_onnx(g, w, "mu_raw", int(w["gate_table"].shape[1]))
+        _gate_onnx(g, w, "mu_raw", int(w["gate_table"].shape[1]), velocity=not model.vgate_input)
         return g.model([("pose", ["N", D])], [("mu", ["N", L]), ("logvar", ["N", L]), ("distance", ["N"])],
                        "Deep4D Pose2Shape encoder: raw pose features -> gated latent (mu, logvar), distance (m) "
                        "from the nearest training pose")
@@ -236,8 +265,9 @@ def decoder_onnx(model: Pose2Shape):
                    "Deep4D Pose2Shape decoder: latent code -> root-frame mesh vertices (metres)")
 
 
-def _gate_onnx(g: Graph, w: dict, mu: str, D3: int) -> str:
-    """Scale ``mu`` by the gate; adds the "distance" output (N,)."""
+def _gate_onnx(g: Graph, w: dict, mu: str, D3: int, velocity: bool = True) -> str:
+    """Scale ``mu`` by the gate (with the velocity gate unless ``velocity`` is False: it acts on the
+    input); adds the "distance" output (N,)."""
     table = w["gate_table"].astype(np.float32)
     scale, start, inv_width = (float(v) for v in w["gate_params"])
     pos = _slice(g, "pose", 0, D3, 1)
@@ -245,21 +275,33 @@ def _gate_onnx(g: Graph, w: dict, mu: str, D3: int) -> str:
     dist = _nearest_rms_onnx(g, pos, cross, D3, "")
     g.op("Reshape", [dist, g.const(np.array([-1], np.int64), "flat")], out="distance")
     gate = _falloff_onnx(g, dist, scale, start, inv_width, "")
-    if "vgate_params" in w and float(w["vgate_params"][2]) != 0.0:     # the second gate, where it falls off
-        # The table in float16 (training rounds it so: a short capture's model stays smaller than the capture).
-        vt16 = w["vgate_table"].astype(np.float16)
-        vt = vt16.astype(np.float32)
-        Dv = vt.shape[1]
-        vel = g.op("Mul", [_slice(g, "pose", D3, D3 + Dv, 1),
-                           g.const(w["vgate_inv_std"].astype(np.float32), "v_inv_std")])
-        table = g.op("Cast", [g.const(np.ascontiguousarray(vt16.T), "vgate_f16")], to=1)       # (Dv, M)
-        minus2 = g.op("Mul", [table, g.const(np.array(-2.0, np.float32), "v_m2")])
-        vcross = g.op("Add", [g.op("MatMul", [vel, minus2]),
-                              g.const((vt.astype(np.float64) ** 2).sum(axis=1).astype(np.float32), "vgate_pp")])
-        vdist = _nearest_rms_onnx(g, vel, vcross, Dv, "v_")
-        vscale, vstart, vinv = (float(v) for v in w["vgate_params"])
-        gate = g.op("Mul", [gate, _falloff_onnx(g, vdist, vscale, vstart, vinv, "v_")])
+    if velocity:
+        vg = _velocity_gate_onnx(g, w, D3)
+        if vg is not None:
+            gate = g.op("Mul", [gate, vg])
     return g.op("Mul", [mu, gate], out="mu")
+
+
+def _velocity_gate_onnx(g: Graph, w: dict, D3: int) -> str | None:
+    """The second gate (N, 1) from the "pose" input, None where it is the constant 1."""
+    if "vgate_params" not in w:
+        return None
+    vscale, vstart, vinv = (float(v) for v in w["vgate_params"])
+    if vinv == 0.0 and vscale == 1.0:
+        return None
+    if vinv == 0.0:
+        return _falloff_onnx(g, "", vscale, 0.0, 0.0, "v_")
+    # The table in float16 (training rounds it so: a short capture's model stays smaller than the capture).
+    vt16 = w["vgate_table"].astype(np.float16)
+    vt = vt16.astype(np.float32)
+    Dv = vt.shape[1]
+    vel = g.op("Mul", [_slice(g, "pose", D3, D3 + Dv, 1), g.const(w["vgate_inv_std"].astype(np.float32), "v_inv_std")])
+    table = g.op("Cast", [g.const(np.ascontiguousarray(vt16.T), "vgate_f16")], to=1)       # (Dv, M)
+    minus2 = g.op("Mul", [table, g.const(np.array(-2.0, np.float32), "v_m2")])
+    vcross = g.op("Add", [g.op("MatMul", [vel, minus2]),
+                          g.const((vt.astype(np.float64) ** 2).sum(axis=1).astype(np.float32), "vgate_pp")])
+    vdist = _nearest_rms_onnx(g, vel, vcross, Dv, "v_")
+    return _falloff_onnx(g, vdist, vscale, vstart, vinv, "v_")
 
 
 def _nearest_rms_onnx(g: Graph, x: str, cross: str, dims: int, prefix: str) -> str:

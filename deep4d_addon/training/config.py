@@ -57,11 +57,18 @@ PRESETS = {
 # 2 3.755 (test, random split: 2.73 +- 0.08 mm against the ridge's 3.38, per seed 0.70-0.91x; was 2.90 +- 0.31,
 # 0.71-1.15x).  On the landmark captures (crane, horse; 5 random + 5 block splits each) no step's norm
 # exceeds 0.34, so it never clips there and their models are unchanged.
+# ``velocity_dropout``: in this fraction of each batch the frames' velocity features are set to the training
+# mean (normalised: zero), so the one network also predicts from the pose alone; the velocity gate then scales
+# the velocity inputs (Pose2Shape ``vgate_on: "input"``) and unseen velocities fall back to that pose-only
+# prediction instead of the base.  Chosen on the validation frames of the demo capture's 5 random and 5 block
+# splits (mean validation RMSE): none 3.746 mm, 0.05 3.749, 0.1 3.709, 0.2 3.715, 0.3 3.723, 0.5 3.791.  On
+# their test frames 0.1 took block from 7.94 to 7.23 mm (the held-out jump block 17.1 -> 13.4 mm on seed 1)
+# and random from 2.91 to 2.95 mm.
 VARIANT_SETTINGS = {
     "corrective": {"velocity_lags": [1, 2, 4, 8, 16, 32], "lag_choices": [[], [1, 4, 8, 16], [1, 2, 4, 8, 16, 32]],
                    "decoder": "pca", "skip": True, "enc_skip": True, "linear_init": True, "lr_schedule": "plateau",
                    "kl_weight": 1e-6, "corrective": True, "pca_scale": 0.75, "corrective_frames": "root",
-                   "skin_joints": 4, "grad_clip": 2.0},
+                   "skin_joints": 4, "grad_clip": 2.0, "velocity_dropout": 0.1},
     "deep4d+": {"velocity_lags": [1, 4, 8, 16], "decoder": "pca", "skip": True, "enc_skip": True,
                 "linear_init": True, "lr_schedule": "plateau", "kl_weight": 1e-6},
     "paper": {"velocity_lags": [], "decoder": "vertices", "skip": False, "enc_skip": False, "linear_init": False,

@@ -198,6 +198,8 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
                        "gate_frames": int(len(Xtr)), "gate_dims": 3 * pose.num_joints})
         if pose.dim > 3 * pose.num_joints:          # velocity features: the second gate measures them
             config["vgate_dims"] = int(pose.dim - 3 * pose.num_joints)
+            if float(cfg.get("velocity_dropout") or 0.0) > 0.0:
+                config["vgate_on"] = "input"
         if getattr(base, "support", None) is not None:
             config["base_skin_joints"] = int(base.support.shape[1])
         if base.kind == "linear":
@@ -459,8 +461,8 @@ class ShapePart(Part):
                 super().__init__()
                 self.m = m
 
-            def forward(self, x):
-                mu, logvar, z = self.m(x, sample=True)
+            def forward(self, x, velocity_scale=None):
+                mu, logvar, z = self.m(x, sample=True, velocity_scale=velocity_scale)
                 return self.m.outputs(z), mu, logvar
 
         self.step_module = Step(model)
@@ -479,6 +481,9 @@ class ShapePart(Part):
         # The gradient's norm is clipped to this before each step (0: not clipped; see config.VARIANT_SETTINGS).
         self.grad_clip = float(cfg.get("grad_clip") or 0.0)
         self.batch = int(cfg["batch"])
+        # Velocity dropout: this fraction of each batch is trained with its velocity inputs at the training
+        # mean, so the network also gives a pose-only prediction, which the velocity gate falls back to.
+        self.vdrop = float(cfg.get("velocity_dropout") or 0.0) if getattr(model, "vgate_input", False) else 0.0
         self.passes = max(1, math.ceil(int(cfg.get("min_epoch_samples", 0)) / max(1, len(self.Xtr))))
         self.best_state = checkpoint.state_to_cpu(model.state_dict())
         self.gen = torch.Generator()
@@ -527,7 +532,10 @@ class ShapePart(Part):
         n_seen = 0
         for s0 in range(0, len(order), self.batch):
             idx = order[s0:s0 + self.batch].to(self.dev)
-            out, mu, logvar = self.step_module(self.Xtr[idx])
+            vs = None
+            if self.vdrop:
+                vs = (torch.rand(len(idx), generator=self.gen) >= self.vdrop).to(self.Xtr.dtype).to(self.dev)
+            out, mu, logvar = self.step_module(self.Xtr[idx], vs)
             recon = (((out - self.Ttr[idx]) ** 2) * self.weight).sum(dim=1).mean() / (V * self.shape_var)
             kl = kl_divergence(mu, logvar)
             loss = recon + self.omega * kl
@@ -600,7 +608,9 @@ class ShapePart(Part):
 
     def _choose_velocity_gate(self, Xva, Tva) -> dict:
         """The second gate (on the velocity features' distance), chosen on the validation frames with the pose
-        gate as chosen, by the same rule; without validation frames, none."""
+        gate as chosen, by the same rule; without validation frames, none.  Where it acts on the input (a
+        model trained with velocity dropout) each candidate encodes the frames anew, and shutting it outright
+        (scale 0: the pose-only prediction everywhere) is a candidate too."""
         torch, model = self.torch, self.model
         vt = model.vgate_table.double().cpu().numpy()
         loo = shapebase.leave_one_out_distance(vt.reshape(len(vt), -1, 3))
@@ -612,13 +622,26 @@ class ShapePart(Part):
                 mu_raw = model.encode(Xva)[0]
                 g_pose = model.gate(Xva)                    # the second gate is still open (inv_width 0)
                 vdist = model.velocity_distance(Xva).double().cpu().numpy()
-            tried = self._try_gates(mu_raw, g_pose, vdist, shapebase.velocity_gate_candidates(loo), Tva)
+            candidates = shapebase.velocity_gate_candidates(loo)
+            if model.vgate_input:       # the gate scales the velocity inputs: each candidate encodes anew
+                candidates.append({"scale": 0.0, "width": None})
+                tried = []
+                for c in candidates:
+                    vs = torch.as_tensor(shapebase.gate(vdist, c), dtype=mu_raw.dtype)
+                    with torch.no_grad():
+                        mu = model.encode(Xva, vs)[0] * g_pose[:, None]
+                    tried.append((self.rmse(None, Tva, self.rest_va, mu=mu), c))
+            else:
+                tried = self._try_gates(mu_raw, g_pose, vdist, candidates, Tva)
             if math.isfinite(min(e for e, _ in tried)):
                 params = _chosen(tried)
         _set_gate(torch, model.vgate_params, params)
         return {**params, "chosen_on": "validation" if tried else "none (no validation frames)",
                 "measures": "RMS over the (joint, lag) velocity 3-vectors, each feature over its training spread, "
                             "to the nearest training frame's",
+                "acts_on": "input" if model.vgate_input else "latent",
+                "falls_back_to": ("the pose-only prediction (velocity features at the training mean)"
+                                  if model.vgate_input else "the base"),
                 "training_spacing": {"median": float(np.median(loo)) if len(loo) else None,
                                      "p90": float(np.quantile(loo, 0.9)) if len(loo) else None,
                                      "max": float(loo.max()) if len(loo) else None},
