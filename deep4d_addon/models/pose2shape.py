@@ -295,7 +295,8 @@ def _velocity_gate_onnx(g: Graph, w: dict, D3: int) -> str | None:
     vt16 = w["vgate_table"].astype(np.float16)
     vt = vt16.astype(np.float32)
     Dv = vt.shape[1]
-    vel = g.op("Mul", [_slice(g, "pose", D3, D3 + Dv, 1), g.const(w["vgate_inv_std"].astype(np.float32), "v_inv_std")])
+    vel = g.op("Mul", [_slice(g, "pose", D3, D3 + Dv, 1),
+                       g.const(w["vgate_inv_std"].astype(np.float32), "v_inv_std")])
     table = g.op("Cast", [g.const(np.ascontiguousarray(vt16.T), "vgate_f16")], to=1)       # (Dv, M)
     minus2 = g.op("Mul", [table, g.const(np.array(-2.0, np.float32), "v_m2")])
     vcross = g.op("Add", [g.op("MatMul", [vel, minus2]),

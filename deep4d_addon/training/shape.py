@@ -600,7 +600,7 @@ class ShapePart(Part):
         the ``outer`` gate already chosen, None: none)."""
         tried = []
         for c in candidates:
-            g = self.torch.as_tensor(shapebase.gate(distance, c), dtype=mu_raw.dtype)
+            g = self.torch.as_tensor(shapebase.gate(distance, c), dtype=mu_raw.dtype, device=mu_raw.device)
             if outer is not None:
                 g = outer * g
             tried.append((self.rmse(None, Tva, self.rest_va, mu=mu_raw * g[:, None]), c))
@@ -627,7 +627,7 @@ class ShapePart(Part):
                 candidates.append({"scale": 0.0, "width": None})
                 tried = []
                 for c in candidates:
-                    vs = torch.as_tensor(shapebase.gate(vdist, c), dtype=mu_raw.dtype)
+                    vs = torch.as_tensor(shapebase.gate(vdist, c), dtype=mu_raw.dtype, device=mu_raw.device)
                     with torch.no_grad():
                         mu = model.encode(Xva, vs)[0] * g_pose[:, None]
                     tried.append((self.rmse(None, Tva, self.rest_va, mu=mu), c))
