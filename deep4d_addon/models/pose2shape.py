@@ -114,7 +114,7 @@ class Pose2Shape(nn.Module):
         velocities it has not seen)."""
         x = (raw_features - self.in_mean) / self.in_std
         if velocity_scale is not None:
-            D = 3 * int(self.config["base_joints"])
+            D = self.gate_table.shape[1]
             x = torch.cat([x[:, :D], x[:, D:] * velocity_scale[:, None]], dim=1)
         h = x
         for lin in self.enc:
@@ -290,7 +290,7 @@ def _velocity_gate_onnx(g: Graph, w: dict, D3: int) -> str | None:
     if vinv == 0.0 and vscale == 1.0:
         return None
     if vinv == 0.0:
-        return _falloff_onnx(g, "", vscale, 0.0, 0.0, "v_")
+        return g.const(np.array(vscale, np.float32), "v_gate")
     # The table in float16 (training rounds it so: a short capture's model stays smaller than the capture).
     vt16 = w["vgate_table"].astype(np.float16)
     vt = vt16.astype(np.float32)

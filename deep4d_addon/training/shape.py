@@ -582,7 +582,7 @@ class ShapePart(Part):
             with torch.no_grad():
                 mu_raw = model.encode(Xva)[0]
                 dist = model.distance(Xva).double().cpu().numpy()
-            tried = self._try_gates(mu_raw, None, dist, shapebase.gate_candidates(loo), Tva)
+            tried = self._try_gates(lambda g: mu_raw * g[:, None], dist, shapebase.gate_candidates(loo), Tva)
             if not math.isfinite(min(e for e, _ in tried)):
                 raise Deep4DError(f"{self.model_dir}: the validation error is not a finite number; please report "
                                   "this")
@@ -595,15 +595,15 @@ class ShapePart(Part):
         if hasattr(model, "vgate_params"):
             self.gate_choice["velocity"] = self._choose_velocity_gate(Xva, Tva)
 
-    def _try_gates(self, mu_raw, outer, distance: np.ndarray, candidates: list, Tva) -> list:
-        """[(validation RMSE, candidate)]: the latents scaled by each candidate's gate at ``distance`` (and by
-        the ``outer`` gate already chosen, None: none)."""
+    def _try_gates(self, latents, distance: np.ndarray, candidates: list, Tva) -> list:
+        """[(validation RMSE, candidate)]: the validation frames' latents ``latents(g)`` for each candidate's
+        gate ``g`` (N,) at ``distance``."""
         tried = []
         for c in candidates:
-            g = self.torch.as_tensor(shapebase.gate(distance, c), dtype=mu_raw.dtype, device=mu_raw.device)
-            if outer is not None:
-                g = outer * g
-            tried.append((self.rmse(None, Tva, self.rest_va, mu=mu_raw * g[:, None]), c))
+            g = self.torch.as_tensor(shapebase.gate(distance, c), dtype=Tva.dtype, device=Tva.device)
+            with self.torch.no_grad():
+                mu = latents(g)
+            tried.append((self.rmse(None, Tva, self.rest_va, mu=mu), c))
         return tried
 
     def _choose_velocity_gate(self, Xva, Tva) -> dict:
@@ -619,20 +619,15 @@ class ShapePart(Part):
         if Xva is not None:
             model.eval()
             with torch.no_grad():
-                mu_raw = model.encode(Xva)[0]
-                g_pose = model.gate(Xva)                    # the second gate is still open (inv_width 0)
+                g_pose = model.gate(Xva)[:, None]           # the second gate is still open (inv_width 0)
                 vdist = model.velocity_distance(Xva).double().cpu().numpy()
+                mu_raw = None if model.vgate_input else model.encode(Xva)[0]
             candidates = shapebase.velocity_gate_candidates(loo)
             if model.vgate_input:       # the gate scales the velocity inputs: each candidate encodes anew
                 candidates.append({"scale": 0.0, "width": None})
-                tried = []
-                for c in candidates:
-                    vs = torch.as_tensor(shapebase.gate(vdist, c), dtype=mu_raw.dtype, device=mu_raw.device)
-                    with torch.no_grad():
-                        mu = model.encode(Xva, vs)[0] * g_pose[:, None]
-                    tried.append((self.rmse(None, Tva, self.rest_va, mu=mu), c))
+                tried = self._try_gates(lambda g: model.encode(Xva, g)[0] * g_pose, vdist, candidates, Tva)
             else:
-                tried = self._try_gates(mu_raw, g_pose, vdist, candidates, Tva)
+                tried = self._try_gates(lambda g: mu_raw * (g_pose * g[:, None]), vdist, candidates, Tva)
             if math.isfinite(min(e for e, _ in tried)):
                 params = _chosen(tried)
         _set_gate(torch, model.vgate_params, params)
