@@ -34,11 +34,7 @@ Layout (schema version 1; readers ignore keys they don't know)::
                                           "gate" {"scale", "start", "width" (m; width null: no fall-off),
                                                   "chosen_on", "tried": [...], "velocity" (the second gate,
                                                   with velocity features: the same fields and "acts_on":
-                                                  "pose_encoder" | "input" | "latent"; absent "acts_on":
-                                                  "latent"), "pose_encoder" (acts_on "pose_encoder": the
-                                                  pose-only encoder's training, {"epochs_run", "best_epoch",
-                                                  "val_rmse", "val_rmse_at_start", "seconds"}, or
-                                                  {"skipped": why})}}; its
+                                                  "input" | "latent"; absent "acts_on": "latent")}}; its
                                           "input" has "code":
                                           {"kind", "dim", "layout"} (see deep4d_addon.shapebase),
                            "files": {the files the folder holds: "encoder": "shape_encoder.onnx",

@@ -442,8 +442,7 @@ def test_velocity_dropout_trains_that_fraction_of_frames_at_the_mean_velocity(ti
 
     monkeypatch.setattr(Pose2Shape, "forward", forward)
     training.train_shape(tiny_capture, tmp_path / "model", preset="tiny", epochs=3, threads=1, emit=lambda e: None,
-                         settings={"velocity_dropout": dropout, "pose_encoder": False, "velocity_lags": [1, 2],
-                                   "lag_choices": [[1, 2]]})
+                         settings={"velocity_dropout": dropout, "velocity_lags": [1, 2], "lag_choices": [[1, 2]]})
     m = json.loads((tmp_path / "model" / "model.json").read_text())
     vel = m["corrective"]["gate"]["velocity"]
     assert scales
@@ -454,94 +453,3 @@ def test_velocity_dropout_trains_that_fraction_of_frames_at_the_mean_velocity(ti
         assert abs(float((allv == 0).double().mean()) - dropout) < 0.08
     else:
         assert vel["acts_on"] == "latent" and all(v is None for v in scales)
-
-
-def test_a_pose_encoder_model_blends_into_the_pose_only_latent_and_exports_as_trained():
-    """A pose-encoder model (``vgate_on: "pose_encoder"``): the velocity gate blends the first encoder's latent
-    (open: frames whose velocities a training frame has) into a second encoder's that reads the joint
-    positions alone (unseen velocities, or the gate shut), then the pose gate scales it.  The exported encoder
-    gives the same mu and distance, and leaves the pose-only encoder out where the gate is open everywhere."""
-    import onnxruntime as ort
-    import torch
-    from deep4d_addon.models.pose2shape import encoder_onnx, random_model
-    J, lags, M = 3, 2, 20
-    D3, Dv = 3 * J, 3 * J * lags
-    cfg = {"variant": "deep4d+", "in_dim": D3 + Dv, "latent_dim": 128, "num_vertices": 10, "enc_hidden": [16],
-           "dec_hidden": [16], "decoder": "pca", "skip": False, "enc_skip": True, "pca_k": 4, "corrective": True,
-           "base": "linear", "base_joints": J, "gate_frames": M, "gate_dims": D3, "vgate_dims": Dv,
-           "vgate_on": "pose_encoder"}
-    m = random_model(cfg, seed=5)
-    rng = np.random.default_rng(2)
-    train = rng.normal(size=(M, D3 + Dv)).astype(np.float32)
-    spread = rng.uniform(0.5, 2.0, size=Dv).astype(np.float32)
-    with torch.no_grad():
-        m.in_mean.copy_(torch.as_tensor(rng.normal(size=D3 + Dv).astype(np.float32)))
-        m.in_std.copy_(torch.as_tensor(np.concatenate([np.ones(D3, np.float32), spread])))
-        m.gate_table.copy_(torch.as_tensor(train[:, :D3]))
-        m.vgate_inv_std.copy_(torch.as_tensor(1.0 / spread))
-        m.vgate_table.copy_(torch.as_tensor((train[:, D3:] / spread).astype(np.float16).astype(np.float32)))
-    seen = train[:4].copy()
-    seen[:, :D3] += 0.1
-    unseen = seen.copy()
-    unseen[:, D3:] += 6.0 * spread
-    x = np.concatenate([seen, unseen])
-    X = torch.as_tensor(x)
-    with torch.no_grad():
-        full, pose_only = m.encode(X)[0].numpy(), m.encode_pose(X).numpy()
-        moved = X.clone()
-        moved[:, D3:] *= 3.0
-        np.testing.assert_allclose(m.encode_pose(moved).numpy(), pose_only, atol=1e-6)   # velocities unread
-    assert np.abs(full - pose_only).max() > 1e-2
-    for pose_gate in ([1.0, 0.0, 0.0], [0.5, 0.2, 2.0]):
-        for params in ([1.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]):
-            with torch.no_grad():
-                m.gate_params.copy_(torch.tensor(pose_gate))
-                m.vgate_params.copy_(torch.tensor(params))
-                want = m.encode_gated(X).numpy()
-                g = m.gate(X).numpy()[:, None]
-            graph = encoder_onnx(m)
-            s = ort.InferenceSession(graph.SerializeToString(), providers=["CPUExecutionProvider"])
-            mu, dist = s.run(["mu", "distance"], {"pose": x})
-            np.testing.assert_allclose(mu, want, atol=1e-5)
-            np.testing.assert_allclose(dist, m.distance(X).numpy(), atol=1e-5)
-            has_pose_encoder = any(i.name.startswith("penc") for i in graph.graph.initializer)
-            assert has_pose_encoder == (params != [1.0, 0.0, 0.0])
-            if params[0] == 0.0:
-                np.testing.assert_allclose(want, pose_only * g, atol=1e-5)
-                continue
-            np.testing.assert_allclose(want[:4], full[:4] * g[:4], atol=1e-5)
-            np.testing.assert_allclose(want[4:], (pose_only if params[2] else full)[4:] * g[4:], atol=1e-4)
-
-
-@pytest.mark.slow
-def test_the_pose_encoder_is_trained_after_the_model_and_leaves_it_as_trained_without(tiny_capture, tmp_path):
-    """With ``pose_encoder`` the model is trained exactly as without it (every weight and buffer of the first
-    encoder and the decoder identical), then the pose-only encoder is trained through the frozen decoder and
-    recorded in model.json; velocity dropout and the pose encoder together are refused."""
-    torch = pytest.importorskip("torch")
-    from deep4d_addon import training
-    from deep4d_addon.errors import Deep4DError
-    common = {"velocity_lags": [1, 2], "lag_choices": [[1, 2]], "velocity_dropout": 0.0}
-    states = {}
-    for on in (True, False):
-        out = tmp_path / f"model_{on}"
-        training.train_shape(tiny_capture, out, preset="tiny", epochs=4, threads=1, emit=lambda e: None,
-                             settings={**common, "pose_encoder": on}, keep_checkpoint=True)
-        states[on] = torch.load(out / mf.WEIGHTS, map_location="cpu", weights_only=True)["state_dict"]
-        m = json.loads((out / "model.json").read_text())
-        vel = m["corrective"]["gate"]["velocity"]
-        if on:
-            fit = m["corrective"]["pose_encoder"]
-            assert vel["acts_on"] == "pose_encoder" and "pose-only encoder" in vel["falls_back_to"]
-            assert 1 <= fit["epochs_run"] <= 4 and fit["val_rmse"] <= fit["val_rmse_at_start"]
-            assert {"scale": 0.0, "width": None}.items() <= vel["tried"][-1].items()
-        else:
-            assert vel["acts_on"] == "latent" and "pose_encoder" not in m["corrective"]
-    on, off = states[True], states[False]
-    assert any(k.startswith("penc.") for k in on)
-    for k, v in off.items():
-        if k not in ("gate_params", "vgate_params"):        # the gates are chosen for what each falls back to
-            assert torch.equal(on[k], v), k
-    with pytest.raises(Deep4DError, match="choose one"):
-        training.train_shape(tiny_capture, tmp_path / "both", preset="tiny", epochs=1, threads=1, emit=lambda e: None,
-                             settings={**common, "velocity_dropout": 0.2, "pose_encoder": True})

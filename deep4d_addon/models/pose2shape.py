@@ -22,11 +22,10 @@ N(0, I), trained with vertex error + omega * KL):
     with), else a ridge from the landmark positions.  The corrective is zero at a zero latent, and the encoder scales its latent
     by a gate that falls to zero away from the training poses, so unseen motion decodes to the base.  With
     velocity features, a second gate measures their distance from the training frames'; it scales the latent
-    too (models trained before 2026-12-18, ``vgate_on`` absent), or, trained with velocity dropout
+    too (models trained before 2026-12-18, ``vgate_on`` absent) or, trained with velocity dropout
     (``vgate_on: "input"``), the normalised velocity inputs, so unseen velocities fall back to the pose-only
-    prediction the network also learnt; or (``vgate_on: "pose_encoder"``, a setting, not the default) it blends the
-    latent into that of a second encoder that reads the joint positions alone, trained after the model through
-    its frozen decoder.  The decoder takes the latent followed by the frame's pose code (what the base needs).
+    prediction the network also learnt.  The decoder takes the latent followed by the frame's pose code (what
+    the base needs).
 
 Both are exported to ONNX by :func:`export_onnx` straight from the weights (``onnx.helper``; no tracing), so
 the export does not depend on torch's exporter of the day.
@@ -64,11 +63,7 @@ class Pose2Shape(nn.Module):
         # Where the velocity gate acts: on the latent (models trained before, "latent": unseen velocities fall
         # back to the base), or on the encoder's normalised velocity inputs ("input": they fall back to the
         # pose-only prediction the network was also trained to give, see training.shape velocity_dropout).
-        # Or "pose_encoder": a second encoder reads the joint positions alone, trained after the first with the
-        # decoder frozen (training.shape ``pose_encoder``), and the gate blends the first encoder's latent into
-        # its latent, so the full model is trained as without the gate.
-        self.vgate_on = config.get("vgate_on") or "latent"
-        self.vgate_input = self.vgate_on == "input"
+        self.vgate_input = config.get("vgate_on") == "input"
         dims = [D] + [int(h) for h in config["enc_hidden"]]
         self.enc = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.head = nn.Linear(dims[-1], 2 * L)
@@ -108,15 +103,6 @@ class Pose2Shape(nn.Module):
             else:
                 self.register_buffer("base_W", torch.zeros(3 * J, out_dim))
                 self.register_buffer("base_b", torch.zeros(out_dim))
-        if self.vgate_on == "pose_encoder":
-            # Made aside from the global random stream (so the rest trains as without it); its weights start as a
-            # copy of the first encoder's (init_pose_encoder) when it is trained.
-            with torch.random.fork_rng(devices=[]):
-                D3 = int(config["gate_dims"])
-                dims = [D3] + [int(h) for h in config["enc_hidden"]]
-                self.penc = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
-                self.phead = nn.Linear(dims[-1], L)
-                self.pskip = nn.Linear(D3, L, bias=False) if config.get("enc_skip") else None
 
     @staticmethod
     def act(x):
@@ -137,44 +123,6 @@ class Pose2Shape(nn.Module):
         if self.enc_skip is not None:
             mu = mu + self.enc_skip(x)
         return mu, logvar
-
-    def pose_encoder_parameters(self) -> list:
-        """The pose-only encoder's parameters (empty without one)."""
-        if not hasattr(self, "penc"):
-            return []
-        mods = [*self.penc, self.phead] + ([self.pskip] if self.pskip is not None else [])
-        return [p for mod in mods for p in mod.parameters()]
-
-    def init_pose_encoder(self) -> None:
-        """Start the pose-only encoder as the first encoder reading the training mean velocity (its normalised
-        velocity inputs zero): the first layer's position columns, the rest as they are."""
-        D3, L = self.gate_table.shape[1], self.latent_dim
-        with torch.no_grad():
-            for i, (mine, theirs) in enumerate(zip(self.penc, self.enc)):
-                mine.weight.copy_(theirs.weight[:, :D3] if i == 0 else theirs.weight)
-                mine.bias.copy_(theirs.bias)
-            self.phead.weight.copy_(self.head.weight[:L])
-            self.phead.bias.copy_(self.head.bias[:L])
-            if self.pskip is not None:
-                self.pskip.weight.copy_(self.enc_skip.weight[:, :D3])
-
-    def encode_pose(self, raw_features: torch.Tensor) -> torch.Tensor:
-        """mu of the pose-only encoder (the normalised joint positions alone)."""
-        x = ((raw_features - self.in_mean) / self.in_std)[:, :self.gate_table.shape[1]]
-        h = x
-        for lin in self.penc:
-            h = self.act(lin(h))
-        mu = self.phead(h)
-        if self.pskip is not None:
-            mu = mu + self.pskip(x)
-        return mu
-
-    def blend(self, raw_features: torch.Tensor, g: torch.Tensor, mu_full: torch.Tensor | None = None):
-        """The ungated latent of a pose-encoder model at velocity gate ``g`` (N,): the first encoder's at 1, the
-        pose-only encoder's at 0."""
-        mu_full = self.encode(raw_features)[0] if mu_full is None else mu_full
-        mu_pose = self.encode_pose(raw_features)
-        return mu_pose + g[:, None] * (mu_full - mu_pose)
 
     def distance(self, raw_features: torch.Tensor) -> torch.Tensor:
         """(N,) RMS over joints of the distance from the nearest training pose (corrective models)."""
@@ -207,7 +155,7 @@ class Pose2Shape(nn.Module):
         """(N,) what the latent is scaled by: the pose gate, times the velocity gate where that acts on the
         latent."""
         g = self._falloff(self.gate_params, lambda: self.distance(raw_features), raw_features.shape[0])
-        if hasattr(self, "vgate_params") and self.vgate_on == "latent":
+        if hasattr(self, "vgate_params") and not self.vgate_input:
             g = g * self.velocity_gate(raw_features)
         return g
 
@@ -216,10 +164,6 @@ class Pose2Shape(nn.Module):
         velocity gate acts on the input, encoded with the velocity features it scales)."""
         if not self.corrective:
             return self.encode(raw_features)[0]
-        if self.vgate_on == "pose_encoder":
-            vs = self.velocity_gate(raw_features)
-            mu = self.encode(raw_features)[0] if bool((vs == 1.0).all()) else self.blend(raw_features, vs)
-            return mu * self.gate(raw_features)[:, None]
         vs = self.velocity_gate(raw_features) if self.vgate_input else None
         return self.encode(raw_features, vs)[0] * self.gate(raw_features)[:, None]
 
@@ -270,12 +214,6 @@ def encoder_onnx(model: Pose2Shape):
     D = int(model.config["in_dim"])
     g = Graph("pose2shape_encoder")
     mu_out = "mu_raw" if model.corrective else "mu"       # a corrective model's mu goes through the gate
-    # A pose-encoder model blends the first encoder's mu into the pose-only encoder's by the velocity gate
-    # (the pose-only encoder is left out where the gate is the constant 1).
-    D3 = int(w["gate_table"].shape[1]) if model.corrective else 0
-    blend = _velocity_gate_onnx(g, w, D3) if model.corrective and model.vgate_on == "pose_encoder" else None
-    if blend is not None:
-        mu_out = "mu_full"
     x = g.op("Sub", ["pose", g.const(w["in_mean"], "in_mean")])
     x = g.op("Mul", [x, g.const((1.0 / w["in_std"]).astype(np.float32), "in_inv_std")])
     if model.corrective and model.vgate_input:      # the velocity gate scales the normalised velocities
@@ -293,27 +231,13 @@ def encoder_onnx(model: Pose2Shape):
     else:
         g.gemm(x, w["head.weight"][:L], w["head.bias"][:L], "mu", out=mu_out)
     g.gemm(x, w["head.weight"][L:], w["head.bias"][L:], "logvar", out="logvar")
-    if blend is not None:
-        mu_pose = _pose_encoder_onnx(g, w, _slice(g, xn, 0, D3, 1), len(model.penc), model.pskip is not None)
-        g.op("Add", [mu_pose, g.op("Mul", [blend, g.op("Sub", ["mu_full", mu_pose])])], out="mu_raw")
     if model.corrective:
-        _gate_onnx(g, w, "mu_raw", D3, velocity=model.vgate_on == "latent")
+        _gate_onnx(g, w, "mu_raw", int(w["gate_table"].shape[1]), velocity=not model.vgate_input)
         return g.model([("pose", ["N", D])], [("mu", ["N", L]), ("logvar", ["N", L]), ("distance", ["N"])],
                        "Deep4D Pose2Shape encoder: raw pose features -> gated latent (mu, logvar), distance (m) "
                        "from the nearest training pose")
     return g.model([("pose", ["N", D])], [("mu", ["N", L]), ("logvar", ["N", L])],
                    "Deep4D Pose2Shape encoder: raw pose features -> latent Gaussian (mu, logvar)")
-
-
-def _pose_encoder_onnx(g: Graph, w: dict, xp: str, layers: int, skip: bool) -> str:
-    """The pose-only encoder's mu from the normalised joint positions ``xp``."""
-    x = xp
-    for i in range(layers):
-        x = g.op("Elu", [g.gemm(x, w[f"penc.{i}.weight"], w[f"penc.{i}.bias"], f"penc{i}")], alpha=1.0)
-    if skip:
-        return g.gemm(g.op("Concat", [x, xp], axis=1), np.concatenate([w["phead.weight"], w["pskip.weight"]], axis=1),
-                      w["phead.bias"], "pmu")
-    return g.gemm(x, w["phead.weight"], w["phead.bias"], "pmu")
 
 
 def decoder_onnx(model: Pose2Shape):

@@ -63,20 +63,12 @@ PRESETS = {
 # prediction instead of the base.  Chosen on the validation frames of the demo capture's 5 random and 5 block
 # splits (mean validation RMSE): none 3.746 mm, 0.05 3.749, 0.1 3.709, 0.2 3.715, 0.3 3.723, 0.5 3.791.  On
 # their test frames 0.1 took block from 7.94 to 7.23 mm (the held-out jump block 17.1 -> 13.4 mm on seed 1)
-# and random from 2.91 to 2.95 mm.  It cost unseen motion, though: issue 13's mocap clips 41.9 -> 43.8 mm (mean
-# of 6 training seeds, every one worse), as the one network now serves both.
-# ``pose_encoder`` (not the default; use it without dropout): the model trains without dropout, then a second
-# encoder from the joint positions alone is trained through the frozen decoder, and the velocity gate blends
-# into its latent (Pose2Shape ``vgate_on: "pose_encoder"``), so the full model is exactly the one trained
-# without a gate.  Mean validation RMSE over the same 10 splits 3.686 mm (dropout 0.1: 3.709, neither: 3.746);
-# test block 7.16 mm, random 3.01; but issue 13's unseen mocap 51.9 / 54.6 / 41.3 mm (training seeds 0-2)
-# against dropout's 47.9 / 48.8 / 40.6: its gate falls off from the training frames' 90th percentile, and the
-# pose-only encoder is worse than the full one on fast unseen motion (salsa 82 mm against 62-68).
+# and random from 2.91 to 2.95 mm.
 VARIANT_SETTINGS = {
     "corrective": {"velocity_lags": [1, 2, 4, 8, 16, 32], "lag_choices": [[], [1, 4, 8, 16], [1, 2, 4, 8, 16, 32]],
                    "decoder": "pca", "skip": True, "enc_skip": True, "linear_init": True, "lr_schedule": "plateau",
                    "kl_weight": 1e-6, "corrective": True, "pca_scale": 0.75, "corrective_frames": "root",
-                   "skin_joints": 4, "grad_clip": 2.0, "velocity_dropout": 0.1, "pose_encoder": False},
+                   "skin_joints": 4, "grad_clip": 2.0, "velocity_dropout": 0.1},
     "deep4d+": {"velocity_lags": [1, 4, 8, 16], "decoder": "pca", "skip": True, "enc_skip": True,
                 "linear_init": True, "lr_schedule": "plateau", "kl_weight": 1e-6},
     "paper": {"velocity_lags": [], "decoder": "vertices", "skip": False, "enc_skip": False, "linear_init": False,

@@ -27,8 +27,6 @@ from .modelfolder import check_model_dir, check_model_writable, write_shape_fold
 # any variant (corrective's lags reach 32 frames), the same for every variant so that their block splits, and
 # so their figures, are of the same frames.
 SPLIT_MARGIN = 32
-# Epochs without a better validation RMSE after which the pose-only encoder's training stops.
-POSE_ENCODER_PATIENCE = 40
 
 
 class Data:
@@ -200,13 +198,7 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
                        "gate_frames": int(len(Xtr)), "gate_dims": 3 * pose.num_joints})
         if pose.dim > 3 * pose.num_joints:          # velocity features: the second gate measures them
             config["vgate_dims"] = int(pose.dim - 3 * pose.num_joints)
-            dropout = float(cfg.get("velocity_dropout") or 0.0) > 0.0
-            if dropout and cfg.get("pose_encoder"):
-                raise Deep4DError("the settings velocity_dropout and pose_encoder are two ways to give the velocity "
-                                  "gate a pose-only prediction to fall back to: choose one")
-            if cfg.get("pose_encoder"):
-                config["vgate_on"] = "pose_encoder"
-            elif dropout:
+            if float(cfg.get("velocity_dropout") or 0.0) > 0.0:
                 config["vgate_on"] = "input"
         if getattr(base, "support", None) is not None:
             config["base_skin_joints"] = int(base.support.shape[1])
@@ -423,9 +415,6 @@ class ShapePart(Part):
                 self.data.targets = _residual(self.base, self.data)
                 self.input_choice, self.gate_choice = ckpt.get("input_choice"), None
         self.shape_var = float(self.config["shape_variance"])
-        # The pose-only encoder is trained after the loop (_fit_pose_encoder): the loop leaves it alone.
-        for p in self.model.pose_encoder_parameters():
-            p.requires_grad_(False)
         # Broadcast what rank 0 computed so every rank trains on identical buffers (on the device: nccl needs it).
         self.model.to(self.dev)
         self.ranks.init(torch, self.dev, "nccl" if self.cuda else "gloo")
@@ -575,62 +564,6 @@ class ShapePart(Part):
         model.train()
         return float(math.sqrt((err + rest).mean() / self.V))
 
-    def _fit_pose_encoder(self, Xtr, Ttr, Xva, Tva, epochs: int) -> dict:
-        """The pose-only encoder that the velocity gate falls back to: started as the first encoder at the
-        training mean velocity (``init_pose_encoder``), then trained on the training frames' vertex error
-        through the frozen decoder (Adam, the loop's batch and gradient clip) for at most the loop's epochs,
-        keeping the epoch with the lowest validation RMSE and stopping 40 epochs after it.  The rest
-        of the model is not changed.  Without validation frames the gate stays open, so there is nothing to
-        fit."""
-        if Xva is None:
-            return {"skipped": "no validation frames (the velocity gate stays open)"}
-        torch, model = self.torch, self.model
-        t0 = time.perf_counter()
-        model.init_pose_encoder()
-        params = model.pose_encoder_parameters()
-        held = [p for p in model.parameters() if p.requires_grad]
-        for p in held:
-            p.requires_grad_(False)
-        for p in params:
-            p.requires_grad_(True)
-        opt = torch.optim.Adam(params, lr=LEARNING_RATE)
-        gen = torch.Generator()
-        gen.manual_seed(self.seed + 2)
-
-        def val() -> float:
-            with torch.no_grad():
-                mu = model.encode_pose(Xva)
-            return self.rmse(None, Tva, self.rest_va, mu=mu)
-
-        best, best_epoch, state, e = val(), 0, checkpoint.state_to_cpu(model.state_dict()), 0
-        start = best
-        for e in range(1, epochs + 1):
-            order = torch.randperm(len(Xtr), generator=gen)
-            for s0 in range(0, len(order), self.batch):
-                idx = order[s0:s0 + self.batch]
-                out = model.outputs(model.encode_pose(Xtr[idx]))
-                loss = (((out - Ttr[idx]) ** 2) * self.weight).sum(dim=1).mean() / (self.V * self.shape_var)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if self.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
-                opt.step()
-            v = val()
-            if v < best * (1.0 - self.min_improvement):
-                best, best_epoch, state = v, e, checkpoint.state_to_cpu(model.state_dict())
-            elif e - best_epoch >= POSE_ENCODER_PATIENCE:
-                break
-        model.load_state_dict(state)
-        for p in params:
-            p.requires_grad_(False)
-        for p in held:
-            p.requires_grad_(True)
-        model.eval()
-        return {"epochs_run": e, "best_epoch": best_epoch, "val_rmse": best, "val_rmse_at_start": start,
-                "seconds": round(time.perf_counter() - t0, 2),
-                "how": "the first encoder's weights on the joint positions, then trained on the training frames "
-                       "through the frozen decoder; the epoch with the lowest validation RMSE (ungated)"}
-
     def choose_gate(self, Xva, Tva) -> None:
         """A corrective model's gate, chosen on the validation frames among ``shapebase.gate_candidates``:
         the lowest RMSE, and among those within 0.2% of it the one that falls back to the base soonest."""
@@ -690,12 +623,9 @@ class ShapePart(Part):
                 vdist = model.velocity_distance(Xva).double().cpu().numpy()
                 mu_raw = None if model.vgate_input else model.encode(Xva)[0]
             candidates = shapebase.velocity_gate_candidates(loo)
-            if model.vgate_on != "latent":      # it falls back to a pose-only prediction: shut is a candidate
-                candidates.append({"scale": 0.0, "width": None})
             if model.vgate_input:       # the gate scales the velocity inputs: each candidate encodes anew
+                candidates.append({"scale": 0.0, "width": None})
                 tried = self._try_gates(lambda g: model.encode(Xva, g)[0] * g_pose, vdist, candidates, Tva)
-            elif model.vgate_on == "pose_encoder":      # it blends the first encoder's mu into the pose-only's
-                tried = self._try_gates(lambda g: model.blend(Xva, g, mu_raw) * g_pose, vdist, candidates, Tva)
             else:
                 tried = self._try_gates(lambda g: mu_raw * (g_pose * g[:, None]), vdist, candidates, Tva)
             if math.isfinite(min(e for e, _ in tried)):
@@ -704,10 +634,9 @@ class ShapePart(Part):
         return {**params, "chosen_on": "validation" if tried else "none (no validation frames)",
                 "measures": "RMS over the (joint, lag) velocity 3-vectors, each feature over its training spread, "
                             "to the nearest training frame's",
-                "acts_on": model.vgate_on,
-                "falls_back_to": {"input": "the pose-only prediction (velocity features at the training mean)",
-                                  "pose_encoder": "the pose-only encoder's latent (joint positions alone)"}.get(
-                                      model.vgate_on, "the base"),
+                "acts_on": "input" if model.vgate_input else "latent",
+                "falls_back_to": ("the pose-only prediction (velocity features at the training mean)"
+                                  if model.vgate_input else "the base"),
                 "training_spacing": {"median": float(np.median(loo)) if len(loo) else None,
                                      "p90": float(np.quantile(loo, 0.9)) if len(loo) else None,
                                      "max": float(loo.max()) if len(loo) else None},
@@ -745,8 +674,6 @@ class ShapePart(Part):
         Xtr, Ttr = self.Xtr.cpu(), self.Ttr.cpu()
         Xva = self.Xva.cpu() if self.Xva is not None else None
         Tva = self.Tva.cpu() if self.Tva is not None else None
-        if model.vgate_on == "pose_encoder":
-            self.pose_encoder_fit = self._fit_pose_encoder(Xtr, Ttr, Xva, Tva, self.epochs)
         if model.corrective:
             self.choose_gate(Xva, Tva)
         train_rmse = self.rmse(Xtr, Ttr, self.rest_tr)
@@ -788,10 +715,7 @@ class ShapePart(Part):
         else:
             info["model"] = "ridge from root-frame landmark positions to the training meshes' principal components"
             info["ridge_lambda"] = float(base.ridge_lambda)
-        out = {"base": info, "input_choice": self.input_choice, "gate": self.gate_choice}
-        if getattr(self, "pose_encoder_fit", None) is not None:
-            out["pose_encoder"] = self.pose_encoder_fit
-        return out
+        return {"base": info, "input_choice": self.input_choice, "gate": self.gate_choice}
 
     def manifest(self, loop: Loop, train_rmse: float, val_rmse, test_rmse=None) -> dict:
         capture, config, cfg, data = self.capture, self.config, self.cfg, self.data
