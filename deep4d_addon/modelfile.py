@@ -360,13 +360,15 @@ class PoseInput:
             parts.append(np.einsum("tnj,tji->tni", d, R).reshape(len(joints), -1).astype(np.float32))
         return np.ascontiguousarray(np.concatenate(parts, axis=1), dtype=np.float32)
 
-    def _lag_frames(self, t: np.ndarray, T: int, k: int):
-        """For frames ``t`` of a T-frame motion, lag ``k``: the frames (a, b) whose displacement is the velocity
-        feature and its scale (per second), by ``velocity_start`` (class docstring)."""
-        a, b = np.maximum(t - k, 0), np.array(t, copy=True)
+    def _lag_frames(self, t, T: int, k):
+        """For frames ``t`` of a T-frame motion, lags ``k`` (broadcast against each other): the frames (a, b)
+        whose displacement is the velocity feature and its scale (per second), by ``velocity_start`` (class
+        docstring)."""
+        t, k = np.asarray(t), np.asarray(k)
+        a = np.maximum(t - k, 0)
         if self.velocity_start == "repeat":
-            return a, b, np.full(len(t), self.fps / k)
-        b[t == 0] = min(k, T - 1)                   # frame 0: forward over the lag available
+            return a, np.broadcast_to(t, a.shape), np.broadcast_to(self.fps / k, a.shape)
+        b = np.where(t == 0, np.minimum(k, T - 1), t)       # frame 0: forward over the lag available
         lag = (b - a).astype(np.float64)
         return a, b, np.where(lag > 0, self.fps / np.maximum(lag, 1.0), 0.0)
 
@@ -383,9 +385,7 @@ class PoseInput:
         # As to_root_frame: float32 arithmetic.
         parts = [((joints[t].astype(np.float32) - pos[t].astype(np.float32)) @ R.astype(np.float32)).reshape(-1)]
         if self.lags:
-            last = np.array([t])
-            pairs = [self._lag_frames(last, t + 1, k) for k in self.lags]
-            a, b, scale = (np.concatenate(x) for x in zip(*pairs))
+            a, b, scale = self._lag_frames(t, t + 1, self.lags)               # one per lag
             d = (joints[b] - joints[a]) * scale[:, None, None]                 # (lags, J, 3)
             parts.append((d @ R).astype(np.float32).reshape(-1))
         return np.concatenate(parts)[None]

@@ -319,14 +319,23 @@ def gate_candidates(loo: np.ndarray) -> list:
     """Gates worth trying on the validation frames, from the training poses' leave-one-out distances: no
     fall-off, and fall-offs starting at the median and the largest of those distances with widths of a half,
     one and two times that start; each at full and half strength, and the base alone (scale 0)."""
+    return ([{"scale": 1.0, "width": None}, {"scale": 0.5, "width": None}, {"scale": 0.0, "width": None}]
+            + _falloffs(loo, (np.median, np.max), 1e-4, (1.0, 0.5)))
+
+
+def _falloffs(loo, statistics, floor: float, scales) -> list:
+    """Fall-offs starting at each of ``statistics`` of the leave-one-out distances ``loo`` (at least
+    ``floor``), with widths of a half, one and two times that start, at each of ``scales``; none where the
+    distances are empty or not finite."""
     loo = np.asarray(loo, dtype=np.float64)
-    out = [{"scale": 1.0, "width": None}, {"scale": 0.5, "width": None}, {"scale": 0.0, "width": None}]
-    if len(loo) and np.isfinite(loo).all():
-        for start in sorted({float(np.median(loo)), float(loo.max())}):
-            start = max(start, 1e-4)
-            for w in (0.5, 1.0, 2.0):
-                for scale in (1.0, 0.5):
-                    out.append({"scale": scale, "start": start, "width": w * start})
+    if not len(loo) or not np.isfinite(loo).all():
+        return []
+    out = []
+    for start in sorted({float(f(loo)) for f in statistics}):
+        start = max(start, floor)
+        for w in (0.5, 1.0, 2.0):
+            for scale in scales:
+                out.append({"scale": scale, "start": start, "width": w * start})
     return out
 
 
@@ -338,14 +347,8 @@ def velocity_gate_candidates(loo: np.ndarray) -> list:
     :func:`conservative_rank`, the held-out jump (velocities no training frame has) falls back towards the
     base and the pooled test RMSE goes from 0.94x to 0.84x the best linear baseline (0.76x where the gate
     acts on the input and falls back to the pose-only prediction, see ``velocity_dropout``)."""
-    loo = np.asarray(loo, dtype=np.float64)
-    out = [{"scale": 1.0, "width": None}]
-    if len(loo) and np.isfinite(loo).all():
-        for start in sorted({float(np.median(loo)), float(np.quantile(loo, 0.9)), float(loo.max())}):
-            start = max(start, 1e-6)
-            for w in (0.5, 1.0, 2.0):
-                out.append({"scale": 1.0, "start": start, "width": w * start})
-    return out
+    return [{"scale": 1.0, "width": None}] + _falloffs(loo, (np.median, lambda d: np.quantile(d, 0.9), np.max),
+                                                       1e-6, (1.0,))
 
 
 def conservative_rank(params: dict) -> tuple:

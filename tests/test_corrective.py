@@ -320,26 +320,41 @@ def test_every_step_is_clipped_to_the_gradient_norm_setting(tiny_capture, tmp_pa
     assert m["training"]["grad_clip"] == (clip or None)
 
 
+def _velocity_gated_model(seed: int, rng_seed: int, enc_skip: bool, vgate_on: str | None = None):
+    """A small random corrective model with a velocity gate (3 joints, 2 lags) and the 20 training frames
+    its gates measure against: (model, training features, each velocity feature's spread, position width).
+    With ``vgate_on`` its input normalisation is random too (position std 1, velocity std the spread)."""
+    import torch
+    from deep4d_addon.models.pose2shape import random_model
+    J, lags, M = 3, 2, 20
+    D3, Dv = 3 * J, 3 * J * lags
+    cfg = {"variant": "deep4d+", "in_dim": D3 + Dv, "latent_dim": 128, "num_vertices": 10, "enc_hidden": [16],
+           "dec_hidden": [16], "decoder": "pca", "skip": False, "enc_skip": enc_skip, "pca_k": 4, "corrective": True,
+           "base": "linear", "base_joints": J, "gate_frames": M, "gate_dims": D3, "vgate_dims": Dv}
+    if vgate_on:
+        cfg["vgate_on"] = vgate_on
+    m = random_model(cfg, seed=seed)
+    rng = np.random.default_rng(rng_seed)
+    train = rng.normal(size=(M, D3 + Dv)).astype(np.float32)
+    spread = rng.uniform(0.5, 2.0, size=Dv).astype(np.float32)
+    with torch.no_grad():
+        if vgate_on:
+            m.in_mean.copy_(torch.as_tensor(rng.normal(size=D3 + Dv).astype(np.float32)))
+            m.in_std.copy_(torch.as_tensor(np.concatenate([np.ones(D3, np.float32), spread])))
+        m.gate_table.copy_(torch.as_tensor(train[:, :D3]))
+        m.vgate_inv_std.copy_(torch.as_tensor(1.0 / spread))
+        m.vgate_table.copy_(torch.as_tensor((train[:, D3:] / spread).astype(np.float16).astype(np.float32)))
+    return m, train, spread, D3
+
+
 def test_the_velocity_gate_falls_off_with_unseen_velocities_and_exports_as_trained():
     """The second gate: a frame whose velocity features are far from every training frame's (each feature
     over its training spread) gets a weaker corrective, one whose velocities a training frame has keeps it;
     the exported encoder computes the same gated mu and the pose distance, with the second gate or without."""
     import onnxruntime as ort
     import torch
-    from deep4d_addon.models.pose2shape import encoder_onnx, random_model
-    J, lags, M = 3, 2, 20
-    D3, Dv = 3 * J, 3 * J * lags
-    cfg = {"variant": "deep4d+", "in_dim": D3 + Dv, "latent_dim": 128, "num_vertices": 10, "enc_hidden": [16],
-           "dec_hidden": [16], "decoder": "pca", "skip": False, "enc_skip": False, "pca_k": 4, "corrective": True,
-           "base": "linear", "base_joints": J, "gate_frames": M, "gate_dims": D3, "vgate_dims": Dv}
-    m = random_model(cfg, seed=3)
-    rng = np.random.default_rng(0)
-    train = rng.normal(size=(M, D3 + Dv)).astype(np.float32)
-    spread = rng.uniform(0.5, 2.0, size=Dv).astype(np.float32)
-    with torch.no_grad():
-        m.gate_table.copy_(torch.as_tensor(train[:, :D3]))
-        m.vgate_inv_std.copy_(torch.as_tensor(1.0 / spread))
-        m.vgate_table.copy_(torch.as_tensor((train[:, D3:] / spread).astype(np.float16).astype(np.float32)))
+    from deep4d_addon.models.pose2shape import encoder_onnx
+    m, train, spread, D3 = _velocity_gated_model(seed=3, rng_seed=0, enc_skip=False)
     seen = train[:4].copy()
     unseen = seen.copy()
     unseen[:, D3:] += 6.0 * spread                         # the same poses, velocities no training frame has
@@ -373,23 +388,8 @@ def test_a_velocity_gate_on_the_input_falls_back_to_the_pose_only_prediction_and
     the latent, and the exported encoder gives the same mu and distance."""
     import onnxruntime as ort
     import torch
-    from deep4d_addon.models.pose2shape import encoder_onnx, random_model
-    J, lags, M = 3, 2, 20
-    D3, Dv = 3 * J, 3 * J * lags
-    cfg = {"variant": "deep4d+", "in_dim": D3 + Dv, "latent_dim": 128, "num_vertices": 10, "enc_hidden": [16],
-           "dec_hidden": [16], "decoder": "pca", "skip": False, "enc_skip": True, "pca_k": 4, "corrective": True,
-           "base": "linear", "base_joints": J, "gate_frames": M, "gate_dims": D3, "vgate_dims": Dv,
-           "vgate_on": "input"}
-    m = random_model(cfg, seed=4)
-    rng = np.random.default_rng(1)
-    train = rng.normal(size=(M, D3 + Dv)).astype(np.float32)
-    spread = rng.uniform(0.5, 2.0, size=Dv).astype(np.float32)
-    with torch.no_grad():
-        m.in_mean.copy_(torch.as_tensor(rng.normal(size=D3 + Dv).astype(np.float32)))
-        m.in_std.copy_(torch.as_tensor(np.concatenate([np.ones(D3, np.float32), spread])))
-        m.gate_table.copy_(torch.as_tensor(train[:, :D3]))
-        m.vgate_inv_std.copy_(torch.as_tensor(1.0 / spread))
-        m.vgate_table.copy_(torch.as_tensor((train[:, D3:] / spread).astype(np.float16).astype(np.float32)))
+    from deep4d_addon.models.pose2shape import encoder_onnx
+    m, train, spread, D3 = _velocity_gated_model(seed=4, rng_seed=1, enc_skip=True, vgate_on="input")
     seen = train[:4].copy()
     seen[:, :D3] += 0.1                                   # near, not at, training poses (a distance to compare)
     unseen = seen.copy()

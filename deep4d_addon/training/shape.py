@@ -242,6 +242,10 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
     return model, config
 
 
+# A gate that keeps the whole corrective everywhere (no fall-off).
+OPEN_GATE = {"scale": 1.0, "width": None}
+
+
 def _chosen(tried: list) -> dict:
     """A gate's choice among ``tried`` [(validation RMSE, params)]: the lowest RMSE, and among those within
     0.2 % of it the one that falls back to the base soonest (``shapebase.conservative_rank``)."""
@@ -483,7 +487,7 @@ class ShapePart(Part):
         self.batch = int(cfg["batch"])
         # Velocity dropout: this fraction of each batch is trained with its velocity inputs at the training
         # mean, so the network also gives a pose-only prediction, which the velocity gate falls back to.
-        self.vdrop = float(cfg.get("velocity_dropout") or 0.0) if getattr(model, "vgate_input", False) else 0.0
+        self.vdrop = float(cfg.get("velocity_dropout") or 0.0) if model.vgate_input else 0.0
         self.passes = max(1, math.ceil(int(cfg.get("min_epoch_samples", 0)) / max(1, len(self.Xtr))))
         self.best_state = checkpoint.state_to_cpu(model.state_dict())
         self.gen = torch.Generator()
@@ -569,8 +573,7 @@ class ShapePart(Part):
         the lowest RMSE, and among those within 0.2% of it the one that falls back to the base soonest."""
         torch, model = self.torch, self.model
         if hasattr(model, "vgate_params"):      # chosen afresh after the pose gate (a resumed model had one)
-            with torch.no_grad():
-                model.vgate_params.copy_(torch.tensor([1.0, 0.0, 0.0]))
+            _set_gate(torch, model.vgate_params, OPEN_GATE)
         J = self.capture.num_joints
         table = model.gate_table.double().cpu().numpy().reshape(-1, J, 3)
         loo = shapebase.leave_one_out_distance(table)
@@ -615,7 +618,7 @@ class ShapePart(Part):
         vt = model.vgate_table.double().cpu().numpy()
         loo = shapebase.leave_one_out_distance(vt.reshape(len(vt), -1, 3))
         tried = []
-        params = {"scale": 1.0, "width": None}
+        params = OPEN_GATE
         if Xva is not None:
             model.eval()
             with torch.no_grad():
