@@ -101,9 +101,10 @@ captured texture, frame by frame (nothing is held in memory but one frame): ``te
 ``tex_ssim`` join the mesh figures under ``sequences.<name>.<group>`` and ``overall.<group>`` (definitions in
 :mod:`deep4d_addon.metrics`: MSE of RGB values in [0, 1]; PSNR = 10 log10(1 / MSE) over the group's frames;
 SSIM with the standard 11x11 Gaussian window, sigma 1.5, on each of R, G, B and averaged over the channels,
-then over the frames).  Baseline ``baselines.mean_texture``: the mean of the model's training frames'
-textures (rounded to 8 bits, read from where ``training_set`` says) shown for every frame, with the same
-keys.
+then over the frames).  Baselines ``baselines.mean_texture``: the mean of the model's training frames'
+textures (rounded to 8 bits, read from where ``training_set`` says) shown for every frame, and
+``baselines.nearest_texture``: the texture of the training frame whose root-frame joint positions are nearest
+(the ``nearest`` baseline's frame), with the same keys.
 """
 from __future__ import annotations
 
@@ -115,7 +116,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import finite, metrics
+from . import classic_lbs, finite, metrics
 from .capture import Capture
 from .decoding import ShapeDecoder, ShapeEncoder, to_world
 from .errors import Deep4DError
@@ -124,7 +125,7 @@ from .modelfile import ModelFolder, capture_checksum, sequence_digests, to_root_
 
 CHUNK = 64
 RIDGE_BIAS = 100.0      # the constant feature standing in for the intercept (its penalty becomes negligible)
-BASELINES = ("lbs", "ridge", "ridge_joints", "nearest", "mean")
+BASELINES = ("lbs", "lbs_classic", "ridge", "ridge_joints", "nearest", "mean")
 POSE_DISTANCE = ("RMS over joints of the Euclidean distance between the frame's root-frame joint positions and "
                  "those of the nearest training frame (m)")
 
@@ -142,22 +143,26 @@ class _Seq(NamedTuple):
 class _Collector:
     """ErrorStats per sequence and split, plus the overall figures and those per body part."""
 
-    def __init__(self, hausdorff: bool, parts: dict | None = None):
+    def __init__(self, hausdorff: bool, parts: dict | None = None, stretch=None):
         self.hausdorff = hausdorff
         self.parts = parts or {}
+        self.stretch = stretch
         self.per = {}
+
+    def _stats(self):
+        return metrics.ErrorStats(self.hausdorff, self.parts, stretch=self.stretch)
 
     def add(self, seq: str, split: str, pred, truth) -> None:
         key = (seq, split)
         if key not in self.per:
-            self.per[key] = metrics.ErrorStats(self.hausdorff, self.parts)
+            self.per[key] = self._stats()
         self.per[key].add(pred, truth)
 
     def _overall(self) -> dict:
         overall = {}
         for (_, split), st in self.per.items():
             if split not in overall:
-                overall[split] = metrics.ErrorStats(self.hausdorff, self.parts)
+                overall[split] = self._stats()
             overall[split].merge(st)
         return overall
 
@@ -370,11 +375,8 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
     parts, part_info, part_problem = capture_parts(capture)
     V = capture.num_vertices
 
-    ours = _Collector(hausdorff, parts)
     per_seq = {}
     latent_diff = 0.0
-    total = capture.total_frames
-    done = 0
     for s in capture.sequences:
         inputs = _sequence_inputs(capture, s.name, pose)
         finite.check_features(inputs.features, capture, s.name, pose.fps)
@@ -384,8 +386,16 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
             baked, _, _ = model.latents(s.name)
             if baked.shape == code.shape:
                 latent_diff = max(latent_diff, float(np.abs(baked - code).max()))
-        verts = capture.vertices(s.name)
         per_seq[s.name] = inputs._replace(code=code, root_pos=pos, root_rot=rot)
+    train_set = _training_set(model, capture, match, per_seq, pose)
+    stretch = _stretch_reference(capture, train_set)
+    ours = _Collector(hausdorff, parts, stretch)
+    truth_stretch = _Collector(False, None, stretch)
+    total = capture.total_frames
+    done = 0
+    for s in capture.sequences:
+        code, pos, rot = per_seq[s.name].code, per_seq[s.name].root_pos, per_seq[s.name].root_rot
+        verts = capture.vertices(s.name)
         world = np.empty((CHUNK, V, 3), dtype=np.float32)
         for split, idx in groups[s.name].items():
             for c in range(0, len(idx), CHUNK):
@@ -394,7 +404,10 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
                 _check_output(local, decoder.path, s.name, sel)
                 out = world[:len(sel)]
                 to_world(local, pos[sel], rot[sel], out)
-                ours.add(s.name, split, out, np.asarray(verts[sel]))
+                truth = np.asarray(verts[sel])
+                ours.add(s.name, split, out, truth)
+                if stretch is not None:
+                    truth_stretch.add(s.name, split, truth, truth)
                 done += len(sel)
                 progress("eval", done, total)
     seqs, overall = ours.report()
@@ -407,16 +420,23 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
                         "mesh_hausdorff": "symmetric Hausdorff distance between decoded and captured vertex "
                                           "sets per frame, mean over frames",
                         "parts": "mesh_rmse over the vertices of each body part capture.json names",
-                        "pose_distance": POSE_DISTANCE},
+                        "pose_distance": POSE_DISTANCE, "stretch": metrics.STRETCH},
         "sequences": seqs, "overall": overall, "capture_match": match,
     }
+    if stretch is None:
+        result["capture_stretch"] = {"skipped": train_set if isinstance(train_set, str) else
+                                     "the capture has no triangles"}
+    else:
+        t_seqs, t_overall = truth_stretch.report()
+        result["capture_stretch"] = {
+            "overall": {g: f["stretch"] for g, f in t_overall.items()},
+            "sequences": {n: {g: f["stretch"] for g, f in e.items()} for n, e in t_seqs.items()}}
     if part_problem:
         result["parts"] = {"skipped": part_problem}
     elif parts:
         result["parts"] = ours.part_report(part_info)
     result["protocol"] = model.manifest.get("protocol") or {"kind": "random", "test_fraction": 0.0,
                                                             "note": "trained before issue 12: no test frames"}
-    train_set = _training_set(model, capture, match, per_seq, pose)
     result["training_set"] = train_set.summary() if isinstance(train_set, _TrainingSet) else {"skipped": train_set}
     result["split_report"] = _split_report(capture, groups, per_seq, pose, train_set)
     dup_groups = (model.manifest.get("split_report") or {}).get("duplicate_groups")
@@ -425,7 +445,7 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
     result["pose_distance"] = _pose_distance(capture, groups, per_seq, pose, train_set)
     if baselines:
         result["baselines"] = _baselines(capture, groups, per_seq, hausdorff, (parts, part_info), pose, progress,
-                                         train_set)
+                                         train_set, stretch)
     if textures and model.has_appearance and capture.has_textures:
         _texture_figures(result, model, capture, groups, per_seq, baselines, progress, train_set)
     elif textures and model.has_appearance:
@@ -485,14 +505,20 @@ def _texture_figures(result: dict, model: ModelFolder, capture: Capture, groups:
                     progress("mean texture", done, total)
             mean_rgb8 = np.clip(np.floor(acc / total + 0.5), 0, 255).astype(np.uint8)
             mean_unit = metrics.to_unit(mean_rgb8)
-    ours, base = {}, {}
+    ours, base, near = {}, {}, {}
     total = sum(len(i) for g in groups.values() for i in g.values())
     done = 0
+    J3 = 3 * model.pose_input.num_joints
     for s in capture.sequences:
         mu = per_seq[s.name].code
+        nearest = None
+        if mean_rgb8 is not None:       # the training frame of the nearest pose, for every frame of the sequence
+            f = per_seq[s.name].features
+            _, nearest = metrics.nearest_pose_distance(f[:, :J3].reshape(len(f), -1, 3), train_set.P)
         for split, idx in groups[s.name].items():
             st = ours.setdefault((s.name, split), metrics.TextureStats())
             bt = base.setdefault((s.name, split), metrics.TextureStats()) if mean_rgb8 is not None else None
+            nt = near.setdefault((s.name, split), metrics.TextureStats()) if mean_rgb8 is not None else None
             for t in idx:
                 truth = metrics.to_unit(capture.texture(s.name, int(t)))
                 stats = metrics.ssim_stats(truth)
@@ -501,6 +527,7 @@ def _texture_figures(result: dict, model: ModelFolder, capture: Capture, groups:
                 st.add(metrics.to_unit(to_rgb8(decoded)), truth, truth_stats=stats)
                 if bt is not None:
                     bt.add(mean_unit, truth, truth_stats=stats)
+                    nt.add(metrics.to_unit(train_set.texture(int(nearest[int(t)]))), truth, truth_stats=stats)
                 done += 1
                 progress("eval textures", done, total)
 
@@ -517,8 +544,13 @@ def _texture_figures(result: dict, model: ModelFolder, capture: Capture, groups:
         mt = {"sequences": {}, "input": "the mean of the training frames' textures, rounded to 8 bits"}
         fold(base, mt["sequences"], mt)
         result.setdefault("baselines", {})["mean_texture"] = mt
+        nt = {"sequences": {}, "input": "the texture of the training frame with the nearest root-frame joint "
+                                        "positions (as the nearest baseline's mesh)"}
+        fold(near, nt["sequences"], nt)
+        result["baselines"]["nearest_texture"] = nt
     elif mean_skipped is not None:
         result.setdefault("baselines", {})["mean_texture"] = {"skipped": mean_skipped}
+        result["baselines"]["nearest_texture"] = {"skipped": mean_skipped}
     result["textures"] = {"size": S, "lod": S, "latents": "encoded", "widths": model.appearance.get("widths"),
                           "definitions": {
                               "tex_mse": "mean squared error of RGB in [0, 1] (8-bit value / 255) over frames, "
@@ -562,6 +594,14 @@ class _TrainingSet:
         return {"frames": int(len(self.X)),
                 "sequences": {name: {"frames": int(len(idx)), "read_from": str(cap.root)}
                               for cap, name, idx in self.sources}}
+
+    def texture(self, row: int) -> np.ndarray:
+        """The 8-bit texture of training row ``row``."""
+        for cap, name, idx in self.sources:
+            if row < len(idx):
+                return cap.texture(name, int(idx[row]))
+            row -= len(idx)
+        raise IndexError(row)
 
     def world_vertices(self) -> np.ndarray:
         return np.concatenate([np.asarray(cap.vertices(name)[idx]) for cap, name, idx in self.sources])
@@ -674,18 +714,33 @@ def _pose_distance(capture, groups, per_seq, pose, train_set) -> dict:
     return out
 
 
-def _baselines(capture, groups, per_seq, hausdorff, parts, pose, progress, train_set) -> dict:
+def _stretch_reference(capture, train_set):
+    """(edges, mean length of each over the model's training frames) for ``stretch``; None without them."""
+    if not isinstance(train_set, _TrainingSet) or not len(capture.faces):
+        return None
+    edges = metrics.mesh_edges(capture.faces)
+    ref = np.zeros(len(edges))
+    n = 0
+    for cap, name, idx in train_set.sources:
+        verts = cap.vertices(name)
+        for c in range(0, len(idx), CHUNK):
+            ref += metrics.edge_lengths(np.asarray(verts[idx[c:c + CHUNK]]), edges).sum(axis=0)
+        n += len(idx)
+    return edges, ref / max(n, 1)
+
+
+def _baselines(capture, groups, per_seq, hausdorff, parts, pose, progress, train_set, stretch=None) -> dict:
     if not isinstance(train_set, _TrainingSet):
         return {name: {"skipped": train_set} for name in BASELINES}
     part_ranges, part_info = parts
     Xtr, Ytr, Ptr = train_set.X, train_set.Y, train_set.P
     V = capture.num_vertices
     J3 = 3 * pose.num_joints
-    steps = 5
+    steps = 6
     out = {}
 
     def run(predict, world: bool) -> dict:
-        col = _Collector(hausdorff, part_ranges)
+        col = _Collector(hausdorff, part_ranges, stretch)
         for s in capture.sequences:
             seq = per_seq[s.name]
             verts = capture.vertices(s.name)
@@ -738,9 +793,26 @@ def _baselines(capture, groups, per_seq, hausdorff, parts, pose, progress, train
         except ImportError as e:
             out["lbs"] = {"skipped": f"deep4d_addon.lbs unavailable ({e})"}
         else:
-            fitted = lbs.fit_lbs(train_set.rotations, train_set.joints, train_set.world_vertices())
+            world_vertices = train_set.world_vertices()
+            fitted = lbs.fit_lbs(train_set.rotations, train_set.joints, world_vertices)
             out["lbs"] = {**run(lambda name, sel: np.asarray(
                 fitted.predict(per_seq[name].rotations[sel], per_seq[name].joints[sel]), dtype=np.float32), True),
-                "input": "world joint rotations and positions"}
+                "input": "world joint rotations and positions",
+                "model": "unconstrained: every vertex reads every joint with free coefficients (the best linear "
+                         "fit of the training frames; it extrapolates on motion they do not show)"}
+            progress("baselines", 5, steps)
+            rig = classic_lbs.choose_classic_lbs(train_set.rotations, train_set.joints, world_vertices,
+                                                 train_set.names, faces=capture.faces)
+            out["lbs_classic"] = {**run(lambda name, sel: rig.predict(
+                per_seq[name].rotations[sel], per_seq[name].joints[sel], dtype=np.float32), True),
+                "input": "world joint rotations and positions",
+                "model": "classic linear blend skinning: convex weights over each vertex's k nearest joints, "
+                         "smoothed over each connected piece of the mesh, one rest shape (the first training "
+                         "frame); k and the smoothing by cross-validation over the training motions",
+                "k": rig.cv["k"], "rest_frame": [train_set.names[rig.rest_index],
+                                                 int(train_set.frames[rig.rest_index])],
+                "cross_validation": rig.cv}
+    if "lbs_classic" not in out:
+        out["lbs_classic"] = out["lbs"]
     progress("baselines", steps, steps)
     return out

@@ -273,9 +273,10 @@ class ErrorStats:
 
     ``hausdorff``: False or None (no Hausdorff distance), True, or a :func:`neighbour_table` (the distance
     with that table's bound).  ``parts``: {name: (first vertex, end vertex)} whose RMSE is accumulated too
-    (:meth:`part_results`)."""
+    (:meth:`part_results`).  ``stretch``: (edges (E, 2), reference lengths (E,)) to accumulate
+    :data:`STRETCH` of the predicted frames too (``result()["stretch"]``)."""
 
-    def __init__(self, hausdorff=None, parts: dict | None = None, backend: str = "auto"):
+    def __init__(self, hausdorff=None, parts: dict | None = None, backend: str = "auto", stretch=None):
         self.with_hausdorff = hausdorff is not None and hausdorff is not False
         self.table = hausdorff if isinstance(hausdorff, np.ndarray) else None
         self.backend = backend
@@ -287,6 +288,7 @@ class ErrorStats:
         self.haus_sum = 0.0
         self.frame_ms = []    # per frame: mean over vertices of |e|^2 (the spread of the per-frame error)
         self.part_sumsq = dict.fromkeys(self.parts, 0.0)
+        self.stretch = StretchStats(*stretch) if stretch is not None else None
 
     def add(self, pred: np.ndarray, target: np.ndarray) -> None:
         pred = np.asarray(pred, dtype=np.float64).reshape(-1, *np.shape(target)[-2:])
@@ -303,6 +305,8 @@ class ErrorStats:
         if self.with_hausdorff:
             for p, q in zip(pred, target):
                 self.haus_sum += hausdorff(p, q, self.table, backend=self.backend)
+        if self.stretch is not None:
+            self.stretch.add(pred)
 
     def merge(self, other: "ErrorStats") -> None:
         self.n += other.n
@@ -313,13 +317,16 @@ class ErrorStats:
         self.frame_ms.extend(other.frame_ms)
         for name in self.part_sumsq:
             self.part_sumsq[name] += other.part_sumsq.get(name, 0.0)
+        if self.stretch is not None and other.stretch is not None:
+            self.stretch.merge(other.stretch)
 
     def result(self) -> dict:
         if self.n == 0:
             return {"frames": 0, "mesh_rmse": None, "mesh_std": None, "mesh_hausdorff": None}
         mean = self.sum / self.n
         var = max(self.sumsq / self.n - mean * mean, 0.0)
-        return {
+        extra = {} if self.stretch is None else {"stretch": self.stretch.result()}
+        return {**extra,
             "frames": int(self.frames),
             "mesh_rmse": float(np.sqrt(self.sumsq / self.n)),
             "mesh_std": float(np.sqrt(var)),
@@ -581,3 +588,86 @@ class TextureStats:
             return {"tex_mse": None, "tex_psnr": None, "tex_ssim": None}
         mse = self.sq / self.n
         return {"tex_mse": mse, "tex_psnr": psnr(mse), "tex_ssim": self.ssim_sum / self.frames}
+
+
+# -- surface stretch ------------------------------------------------------------------------------------
+
+STRETCH = ("|log(edge length / that edge's mean length over the training frames)| over every edge of every frame "
+           "of the group: p99, p99.9 and max; over_2x: the share of edges longer than twice, or shorter than half, "
+           "their reference (RMSE can hide a spike or a shredded hem; this cannot)")
+_STRETCH_BIN = 1e-4           # histogram resolution of |log ratio|: the percentiles are exact to this
+_STRETCH_BINS = 50_000        # up to |log ratio| = 5 (x148); beyond, the exact maximum is still kept
+
+
+def mesh_edges(faces) -> np.ndarray:
+    """(E, 2) the unique undirected edges of triangles (F, 3), sorted."""
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def edge_lengths(vertices, edges) -> np.ndarray:
+    """(..., E) edge lengths of vertices (..., V, 3)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    return np.linalg.norm(v[..., edges[:, 0], :] - v[..., edges[:, 1], :], axis=-1)
+
+
+def reference_edge_lengths(frames, edges, chunk: int = 64) -> np.ndarray:
+    """(E,) each edge's mean length over frames (T, V, 3) (any array-like, read in chunks)."""
+    total = np.zeros(len(edges))
+    n = 0
+    for s in range(0, len(frames), chunk):
+        L = edge_lengths(np.asarray(frames[s:s + chunk]), edges)
+        total += L.sum(axis=0)
+        n += len(L)
+    return total / max(n, 1)
+
+
+class StretchStats:
+    """Accumulates :data:`STRETCH` over chunks of frames against ``reference`` (E,) lengths of ``edges``."""
+
+    def __init__(self, edges: np.ndarray, reference: np.ndarray):
+        self.edges = edges
+        self.log_ref = np.log(np.maximum(np.asarray(reference, dtype=np.float64), 1e-12))
+        self.hist = np.zeros(_STRETCH_BINS + 1, dtype=np.int64)
+        self.max = 0.0
+        self.count = 0
+        self.over_2x = 0
+
+    def add(self, vertices) -> None:
+        v = np.asarray(vertices, dtype=np.float64).reshape(-1, *np.shape(vertices)[-2:])
+        s = np.abs(np.log(np.maximum(edge_lengths(v, self.edges), 1e-12)) - self.log_ref).ravel()
+        self.add_values(s)
+
+    def add_values(self, s: np.ndarray) -> None:
+        if not s.size:
+            return
+        self.hist += np.bincount(np.minimum((s / _STRETCH_BIN).astype(np.int64), _STRETCH_BINS),
+                                 minlength=_STRETCH_BINS + 1)
+        self.max = max(self.max, float(s.max()))
+        self.count += s.size
+        self.over_2x += int(np.count_nonzero(s > np.log(2.0)))
+
+    def merge(self, other: "StretchStats") -> None:
+        self.hist += other.hist
+        self.max = max(self.max, other.max)
+        self.count += other.count
+        self.over_2x += other.over_2x
+
+    def _quantile(self, q: float) -> float:
+        c = np.cumsum(self.hist)
+        i = int(np.searchsorted(c, q * self.count, side="left"))
+        return min((i + 1) * _STRETCH_BIN, self.max) if i < _STRETCH_BINS else self.max
+
+    def result(self) -> dict | None:
+        if not self.count:
+            return None
+        return {"p99": self._quantile(0.99), "p99_9": self._quantile(0.999), "max": self.max,
+                "over_2x": self.over_2x / self.count}
+
+
+def stretch(vertices, edges, reference) -> dict | None:
+    """:data:`STRETCH` of frames (T, V, 3) against ``reference`` (E,) edge lengths."""
+    st = StretchStats(edges, reference)
+    st.add(vertices)
+    return st.result()

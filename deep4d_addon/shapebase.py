@@ -204,6 +204,23 @@ def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int, folds=None
                    support if skin_joints else None)
 
 
+def fit_classic_base(code: np.ndarray, vertices: np.ndarray, joints: int, sequences=None,
+                     joint_frames: bool = False, faces=None) -> LbsBase:
+    """The skinned base as a classic rig (:mod:`deep4d_addon.classic_lbs`: convex weights over each vertex's
+    k nearest joints smoothed over the mesh ``faces``, one rest shape, k and the smoothing by cross-validation
+    over the training motions ``sequences`` (T,)),
+    fitted in the root frame (a convex rig moves with a rigid motion of the whole, so it is the same rig) and
+    written as the free base's coefficients with no constant."""
+    from . import classic_lbs
+    q, p = split_code("lbs", code, joints)
+    rig = classic_lbs.choose_classic_lbs(q, p, vertices, sequences, faces=faces, prefer="smooth")
+    V = np.shape(vertices)[1]
+    frames = rigid_frames(q, p, vertices) if joint_frames else np.full(V, joints, dtype=np.int64)
+    base = LbsBase(np.ascontiguousarray(rig.coefficients()), np.zeros((V, 3)), frames, joints, None, rig.support)
+    base.rig = rig.cv
+    return base
+
+
 def _refit_sparse(G, B, X, lam, k: int, near: np.ndarray) -> np.ndarray:
     """Refit the vertices of ``X`` (n, v) (in place) on the k joints nearest to each one's mean position
     (``near`` (v, J) distances), with its penalty ``lam`` (v,); returns those joints (v, k), sorted.
@@ -301,6 +318,51 @@ def leave_one_out_distance(table) -> np.ndarray:
         d2[np.arange(len(q)), np.arange(s, s + len(q))] = np.inf
         out[s:s + 1024] = np.sqrt(np.maximum(d2.min(axis=1), 0.0) / J) if M > 1 else 0.0
     return out
+
+
+def held_out_motion_distance(table, labels) -> np.ndarray:
+    """(M,) each training pose's distance to the nearest training pose of *another* motion (``labels`` (M,)):
+    how far the frames of a motion sit from what a model trained without it saw."""
+    P = np.asarray(table, dtype=np.float64)
+    labels = np.asarray(labels)
+    M = len(P)
+    flat = P.reshape(M, -1)
+    pp = (flat * flat).sum(axis=1)
+    J = max(P.shape[1], 1)
+    out = np.empty(M)
+    for s in range(0, M, 1024):
+        q = flat[s:s + 1024]
+        d2 = pp[s:s + 1024, None] - 2.0 * q @ flat.T + pp[None, :]
+        d2[labels[s:s + 1024, None] == labels[None, :]] = np.inf
+        out[s:s + 1024] = np.sqrt(np.maximum(d2.min(axis=1), 0.0) / J)
+    return out
+
+
+REACH_WIDTHS = 3.0      # a gate is "shut" (below 1.2 %) this many widths past its start
+
+
+def gate_reach(params: dict) -> float:
+    width = params.get("width")
+    if float(params.get("scale", 1.0)) == 0.0:
+        return 0.0
+    return np.inf if width is None else float(params.get("start", 0.0)) + REACH_WIDTHS * float(width)
+
+
+def held_out_motion_candidates(loo: np.ndarray, cross: np.ndarray, quantile: float = 0.25) -> tuple[list, float]:
+    """Gates for a skinned model trained on several motions, and the reach they are held to: shut
+    (:func:`gate_reach`) by the ``quantile`` of the training frames' distances to the *other* motions
+    (:func:`held_out_motion_distance`), where a motion the model never saw sits.  A corrective learnt on the
+    training motions has not shown that it carries over to another (measured on the demo: fully open on
+    five unseen mocap clips, it took the sleeves from 34-37 mm under the classic rig to 52-72 mm), so the
+    validation frames, which lie among the training frames, choose among gates that fall back to the base
+    before that distance: fall-offs starting at the median and the 90th percentile of the leave-one-out
+    distances ``loo``, widths a half, one and two times the start, full and half strength, the base alone,
+    and one reaching exactly the limit."""
+    cap = float(np.quantile(cross, quantile))
+    cands = [{"scale": 0.0, "width": None}]
+    cands += _falloffs(loo, (np.median, lambda d: np.quantile(d, 0.9)), 1e-4, (1.0, 0.5))
+    cands.append({"scale": 1.0, "start": 0.5 * cap, "width": 0.5 * cap / REACH_WIDTHS})
+    return [c for c in cands if gate_reach(c) <= cap * (1 + 1e-9)], cap
 
 
 def gate(distance, params: dict) -> np.ndarray:

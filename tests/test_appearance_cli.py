@@ -131,6 +131,10 @@ def test_eval_reports_texture_figures_and_the_mean_texture_baseline(both, tiny_c
         assert rep["overall"][split]["tex_psnr"] > base[split]["tex_psnr"] + 3
         assert rep["overall"][split]["tex_ssim"] > base[split]["tex_ssim"]
     assert set(base["sequences"]) == set(rep["sequences"])
+    near = rep["baselines"]["nearest_texture"]
+    assert keys <= set(near["val"]) and set(near["sequences"]) == set(rep["sequences"])
+    assert near["train"]["tex_mse"] <= 1e-4         # a training frame's nearest training pose is its own
+    assert rep["overall"]["val"]["tex_psnr"] > near["val"]["tex_psnr"]
     assert rep["textures"]["size"] == 64
     # What training measured with torch (before 8-bit rounding) is close to what users get.
     m = json.loads((out / "model.json").read_text())

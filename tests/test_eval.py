@@ -52,9 +52,24 @@ def test_eval_reports_every_sequence_and_split(report, model, tiny):
     assert report["overall"]["val"]["mesh_rmse"] == pytest.approx(m["metrics"]["val_rmse"], rel=1e-3)
     assert report["overall"]["train"]["mesh_rmse"] == pytest.approx(m["metrics"]["train_rmse"], rel=1e-3)
     assert report["overall"]["test"]["mesh_rmse"] == pytest.approx(m["metrics"]["test_rmse"], rel=1e-3)
-    for base in ("lbs", "ridge", "ridge_joints", "nearest", "mean"):
+    for base in ("lbs", "lbs_classic", "ridge", "ridge_joints", "nearest", "mean"):
         b = report["baselines"][base]
-        assert FIGURES | {"frame_rmse"} == set(b["test"]) == set(b["val"]) and set(b["sequences"]) == set(names)
+        assert FIGURES | {"frame_rmse", "stretch"} == set(b["test"]) == set(b["val"])
+        assert set(b["sequences"]) == set(names)
+
+
+def test_eval_reports_the_classic_rig_and_the_stretch_of_model_baselines_and_capture(report, tiny):
+    classic = report["baselines"]["lbs_classic"]
+    cv = classic["cross_validation"]
+    assert cv["held_out"] == "sequence" and classic["k"] == cv["k"] and str(cv["k"]) in cv["rmse_by_k"]
+    assert cv["rmse_by_k"][str(cv["k"])] == min(cv["rmse_by_k"].values())
+    for group in ("train", "val", "test"):
+        st = report["overall"][group]["stretch"]
+        truth = report["capture_stretch"]["overall"][group]
+        assert set(st) == set(truth) == {"p99", "p99_9", "max", "over_2x"}
+        assert 0 <= st["p99"] <= st["p99_9"] <= st["max"] and 0 <= truth["p99"] <= truth["p99_9"] <= truth["max"]
+    # The capture is its own best fit: its stretch is what the real surface does, the model's is near it.
+    assert report["overall"]["train"]["stretch"]["p99_9"] < 3 * report["capture_stretch"]["overall"]["train"]["p99_9"] + 0.05
 
 
 def test_model_is_no_worse_than_its_linear_start_on_validation_frames(report):

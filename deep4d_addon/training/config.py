@@ -68,7 +68,7 @@ VARIANT_SETTINGS = {
     "corrective": {"velocity_lags": [1, 2, 4, 8, 16, 32], "lag_choices": [[], [1, 4, 8, 16], [1, 2, 4, 8, 16, 32]],
                    "decoder": "pca", "skip": True, "enc_skip": True, "linear_init": True, "lr_schedule": "plateau",
                    "kl_weight": 1e-6, "corrective": True, "pca_scale": 0.75, "corrective_frames": "root",
-                   "skin_joints": 4, "grad_clip": 2.0, "velocity_dropout": 0.1},
+                   "skin_joints": 4, "grad_clip": 2.0, "velocity_dropout": 0.1, "base_rig": "classic"},
     "deep4d+": {"velocity_lags": [1, 4, 8, 16], "decoder": "pca", "skip": True, "enc_skip": True,
                 "linear_init": True, "lr_schedule": "plateau", "kl_weight": 1e-6},
     "paper": {"velocity_lags": [], "decoder": "vertices", "skip": False, "enc_skip": False, "linear_init": False,

@@ -359,9 +359,14 @@ class ShapePart(Part):
         if self.pose.code_kind == "lbs":
             seq_of = np.searchsorted(np.cumsum([T for _, T in data.sequences]), tr, side="right")
             folds = seq_of if len(np.unique(seq_of)) >= 2 else None     # held-out motions, or blocks of one
-            self.base = shapebase.fit_lbs_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J, folds,
-                                               joint_frames=cfg.get("corrective_frames", "joint") == "joint",
-                                               skin_joints=cfg.get("skin_joints"))
+            if cfg.get("base_rig") == "classic":
+                self.base = shapebase.fit_classic_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J,
+                                                       seq_of, joint_frames=cfg.get("corrective_frames") == "joint",
+                                                       faces=self.capture.faces)
+            else:
+                self.base = shapebase.fit_lbs_base(data.codes[tr], data.vertices[tr].reshape(-1, V, 3), J, folds,
+                                                   joint_frames=cfg.get("corrective_frames", "joint") == "joint",
+                                                   skin_joints=cfg.get("skin_joints"))
             data.targets = _residual(self.base, data)
             k = max(1, int(round(int(cfg["pca_k"]) * float(cfg.get("pca_scale", 1.0)))))
             self.pca = fit_pca(data.targets[tr], k)
@@ -585,18 +590,34 @@ class ShapePart(Part):
             with torch.no_grad():
                 mu_raw = model.encode(Xva)[0]
                 dist = model.distance(Xva).double().cpu().numpy()
-            tried = self._try_gates(lambda g: mu_raw * g[:, None], dist, shapebase.gate_candidates(loo), Tva)
+            candidates, held_out = self._gate_candidates(table, loo)
+            tried = self._try_gates(lambda g: mu_raw * g[:, None], dist, candidates, Tva)
             if not math.isfinite(min(e for e, _ in tried)):
                 raise Deep4DError(f"{self.model_dir}: the validation error is not a finite number; please report "
                                   "this")
             params = _chosen(tried)
         _set_gate(torch, model.gate_params, params)
         self.gate_choice = {**params, "chosen_on": "validation" if tried else "none (no validation frames)",
+                            **({"held_out_motion": held_out} if tried and held_out else {}),
                             "training_pose_spacing_m": {"median": float(np.median(loo)) if len(loo) else None,
                                                         "max": float(loo.max()) if len(loo) else None},
                             "tried": [{"val_rmse": e, **c} for e, c in tried]}
         if hasattr(model, "vgate_params"):
             self.gate_choice["velocity"] = self._choose_velocity_gate(Xva, Tva)
+
+    def _gate_candidates(self, table, loo) -> tuple[list, dict | None]:
+        """The pose gate's candidates: for a skinned base fitted on several motions those shut by the distance
+        of a held-out motion (``shapebase.held_out_motion_candidates``), else ``shapebase.gate_candidates``."""
+        data = self.data
+        motions = np.searchsorted(np.cumsum([T for _, T in data.sequences]), data.train_idx, side="right")
+        if self.base is None or self.base.kind != "lbs" or len(np.unique(motions)) < 2 \
+                or self.cfg.get("gate_held_out_motion") is False:
+            return shapebase.gate_candidates(loo), None
+        cross = shapebase.held_out_motion_distance(table, motions)
+        cands, cap = shapebase.held_out_motion_candidates(loo, cross)
+        return cands, {"shut_by_m": cap, "rule": "the gate falls to 1.2 % by the lower quartile of the training "
+                                                "frames' distances to the other motions' frames",
+                       "held_out_distance_m": {"p25": cap, "median": float(np.median(cross))}}
 
     def _try_gates(self, latents, distance: np.ndarray, candidates: list, Tva) -> list:
         """[(validation RMSE, candidate)]: the validation frames' latents ``latents(g)`` for each candidate's
@@ -707,11 +728,19 @@ class ShapePart(Part):
             info["frames"] = {"joints": [int(n) for n in np.bincount(base.frame, minlength=base.joints + 1)[:-1]],
                               "root": int((base.frame == base.joints).sum()),
                               "meaning": "vertices whose corrective lives in each joint's frame (the root frame)"}
-            info["model"] = ("free-weight linear blend skinning in the root frame, with a constant per vertex; each "
-                             "vertex's ridge penalty chosen by cross-validation over the training sequences "
-                             "(contiguous blocks for one sequence), shrinking towards its mean position"
-                             + (f"; each vertex on the {base.support.shape[1]} joints contributing most to it"
-                                if base.support is not None else ""))
+            rig = getattr(base, "rig", None)
+            if rig is not None or self.cfg.get("base_rig") == "classic":
+                info["model"] = ("classic linear blend skinning in the root frame: convex weights over each vertex's "
+                                 "nearest joints smoothed over the mesh, one rest shape (the first training frame); k "
+                                 "and the smoothing by cross-validation over the training motions")
+                if rig is not None:
+                    info["rig"] = rig
+            else:
+                info["model"] = ("free-weight linear blend skinning in the root frame, with a constant per vertex; each "
+                                 "vertex's ridge penalty chosen by cross-validation over the training sequences "
+                                 "(contiguous blocks for one sequence), shrinking towards its mean position"
+                                 + (f"; each vertex on the {base.support.shape[1]} joints contributing most to it"
+                                    if base.support is not None else ""))
             if base.penalty is not None:
                 grid, counts = np.unique(base.penalty, return_counts=True)
                 info["penalty"] = {"relative": [float(g) for g in grid], "vertices": [int(c) for c in counts]}
