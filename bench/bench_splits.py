@@ -57,7 +57,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 MODEL = "model"
-BASELINE_ORDER = ("ridge_joints", "ridge", "nearest", "mean", "lbs")   # eval's; others follow alphabetically
+BASELINE_ORDER = ("ridge_joints", "ridge", "nearest", "mean", "lbs", "lbs_classic")   # eval's; others follow
 ERROR_CHARS = 300
 
 

@@ -253,15 +253,37 @@ def _dense(rig: ClassicLbs) -> np.ndarray:
     return W
 
 
-def _smoothed(W: np.ndarray, edges: np.ndarray, iterations: int) -> np.ndarray:
-    V = len(W)
-    count = np.bincount(edges.ravel(), minlength=V).astype(np.float64)
-    for _ in range(int(iterations)):
-        S = np.zeros_like(W)
-        np.add.at(S, edges[:, 0], W[edges[:, 1]])
-        np.add.at(S, edges[:, 1], W[edges[:, 0]])
-        W = np.where(count[:, None] > 0, 0.5 * W + 0.5 * S / np.maximum(count, 1.0)[:, None], W)
-    return W
+class _Neighbours:
+    """Sums over each vertex's mesh neighbours, as one gather and one ``reduceat`` (``edges`` (E, 2))."""
+
+    def __init__(self, edges: np.ndarray, num_vertices: int):
+        src = np.concatenate([edges[:, 0], edges[:, 1]])
+        dst = np.concatenate([edges[:, 1], edges[:, 0]])
+        order = np.argsort(src, kind="stable")
+        self.src, self.dst = src[order], dst[order]
+        self.count = np.bincount(self.src, minlength=num_vertices).astype(np.float64)
+        self.has = np.flatnonzero(self.count > 0)
+        self.starts = np.searchsorted(self.src, self.has)
+
+    def step(self, W: np.ndarray) -> np.ndarray:
+        """One iteration: half a vertex's own weights and half its neighbours' mean (isolated vertices keep
+        theirs)."""
+        out = W.copy()
+        if len(self.has):
+            sums = np.add.reduceat(W[self.dst], self.starts, axis=0)
+            out[self.has] = 0.5 * W[self.has] + 0.5 * sums / self.count[self.has, None]
+        return out
+
+
+def _smoothed_levels(W: np.ndarray, neighbours: _Neighbours, levels) -> dict:
+    """{n: W after n iterations} for every n of ``levels``, each continuing from the last."""
+    out, done, cur = {}, 0, W
+    for n in sorted(set(int(v) for v in levels)):
+        for _ in range(n - done):
+            cur = neighbours.step(cur)
+        done = n
+        out[n] = cur
+    return out
 
 
 def _from_dense(rig: ClassicLbs, W: np.ndarray) -> ClassicLbs:
@@ -285,12 +307,25 @@ def smooth_weights(rig: ClassicLbs, edges: np.ndarray, iterations) -> ClassicLbs
     levels = np.broadcast_to(np.asarray(iterations, dtype=np.int64), (len(rig.rest),))
     if not len(edges) or not levels.any():
         return rig
-    W = _dense(rig)
-    out = W.copy()
-    for n in np.unique(levels[levels > 0]):
+    return _from_dense(rig, _select(_smoothed_levels(_dense(rig), _Neighbours(edges, len(rig.rest)),
+                                                     np.unique(levels)), levels))
+
+
+def _select(smoothed: dict, levels: np.ndarray) -> np.ndarray:
+    """Each vertex's row from the smoothing level it takes."""
+    out = np.empty_like(next(iter(smoothed.values())))
+    for n, W in smoothed.items():
         rows = levels == n
-        out[rows] = _smoothed(W, edges, int(n))[rows]
-    return _from_dense(rig, out)
+        out[rows] = W[rows]
+    return out
+
+
+def _rigs_by_level(rig: ClassicLbs, neighbours, levels) -> dict:
+    """{n: the rig smoothed n iterations} for every level (0: the rig itself)."""
+    if neighbours is None:
+        return {0: rig}
+    return {n: (rig if n == 0 else _from_dense(rig, W))
+            for n, W in _smoothed_levels(_dense(rig), neighbours, levels).items()}
 
 
 def mesh_pieces(edges: np.ndarray, num_vertices: int) -> np.ndarray:
@@ -309,7 +344,31 @@ def mesh_pieces(edges: np.ndarray, num_vertices: int) -> np.ndarray:
         label = new
 
 
-SMOOTHING_CANDIDATES = (0, 5, 10, 20, 40)
+SMOOTHING_CANDIDATES = (0, 5, 10, 20, 40, 80)
+
+
+def _held_out_stretch(rotations, joints, V, folds, rest_pose, k, edges, neighbours, levels, piece_of, pieces):
+    """(levels, pieces) the p99.9 stretch of each piece's edges over the held-out frames of every fold."""
+    from .metrics import edge_lengths
+    log_ref = np.log(np.maximum(np.mean([edge_lengths(V[t], edges) for t in range(0, len(V), 4)], axis=0),
+                                1e-12))
+    edge_piece = piece_of[edges[:, 0]]
+    values = [[[] for _ in range(pieces)] for _ in levels]
+    for f in np.unique(folds):
+        held, keep = np.flatnonzero(folds == f), np.flatnonzero(folds != f)
+        rig = fit_classic_lbs(np.asarray(rotations)[keep], np.asarray(joints)[keep], V[keep], k, rest_pose=rest_pose)
+        by_level = _rigs_by_level(rig, neighbours, levels)
+        for j, n in enumerate(levels):
+            pred = by_level[n].predict(np.asarray(rotations)[held], np.asarray(joints)[held])
+            st = np.abs(np.log(np.maximum(edge_lengths(pred, edges), 1e-12)) - log_ref).astype(np.float32)
+            for c in range(pieces):
+                values[j][c].append(st[:, edge_piece == c].ravel())
+    out = np.zeros((len(levels), pieces))
+    for j in range(len(levels)):
+        for c in range(pieces):
+            v = np.concatenate(values[j][c])
+            out[j, c] = float(np.quantile(v, 0.999)) if v.size else 0.0
+    return out
 
 
 def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K_CANDIDATES,
@@ -321,8 +380,9 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     rig fitted on the others, the held-out frames' squared errors summed per vertex; ``k`` is the one with the
     lowest total (each piece at its best smoothing; the fewest joints within 0.1 %), then each piece takes
     its smoothing.  ``prefer``: ``"accurate"`` (a baseline: the least smoothing within 0.1 % of the piece's
-    lowest error) or ``"smooth"`` (a base to build on: the most within 1 %; its surface stretches less on
-    motion never seen, at the same held-out error).  ``cv`` on the result records the RMSE of each choice."""
+    lowest error) or ``"smooth"`` (a base to build on: among the levels within 2 % of it, the one whose
+    held-out frames' edges stretch least, p99.9 of :data:`deep4d_addon.metrics.STRETCH`; its surface then
+    stretches like the capture's on motion never seen, at about the same held-out error).  ``cv`` on the result records the RMSE of each choice."""
     _check(rotations, joints, vertices)
     J = np.shape(joints)[1]
     ks = sorted({min(int(k), J) for k in candidates if int(k) >= 1})
@@ -331,6 +391,7 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
         from .metrics import mesh_edges
         edges = mesh_edges(faces)
     levels = sorted({int(n) for n in smoothing} | {0}) if edges is not None else [0]
+    neighbours = _Neighbours(edges, np.shape(vertices)[1]) if edges is not None else None
     T, NV = np.shape(joints)[0], np.shape(vertices)[1]
     folds = _fold_labels(sequences, T)
     labels = np.unique(folds)
@@ -348,9 +409,9 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
         for i, k in enumerate(ks):
             rig = fit_classic_lbs(np.asarray(rotations)[keep], np.asarray(joints)[keep], V[keep], k,
                                   rest_pose=rest_pose)
+            by_level = _rigs_by_level(rig, neighbours, levels)
             for j, n in enumerate(levels):
-                smoothed = smooth_weights(rig, edges, n) if n else rig
-                d = smoothed.predict(np.asarray(rotations)[held], np.asarray(joints)[held]) - truth
+                d = by_level[n].predict(np.asarray(rotations)[held], np.asarray(joints)[held]) - truth
                 err[i, j] += np.einsum("tvc,tvc->v", d, d)
             step += 1
             if progress is not None:
@@ -364,8 +425,10 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     pe = piece_err[i_k]                                                             # (levels, pieces)
     best = pe.min(axis=0)
     if prefer == "smooth":
-        ok = pe <= best * 1.01 + 1e-18
-        choice = len(levels) - 1 - np.argmax(ok[::-1], axis=0)                      # the most smoothing
+        ok = pe <= best * 1.02 + 1e-18
+        stretch = _held_out_stretch(rotations, joints, V, folds, rest_pose, ks[i_k], edges, neighbours, levels,
+                                    piece_of, len(ids))                             # (levels, pieces)
+        choice = np.argmin(np.where(ok, stretch, np.inf), axis=0)
     else:
         ok = pe <= best * (1 + 1e-3) + 1e-18
         choice = np.argmax(ok, axis=0)                                              # the least

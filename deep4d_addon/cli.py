@@ -240,7 +240,20 @@ def cmd_drive(args) -> dict:
             "frames": d["frames"], "fps": d["fps"], "code_dim": int(d["codes"].shape[1]), "scale": d["scale"],
             "skipped_frames": d["skipped"], "dropped_joints": d["dropped_joints"],
             "distance_m": None if dist is None else {"mean": round(float(np.mean(dist)), 5),
-                                                     "max": round(float(np.max(dist)), 5)}}
+                                                     "max": round(float(np.max(dist)), 5)},
+            "stretch": _stretch_summary(d.get("stretch"), d.get("capture_stretch"))}
+
+
+def _stretch_summary(st, captured) -> dict | None:
+    """The drive's per-frame stretch p99.9, with the training capture's own for comparison (model.json)."""
+    import numpy as np
+    if st is None:
+        return None
+    return {"definition": "per frame, p99.9 over the mesh's edges of |log(edge length / its mean length over the "
+                          "training frames)|",
+            "per_frame": [round(float(v), 4) for v in st], "max": round(float(np.max(st)), 4),
+            "median": round(float(np.median(st)), 4),
+            "captured": None if captured is None else {k: round(v, 4) for k, v in captured.items()}}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -175,6 +175,55 @@ class ShapeDecoder:
         return to_world(local, root_position, root_rotation, out)
 
 
+class PoseSpace:
+    """The captured frames' poses and latents an appearance part keeps for poses far from all of them
+    (``appearance_space.npz``, model.json ``appearance.unseen_poses``): a corrective model's code ends with the
+    pose's root-frame joint positions; their distance to the nearest training pose (RMS over joints) gives the
+    shape part's pose gate ``g`` (``corrective.gate``), and the inverse-distance blend of the latents of the
+    ``k`` nearest training frames is the latent the texture falls back to."""
+
+    def __init__(self, poses, latents, k: int, gate: dict, latent_dim: int, code_dim: int, joints: int):
+        self.poses = np.asarray(poses, dtype=np.float64)
+        self.pp = (self.poses * self.poses).sum(axis=1)
+        self.latents = np.asarray(latents, dtype=np.float32)
+        self.k = max(1, min(int(k), len(self.latents)))
+        self.gate = dict(gate)
+        self.latent_dim, self.code_dim, self.joints = int(latent_dim), int(code_dim), int(joints)
+
+    @classmethod
+    def open(cls, model) -> "PoseSpace":
+        path = model.file("appearance_space")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                poses, latents = np.asarray(z["poses"]), np.asarray(z["latents"])
+        except (OSError, KeyError, ValueError) as e:
+            raise Deep4DError(f"{path}: cannot be read as the appearance part's pose space ({e})") from None
+        J = model.pose_input.num_joints
+        L = int(model.latent_dim)
+        if poses.ndim != 2 or poses.shape[1] != 3 * J or latents.shape != (len(poses), L) or not len(poses) \
+                or not (np.isfinite(poses).all() and np.isfinite(latents).all()):
+            raise Deep4DError(f"{path}: poses {poses.shape} and latents {latents.shape} do not match the model "
+                              f"({3 * J} pose values and {L} latent values a frame)")
+        gate = (model.manifest.get("corrective") or {}).get("gate") or {}
+        k = (model.appearance.get("unseen_poses") or {}).get("k", 16)
+        return cls(poses, latents, k, gate, L, model.code_dim, J)
+
+    def blend(self, codes: np.ndarray):
+        """(g (N,), latents (N, L)): each code's pose gate and the blend of its nearest training latents."""
+        from .shapebase import gate
+        p = np.asarray(codes[:, self.code_dim - 3 * self.joints:], dtype=np.float64)
+        d2 = np.maximum((p * p).sum(axis=1)[:, None] - 2.0 * p @ self.poses.T + self.pp[None], 0.0) / self.joints
+        idx = np.argpartition(d2, self.k - 1, axis=1)[:, :self.k] if self.k < d2.shape[1] else \
+            np.broadcast_to(np.arange(d2.shape[1]), d2.shape)
+        dk = np.sqrt(np.take_along_axis(d2, idx, axis=1))
+        g = np.clip(gate(dk.min(axis=1), self.gate), 0.0, 1.0)
+        g = np.where(g > 0.999, 1.0, np.where(g < 0.001, 0.0, g))       # one decode, not two, at the ends
+        w = 1.0 / (dk + 1e-4)
+        w /= w.sum(axis=1, keepdims=True)
+        near = np.einsum("nk,nkl->nl", w, self.latents[idx]).astype(np.float32)
+        return g, near
+
+
 class AppearanceDecoder:
     """Latent code(s) -> texture through ``appearance_decoder.onnx``, one session per level of detail used."""
 
@@ -204,6 +253,8 @@ class AppearanceDecoder:
             raise Deep4DError(f"{self.path}: levels of detail {have} in the file, model.json says {want}")
         self.lods = want
         self._runs = {}
+        self.space = PoseSpace.open(model) if "appearance_space" in model.files else None
+        self._blend_buffers = {}
 
     @property
     def texture_size(self) -> int:
@@ -238,11 +289,28 @@ class AppearanceDecoder:
         float32 with N*s*s*4 values, e.g. the array given to ``Image.pixels.foreach_set``).  A corrective
         model's code (the latent followed by the pose code) may be given: its first L values are used."""
         z = np.asarray(latent)
-        if z.ndim in (1, 2) and z.shape[-1] > self.latent_dim:
-            latent = z[..., :self.latent_dim]
         s = self._check_lod(lod)
         self.session(s)
-        return self._runs[s].decode(latent, out)
+        run = self._runs[s]
+        if self.space is not None and z.ndim in (1, 2) and z.shape[-1] == self.space.code_dim:
+            g, near = self.space.blend(z.reshape(-1, z.shape[-1]))
+            if (g >= 1.0).all():
+                return run.decode(z[..., :self.latent_dim], out)
+            if (g <= 0.0).all():
+                return run.decode(near.reshape(z.shape[:-1] + (-1,)), out)
+            first = run.decode(z[..., :self.latent_dim], out)
+            rows = np.flatnonzero(g < 1.0)
+            buf = self._blend_buffers.get((s, len(rows)))
+            if buf is None:
+                buf = self._blend_buffers[(s, len(rows))] = np.empty((len(rows), s, s, 4), dtype=np.float32)
+            other = run.decode(near[rows], buf)
+            view = first.reshape(-1, s, s, 4)
+            gr = g[rows, None, None, None].astype(np.float32)
+            view[rows] = gr * view[rows] + (1.0 - gr) * other
+            return first
+        if z.ndim in (1, 2) and z.shape[-1] > self.latent_dim:
+            latent = z[..., :self.latent_dim]
+        return run.decode(latent, out)
 
 
 class ShapeEncoder:

@@ -108,7 +108,8 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
     """Codes of any source motion (Blender space: Z up, metres; e.g. a BVH, or an armature's action sampled
     into a Skeleton and a Motion): {"codes" (T, C), "root_position", "root_rotation", "distance" (T,) m or
     None, "joints" (T, J, 3), "rotations" (T, J, 4), "fps", "frames", "joint_map" (canonical -> source joint),
-    "dropped_joints" (canonical joints left out for a zero-length bone, placed as if the source lacked them)}.
+    "dropped_joints" (canonical joints left out for a zero-length bone, placed as if the source lacked them),
+    "stretch" (T,) each output frame's surface stretch p99.9 (:func:`surface_stretch`) or None}.
 
     ``learnt_space`` (0..1, None: not computed): also "nearest" (T, latent size), each frame's blend of the
     latents of the captured frames nearest its pose (:class:`LearntSpace`), and the codes pulled towards it
@@ -166,6 +167,53 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
         out["codes"] = pull(codes, out["nearest"], learnt_space)
     if fps is not None:
         out = _at_rate(out, times, float(fps), duration)
+    ref = stretch_reference(model, cap)
+    out["stretch"] = surface_stretch(model, cap, out["codes"], ref)
+    out["capture_stretch"] = captured_stretch(model, cap, ref)
+    return out
+
+
+def captured_stretch(model, cap, reference) -> dict | None:
+    """The training frames' own per-frame stretch p99.9 (the captured surface, against the same reference):
+    {"median", "max"}, what a driven frame's ``stretch`` compares with; None without triangles."""
+    from . import metrics
+    if reference is None:
+        return None
+    names = set(cap.sequence_names)
+    values = [metrics.frame_stretch(np.asarray(cap.vertices(n)[np.asarray(sp.get("train", []), dtype=np.int64)]),
+                                    *reference) for n, sp in model.split.items() if n in names and sp.get("train")]
+    if not values:
+        return None
+    v = np.concatenate(values)
+    return {"median": float(np.median(v)), "max": float(np.max(v))}
+
+
+def stretch_reference(model, cap):
+    """(edges (E, 2), each edge's mean length over the model's training frames): what ``stretch`` measures
+    against (as eval's ``stretch``), or None for a capture without triangles."""
+    from . import metrics
+    if not len(cap.faces):
+        return None
+    edges = metrics.mesh_edges(cap.faces)
+    names = set(cap.sequence_names)
+    sources = [(cap.vertices(n), sp.get("train", [])) for n, sp in model.split.items() if n in names]
+    return edges, metrics.reference_from(sources, edges)
+
+
+def surface_stretch(model, cap, codes, reference=None, chunk: int = 64):
+    """(T,) float32 each frame's stretch p99.9 (:data:`deep4d_addon.metrics.STRETCH`) of the meshes the
+    model decodes from ``codes``: about the capture's own on motion like the captured, higher where a mocap
+    frame is out of the model's depth.  None without triangles."""
+    from . import metrics
+    from .decoding import ShapeDecoder
+    ref = reference if reference is not None else stretch_reference(model, cap)
+    if ref is None:
+        return None
+    decoder = ShapeDecoder(model)
+    codes = np.asarray(codes, dtype=np.float32)
+    out = np.empty(len(codes), dtype=np.float32)
+    for s in range(0, len(codes), chunk):
+        out[s:s + chunk] = metrics.frame_stretch(decoder.decode(codes[s:s + chunk]), *ref)
     return out
 
 

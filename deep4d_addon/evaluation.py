@@ -719,14 +719,7 @@ def _stretch_reference(capture, train_set):
     if not isinstance(train_set, _TrainingSet) or not len(capture.faces):
         return None
     edges = metrics.mesh_edges(capture.faces)
-    ref = np.zeros(len(edges))
-    n = 0
-    for cap, name, idx in train_set.sources:
-        verts = cap.vertices(name)
-        for c in range(0, len(idx), CHUNK):
-            ref += metrics.edge_lengths(np.asarray(verts[idx[c:c + CHUNK]]), edges).sum(axis=0)
-        n += len(idx)
-    return edges, ref / max(n, 1)
+    return edges, metrics.reference_from([(cap.vertices(name), idx) for cap, name, idx in train_set.sources], edges)
 
 
 def _baselines(capture, groups, per_seq, hausdorff, parts, pose, progress, train_set, stretch=None) -> dict:

@@ -623,6 +623,26 @@ def reference_edge_lengths(frames, edges, chunk: int = 64) -> np.ndarray:
     return total / max(n, 1)
 
 
+def reference_from(sources, edges, chunk: int = 64) -> np.ndarray:
+    """(E,) each edge's mean length over the frames ``idx`` of every (vertices array-like, idx) of
+    ``sources`` (e.g. a model's training frames, sequence by sequence)."""
+    total, n = np.zeros(len(edges)), 0
+    for verts, idx in sources:
+        idx = np.asarray(idx, dtype=np.int64)
+        for c in range(0, len(idx), chunk):
+            total += edge_lengths(np.asarray(verts[idx[c:c + chunk]]), edges).sum(axis=0)
+        n += len(idx)
+    return total / max(n, 1)
+
+
+def frame_stretch(vertices, edges, reference, quantile: float = 0.999) -> np.ndarray:
+    """(T,) each frame's ``quantile`` of :data:`STRETCH` over its edges (p99.9 by default)."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, *np.shape(vertices)[-2:])
+    log_ref = np.log(np.maximum(np.asarray(reference, dtype=np.float64), 1e-12))
+    s = np.abs(np.log(np.maximum(edge_lengths(v, edges), 1e-12)) - log_ref)
+    return np.quantile(s, quantile, axis=1)
+
+
 class StretchStats:
     """Accumulates :data:`STRETCH` over chunks of frames against ``reference`` (E,) lengths of ``edges``."""
 

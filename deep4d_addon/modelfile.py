@@ -124,7 +124,9 @@ DEFAULT_FILES = {**PLAYBACK_FILES, **TRAINING_FILES}
 APPEARANCE_ONNX = "appearance_decoder.onnx"
 APPEARANCE_WEIGHTS = "appearance.pt"
 APPEARANCE_CHECKPOINT = "appearance_checkpoint.pt"
-APPEARANCE_FILES = {"appearance_decoder": APPEARANCE_ONNX, "appearance_weights": APPEARANCE_WEIGHTS}
+APPEARANCE_SPACE = "appearance_space.npz"
+APPEARANCE_FILES = {"appearance_decoder": APPEARANCE_ONNX, "appearance_weights": APPEARANCE_WEIGHTS,
+                    "appearance_space": APPEARANCE_SPACE}
 # An unfinished model folder (a first training cancelled or interrupted before its model was written) holds
 # this manifest instead of model.json: it marks the folder as Deep4D's, so ``train --resume`` may continue in it
 # and a later training may replace it.  A finished training replaces the whole folder, manifest included.

@@ -348,7 +348,11 @@ def gate_reach(params: dict) -> float:
     return np.inf if width is None else float(params.get("start", 0.0)) + REACH_WIDTHS * float(width)
 
 
-def held_out_motion_candidates(loo: np.ndarray, cross: np.ndarray, quantile: float = 0.25) -> tuple[list, float]:
+HELD_OUT_QUANTILE = 0.1
+
+
+def held_out_motion_candidates(loo: np.ndarray, cross: np.ndarray, quantile: float = HELD_OUT_QUANTILE
+                               ) -> tuple[list, float]:
     """Gates for a skinned model trained on several motions, and the reach they are held to: shut
     (:func:`gate_reach`) by the ``quantile`` of the training frames' distances to the *other* motions
     (:func:`held_out_motion_distance`), where a motion the model never saw sits.  A corrective learnt on the

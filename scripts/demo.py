@@ -1,7 +1,7 @@
 """The demo (``make demo``): synthetic capture -> .blend with the character -> Cycles frame -> Pose2Shape and
-Pose2Appearance training -> evaluation against fitted LBS and the mean texture -> a Cycles clip of a captured
-sequence played from latents (mesh and texture decoded every frame) -> the motion-graph shot -> a shot driven
-by BVH mocap imported with Blender's own importer (``demo_mocap.blend``).
+Pose2Appearance training -> evaluation against the strongest baseline (classic LBS, textures) -> a Cycles
+clip of a captured sequence played from latents (mesh and texture decoded every frame) -> the motion-graph
+shot -> a shot driven by BVH mocap imported with Blender's own importer (``demo_mocap.blend``).
 
 Run with the project's venv Python (Blender as a module).  Each step is skipped when its result is already
 there and up to date, so re-running is quick; ``--force`` redoes everything.  Writes to ``out/demo/``.
@@ -179,7 +179,7 @@ def train_model(cap: Capture, model_dir: Path, preset: str, force: bool) -> None
 
 
 def evaluate(cap: Capture, model_dir: Path, out: Path, force: bool) -> dict:
-    """``python -m deep4d_addon eval`` against the fitted-LBS baseline, saved as JSON."""
+    """``python -m deep4d_addon eval`` (every baseline, the strongest quoted), saved as JSON."""
     import subprocess
     path = out / "eval.json"
     if path.is_file() and not force and path.stat().st_mtime >= (model_dir / "model.json").stat().st_mtime:
@@ -191,19 +191,39 @@ def evaluate(cap: Capture, model_dir: Path, out: Path, force: bool) -> dict:
             raise SystemExit(f"eval failed: {r.stderr.strip()}")
         path.write_text(r.stdout)
     report = json.loads(path.read_text())
-    val, lbs = report["overall"]["val"], report.get("baselines", {}).get("lbs", {}).get("val")
-    line = f"validation mesh RMSE {1000 * val['mesh_rmse']:.2f} mm"
-    if lbs:
-        line += f" (fitted LBS {1000 * lbs['mesh_rmse']:.2f} mm, ratio {val['mesh_rmse'] / lbs['mesh_rmse']:.2f})"
-    print(line)
-    tex = val.get("tex_psnr")
-    if tex is not None:
-        base = report.get("baselines", {}).get("mean_texture", {}).get("val", {})
-        line = f"validation texture PSNR {tex:.2f} dB, SSIM {val['tex_ssim']:.4f}"
-        if base.get("tex_psnr") is not None:
-            line += f" (mean texture {base['tex_psnr']:.2f} dB, SSIM {base['tex_ssim']:.4f})"
-        print(line)
+    for group in ("val", "test"):
+        print(quote(report, group))
     return report
+
+
+def _best(report: dict, group: str, key: str, lower: bool) -> tuple:
+    """(name, value) of the strongest baseline of ``group`` by ``key`` (lowest, or highest if not ``lower``)."""
+    found = [(name, b[group][key]) for name, b in report.get("baselines", {}).items()
+             if isinstance(b, dict) and isinstance(b.get(group), dict) and b[group].get(key) is not None]
+    if not found:
+        return None, None
+    return (min if lower else max)(found, key=lambda nv: nv[1])
+
+
+def quote(report: dict, group: str) -> str:
+    """One line for the demo: the model on ``group`` beside the strongest baseline of that group (mesh RMSE,
+    stretch p99.9 against the capture's own; texture PSNR/SSIM)."""
+    fig = report["overall"].get(group)
+    if not fig:
+        return f"{group}: no frames"
+    name, value = _best(report, group, "mesh_rmse", lower=True)
+    line = f"{group} mesh RMSE {1000 * fig['mesh_rmse']:.2f} mm"
+    if name:
+        line += f" (strongest baseline {name} {1000 * value:.2f} mm, ratio {fig['mesh_rmse'] / value:.2f})"
+    st, cap = fig.get("stretch"), (report.get("capture_stretch") or {}).get("overall", {}).get(group)
+    if st and cap:
+        line += f"; stretch p99.9 {st['p99_9']:.3f} (capture {cap['p99_9']:.3f})"
+    if fig.get("tex_psnr") is not None:
+        tname, tvalue = _best(report, group, "tex_psnr", lower=False)
+        line += f"; texture PSNR {fig['tex_psnr']:.2f} dB, SSIM {fig['tex_ssim']:.4f}"
+        if tname:
+            line += f" (best baseline {tname} {tvalue:.2f} dB)"
+    return line
 
 
 def render_clip(blend: Path, seq: str, frames: int, out_dir: Path, force: bool) -> list:

@@ -113,3 +113,24 @@ def test_the_pose_gate_of_a_model_of_several_motions_is_shut_where_a_held_out_mo
     for c in cands:
         assert shapebase.gate(np.array([cap, 10 * cap]), c).max() <= 0.012
 
+
+
+def test_textures_of_poses_far_from_the_capture_fall_back_to_the_nearest_captured_latents():
+    from deep4d_addon.decoding import PoseSpace
+    # Two joints; training poses along x, each with its own latent.  The gate falls off from 0.1 m to 0 by 0.4 m.
+    poses = np.zeros((5, 6))
+    poses[:, 0] = np.arange(5) * 0.05
+    latents = np.eye(5, 8, dtype=np.float32)
+    space = PoseSpace(poses, latents, k=2, gate={"scale": 1.0, "start": 0.1, "width": 0.1}, latent_dim=8,
+                      code_dim=8 + 6, joints=2)
+    codes = np.zeros((3, 14))
+    codes[:, 8:] = poses[[1, 1, 1]]
+    codes[1, 8] += 1.0             # 1 m along x from pose 4 in one joint: RMS distance 0.8 / sqrt(2) from pose 4
+    codes[2, 8 + 3] = 0.3          # the second joint 0.3 m from every pose: RMS 0.212 from pose 1
+    g, near = space.blend(codes)
+    assert g[0] == 1.0 and np.argmax(near[0]) == 1                  # a captured pose: the gate is open
+    assert g[1] == 0.0                                              # far away: the texture is the blend only
+    assert set(np.flatnonzero(near[1] > 1e-6)) == {3, 4}             # of its two nearest captured frames
+    assert near[1][4] > near[1][3] and near[1].sum() == pytest.approx(1.0)
+    d = math.sqrt(0.3 ** 2 / 2)
+    assert g[2] == pytest.approx(math.exp(-0.5 * ((d - 0.1) / 0.1) ** 2))

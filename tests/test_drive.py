@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from _support import cli
+from deep4d_addon import modelfile as mf
 from deep4d_addon.capture import Capture
 
 pytest.importorskip("onnxruntime")
@@ -35,6 +36,15 @@ def test_its_own_walk_as_mocap_gives_back_the_captured_walk(tiny_capture, tiny_m
     rmse = np.sqrt(((meshes - verts) ** 2).sum(-1).mean())
     assert rmse < 0.025, rmse
     assert res["distance_m"]["max"] < 0.1
+    # Each frame's surface stretch, measured on the meshes it decodes (as eval's): its own captured walk
+    # stretches about as the captured frames do.
+    from deep4d_addon import metrics
+    from deep4d_addon.drive import stretch_reference
+    st = res["stretch"]
+    assert len(st["per_frame"]) == res["frames"] and st["max"] == pytest.approx(max(st["per_frame"]), abs=1e-4)
+    edges, ref = stretch_reference(mf.ModelFolder.open(tiny_model), cap)
+    assert st["per_frame"] == pytest.approx(metrics.frame_stretch(meshes, edges, ref), abs=2e-3)
+    assert st["median"] < 2 * st["captured"]["median"] + 0.05
 
 
 def test_a_raised_arm_in_the_mocap_raises_the_characters_hand(tiny_capture, tiny_model, tmp_path):

@@ -47,9 +47,12 @@ def test_a_finished_shape_training_leaves_only_what_playback_reads(tiny_shape_cl
 
 
 def test_a_finished_training_of_both_parts_leaves_only_what_playback_reads(tiny_model):
-    assert names(tiny_model) == PLAYBACK | {"appearance_decoder.onnx"}
+    # The appearance part of a corrective model whose pose gate falls off keeps the training frames' poses and
+    # latents too (appearance_space.npz: what its textures fall back to far from them).
+    assert names(tiny_model) == PLAYBACK | {"appearance_decoder.onnx", "appearance_space.npz"}
     files = json.loads((tiny_model / "model.json").read_text())["files"]
-    assert files == {**mf.PLAYBACK_FILES, "appearance_decoder": mf.APPEARANCE_ONNX}
+    assert files == {**mf.PLAYBACK_FILES, "appearance_decoder": mf.APPEARANCE_ONNX,
+                     "appearance_space": mf.APPEARANCE_SPACE}
     assert mf.ModelFolder.open(tiny_model).has_appearance
 
 
@@ -76,10 +79,12 @@ def test_keep_checkpoint_keeps_the_training_files_and_resume_trains_the_model_on
     r = cli("train", tiny_capture, model_dir, "--parts", "appearance", "--preset", "tiny", "--threads", "1",
             "--appearance-epochs", "9")
     assert r.returncode == 0, r.stderr
-    assert names(model_dir) == PLAYBACK | {"appearance_decoder.onnx", "checkpoint.pt", "shape.pt"}
+    assert names(model_dir) == PLAYBACK | {"appearance_decoder.onnx", "appearance_space.npz", "checkpoint.pt",
+                                           "shape.pt"}
     assert {n: (model_dir / n).read_bytes() for n in kept} == kept
     files = json.loads((model_dir / "model.json").read_text())["files"]
-    assert files == {**mf.PLAYBACK_FILES, **mf.TRAINING_FILES, "appearance_decoder": mf.APPEARANCE_ONNX}
+    assert files == {**mf.PLAYBACK_FILES, **mf.TRAINING_FILES, "appearance_decoder": mf.APPEARANCE_ONNX,
+                     "appearance_space": mf.APPEARANCE_SPACE}
 
     # The kept checkpoint trains the finished shape part on; that run, without the flag, keeps nothing.
     r = cli("train", tiny_capture, model_dir, "--resume", "--epochs", "4", "--parts", "shape")

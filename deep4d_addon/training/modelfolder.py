@@ -112,7 +112,7 @@ def write_shape_folder(torch, model_dir: Path, model, manifest: dict, data, mu_a
 
 
 def write_appearance_part(torch, model_dir: Path, shape_dir: Path, model, section: dict, z_check: np.ndarray,
-                          keep_checkpoint: bool = False) -> dict:
+                          keep_checkpoint: bool = False, space: dict | None = None) -> dict:
     """The shape part's files + the appearance part, built beside MODEL_DIR and swapped into place.
 
     The appearance training checkpoint is not kept in the finished folder (a finished appearance training is
@@ -122,10 +122,10 @@ def write_appearance_part(torch, model_dir: Path, shape_dir: Path, model, sectio
     manifest = read_json(shape_dir / mf.MODEL_JSON, what="Deep4D model.json")
     with _writing(model_dir):
         return _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check, manifest,
-                                      keep_checkpoint)
+                                      keep_checkpoint, space)
 
 
-def _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check, manifest, keep) -> dict:
+def _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check, manifest, keep, space) -> dict:
     build = build_dir_beside(model_dir, "build")
     try:
         files = {}
@@ -140,6 +140,10 @@ def _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check,
                 files[key] = name
         export_appearance(torch, model, build, z_check)
         files["appearance_decoder"] = mf.APPEARANCE_ONNX
+        if space is not None:         # the captured frames' poses and latents, for poses far from them
+            with open(build / mf.APPEARANCE_SPACE, "wb") as f:
+                np.savez(f, **space)
+            files["appearance_space"] = mf.APPEARANCE_SPACE
         if keep:
             _save_torch(torch, {"format": "deep4d-pose2appearance-weights", "config": model.config,
                                 "state_dict": state_to_cpu(model.state_dict())}, build / mf.APPEARANCE_WEIGHTS)

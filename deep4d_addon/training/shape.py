@@ -614,10 +614,11 @@ class ShapePart(Part):
                 or self.cfg.get("gate_held_out_motion") is False:
             return shapebase.gate_candidates(loo), None
         cross = shapebase.held_out_motion_distance(table, motions)
-        cands, cap = shapebase.held_out_motion_candidates(loo, cross)
-        return cands, {"shut_by_m": cap, "rule": "the gate falls to 1.2 % by the lower quartile of the training "
+        q = float(self.cfg.get("gate_held_out_quantile", shapebase.HELD_OUT_QUANTILE))
+        cands, cap = shapebase.held_out_motion_candidates(loo, cross, q)
+        return cands, {"shut_by_m": cap, "rule": f"the gate falls to 1.2 % by the {q:g} quantile of the training "
                                                 "frames' distances to the other motions' frames",
-                       "held_out_distance_m": {"p25": cap, "median": float(np.median(cross))}}
+                       "held_out_distance_m": {"quantile": q, "at_quantile": cap, "median": float(np.median(cross))}}
 
     def _try_gates(self, latents, distance: np.ndarray, candidates: list, Tva) -> list:
         """[(validation RMSE, candidate)]: the validation frames' latents ``latents(g)`` for each candidate's
