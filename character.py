@@ -10,6 +10,7 @@ import os
 import bpy
 import numpy as np
 
+from . import idprops
 from .deep4d_addon import describe
 from .deep4d_addon.capture import Capture
 from .deep4d_addon.errors import Deep4DError
@@ -174,11 +175,12 @@ def build_character(context, capture_dir: str, *, name: str | None = None) -> bp
         s.texture = image
         s.playback = 'CAPTURE'
         # A self-describing .blend for other tools: the capture's facts as plain ID properties too.
-        obj["deep4d_joint_names"] = ",".join(cap.joint_names)
-        obj["deep4d_fps"] = cap.fps
+        idprops.store(obj, "deep4d_joint_names", ",".join(cap.joint_names))
+        idprops.store(obj, "deep4d_fps", cap.fps)
         pose = describe.capture_pose_input(cap)
-        obj[POSE_INPUT] = {"kind": pose["kind"], "joints": pose["joints"], "mocap": int(pose["mocap"])}
-        obj[SCHEMA] = SCHEMA_VERSION
+        idprops.store(obj, POSE_INPUT, {"kind": pose["kind"], "joints": pose["joints"],
+                                        "mocap": int(pose["mocap"])})
+        idprops.store(obj, SCHEMA, SCHEMA_VERSION)
         context.collection.objects.link(obj)
     except BaseException:
         for coll, block in reversed(made):
@@ -281,11 +283,11 @@ def bake_model(obj, model_dir: str) -> str:
         baked[name] = (np.ascontiguousarray(mu, np.float32), np.ascontiguousarray(pos, np.float32),
                        np.ascontiguousarray(rot, np.float32))
     dim = int(next(iter(baked.values()))[0].shape[1])
-    obj[LATENTS] = {n: b[0].ravel() for n, b in baked.items()}
-    obj[ROOT_POSITION] = {n: b[1].ravel() for n, b in baked.items()}
-    obj[ROOT_ROTATION] = {n: b[2].ravel() for n, b in baked.items()}
-    obj[LATENT_DIM] = dim
-    obj[SCHEMA] = SCHEMA_VERSION
+    idprops.store(obj, LATENTS, {n: b[0].ravel() for n, b in baked.items()})
+    idprops.store(obj, ROOT_POSITION, {n: b[1].ravel() for n, b in baked.items()})
+    idprops.store(obj, ROOT_ROTATION, {n: b[2].ravel() for n, b in baked.items()})
+    idprops.store(obj, LATENT_DIM, dim)
+    idprops.store(obj, SCHEMA, SCHEMA_VERSION)
     s.model_dir = store_path(model_dir)
     s.model_info = describe_model(model)
     s.bake_version = next_bake_version(obj)
@@ -320,7 +322,7 @@ def migrate_character(obj) -> bool:
     if v < 0 or v >= SCHEMA_VERSION or library_of(obj) is not None:
         return False
     # v == 0 -> 1: the unstamped layout is schema 1's; nothing to change but the stamp.
-    obj[SCHEMA] = SCHEMA_VERSION
+    idprops.store(obj, SCHEMA, SCHEMA_VERSION)
     return True
 
 

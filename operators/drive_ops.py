@@ -22,7 +22,7 @@ import os
 import bpy
 import numpy as np
 
-from .. import character, sources
+from .. import character, idprops, sources
 from ..deep4d_addon.errors import Deep4DError
 from ..mocap import (MIN_BONE_LENGTH, ArmatureRest, action_frames, find_armature,  # noqa: F401  (public here too)
                      sample_armature, scene_fps)
@@ -108,9 +108,9 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
         digest = sources.model_digest(model_dir)
         # Everything is known: store it.
         for key, a in arrays.items():
-            obj[key] = a.ravel()
+            idprops.store(obj, key, a.ravel())
         if dist is not None:
-            obj[sources.MOCAP_DISTANCE] = np.ascontiguousarray(dist, np.float32).ravel()
+            idprops.store(obj, sources.MOCAP_DISTANCE, np.ascontiguousarray(dist, np.float32).ravel())
         elif sources.MOCAP_DISTANCE in obj:
             del obj[sources.MOCAP_DISTANCE]
         s.mocap_model_digest = digest

@@ -12,7 +12,7 @@ import tempfile
 
 import bpy
 
-from .. import character, jobs, sources
+from .. import character, idprops, jobs, sources
 from ..deep4d_addon.errors import Deep4DError
 from ..deep4d_addon.motiongraph import ID_PROPERTY
 from ..preferences import training_python
@@ -77,6 +77,13 @@ def _motion_search(self, context, edit_text):
 
 
 # -- building the graph ------------------------------------------------------------------------------------
+
+def store_graph(obj, path) -> None:
+    """Read a graph file the ``graph`` command wrote (every check of ``read_graph``) and store it on ``obj`` as
+    the ``deep4d_graph`` ID property, the old one replaced safely (:func:`..idprops.store`)."""
+    from ..deep4d_addon.motiongraph import graph as mg_graph
+    idprops.store(obj, ID_PROPERTY, mg_graph.read_graph(path).to_dict())
+
 class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
     """Build the active character's motion graph from its model (which frames can follow which) in a separate
     process, store it on the character and play the planned performance"""
@@ -133,9 +140,7 @@ class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
                     print(f"Deep4D: {job.error}")
                     return
                 try:
-                    from ..deep4d_addon.motiongraph import graph as mg_graph
-                    g = mg_graph.read_graph(out)
-                    target[ID_PROPERTY] = g.to_dict()
+                    store_graph(target, out)
                 except (Deep4DError, OSError, TypeError, ValueError) as e:
                     job.error = f"Build Motion Graph: {e}"
                     print(f"Deep4D: {job.error}")
