@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import checks
 from ..errors import Deep4DError
 from . import FORMAT, VERSION
 
@@ -104,6 +105,8 @@ class MotionGraph:
             raise Deep4DError(f"{where}: model.code_dim is missing")
         if not (isinstance(g.fps, float) and math.isfinite(g.fps) and g.fps > 0):
             raise Deep4DError(f"{where}: model.fps is not a positive number")
+        _check_settings(g.settings, where)
+        _check_quaternions(g.model, where)
         return g
 
     # -- what the planner reads -----------------------------------------------------------------------
@@ -159,6 +162,47 @@ class MotionGraph:
         return out
 
 
+# What the planner reads from ``settings``, checked wherever a graph is read (a file or the deep4d_graph ID
+# property): a negative alpha or cost made Dijkstra run forever, a text alpha raised deep in the planner.
+POSITIVE_SETTINGS = ("alpha", "b_min_s", "b_max_s")
+FRAME_SETTINGS = ("b_min", "b_max")
+
+
+def _check_settings(settings: dict, where: str) -> None:
+    """Each planner setting present is a real number (not text, a bool or a list), finite and in its range:
+    alpha, b_min_s and b_max_s > 0, theta in [0, 1], b_min and b_max whole frames of at least 1."""
+    for key in POSITIVE_SETTINGS + ("theta",) + FRAME_SETTINGS:
+        if key not in settings:
+            continue
+        v = settings[key]
+        if key in FRAME_SETTINGS:
+            problem = checks.number_problem(v, integer=True, minimum=1)
+        elif key == "theta":
+            problem = checks.number_problem(v)
+            if problem or not 0 <= float(v) <= 1:
+                problem = "must be a number from 0 to 1"
+        else:
+            problem = checks.number_problem(v, positive=True)
+        if problem:
+            raise Deep4DError(f"{where}: settings.{key} {problem}, got {v!r}")
+
+
+def _check_quaternions(model: dict, where: str) -> None:
+    """``model.quaternions`` [start, count]: whole numbers, count a multiple of 4, inside the code."""
+    if "quaternions" not in model:
+        return
+    q = model["quaternions"]
+    dim = model["code_dim"]
+    ok = isinstance(q, (list, tuple)) and len(q) == 2 and \
+        all(checks.number_problem(x, integer=True, minimum=0) is None for x in q)
+    if ok:
+        q0, qn = int(q[0]), int(q[1])
+        ok = qn % 4 == 0 and q0 + qn <= dim
+    if not ok:
+        raise Deep4DError(f"{where}: model.quaternions is {q!r}, expected [start, count]: whole numbers, the count "
+                          f"a multiple of 4, inside the code's {dim} values")
+
+
 def _plain(value):
     """ID-property values (IDPropertyGroup, IDPropertyArray) as dicts and lists."""
     if hasattr(value, "to_dict"):
@@ -182,6 +226,10 @@ def _transitions(t: dict, sequences: list, where: str) -> dict:
         if a.ndim != 1 or not np.isfinite(a).all():
             raise Deep4DError(f"{where}: transitions.{key} is not a list of finite numbers")
         if key in TRANSITION_FLOAT:
+            if (a < 0).any():
+                e = int(np.argmax(a < 0))
+                raise Deep4DError(f"{where}: transition {e}: its {key} is {a[e]!r}, expected a finite number of at "
+                                  "least 0")
             out[key] = a
         else:
             if (a != np.round(a)).any():

@@ -106,6 +106,12 @@ class Planner:
         self.out = graph.out_edges()
         self.alpha_frame = graph.alpha / graph.fps
         self.cost = graph.transitions["cost"]
+        # Dijkstra ends only on finite weights of at least 0 (read_graph / from_dict refuse others; this is for
+        # a graph made in code): a negative one on a cycle made it push onto its heap forever.
+        if not (np.isfinite(self.alpha_frame) and self.alpha_frame > 0) or \
+                not (np.isfinite(self.cost).all() and (self.cost >= 0).all()):
+            raise Deep4DError("the motion graph has a negative or non-finite alpha or transition cost; build the "
+                              "motion graph again")
         self.target = list(zip(graph.transitions["target_sequence"].tolist(),
                                graph.transitions["target_frame"].tolist()))
         self.duration = (graph.transitions["frames"] - 1).tolist()
