@@ -135,23 +135,25 @@ def cmd_eval(args) -> dict:
                                progress=_progress(args))
 
 
-def _new_output(path: str, what: str, *, overwrite: bool, inputs=(), keep_kind=None):
-    """An output file that may be written: not inside an input folder, and an existing file only replaced
-    when it is of ``keep_kind`` (a motion graph) or with ``--overwrite``."""
+def _outputs(args, outputs, *, input_files=(), input_folders=()):
+    """Every output of a command checked by the one rule (:func:`fileio.check_output_files`) before any work;
+    ``outputs`` are (path or None, what, keep_kind) triples.  Returns the paths (None where not asked for)."""
+    from .fileio import Output, check_output_files
+    given = [Output(p, what, keep) if p else None for p, what, keep in outputs]
+    check_output_files(given, input_files=input_files, input_folders=input_folders,
+                       overwrite=getattr(args, "overwrite", False))
+    return [o.path if o is not None else None for o in given]
+
+
+def _training_capture_path(model_dir):
+    """The capture folder a model's model.json names (read by drive for its skeleton), or None."""
     from pathlib import Path
-    out = Path(path)
-    real = out.resolve()
-    for folder in inputs:
-        f = Path(folder).resolve()
-        if real == f or f in real.parents:
-            raise Deep4DError(f"{out}: {what} may not be written inside {folder}; choose a path outside it")
-    if out.is_dir():
-        raise Deep4DError(f"{out}: is a folder; give a file name for the {what}")
-    if out.exists() and not overwrite and not (keep_kind and keep_kind(out)):
-        raise Deep4DError(f"{out}: exists and is not a {what} written by Deep4D; give another name or --overwrite")
-    if not out.parent.is_dir():
-        raise Deep4DError(f"{out.parent}: folder not found (for the {what})")
-    return out
+    from .fileio import read_json
+    try:
+        path = read_json(Path(model_dir) / "model.json").get("capture", {}).get("path")
+    except (Deep4DError, AttributeError):
+        return None
+    return path if isinstance(path, str) and path else None
 
 
 def _is_graph_file(path) -> bool:
@@ -166,17 +168,23 @@ def _is_graph_file(path) -> bool:
 def cmd_graph(args) -> dict:
     from .modelfile import ModelFolder
     from .motiongraph import build, graph as mg
-    out = _new_output(args.out, "motion graph", overwrite=False, inputs=[args.model_dir],
-                      keep_kind=_is_graph_file)
+    images = [(f"{args.image}_graph.png", "graph picture", None), (f"{args.image}_similarity.png",
+                                                                    "similarity picture", None)] \
+        if args.image else []
+    out, *_ = _outputs(args, [(args.out, "motion graph", _is_graph_file), *images],
+                       input_folders=[args.model_dir])
     model = ModelFolder.open(args.model_dir)
     g, S = build.build_graph(model, theta=args.theta, alpha=args.alpha, b_min_s=args.b_min, b_max_s=args.b_max,
                              appearance_size=args.appearance_size, candidates_mode=args.candidates,
                              progress=_progress(args))
-    mg.write_graph(out, g)
-    result = {"graph": str(out), **g.stats}
-    if args.image:
+    result = {"graph": str(out)}
+    if args.image:              # the pictures first: OUT.json is there only once every output is
         from .motiongraph import picture
-        result["images"] = picture.write_images(args.image, g.to_dict(), S)
+        images = picture.write_images(args.image, g.to_dict(), S)
+    mg.write_graph(out, g)
+    result.update(g.stats)
+    if args.image:
+        result["images"] = images
     return result
 
 
@@ -185,9 +193,8 @@ def cmd_animate(args) -> dict:
     from .fileio import save_npy_atomic
     from .modelfile import ModelFolder
     from .motiongraph import graph as mg, plan
-    out = _new_output(args.out, "latent track", overwrite=args.overwrite, inputs=[args.model_dir])
-    roots = _new_output(args.roots, "root track", overwrite=args.overwrite, inputs=[args.model_dir]) \
-        if args.roots else None
+    out, roots = _outputs(args, [(args.out, "latent track", None), (args.roots, "root track", None)],
+                          input_files=[args.graph], input_folders=[args.model_dir])
     requests = [plan.parse_request(r) for r in args.request or ()]
     model = ModelFolder.open(args.model_dir)
     g = mg.read_graph(args.graph)
@@ -216,10 +223,14 @@ def cmd_drive(args) -> dict:
     from .drive import drive
     from .fileio import save_npy_atomic
     from .modelfile import ModelFolder
-    outs = {key: _new_output(path, what, overwrite=args.overwrite, inputs=[args.model_dir])
-            for key, path, what in (("codes", args.out, "latent track"), ("roots", args.roots, "root track"),
-                                    ("meshes", args.meshes, "mesh track")) if path}
     from pathlib import Path
+    asked = [("codes", args.out, "latent track"), ("roots", args.roots, "root track"),
+             ("meshes", args.meshes, "mesh track")]
+    from .jointmap import is_preset_file
+    map_file = args.map if is_preset_file(args.map) else None
+    paths = _outputs(args, [(path, what, None) for _, path, what in asked], input_files=[args.mocap, map_file],
+                     input_folders=[args.model_dir, _training_capture_path(args.model_dir)])
+    outs = {key: p for (key, _, _), p in zip(asked, paths) if p is not None}
     if not Path(args.mocap).is_file():
         raise Deep4DError(f"{args.mocap}: mocap file not found")
     model = ModelFolder.open(args.model_dir)
@@ -378,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="transitions costed: every pair of frames (all), local minima of a pre-cost (minima) or "
                          "all below 160 nodes (auto, default)")
     gr.add_argument("--image", metavar="PREFIX", help="also write PREFIX_graph.png and PREFIX_similarity.png")
+    gr.add_argument("--overwrite", action="store_true", help="replace the pictures, and OUT.json even when it is "
+                    "not a motion graph, if they exist (a motion graph file is replaced without it)")
     gr.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     gr.set_defaults(func=cmd_graph)
     an = sub.add_parser("animate", help="plan a performance through a motion graph and write its latent track",

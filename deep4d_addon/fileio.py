@@ -12,6 +12,8 @@
 * :func:`check_output_folder` - the rule an output folder passes before anything is written: it does not
   overlap an input (links resolved, either direction), and ``--overwrite`` only replaces a Deep4D capture
   or model folder, recognised by its manifest (:data:`DEEP4D_MANIFESTS`) and nothing else.
+* :func:`check_output_files` - the same for output files, all of a command's at once: never an input, never
+  inside a capture or model folder it reads, never over a folder, device or FIFO, never two outputs one path.
 * :func:`inside_folder` / :func:`manifest_member` - the rule for reading a folder's files: a manifest names
   files inside its folder (no absolute path, no ``..``), and no file of the folder resolves, links followed,
   outside it.
@@ -203,6 +205,66 @@ def deep4d_folder_kind(path) -> str | None:
 
 def _inside(path: Path, folder: Path) -> bool:
     return path != folder and folder in path.parents
+
+
+class Output:
+    """One output file of a command: its path, what it is ("latent track"), and ``keep_kind`` (a test of an
+    existing file that may be replaced without ``overwrite``: a motion graph Deep4D wrote)."""
+
+    def __init__(self, path, what: str, keep_kind=None):
+        self.path, self.what, self.keep_kind = Path(os.fspath(path)), what, keep_kind
+
+
+def _same_file(a: str, b: str) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_output_files(outputs, *, input_files=(), input_folders=(), overwrite: bool = False,
+                       overwrite_hint: str = "--overwrite") -> list:
+    """The one rule for every output file of a command or operator, checked for all its outputs before any is
+    written (issue 23): returns their paths.  An output may never be
+
+    1. an input file of the same command (links resolved, hard links too),
+    2. a file inside a capture or model folder the command reads (``input_folders``),
+    3. an existing path that is not a regular file (a folder, a FIFO, a device: ``OUT=/dev/null`` as root would
+       replace the system's), nor an existing file unless ``overwrite`` or its ``keep_kind`` says it is ours,
+    4. in a folder that does not exist, or
+    5. the same path as another output of the command (one would replace the other).
+
+    ``overwrite_hint`` is how the caller's user asks to overwrite (a flag, an operator's option).
+    """
+    outputs = [o for o in outputs if o is not None]
+    seen = {}
+    for o in outputs:
+        out, what = o.path, o.what
+        real = os.path.realpath(out)
+        for given in input_files:
+            if given is not None and os.fspath(given) != "" and (
+                    os.path.realpath(os.fspath(given)) == real or _same_file(os.fspath(given), real)):
+                raise Deep4DError(f"{out}: is the input {given} of this command; choose another path for the {what}")
+        for folder in input_folders:
+            if folder is None or os.fspath(folder) == "":
+                continue
+            f = Path(os.path.realpath(os.fspath(folder)))
+            if Path(real) == f or _inside(Path(real), f):
+                raise Deep4DError(f"{out}: {what} may not be written inside {folder}; choose a path outside it")
+        if os.path.isdir(real):
+            raise Deep4DError(f"{out}: is a folder; give a file name for the {what}")
+        if os.path.lexists(out) and os.path.exists(real) and not os.path.isfile(real):
+            raise Deep4DError(f"{out}: exists and is not a regular file (a device, FIFO or socket); choose another "
+                              f"path for the {what}")
+        if os.path.lexists(out) and not overwrite and not (o.keep_kind and o.keep_kind(out)):
+            raise Deep4DError(f"{out}: exists and is not a {what} written by Deep4D; give another name or "
+                              f"{overwrite_hint}")
+        if not out.parent.is_dir():
+            raise Deep4DError(f"{out.parent}: folder not found (for the {what})")
+        if real in seen:
+            raise Deep4DError(f"{out}: is also the {seen[real]}; give each output its own path")
+        seen[real] = what
+    return [o.path for o in outputs]
 
 
 def check_output_folder(target, inputs=(), *, overwrite: bool = False, adding: bool = False,

@@ -254,16 +254,14 @@ def read_preset(path) -> Preset:
 
 
 def write_preset(path, joints: dict, *, name: str | None = None, source: str | None = None,
-                 overwrite: bool = False) -> Path:
-    """Write a preset file atomically; an existing file is kept unless ``overwrite``.  Returns the path."""
-    from .fileio import write_json_atomic
+                 overwrite: bool = False, input_folders=(), input_files=()) -> Path:
+    """Write a preset file atomically; an existing file is kept unless ``overwrite``.  Returns the path.  The
+    path passes the rule of every output (:func:`..fileio.check_output_files`): never a file inside the
+    ``input_folders`` (the character's capture and model folders), an input file, or a device or folder."""
+    from .fileio import Output, check_output_files, write_json_atomic
     path = Path(path)
     joints = _check_joints(dict(joints), "joint map")
-    if path.exists() and not overwrite:
-        raise Deep4DError(f"{path}: already exists; nothing was written (ask to overwrite it)")
-    if path.is_dir():
-        raise Deep4DError(f"{path}: is a folder, not a preset file")
-    if not path.parent.is_dir():
-        raise Deep4DError(f"{path}: its folder does not exist")
+    check_output_files([Output(path, "joint map preset")], input_files=input_files,
+                       input_folders=input_folders, overwrite=overwrite, overwrite_hint="ask to overwrite it")
     write_json_atomic(path, Preset(name or path.stem, joints, source).to_json())
     return path

@@ -14,6 +14,7 @@ import os
 import bpy
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
+from .. import character
 from ..deep4d_addon import jointmap
 from ..deep4d_addon.errors import Deep4DError
 from ..deep4d_addon.retarget import CANONICAL_JOINTS
@@ -163,8 +164,9 @@ class DEEP4D_OT_export_joint_map(OnCharacter, bpy.types.Operator, ExportHelper):
         s = obj.deep4d
         note = f"bones of armature {s.joint_map_armature}" if s.joint_map_armature else None
         try:
+            read = [character.resolve_path(d, obj) for d in (s.capture_dir, s.model_dir) if d]
             jointmap.write_preset(path, m, name=s.joint_map_name or os.path.splitext(os.path.basename(path))[0],
-                                  source=note, overwrite=self.overwrite)
+                                  source=note, overwrite=self.overwrite, input_folders=read)
         except Deep4DError as e:
             return _fail(self, str(e))
         self.report({'INFO'}, f"{obj.name}: joint map ({len(m)} joints) written to {path}")

@@ -247,7 +247,7 @@ def render_graph_shot(blend: Path, model_dir: Path, out: Path, force: bool) -> l
         return pngs
     # The pictures: the engine's command line (the operator below builds the same graph in a child process).
     r = subprocess.run([sys.executable, "-m", "deep4d_addon", "graph", str(model_dir), str(out / "motion_graph.json"),
-                        "--image", str(out / "motion_graph")], cwd=ROOT, capture_output=True, text=True)
+                        "--image", str(out / "motion_graph"), "--overwrite"], cwd=ROOT, capture_output=True, text=True)
     if r.returncode != 0:
         raise SystemExit(f"graph failed: {r.stderr.strip().splitlines()[-1]}")
     stats = json.loads(r.stdout)

@@ -63,7 +63,7 @@ def test_fill_edit_export_import_round_trip_saved_in_the_blend(blender, capture_
     assert data["format"] == "deep4d-joint-map" and data["version"] == 1 and data["joints"] == want
     assert data["source"] == "bones of armature WalkMocap"
     path.write_text("precious")
-    with pytest.raises(RuntimeError, match=r"studio.json: already exists; nothing was written"):
+    with pytest.raises(RuntimeError, match=r"studio.json: exists and is not a joint map preset written by Deep4D"):
         bpy.ops.deep4d.export_joint_map(filepath=str(path))
     assert path.read_text() == "precious"
     assert bpy.ops.deep4d.export_joint_map(filepath=str(path), overwrite=True) == {'FINISHED'}

@@ -109,12 +109,13 @@ def test_a_preset_file_round_trips(tmp_path):
 
 def test_writing_never_replaces_a_file_unless_asked(tmp_path):
     path = write(tmp_path / "mine.json", "precious")
-    with pytest.raises(Deep4DError, match=r"mine.json: already exists; nothing was written"):
+    with pytest.raises(Deep4DError, match=r"mine.json: exists and is not a joint map preset written by Deep4D; "
+                                         r"give another name or ask to overwrite it$"):
         jointmap.write_preset(path, STUDIO)
     assert path.read_text() == "precious"
     jointmap.write_preset(path, STUDIO, overwrite=True)
     assert jointmap.read_preset(path).joints == STUDIO
-    with pytest.raises(Deep4DError, match="its folder does not exist"):
+    with pytest.raises(Deep4DError, match=r"nowhere: folder not found \(for the joint map preset\)$"):
         jointmap.write_preset(tmp_path / "nowhere" / "x.json", STUDIO)
     with pytest.raises(Deep4DError, match=r"field 'joints.Tail'"):
         jointmap.write_preset(tmp_path / "bad.json", {"Tail": "x"})
