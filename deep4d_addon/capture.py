@@ -58,10 +58,23 @@ def texture_name(frame: int) -> str:
 
 
 def check_sequence_name(name: str) -> str:
-    if not isinstance(name, str) or not _NAME_RE.match(name) or name in (TEXTURE_DIR,):
+    if not isinstance(name, str) or not _NAME_RE.match(name) or name.lower() in (TEXTURE_DIR.lower(),):
         raise Deep4DError(f"sequence name {name!r}: use letters, digits, '_', '-' or '.', starting with a "
                           "letter or digit (at most 64 characters)")
     return name
+
+
+def same_name_but_case(name: str, taken) -> str | None:
+    """The name in ``taken`` that ``name`` equals ignoring case, or None.  A sequence is a folder, and on the
+    case-insensitive disks of Windows and macOS ``walk`` and ``WALK`` are one folder: such names are refused
+    wherever they meet, whatever this disk does (the check never asks the disk)."""
+    key = name.casefold()
+    return next((t for t in taken if t.casefold() == key), None)
+
+
+def case_clash(name: str, other: str) -> str:
+    return (f"sequence {name!r} differs from {other!r} only in case (one folder on Windows and macOS disks); "
+            "choose another name")
 
 
 @dataclass
@@ -544,6 +557,9 @@ def _check_meta(meta, path, *, partial: bool = False) -> None:
         check_sequence_name(s["name"])
         if s["name"] in seen:
             raise Deep4DError(f"{path}: sequence {s['name']!r} listed twice")
+        other = same_name_but_case(s["name"], seen)
+        if other is not None:
+            raise Deep4DError(f"{path}: {case_clash(s['name'], other)}")
         seen.add(s["name"])
         if not isinstance(s["frames"], int) or s["frames"] < 1:
             raise Deep4DError(f"{path}: sequences[{i}].frames must be a positive integer")
@@ -881,6 +897,9 @@ class CaptureWriter:
             taken |= set(self.existing.sequence_names)
         if name in taken:
             raise Deep4DError(f"sequence {name!r} already exists in {self.out_dir}; choose another name")
+        other = same_name_but_case(name, taken)
+        if other is not None:
+            raise Deep4DError(f"{self.out_dir}: {case_clash(name, other)}")
         if self.existing is not None and (self.out_dir / name).exists():
             raise Deep4DError(f"{self.out_dir / name}: in the way of sequence {name!r} (not a sequence of the "
                               "capture); move it or choose another name")

@@ -349,14 +349,60 @@ def _temp_name(target: Path, tag: str) -> str:
     return f".{target.name}.{tag}-{_host_tag()}-p{os.getpid()}-{uuid.uuid4().hex[:8]}"
 
 
-def _pid_alive(pid: int) -> bool:
+# Windows: OpenProcess access right, GetExitCodeProcess's "still running" and OpenProcess's errors.
+_PROCESS_QUERY_LIMITED_INFORMATION = 0x1000
+_STILL_ACTIVE = 259
+_ERROR_ACCESS_DENIED = 5
+_ON_WINDOWS = os.name == "nt"          # tests set it to run the Windows probe with kernel32 mocked
+
+
+def _kernel32():
+    """kernel32 and ctypes.get_last_error, where the add-on runs on Windows (tests replace this)."""
+    import ctypes
+    from ctypes import wintypes
+    k = ctypes.WinDLL("kernel32", use_last_error=True)
+    k.OpenProcess.restype = wintypes.HANDLE
+    k.OpenProcess.argtypes = (wintypes.DWORD, wintypes.BOOL, wintypes.DWORD)
+    k.GetExitCodeProcess.argtypes = (wintypes.HANDLE, ctypes.POINTER(wintypes.DWORD))
+    k.CloseHandle.argtypes = (wintypes.HANDLE,)
+    return k, ctypes.get_last_error
+
+
+def _pid_alive_windows(pid: int) -> bool:
+    """OpenProcess + GetExitCodeProcess: a query that sends nothing.  ``os.kill(pid, 0)`` is no probe there:
+    signal 0 is CTRL_C_EVENT (Ctrl+C to a console process group, perhaps the caller's own), and any other
+    number terminates the process."""
+    import ctypes
+    k32, last_error = _kernel32()
+    handle = k32.OpenProcess(_PROCESS_QUERY_LIMITED_INFORMATION, False, pid)
+    if not handle:
+        return last_error() == _ERROR_ACCESS_DENIED      # someone else's process; else no such process
     try:
-        os.kill(pid, 0)
+        code = ctypes.c_ulong(0)
+        if not k32.GetExitCodeProcess(handle, ctypes.pointer(code)):
+            return True                                  # cannot tell: keep what it owns
+        return code.value == _STILL_ACTIVE
+    finally:
+        k32.CloseHandle(handle)
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` of this host is running, without signalling it, on every shipped platform: the
+    one liveness probe of the engine (leftover sweeps, training locks)."""
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
+        return False
+    if _ON_WINDOWS:
+        return _pid_alive_windows(pid)
+    try:
+        os.kill(pid, 0)                                  # POSIX: signal 0 only checks
     except ProcessLookupError:
         return False
     except (PermissionError, OSError):
         return True          # it exists (someone else's), or we cannot tell: keep its folder
     return True
+
+
+_pid_alive = pid_alive
 
 
 def sweep_leftovers(target) -> list:

@@ -135,7 +135,8 @@ def _sequence_name(stem: str, taken: set) -> str:
     name = re.sub(r"[^A-Za-z0-9_.\-]", "_", stem)
     name = re.sub(r"^[^A-Za-z0-9]+", "", name)[:60] or "bvh"
     base, k = name, 2
-    while name in taken:
+    folded = {t.casefold() for t in taken}
+    while name.casefold() in folded:            # Walk.bvh beside walk.bvh: one folder on Windows and macOS
         name = f"{base}_{k}"
         k += 1
     taken.add(name)
