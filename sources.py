@@ -46,6 +46,7 @@ from .deep4d_addon.errors import Deep4DError
 from .deep4d_addon.motiongraph import ID_PROPERTY as GRAPH
 
 AFTER_LAST_REQUEST_S = 5.0      # a performance lasts at least this long after its last request
+MAX_SPEED = 100.0               # m/s: a motion request's speed above this is no motion (Blender stores inf as 3.4e38)
 
 # The mocap drive's bake (operators/drive_ops.py writes it): flat float32 arrays, T frames each.
 MOCAP_LATENTS, MOCAP_ROOT_POSITION, MOCAP_ROOT_ROTATION, MOCAP_DISTANCE, MOCAP_NEAREST = (
@@ -336,13 +337,16 @@ class ObjectSources:
                 raise Deep4DError(f"{where} is before the character's Start Frame {s.frame_start}")
             if requests and requests[-1].frame == frame - s.frame_start:
                 raise Deep4DError(f"two motion requests at frame {frame}; remove one")
+            if not (np.isfinite(speed) and 0 <= speed <= MAX_SPEED):
+                raise Deep4DError(f"{where}: the speed must be a finite number from 0 to {MAX_SPEED:g} (m/s; 0: "
+                                  f"as captured), got {speed!r}")
             requests.append(mg_plan.Request(frame - s.frame_start, motion, speed or None))
         scene = bpy.context.scene
         frames = scene.frame_end - s.frame_start + 1 if scene is not None else 1
         if requests:        # a frame of the performance a scene frame: the graph's own rate says how many
             frames = max(frames, requests[-1].frame + int(np.ceil(AFTER_LAST_REQUEST_S * graph.fps)))
         frames = max(frames, 1)
-        requests = mg_plan.check_requests(graph, requests, frames)
+        requests = mg_plan.check_requests(graph, requests, frames, shown_offset=s.frame_start)
         perf = mg_plan.performance(graph, self.baked_latents(obj), requests, frames, start_motion=s.sequence)
         track = playback.LatentTrack(perf.codes, perf.root_position, perf.root_rotation, decoders,
                                      name="motion graph performance", timing=timing)
@@ -361,6 +365,9 @@ class ObjectSources:
         decoders = self.open_model(model_path)
         note = "" if decoders.appearance is not None else \
             "the model has no appearance part: the mocap drive plays without textures"
+        strength = float(s.mocap_learnt_space)
+        if not (np.isfinite(strength) and 0.0 <= strength <= 1.0):
+            raise Deep4DError(f"Stay Near Captured must be a finite number from 0 to 1, got {strength!r}")
         if s.mocap_live:
             from . import mocap
             from .operators.jointmap_ops import resolve_preset

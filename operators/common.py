@@ -32,6 +32,28 @@ def fail(op, message: str):
     return {'CANCELLED'}
 
 
+def float_problem(value, what: str, lo: float | None = None, hi: float | None = None, *,
+                  above: bool = False) -> str:
+    """Why a float property or argument is unusable ("" when it is fine): it must be finite and in range,
+    never checked with a bare comparison (``nan > 0`` is false, so a NaN slipped past ``if x > 0``).
+    ``above``: strictly greater than ``lo``."""
+    import math
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        x = math.nan
+    ok = math.isfinite(x) and (lo is None or (x > lo if above else x >= lo)) and (hi is None or x <= hi)
+    if ok:
+        return ""
+    if lo is not None and hi is not None:
+        want = f"a finite number from {lo:g} to {hi:g}"
+    elif lo is not None:
+        want = f"a finite number above {lo:g}" if above else f"a finite number of at least {lo:g}"
+    else:
+        want = "a finite number"
+    return f"{what} must be {want}, got {value!r}"
+
+
 def launch(op, job: jobs.Job, done_message):
     """Run ``job``: to the end in background mode (``done_message()`` is reported), else in the UI's
     background with the panel's progress bar."""

@@ -39,6 +39,7 @@ _PRESET_ITEMS = [
     ('MIXAMO', "Mixamo", "Mixamo rigs (the canonical names behind a namespace prefix such as mixamorig:)"),
     ('CUSTOM', "Custom (Joint Map)", "The character's own joint map list (Joint Map in its Mocap Drive box)"),
 ]
+MAXFRAME = 1048574             # Blender's last scene frame (and -MAXFRAME its first)
 _versions_issued: dict = {}     # session_uid -> the highest mocap_version given out this session
 
 
@@ -65,6 +66,16 @@ def check_drivable(obj) -> str:
     return model_dir
 
 
+def first_driven_frame(start: int, frame_offset) -> int:
+    """The scene frame of a bake's first code: the action's first frame plus the offset, or a Deep4DError when
+    that is no frame Blender has (a scene frame lies within +-MAXFRAME), checked before anything is stored."""
+    first = int(start) + int(frame_offset)
+    if not -MAXFRAME <= first <= MAXFRAME:
+        raise Deep4DError(f"frame offset {int(frame_offset)}: the first driven frame {first} is outside Blender's "
+                          f"frames ({-MAXFRAME} to {MAXFRAME})")
+    return first
+
+
 def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: int = 0,
                     in_place: bool = False, live: bool = False, scene=None) -> str:
     """Bake (module docstring), or with ``live`` set the character to evaluate the armature each frame; a
@@ -79,6 +90,7 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
     joint_map = resolve_preset(obj, preset)          # CUSTOM: the list, refused here when it lacks joints
     arm = find_armature(arm_name)
     start, end = action_frames(arm)
+    first = first_driven_frame(start, frame_offset)
     model = modelfile.ModelFolder.open(model_dir)
     drive.capture_skeleton(model)                   # a model mocap cannot drive is refused before sampling
     if live:
@@ -106,7 +118,7 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
                 raise Deep4DError(f"armature {arm.name!r}: the drive's {key} hold NaN or infinite values")
         dist = res.get("distance")
         digest = sources.model_digest(model_dir)
-        # Everything is known: store it.
+        # Everything is known and checked: store it.
         for key, a in arrays.items():
             idprops.store(obj, key, a.ravel())
         if dist is not None:
@@ -114,7 +126,7 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
         elif sources.MOCAP_DISTANCE in obj:
             del obj[sources.MOCAP_DISTANCE]
         s.mocap_model_digest = digest
-        s.mocap_frame_start = start + int(frame_offset)
+        s.mocap_frame_start = first
     if live:
         s.mocap_origin = live_drive.origin or (0.0, 0.0)
     dropped = list(live_drive.retargeter.dropped if live else res["dropped_joints"])

@@ -16,7 +16,9 @@ from .. import character, idprops, jobs, sources
 from ..deep4d_addon.errors import Deep4DError
 from ..deep4d_addon.motiongraph import ID_PROPERTY
 from ..preferences import training_python
-from .common import OnCharacter, active_character, refresh, fail as _fail, launch
+from .common import OnCharacter, active_character, float_problem, refresh, fail as _fail, launch
+
+MAX_SPEED = sources.MAX_SPEED   # m/s: a request's speed above it is no motion
 
 
 def _editable(obj):
@@ -121,6 +123,12 @@ class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
             self.report({'INFO'}, f"{obj.name}: the motion graph is up to date ({graph_stats_text(obj)}); "
                                   "Force builds it again")
             return {'FINISHED'}
+        for why in (float_problem(s.graph_theta, "Shape vs Appearance", 0.0, 1.0),
+                    float_problem(s.graph_alpha, "Duration Weight", 0.0, above=True),
+                    float_problem(s.graph_b_min, "Blend Min (seconds)", 0.0, above=True),
+                    float_problem(s.graph_b_max, "Blend Max (seconds)", 0.0, above=True)):
+            if why:
+                return _fail(self, f"{obj.name}: {why}")
         work = tempfile.mkdtemp(prefix="deep4d_graph_")
         out = os.path.join(work, "graph.json")
         argv = ["graph", model_dir, out]
@@ -200,6 +208,9 @@ class DEEP4D_OT_add_motion_request(OnCharacter, bpy.types.Operator):
         if self.frame < s.frame_start:
             return _fail(self, f"{obj.name}: frame {self.frame} is before the character's Start Frame "
                                f"{s.frame_start}")
+        why = float_problem(self.speed, "the speed (m/s; 0: as captured)", 0.0, MAX_SPEED)
+        if why:
+            return _fail(self, f"{obj.name}: frame {self.frame}: {why}")
         same = next((r for r in s.motion_requests if r.frame == self.frame), None)
         if same is not None:
             return _fail(self, f"{obj.name} already has a request at frame {self.frame} ({same.motion}); remove "

@@ -9,7 +9,7 @@ import bpy
 
 from .. import character, jobs
 from ..deep4d_addon.errors import Deep4DError
-from .common import fail as _fail, launch
+from .common import fail as _fail, float_problem, launch
 
 
 def _run_job(op, context, label: str, argv: list[str], capture_dir: str, refresh_only: bool = False):
@@ -126,6 +126,9 @@ class DEEP4D_OT_import_mesh_folder(bpy.types.Operator):
             return _fail(self, f"Mesh folder not found: {src or '(none)'}")
         out = bpy.path.abspath(self.capture_dir) if self.capture_dir else \
             os.path.normpath(src) + "_capture"
+        why = float_problem(self.scale, "Scale", 0.0, above=True)
+        if why:
+            return _fail(self, why)
         argv = ["import", src, out, "--up", self.up_axis, "--scale", repr(self.scale)]
         if self.skeleton:
             argv += ["--skeleton", bpy.path.abspath(self.skeleton)]

@@ -52,14 +52,20 @@ def parse_request(text: str) -> Request:
     return Request(f, motion, float(speed))
 
 
-def check_requests(graph: mg.MotionGraph, requests, frames: int | None = None) -> list:
-    """The requests as :class:`Request`, checked: known motions, frames inside the performance, in order and
-    one per frame."""
+def check_requests(graph: mg.MotionGraph, requests, frames: int | None = None, *, shown_offset: int = 0) -> list:
+    """The requests as :class:`Request`, checked: known motions, a finite positive speed, frames inside the
+    performance, in order and one per frame.  Messages name a request's frame plus ``shown_offset`` (a scene
+    frame in Blender, where performance frame 0 is the Start Frame)."""
     out = []
     names = graph.sequence_names
     for n, r in enumerate(requests):
-        r = Request(int(r[0]), str(r[1]), None if len(r) < 3 or r[2] is None else float(r[2]))
-        where = f"request {n + 1} (frame {r.frame}: {_what(r)})"
+        r = Request(int(r[0]), str(r[1]), None if len(r) < 3 or r[2] is None else r[2])
+        where = f"request {n + 1} (frame {r.frame + shown_offset}: {_what(r)})"
+        if r.speed is not None:
+            problem = checks.number_problem(r.speed, positive=True)
+            if problem:
+                raise Deep4DError(f"{where}: the speed {problem}, got {r.speed!r}")
+            r = r._replace(speed=float(r.speed))
         if r.motion not in names:
             raise Deep4DError(f"{where}: no motion {r.motion!r} in the motion graph (it has {', '.join(names)})")
         if r.speed is not None:
@@ -73,10 +79,11 @@ def check_requests(graph: mg.MotionGraph, requests, frames: int | None = None) -
             except Deep4DError as e:
                 raise Deep4DError(f"{where}: {e}") from None
         if r.frame < 0 or (frames is not None and r.frame >= frames):
-            raise Deep4DError(f"{where}: the frame lies outside the performance's frames 0-{(frames or 1) - 1}")
+            raise Deep4DError(f"{where}: the frame lies outside the performance's frames {shown_offset}-"
+                              f"{shown_offset + (frames or 1) - 1}")
         if out and r.frame < out[-1].frame:
-            raise Deep4DError(f"{where} comes after request {n} (frame {out[-1].frame}); give requests in frame "
-                              "order")
+            raise Deep4DError(f"{where} comes after request {n} (frame {out[-1].frame + shown_offset}); give "
+                              "requests in frame order")
         if out and r.frame == out[-1].frame:
             raise Deep4DError(f"{where}: request {n} is on the same frame; one request a frame")
         out.append(r)
@@ -388,7 +395,9 @@ class _Performer:
 
 
 def _what(r: Request) -> str:
-    return r.motion if r.speed is None else f"{r.motion} at {r.speed:g} m/s"
+    if r.speed is None:
+        return r.motion
+    return f"{r.motion} at {r.speed:g} m/s" if isinstance(r.speed, float) else f"{r.motion} at {r.speed!r} m/s"
 
 
 def _pair_for(graph, motion: int, speed: float | None = None):
