@@ -46,6 +46,7 @@ from .deep4d_addon.errors import Deep4DError
 from .deep4d_addon.motiongraph import ID_PROPERTY as GRAPH
 
 AFTER_LAST_REQUEST_S = 5.0      # a performance lasts at least this long after its last request
+MAXFRAME = 1048574             # Blender's last scene frame (and -MAXFRAME its first)
 MAX_SPEED = 100.0               # m/s: a motion request's speed above this is no motion (Blender stores inf as 3.4e38)
 
 # The mocap drive's bake (operators/drive_ops.py writes it): flat float32 arrays, T frames each.
@@ -335,6 +336,8 @@ class ObjectSources:
                 raise Deep4DError(f"{where}: not a motion of the graph (it has {', '.join(names)})")
             if frame < s.frame_start:
                 raise Deep4DError(f"{where} is before the character's Start Frame {s.frame_start}")
+            if frame > MAXFRAME:
+                raise Deep4DError(f"{where} is past Blender's last frame {MAXFRAME}; remove it")
             if requests and requests[-1].frame == frame - s.frame_start:
                 raise Deep4DError(f"two motion requests at frame {frame}; remove one")
             if not (np.isfinite(speed) and 0 <= speed <= MAX_SPEED):
@@ -345,7 +348,7 @@ class ObjectSources:
         frames = scene.frame_end - s.frame_start + 1 if scene is not None else 1
         if requests:        # a frame of the performance a scene frame: the graph's own rate says how many
             frames = max(frames, requests[-1].frame + int(np.ceil(AFTER_LAST_REQUEST_S * graph.fps)))
-        frames = max(frames, 1)
+        frames = mg_plan.check_frames(max(frames, 1), "the motion graph performance")
         requests = mg_plan.check_requests(graph, requests, frames, shown_offset=s.frame_start)
         perf = mg_plan.performance(graph, self.baked_latents(obj), requests, frames, start_motion=s.sequence)
         track = playback.LatentTrack(perf.codes, perf.root_position, perf.root_rotation, decoders,

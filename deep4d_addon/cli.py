@@ -193,6 +193,7 @@ def cmd_animate(args) -> dict:
     from .fileio import save_npy_atomic
     from .modelfile import ModelFolder
     from .motiongraph import graph as mg, plan
+    plan.check_frames(args.frames)          # from the request alone, before anything is read
     out, roots = _outputs(args, [(args.out, "latent track", None), (args.roots, "root track", None)],
                           input_files=[args.graph], input_folders=[args.model_dir])
     requests = [plan.parse_request(r) for r in args.request or ()]
@@ -200,7 +201,7 @@ def cmd_animate(args) -> dict:
     g = mg.read_graph(args.graph)
     g.check_model(model)
     tracks = {name: model.latents(name) for name in model.sequence_names}
-    p = plan.performance(g, tracks, requests, args.frames, start_motion=args.start)
+    p = plan.performance(g, tracks, requests, args.frames, start_motion=args.start, progress=_progress(args))
     save_npy_atomic(out, p.codes)
     if roots is not None:
         save_npy_atomic(roots, np.concatenate([p.root_position, p.root_rotation], axis=1).astype(np.float32))
@@ -403,7 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--request", action="append", metavar="FRAME:MOTION[@SPEED]",
                     help="from frame FRAME go to MOTION (repeat the flag, in frame order); @SPEED (m/s) plays the "
                          "motion's parametric blend at that speed, e.g. 40:walk@1.6")
-    an.add_argument("--frames", type=at_least_one, required=True, help="frames of the performance")
+    an.add_argument("--frames", type=at_least_one, required=True,
+                    help="frames of the performance (at most 2,000,000)")
     an.add_argument("--start", metavar="MOTION", help="the motion it starts in (default the first)")
     an.add_argument("--roots", metavar="ROOTS.npy", help="also write the root track (frames x 7: x y z, w x y z)")
     an.add_argument("--overwrite", action="store_true", help="replace OUT.npy / ROOTS.npy if they exist")

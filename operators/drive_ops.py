@@ -39,7 +39,7 @@ _PRESET_ITEMS = [
     ('MIXAMO', "Mixamo", "Mixamo rigs (the canonical names behind a namespace prefix such as mixamorig:)"),
     ('CUSTOM', "Custom (Joint Map)", "The character's own joint map list (Joint Map in its Mocap Drive box)"),
 ]
-MAXFRAME = 1048574             # Blender's last scene frame (and -MAXFRAME its first)
+MAXFRAME = sources.MAXFRAME     # Blender's last scene frame (and -MAXFRAME its first)
 _versions_issued: dict = {}     # session_uid -> the highest mocap_version given out this session
 
 

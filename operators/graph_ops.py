@@ -208,6 +208,8 @@ class DEEP4D_OT_add_motion_request(OnCharacter, bpy.types.Operator):
         if self.frame < s.frame_start:
             return _fail(self, f"{obj.name}: frame {self.frame} is before the character's Start Frame "
                                f"{s.frame_start}")
+        if self.frame > sources.MAXFRAME:
+            return _fail(self, f"{obj.name}: frame {self.frame} is past Blender's last frame {sources.MAXFRAME}")
         why = float_problem(self.speed, "the speed (m/s; 0: as captured)", 0.0, MAX_SPEED)
         if why:
             return _fail(self, f"{obj.name}: frame {self.frame}: {why}")

@@ -218,24 +218,77 @@ class _Tracks:
 
 
 
+MAX_FRAMES = 2_000_000          # the longest performance planned (18.5 hours at 30 fps; the issue asks >= 10^6)
+RENDER_CHUNK = 16384            # output frames rendered at a time (float64 intermediates stay ~40 MB)
+CANCEL_EVERY = 4096             # planned frames between two cancel points
+
+
+def check_frames(frames, what: str = "a performance") -> int:
+    """``frames`` as an int from 1 to :data:`MAX_FRAMES`, else a Deep4DError: checked from the request alone,
+    before any work (a performance of 10^9 frames grew until it was killed)."""
+    problem = checks.number_problem(frames, integer=True, minimum=1)
+    if problem:
+        raise Deep4DError(f"{what} needs a whole number of frames of at least 1, got {frames!r}")
+    n = int(frames)
+    if n > MAX_FRAMES:
+        raise Deep4DError(f"{what} of {n:,} frames is past the limit of {MAX_FRAMES:,} frames; plan it in parts")
+    return n
+
+
 def performance(graph: mg.MotionGraph, tracks: dict, requests, frames: int, *, start_motion: str | None = None,
-                planner: Planner | None = None) -> Performance:
-    """The latent track of ``frames`` frames planned from ``requests`` (see the module docstring)."""
-    frames = int(frames)
-    if frames < 1:
-        raise Deep4DError(f"a performance needs at least one frame, got {frames}")
+                planner: Planner | None = None, progress=None) -> Performance:
+    """The latent track of ``frames`` frames planned from ``requests`` (see the module docstring).
+
+    Memory stays bounded beyond the output itself: each planned frame is 7 float64 in one buffer, runs of
+    natural frames are laid out at once, and the codes are rendered :data:`RENDER_CHUNK` frames at a time into
+    the float32 output.  Every loop has a cancel point (:func:`..cancel.check_active`)."""
+    from .. import cancel
+    frames = check_frames(frames)
     reqs = check_requests(graph, requests, frames)
+    tr = _Tracks.for_graph(graph, tracks)           # a mismatched bake is refused before the planning
     p = _Performer(graph, planner or Planner(graph), graph.index(start_motion) if start_motion else 0)
     r_next = 0
+    next_check = CANCEL_EVERY
     while len(p.sources) < frames:
         t = len(p.sources) - 1           # the output frame just emitted
         while r_next < len(reqs) and reqs[r_next].frame <= t and p.can_plan():
             p.request(reqs[r_next], t)
             r_next += 1
-        p.step(t)
-    sources = np.array(p.sources[:frames], dtype=np.float64)
-    codes, pos, rot = _render(_Tracks.for_graph(graph, tracks), sources)
-    return Performance(codes, pos, rot, sources[:, :5].copy(), p.segments, p.resolved, p.warnings, p.plan_ms)
+        # Rows that may be laid out before the next request must be looked at (it is taken once row
+        # ``frame`` exists), and never past the end.
+        until = min(frames, reqs[r_next].frame + 1) if r_next < len(reqs) else frames
+        p.step(t, room=max(1, until - len(p.sources)))
+        if len(p.sources) >= next_check:
+            cancel.check_active(at=f"planning frame {len(p.sources)}")
+            if progress is not None:
+                progress("plan", min(len(p.sources), frames), frames)
+            next_check = len(p.sources) + CANCEL_EVERY
+    sources = p.sources.array(frames)
+    codes, pos, rot = _render(tr, sources, progress=progress)
+    return Performance(codes, pos, rot, sources[:, :5], p.segments, p.resolved, p.warnings, p.plan_ms)
+
+
+class _Rows:
+    """The planned frames, (a, fa, b, fb, w, fa_prev, fb_prev) each, as float64 in one growing buffer (a list
+    of tuples took ~250 bytes a frame)."""
+
+    WIDTH = 7
+
+    def __init__(self, first):
+        from array import array
+        self._buf = array("d", first)
+
+    def append(self, row) -> None:
+        self._buf.extend(row)
+
+    def extend_rows(self, rows: np.ndarray) -> None:
+        self._buf.frombytes(np.ascontiguousarray(rows, dtype=np.float64).tobytes())
+
+    def __len__(self) -> int:
+        return len(self._buf) // self.WIDTH
+
+    def array(self, n: int) -> np.ndarray:
+        return np.frombuffer(self._buf, dtype=np.float64).reshape(-1, self.WIDTH)[:n]
 
 
 class _Performer:
@@ -250,7 +303,7 @@ class _Performer:
         self.param = None                 # in a blend: dict(pair, blend, tau, beta, target, leave)
         self.want = None                  # a speed asked for, to enter once in one of its motions
         self.after_blend = None           # (motion, request entry) to plan for once a blend is left
-        self.sources = [(s, 0, s, 0, 0.0, 0, 0)]
+        self.sources = _Rows((s, 0, s, 0, 0.0, 0, 0))
         self.segments, self.warnings, self.plan_ms, self.resolved = [], [], [], []
         self.blends = [parametric.Blend(q, graph.fps) for q in graph.parametric]
 
@@ -321,14 +374,38 @@ class _Performer:
             self.pending = None
 
     # -- one more frame ---------------------------------------------------------------------------------
-    def step(self, t: int) -> None:
+    def step(self, t: int, room: int = 1) -> None:
+        """Lay out the next frame, or up to ``room`` frames of a run of natural frames."""
         if self.param is not None:
             self.blend_step(t)
         elif self.want is not None and not self.plan and self.enter_blend():
             self.blend_step(t)
+        elif room > 1 and self.natural_run(t, room):
+            pass
         else:
             self.graph_step(t)
         self.check_reached()
+
+    def natural_run(self, t: int, room: int) -> bool:
+        """Up to ``room`` natural frames at once where nothing can happen in between: no plan, no blend to
+        enter or leave, before the motion's last node (where the idle loop decides).  False: none laid out."""
+        s, f = self.s, self.f
+        seq = self.seqs[s]
+        if self.plan or self.want is not None or self.after_blend is not None or f >= seq.core_end:
+            return False
+        n = min(room, seq.core_end - f)
+        if n < 2:
+            return False
+        fr = np.arange(f + 1, f + 1 + n, dtype=np.float64)
+        rows = np.empty((n, 7))
+        rows[:, 0] = rows[:, 2] = s
+        rows[:, 1] = rows[:, 3] = fr
+        rows[:, 4] = 0.0
+        rows[:, 5] = rows[:, 6] = fr - 1
+        self.sources.extend_rows(rows)
+        self.f = f + n
+        _segment(self.segments, "natural", t + 1, seq.name, n)
+        return True
 
     def graph_step(self, t: int) -> None:
         s, f, seqs = self.s, self.f, self.seqs
@@ -410,12 +487,12 @@ def _pair_for(graph, motion: int, speed: float | None = None):
     return mine[0] if mine else None
 
 
-def _segment(segments, kind, start, motion):
+def _segment(segments, kind, start, motion, n: int = 1):
     if segments and segments[-1]["kind"] == kind and segments[-1].get("motion") == motion and \
             segments[-1]["start"] + segments[-1]["frames"] == start:
-        segments[-1]["frames"] += 1
+        segments[-1]["frames"] += n
     else:
-        segments.append({"kind": kind, "start": start, "frames": 1, "motion": motion})
+        segments.append({"kind": kind, "start": start, "frames": n, "motion": motion})
 
 
 def _transition(graph, e, sources):
@@ -451,34 +528,84 @@ def _gather(arrays: list, motion: np.ndarray, frame: np.ndarray) -> np.ndarray:
     return out
 
 
-def _render(tr: _Tracks, sources: np.ndarray):
+def _render(tr: _Tracks, sources: np.ndarray, chunk: int | None = None, progress=None):
     """Codes and root of every output frame; ``sources`` rows are (a, fa, b, fb, w, fa_prev, fb_prev): the
-    frames of both sides and where each side was on the frame before."""
+    frames of both sides and where each side was on the frame before.  Rendered ``chunk`` rows at a time into
+    the float32 outputs; the running sums of turn and ground step are carried from one chunk to the next, so
+    the result is the same to the bit whatever the chunk."""
+    from .. import cancel
+    chunk = chunk or RENDER_CHUNK
+    N = len(sources)
+    codes = np.empty((N, tr.codes[0].shape[1]), np.float32)
+    pos = np.empty((N, 3), np.float32)
+    rot = np.zeros((N, 4), np.float32)
+    a0 = sources[:1, 0].astype(np.int64)
+    yaw0 = float(_gather(tr.yaw, a0, sources[:1, 1])[0])
+    xy0 = _gather(tr.pos, a0, sources[:1, 1])[0, :2]
+    carry = dict(turn=0.0, step=np.zeros(2), heading=yaw0, yaw0=yaw0)
+    for i0 in range(0, N, chunk):
+        i1 = min(N, i0 + chunk)
+        rows = sources[i0:i1]
+        codes[i0:i1] = _render_codes(tr, rows)
+        yaw, xy = _render_root(tr, rows, carry, first=i0 == 0)
+        pos[i0:i1, :2] = xy0 + xy
+        pos[i0:i1, 2] = _height(tr, rows)
+        yaw = yaw0 + yaw
+        rot[i0:i1, 0] = np.cos(0.5 * yaw)
+        rot[i0:i1, 3] = np.sin(0.5 * yaw)
+        cancel.check_active(at=f"rendering frame {i1}")
+        if progress is not None:
+            progress("render", i1, N)
+    return codes, pos, rot
+
+
+def _render_codes(tr: _Tracks, sources: np.ndarray) -> np.ndarray:
+    """The codes of the rows: side a's where the weight is 0 (natural frames, most of a performance), else
+    the blend of both sides (linear, the joint rotations by slerp)."""
+    a, fa, w = sources[:, 0].astype(np.int64), sources[:, 1], sources[:, 4]
+    codes = _gather(tr.codes, a, fa)
+    rows = np.flatnonzero(w != 0.0)
+    if len(rows):
+        wb = w[rows]
+        za = codes[rows]
+        zb = _gather(tr.codes, sources[rows, 2].astype(np.int64), sources[rows, 3])
+        z = (1.0 - wb)[:, None] * za + wb[:, None] * zb
+        q = tr.quats
+        if q.stop > q.start:
+            n = len(rows)
+            qa, qb = za[:, q].reshape(n, -1, 4), zb[:, q].reshape(n, -1, 4)
+            z[:, q] = quat.slerp(qa, qb, np.broadcast_to(wb[:, None], qa.shape[:2])).reshape(n, -1)
+        codes[rows] = z
+    return codes
+
+
+def _render_root(tr: _Tracks, sources: np.ndarray, carry: dict, *, first: bool):
+    """One chunk's running turn (to add to the first heading) and ground step (to add to the first position),
+    ``carry`` holding the sums, the first heading and the heading the chunk starts from (updated).  The first row of the
+    performance turns and moves by nothing."""
     a, b = sources[:, 0].astype(np.int64), sources[:, 2].astype(np.int64)
     fa, fb, w, pa, pb = (sources[:, k] for k in (1, 3, 4, 5, 6))
-    za, zb = _gather(tr.codes, a, fa), _gather(tr.codes, b, fb)
-    codes = (1.0 - w)[:, None] * za + w[:, None] * zb
-    q = tr.quats
-    if q.stop > q.start:
-        n = len(w)
-        qa, qb = za[:, q].reshape(n, -1, 4), zb[:, q].reshape(n, -1, 4)
-        codes[:, q] = quat.slerp(qa, qb, np.broadcast_to(w[:, None], qa.shape[:2])).reshape(n, -1)
-    codes[w == 0.0] = za[w == 0.0]
-    yaw_a, yaw_b = _gather(tr.yaw, a, fa), _gather(tr.yaw, b, fb)
-    turn = (1.0 - w) * (yaw_a - _gather(tr.yaw, a, pa)) + w * (yaw_b - _gather(tr.yaw, b, pb))
+    turn = (1.0 - w) * (_gather(tr.yaw, a, fa) - _gather(tr.yaw, a, pa)) + \
+        w * (_gather(tr.yaw, b, fb) - _gather(tr.yaw, b, pb))
     d = (1.0 - w)[:, None] * _local_step(tr, a, pa, fa) + w[:, None] * _local_step(tr, b, pb, fb)
-    yaw = _gather(tr.yaw, a[:1], fa[:1])[0] + np.cumsum(np.concatenate([[0.0], turn[1:]]))
-    before = np.concatenate([yaw[:1], yaw[:-1]])          # each step turns by the heading it starts from
+    if first:
+        turn[0] = 0.0
+    cum = np.cumsum(np.concatenate([[carry["turn"]], turn]))[1:]
+    yaw = carry["yaw0"] + cum
+    before = np.concatenate([[carry["heading"]], yaw[:-1]])  # each step turns by the heading it starts from
     c, sn = np.cos(before), np.sin(before)
     step = np.stack([c * d[:, 0] - sn * d[:, 1], sn * d[:, 0] + c * d[:, 1]], axis=1)
-    step[0] = 0.0
-    pos = np.empty((len(w), 3))
-    pos[:, :2] = _gather(tr.pos, a[:1], fa[:1])[0, :2] + np.cumsum(step, axis=0)
-    pos[:, 2] = (1.0 - w) * _gather(tr.pos, a, fa)[:, 2] + w * _gather(tr.pos, b, fb)[:, 2]
-    rot = np.zeros((len(w), 4), np.float32)
-    rot[:, 0] = np.cos(0.5 * yaw)
-    rot[:, 3] = np.sin(0.5 * yaw)
-    return codes.astype(np.float32), pos.astype(np.float32), rot
+    if first:
+        step[0] = 0.0
+    xy = np.cumsum(np.concatenate([carry["step"][None], step]), axis=0)[1:]
+    carry.update(turn=float(cum[-1]), step=xy[-1].copy(), heading=float(yaw[-1]))
+    return cum, xy
+
+
+def _height(tr: _Tracks, sources: np.ndarray) -> np.ndarray:
+    a, b = sources[:, 0].astype(np.int64), sources[:, 2].astype(np.int64)
+    w = sources[:, 4]
+    return (1.0 - w) * _gather(tr.pos, a, sources[:, 1])[:, 2] + w * _gather(tr.pos, b, sources[:, 3])[:, 2]
 
 
 def _local_step(tr: _Tracks, motion, f0, f1) -> np.ndarray:
