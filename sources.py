@@ -47,7 +47,7 @@ from .deep4d_addon.motiongraph import ID_PROPERTY as GRAPH
 
 AFTER_LAST_REQUEST_S = 5.0      # a performance lasts at least this long after its last request
 MAXFRAME = 1048574             # Blender's last scene frame (and -MAXFRAME its first)
-MAX_SPEED = 100.0               # m/s: a motion request's speed above this is no motion (Blender stores inf as 3.4e38)
+MAX_SPEED = 100.0               # m/s: a request's speed above this is no motion (Blender stores inf as 3.4e38)
 
 # The mocap drive's bake (operators/drive_ops.py writes it): flat float32 arrays, T frames each.
 MOCAP_LATENTS, MOCAP_ROOT_POSITION, MOCAP_ROOT_ROTATION, MOCAP_DISTANCE, MOCAP_NEAREST = (

@@ -79,12 +79,12 @@ def _motion_search(self, context, edit_text):
 
 
 # -- building the graph ------------------------------------------------------------------------------------
-
 def store_graph(obj, path) -> None:
     """Read a graph file the ``graph`` command wrote (every check of ``read_graph``) and store it on ``obj`` as
     the ``deep4d_graph`` ID property, the old one replaced safely (:func:`..idprops.store`)."""
     from ..deep4d_addon.motiongraph import graph as mg_graph
     idprops.store(obj, ID_PROPERTY, mg_graph.read_graph(path).to_dict())
+
 
 class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
     """Build the active character's motion graph from its model (which frames can follow which) in a separate
