@@ -12,11 +12,13 @@ import tempfile
 
 import bpy
 
-from .. import character, jobs, sources
+from .. import character, idprops, jobs, sources
 from ..deep4d_addon.errors import Deep4DError
 from ..deep4d_addon.motiongraph import ID_PROPERTY
 from ..preferences import training_python
-from .common import OnCharacter, active_character, refresh, fail as _fail, launch
+from .common import OnCharacter, active_character, float_problem, refresh, fail as _fail, launch
+
+MAX_SPEED = sources.MAX_SPEED   # m/s: a request's speed above it is no motion
 
 
 def _editable(obj):
@@ -77,6 +79,13 @@ def _motion_search(self, context, edit_text):
 
 
 # -- building the graph ------------------------------------------------------------------------------------
+def store_graph(obj, path) -> None:
+    """Read a graph file the ``graph`` command wrote (every check of ``read_graph``) and store it on ``obj`` as
+    the ``deep4d_graph`` ID property, the old one replaced safely (:func:`..idprops.store`)."""
+    from ..deep4d_addon.motiongraph import graph as mg_graph
+    idprops.store(obj, ID_PROPERTY, mg_graph.read_graph(path).to_dict())
+
+
 class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
     """Build the active character's motion graph from its model (which frames can follow which) in a separate
     process, store it on the character and play the planned performance"""
@@ -114,6 +123,12 @@ class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
             self.report({'INFO'}, f"{obj.name}: the motion graph is up to date ({graph_stats_text(obj)}); "
                                   "Force builds it again")
             return {'FINISHED'}
+        for why in (float_problem(s.graph_theta, "Shape vs Appearance", 0.0, 1.0),
+                    float_problem(s.graph_alpha, "Duration Weight", 0.0, above=True),
+                    float_problem(s.graph_b_min, "Blend Min (seconds)", 0.0, above=True),
+                    float_problem(s.graph_b_max, "Blend Max (seconds)", 0.0, above=True)):
+            if why:
+                return _fail(self, f"{obj.name}: {why}")
         work = tempfile.mkdtemp(prefix="deep4d_graph_")
         out = os.path.join(work, "graph.json")
         argv = ["graph", model_dir, out]
@@ -133,9 +148,7 @@ class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
                     print(f"Deep4D: {job.error}")
                     return
                 try:
-                    from ..deep4d_addon.motiongraph import graph as mg_graph
-                    g = mg_graph.read_graph(out)
-                    target[ID_PROPERTY] = g.to_dict()
+                    store_graph(target, out)
                 except (Deep4DError, OSError, TypeError, ValueError) as e:
                     job.error = f"Build Motion Graph: {e}"
                     print(f"Deep4D: {job.error}")
@@ -195,6 +208,11 @@ class DEEP4D_OT_add_motion_request(OnCharacter, bpy.types.Operator):
         if self.frame < s.frame_start:
             return _fail(self, f"{obj.name}: frame {self.frame} is before the character's Start Frame "
                                f"{s.frame_start}")
+        if self.frame > sources.MAXFRAME:
+            return _fail(self, f"{obj.name}: frame {self.frame} is past Blender's last frame {sources.MAXFRAME}")
+        why = float_problem(self.speed, "the speed (m/s; 0: as captured)", 0.0, MAX_SPEED)
+        if why:
+            return _fail(self, f"{obj.name}: frame {self.frame}: {why}")
         same = next((r for r in s.motion_requests if r.frame == self.frame), None)
         if same is not None:
             return _fail(self, f"{obj.name} already has a request at frame {self.frame} ({same.motion}); remove "
