@@ -53,6 +53,8 @@ MAX_SPEED = 100.0               # m/s: a request's speed above this is no motion
 MOCAP_LATENTS, MOCAP_ROOT_POSITION, MOCAP_ROOT_ROTATION, MOCAP_DISTANCE, MOCAP_NEAREST = (
     "deep4d_mocap_latents", "deep4d_mocap_root_position", "deep4d_mocap_root_rotation", "deep4d_mocap_distance",
     "deep4d_mocap_nearest")
+# Each baked frame's surface stretch p99.9 (T,) and the training frames' own [median, max] beside it.
+MOCAP_STRETCH, MOCAP_STRETCH_CAPTURED = "deep4d_mocap_stretch", "deep4d_mocap_stretch_captured"
 MOCAP_AGAIN = "; drive it again (Drive from Armature, in the Character panel)"
 
 
@@ -139,7 +141,13 @@ def read_mocap(obj, latent_dim: int) -> tuple:
 
 def mocap_distance(obj):
     """The baked distances from the captured poses (T,) in metres, None where there are none."""
-    value = obj.get(MOCAP_DISTANCE)
+    return baked_series(obj, MOCAP_DISTANCE)
+
+
+def baked_series(obj, key: str):
+    """A baked per-frame float array (T,) of the character (e.g. ``deep4d_mocap_distance``,
+    ``deep4d_mocap_stretch``), None where it is missing, not numbers or not finite."""
+    value = obj.get(key)
     if value is None or isinstance(value, (str, bytes, int, float)) or hasattr(value, "keys"):
         return None
     try:

@@ -1,7 +1,8 @@
 """Classic linear blend skinning, fitted to a capture: the rig a practitioner would build (numpy only).
 
 Vertex ``i`` of a frame is ``v_i(t) = sum_j w_ij (R_j(t) R_j(0)^T (v_i(0) - p_j(0)) + p_j(t))``: one rest
-shape ``v(0)`` (the first training frame, as a rigger would take the capture's first frame), world joint rotations ``R_j`` and positions ``p_j``, and
+shape ``v(0)`` (the first training frame, as a rigger would take the capture's first frame), world joint
+rotations ``R_j`` and positions ``p_j``, and
 per vertex **convex** weights (``w_ij >= 0``, ``sum_j w_ij = 1``) over its ``k`` joints nearest in the rest
 frame.  Unlike the free fit of :mod:`deep4d_addon.lbs`, whose coefficients are unconstrained and extrapolate
 wildly on poses the training frames never had, a convex rig cannot leave the span of rigid motions of its
@@ -67,7 +68,10 @@ class ClassicLbs:
         return C.reshape(4 * J, V)
 
     def model(self) -> lbs.LbsModel:
-        return lbs.LbsModel(self.coefficients())
+        """The rig as a :class:`deep4d_addon.lbs.LbsModel` (made once: a rig's fields are not changed after)."""
+        if getattr(self, "_model", None) is None:
+            self._model = lbs.LbsModel(self.coefficients())
+        return self._model
 
     def predict(self, rotations, joints, dtype=np.float64) -> np.ndarray:
         """Vertices (T, V, 3) for world joint rotations (T, J, 4) and positions (T, J, 3)."""
@@ -231,12 +235,11 @@ def fit_classic_lbs(rotations, joints, vertices, k: int = 4, rest: int = 0,
     if not np.isfinite(v0).all():
         raise Deep4DError(f"classic LBS: the rest frame {t0} holds NaN or infinite vertices")
     support = nearest_joints(v0, p0, k)
-    rig = ClassicLbs(np.ones(support.shape) / support.shape[1], support, v0, q0, p0, t0)
-    G, b = _normal_equations(quat.to_matrix(q), p, vertices, rig.local(), support)
+    start = ClassicLbs(np.ones(support.shape) / support.shape[1], support, v0, q0, p0, t0)
+    G, b = _normal_equations(quat.to_matrix(q), p, vertices, start.local(), support)
     if not (np.isfinite(G).all() and np.isfinite(b).all()):
         raise Deep4DError("classic LBS: the vertices hold NaN or infinite values")
-    rig.weights = simplex_least_squares(G, b, iterations)
-    return rig
+    return ClassicLbs(simplex_least_squares(G, b, iterations), support, v0, q0, p0, t0)
 
 
 def _fold_labels(sequences, T: int, blocks: int = 5) -> np.ndarray:
@@ -382,7 +385,8 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     its smoothing.  ``prefer``: ``"accurate"`` (a baseline: the least smoothing within 0.1 % of the piece's
     lowest error) or ``"smooth"`` (a base to build on: among the levels within 2 % of it, the one whose
     held-out frames' edges stretch least, p99.9 of :data:`deep4d_addon.metrics.STRETCH`; its surface then
-    stretches like the capture's on motion never seen, at about the same held-out error).  ``cv`` on the result records the RMSE of each choice."""
+    stretches like the capture's on motion never seen, at about the same held-out error).  ``cv`` on the
+    result records the RMSE of each choice."""
     _check(rotations, joints, vertices)
     J = np.shape(joints)[1]
     ks = sorted({min(int(k), J) for k in candidates if int(k) >= 1})

@@ -77,8 +77,14 @@ validation frame between training frames, large for a pose the model never saw::
 Baselines, fitted on the model's training frames (``training_set``) and evaluated on the same frames as the
 model, novel ones included:
 
-* ``lbs``: linear blend skinning fitted by least squares (:func:`deep4d_addon.lbs.fit_lbs`, free weights
-  and rest positions per bone) from the world joint rotations and positions; only for captures with
+* ``lbs_classic``: the classic rig (:func:`deep4d_addon.classic_lbs.choose_classic_lbs`: convex weights over
+  each vertex's k nearest joints, one rest shape, the weights smoothed over each connected piece of the mesh;
+  k and the smoothing by cross-validation over the training motions, leave one sequence out), from the world
+  joint rotations and positions, with ``k`` and ``cross_validation``; only for captures with rotations (else
+  the same skip as ``lbs``).  The baseline for motion the capture never showed;
+* ``lbs``: the *unconstrained* linear blend skinning fit (:func:`deep4d_addon.lbs.fit_lbs`, free weights
+  and rest positions per bone on every joint) from the world joint rotations and positions: the best linear
+  fit of the training frames, fair on training motion, a straw man on unseen motion; only for captures with
   rotations;
 * ``ridge``: ridge regression from the model's own pose input (the same features as the encoder) to the
   root-frame vertices, the regularisation chosen by 5-fold cross-validation on the training frames; the
@@ -88,9 +94,16 @@ model, novel ones included:
 * ``nearest``: the root-frame mesh of the training frame whose root-frame joint positions are nearest;
 * ``mean``: the mean root-frame shape of the training frames, placed with each frame's root transform.
 
-Output keys: ``sequences.<name>.<group>.{mesh_rmse, mesh_std, mesh_hausdorff, frames}``,
+Surface (``stretch``, beside every group's RMSE, the model's and every baseline's): over every edge of every
+frame of the group, |log(edge length / that edge's mean length over the model's training frames)|, as
+``p99``, ``p99_9``, ``max`` and ``over_2x`` (the share over log 2); ``capture_stretch`` gives the same for the
+captured meshes (``overall.<group>`` and ``sequences.<name>.<group>``), so a model's stretch reads against the
+real surface's (:mod:`deep4d_addon.metrics`, ``STRETCH``).
+
+Output keys: ``sequences.<name>.<group>.{mesh_rmse, mesh_std, mesh_hausdorff, frames, stretch}``,
 ``overall.<group>.…``, ``parts.<part>.<group>`` and ``parts.<part>.sequences.<name>.<group>``,
-``baselines.<lbs|ridge|ridge_joints|nearest|mean>.<group>.…``, ``baselines.<…>.sequences.<name>.<group>.…``
+``baselines.<lbs_classic|lbs|ridge|ridge_joints|nearest|mean>.<group>.…``,
+``baselines.<…>.sequences.<name>.<group>.…``
 and ``baselines.<…>.parts.<part>.…`` (as the model's); a baseline that cannot run has
 ``{"skipped": reason}``.
 

@@ -1,4 +1,9 @@
-"""The fitted linear-blend-skinning baseline: the best any LBS can do on a capture.
+"""The unconstrained linear-blend-skinning fit: the best any LBS can do on the frames it is fitted on.
+
+eval reports it as ``baselines.lbs``.  It is fair on training motion and not on motion the capture never
+showed: free coefficients on every joint extrapolate (0.1-0.2 m on the demo under unseen mocap).  The rig a
+practitioner would build, convex weights over a vertex's nearest joints, is :mod:`deep4d_addon.classic_lbs`
+(``baselines.lbs_classic``).
 
 Linear blend skinning puts vertex ``i`` at ``v_i(t) = sum_j w_ij (R_j(t) p_ij + t_j(t))`` with joint world
 rotations ``R_j`` and positions ``t_j``.  Letting every weight and every per-bone rest position be free

@@ -12,7 +12,8 @@ Baked on the character (plain ID properties, saved with the .blend): ``deep4d_mo
 size), ``deep4d_mocap_root_position`` (T x 3), ``deep4d_mocap_root_rotation`` (T x 4, w x y z),
 ``deep4d_mocap_distance`` (T: metres from the nearest captured pose), ``deep4d_mocap_nearest`` (T x latent
 size: each frame's blend of the nearest captured frames' latents, what *Stay Near Captured* pulls towards),
-all flat float32; and in ``obj.deep4d``: ``mocap_armature``, ``mocap_frame_start`` (the scene frame of the
+``deep4d_mocap_stretch`` (T: each frame's surface stretch p99.9, ``drive.surface_stretch``) and
+``deep4d_mocap_stretch_captured`` (the training frames' own median and max of it), all flat float32; and in ``obj.deep4d``: ``mocap_armature``, ``mocap_frame_start`` (the scene frame of the
 first code), ``mocap_model_digest`` (the model the codes belong to), ``mocap_preset``, ``mocap_in_place``,
 ``mocap_live`` and ``mocap_version`` (bumped at each drive).  Everything is computed before anything is
 stored: a refusal leaves the previous drive as it was.
@@ -121,10 +122,14 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
         # Everything is known and checked: store it.
         for key, a in arrays.items():
             idprops.store(obj, key, a.ravel())
-        if dist is not None:
-            idprops.store(obj, sources.MOCAP_DISTANCE, np.ascontiguousarray(dist, np.float32).ravel())
-        elif sources.MOCAP_DISTANCE in obj:
-            del obj[sources.MOCAP_DISTANCE]
+        captured = res.get("capture_stretch")
+        for key, value in ((sources.MOCAP_DISTANCE, dist), (sources.MOCAP_STRETCH, res.get("stretch")),
+                           (sources.MOCAP_STRETCH_CAPTURED,
+                            None if captured is None else [captured["median"], captured["max"]])):
+            if value is not None:
+                idprops.store(obj, key, np.ascontiguousarray(value, np.float32).ravel())
+            elif key in obj:
+                del obj[key]
         s.mocap_model_digest = digest
         s.mocap_frame_start = first
     if live:

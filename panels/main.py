@@ -1,9 +1,11 @@
 """The Deep4D sidebar: importing captures, the active character's playback, its motion graph, the running
 job."""
 import bpy
+import numpy as np
 
 from .. import character, sources
 from ..deep4d_addon import describe
+from ..deep4d_addon.errors import Deep4DError
 from ..operators.graph_ops import graph_stats_text
 
 
@@ -212,8 +214,57 @@ def draw_mocap(box, context, obj) -> None:
         far = spacing is not None and now > spacing
         col.label(text=f"This frame: {now * 1000:.0f} mm from the nearest captured pose"
                   f"{' (farther than captured poses are apart)' if far else ''}", icon='ERROR' if far else 'NONE')
+    stretch, captured = current_stretch(context, obj)
+    if stretch is not None:
+        far = captured is not None and stretch > captured[1]
+        text = f"This frame's surface stretch: {stretch:.2f}"
+        if captured is not None:
+            text += f" (captured frames {captured[0]:.2f}, at most {captured[1]:.2f})"
+        col.label(text=text + (": out of the model's depth" if far else ""), icon='ERROR' if far else 'NONE')
     if s.playback != 'MOCAP':
         box.label(text="Playback is not Mocap Drive: the drive plays once it is", icon='INFO')
+
+
+_STRETCH_REFERENCES = {}        # model folder -> (edges, reference lengths, captured, vertices) or None
+
+
+def current_stretch(context, obj):
+    """(this frame's stretch p99.9, the training frames' [median, max] or None), (None, None) unknown.  A bake
+    reads it from ``deep4d_mocap_stretch``; a live drive measures the mesh shown now, only while the panel
+    draws (the reference edge lengths are read from the training capture once per model)."""
+    s = obj.deep4d
+    if not s.mocap_live:
+        st = sources.baked_series(obj, sources.MOCAP_STRETCH)
+        cap = sources.baked_series(obj, sources.MOCAP_STRETCH_CAPTURED)
+        if st is None:
+            return None, None
+        i = min(max(context.scene.frame_current - s.mocap_frame_start, 0), len(st) - 1)
+        return float(st[i]), (None if cap is None or len(cap) != 2 else (float(cap[0]), float(cap[1])))
+    from .. import handlers
+    from ..deep4d_addon import drive, metrics
+    player = handlers.existing_player(obj)
+    model = getattr(getattr(player, "sources", None), "decoders", None)
+    model = getattr(model, "model", None)
+    if model is None or obj.type != 'MESH':
+        return None, None
+    key = str(model.path)
+    if key not in _STRETCH_REFERENCES:
+        try:
+            cap = drive.training_capture(model)
+            ref = drive.stretch_reference(model, cap)
+            _STRETCH_REFERENCES[key] = None if ref is None else (*ref, drive.captured_stretch(model, cap, ref),
+                                                                 cap.num_vertices)
+        except (Deep4DError, OSError):
+            _STRETCH_REFERENCES[key] = None
+    entry = _STRETCH_REFERENCES[key]
+    mesh = obj.data
+    if entry is None or len(mesh.vertices) != entry[3]:
+        return None, None
+    co = np.empty(3 * len(mesh.vertices), dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    value = float(metrics.frame_stretch(co.reshape(1, -1, 3), entry[0], entry[1])[0])
+    cap = entry[2]
+    return value, (None if cap is None else (cap["median"], cap["max"]))
 
 
 def draw_joint_map(box, context, obj) -> None:

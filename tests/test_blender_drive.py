@@ -73,6 +73,14 @@ def test_driving_from_the_imported_walk_bakes_the_engines_codes_and_plays_them(b
     np.testing.assert_allclose(got["deep4d_mocap_latents"].reshape(T, C), want["codes"], atol=1e-4)    # 1.8e-5
     np.testing.assert_allclose(got["deep4d_mocap_root_position"].reshape(T, 3), want["root_position"], atol=1e-5)
     np.testing.assert_allclose(got["deep4d_mocap_distance"], want["distance"], atol=1e-3)
+    # Each frame's surface stretch is baked beside the distance, with the captured frames' own for scale, and the
+    # panel reads this frame's.
+    np.testing.assert_allclose(np.array(obj["deep4d_mocap_stretch"]), want["stretch"], atol=2e-3)
+    captured = np.array(obj["deep4d_mocap_stretch_captured"])
+    assert captured.shape == (2,) and 0 < captured[0] <= captured[1]
+    scene.frame_set(5)
+    now, cap = blender.panels.main.current_stretch(bpy.context, obj)
+    assert now == pytest.approx(want["stretch"][4], abs=2e-3) and cap == pytest.approx(tuple(captured))
     np.testing.assert_array_equal(np.array(obj["deep4d_latents"]["walk"]), latents_before)
     # The mesh follows the root: the object sits on the BVH root, the mesh is the decoded code.
     shape = blender.deep4d_addon.decoding.ShapeDecoder(blender.deep4d_addon.modelfile.ModelFolder.open(

@@ -108,7 +108,7 @@ def test_the_pose_gate_of_a_model_of_several_motions_is_shut_where_a_held_out_mo
     assert cross[10:] == pytest.approx(0.41 + np.arange(10) * 0.01)      # to a's last pose
     loo = shapebase.leave_one_out_distance(table)
     cands, cap = shapebase.held_out_motion_candidates(loo, cross)
-    assert cap == pytest.approx(np.quantile(cross, 0.25))
+    assert cap == pytest.approx(np.quantile(cross, shapebase.HELD_OUT_QUANTILE))
     assert {"scale": 0.0, "width": None} in cands and len(cands) >= 3
     for c in cands:
         assert shapebase.gate(np.array([cap, 10 * cap]), c).max() <= 0.012
