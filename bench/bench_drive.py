@@ -160,6 +160,42 @@ def stage_offset(skeleton, joints: np.ndarray, rotations: np.ndarray) -> np.ndar
     return placed.root_positions[0] - root[0]
 
 
+def drive_on_stage(model, clip: Path, truth_frames: int, joint_map: str = "auto", skeleton=None,
+                   decoder=None) -> dict:
+    """Steps 3 and the frame alignment of the module docstring for one clip: :func:`deep4d_addon.drive.drive`
+    on it, cut to the frames the truth has too, moved by :func:`stage_offset` and decoded into the world.
+    {"drive": drive's result, "frames": n, "shift" (3,), "joints" (n, J, 3) and "rotations" (n, J, 4) (what
+    a rig is driven by), "root" (n, 3), "vertices" (n, V, 3) world}.  ``skeleton`` and ``decoder`` (the
+    model's :func:`~deep4d_addon.drive.capture_skeleton` and :class:`~deep4d_addon.decoding.ShapeDecoder`)
+    are made when not given."""
+    from deep4d_addon.decoding import ShapeDecoder, to_world
+    from deep4d_addon.drive import capture_skeleton, drive
+    skeleton = capture_skeleton(model) if skeleton is None else skeleton
+    decoder = ShapeDecoder(model) if decoder is None else decoder
+    d = drive(model, clip, joint_map=joint_map)
+    n = min(d["frames"], int(truth_frames))
+    joints, rots = d["joints"][:n], d["rotations"][:n]
+    shift = stage_offset(skeleton, joints, rots)
+    root = (d["root_position"][:n] + shift).astype(np.float32)
+    pred = to_world(decoder.decode(d["codes"][:n]), root, d["root_rotation"][:n])
+    return {"drive": d, "frames": n, "shift": shift, "joints": joints + shift, "rotations": rots, "root": root,
+            "vertices": pred}
+
+
+def synthetic_source(model) -> dict | str:
+    """The ``source`` of the model's training capture (capture.json) when ``synth`` made it (so the same
+    character performing any BVH can be generated as ground truth); else the reason, a sentence."""
+    from deep4d_addon.capture import Capture
+    cap_path = model.manifest["capture"].get("path")
+    try:
+        src = Capture.open(cap_path).meta.get("source", {})
+    except (Deep4DError, OSError, TypeError) as e:
+        return f"the model's training capture {cap_path} cannot be read ({e}): no ground truth can be made"
+    if src.get("generator") != "deep4d-synth":
+        return f"{cap_path} is not a synthetic capture: no ground truth of a novel motion exists for it"
+    return src
+
+
 def _rms_mm(a, b) -> float:
     d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
     return float(1000 * np.sqrt(np.mean(np.sum(d * d, axis=-1))))
@@ -169,8 +205,8 @@ def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "aut
     """Every figure of the module docstring for the clips {sequence name in truth: clipped BVH path}."""
     from deep4d_addon import evaluation, lbs
     from deep4d_addon.capture import Capture
-    from deep4d_addon.decoding import ShapeDecoder, to_world
-    from deep4d_addon.drive import capture_skeleton, drive
+    from deep4d_addon.decoding import ShapeDecoder
+    from deep4d_addon.drive import capture_skeleton
     from deep4d_addon.modelfile import ModelFolder
     model = ModelFolder.open(model_dir)
     truth = Capture.open(truth_dir)
@@ -193,15 +229,11 @@ def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "aut
     base = evaluation._Collector(False, parts)
     rows = {}
     for name, clip in clips.items():
-        d = drive(model, clip, joint_map=joint_map)
         gt_joints = np.asarray(truth.joints(name), dtype=np.float64)
-        n = min(d["frames"], len(gt_joints))
-        joints, rots = d["joints"][:n], d["rotations"][:n]
-        shift = stage_offset(skeleton, joints, rots)
-        joints = joints + shift
-        root = (d["root_position"][:n] + shift).astype(np.float32)
+        staged = drive_on_stage(model, clip, len(gt_joints), joint_map, skeleton, decoder)
+        d, n, shift = staged["drive"], staged["frames"], staged["shift"]
+        joints, rots, pred = staged["joints"], staged["rotations"], staged["vertices"]
         verts = np.asarray(truth.vertices(name)[:n])
-        pred = to_world(decoder.decode(d["codes"][:n]), root, d["root_rotation"][:n])
         ours.add(name, "drive", pred, verts)
         base.add(name, "drive", np.asarray(fitted.predict(rots, joints), dtype=np.float32), verts)
         gt_rot = np.asarray(truth.rotations(name), dtype=np.float64)[:n]
@@ -315,18 +347,12 @@ def main(argv=None) -> int:
     if not present:
         print("no BVH file found: nothing to measure")
         return 1
-    from deep4d_addon.capture import Capture
     from deep4d_addon.modelfile import ModelFolder
     from deep4d_addon.synth import _sequence_name
     model = ModelFolder.open(args.model_dir)
-    cap_path = model.manifest["capture"].get("path")
-    try:
-        src = Capture.open(cap_path).meta.get("source", {})
-    except (Deep4DError, OSError, TypeError) as e:
-        print(f"the model's training capture {cap_path} cannot be read ({e}): no ground truth can be made")
-        return 1
-    if src.get("generator") != "deep4d-synth":
-        print(f"{cap_path} is not a synthetic capture: no ground truth of a novel motion exists for it")
+    src = synthetic_source(model)
+    if isinstance(src, str):
+        print(src)
         return 1
     clips, taken = {}, set()
     for path in present:
