@@ -1,7 +1,9 @@
 """The demo (``make demo``): synthetic capture -> .blend with the character -> Cycles frame -> Pose2Shape and
 Pose2Appearance training -> evaluation against fitted LBS and the mean texture -> a Cycles clip of a captured
 sequence played from latents (mesh and texture decoded every frame) -> the motion-graph shot -> a shot driven
-by BVH mocap imported with Blender's own importer (``demo_mocap.blend``).
+by BVH mocap imported with Blender's own importer (``demo_mocap.blend``) -> where ../shared/data is there, a
+picture of the model against classic LBS on a clip it never saw (``bench/bench_unseen_picture.py`` on
+martial_07).
 
 Run with the project's venv Python (Blender as a module).  Each step is skipped when its result is already
 there and up to date, so re-running is quick; ``--force`` redoes everything.  Writes to ``out/demo/``.
@@ -268,7 +270,12 @@ def render_graph_shot(blend: Path, model_dir: Path, out: Path, force: bool) -> l
     return pngs
 
 
-MOCAP_REAL = ("mixamo_ganimator", "Walk-In-Circle.bvh", 0.01)    # Mixamo, centimetres; used where present
+# Real mocap under ../shared/data/bvh, the first present: (folder, file, Blender importer scale, what it is).
+# martial_07 (high kicks) is far from every trained motion; salsa_10 is never used (its header says 120 fps,
+# SOURCES.md says it is probably 60).  Both files are in centimetres.
+MOCAP_REAL = (("cmu_daz_acrnn", "martial_07.bvh", 0.01, "CMU martial arts"),
+              ("mixamo_ganimator", "Walk-In-Circle.bvh", 0.01, "Mixamo"))
+UNSEEN_BVH = ("cmu_daz_acrnn", "martial_07.bvh")                 # the unseen-motion picture's clip
 MOCAP_FRAMES, MOCAP_STEP = 96, 12                                 # scene frames driven, every 12th rendered
 MOCAP_SLOWER = 1.35                                               # the generated walk: slower than any trained
 
@@ -295,14 +302,18 @@ def write_generated_bvh(cap: Capture, path: Path) -> Path:
     return path
 
 
+def shared_bvh(folder: str, name: str) -> Path:
+    return ROOT.parent / "shared" / "data" / "bvh" / folder / name
+
+
 def mocap_source(cap: Capture, out: Path) -> tuple[Path, float, str]:
-    """(BVH file, Blender importer scale, label): a real mocap file from ../shared/data/bvh/ where that folder
-    is there, else the generated one (which is always written, so a fresh machine has it too)."""
+    """(BVH file, Blender importer scale, label): the first of :data:`MOCAP_REAL` present under
+    ../shared/data/bvh/, else the generated one (which is always written, so a fresh machine has it too)."""
     generated = write_generated_bvh(cap, out / "mocap" / "slow_walk.bvh")
-    folder, name, scale = MOCAP_REAL
-    real = ROOT.parent / "shared" / "data" / "bvh" / folder / name
-    if real.is_file():
-        return real, scale, f"{name} (Mixamo, from ../shared/data/bvh)"
+    for folder, name, scale, what in MOCAP_REAL:
+        real = shared_bvh(folder, name)
+        if real.is_file():
+            return real, scale, f"{name} ({what}, from ../shared/data/bvh)"
     return generated, 1.0, f"{generated.name} (generated: a procedural walk of another seed, 1.35x slower)"
 
 
@@ -323,10 +334,13 @@ def render_mocap_shot(blend: Path, cap: Capture, model_dir: Path, out: Path, for
             raise SystemExit(f"{path}: BVH file not found")
     else:
         path, scale, label = mocap_source(cap, out)
-    if not force and mocap_blend.is_file() and all(
+    # The file the shot was made from, so that another default (the Mixamo walk before martial_07) is redone.
+    stamp, source = out_dir / "source.json", json.dumps({"bvh": str(path), "scale": scale})
+    if not force and mocap_blend.is_file() and stamp.is_file() and stamp.read_text() == source and all(
             p.is_file() and p.stat().st_mtime >= max(blend.stat().st_mtime, path.stat().st_mtime) for p in pngs):
         print(f"reusing {out_dir}")
         return mocap_blend, pngs
+    stamp.unlink(missing_ok=True)
     bpy.ops.wm.open_mainfile(filepath=str(blend))
     scene = bpy.context.scene
     before = set(bpy.data.objects)
@@ -350,6 +364,7 @@ def render_mocap_shot(blend: Path, cap: Capture, model_dir: Path, out: Path, for
           f"{obj.deep4d.mocap_frame_start + len(obj['deep4d_mocap_root_position']) // 3 - 1} "
           f"in {time.monotonic() - t0:.1f} s")
     seconds = _render_shot(scene, obj, mocap_blend, out_dir, MOCAP_FRAMES, MOCAP_STEP, "the mocap drive")
+    stamp.write_text(source)
     print(f"rendered {len(pngs)} frames of the mocap drive in {seconds:.0f} s -> {out_dir}")
     return mocap_blend, pngs
 
@@ -392,6 +407,33 @@ def _follow_camera(scene, obj):
     return cam
 
 
+def unseen_picture(model_dir: Path, out: Path, force: bool) -> Path | None:
+    """Ground truth | model | classic LBS on three frames of martial_07, a motion the model never saw
+    (``bench/bench_unseen_picture.py``, in a child process: it regenerates the character performing the clip
+    and renders with Blender's Workbench), where ../shared/data has the clip; None where it has not or the
+    bench failed (said in a line: the picture is an extra, the demo goes on)."""
+    import subprocess
+    bvh = shared_bvh(*UNSEEN_BVH)
+    if not bvh.is_file():
+        print(f"skipped: {bvh} is not there (the shared data)")
+        return None
+    png, figures = out / f"unseen_{bvh.stem}.png", out / f"unseen_{bvh.stem}.json"
+    bench = ROOT / "bench" / "bench_unseen_picture.py"
+    newest = max(p.stat().st_mtime for p in (model_dir / "model.json", bvh, bench))
+    if not force and png.is_file() and figures.is_file() and png.stat().st_mtime >= newest:
+        print(f"reusing {png}")
+        return png
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, str(bench), str(model_dir), str(bvh), "--out", str(png), "--json",
+                        str(figures), "--workdir", str(out / "unseen")], cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        print(f"no unseen-motion picture (exit {r.returncode}):\n{(r.stdout + r.stderr).strip()[-2000:]}")
+        return None
+    print(r.stdout.strip())
+    print(f"made {png} in {time.monotonic() - t0:.0f} s")
+    return png
+
+
 def render_frame(blend: Path, frame: int, png: Path, force: bool):
     import bpy
     if png.is_file() and not force and png.stat().st_mtime >= blend.stat().st_mtime:
@@ -413,7 +455,10 @@ def main(argv=None) -> int:
     ap.add_argument("--force", action="store_true", help="redo every step")
     ap.add_argument("--clip-frames", type=int, default=24, help="frames in the clip (default 24)")
     ap.add_argument("--mocap", metavar="FILE.bvh", help="BVH for the mocap shot (default: ../shared/data/bvh's "
-                                                        "Mixamo walk where present, else one the demo writes)")
+                                                        "martial_07, else its Mixamo walk, else one the demo "
+                                                        "writes)")
+    ap.add_argument("--no-picture", action="store_true",
+                    help="skip step 8, the unseen-motion picture (it needs ../shared/data)")
     ap.add_argument("--only-mocap", action="store_true",
                     help="only step 7, on the demo already made in --out (its demo.blend and model)")
     args = ap.parse_args(argv)
@@ -423,39 +468,44 @@ def main(argv=None) -> int:
     if args.only_mocap:
         cap = Capture.open(out / "capture")
         enable_addon()
-        step("7/7 mocap drive: a BVH imported with Blender's importer drives the character (Cycles)")
+        step("7/8 mocap drive: a BVH imported with Blender's importer drives the character (Cycles)")
         mocap_blend, mshot = render_mocap_shot(out / "demo.blend", cap, out / "model", out, True, args.mocap)
         print(f"  mocap     {mocap_blend}, {mshot[0].parent}/  ({len(mshot)} frames)")
         return 0
 
-    step(f"1/7 synthetic capture (preset {args.preset}, seed {args.seed})")
+    step(f"1/8 synthetic capture (preset {args.preset}, seed {args.seed})")
     cap = make_capture(out, args.preset, args.seed, args.force)
     summary = cap.summary()
     print(json.dumps({k: summary[k] for k in ("frames", "vertices", "joints", "texture_size", "bytes_on_disk")}))
 
-    step("2/7 .blend with the Deep4D character")
+    step("2/8 .blend with the Deep4D character")
     blend = out / "demo.blend"
     seq = build_blend(cap, blend, args.force, args.clip_frames)
 
-    step("3/7 still frame of the captured sequence (Cycles)")
+    step("3/8 still frame of the captured sequence (Cycles)")
     frame = 1 + min(cap.sequence(seq).frames, args.clip_frames) // 2
     png = out / f"frame_{frame:04d}.png"
     render_frame(blend, frame, png, args.force)
 
-    step(f"4/7 Pose2Shape + Pose2Appearance training (preset {args.preset}) and baking")
+    step(f"4/8 Pose2Shape + Pose2Appearance training (preset {args.preset}) and baking")
     model_dir = out / "model"
     train_model(cap, model_dir, args.preset, args.force)
     evaluate(cap, model_dir, out, args.force)
 
-    step("5/7 Cycles clip played from latents (decoded mesh and texture)")
+    step("5/8 Cycles clip played from latents (decoded mesh and texture)")
     clip_frames = min(cap.sequence(seq).frames, args.clip_frames)
     pngs = render_clip(blend, seq, clip_frames, out / "clip", args.force)
 
-    step("6/7 motion graph: walk, then run, then jump, planned from motion requests (Cycles)")
+    step("6/8 motion graph: walk, then run, then jump, planned from motion requests (Cycles)")
     shot = render_graph_shot(blend, model_dir, out, args.force)
 
-    step("7/7 mocap drive: a BVH imported with Blender's importer drives the character (Cycles)")
+    step("7/8 mocap drive: a BVH imported with Blender's importer drives the character (Cycles)")
     mocap_blend, mshot = render_mocap_shot(blend, cap, model_dir, out, args.force, args.mocap)
+
+    step("8/8 unseen motion: ground truth | model | classic LBS on martial_07 (bench/bench_unseen_picture.py)")
+    unseen = None if args.no_picture else unseen_picture(model_dir, out, args.force)
+    if args.no_picture:
+        print("skipped (--no-picture)")
 
     print("\nDemo made:")
     print(f"  capture   {cap.root}  ({summary['frames']} frames, {summary['vertices']} vertices, "
@@ -468,6 +518,9 @@ def main(argv=None) -> int:
     print(f"  shot      {shot[0].parent}/  ({len(shot)} frames: walk, run at frame 40, jump at frame 130)")
     print(f"  mocap     {mocap_blend}, {mshot[0].parent}/  ({len(mshot)} frames: the character driven by "
           "the armature 'Mocap', walking beside it)")
+    if unseen is not None:
+        print(f"  unseen    {unseen}  (ground truth | model | classic LBS, per-vertex error; figures in "
+              f"{unseen.with_suffix('.json').name})")
     print(f"  open it:  blender {blend}")
     return 0
 
