@@ -333,6 +333,12 @@ def describe_model(model) -> str:
     val = (model.metrics or {}).get("val_rmse")
     text = f"Pose2Shape ({model.variant}), {model.num_vertices:,} vertices, {model.latent_dim}-d latent"
     text += f", validation RMSE {1000 * float(val):.1f} mm" if val is not None else ""
+    base = (model.metrics or {}).get("base") or {}
+    if val is not None and base.get("val_rmse"):
+        text += f" (a classic skinned rig: {1000 * float(base['val_rmse']):.1f} mm"
+        if base.get("held_out_motion_rmse"):
+            text += f", {1000 * float(base['held_out_motion_rmse']):.1f} mm on motions held out"
+        text += ")"
     if model.has_appearance:
         size = model.texture_size
         psnr = (model.appearance.get("metrics") or {}).get("val_psnr")

@@ -750,6 +750,21 @@ class ShapePart(Part):
             info["ridge_lambda"] = float(base.ridge_lambda)
         return {"base": info, "input_choice": self.input_choice, "gate": self.gate_choice}
 
+    def _base_figures(self) -> dict:
+        """``metrics.base``: the skinned base alone (a classic rig: what a practitioner would build) on the
+        validation and test frames, and on held-out training motions (its cross-validation), for the panel to
+        quote the model against; {} for other bases."""
+        base, data = self.base, self.data
+        if base is None or base.kind != "lbs" or getattr(base, "rig", None) is None:
+            return {}
+        out = {"model": "classic linear blend skinning (the corrective's base)",
+               "held_out_motion_rmse": base.rig.get("rmse")}
+        for key, idx in (("val_rmse", data.val_idx), ("test_rmse", data.test_idx)):
+            if len(idx):          # the residual is the offset from the base, in a rotated frame: same length
+                r = data.targets[idx].astype(np.float64)
+                out[key] = float(np.sqrt((r * r).sum() / (len(idx) * data.num_vertices)))
+        return {"base": out}
+
     def manifest(self, loop: Loop, train_rmse: float, val_rmse, test_rmse=None) -> dict:
         capture, config, cfg, data = self.capture, self.config, self.cfg, self.data
         digests = mf.sequence_digests(capture)
@@ -777,7 +792,8 @@ class ShapePart(Part):
                          "seconds": round(loop.seconds, 2)},
             "metrics": {"train_rmse": train_rmse, "val_rmse": val_rmse, "test_rmse": test_rmse,
                         "best_epoch": loop.best_epoch,
-                        "units": "m", "latents": "mu of the encoder on the captured poses"},
+                        "units": "m", "latents": "mu of the encoder on the captured poses",
+                        **self._base_figures()},
             "split": self.split,
             **({"protocol": self.protocol} if self.protocol else {}),
             "split_report": self.split_report,
