@@ -212,7 +212,9 @@ class PoseSpace:
         """(g (N,), latents (N, L)): each code's pose gate and the blend of its nearest training latents."""
         from .shapebase import gate
         p = np.asarray(codes[:, self.code_dim - 3 * self.joints:], dtype=np.float64)
-        d2 = np.maximum((p * p).sum(axis=1)[:, None] - 2.0 * p @ self.poses.T + self.pp[None], 0.0) / self.joints
+        # einsum, not a BLAS product: a (1, 3J) x (3J, M) product took 3-5 ms in BLAS on 2 loaded cores, 0.1 ms so
+        cross = np.einsum("nd,md->nm", p, self.poses)
+        d2 = np.maximum((p * p).sum(axis=1)[:, None] - 2.0 * cross + self.pp[None], 0.0) / self.joints
         idx = np.argpartition(d2, self.k - 1, axis=1)[:, :self.k] if self.k < d2.shape[1] else \
             np.broadcast_to(np.arange(d2.shape[1]), d2.shape)
         dk = np.sqrt(np.take_along_axis(d2, idx, axis=1))
