@@ -348,6 +348,7 @@ def mesh_pieces(edges: np.ndarray, num_vertices: int) -> np.ndarray:
 
 
 SMOOTHING_CANDIDATES = (0, 5, 10, 20, 40, 80)
+SMOOTH_TOLERANCE = 1.02        # "smooth": the least held-out stretch among levels within 2 % of the lowest error
 
 
 def _held_out_stretch(rotations, joints, V, folds, rest_pose, k, edges, neighbours, levels, piece_of, pieces):
@@ -429,7 +430,7 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     pe = piece_err[i_k]                                                             # (levels, pieces)
     best = pe.min(axis=0)
     if prefer == "smooth":
-        ok = pe <= best * 1.02 + 1e-18
+        ok = pe <= best * SMOOTH_TOLERANCE + 1e-18
         stretch = _held_out_stretch(rotations, joints, V, folds, rest_pose, ks[i_k], edges, neighbours, levels,
                                     piece_of, len(ids))                             # (levels, pieces)
         choice = np.argmin(np.where(ok, stretch, np.inf), axis=0)

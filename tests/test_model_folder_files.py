@@ -134,7 +134,8 @@ def test_a_cancelled_training_keeps_its_checkpoints_until_a_resume_finishes_it(c
     result = training.train(tiny_capture, model_dir, preset="tiny", resume=True, threads=1, emit=lambda e: None,
                             keep_checkpoint=keep)
     assert result["parts"] == ["shape", "appearance"]
-    expected = PLAYBACK | {"appearance_decoder.onnx"} | ({"checkpoint.pt", "shape.pt", "appearance.pt"}
+    expected = PLAYBACK | {"appearance_decoder.onnx", "appearance_space.npz"} | ({"checkpoint.pt", "shape.pt",
+                                                                                "appearance.pt"}
                                                            if keep else set())
     assert names(model_dir) == expected and set(result["files"]) == expected
     files = json.loads((model_dir / "model.json").read_text())["files"]
