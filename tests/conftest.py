@@ -63,6 +63,17 @@ def tiny_model(tiny_capture, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def tiny_graph(tiny_model, tmp_path_factory):
+    """``graph TINY_MODEL OUT`` through the CLI, once per session: the motion graph file.  Treat it as
+    read-only (copy it to change it)."""
+    from _support import cli
+    out = tmp_path_factory.mktemp("shared_tiny_graph") / "graph.json"
+    r = cli("graph", tiny_model, out, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
 @pytest.fixture
 def character(blender, tiny_capture, tiny_model):
     """The tiny capture imported as the active character, the tiny model loaded, playing "walk" from frame 1."""

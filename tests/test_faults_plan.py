@@ -24,11 +24,8 @@ pytest.importorskip("onnxruntime")
 
 
 @pytest.fixture(scope="module")
-def graph_file(tiny_model, tmp_path_factory):
-    out = tmp_path_factory.mktemp("plan") / "g.json"
-    r = cli("graph", tiny_model, out, timeout=300)
-    assert r.returncode == 0, r.stderr
-    return out
+def graph_file(tiny_graph):
+    return tiny_graph
 
 
 def animate_measured(*args, timeout=300):
