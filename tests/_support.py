@@ -203,3 +203,16 @@ def activate(obj):
         o.select_set(False)
     bpy.context.view_layer.objects.active = obj
     obj.select_set(True)
+
+
+def status_after_open(blend, tmp, frame: int = 5, timeout: float = 120) -> str:
+    """What a fresh Blender prints after opening ``blend`` and going to ``frame``: the first character's
+    Status as a line ``STATUS '<text>'`` (what a farm render of that frame would meet)."""
+    return run_blender_script(f"""
+        import bpy, addon_utils
+        addon_utils.enable("deep4d", default_set=True)
+        bpy.ops.wm.open_mainfile(filepath={str(blend)!r})
+        obj = next(o for o in bpy.context.scene.objects if o.deep4d.is_character)
+        bpy.context.scene.frame_set({int(frame)})
+        print("STATUS", repr(obj.deep4d.status))
+    """, tmp=tmp, timeout=timeout)

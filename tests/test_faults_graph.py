@@ -16,7 +16,7 @@ import math
 
 import pytest
 
-from _support import cli, run_blender_script, tree_digest
+from _support import cli, run_blender_script, status_after_open, tree_digest
 from deep4d_addon.errors import Deep4DError
 from deep4d_addon.motiongraph import graph as mg
 
@@ -151,13 +151,6 @@ def test_a_blend_saved_with_a_negative_alpha_graph_opens_and_plays_in_a_fresh_pr
         obj.deep4d.playback = 'GRAPH'
         bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
     """, tmp=tmp_path, timeout=120)
-    out = run_blender_script(f"""
-        import bpy, addon_utils
-        addon_utils.enable("deep4d", default_set=True)
-        bpy.ops.wm.open_mainfile(filepath={str(blend)!r})
-        obj = next(o for o in bpy.context.scene.objects if o.deep4d.is_character)
-        bpy.context.scene.frame_set(5)
-        print("STATUS", repr(obj.deep4d.status))
-    """, tmp=tmp_path, timeout=120)
+    out = status_after_open(blend, tmp_path)
     assert "STATUS 'deep4d_graph: transition 0: its cost is -1.0, expected a finite number of at least 0'" in out, \
         out[-2000:]

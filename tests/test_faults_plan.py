@@ -18,7 +18,7 @@ import sys
 import numpy as np
 import pytest
 
-from _support import ROOT, cli, cli_start, run_blender_script, tree_digest
+from _support import ROOT, cli_start, run_blender_script, status_after_open, tree_digest
 
 pytest.importorskip("onnxruntime")
 
@@ -129,13 +129,6 @@ def test_far_requests_in_blender_are_refused_at_once_and_from_a_saved_blend(tiny
     assert far.endswith("''"), far
     peak = int(next(ln for ln in out.splitlines() if ln.startswith("PEAK_MB")).split()[1])
     assert peak < 1500, peak         # before: 1.4 GB beyond Blender's own for this request alone (issue 23)
-    out = run_blender_script(f"""
-        import bpy, addon_utils
-        addon_utils.enable("deep4d", default_set=True)
-        bpy.ops.wm.open_mainfile(filepath={str(blend)!r})
-        obj = next(o for o in bpy.context.scene.objects if o.deep4d.is_character)
-        bpy.context.scene.frame_set(5)
-        print("STATUS", repr(obj.deep4d.status))
-    """, tmp=tmp_path, timeout=120)
+    out = status_after_open(blend, tmp_path)
     assert "STATUS \"motion request at frame 2147483647 (walk) is past Blender's last frame 1048574; remove it\"" \
         in out, out[-2000:]
