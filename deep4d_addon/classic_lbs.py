@@ -28,6 +28,7 @@ from .errors import Deep4DError
 __all__ = ["ClassicLbs", "fit_classic_lbs", "choose_classic_lbs", "smooth_weights", "K_CANDIDATES"]
 
 K_CANDIDATES = (1, 2, 3, 4, 6, 8)
+FISTA_ITERATIONS = 60       # the start the exact active-set finish takes from (it converges from any feasible one)
 _CHUNK_VALUES = 3_000_000
 
 
@@ -82,11 +83,6 @@ def _frames_per_chunk(values_per_frame: int) -> int:
     return max(1, _CHUNK_VALUES // max(3 * values_per_frame, 1))
 
 
-def _columns(R, p, local, support):
-    """(n, V, k, 3): where each of a vertex's joints would carry it, ``R_j(t) r_ij + p_j(t)``."""
-    return np.einsum("nvkij,vkj->nvki", R[:, support], local) + p[:, support]
-
-
 def nearest_joints(rest_vertices, rest_joints, k: int) -> np.ndarray:
     """(V, k) each vertex's ``k`` joints nearest in the rest frame, sorted by index."""
     d = np.linalg.norm(np.asarray(rest_vertices)[:, None, :] - np.asarray(rest_joints)[None], axis=-1)
@@ -94,18 +90,57 @@ def nearest_joints(rest_vertices, rest_joints, k: int) -> np.ndarray:
     return np.sort(np.argsort(d, axis=1, kind="stable")[:, :k], axis=1)
 
 
-def _normal_equations(R, p, vertices, local, support):
-    """Per vertex the Gram matrix (V, k, k) and right-hand side (V, k) of its weights' least squares."""
-    V, k = support.shape
-    G = np.zeros((V, k, k))
-    b = np.zeros((V, k))
-    step = _frames_per_chunk(V * k)
-    for s in range(0, len(p), step):
-        u = _columns(R[s:s + step], p[s:s + step], local, support)
-        y = np.asarray(vertices[s:s + step], dtype=np.float64)
-        G += np.einsum("nvac,nvbc->vab", u, u)
-        b += np.einsum("nvac,nvc->va", u, y)
-    return G, b
+class _Stats:
+    """Sums over a set of frames from which the normal equations of any vertex's weights follow, for any k of
+    its ``order`` (V, K) joints (nearest first): with ``u_ia(t) = R_a(t) r_ia + p_a(t)`` (``r_ia`` the vertex's
+    rest position in joint a's rest frame), ``sum_t u_ia . u_ib = r_ia^T A_ab r_ib + r_ia^T C_ab + r_ib^T C_ba +
+    s_ab`` and ``sum_t u_ia . y_i = r_ia . Y_ia + z_ia``, where ``A_ab = sum_t R_a^T R_b``, ``C_ab = sum_t
+    R_a^T p_b``, ``s_ab = sum_t p_a . p_b`` (per joint pair) and ``Y_ia = sum_t R_a^T y_i``, ``z_ia = sum_t
+    p_a . y_i`` (per vertex and joint).  One pass over the frames serves every k, and sums of folds add."""
+
+    def __init__(self, R, p, vertices, order, frames=None):
+        J, (V, K) = R.shape[1], order.shape
+        self.A, self.C, self.s = np.zeros((J, J, 3, 3)), np.zeros((J, J, 3)), np.zeros((J, J))
+        self.Y, self.z = np.zeros((V, K, 3)), np.zeros((V, K))
+        idx = np.arange(len(p)) if frames is None else np.asarray(frames, dtype=np.int64)
+        if not len(idx):
+            return
+        Rs, ps = R[idx], p[idx]
+        self.A = np.einsum("tjki,tlkm->jlim", Rs, Rs)
+        self.C = np.einsum("tjki,tlk->jli", Rs, ps)
+        self.s = np.einsum("tjk,tlk->jl", ps, ps)
+        step = _frames_per_chunk(V * K * 3)
+        for c in range(0, len(idx), step):
+            sel = idx[c:c + step]
+            y = np.asarray(vertices[sel] if frames is not None else vertices[c:c + step], dtype=np.float64)
+            if not np.isfinite(y).all():
+                raise Deep4DError("classic LBS: the vertices hold NaN or infinite values")
+            self.Y += np.einsum("nvaki,nvk->vai", R[sel][:, order], y)
+            self.z += np.einsum("nvak,nvk->va", p[sel][:, order], y)
+
+    def _combine(self, other: "_Stats", sign: float) -> "_Stats":
+        out = _Stats.__new__(_Stats)
+        for name in ("A", "C", "s", "Y", "z"):
+            setattr(out, name, getattr(self, name) + sign * getattr(other, name))
+        return out
+
+    def __add__(self, other: "_Stats") -> "_Stats":
+        return self._combine(other, 1.0)
+
+    def __sub__(self, other: "_Stats") -> "_Stats":
+        return self._combine(other, -1.0)
+
+    def equations(self, order, local, k: int):
+        """(G (V, k, k), b (V, k)) for each vertex's first ``k`` joints of ``order`` with rest positions
+        ``local`` (V, K, 3) in their frames."""
+        cols, r = order[:, :k], local[:, :k]
+        A = self.A[cols[:, :, None], cols[:, None, :]]                        # (V, k, k, 3, 3)
+        C = self.C[cols[:, :, None], cols[:, None, :]]                        # (V, k, k, 3): C_ab
+        rC = np.einsum("vai,vabi->vab", r, C)
+        G = np.einsum("vai,vabij,vbj->vab", r, A, r) + rC + rC.transpose(0, 2, 1) \
+            + self.s[cols[:, :, None], cols[:, None, :]]
+        b = np.einsum("vai,vai->va", r, self.Y[:, :k]) + self.z[:, :k]
+        return G, b
 
 
 def project_simplex(x: np.ndarray) -> np.ndarray:
@@ -211,8 +246,46 @@ def _check(rotations, joints, vertices):
         raise Deep4DError("classic LBS: no frames or no vertices to fit")
 
 
+class _Problem:
+    """A capture's frames prepared for fitting rigs: unit rotations as matrices, the rest shape, each vertex's
+    ``K`` nearest joints in it (nearest first) and its rest position in each of their frames."""
+
+    def __init__(self, rotations, joints, vertices, rest_pose, K: int):
+        _check(rotations, joints, vertices)
+        q = np.asarray(rotations, dtype=np.float64)
+        q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+        self.p = np.asarray(joints, dtype=np.float64)
+        if not (np.isfinite(q).all() and np.isfinite(self.p).all()):
+            raise Deep4DError("classic LBS: joint rotations or positions hold NaN or infinite values")
+        self.R = quat.to_matrix(q)
+        self.vertices = vertices
+        v0, q0, p0 = (np.asarray(a, dtype=np.float64) for a in rest_pose)
+        if not np.isfinite(v0).all():
+            raise Deep4DError("classic LBS: the rest frame holds NaN or infinite vertices")
+        self.rest = (v0, q0 / np.maximum(np.linalg.norm(q0, axis=-1, keepdims=True), 1e-12), p0)
+        d = np.linalg.norm(v0[:, None, :] - p0[None], axis=-1)
+        self.order = np.argsort(d, axis=1, kind="stable")[:, :min(int(K), d.shape[1])]
+        R0 = quat.to_matrix(self.rest[1])
+        self.local = np.einsum("vkji,vkj->vki", R0[self.order], v0[:, None, :] - p0[self.order])
+
+    def stats(self, frames=None) -> _Stats:
+        return _Stats(self.R, self.p, self.vertices, self.order, frames)
+
+    def rig(self, stats: _Stats, k: int, iterations: int = FISTA_ITERATIONS) -> ClassicLbs:
+        """The rig with each vertex on its ``k`` nearest joints, fitted to the frames of ``stats``."""
+        G, b = stats.equations(self.order, self.local, k)
+        if not (np.isfinite(G).all() and np.isfinite(b).all()):
+            raise Deep4DError("classic LBS: the vertices hold NaN or infinite values")
+        w = simplex_least_squares(G, b, iterations)
+        cols = self.order[:, :k]
+        by_index = np.argsort(cols, axis=1)
+        v0, q0, p0 = self.rest
+        return ClassicLbs(np.take_along_axis(w, by_index, axis=1), np.take_along_axis(cols, by_index, axis=1),
+                          v0, q0, p0, 0)
+
+
 def fit_classic_lbs(rotations, joints, vertices, k: int = 4, rest: int = 0,
-                    iterations: int = 200, rest_pose=None) -> ClassicLbs:
+                    iterations: int = FISTA_ITERATIONS, rest_pose=None) -> ClassicLbs:
     """Fit the convex rig with ``k`` joints per vertex on frames (T, J, 4), (T, J, 3), (T, V, 3) (any
     array-like for the vertices: read in chunks of frames).  ``rest``: the index of the rest frame, or
     ``rest_pose`` (vertices (V, 3), rotations (J, 4), joints (J, 3)) a rest shape from elsewhere.
@@ -221,25 +294,13 @@ def fit_classic_lbs(rotations, joints, vertices, k: int = 4, rest: int = 0,
     shape gives 35.3 / 16.7 / 24.4 / 14.2 / 27.3 mm, the frame nearest the mean pose 35.6 / 17.8 / 24.2 / 14.6 /
     28.0 mm."""
     _check(rotations, joints, vertices)
-    q = np.asarray(rotations, dtype=np.float64)
-    q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
-    p = np.asarray(joints, dtype=np.float64)
-    if not (np.isfinite(q).all() and np.isfinite(p).all()):
-        raise Deep4DError("classic LBS: joint rotations or positions hold NaN or infinite values")
     t0 = int(rest)
     if rest_pose is None:
-        v0, q0, p0 = np.asarray(vertices[t0], dtype=np.float64), q[t0], p[t0]
-    else:
-        v0, q0, p0 = (np.asarray(a, dtype=np.float64) for a in rest_pose)
-        q0 = q0 / np.maximum(np.linalg.norm(q0, axis=-1, keepdims=True), 1e-12)
-    if not np.isfinite(v0).all():
-        raise Deep4DError(f"classic LBS: the rest frame {t0} holds NaN or infinite vertices")
-    support = nearest_joints(v0, p0, k)
-    start = ClassicLbs(np.ones(support.shape) / support.shape[1], support, v0, q0, p0, t0)
-    G, b = _normal_equations(quat.to_matrix(q), p, vertices, start.local(), support)
-    if not (np.isfinite(G).all() and np.isfinite(b).all()):
-        raise Deep4DError("classic LBS: the vertices hold NaN or infinite values")
-    return ClassicLbs(simplex_least_squares(G, b, iterations), support, v0, q0, p0, t0)
+        rest_pose = (np.asarray(vertices[t0]), np.asarray(rotations)[t0], np.asarray(joints)[t0])
+    problem = _Problem(rotations, joints, vertices, rest_pose, k)
+    rig = problem.rig(problem.stats(), problem.order.shape[1], iterations)
+    rig.rest_index = t0
+    return rig
 
 
 def _fold_labels(sequences, T: int, blocks: int = 5) -> np.ndarray:
@@ -351,28 +412,11 @@ SMOOTHING_CANDIDATES = (0, 5, 10, 20, 40, 80)
 SMOOTH_TOLERANCE = 1.02        # "smooth": the least held-out stretch among levels within 2 % of the lowest error
 
 
-def _held_out_stretch(rotations, joints, V, folds, rest_pose, k, edges, neighbours, levels, piece_of, pieces):
-    """(levels, pieces) the p99.9 stretch of each piece's edges over the held-out frames of every fold."""
+def _piece_stretch(pred, edges, log_ref, edge_piece, pieces) -> list:
+    """Per piece, the stretch of its edges over the frames ``pred`` (float32, flat)."""
     from .metrics import edge_lengths
-    log_ref = np.log(np.maximum(np.mean([edge_lengths(V[t], edges) for t in range(0, len(V), 4)], axis=0),
-                                1e-12))
-    edge_piece = piece_of[edges[:, 0]]
-    values = [[[] for _ in range(pieces)] for _ in levels]
-    for f in np.unique(folds):
-        held, keep = np.flatnonzero(folds == f), np.flatnonzero(folds != f)
-        rig = fit_classic_lbs(np.asarray(rotations)[keep], np.asarray(joints)[keep], V[keep], k, rest_pose=rest_pose)
-        by_level = _rigs_by_level(rig, neighbours, levels)
-        for j, n in enumerate(levels):
-            pred = by_level[n].predict(np.asarray(rotations)[held], np.asarray(joints)[held])
-            st = np.abs(np.log(np.maximum(edge_lengths(pred, edges), 1e-12)) - log_ref).astype(np.float32)
-            for c in range(pieces):
-                values[j][c].append(st[:, edge_piece == c].ravel())
-    out = np.zeros((len(levels), pieces))
-    for j in range(len(levels)):
-        for c in range(pieces):
-            v = np.concatenate(values[j][c])
-            out[j, c] = float(np.quantile(v, 0.999)) if v.size else 0.0
-    return out
+    st = np.abs(np.log(np.maximum(edge_lengths(pred, edges), 1e-12)) - log_ref).astype(np.float32)
+    return [st[:, edge_piece == c].ravel() for c in range(pieces)]
 
 
 def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K_CANDIDATES,
@@ -381,13 +425,14 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     """The rig with ``k`` (and, given the mesh's ``faces``, the weight smoothing of :func:`smooth_weights`,
     per connected piece of the mesh) chosen by cross-validation over the training motions: each sequence of
     ``sequences`` (T,) (a name per frame) held out in turn (5 contiguous blocks when there is one sequence), the
-    rig fitted on the others, the held-out frames' squared errors summed per vertex; ``k`` is the one with the
-    lowest total (each piece at its best smoothing; the fewest joints within 0.1 %), then each piece takes
-    its smoothing.  ``prefer``: ``"accurate"`` (a baseline: the least smoothing within 0.1 % of the piece's
-    lowest error) or ``"smooth"`` (a base to build on: among the levels within 2 % of it, the one whose
-    held-out frames' edges stretch least, p99.9 of :data:`deep4d_addon.metrics.STRETCH`; its surface then
-    stretches like the capture's on motion never seen, at about the same held-out error).  ``cv`` on the
-    result records the RMSE of each choice."""
+    rig fitted on the others (from sums over each fold's frames, :class:`_Stats`: one pass over the frames
+    for every fold and k), the held-out frames' squared errors summed; ``k`` is the one with the lowest
+    total (unsmoothed; the fewest joints within 0.1 %), then each piece takes its smoothing.  ``prefer``:
+    ``"accurate"`` (a baseline: the least smoothing within 0.1 % of the piece's lowest error) or ``"smooth"``
+    (a base to build on: among the levels within 2 % of it, the one whose held-out frames' edges stretch
+    least, p99.9 of :data:`deep4d_addon.metrics.STRETCH`; its surface then stretches like the capture's on
+    motion never seen, at about the same held-out error).  ``cv`` on the result records the RMSE of each
+    choice."""
     _check(rotations, joints, vertices)
     J = np.shape(joints)[1]
     ks = sorted({min(int(k), J) for k in candidates if int(k) >= 1})
@@ -401,54 +446,74 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     folds = _fold_labels(sequences, T)
     labels = np.unique(folds)
     V = np.asarray(vertices)          # the folds index frames in any order: one array, read once
+    rot, pos = np.asarray(rotations), np.asarray(joints)
     # One rest shape for every fold, the first frame's, as a rigger builds the rig once (the held-out fold
     # that holds it still has its other frames predicted from it, never fitted on).
-    rest_pose = (V[0], np.asarray(rotations)[0], np.asarray(joints)[0])
-    err = np.zeros((len(ks), len(levels), NV))
-    count = 0
-    steps, step = len(labels) * len(ks), 0
+    problem = _Problem(rot, pos, V, (V[0], rot[0], pos[0]), max(ks))
+    held = {f: np.flatnonzero(folds == f) for f in labels}
+    fold_stats = {f: problem.stats(held[f]) for f in labels}
+    total = fold_stats[labels[0]]
+    for f in labels[1:]:
+        total = total + fold_stats[f]
+    steps, step = len(labels) * (len(ks) + 1), 0
+    err_k, rigs, count = np.zeros(len(ks)), {}, 0
     for f in labels:
-        held, keep = np.flatnonzero(folds == f), np.flatnonzero(folds != f)
-        truth = np.asarray(V[held], dtype=np.float64)
+        keep = total - fold_stats[f]
+        truth = np.asarray(V[held[f]], dtype=np.float64)
         count += truth.shape[0]
         for i, k in enumerate(ks):
-            rig = fit_classic_lbs(np.asarray(rotations)[keep], np.asarray(joints)[keep], V[keep], k,
-                                  rest_pose=rest_pose)
-            by_level = _rigs_by_level(rig, neighbours, levels)
-            for j, n in enumerate(levels):
-                d = by_level[n].predict(np.asarray(rotations)[held], np.asarray(joints)[held]) - truth
-                err[i, j] += np.einsum("tvc,tvc->v", d, d)
+            rigs[(f, k)] = problem.rig(keep, k)
+            d = rigs[(f, k)].predict(rot[held[f]], pos[held[f]]) - truth
+            err_k[i] += float(np.einsum("tvc,tvc->", d, d))
             step += 1
             if progress is not None:
                 progress("classic LBS", step, steps)
+    i_k = min(i for i in range(len(ks)) if err_k[i] <= err_k.min() * (1 + 1e-3) + 1e-18)
+    k = ks[i_k]
     pieces = mesh_pieces(edges, NV) if edges is not None else np.zeros(NV, dtype=np.int64)
     ids, piece_of = np.unique(pieces, return_inverse=True)
-    piece_err = np.zeros((len(ks), len(levels), len(ids)))
-    np.add.at(piece_err, (slice(None), slice(None), piece_of), err)
-    total = piece_err.min(axis=1).sum(axis=1)                                       # (len(ks),)
-    i_k = min(i for i in range(len(ks)) if total[i] <= total.min() * (1 + 1e-3) + 1e-18)
-    pe = piece_err[i_k]                                                             # (levels, pieces)
+    err = np.zeros((len(levels), NV))
+    want_stretch = prefer == "smooth" and edges is not None
+    if want_stretch:
+        from .metrics import edge_lengths
+        log_ref = np.log(np.maximum(np.mean([edge_lengths(V[t], edges) for t in range(0, T, 4)], axis=0), 1e-12))
+        edge_piece = piece_of[edges[:, 0]]
+        values = [[[] for _ in range(len(ids))] for _ in levels]
+    for f in labels:
+        truth = np.asarray(V[held[f]], dtype=np.float64)
+        by_level = _rigs_by_level(rigs[(f, k)], neighbours, levels)
+        for j, n in enumerate(levels):
+            pred = by_level[n].predict(rot[held[f]], pos[held[f]])
+            d = pred - truth
+            err[j] += np.einsum("tvc,tvc->v", d, d)
+            if want_stretch:
+                for c, v in enumerate(_piece_stretch(pred, edges, log_ref, edge_piece, len(ids))):
+                    values[j][c].append(v)
+        step += 1
+        if progress is not None:
+            progress("classic LBS", step, steps)
+    pe = np.zeros((len(levels), len(ids)))
+    np.add.at(pe, (slice(None), piece_of), err)
     best = pe.min(axis=0)
-    if prefer == "smooth":
+    if want_stretch:
+        stretch = np.array([[float(np.quantile(np.concatenate(values[j][c]), 0.999)) if sum(v.size for v in
+                             values[j][c]) else 0.0 for c in range(len(ids))] for j in range(len(levels))])
         ok = pe <= best * SMOOTH_TOLERANCE + 1e-18
-        stretch = _held_out_stretch(rotations, joints, V, folds, rest_pose, ks[i_k], edges, neighbours, levels,
-                                    piece_of, len(ids))                             # (levels, pieces)
         choice = np.argmin(np.where(ok, stretch, np.inf), axis=0)
     else:
         ok = pe <= best * (1 + 1e-3) + 1e-18
         choice = np.argmax(ok, axis=0)                                              # the least
     per_vertex = np.asarray(levels)[choice][piece_of]
-    rig = fit_classic_lbs(rotations, joints, V, ks[i_k])
+    rig = problem.rig(total, k)
     rig = smooth_weights(rig, edges, per_vertex) if edges is not None else rig
     n_values = max(count * NV, 1)
     used, used_count = np.unique(np.asarray(levels)[choice], return_counts=True)
-    rig.cv = {"k": int(ks[i_k]), "folds": int(len(labels)), "prefer": prefer,
+    rig.cv = {"k": int(k), "folds": int(len(labels)), "prefer": prefer,
               "smoothing": {"pieces": int(len(ids)),
                             "iterations": {str(int(n)): int(c) for n, c in zip(used, used_count)},
                             "meaning": "how many connected pieces of the mesh took each number of iterations"},
-              "rmse_by_k": {str(k): float(np.sqrt(err[i].sum(axis=1).min() / n_values)) for i, k in enumerate(ks)},
-              "rmse_by_smoothing": {str(n): float(np.sqrt(err[i_k, j].sum() / n_values))
-                                    for j, n in enumerate(levels)},
+              "rmse_by_k": {str(kk): float(np.sqrt(e / n_values)) for kk, e in zip(ks, err_k)},
+              "rmse_by_smoothing": {str(n): float(np.sqrt(err[j].sum() / n_values)) for j, n in enumerate(levels)},
               "rmse": float(np.sqrt(pe[choice, np.arange(len(ids))].sum() / n_values)),
               "held_out": "sequence" if len(labels) >= 2 and sequences is not None
               and len(np.unique(np.asarray(sequences))) >= 2 else "contiguous blocks"}

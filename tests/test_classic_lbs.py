@@ -66,14 +66,14 @@ def test_weights_stay_convex_where_a_free_fit_would_not():
     noisy = verts + rng.normal(size=verts.shape) * 0.02           # cloth-like motion no rig reproduces
     rig = classic_lbs.fit_classic_lbs(q, p, noisy, k=4)
     assert (rig.weights >= 0).all() and np.allclose(rig.weights.sum(axis=1), 1.0, atol=1e-9)
-    # The exact optimum: no feasible move along the simplex lowers the error (checked against random ones).
-    G, b = classic_lbs._normal_equations(quat.to_matrix(q), p, noisy, rig.local(), rig.support)
-    def obj(w):
-        return np.einsum("va,vab,vb->v", w, G, w) - 2 * np.einsum("va,va->v", b, w)
-    base = obj(rig.weights)
+    # The exact optimum: no feasible move along the simplex lowers any vertex's error (random moves tried).
+    def sse(w):
+        other = classic_lbs.ClassicLbs(w, rig.support, rig.rest, rig.rest_rotations, rig.rest_joints, 0)
+        return ((other.predict(q, p) - noisy) ** 2).sum(axis=(0, 2))
+    base = sse(rig.weights)
     for _ in range(20):
         other = classic_lbs.project_simplex(rig.weights + rng.normal(size=rig.weights.shape) * 0.01)
-        assert (obj(other) >= base - 1e-9 * np.abs(base)).all()
+        assert (sse(other) >= base - 1e-9 * base).all()
 
 
 def test_stretch_on_a_hand_made_square():

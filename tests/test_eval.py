@@ -62,7 +62,7 @@ def test_eval_reports_the_classic_rig_and_the_stretch_of_model_baselines_and_cap
     classic = report["baselines"]["lbs_classic"]
     cv = classic["cross_validation"]
     assert cv["held_out"] == "sequence" and classic["k"] == cv["k"] and str(cv["k"]) in cv["rmse_by_k"]
-    assert cv["rmse_by_k"][str(cv["k"])] == min(cv["rmse_by_k"].values())
+    assert cv["rmse_by_k"][str(cv["k"])] <= min(cv["rmse_by_k"].values()) * 1.001 + 1e-9    # the fewest within 0.1 %
     for group in ("train", "val", "test"):
         st = report["overall"][group]["stretch"]
         truth = report["capture_stretch"]["overall"][group]
