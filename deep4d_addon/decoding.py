@@ -255,7 +255,7 @@ class AppearanceDecoder:
             raise Deep4DError(f"{self.path}: levels of detail {have} in the file, model.json says {want}")
         self.lods = want
         self._runs = {}
-        self.space = PoseSpace.open(model) if "appearance_space" in model.files else None
+        self.space = PoseSpace.open(model) if "appearance_space" in getattr(model, "files", {}) else None
         self._blend_buffers = {}
 
     @property
