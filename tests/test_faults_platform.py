@@ -112,6 +112,43 @@ def test_off_windows_kernel32_is_never_asked(monkeypatch):
     assert fileio.pid_alive(os.getpid()) is True
 
 
+def test_the_training_lock_uses_the_one_probe_on_windows(windows, tmp_path):
+    """training/lock took over or refused a lock through its own ``os.kill(pid, 0)`` (on Windows: Ctrl+C to
+    the training it asked about); it now asks ``fileio.pid_alive``, so the mocked kernel32 decides."""
+    import platform
+    from deep4d_addon.training import lock
+    model = tmp_path / "model"
+    path = lock.lock_path(model)
+    record = {"host": platform.node(), "started": "2026-12-22T00:00:00Z", "command": "train"}
+    path.write_text(json.dumps({"pid": 11, **record}))                 # running: refused, lock kept
+    with pytest.raises(Deep4DError) as e:
+        lock.acquire(model)
+    assert str(e.value) == (f"{model}: another training (pid 11 on {platform.node()}, since 2026-12-22T00:00:00Z) "
+                            f"is writing this model folder; wait for it to finish or cancel it (its lock: {path})")
+    assert json.loads(path.read_text())["pid"] == 11
+    path.write_text(json.dumps({"pid": 12, **record}))                 # exited: stale, taken over
+    assert lock.acquire(model) == path
+    assert json.loads(path.read_text())["pid"] == os.getpid()
+    lock.release(model)
+    assert not path.exists()
+    assert ("OpenProcess", 0x1000, False, 11) in windows.calls and ("OpenProcess", 0x1000, False, 12) in windows.calls
+
+
+def test_os_kill_is_called_in_one_place_only():
+    """The one liveness probe: no other engine, add-on or tool module calls os.kill (training/lock had a copy)."""
+    import ast
+    root = Path(__file__).resolve().parents[1]
+    found = []
+    for f in sorted(root.rglob("*.py")):
+        if any(part in (".venv", "tests", "node_modules") or part.startswith(".") for part in f.relative_to(root).parts):
+            continue
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "kill" \
+                    and isinstance(node.func.value, ast.Name) and node.func.value.id == "os":
+                found.append(f"{f.relative_to(root)}:{node.lineno}")
+    assert [f.split(":")[0] for f in found] == ["deep4d_addon/fileio.py"], found        # pid_alive's POSIX branch
+
+
 # -- item 15 ---------------------------------------------------------------------------------------------------
 def test_append_refuses_a_name_differing_only_in_case(tmp_path):
     cap = capture(tmp_path)

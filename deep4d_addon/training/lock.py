@@ -23,7 +23,7 @@ import uuid
 from pathlib import Path
 
 from ..errors import Deep4DError
-from ..fileio import WriteError, _reason
+from ..fileio import WriteError, _reason, pid_alive
 
 SUFFIX = ".train.lock"
 _held: dict = {}          # lock path -> how many times this process holds it
@@ -32,20 +32,6 @@ _held: dict = {}          # lock path -> how many times this process holds it
 def lock_path(model_dir) -> Path:
     model_dir = Path(model_dir)
     return model_dir.parent / f".{model_dir.name}{SUFFIX}"
-
-
-def _alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:           # someone else's process: alive
-        return True
-    except OSError:
-        return False
-    return True
 
 
 def _read(path: Path):
@@ -71,7 +57,7 @@ def _stale(holder, path: Path) -> bool:
         pid = int(holder.get("pid"))
     except (TypeError, ValueError):
         return True
-    return pid == os.getpid() or not _alive(pid)      # our own pid, not held by us: a leftover of ours
+    return pid == os.getpid() or not pid_alive(pid)      # our own pid, not held by us: a leftover of ours
 
 
 def _cannot_write(model_dir: Path, reason: str) -> WriteError:
