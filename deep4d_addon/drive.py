@@ -53,14 +53,16 @@ def capture_skeleton(model, capture=None) -> Skeleton:
 
 
 def training_capture(model):
-    """The capture a model was trained on, opened and checked against the model."""
+    """The capture a model was trained on, opened and checked against the model: its skeleton, triangles and
+    the checksum of its files (:func:`deep4d_addon.modelfile.check_trained_capture`)."""
     from .capture import Capture
+    from .modelfile import check_trained_capture
     path = model.manifest["capture"].get("path")
     if not path or not (Path(path) / "capture.json").is_file():
         raise Deep4DError(f"{model.path}: the training capture ({path or 'not recorded'}) is not there; its "
                           "skeleton's bone lengths are needed to retarget mocap onto the character")
     cap = Capture.open(path)
-    model.check_capture(cap)
+    check_trained_capture(model, cap)           # the files trained on (stamps once hashed), as Load Model
     return cap
 
 

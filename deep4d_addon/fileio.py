@@ -111,6 +111,24 @@ def write_json_atomic(path, data) -> None:
         f.write("\n")
 
 
+def cache_dir() -> Path | None:
+    """Deep4D's folder in the user's cache (``DEEP4D_CACHE_DIR``, else ``%LOCALAPPDATA%\\deep4d`` on Windows,
+    ``$XDG_CACHE_HOME/deep4d`` or ``~/.cache/deep4d``): what may be thrown away at any time (the stamps of
+    captures already checked).  None where no such place is known."""
+    env = os.environ.get("DEEP4D_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("LOCALAPPDATA") if _ON_WINDOWS else os.environ.get("XDG_CACHE_HOME")
+    if not base:
+        try:
+            base = os.path.join(os.path.expanduser("~"), ".cache")
+        except (KeyError, RuntimeError):
+            return None
+        if base.startswith("~"):
+            return None
+    return Path(base) / "deep4d"
+
+
 def _refuse_constant(name):
     raise ValueError(f"{name} is not a JSON number")
 

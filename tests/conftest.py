@@ -16,6 +16,11 @@ for p in (_TESTS.parent, _TESTS):
 
 from _support import ROOT, SHARED_DATA  # noqa: E402
 
+# The engine's user cache (stamps of captures already checked against a model): one throwaway folder per test
+# session, for this process and every child, never the user's own.
+import os as _os, tempfile as _tempfile  # noqa: E401,E402
+_os.environ.setdefault("DEEP4D_CACHE_DIR", _tempfile.mkdtemp(prefix="deep4d-test-cache-"))
+
 SLOW_FIXTURES = {"tiny_model", "tiny_shape_cli"}
 
 

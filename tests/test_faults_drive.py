@@ -478,3 +478,74 @@ def test_a_24_fps_scene_gets_a_code_for_every_frame_of_the_action(blender, chara
         np.testing.assert_allclose(pos[-1], hips[end], atol=3e-3)
     finally:
         scene.render.fps = 30
+
+
+# -- issue 23 item 7: the training capture checked against the model, cheaply ---------------------------------
+def _own_copy(tiny_capture, tiny_model, tmp_path):
+    """A copy of the tiny capture and of the tiny model whose model.json names that copy (same checksum)."""
+    import shutil
+    cap, model = tmp_path / "capture", tmp_path / "model"
+    shutil.copytree(tiny_capture, cap)
+    shutil.copytree(tiny_model, model)
+    m = json.loads((model / "model.json").read_text())
+    m["capture"]["path"] = str(cap)
+    (model / "model.json").write_text(json.dumps(m, indent=1))
+    return cap, model
+
+
+def _move_joint(cap, sequence="walk", joint=3, by=0.3, keep_times=False):
+    """Joint ``joint`` of every frame of ``sequence`` moved ``by`` metres along x, the file rewritten in place
+    (with ``keep_times`` its modification time put back, as a copy tool that keeps times would)."""
+    import os
+    p = cap / sequence / "joints.npy"
+    st = p.stat()
+    a = np.load(p)
+    a[:, joint, 0] += by
+    np.save(p, a)
+    if keep_times:
+        os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns))
+
+
+def _another_capture(model, cap) -> str:
+    return (f"{model}: model trained on another capture than {cap} (the checksum of its files differs: another "
+            "capture of the same body, or this one changed since); train it on this capture")
+
+
+def test_a_training_capture_with_a_moved_joint_is_refused_by_drive(tiny_capture, tiny_model, tmp_path):
+    """Before: drive read the moved joint as the rest skeleton and exited 0 with meshes 0.20 m off; now the
+    one line Load Model gives."""
+    cap, model = _own_copy(tiny_capture, tiny_model, tmp_path)
+    driven(model, walk_of(tiny_capture), tmp_path)                 # as trained: drives
+    _move_joint(cap)
+    before = tree_digest(cap)
+    assert refused(model, walk_of(tiny_capture), tmp_path) == _another_capture(model, cap)
+    assert tree_digest(cap) == before
+
+
+def test_the_check_hashes_the_capture_once_then_reads_stamps(tiny_capture, tiny_model, tmp_path, monkeypatch):
+    """Cheap at paper scale: the first drive hashes the capture's files, later ones (this process or another:
+    the stamps are in the user's cache) stat them only; a rewritten file, even with its modification time put
+    back (ctime moves), is hashed again and refused."""
+    from deep4d_addon import modelfile
+    from deep4d_addon.errors import Deep4DError
+    cap, model = _own_copy(tiny_capture, tiny_model, tmp_path)
+    monkeypatch.setenv("DEEP4D_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(modelfile, "_VERIFIED", {})
+    hashed = []
+    real = modelfile._hash_file
+    monkeypatch.setattr(modelfile, "_hash_file", lambda h, p, *a: (hashed.append(p.name), real(h, p, *a)))
+    mf = modelfile.ModelFolder.open(model)
+    drive.training_capture(mf)
+    files = len(hashed)
+    assert files >= 2 + 2 * len(mf.sequence_names) and "vertices.npy" in hashed
+    hashed.clear()
+    drive.training_capture(mf)                                      # this process
+    monkeypatch.setattr(modelfile, "_VERIFIED", {})
+    drive.training_capture(mf)                                      # another process: the cache file
+    assert hashed == [], "stamps unchanged: nothing hashed"
+    assert (tmp_path / "cache" / modelfile.VERIFIED_JSON).is_file()
+    _move_joint(cap, keep_times=True)
+    with pytest.raises(Deep4DError) as e:
+        drive.training_capture(mf)
+    assert str(e.value) == _another_capture(model, cap)
+    assert len(hashed) == files
