@@ -304,7 +304,7 @@ class Capture:
             raise Deep4DError(f"{root}: not a Deep4D capture (no {CAPTURE_JSON})")
         real_root = os.path.realpath(root)
         inside_folder(meta_path, root, "capture", real_folder=real_root)
-        meta = read_json(meta_path, what="Deep4D capture manifest")
+        meta = read_json(meta_path, what="Deep4D capture manifest", kind="capture")
         _check_meta(meta, meta_path)
         faces, uv = read_topology(inside_folder(root / TOPOLOGY, root, "capture", real_folder=real_root))
         cap = cls(root, meta, faces, uv)

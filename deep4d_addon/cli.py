@@ -150,7 +150,7 @@ def _training_capture_path(model_dir):
     from pathlib import Path
     from .fileio import read_json
     try:
-        path = read_json(Path(model_dir) / "model.json").get("capture", {}).get("path")
+        path = read_json(Path(model_dir) / "model.json", kind="model").get("capture", {}).get("path")
     except (Deep4DError, AttributeError):
         return None
     return path if isinstance(path, str) and path else None
@@ -160,7 +160,7 @@ def _is_graph_file(path) -> bool:
     from .fileio import read_json
     from .motiongraph import FORMAT
     try:
-        return read_json(path).get("format") == FORMAT
+        return read_json(path, kind="graph").get("format") == FORMAT
     except Deep4DError:
         return False
 

@@ -133,27 +133,76 @@ def _refuse_constant(name):
     raise ValueError(f"{name} is not a JSON number")
 
 
-def read_json(path, *, what: str = "JSON file") -> dict:
-    """The object in a JSON manifest.  Missing, unreadable, non-UTF-8, malformed, not an object or holding
-    NaN/Infinity (written as such, or a number too large for a float, such as 1e999): a Deep4DError naming
-    the file and the reason (``what`` says what the file should be)."""
+MiB = 1 << 20
+# The largest JSON file of each kind read (refused from the file's size, before any byte is read: the parsed
+# objects take ~11x the text, so a 200 MB graph peaked at 2.25 GB).  Paper scale stays far below each (a demo
+# model.json: 40 KB; a capture manifest lists its sequences; a graph its clips, transitions and blends).
+JSON_LIMITS = {"capture": 16 * MiB, "model": 64 * MiB, "graph": 64 * MiB, "joint map": 1 * MiB,
+               "other": 16 * MiB}
+# No Deep4D file nests deeper than a few levels; deeper input (100k '[' make Python's parser raise
+# RecursionError, and every walker after it would too) is refused with one line.
+JSON_MAX_DEPTH = 64
+
+
+def _depth_beyond(obj, limit: int) -> bool:
+    """Whether ``obj`` nests deeper than ``limit`` containers (iterative: no recursion on hostile input)."""
+    stack = [(obj, 1)]
+    while stack:
+        o, d = stack.pop()
+        if isinstance(o, dict):
+            o = o.values()
+        elif not isinstance(o, list):
+            continue
+        if d > limit:
+            return True
+        stack.extend((v, d + 1) for v in o if isinstance(v, (dict, list)))
+    return False
+
+
+def json_too_deep(path, what: str) -> Deep4DError:
+    return Deep4DError(f"{path}: JSON nested deeper than {JSON_MAX_DEPTH} levels; not a {what}")
+
+
+def check_json_size(path, kind: str, what: str, size: int | None = None) -> None:
+    """Refuse a ``kind`` JSON file (see :data:`JSON_LIMITS`) larger than its limit, from its size alone."""
+    limit = JSON_LIMITS[kind]
+    if size is None:
+        size = os.stat(path).st_size
+    if size > limit:
+        raise Deep4DError(f"{path}: {size:,} bytes, larger than a {what} may be ({limit // MiB} MiB); not read")
+
+
+def read_json(path, *, what: str = "JSON file", kind: str = "other") -> dict:
+    """The object in a JSON manifest.  Missing, unreadable, larger than its kind's limit (:data:`JSON_LIMITS`,
+    refused from the file size), non-UTF-8, malformed, nested deeper than :data:`JSON_MAX_DEPTH`, not an
+    object or holding NaN/Infinity (written as such, or a number too large for a float, such as 1e999): a
+    Deep4DError naming the file and the reason (``what`` says what the file should be)."""
     path = Path(path)
     if not path.is_file():
         raise Deep4DError(f"{path}: missing ({what})")
     try:
-        text = path.read_bytes().decode("utf-8-sig")
+        with open(path, "rb") as f:
+            check_json_size(path, kind, what, os.fstat(f.fileno()).st_size)
+            raw = f.read(JSON_LIMITS[kind] + 1)          # grown since the stat: still bounded
+        check_json_size(path, kind, what, len(raw))
+        text = raw.decode("utf-8-sig")
     except OSError as e:
         raise Deep4DError(f"{path}: unreadable ({_reason(e)})") from None
     except UnicodeDecodeError as e:
         raise Deep4DError(f"{path}: not UTF-8 text (byte {e.start}); not a {what}") from None
+    del raw
     try:
         data = json.loads(text, parse_constant=_refuse_constant)
     except json.JSONDecodeError as e:
         raise Deep4DError(f"{path}: unreadable JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    except RecursionError:
+        raise json_too_deep(path, what) from None
     except ValueError as e:
         raise Deep4DError(f"{path}: unreadable JSON ({e})") from None
     if not isinstance(data, dict):
         raise Deep4DError(f"{path}: not a {what} (the JSON is a {type(data).__name__}, not an object)")
+    if _depth_beyond(data, JSON_MAX_DEPTH):
+        raise json_too_deep(path, what)
     bad = _first_nonfinite(data)
     if bad:
         raise Deep4DError(f"{path}: field {bad!r} is not a finite number")
@@ -214,7 +263,7 @@ def deep4d_folder_kind(path) -> str | None:
         manifest = Path(path) / name
         if manifest.is_file():
             try:
-                if read_json(manifest).get("format") == fmt:
+                if read_json(manifest, kind="model").get("format") == fmt:
                     return fmt
             except Deep4DError:
                 pass

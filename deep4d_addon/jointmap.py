@@ -232,7 +232,7 @@ def read_preset(path) -> Preset:
     """A preset file, checked: a Deep4DError names the file and the field that is wrong."""
     from .fileio import read_json
     path = Path(path)
-    data = read_json(path, what="joint map preset")
+    data = read_json(path, what="joint map preset", kind="joint map")
     if data.get("format") != FORMAT:
         raise Deep4DError(f"{path}: field 'format' is {data.get('format')!r}, not {FORMAT!r}: not a Deep4D joint "
                           "map preset")

@@ -511,7 +511,7 @@ class ModelFolder:
             hint = " (training was interrupted: run train --resume)" if (path / CHECKPOINT).is_file() else ""
             raise Deep4DError(f"{path}: not a Deep4D model (no {MODEL_JSON}){hint}")
         inside_folder(mpath, path, "model")
-        manifest = read_json(mpath, what="Deep4D model manifest")
+        manifest = read_json(mpath, what="Deep4D model manifest", kind="model")
         _check_manifest(manifest, mpath)
         folder = cls(path, manifest)
         for key in folder.files:                 # every entry, used now or not, names a file inside the folder

@@ -302,7 +302,7 @@ def _parametric(pairs, sequences: list, where: str) -> list:
 
 def read_graph(path) -> MotionGraph:
     from ..fileio import read_json
-    return MotionGraph.from_dict(read_json(path, what="motion graph JSON file"), where=str(path))
+    return MotionGraph.from_dict(read_json(path, what="motion graph JSON file", kind="graph"), where=str(path))
 
 
 def write_graph(path, graph: MotionGraph) -> None:

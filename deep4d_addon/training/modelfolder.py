@@ -119,7 +119,7 @@ def write_appearance_part(torch, model_dir: Path, shape_dir: Path, model, sectio
     not resumed), so the old folder's goes with it; ``appearance.pt`` is written with ``keep_checkpoint`` only.
     The shape part's training files come along when its training was this run's (the pending folder) and
     ``keep_checkpoint``, or when they were already in MODEL_DIR (``--parts appearance`` leaves them alone)."""
-    manifest = read_json(shape_dir / mf.MODEL_JSON, what="Deep4D model.json")
+    manifest = read_json(shape_dir / mf.MODEL_JSON, what="Deep4D model.json", kind="model")
     with _writing(model_dir):
         return _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check, manifest,
                                       keep_checkpoint, space)

@@ -46,7 +46,7 @@ def resumable_appearance(model_dir: Path, capture: Capture):
 
 def _why_no_appearance(model_dir: Path) -> str:
     try:
-        finished = "appearance" in read_json(model_dir / mf.MODEL_JSON).get("parts", ())
+        finished = "appearance" in read_json(model_dir / mf.MODEL_JSON, kind="model").get("parts", ())
     except Deep4DError:
         finished = False
     if finished:
