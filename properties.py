@@ -13,6 +13,8 @@ Everything else (the capture, the model, the bake) is the library's.
 """
 from __future__ import annotations
 
+import contextlib
+
 import bpy
 
 # Blender 4.5+ wants path properties that may hold "//" paths to say so; 4.2-4.4 lack the option.
@@ -29,7 +31,25 @@ def _sequence_search(self, context, edit_text):
     return [s.name for s in self.sequences if edit_text.lower() in s.name.lower()]
 
 
+_quiet = 0          # > 0 while an operator fills a new entry field by field (see quiet_updates)
+
+
+@contextlib.contextmanager
+def quiet_updates():
+    """Property updates inside this block write no frame: an entry filled one field at a time (a motion
+    request's frame, then its motion) is not played half filled ("motion request at frame 1 (no motion): not
+    a motion of the graph" was printed before a valid request).  The caller refreshes the character after."""
+    global _quiet
+    _quiet += 1
+    try:
+        yield
+    finally:
+        _quiet -= 1
+
+
 def _tag_redraw(self, context):
+    if _quiet:
+        return
     from . import handlers
     handlers.refresh_object(context.scene, self.id_data)
 

@@ -4,7 +4,7 @@ Commands print their result as JSON on stdout and progress on stderr (``--json-p
 stdout as JSON lines instead, for programs: the events of ``deep4d_addon/events.py``).  Bad input exits with
 status 2 and one line on stderr that says what is wrong and where; no traceback.  That includes a bad
 argument: a number flag is checked for type, range and finiteness as it is parsed (``--fps`` and ``--scale``
-positive and finite, ``--landmarks`` a whole number of at least 1; the rules of ``deep4d_addon/checks.py``).
+positive and finite, ``--landmarks`` a whole number of at least 3; the rules of ``deep4d_addon/checks.py``).
 
 Every command runs inside one :class:`~deep4d_addon.cancel.CancelWatch`: SIGTERM, SIGINT or (with
 ``DEEP4D_CANCEL_ON_STDIN=1``) a ``cancel`` line on stdin or its end stop the work at its next progress point
@@ -55,6 +55,15 @@ def at_least_one(text: str) -> int:
     problem = checks.number_problem(text, integer=True, minimum=1, text=True)
     if problem:
         raise argparse.ArgumentTypeError(f"{problem}, got {text!r}")
+    return int(text)
+
+
+def at_least_three(text: str) -> int:
+    """``--landmarks``: a whole number of at least 3 (``importers.MIN_LANDMARKS``: the pose input is their
+    positions around their centroid, where one landmark always is)."""
+    problem = checks.number_problem(text, integer=True, minimum=3, text=True)
+    if problem:
+        raise argparse.ArgumentTypeError(f"{problem} (landmarks are placed around their centroid), got {text!r}")
     return int(text)
 
 
@@ -289,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="up axis of the source files (default Y, as OBJ/BVH usually are; converted to Z up)")
     imp.add_argument("--scale", type=positive_number, default=1.0, help="source units to metres (default 1)")
     imp.add_argument("--fps", type=positive_number, default=None, help="frame rate (default: the BVH's, else 30)")
-    imp.add_argument("--landmarks", type=at_least_one, default=32,
+    imp.add_argument("--landmarks", type=at_least_three, default=32,
                      help="landmark vertices used as pose input when there is no skeleton (default 32)")
     imp.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     imp.set_defaults(func=cmd_import)

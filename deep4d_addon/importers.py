@@ -33,6 +33,9 @@ MESH_EXTENSIONS = (".obj", ".ply")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
 DEFAULT_FPS = 30.0
 DEFAULT_LANDMARKS = 32
+# The pose input of a landmark capture is the landmarks' positions around their centroid (its root): one
+# landmark is always at it, so the network sees nothing but zeros (training failed on a NaN metric).
+MIN_LANDMARKS = 3
 
 
 def natural_key(path: Path):
@@ -62,7 +65,7 @@ def select_landmarks(vertices: np.ndarray, count: int = DEFAULT_LANDMARKS) -> np
     Starts from the vertex farthest from the centroid so the choice does not depend on vertex order.
     """
     v = np.asarray(vertices, dtype=np.float64)
-    count = min(checks.whole_number(count, "landmarks"), len(v))
+    count = min(checks.whole_number(count, "landmarks", minimum=MIN_LANDMARKS), len(v))
     first = int(np.argmax(np.linalg.norm(v - v.mean(axis=0), axis=1)))
     chosen = [first]
     dist = np.linalg.norm(v - v[first], axis=1)
@@ -71,6 +74,17 @@ def select_landmarks(vertices: np.ndarray, count: int = DEFAULT_LANDMARKS) -> np
         chosen.append(nxt)
         dist = np.minimum(dist, np.linalg.norm(v - v[nxt], axis=1))
     return np.array(chosen, dtype=np.int64)
+
+
+def check_landmark_count(capture) -> None:
+    """Refuse a landmark capture with fewer than :data:`MIN_LANDMARKS` landmarks (imported before the limit)
+    for training, naming the cause and the remedy."""
+    lm = capture.meta.get("landmarks") or ()
+    if 0 < len(lm) < MIN_LANDMARKS:
+        raise Deep4DError(f"{capture.root}: its pose input is {len(lm)} landmark vertex"
+                          f"{'' if len(lm) == 1 else 'ices'}; training needs at least {MIN_LANDMARKS} (their "
+                          "positions around their centroid are the pose: one is always at it); import it again "
+                          f"with --landmarks {MIN_LANDMARKS} or more, or with --skeleton FILE")
 
 
 def landmark_names(indices) -> list[str]:

@@ -51,8 +51,10 @@ def graph_stats_text(obj) -> str:
 
 def _insert_sorted(requests, frame: int, motion: str, speed: float = 0.0) -> int:
     """Add a request and move it where the list stays sorted by frame; its index."""
-    item = requests.add()
-    item.frame, item.motion, item.speed = frame, motion, speed
+    from ..properties import quiet_updates
+    with quiet_updates():                   # not played half filled; the callers refresh the character after
+        item = requests.add()
+        item.frame, item.motion, item.speed = frame, motion, speed
     at = sum(1 for r in requests if r.frame < frame) if len(requests) > 1 else 0
     last = len(requests) - 1
     if at != last:

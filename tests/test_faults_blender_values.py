@@ -87,6 +87,21 @@ def test_a_nan_speed_set_by_a_script_is_a_status_naming_the_scene_frame(blender,
                                 "(m/s; 0: as captured), got nan"
 
 
+def test_a_valid_request_is_never_played_half_filled(blender, graph_character, capfd):
+    """Item 13: adding a valid request printed "motion request at frame 1 (no motion): not a motion of the
+    graph" first (the new entry was played after its frame was set, before its motion); now nothing but the
+    request's own line, and the Status stays empty."""
+    import bpy
+    obj = graph_character
+    capfd.readouterr()
+    assert bpy.ops.deep4d.add_motion_request(frame=30, motion="wave") == {'FINISHED'}
+    assert bpy.ops.deep4d.request_motion_now(motion="walk") == {'FINISHED'}
+    out, err = capfd.readouterr()
+    assert "not a motion of the graph" not in out + err and "no motion" not in out + err, out + err
+    assert obj.deep4d.status == ""
+    assert [(r.frame, r.motion) for r in obj.deep4d.motion_requests] == [(13, "walk"), (30, "wave")]
+
+
 def test_a_request_past_the_performance_names_scene_frames(blender, graph_character):
     from deep4d_addon.errors import Deep4DError
     from deep4d_addon.motiongraph import graph as mg, plan

@@ -148,7 +148,7 @@ def test_4_2_a_real_full_tmpfs_is_exit_2_and_one_line(tmp_path):
     mnt.mkdir()
     before = tree_digest(tmp_path)
     script = ('mount -t tmpfs -o size=256k tmpfs "$1" || exit 99; "$2" -m deep4d_addon import "$3" "$1/cap" '
-              '--name walk --landmarks 1 --json-progress >/dev/null; echo "status $?"; ls -A "$1"')
+              '--name walk --landmarks 3 --json-progress >/dev/null; echo "status $?"; ls -A "$1"')
     r = subprocess.run(["unshare", "-rm", "sh", "-c", script, "sh", str(mnt), sys.executable, str(src)],
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert r.stderr == f"error: {mnt}/cap/walk/vertices.npy: cannot write (No space left on device)\n", r.stderr

@@ -68,6 +68,10 @@ CASES = [
                                                        "at least 0"),
     ("negative dissimilarity", lambda d: d["transitions"]["dissimilarity"].__setitem__(2, -0.25),
      "transition 2: its dissimilarity is -0.25, expected a finite number of at least 0"),
+    ("source frame 1e20", lambda d: d["transitions"]["source_frame"].__setitem__(0, 1e20),
+     "transition 0: its source frame is 1e+20, out of range (-2,147,483,647 to 2,147,483,647)"),   # was -9223372036854775808
+    ("target frame -1e20", lambda d: d["transitions"]["target_frame"].__setitem__(1, -1e20),
+     "transition 1: its target frame is -1e+20, out of range (-2,147,483,647 to 2,147,483,647)"),
     ("quaternions text", lambda d: _quats(d, "x"), None),
     ("quaternions not a multiple of 4", lambda d: _quats(d, [0, 3]), None),
     ("quaternions past the code", lambda d: _quats(d, [_code_dim(d) - 4, 8]), None),

@@ -507,3 +507,38 @@ def test_a_checkpoint_that_is_no_pickle_is_named_without_torchs_advice(tiny_capt
     assert one_error(r) == (f"error: {model_dir / 'checkpoint.pt'}: unreadable checkpoint (not a PyTorch checkpoint: "
                             "Unsupported operand 110)")
     unchanged()
+
+
+# -- issue 23 item 13: one landmark ----------------------------------------------------------------------------
+def test_import_refuses_fewer_than_3_landmarks(tmp_path):
+    """Before: ``import --landmarks 1`` was accepted, and ``train`` then failed naming a temporary folder and a
+    NaN metric (one landmark always sits at the landmarks' centroid, the root: the pose input is all zeros)."""
+    from test_faults_data_loss import mesh_folder
+    src = mesh_folder(tmp_path / "src")
+    r = cli("import", src, tmp_path / "cap", "--landmarks", "1")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.splitlines() == ["error: argument --landmarks: must be a whole number of at least 3 (landmarks "
+                                     "are placed around their centroid), got '1' (see python -m deep4d_addon import "
+                                     "--help)"], r.stderr
+    assert not (tmp_path / "cap").exists()
+
+
+def test_train_refuses_a_capture_of_one_landmark_before_writing_anything(tmp_path):
+    """A capture imported before the limit (made here with the limit lowered in the importing process):
+    ``train`` says why in one line, and neither checkpoint.pt nor training.json (nor any folder) is left."""
+    from test_faults_data_loss import mesh_folder
+    src, cap, model = mesh_folder(tmp_path / "src"), tmp_path / "cap", tmp_path / "model"
+    code = ("import sys\nfrom deep4d_addon import cli, importers\nimporters.MIN_LANDMARKS = 1\n"
+            "cli.at_least_three = cli.at_least_one\nsys.exit(cli.main(sys.argv[1:]))\n")
+    r = subprocess.run([sys.executable, "-c", code, "import", str(src), str(cap), "--landmarks", "1"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert len(json.loads((cap / "capture.json").read_text())["landmarks"]) == 1
+    before = tree_digest(tmp_path)
+    r = cli("train", cap, model, "--preset", "tiny", "--epochs", "2", timeout=300)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.splitlines() == [
+        f"error: {cap}: its pose input is 1 landmark vertex; training needs at least 3 (their positions around "
+        "their centroid are the pose: one is always at it); import it again with --landmarks 3 or more, or with "
+        "--skeleton FILE"], r.stderr
+    assert tree_digest(tmp_path) == before, "nothing written: no model folder, checkpoint.pt or training.json"

@@ -212,6 +212,9 @@ def _plain(value):
     return value
 
 
+INT_LIMIT = 2**31 - 1            # the largest frame, count or index a graph field may hold
+
+
 def _transitions(t: dict, sequences: list, where: str) -> dict:
     out = {}
     n = None
@@ -234,6 +237,10 @@ def _transitions(t: dict, sequences: list, where: str) -> dict:
         else:
             if (a != np.round(a)).any():
                 raise Deep4DError(f"{where}: transitions.{key} holds numbers that are not whole")
+            if (np.abs(a) > INT_LIMIT).any():       # cast as is, 1e20 became -9223372036854775808 in messages
+                e = int(np.argmax(np.abs(a) > INT_LIMIT))
+                raise Deep4DError(f"{where}: transition {e}: its {key.replace('_', ' ')} is {a[e]:.6g}, out of "
+                                  f"range (-{INT_LIMIT:,} to {INT_LIMIT:,})")
             out[key] = a.astype(np.int64)
         if key != "warp":
             if n is not None and len(a) != n:

@@ -84,6 +84,8 @@ def train(capture_path, model_dir, *, parts=None, preset: str = "auto", device: 
     import_torch()
     emit = emit or emit_stdout
     capture = Capture.open(capture_path)
+    from ..importers import check_landmark_count
+    check_landmark_count(capture)           # before any file is written (one landmark trained into NaN)
     model_dir = check_model_dir(Path(model_dir).absolute(), [capture.root])
     rank = Ranks().rank
     with lock.held(model_dir, rank):
