@@ -549,3 +549,51 @@ def test_the_check_hashes_the_capture_once_then_reads_stamps(tiny_capture, tiny_
         drive.training_capture(mf)
     assert str(e.value) == _another_capture(model, cap)
     assert len(hashed) == files
+
+
+# -- issue 23 item 12: Frame Time 1e308 ---------------------------------------------------------------------
+@pytest.mark.parametrize("frame_time", ["1e308", "61"])
+def test_a_frame_time_past_a_minute_is_one_line(tiny_capture, tiny_model, tmp_path, frame_time):
+    """Before: Frame Time 1e308 raised OverflowError in the resampler (a traceback)."""
+    lines = walk_of(tiny_capture).read_text().splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("Frame Time"))
+    lines[at] = f"Frame Time: {frame_time}"
+    slow = tmp_path / "slow.bvh"
+    slow.write_text("\n".join(lines) + "\n")
+    assert refused(tiny_model, slow, tmp_path) == (f"slow.bvh line {at + 1}: Frame Time {frame_time} is too long "
+                                                   "(at most 60 s a frame)")
+
+
+def test_the_resampler_refuses_a_motion_past_its_frame_limit(tiny_capture):
+    """Any caller (a Blender scene, code): a motion whose resampled frames overflow or pass the limit."""
+    from deep4d_addon.errors import Deep4DError
+    _, motion, _ = bvh.load_bvh(walk_of(tiny_capture))
+    for fps, count in ((1e-308, "infinitely many"), (1e-4, "1.17e+07")):
+        with pytest.raises(Deep4DError) as e:
+            resample(Motion(motion.root_positions, motion.local_rotations, fps), 30.0, "walk.bvh")
+        assert str(e.value) == (f"walk.bvh: 40 frames at {fps:.6g} fps are {count} frames at 30 fps, more than the "
+                                "2,000,000 a drive makes")
+
+
+# -- issue 23 item 13: an OFFSET of 1e308, a scale of 1e-308 ---------------------------------------------------
+def test_an_offset_of_1e308_names_the_offset_not_a_zero_length_bone(tiny_capture, tiny_model, tmp_path):
+    """Before: the unit guess scaled the figure by 1.75 / 1e308 and every other bone was "zero-length bone
+    Hips -> Head"."""
+    lines = walk_of(tiny_capture).read_text().splitlines()
+    at = next(i for i, line in enumerate(lines) if line.strip().startswith("OFFSET") and i > 5)
+    joint = next(lines[i].split()[-1] for i in range(at, 0, -1) if lines[i].strip().startswith("JOINT"))
+    lines[at] = lines[at].split("OFFSET")[0] + "OFFSET 0 1e308 0"
+    far = tmp_path / "far.bvh"
+    far.write_text("\n".join(lines) + "\n")
+    assert refused(tiny_model, far, tmp_path) == (f"far.bvh line {at + 1}: OFFSET of JOINT {joint} is 0 1e+308 0: "
+                                                  "more than 1e+06 file units; not a figure's bone")
+
+
+@pytest.mark.parametrize("scale", ["1e-308", "1e-5", "1000"])
+def test_a_scale_that_makes_no_figure_names_the_scale(tiny_capture, tiny_model, tmp_path, scale):
+    """Before: ``--scale 1e-308`` was "zero-length bone Hips -> Head"."""
+    skel, motion, _ = bvh.read_bvh(walk_of(tiny_capture))
+    height = bvh.figure_height(skel, motion)
+    got = refused(tiny_model, walk_of(tiny_capture), tmp_path, "--scale", scale)
+    assert got == (f"walk.bvh: at scale {float(scale):g} metres a file unit the figure is {height * float(scale):.3g} "
+                   "m tall, not from 0.01 to 1000 m; check the scale")

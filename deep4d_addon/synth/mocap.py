@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import quat
+from ..errors import Deep4DError
 from ..skeleton import Motion, Skeleton, forward_kinematics
 from . import rig
 
@@ -481,13 +482,24 @@ def make_clip(kind: str, skeleton: Skeleton, rng: np.random.Generator, frames: i
 
 # -- external motion ---------------------------------------------------------------------------------------
 
-def resample(motion: Motion, fps: float) -> Motion:
-    """The motion at ``fps`` (linear root, slerp rotations); same duration."""
+# The most frames a resampled motion may have (a drive's codes, like an animate performance's plan.MAX_FRAMES).
+MAX_RESAMPLED_FRAMES = 2_000_000
+
+
+def resample(motion: Motion, fps: float, name: str = "the motion") -> Motion:
+    """The motion at ``fps`` (linear root, slerp rotations); same duration.  A Deep4DError naming ``name`` when
+    that is more than :data:`MAX_RESAMPLED_FRAMES` frames (a Frame Time of 1e308 was an OverflowError)."""
     if abs(motion.fps - fps) < 1e-6 or motion.num_frames < 2:
         return Motion(motion.root_positions.copy(), motion.local_rotations.copy(), fps)
     T = motion.num_frames
-    dur = (T - 1) / motion.fps
-    n = int(np.floor(dur * fps + 1e-6)) + 1
+    with np.errstate(over="ignore"):
+        dur = (T - 1) / motion.fps
+        frames = dur * fps
+    if not (np.isfinite(frames) and frames < MAX_RESAMPLED_FRAMES):
+        count = f"{frames:.3g}" if np.isfinite(frames) else "infinitely many"
+        raise Deep4DError(f"{name}: {T:,} frames at {motion.fps:.6g} fps are {count} frames at {fps:.6g} fps, more "
+                          f"than the {MAX_RESAMPLED_FRAMES:,} a drive makes")
+    n = int(np.floor(frames + 1e-6)) + 1
     src = np.arange(n) * (motion.fps / fps)
     i0 = np.clip(np.floor(src).astype(int), 0, T - 1)
     i1 = np.clip(i0 + 1, 0, T - 1)
