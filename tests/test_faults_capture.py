@@ -246,7 +246,8 @@ NUMBERS = {
     "9.5 --fps thirty": _flag("--fps", "thirty", "must be a positive finite number, got 'thirty'"),
     "9.6 --scale 0": _flag("--scale", "0", "must be a positive finite number, got '0'"),
     "9.7 --scale nan": _flag("--scale", "nan", "must be a positive finite number, got 'nan'"),
-    "9.8 --landmarks 0": _flag("--landmarks", "0", "must be a whole number of at least 1, got '0'"),
+    "9.8 --landmarks 0": _flag("--landmarks", "0", "must be a whole number of at least 3 (landmarks are placed "
+                               "around their centroid), got '0'"),
     "9.9 skeleton (T, 0, 3)": _skeleton_npy(np.zeros((T, 0, 3), np.float32),
                                             "joints array has shape (4, 0, 3), expected (frames, joints, 3) with at "
                                             "least one frame and one joint"),
