@@ -148,7 +148,7 @@ def test_4_2_a_real_full_tmpfs_is_exit_2_and_one_line(tmp_path):
     mnt.mkdir()
     before = tree_digest(tmp_path)
     script = ('mount -t tmpfs -o size=256k tmpfs "$1" || exit 99; "$2" -m deep4d_addon import "$3" "$1/cap" '
-              '--name walk --landmarks 1 --json-progress >/dev/null; echo "status $?"; ls -A "$1"')
+              '--name walk --landmarks 3 --json-progress >/dev/null; echo "status $?"; ls -A "$1"')
     r = subprocess.run(["unshare", "-rm", "sh", "-c", script, "sh", str(mnt), sys.executable, str(src)],
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert r.stderr == f"error: {mnt}/cap/walk/vertices.npy: cannot write (No space left on device)\n", r.stderr
@@ -246,7 +246,8 @@ NUMBERS = {
     "9.5 --fps thirty": _flag("--fps", "thirty", "must be a positive finite number, got 'thirty'"),
     "9.6 --scale 0": _flag("--scale", "0", "must be a positive finite number, got '0'"),
     "9.7 --scale nan": _flag("--scale", "nan", "must be a positive finite number, got 'nan'"),
-    "9.8 --landmarks 0": _flag("--landmarks", "0", "must be a whole number of at least 1, got '0'"),
+    "9.8 --landmarks 0": _flag("--landmarks", "0", "must be a whole number of at least 3 (landmarks are placed "
+                               "around their centroid), got '0'"),
     "9.9 skeleton (T, 0, 3)": _skeleton_npy(np.zeros((T, 0, 3), np.float32),
                                             "joints array has shape (4, 0, 3), expected (frames, joints, 3) with at "
                                             "least one frame and one joint"),
