@@ -83,11 +83,15 @@ def _frames_per_chunk(values_per_frame: int) -> int:
     return max(1, _CHUNK_VALUES // max(3 * values_per_frame, 1))
 
 
+def nearest_order(rest_vertices, rest_joints, k: int) -> np.ndarray:
+    """(V, k) each vertex's ``k`` joints nearest in the rest frame, nearest first."""
+    d = np.linalg.norm(np.asarray(rest_vertices)[:, None, :] - np.asarray(rest_joints)[None], axis=-1)
+    return np.argsort(d, axis=1, kind="stable")[:, :min(int(k), d.shape[1])]
+
+
 def nearest_joints(rest_vertices, rest_joints, k: int) -> np.ndarray:
     """(V, k) each vertex's ``k`` joints nearest in the rest frame, sorted by index."""
-    d = np.linalg.norm(np.asarray(rest_vertices)[:, None, :] - np.asarray(rest_joints)[None], axis=-1)
-    k = min(int(k), d.shape[1])
-    return np.sort(np.argsort(d, axis=1, kind="stable")[:, :k], axis=1)
+    return np.sort(nearest_order(rest_vertices, rest_joints, k), axis=1)
 
 
 class _Stats:
@@ -263,8 +267,7 @@ class _Problem:
         if not np.isfinite(v0).all():
             raise Deep4DError("classic LBS: the rest frame holds NaN or infinite vertices")
         self.rest = (v0, q0 / np.maximum(np.linalg.norm(q0, axis=-1, keepdims=True), 1e-12), p0)
-        d = np.linalg.norm(v0[:, None, :] - p0[None], axis=-1)
-        self.order = np.argsort(d, axis=1, kind="stable")[:, :min(int(K), d.shape[1])]
+        self.order = nearest_order(v0, p0, K)
         R0 = quat.to_matrix(self.rest[1])
         self.local = np.einsum("vkji,vkj->vki", R0[self.order], v0[:, None, :] - p0[self.order])
 
