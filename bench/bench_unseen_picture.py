@@ -132,7 +132,7 @@ def classic_rig(model_dir: Path, train_set, faces, cache: Path, fresh: bool = Fa
     key = h.hexdigest()
     if not fresh and cache.is_file():
         try:
-            with np.load(cache) as z:
+            with np.load(cache, allow_pickle=False) as z:
                 if str(z["key"]) == key:
                     rig = classic_lbs.ClassicLbs(z["weights"], z["support"], z["rest"], z["rest_rotations"],
                                                  z["rest_joints"], int(z["rest_index"]), json.loads(str(z["cv"])))

@@ -60,7 +60,7 @@ def _text_object(bpy, i, t, z):
 def render(scene_npz: str, png: str) -> float:
     import bpy
     t0 = time.monotonic()
-    data = np.load(scene_npz)
+    data = np.load(scene_npz, allow_pickle=False)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     scene.render.engine = 'BLENDER_WORKBENCH'

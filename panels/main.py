@@ -228,6 +228,18 @@ def draw_mocap(box, context, obj) -> None:
 _STRETCH_REFERENCES = {}        # model folder -> (edges, reference lengths, captured, vertices) or None
 
 
+def _stretch_reference(model):
+    """(edges, reference lengths, the captured frames' stretch, vertices) of ``model``, None where its training
+    capture cannot give them."""
+    from ..deep4d_addon import drive
+    try:
+        cap = drive.training_capture(model)
+        ref = drive.stretch_reference(model, cap)
+    except (Deep4DError, OSError):
+        return None
+    return None if ref is None else (*ref, drive.captured_stretch(model, cap, ref), cap.num_vertices)
+
+
 def current_stretch(context, obj):
     """(this frame's stretch p99.9, the training frames' [median, max] or None), (None, None) unknown.  A bake
     reads it from ``deep4d_mocap_stretch``; a live drive measures the mesh shown now, only while the panel
@@ -241,7 +253,7 @@ def current_stretch(context, obj):
         i = min(max(context.scene.frame_current - s.mocap_frame_start, 0), len(st) - 1)
         return float(st[i]), (None if cap is None or len(cap) != 2 else (float(cap[0]), float(cap[1])))
     from .. import handlers
-    from ..deep4d_addon import drive, metrics
+    from ..deep4d_addon import metrics
     player = handlers.existing_player(obj)
     model = getattr(getattr(player, "sources", None), "decoders", None)
     model = getattr(model, "model", None)
@@ -249,13 +261,7 @@ def current_stretch(context, obj):
         return None, None
     key = str(model.path)
     if key not in _STRETCH_REFERENCES:
-        try:
-            cap = drive.training_capture(model)
-            ref = drive.stretch_reference(model, cap)
-            _STRETCH_REFERENCES[key] = None if ref is None else (*ref, drive.captured_stretch(model, cap, ref),
-                                                                 cap.num_vertices)
-        except (Deep4DError, OSError):
-            _STRETCH_REFERENCES[key] = None
+        _STRETCH_REFERENCES.update({key: _stretch_reference(model)})
     entry = _STRETCH_REFERENCES[key]
     mesh = obj.data
     if entry is None or len(mesh.vertices) != entry[3]:

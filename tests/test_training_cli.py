@@ -60,7 +60,7 @@ def test_train_prints_json_lines_and_writes_the_model_folder(trained, tiny):
     names = {p.name for p in out.iterdir()}
     # What playback reads, no training file (those stay only with --keep-checkpoint).
     assert names == {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "latents.npz",
-                     "appearance_decoder.onnx"}
+                     "appearance_decoder.onnx", "appearance_space.npz"}
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]     # no temporary folders left
     m = json.loads((out / "model.json").read_text())
     assert m["format"] == "deep4d-model" and m["version"] == 1 and m["variant"] == "corrective"
