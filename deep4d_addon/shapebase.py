@@ -305,24 +305,15 @@ def fit_linear_base(code: np.ndarray, mean: np.ndarray, components: np.ndarray, 
 
 def leave_one_out_distance(table) -> np.ndarray:
     """(M,) each training pose's distance to the nearest *other* training pose (the distance of
-    ``metrics.nearest_pose_distance``: RMS over joints of root-frame joint positions, metres)."""
-    P = np.asarray(table, dtype=np.float64)
-    M = len(P)
-    out = np.empty(M)
-    flat = P.reshape(M, -1)
-    pp = (flat * flat).sum(axis=1)
-    J = max(P.shape[1], 1)
-    for s in range(0, M, 1024):
-        q = flat[s:s + 1024]
-        d2 = pp[s:s + 1024, None] - 2.0 * q @ flat.T + pp[None, :]
-        d2[np.arange(len(q)), np.arange(s, s + len(q))] = np.inf
-        out[s:s + 1024] = np.sqrt(np.maximum(d2.min(axis=1), 0.0) / J) if M > 1 else 0.0
-    return out
+    ``metrics.nearest_pose_distance``: RMS over joints of root-frame joint positions, metres); 0 for one pose."""
+    M = len(table)
+    return held_out_motion_distance(table, np.arange(M)) if M > 1 else np.zeros(M)
 
 
 def held_out_motion_distance(table, labels) -> np.ndarray:
     """(M,) each training pose's distance to the nearest training pose of *another* motion (``labels`` (M,)):
-    how far the frames of a motion sit from what a model trained without it saw."""
+    how far the frames of a motion sit from what a model trained without it saw (every pose its own label:
+    :func:`leave_one_out_distance`)."""
     P = np.asarray(table, dtype=np.float64)
     labels = np.asarray(labels)
     M = len(P)
