@@ -26,11 +26,108 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import Deep4DError
-from .retarget import CANONICAL_JOINTS, ESSENTIAL_JOINTS, JOINT_MAPS, _NEXT, _PARENT_NAMES
 
 __all__ = ["FORMAT", "VERSION", "PRESETS", "Preset", "normal_name", "match_preset", "detect", "resolve",
            "unmapped", "check_required", "fate", "extra_target_joints", "describe", "read_preset",
            "write_preset", "is_preset_file"]
+
+# -- the canonical skeleton and the naming conventions (retarget.py retargets onto it) ----------------------
+
+CANONICAL_JOINTS = [
+    "Hips", "Spine", "Spine1", "Spine2", "Neck", "Head",
+    "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand",
+    "RightShoulder", "RightArm", "RightForeArm", "RightHand",
+    "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
+    "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase",
+]
+_PARENT_NAMES = {
+    "Hips": None, "Spine": "Hips", "Spine1": "Spine", "Spine2": "Spine1", "Neck": "Spine2", "Head": "Neck",
+    "LeftShoulder": "Spine2", "LeftArm": "LeftShoulder", "LeftForeArm": "LeftArm", "LeftHand": "LeftForeArm",
+    "RightShoulder": "Spine2", "RightArm": "RightShoulder", "RightForeArm": "RightArm",
+    "RightHand": "RightForeArm",
+    "LeftUpLeg": "Hips", "LeftLeg": "LeftUpLeg", "LeftFoot": "LeftLeg", "LeftToeBase": "LeftFoot",
+    "RightUpLeg": "Hips", "RightLeg": "RightUpLeg", "RightFoot": "RightLeg", "RightToeBase": "RightFoot",
+}
+# Parent index of each canonical joint (-1 for Hips), in the form Skeleton.parents takes.
+CANONICAL_PARENTS = [-1 if _PARENT_NAMES[n] is None else CANONICAL_JOINTS.index(_PARENT_NAMES[n])
+                     for n in CANONICAL_JOINTS]
+
+# The joint each canonical joint's bone points at; leaves have none.
+_NEXT = {
+    "Hips": "Spine", "Spine": "Spine1", "Spine1": "Spine2", "Spine2": "Neck", "Neck": "Head",
+    "LeftShoulder": "LeftArm", "LeftArm": "LeftForeArm", "LeftForeArm": "LeftHand",
+    "RightShoulder": "RightArm", "RightArm": "RightForeArm", "RightForeArm": "RightHand",
+    "LeftUpLeg": "LeftLeg", "LeftLeg": "LeftFoot", "LeftFoot": "LeftToeBase",
+    "RightUpLeg": "RightLeg", "RightLeg": "RightFoot", "RightFoot": "RightToeBase",
+}
+
+# (joint, joint its bone points at): the bones whose directions retargeting matches.  The links from the
+# hips to the thighs and from the chest to the clavicles are not among them: they follow the hips and chest.
+BONES = list(_NEXT.items())
+
+ESSENTIAL_JOINTS = ["Hips", "Head",
+                    "LeftUpLeg", "LeftLeg", "LeftFoot", "RightUpLeg", "RightLeg", "RightFoot",
+                    "LeftArm", "LeftForeArm", "LeftHand", "RightArm", "RightForeArm", "RightHand"]
+
+
+def _sides(left: dict) -> dict:
+    """A name map from its left-side and centre entries: the right side mirrors the left."""
+    out = dict(left)
+    for c, names in left.items():
+        if c.startswith("Left"):
+            out["Right" + c[4:]] = tuple(_mirror(n) for n in names)
+    return out
+
+
+def _mirror(name: str) -> str:
+    for a, b in (("Left", "Right"), ("left", "right"), ("_L_", "_R_")):
+        if a in name:
+            return name.replace(a, b)
+    if name[0] == "l" and name[1].isupper():            # DAZ: lShldr -> rShldr
+        return "r" + name[1:]
+    raise ValueError(name)
+
+
+# canonical joint -> source joint name(s), first present wins.  Matching ignores case and any namespace
+# prefix ending in ':' or '|' (``mixamorig7:Hips``).
+JOINT_MAPS: dict[str, dict[str, tuple[str, ...]]] = {
+    # The canonical names themselves; Mixamo rigs use the same names.
+    "canonical": {c: (c,) for c in CANONICAL_JOINTS},
+    # CMU, cgspeed MotionBuilder-friendly release.  Shoulders branch from Spine1 (the canonical Spine2); its
+    # Neck joint sits on Spine1, so the canonical Neck is Neck1.  The canonical Spine1 is interpolated.
+    "cmu_motionbuilder": _sides({
+        "Hips": ("Hips",), "Spine": ("Spine",), "Spine2": ("Spine1",), "Neck": ("Neck1",), "Head": ("Head",),
+        "LeftShoulder": ("LeftShoulder",), "LeftArm": ("LeftArm",), "LeftForeArm": ("LeftForeArm",),
+        "LeftHand": ("LeftHand",), "LeftUpLeg": ("LeftUpLeg",), "LeftLeg": ("LeftLeg",),
+        "LeftFoot": ("LeftFoot",), "LeftToeBase": ("LeftToeBase",),
+    }),
+    # CMU, cgspeed 3dsMax-friendly release: here LeftShoulder is the upper arm and LeftCollar the clavicle.
+    "cmu_3dsmax": _sides({
+        "Hips": ("Hips",), "Spine": ("Chest",), "Spine2": ("Chest2",), "Neck": ("Neck",), "Head": ("Head",),
+        "LeftShoulder": ("LeftCollar",), "LeftArm": ("LeftShoulder",), "LeftForeArm": ("LeftElbow",),
+        "LeftHand": ("LeftWrist",), "LeftUpLeg": ("LeftHip",), "LeftLeg": ("LeftKnee",),
+        "LeftFoot": ("LeftAnkle",), "LeftToeBase": ("LeftToe",),
+    }),
+    # DAZ / Poser (and the cgspeed Daz-friendly release); Genesis 3/8 names as alternatives.
+    "daz": _sides({
+        "Hips": ("hip",), "Spine": ("abdomen", "abdomenLower"), "Spine1": ("abdomen2", "abdomenUpper"),
+        "Spine2": ("chest", "chestUpper"), "Neck": ("neck", "neckLower"), "Head": ("head",),
+        "LeftShoulder": ("lCollar",), "LeftArm": ("lShldr", "lShldrBend"),
+        "LeftForeArm": ("lForeArm", "lForearmBend"), "LeftHand": ("lHand",),
+        "LeftUpLeg": ("lThigh", "lThighBend"), "LeftLeg": ("lShin",), "LeftFoot": ("lFoot",),
+        "LeftToeBase": ("lToe",),
+    }),
+    # Reallusion Character Creator / iClone (CC3, CC4).  The rig's root RL_BoneRoot is not mapped.
+    "reallusion_cc": _sides({
+        "Hips": ("CC_Base_Hip",), "Spine": ("CC_Base_Waist",), "Spine1": ("CC_Base_Spine01",),
+        "Spine2": ("CC_Base_Spine02",), "Neck": ("CC_Base_NeckTwist01",), "Head": ("CC_Base_Head",),
+        "LeftShoulder": ("CC_Base_L_Clavicle",), "LeftArm": ("CC_Base_L_Upperarm",),
+        "LeftForeArm": ("CC_Base_L_Forearm",), "LeftHand": ("CC_Base_L_Hand",),
+        "LeftUpLeg": ("CC_Base_L_Thigh",), "LeftLeg": ("CC_Base_L_Calf",), "LeftFoot": ("CC_Base_L_Foot",),
+        "LeftToeBase": ("CC_Base_L_ToeBase",),
+    }),
+}
+
 
 FORMAT = "deep4d-joint-map"
 VERSION = 1

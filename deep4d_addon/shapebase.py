@@ -295,7 +295,7 @@ class LinearBase:
 
 def fit_linear_base(code: np.ndarray, mean: np.ndarray, components: np.ndarray, coefficients: np.ndarray) -> LinearBase:
     """``coefficients`` (T, K) of the training meshes on ``components`` (K, 3V, orthonormal) about ``mean``."""
-    from .evaluation import RIDGE_BIAS, RidgeCV
+    from .ridge import RIDGE_BIAS, RidgeCV
     r = RidgeCV().fit(np.asarray(code, dtype=np.float64), np.asarray(coefficients, dtype=np.float64))
     return LinearBase(r.W[:-1], r.W[-1] * RIDGE_BIAS, np.asarray(mean, np.float64), np.asarray(components, np.float64),
                       r.lam)

@@ -39,7 +39,7 @@ def psnr(mse):
 def init_appearance(torch, model, Ztr: np.ndarray, store, tr_idx: np.ndarray) -> dict:
     """Latent normalisation; basis architecture: patterns from the mean texture, offset maps from the PCA of
     the training textures at the map resolution, coefficients from the ridge regression onto it."""
-    from ..evaluation import RIDGE_BIAS, RidgeCV
+    from ..ridge import RIDGE_BIAS, RidgeCV
     F = torch.nn.functional
     mean_z = Ztr.mean(axis=0)
     std_z = Ztr.std(axis=0)

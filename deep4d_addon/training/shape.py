@@ -141,7 +141,7 @@ def linear_init(torch, model, X: np.ndarray, C: np.ndarray, sigma: np.ndarray) -
     intercept; the non-linear branches start near zero.  Training then only has to learn what is not linear
     in the pose, and starts from a model as good as the best linear one.
     """
-    from ..evaluation import RIDGE_BIAS, RidgeCV
+    from ..ridge import RIDGE_BIAS, RidgeCV
     r = RidgeCV().fit(X, C * sigma)          # in metres, so cross-validation weighs as the loss does
     Wm, b = r.W[:-1], r.W[-1] * RIDGE_BIAS / sigma
     L = model.latent_dim
@@ -384,7 +384,7 @@ class ShapePart(Part):
         choices = [list(c) for c in cfg.get("lag_choices") or [lags] if set(c) <= set(lags)]
         if len(data.val_idx) == 0 or len(choices) < 2:
             return
-        from ..evaluation import RidgeCV
+        from ..ridge import RidgeCV
         mean, comps = self.pca[:2]
         Y = {k: data.targets[i].astype(np.float64) - mean for k, i in (("tr", data.train_idx), ("va", data.val_idx))}
         C = {k: y @ comps.T for k, y in Y.items()}
