@@ -417,8 +417,8 @@ SMOOTH_TOLERANCE = 1.02        # "smooth": the least held-out stretch among leve
 
 def _piece_stretch(pred, edges, log_ref, edge_piece, pieces) -> list:
     """Per piece, the stretch of its edges over the frames ``pred`` (float32, flat)."""
-    from .metrics import edge_lengths
-    st = np.abs(np.log(np.maximum(edge_lengths(pred, edges), 1e-12)) - log_ref).astype(np.float32)
+    from .metrics import edge_stretch
+    st = edge_stretch(pred, edges, log_ref).astype(np.float32)
     return [st[:, edge_piece == c].ravel() for c in range(pieces)]
 
 
@@ -478,8 +478,8 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     err = np.zeros((len(levels), NV))
     want_stretch = prefer == "smooth" and edges is not None
     if want_stretch:
-        from .metrics import edge_lengths
-        log_ref = np.log(np.maximum(np.mean([edge_lengths(V[t], edges) for t in range(0, T, 4)], axis=0), 1e-12))
+        from .metrics import log_reference, reference_from
+        log_ref = log_reference(reference_from([(V, np.arange(0, T, 4))], edges))     # every 4th frame
         edge_piece = piece_of[edges[:, 0]]
         values = [[[] for _ in range(len(ids))] for _ in levels]
     for f in labels:

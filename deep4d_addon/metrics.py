@@ -614,13 +614,17 @@ def edge_lengths(vertices, edges) -> np.ndarray:
 
 def reference_edge_lengths(frames, edges, chunk: int = 64) -> np.ndarray:
     """(E,) each edge's mean length over frames (T, V, 3) (any array-like, read in chunks)."""
-    total = np.zeros(len(edges))
-    n = 0
-    for s in range(0, len(frames), chunk):
-        L = edge_lengths(np.asarray(frames[s:s + chunk]), edges)
-        total += L.sum(axis=0)
-        n += len(L)
-    return total / max(n, 1)
+    return reference_from([(frames, np.arange(len(frames)))], edges, chunk)
+
+
+def log_reference(reference) -> np.ndarray:
+    """The log of reference edge lengths, as :func:`edge_stretch` takes them."""
+    return np.log(np.maximum(np.asarray(reference, dtype=np.float64), 1e-12))
+
+
+def edge_stretch(vertices, edges, log_ref) -> np.ndarray:
+    """(..., E) :data:`STRETCH`'s per-edge value, |log(edge length / reference)|, of vertices (..., V, 3)."""
+    return np.abs(np.log(np.maximum(edge_lengths(vertices, edges), 1e-12)) - log_ref)
 
 
 def reference_from(sources, edges, chunk: int = 64) -> np.ndarray:
@@ -638,9 +642,7 @@ def reference_from(sources, edges, chunk: int = 64) -> np.ndarray:
 def frame_stretch(vertices, edges, reference, quantile: float = 0.999) -> np.ndarray:
     """(T,) each frame's ``quantile`` of :data:`STRETCH` over its edges (p99.9 by default)."""
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, *np.shape(vertices)[-2:])
-    log_ref = np.log(np.maximum(np.asarray(reference, dtype=np.float64), 1e-12))
-    s = np.abs(np.log(np.maximum(edge_lengths(v, edges), 1e-12)) - log_ref)
-    return np.quantile(s, quantile, axis=1)
+    return np.quantile(edge_stretch(v, edges, log_reference(reference)), quantile, axis=1)
 
 
 class StretchStats:
@@ -648,7 +650,7 @@ class StretchStats:
 
     def __init__(self, edges: np.ndarray, reference: np.ndarray):
         self.edges = edges
-        self.log_ref = np.log(np.maximum(np.asarray(reference, dtype=np.float64), 1e-12))
+        self.log_ref = log_reference(reference)
         self.hist = np.zeros(_STRETCH_BINS + 1, dtype=np.int64)
         self.max = 0.0
         self.count = 0
@@ -656,7 +658,7 @@ class StretchStats:
 
     def add(self, vertices) -> None:
         v = np.asarray(vertices, dtype=np.float64).reshape(-1, *np.shape(vertices)[-2:])
-        s = np.abs(np.log(np.maximum(edge_lengths(v, self.edges), 1e-12)) - self.log_ref).ravel()
+        s = edge_stretch(v, self.edges, self.log_ref).ravel()
         self.add_values(s)
 
     def add_values(self, s: np.ndarray) -> None:
