@@ -103,6 +103,7 @@ class LbsBase:
     joints: int
     penalty: np.ndarray | None = None      # (V,) the ridge penalty each vertex was fitted with (relative)
     support: np.ndarray | None = None      # (V, k) the joints a vertex is skinned to (coefficients zero elsewhere)
+    rig: dict | None = None                # a classic rig's cross-validation (classic_lbs.ClassicLbs.cv)
 
     kind = "lbs"
 
@@ -216,9 +217,8 @@ def fit_classic_base(code: np.ndarray, vertices: np.ndarray, joints: int, sequen
     rig = classic_lbs.choose_classic_lbs(q, p, vertices, sequences, faces=faces, prefer="smooth")
     V = np.shape(vertices)[1]
     frames = rigid_frames(q, p, vertices) if joint_frames else np.full(V, joints, dtype=np.int64)
-    base = LbsBase(np.ascontiguousarray(rig.coefficients()), np.zeros((V, 3)), frames, joints, None, rig.support)
-    base.rig = rig.cv
-    return base
+    return LbsBase(np.ascontiguousarray(rig.coefficients()), np.zeros((V, 3)), frames, joints, None, rig.support,
+                   rig.cv)
 
 
 def _refit_sparse(G, B, X, lam, k: int, near: np.ndarray) -> np.ndarray:

@@ -729,7 +729,7 @@ class ShapePart(Part):
             info["frames"] = {"joints": [int(n) for n in np.bincount(base.frame, minlength=base.joints + 1)[:-1]],
                               "root": int((base.frame == base.joints).sum()),
                               "meaning": "vertices whose corrective lives in each joint's frame (the root frame)"}
-            rig = getattr(base, "rig", None)
+            rig = base.rig
             if rig is not None or self.cfg.get("base_rig") == "classic":
                 info["model"] = ("classic linear blend skinning in the root frame: convex weights over each vertex's "
                                  "nearest joints smoothed over the mesh, one rest shape (the first training frame); k "
@@ -755,7 +755,7 @@ class ShapePart(Part):
         validation and test frames, and on held-out training motions (its cross-validation), for the panel to
         quote the model against; {} for other bases."""
         base, data = self.base, self.data
-        if base is None or base.kind != "lbs" or getattr(base, "rig", None) is None:
+        if base is None or base.kind != "lbs" or base.rig is None:
             return {}
         out = {"model": "classic linear blend skinning (the corrective's base)",
                "held_out_motion_rmse": base.rig.get("rmse")}
