@@ -52,7 +52,7 @@ def write_bvh(path: Path, frames: int, joints: int, seed: int = 0) -> int:
 OURS = """
 import json, re, sys, time
 sys.path.insert(0, sys.argv[2])
-from deep4d_addon import bvh
+from deep4d_addon.io import bvh
 status = lambda key: int(re.search(key + r':\\s*(\\d+)', open('/proc/self/status').read()).group(1)) / 1024
 base = status('VmRSS')
 t = time.perf_counter()

@@ -7,23 +7,23 @@ The model must have been trained on a synthetic capture (``synth``: capture.json
 same character performing any BVH can be generated as ground truth.  For each BVH file (absent ones are
 skipped with a message):
 
-1. **Clip**: the file's frames after the lead-in :func:`deep4d_addon.synth._lead_in` drops (the cgspeed
+1. **Clip**: the file's frames after the lead-in :func:`deep4d_addon.rig.timing.lead_in` drops (the cgspeed
    T-pose frame), as many as make ``--frames`` frames at the capture's 30 fps, written as a new BVH by
    copying the header and those motion lines verbatim (``<workdir>/clips/<stem>.bvh``).  The same clipped
    file drives both sides, so neither drops or crops frames the other keeps.
 2. **Ground truth**: ``synth.generate(<workdir>/truth, preset, seed, bvh_files=clips)`` with the preset and
    seed of the model's training capture: the same body (mesh, skeleton, texture seed) performing the clip.
    Reused when a previous run made it from byte-identical clips (``bench_drive.json`` stamp in it).
-3. **Drive**: :func:`deep4d_addon.drive.drive` (what the CLI ``drive`` and the Blender operator use) on the
+3. **Drive**: :func:`deep4d_addon.mocap.drive.drive` (what the CLI ``drive`` and the Blender operator use) on the
    clipped file: retarget onto the capture's recovered skeleton, resample to the capture's fps, encode.
    Decoded with ``ShapeDecoder.decode`` and placed with ``to_world`` as ``drive --meshes`` does.
-4. **LBS**: :func:`deep4d_addon.lbs.fit_lbs` fitted on the model's training frames (as eval's baseline is:
-   ``evaluation._training_set``), driven by the joints and rotations the drive returned.
-5. **Reference**: ``evaluation.evaluate(MODEL, truth)``: the model and eval's fitted LBS fed the ground-truth
+4. **LBS**: :func:`deep4d_addon.rig.lbs.fit_lbs` fitted on the model's training frames (as eval's baseline is:
+   ``evaluate._training_set``), driven by the joints and rotations the drive returned.
+5. **Reference**: ``evaluate.evaluate(MODEL, truth)``: the model and eval's fitted LBS fed the ground-truth
    joints of the synthetic capture (eval's ``novel`` figures), so the retarget's own share is visible.
 
 Frame alignment.  Synth and drive both retarget the clipped file and resample it with
-``synth.mocap.resample`` from its first frame at 30 fps (the capture's rate), so drive frame k and truth
+``rig.timing.resample`` from its first frame at 30 fps (the capture's rate), so drive frame k and truth
 frame k are the same instant; synth then crops to the preset's ``bvh_frames`` (200 for demo), and the
 comparison covers the frames both have.  Synth also stages the take (``synth._place_on_stage``: one
 translation for the whole take, soles on the floor, path centred), which drive does not: the same function is
@@ -55,7 +55,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from deep4d_addon.errors import Deep4DError  # noqa: E402
+from deep4d_addon.core.errors import Deep4DError
 
 SYNTH_FPS = 30.0
 STAMP = "bench_drive.json"
@@ -84,7 +84,7 @@ def split_bvh(text: str) -> tuple[list[str], str, list[str]]:
 
 
 def source_frames(frames: int, src_fps: float, fps: float = SYNTH_FPS) -> int:
-    """The fewest source frames that resample (``synth.mocap.resample``) to ``frames`` frames at ``fps`` (exactly
+    """The fewest source frames that resample (``rig.timing.resample``) to ``frames`` frames at ``fps`` (exactly
     ``frames`` where the source is at ``fps`` or faster)."""
     return int(math.ceil((frames - 1) * src_fps / fps - 1e-9)) + 1
 
@@ -100,15 +100,15 @@ def clip_bvh_text(text: str, skip: int, keep: int) -> str:
 
 def clip_bvh(path: Path, out: Path, frames: int) -> dict:
     """Write the clip of ``path`` (module docstring, step 1) to ``out``; {"skip", "keep", "source_fps"}."""
-    from deep4d_addon.bvh import load_bvh
-    from deep4d_addon.synth import _lead_in
+    from deep4d_addon.io.bvh import load_bvh
+    from deep4d_addon.rig.timing import lead_in
     _, motion, _ = load_bvh(path)
-    skip = _lead_in(motion)
+    skip = lead_in(motion)
     keep = source_frames(frames, motion.fps)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(clip_bvh_text(path.read_text(errors="replace"), skip, keep))
     _, clipped, _ = load_bvh(out)
-    again = _lead_in(clipped)
+    again = lead_in(clipped)
     if again:
         raise Deep4DError(f"{out.name}: synth would drop {again} more lead-in frame(s) of the clip; frames would "
                           "not align")
@@ -148,8 +148,8 @@ def ground_truth(clips: list[Path], out: Path, preset: str, seed: int, fresh: bo
 def stage_offset(skeleton, joints: np.ndarray, rotations: np.ndarray) -> np.ndarray:
     """The translation ``synth._place_on_stage`` gives the drive's motion (world joints and rotations of
     ``skeleton``, root joint 0 at the root position), (3,)."""
-    from deep4d_addon import quat
-    from deep4d_addon.skeleton import Motion
+    from deep4d_addon.rig import quat
+    from deep4d_addon.rig.skeleton import Motion
     from deep4d_addon.synth import _place_on_stage
     local = rotations.copy()
     for j, p in enumerate(skeleton.parents):
@@ -162,14 +162,14 @@ def stage_offset(skeleton, joints: np.ndarray, rotations: np.ndarray) -> np.ndar
 
 def drive_on_stage(model, clip: Path, truth_frames: int, joint_map: str = "auto", skeleton=None,
                    decoder=None) -> dict:
-    """Steps 3 and the frame alignment of the module docstring for one clip: :func:`deep4d_addon.drive.drive`
+    """Steps 3 and the frame alignment of the module docstring for one clip: :func:`deep4d_addon.mocap.drive.drive`
     on it, cut to the frames the truth has too, moved by :func:`stage_offset` and decoded into the world.
     {"drive": drive's result, "frames": n, "shift" (3,), "joints" (n, J, 3) and "rotations" (n, J, 4) (what
     a rig is driven by), "root" (n, 3), "vertices" (n, V, 3) world}.  ``skeleton`` and ``decoder`` (the
-    model's :func:`~deep4d_addon.drive.capture_skeleton` and :class:`~deep4d_addon.decoding.ShapeDecoder`)
+    model's :func:`~deep4d_addon.mocap.drive.capture_skeleton` and :class:`~deep4d_addon.model.decoding.ShapeDecoder`)
     are made when not given."""
-    from deep4d_addon.decoding import ShapeDecoder, to_world
-    from deep4d_addon.drive import capture_skeleton, drive
+    from deep4d_addon.model.decoding import ShapeDecoder, to_world
+    from deep4d_addon.mocap.drive import capture_skeleton, drive
     skeleton = capture_skeleton(model) if skeleton is None else skeleton
     decoder = ShapeDecoder(model) if decoder is None else decoder
     d = drive(model, clip, joint_map=joint_map)
@@ -185,7 +185,7 @@ def drive_on_stage(model, clip: Path, truth_frames: int, joint_map: str = "auto"
 def synthetic_source(model) -> dict | str:
     """The ``source`` of the model's training capture (capture.json) when ``synth`` made it (so the same
     character performing any BVH can be generated as ground truth); else the reason, a sentence."""
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.io.capture import Capture
     cap_path = model.manifest["capture"].get("path")
     try:
         src = Capture.open(cap_path).meta.get("source", {})
@@ -203,30 +203,31 @@ def _rms_mm(a, b) -> float:
 
 def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "auto") -> dict:
     """Every figure of the module docstring for the clips {sequence name in truth: clipped BVH path}."""
-    from deep4d_addon import evaluation, lbs
-    from deep4d_addon.capture import Capture
-    from deep4d_addon.decoding import ShapeDecoder
-    from deep4d_addon.drive import capture_skeleton
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.evaluation import evaluate
+    from deep4d_addon.rig import lbs
+    from deep4d_addon.io.capture import Capture
+    from deep4d_addon.model.decoding import ShapeDecoder
+    from deep4d_addon.mocap.drive import capture_skeleton
+    from deep4d_addon.model.modelfile import ModelFolder
     model = ModelFolder.open(model_dir)
     truth = Capture.open(truth_dir)
-    match = evaluation.capture_match(model, truth)
-    parts, part_info, problem = evaluation.capture_parts(truth)
+    match = evaluate.capture_match(model, truth)
+    parts, part_info, problem = evaluate.capture_parts(truth)
     if problem:
         print(f"no per-part figures: {problem}")
     t0 = time.monotonic()
-    train_set = evaluation._training_set(model, truth, match, {}, model.pose_input)
+    train_set = evaluate._training_set(model, truth, match, {}, model.pose_input)
     if isinstance(train_set, str):
         raise Deep4DError(f"LBS cannot be fitted: {train_set}")
     fitted = lbs.fit_lbs(train_set.rotations, train_set.joints, train_set.world_vertices())
     print(f"LBS fitted on {len(train_set.X)} training frames in {time.monotonic() - t0:.1f} s")
     t0 = time.monotonic()
-    ref = evaluation.evaluate(model_dir, truth_dir, hausdorff=False, textures=False)
+    ref = evaluate.evaluate(model_dir, truth_dir, hausdorff=False, textures=False)
     print(f"eval (truth's joints) in {time.monotonic() - t0:.1f} s")
     skeleton = capture_skeleton(model)
     decoder = ShapeDecoder(model)
-    ours = evaluation._Collector(False, parts)
-    base = evaluation._Collector(False, parts)
+    ours = evaluate._Collector(False, parts)
+    base = evaluate._Collector(False, parts)
     rows = {}
     for name, clip in clips.items():
         gt_joints = np.asarray(truth.joints(name), dtype=np.float64)
@@ -347,7 +348,7 @@ def main(argv=None) -> int:
     if not present:
         print("no BVH file found: nothing to measure")
         return 1
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.model.modelfile import ModelFolder
     from deep4d_addon.synth import _sequence_name
     model = ModelFolder.open(args.model_dir)
     src = synthetic_source(model)

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from deep4d_addon import classic_lbs, metrics, quat
+from deep4d_addon.rig import classic_lbs, quat
+from deep4d_addon.geometry import surface
 
 
 def _chain(T, rng, joints=4, bone=0.3):
@@ -79,26 +80,26 @@ def test_weights_stay_convex_where_a_free_fit_would_not():
 def test_stretch_on_a_hand_made_square():
     # Two triangles: a unit square with one diagonal.  Edges (sorted): 0-1, 0-2, 0-3, 1-2, 2-3.
     square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=float)
-    edges = metrics.mesh_edges(np.array([[0, 1, 2], [0, 2, 3]]))
+    edges = surface.mesh_edges(np.array([[0, 1, 2], [0, 2, 3]]))
     assert edges.tolist() == [[0, 1], [0, 2], [0, 3], [1, 2], [2, 3]]
-    ref = metrics.edge_lengths(square, edges)
+    ref = surface.edge_lengths(square, edges)
     stretched = square * np.array([3.0, 1.0, 1.0])                # x three times as long
     collapsed = square * np.array([1.0, 0.1, 1.0])                # y a tenth: a crushed triangle
-    st = metrics.stretch(stretched[None], edges, ref)
+    st = surface.stretch(stretched[None], edges, ref)
     assert st["max"] == pytest.approx(math.log(3.0))
     assert st["p99"] == pytest.approx(math.log(3.0), abs=2e-4)
     assert st["over_2x"] == pytest.approx(3 / 5)         # the two horizontal edges and the diagonal (sqrt 5)
-    both = metrics.stretch(np.stack([square, collapsed]), edges, ref)
+    both = surface.stretch(np.stack([square, collapsed]), edges, ref)
     assert both["max"] == pytest.approx(math.log(10.0))            # shrinking counts as much as stretching
     assert both["over_2x"] == pytest.approx(2 / 10)                # the two crushed vertical edges
-    assert metrics.stretch(square[None], edges, ref) == {"p99": 0.0, "p99_9": 0.0, "max": 0.0, "over_2x": 0.0}
+    assert surface.stretch(square[None], edges, ref) == {"p99": 0.0, "p99_9": 0.0, "max": 0.0, "over_2x": 0.0}
     # The reference is each edge's mean over the frames given.
-    assert metrics.reference_edge_lengths(np.stack([square, stretched]), edges) == pytest.approx(
-        (ref + metrics.edge_lengths(stretched, edges)) / 2)
+    assert surface.reference_edge_lengths(np.stack([square, stretched]), edges) == pytest.approx(
+        (ref + surface.edge_lengths(stretched, edges)) / 2)
 
 
 def test_the_pose_gate_of_a_model_of_several_motions_is_shut_where_a_held_out_motion_sits():
-    from deep4d_addon import shapebase
+    from deep4d_addon.model import shapebase
     # Two motions on a line of poses: a at 0..0.09 m, b at 0.5..0.59 m (one joint, so distance = offset).
     table = np.zeros((20, 1, 3))
     table[:, 0, 0] = np.r_[np.arange(10) * 0.01, 0.5 + np.arange(10) * 0.01]
@@ -116,7 +117,7 @@ def test_the_pose_gate_of_a_model_of_several_motions_is_shut_where_a_held_out_mo
 
 
 def test_textures_of_poses_far_from_the_capture_fall_back_to_the_nearest_captured_latents():
-    from deep4d_addon.decoding import PoseSpace
+    from deep4d_addon.model.decoding import PoseSpace
     # Two joints; training poses along x, each with its own latent.  The gate falls off from 0.1 m to 0 by 0.4 m.
     poses = np.zeros((5, 6))
     poses[:, 0] = np.arange(5) * 0.05

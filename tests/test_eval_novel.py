@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 
 from _support import cli
-from deep4d_addon import metrics
-from deep4d_addon.capture import Capture, CaptureWriter
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.evaluation import metrics
+from deep4d_addon.geometry import spatial
+from deep4d_addon.model import duplicates
+from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.core.errors import Deep4DError
 
 
 # -- the spatial index and the pose distance (no model) --------------------------------------------------------
@@ -33,7 +35,7 @@ def test_index_hausdorff_equals_brute_force(backend):
         a[:40] = a[0]                                           # many points on one spot (a dense cell)
         exact = metrics.hausdorff_bruteforce(a, b)
         assert metrics.hausdorff(a, b, backend=backend) == pytest.approx(exact, rel=1e-12, abs=1e-15)
-        table = metrics.neighbour_table(ref, k=6)
+        table = spatial.neighbour_table(ref, k=6)
         assert metrics.hausdorff(a, b, table, backend=backend) == pytest.approx(exact, rel=1e-12, abs=1e-15)
     # The farthest point is not among those with the largest own-index bound: vertices that slid along the
     # surface (far from their own index, on another vertex) hide the one that left the surface by 2 cm.
@@ -46,8 +48,8 @@ def test_index_hausdorff_equals_brute_force(backend):
     assert metrics.directed_hausdorff(slid, plane, backend=backend) == pytest.approx(0.02, rel=1e-12)
     # Distances of arbitrary queries (inside, on, far outside the set) to the nearest point.
     q = np.concatenate([rng.normal(size=(300, 3)) * 2, ref[:5], [[1e4, 0, 0], [0, -50, 3]]])
-    np.testing.assert_allclose(metrics.PointIndex(ref, backend).distances(q),
-                               metrics.nearest_distances_bruteforce(q, ref), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(spatial.PointIndex(ref, backend).distances(q),
+                               spatial.nearest_distances_bruteforce(q, ref), rtol=1e-13, atol=1e-15)
     # Sets of other sizes (no correspondence), one point, identical sets.
     assert metrics.hausdorff(ref[:7], ref, backend=backend) == pytest.approx(metrics.hausdorff_bruteforce(ref[:7], ref))
     assert metrics.hausdorff(ref[:1], ref[1:2] + 0.5, backend=backend) == pytest.approx(
@@ -56,43 +58,43 @@ def test_index_hausdorff_equals_brute_force(backend):
 
 
 def test_the_grid_serves_where_scipy_is_missing(monkeypatch):
-    monkeypatch.setattr(metrics, "_KDTree", None)
+    monkeypatch.setattr(spatial, "_KDTree", None)
     rng = np.random.default_rng(1)
     a, b = rng.normal(size=(200, 3)), rng.normal(size=(200, 3))
-    assert metrics.PointIndex(a).backend == "grid"
+    assert spatial.PointIndex(a).backend == "grid"
     assert metrics.hausdorff(a, b) == pytest.approx(metrics.hausdorff_bruteforce(a, b), rel=1e-12)
     st = metrics.ErrorStats(True)
     st.add(a[None], b[None])
     assert st.result()["mesh_hausdorff"] == pytest.approx(metrics.hausdorff_bruteforce(a, b), rel=1e-12)
     with pytest.raises(ValueError, match="scipy is not installed"):
-        metrics.PointIndex(a, "kdtree")
+        spatial.PointIndex(a, "kdtree")
 
 
 def test_pose_distance_of_a_training_pose_is_zero_and_of_a_shifted_pose_its_shift():
     rng = np.random.default_rng(2)
     J = 22
     train = rng.normal(size=(50, J, 3)) * 0.4
-    dist, idx = metrics.nearest_pose_distance(train[[3, 17, 49]], train)
+    dist, idx = duplicates.nearest_pose_distance(train[[3, 17, 49]], train)
     assert dist.tolist() == [0.0, 0.0, 0.0] and idx.tolist() == [3, 17, 49]
     # Every joint moved by the same 3 mm: the RMS over joints is 3 mm.  One joint moved by s: s / sqrt(J).
     shift = np.array([0.0, 0.003, 0.0])
-    dist, idx = metrics.nearest_pose_distance(train[[5, 6]] + shift, train)
+    dist, idx = duplicates.nearest_pose_distance(train[[5, 6]] + shift, train)
     np.testing.assert_allclose(dist, 0.003, rtol=1e-9)
     assert idx.tolist() == [5, 6]
     one = train[[8]].copy()
     one[0, 4] += [0.02, 0.0, 0.0]
-    dist, idx = metrics.nearest_pose_distance(one, train)
+    dist, idx = duplicates.nearest_pose_distance(one, train)
     assert dist[0] == pytest.approx(0.02 / np.sqrt(J), rel=1e-9) and idx[0] == 8
     # Chunked or not, the same answer; a pose far from all is as far as its nearest.
     far = rng.normal(size=(30, J, 3))
-    d1, i1 = metrics.nearest_pose_distance(far, train)
-    d2, i2 = metrics.nearest_pose_distance(far, train, chunk=1)
+    d1, i1 = duplicates.nearest_pose_distance(far, train)
+    d2, i2 = duplicates.nearest_pose_distance(far, train, chunk=1)
     brute = np.sqrt(((far[:, None] - train[None]) ** 2).sum(axis=3).mean(axis=2))
     np.testing.assert_array_equal(i1, brute.argmin(axis=1))
     np.testing.assert_allclose(d1, brute.min(axis=1), rtol=1e-12)
     np.testing.assert_array_equal(d1, d2)
     # near_duplicates shares it.
-    r = metrics.near_duplicates(train[[3]] + 1e-5, train)
+    r = duplicates.near_duplicates(train[[3]] + 1e-5, train)
     assert r["near_duplicates"] == 1 and r["nearest_pose_distance_m"]["max"] == pytest.approx(np.sqrt(3) * 1e-5, rel=1e-6)
 
 
@@ -111,7 +113,7 @@ def test_part_rmse_is_the_rmse_over_the_parts_vertices():
 
 
 def test_capture_parts_are_read_from_the_synthetic_capture(tiny_capture, tmp_path):
-    from deep4d_addon.evaluation import capture_parts
+    from deep4d_addon.evaluation.evaluate import capture_parts
     cap = Capture.open(tiny_capture)
     ranges, info, problem = capture_parts(cap)
     assert problem is None and {"head", "hand_L", "hand_R", "shoe_L", "shoe_R", "tunic"} <= set(ranges)
@@ -320,7 +322,7 @@ def test_eval_refuses_another_character_by_its_joint_names(tiny_model, tiny_capt
     (other / "capture.json").write_text(json.dumps(meta))
     msg = _one_error(cli("eval", tiny_model, other, "--json"))
     assert msg == f"error: {other}: another character: the capture's joint {k} is 'R_Wrist', the model's is 'RightHand'"
-    from deep4d_addon.evaluation import capture_match
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.evaluation.evaluate import capture_match
+    from deep4d_addon.model.modelfile import ModelFolder
     with pytest.raises(Deep4DError, match="another character"):
         capture_match(ModelFolder.open(tiny_model), Capture.open(other))

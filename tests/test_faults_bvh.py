@@ -26,8 +26,8 @@ from bench_bvh import write_bvh  # noqa: E402
 
 READ = """
 import json, re, sys
-from deep4d_addon import bvh
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.io import bvh
+from deep4d_addon.core.errors import Deep4DError
 status = lambda key: int(re.search(key + r':\\s*(\\d+)', open('/proc/self/status').read()).group(1)) / 1024
 base = status('VmRSS')
 try:
@@ -112,7 +112,7 @@ def test_a_large_clip_reads_within_3x_its_arrays(tmp_path):
 
 def test_the_values_are_those_of_the_file(tmp_path):
     """The streaming parse reads what a whole-file parse does: every row across block boundaries."""
-    from deep4d_addon import bvh
+    from deep4d_addon.io import bvh
     p = tmp_path / "rows.bvh"
     write_bvh(p, 30_000, 30)                               # 24 MB: six blocks
     skel, motion, info = bvh.read_bvh(p)
@@ -120,7 +120,7 @@ def test_the_values_are_those_of_the_file(tmp_path):
     data = np.loadtxt(lines[lines.index("MOTION") + 3:])
     assert data.shape == (30_000, 93)
     np.testing.assert_array_equal(motion.root_positions, data[:, :3])
-    from deep4d_addon import quat
+    from deep4d_addon.rig import quat
     np.testing.assert_allclose(motion.local_rotations[:, 5], quat.from_euler(data[:, 18:21], "ZXY", degrees=True))  # 6 + 3 x 4
 
 
@@ -128,7 +128,7 @@ def test_sigterm_stops_a_long_parse(tmp_path):
     """Before: SIGTERM was ignored while parsing.  A cancel point comes with each 4 MiB block: exit 143."""
     p = tmp_path / "big.bvh"
     write_bvh(p, 100_000, 100)                             # 250 MB of text: seconds of parsing
-    code = ("import sys\nfrom deep4d_addon import bvh, cancel\nprint('ready', flush=True)\n"
+    code = ("import sys\nfrom deep4d_addon.io import bvh\nfrom deep4d_addon.core import cancel\nprint('ready', flush=True)\n"
             "with cancel.CancelWatch(label='read') as w:\n    try:\n        bvh.read_bvh(sys.argv[1])\n"
             "    except cancel.Cancelled as e:\n        print('cancelled', e.exit_status, flush=True)\n"
             "        sys.exit(e.exit_status)\nprint('finished')\n")

@@ -9,12 +9,16 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
-from deep4d_addon import metrics, modelfile as mf, quat, synth, training  # noqa: E402
-from deep4d_addon.capture import Capture  # noqa: E402
-from deep4d_addon.decoding import ShapeDecoder, ShapeEncoder, to_world  # noqa: E402
-from deep4d_addon.errors import Deep4DError  # noqa: E402
-from deep4d_addon.evaluation import RidgeCV  # noqa: E402
-from deep4d_addon.models.pose2shape import decoder_onnx, encoder_onnx, random_model  # noqa: E402
+from deep4d_addon.evaluation import metrics
+from deep4d_addon.geometry import spatial
+from deep4d_addon.model import modelfile as mf
+from deep4d_addon.rig import quat
+from deep4d_addon import synth, training
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.model.decoding import ShapeDecoder, ShapeEncoder, to_world
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.evaluation.evaluate import RidgeCV
+from deep4d_addon.training.networks.pose2shape import decoder_onnx, encoder_onnx, random_model
 
 
 @pytest.fixture(scope="session")
@@ -256,7 +260,7 @@ def test_check_capture_names_the_mismatch(quick_model, tiny, tmp_path):
 def test_hausdorff_is_exact():
     rng = np.random.default_rng(0)
     ref = rng.normal(size=(300, 3))
-    table = metrics.neighbour_table(ref, k=6)
+    table = spatial.neighbour_table(ref, k=6)
     for scale in (0.001, 0.05, 1.0):
         a = ref + rng.normal(scale=scale, size=ref.shape)
         b = ref + rng.normal(scale=scale, size=ref.shape)
@@ -268,7 +272,7 @@ def test_error_stats():
     rng = np.random.default_rng(1)
     truth = rng.normal(size=(4, 20, 3))
     pred = truth + rng.normal(scale=0.01, size=truth.shape)
-    st = metrics.ErrorStats(metrics.neighbour_table(truth[0]))
+    st = metrics.ErrorStats(spatial.neighbour_table(truth[0]))
     st.add(pred[:2], truth[:2])
     st.add(pred[2:], truth[2:])
     r = st.result()
@@ -306,7 +310,8 @@ def test_model_module_is_the_only_torch_user():
     """modelfile, decoding, metrics, evaluation, appearance and onnx_prune import without torch (Blender has none)."""
     import ast
     from _support import ROOT
-    for name in ("modelfile", "decoding", "metrics", "evaluation", "appearance", "onnx_prune"):
+    for name in ("model/modelfile", "model/decoding", "evaluation/metrics", "evaluation/evaluate", "io/textures",
+                 "model/onnx_prune"):
         tree = ast.parse((ROOT / "deep4d_addon" / f"{name}.py").read_text())
         mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
         mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module

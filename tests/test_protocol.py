@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from deep4d_addon import metrics
-from deep4d_addon import modelfile as mf
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.evaluation import metrics
+from deep4d_addon.model import duplicates
+from deep4d_addon.model import modelfile as mf
+from deep4d_addon.core.errors import Deep4DError
 
 SEQS = [("walk", 120), ("run", 41), ("hop", 9), ("one", 1)]
 
@@ -74,12 +75,12 @@ def test_near_duplicates_find_a_replayed_loop():
     poses = np.concatenate([loop, loop + 1e-5])          # a 24-frame loop played twice
     test = np.arange(30, 36)
     train = np.setdiff1d(np.arange(48), test)
-    r = metrics.near_duplicates(poses[test], poses[train], poses[test], poses[train])
+    r = duplicates.near_duplicates(poses[test], poses[train], poses[test], poses[train])
     assert r["near_duplicates"] == 6 and r["nearest_pose_distance_m"]["max"] < 1e-4
-    assert "replayed loop" in metrics.duplicate_warning(r)
-    r2 = metrics.near_duplicates(loop[18:], loop[:18])
-    assert r2["near_duplicates"] == 0 and metrics.duplicate_warning(r2) is None
-    idx, dist = metrics.nearest_poses(poses[test], poses[train])
+    assert "replayed loop" in duplicates.duplicate_warning(r)
+    r2 = duplicates.near_duplicates(loop[18:], loop[:18])
+    assert r2["near_duplicates"] == 0 and duplicates.duplicate_warning(r2) is None
+    idx, dist = duplicates.nearest_poses(poses[test], poses[train])
     assert np.array_equal(train[idx], test - 24)
 
 
@@ -92,17 +93,17 @@ def _replayed(seed=0):
     loop = rng.normal(size=(24, 5, 3))
     poses = {"loop": np.concatenate([loop, loop + 1e-5]), "free": rng.normal(size=(60, 5, 3))}
     where = [(n, t) for n, P in poses.items() for t in range(len(P))]
-    groups = [[list(where[i]) for i in g] for g in metrics.duplicate_groups(np.concatenate(list(poses.values())))]
+    groups = [[list(where[i]) for i in g] for g in duplicates.duplicate_groups(np.concatenate(list(poses.values())))]
     return poses, groups
 
 
 def test_duplicate_groups_are_the_loop_twins_and_close_under_chains():
     poses, groups = _replayed()
     assert groups == [[["loop", t], ["loop", t + 24]] for t in range(24)]
-    assert metrics.duplicate_groups(poses["free"]) == []
+    assert duplicates.duplicate_groups(poses["free"]) == []
     chain = np.zeros((4, 2, 3))
     chain[:, 0, 0] = [0.0, 0.0009, 0.0018, 0.5]          # 0~1, 1~2 (0.9 mm apart), 0 and 2 are 1.8 mm apart
-    assert metrics.duplicate_groups(chain) == [[0, 1, 2]]
+    assert duplicates.duplicate_groups(chain) == [[0, 1, 2]]
 
 
 @pytest.mark.parametrize("kind", ["random", "block"])
@@ -131,7 +132,7 @@ def test_split_never_cuts_a_group_and_reports_it(kind):
     # The training report of a replayed loop: no test frame has a training twin any more.
     split, proto = mf.make_split(seqs, kind=kind, seed=0, margin=16, groups=groups)
     P = poses["loop"]
-    r = metrics.near_duplicates(P[split["loop"]["test"]], P[split["loop"]["train"]])
+    r = duplicates.near_duplicates(P[split["loop"]["test"]], P[split["loop"]["train"]])
     assert r["near_duplicates"] == 0
 
 
@@ -215,7 +216,7 @@ def _linear_capture(path):
     """A capture whose vertices are an exact affine map of the joints, rows of the map summing to one (so the
     root-frame vertices are an exact linear map of the root-relative joints): sequence ``loop`` is a 24-frame
     loop played twice, ``free`` a motion that never repeats."""
-    from deep4d_addon.capture import CaptureWriter
+    from deep4d_addon.io.capture import CaptureWriter
     rng = np.random.default_rng(7)
     J, V = 6, 30
     W = rng.random((V, J))
@@ -253,7 +254,8 @@ def linear_capture(tmp_path_factory):
 def test_ridge_baselines_are_exact_on_a_linear_capture_and_the_loop_is_flagged(linear_capture, tmp_path, kind):
     pytest.importorskip("torch")
     pytest.importorskip("onnxruntime")
-    from deep4d_addon import evaluation, training
+    from deep4d_addon.evaluation import evaluate
+    from deep4d_addon import training
     out = tmp_path / "model"
     ev = []
     res = training.train(linear_capture, out, parts="shape", preset="tiny", epochs=2, threads=1, emit=ev.append,
@@ -270,7 +272,7 @@ def test_ridge_baselines_are_exact_on_a_linear_capture_and_the_loop_is_flagged(l
     assert loop["test"] and all((t + 24) % 48 in loop["test"] for t in loop["test"])
     assert rep["near_duplicates"] == 0 and rep["test"]["frames"] == m["protocol"]["frames"]["test"]
     assert not [e for e in ev if e["event"] == "warning" and e.get("kind") == "near_duplicates"]
-    r = evaluation.evaluate(out, linear_capture, hausdorff=False)
+    r = evaluate.evaluate(out, linear_capture, hausdorff=False)
     assert r["overall"]["test"]["frames"] == m["protocol"]["frames"]["test"]
     assert r["split_report"]["near_duplicates"] == m["split_report"]["near_duplicates"]
     assert r["split_report"]["duplicate_groups"] == m["split_report"]["duplicate_groups"]

@@ -6,7 +6,7 @@ capture rather than like skinned geometry: the clothes are simulated (they lag, 
 muscles bulge non-linearly with the joint angles, folds appear where cloth compresses, and the texture of
 every frame carries pose-dependent shading (creases, occlusion, baked studio light) on top of a static
 print, so a fitted linear-blend-skinning model leaves a clearly measurable residual (see
-:mod:`deep4d_addon.lbs`).
+:mod:`deep4d_addon.rig.lbs`).
 
     generate(out_dir, preset="tiny" | "demo" | "full", seed=0, bvh_files=None, overwrite=False, progress=None)
 
@@ -29,9 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import Deep4DError
-from ..skeleton import Motion, Skeleton, forward_kinematics
-from . import body, deform, mocap, rig, texture
+from ..core.errors import Deep4DError
+from ..rig.skeleton import Motion, Skeleton, forward_kinematics
+from ..rig.timing import lead_in, resample
+from . import body, deform, motion as mocap, rig, texture
 
 __all__ = ["PRESETS", "Preset", "Character", "build_character", "generate", "make_motions"]
 
@@ -143,26 +144,10 @@ def _sequence_name(stem: str, taken: set) -> str:
     return name
 
 
-def _lead_in(motion: Motion) -> int:
-    """How many leading frames to drop: a reference pose glued before the take (the cgspeed T-pose frame)
-    or a lead-in that snaps into the motion, i.e. frames that jump far more than the take itself moves."""
-    T = motion.num_frames
-    if T < 4:
-        return 0
-    q = motion.local_rotations
-    d = np.abs(np.sum(q[1:] * q[:-1], axis=-1))
-    jump = np.degrees(2 * np.arccos(np.clip(d, 0.0, 1.0))).max(axis=1)      # (T-1,) worst joint per frame
-    limit = max(10.0, 8.0 * float(np.median(jump)))
-    skip = 0
-    while skip < min(T // 10 + 1, T - 2) and jump[skip] > limit:
-        skip += 1
-    return skip
-
-
 def bvh_motions(paths, preset="tiny", skeleton: Skeleton | None = None) -> list[Sequence]:
     """External BVH files retargeted onto the performer, resampled to 30 fps, cropped to the preset."""
-    from ..bvh import load_bvh
-    from ..retarget import retarget_motion
+    from ..io.bvh import load_bvh
+    from ..rig.retarget import retarget_motion
     p = _preset(preset)
     skel = skeleton or rig.make_skeleton()
     out = []
@@ -174,7 +159,7 @@ def bvh_motions(paths, preset="tiny", skeleton: Skeleton | None = None) -> list[
         src_skel, src_motion, _scale = load_bvh(path)
         if src_motion.num_frames < 2:
             raise Deep4DError(f"{path.name}: needs at least 2 frames of motion, has {src_motion.num_frames}")
-        skip = _lead_in(src_motion)
+        skip = lead_in(src_motion)
         if skip:
             src_motion = Motion(src_motion.root_positions[skip:], src_motion.local_rotations[skip:], src_motion.fps,
                                 None if src_motion.local_translations is None else src_motion.local_translations[skip:])
@@ -184,7 +169,7 @@ def bvh_motions(paths, preset="tiny", skeleton: Skeleton | None = None) -> list[
             src_motion = Motion(src_motion.root_positions[:keep], src_motion.local_rotations[:keep], src_motion.fps,
                                 None if src_motion.local_translations is None else src_motion.local_translations[:keep])
         m = retarget_motion(skel, src_skel, src_motion, source_name=path.name)
-        m = mocap.resample(m, FPS)
+        m = resample(m, FPS)
         m = Motion(m.root_positions[:p.bvh_frames], m.local_rotations[:p.bvh_frames], FPS)
         if not (np.isfinite(m.root_positions).all() and np.isfinite(m.local_rotations).all()):
             raise Deep4DError(f"{path.name}: the motion holds NaN or infinite values")
@@ -236,8 +221,8 @@ def generate(out_dir, preset="tiny", seed=0, bvh_files=None, overwrite=False, pr
     ``progress(stage, done, total)``: stage "prepare" (0..3 of 3: character, motion, BVH files), then
     "synthesize" once per frame with ``done``/``total`` counting all frames of all sequences.
     """
-    from ..bvh import write_bvh
-    from ..capture import CaptureWriter
+    from ..io.bvh import write_bvh
+    from ..io.capture import CaptureWriter
     t_start = time.monotonic()
     p = _preset(preset)
     seed = _seed(seed)

@@ -11,10 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__, finite, metrics, shapebase
-from .. import modelfile as mf
-from ..capture import Capture
-from ..errors import Deep4DError
+from .. import __version__
+from ..core import finite
+from ..evaluation import metrics
+from ..model import duplicates
+from ..model import shapebase
+from ..model import modelfile as mf
+from ..io.capture import Capture
+from ..core.errors import Deep4DError
 from . import checkpoint
 from .config import (CHECKPOINT_FORMAT, LATENT_DIM, LEARNING_RATE, import_torch, set_threads, shape_settings,
                      shape_threads, use_cuda)
@@ -31,7 +35,7 @@ SPLIT_MARGIN = 32
 
 class Data:
     """Every frame of the capture as the network sees it: raw pose features and root-frame vertices.  Every
-    array is checked as it enters (finite, within ``finite.CEILING``; see ``deep4d_addon.finite``)."""
+    array is checked as it enters (finite, within ``finite.CEILING``; see ``deep4d_addon.core.finite``)."""
 
     def __init__(self, capture: Capture, pose: mf.PoseInput, split: dict | None = None):
         feats, verts, roots_p, roots_r, codes = [], [], [], [], []
@@ -68,10 +72,10 @@ class Data:
         return self.features[:, :self.pose_dims].reshape(len(self.features), self.pose_dims // 3, 3)
 
     def duplicate_groups(self) -> list:
-        """Near-duplicate frames (``metrics.duplicate_groups`` on :meth:`poses`) as ``make_split`` takes them:
+        """Near-duplicate frames (``duplicates.duplicate_groups`` on :meth:`poses`) as ``make_split`` takes them:
         lists of ``[sequence, frame]``."""
         where = [(name, t) for name, T in self.sequences for t in range(T)]
-        return [[list(where[i]) for i in g] for g in metrics.duplicate_groups(self.poses())]
+        return [[list(where[i]) for i in g] for g in duplicates.duplicate_groups(self.poses())]
 
     def set_split(self, split: dict) -> None:
         """The frame indices of ``split`` (per sequence ``train``/``val``/``test``) into the frame arrays."""
@@ -86,7 +90,7 @@ class Data:
 
 def split_report(data: Data, protocol: dict | None = None) -> dict:
     """``split_report`` of model.json: for the test and validation frames, the nearest training frame by pose
-    (root-frame joint positions) and its mesh (``metrics.near_duplicates``); ``near_duplicates`` at the top
+    (root-frame joint positions) and its mesh (``duplicates.near_duplicates``); ``near_duplicates`` at the top
     counts the test frames (the validation frames when there is no test set).  ``duplicate_groups``: the
     near-duplicate groups the split kept whole (``protocol.duplicate_groups``, see ``modelfile.make_split``;
     zeros for a capture without repeats, or a split made before groups existed)."""
@@ -95,10 +99,10 @@ def split_report(data: Data, protocol: dict | None = None) -> dict:
     vtr = data.vertices[data.train_idx]
     out = {}
     for key, idx in (("test", data.test_idx), ("val", data.val_idx)):
-        out[key] = metrics.near_duplicates(data.features[idx, :J3].reshape(len(idx), J3 // 3, 3), tr,
+        out[key] = duplicates.near_duplicates(data.features[idx, :J3].reshape(len(idx), J3 // 3, 3), tr,
                                            data.vertices[idx], vtr)
     main = out["test"] if out["test"]["frames"] else out["val"]
-    return {"near_duplicates": main["near_duplicates"], "threshold_m": metrics.NEAR_DUPLICATE_M,
+    return {"near_duplicates": main["near_duplicates"], "threshold_m": duplicates.NEAR_DUPLICATE_M,
             "pose_distance": "RMS over joints of the Euclidean distance of root-frame joint positions (m)",
             "mesh_distance": "RMSE of the root-frame vertices of the frame and of that nearest training frame (m)",
             "duplicate_groups": dict((protocol or {}).get("duplicate_groups") or
@@ -141,7 +145,7 @@ def linear_init(torch, model, X: np.ndarray, C: np.ndarray, sigma: np.ndarray) -
     intercept; the non-linear branches start near zero.  Training then only has to learn what is not linear
     in the pose, and starts from a model as good as the best linear one.
     """
-    from ..ridge import RIDGE_BIAS, RidgeCV
+    from ..model.ridge import RIDGE_BIAS, RidgeCV
     r = RidgeCV().fit(X, C * sigma)          # in metres, so cross-validation weighs as the loss does
     Wm, b = r.W[:-1], r.W[-1] * RIDGE_BIAS / sigma
     L = model.latent_dim
@@ -187,7 +191,7 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
                seed: int, corrective: dict | None = None):
     """A fresh Pose2Shape: normalisation and PCA from the training frames, then (deep4d+) the ridge start.
     ``corrective``: {"base", "pca"} fitted by :meth:`ShapePart._fit_base` (``Ytr`` is then the residual)."""
-    from ..models.pose2shape import Pose2Shape
+    from .networks.pose2shape import Pose2Shape
     config = {"variant": variant, "in_dim": pose.dim, "latent_dim": LATENT_DIM, "num_vertices": V,
               "enc_hidden": list(cfg["enc_hidden"]), "dec_hidden": list(cfg["dec_hidden"]),
               "decoder": cfg["decoder"], "skip": bool(cfg["skip"]), "enc_skip": bool(cfg.get("enc_skip")),
@@ -384,7 +388,7 @@ class ShapePart(Part):
         choices = [list(c) for c in cfg.get("lag_choices") or [lags] if set(c) <= set(lags)]
         if len(data.val_idx) == 0 or len(choices) < 2:
             return
-        from ..ridge import RidgeCV
+        from ..model.ridge import RidgeCV
         mean, comps = self.pca[:2]
         Y = {k: data.targets[i].astype(np.float64) - mean for k, i in (("tr", data.train_idx), ("va", data.val_idx))}
         C = {k: y @ comps.T for k, y in Y.items()}
@@ -415,7 +419,7 @@ class ShapePart(Part):
                                                  self.data.targets[self.data.train_idx], self.V, self.seed,
                                                  corrective)
         else:
-            from ..models.pose2shape import Pose2Shape, corrective_base
+            from .networks.pose2shape import Pose2Shape, corrective_base
             self.config = dict(ckpt["config"])
             self.model = Pose2Shape(self.config)
             self.model.load_state_dict(ckpt["model"])
@@ -508,7 +512,7 @@ class ShapePart(Part):
     def notices(self) -> list:
         rep = self.split_report
         which = "test" if rep["test"]["frames"] else "val"
-        msg = metrics.duplicate_warning(rep[which], "test" if which == "test" else "validation")
+        msg = duplicates.duplicate_warning(rep[which], "test" if which == "test" else "validation")
         return [{"kind": "near_duplicates", "message": msg}] if msg else []
 
     def start_record(self, start_epoch: int) -> dict:
@@ -534,7 +538,7 @@ class ShapePart(Part):
         return order
 
     def run_epoch(self, e: int, stop) -> dict | None:
-        from ..models.pose2shape import kl_divergence
+        from .networks.pose2shape import kl_divergence
         torch, V = self.torch, self.V
         order = self._order(e)
         sums = torch.zeros(3, dtype=torch.float64, device=self.dev)
