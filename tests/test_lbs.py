@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from deep4d_addon.geometry.spatial import rmse
 from deep4d_addon.rig import lbs, quat
 from deep4d_addon.core.errors import Deep4DError
 from deep4d_addon.rig.skeleton import Motion, Skeleton, forward_kinematics
@@ -44,8 +45,8 @@ def test_fit_is_exact_on_exact_lbs_data_and_on_held_out_frames():
     verts = _exact_lbs(rng, pos, rot)
     train, test = slice(0, 100), slice(100, None)
     model = lbs.fit_lbs(rot[train], pos[train], verts[train])
-    fit = lbs.rmse(model.predict(rot[train], pos[train]), verts[train])
-    held = lbs.rmse(model.predict(rot[test], pos[test]), verts[test])
+    fit = rmse(model.predict(rot[train], pos[train]), verts[train])
+    held = rmse(model.predict(rot[test], pos[test]), verts[test])
     print(f"exact LBS: training RMSE {fit:.2e} m, held-out RMSE {held:.2e} m")
     assert fit < 1e-6
     assert held < 1e-6
@@ -65,12 +66,12 @@ def test_chunked_accumulation_and_memmap_input_agree(tmp_path, monkeypatch):
     chunked = lbs.fit_lbs(rot, pos, mm)
     a = whole.predict(rot, pos)
     b = chunked.predict(rot, pos)
-    assert lbs.rmse(a, b) < 1e-5                           # float32 storage is the only difference
+    assert rmse(a, b) < 1e-5                           # float32 storage is the only difference
     per_vertex = chunked.residual(rot, pos, mm)
     assert per_vertex.shape == (120,)
-    assert abs(np.sqrt(np.mean(per_vertex ** 2)) - lbs.rmse(b, mm)) < 1e-9
+    assert abs(np.sqrt(np.mean(per_vertex ** 2)) - rmse(b, mm)) < 1e-9
     # the noise cannot be explained by skinning
-    assert 0.005 < lbs.rmse(b, verts) < 0.02
+    assert 0.005 < rmse(b, verts) < 0.02
 
 
 def test_rmse_is_the_rms_of_euclidean_distances():
@@ -78,7 +79,7 @@ def test_rmse_is_the_rms_of_euclidean_distances():
     b = np.zeros((2, 3, 3))
     b[..., 0] = 3.0
     b[..., 1] = 4.0
-    assert lbs.rmse(a, b) == pytest.approx(5.0)
+    assert rmse(a, b) == pytest.approx(5.0)
     assert np.allclose(lbs.per_vertex_rmse(a, b), 5.0)
 
 
@@ -94,4 +95,4 @@ def test_bad_shapes_raise_deep4d_errors():
         bad[1, 2, 0] = np.nan
         lbs.fit_lbs(rot, pos, bad)
     with pytest.raises(Deep4DError):
-        lbs.rmse(np.zeros((2, 3)), np.zeros((3, 3)))
+        rmse(np.zeros((2, 3)), np.zeros((3, 3)))

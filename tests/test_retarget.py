@@ -255,10 +255,10 @@ def test_explicit_joint_map_is_checked():
     good = {c: c.lower() for c in rt.CANONICAL_JOINTS}            # matched ignoring case
     out = rt.retarget_motion(sk, sk, mo, joint_map=good)
     np.testing.assert_allclose(forward_kinematics(sk, out)[0][:, 0], forward_kinematics(sk, mo)[0][:, 0], atol=1e-9)
-    with pytest.raises(Deep4DError, match="src: the joint map names joints it does not have: Head -> Skull"):
+    with pytest.raises(Deep4DError, match=r"src: the joint map \(custom\) names joints it does not have: Head -> Skull \(its joints include Hips"):
         rt.retarget_motion(sk, sk, mo, joint_map={**good, "Head": "Skull"}, source_name="src")
     partial = {c: c for c in rt.CANONICAL_JOINTS if c not in ("LeftHand", "RightFoot")}
-    with pytest.raises(Deep4DError, match="lacks RightFoot, LeftHand"):
+    with pytest.raises(Deep4DError, match="the custom map lacks required joints LeftHand, RightFoot"):
         rt.retarget_motion(sk, sk, mo, joint_map=partial)
     with pytest.raises(Deep4DError, match="'Tail' is not a canonical joint"):
         rt.retarget_motion(sk, sk, mo, joint_map={**good, "Tail": "Hips"})

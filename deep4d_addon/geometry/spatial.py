@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core.errors import Deep4DError
+
 try:                                 # optional: Blender's Python has numpy only, and gets the grid below
     from scipy.spatial import cKDTree as _KDTree
 except ImportError:                  # pragma: no cover - depends on the environment
@@ -198,7 +200,24 @@ class PointIndex:
         return self._index.max_distance(points, floor)
 
 
-def rmse(pred: np.ndarray, target: np.ndarray) -> float:
-    """sqrt of the mean squared Euclidean vertex error."""
-    d = np.asarray(pred, dtype=np.float64) - np.asarray(target, dtype=np.float64)
-    return float(np.sqrt((d ** 2).sum(axis=-1).mean()))
+_RMSE_CHUNK_VALUES = 1 << 22     # float64 differences made at once (32 MiB): long sequences are summed in chunks
+
+
+def rmse(a, b) -> float:
+    """Root mean square of the per-point Euclidean distance between two (..., 3) arrays (metres): ``sqrt(mean
+    over points of |a - b|^2)``, summed in chunks of frames so a long sequence needs no float64 copy of itself.
+    """
+    a_shape, b_shape = np.shape(a), np.shape(b)
+    if a_shape != b_shape or not a_shape or a_shape[-1] != 3:
+        raise Deep4DError(f"rmse: shapes {a_shape} and {b_shape} differ or are not (..., 3)")
+    if len(a_shape) == 1:
+        a, b = np.asarray(a)[None], np.asarray(b)[None]
+    per = int(np.prod(a_shape[1:])) if len(a_shape) > 1 else 3
+    step = max(1, _RMSE_CHUNK_VALUES // max(per, 1))
+    total, count = 0.0, 0
+    for s in range(0, np.shape(a)[0], step):
+        d = np.asarray(a[s:s + step], dtype=np.float64) - np.asarray(b[s:s + step], dtype=np.float64)
+        sq = (d * d).sum(axis=-1)
+        total += float(sq.sum())
+        count += sq.size
+    return float(np.sqrt(total / max(count, 1)))

@@ -340,7 +340,7 @@ class LiveDrive:
                  in_place_xy=None, name: str = "mocap", learnt_space: bool = True):
         from ..model.decoding import ShapeEncoder
         from ..model.modelfile import ModelFolder
-        from ..rig.retarget import Retargeter, _resolve_map, detect_joint_map
+        from ..rig.retarget import Retargeter, detect_joint_map, resolve_map
         if not hasattr(model, "file"):
             model = ModelFolder.open(model)
         self.model, self.src_skel, self.name = model, src_skel, name
@@ -349,7 +349,7 @@ class LiveDrive:
         if isinstance(joint_map, str):
             joint_map = preset_map(src_skel, joint_map, name)
         self.joint_map = (detect_joint_map(src_skel, source_name=name) if joint_map is None
-                          else _resolve_map(src_skel, joint_map, name))
+                          else resolve_map(src_skel, joint_map, name))
         self.retargeter = Retargeter(self.target, src_skel, self.joint_map, source_name=name)
         self._fk = FrameKinematics(self.target)        # one frame at a time, in plain floats
         self.src_fps = float(fps)

@@ -148,24 +148,6 @@ def fit_lbs(joint_rotations, joint_positions, vertices, ridge: float = 1e-6, ref
     return LbsModel(X)
 
 
-def rmse(a, b) -> float:
-    """Root mean square of the per-point Euclidean distance between two (..., 3) arrays (metres)."""
-    a_shape, b_shape = np.shape(a), np.shape(b)
-    if a_shape != b_shape or not a_shape or a_shape[-1] != 3:
-        raise Deep4DError(f"rmse: shapes {a_shape} and {b_shape} differ or are not (..., 3)")
-    if len(a_shape) == 1:
-        a, b = np.asarray(a)[None], np.asarray(b)[None]
-    first = np.shape(a)[0]
-    per = int(np.prod(a_shape[1:])) if len(a_shape) > 1 else 3
-    step = max(1, _CHUNK_VALUES // max(per, 1))
-    total, count = 0.0, 0
-    for s in range(0, first, step):
-        d = np.asarray(a[s:s + step], dtype=np.float64) - np.asarray(b[s:s + step], dtype=np.float64)
-        total += float(np.sum(d * d))
-        count += d.size // 3
-    return float(np.sqrt(total / max(count, 1)))
-
-
 def per_vertex_rmse(a, b) -> np.ndarray:
     """(V,) RMSE over frames of each vertex for (T, V, 3) arrays."""
     if np.shape(a) != np.shape(b) or len(np.shape(a)) != 3:

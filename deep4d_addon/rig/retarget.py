@@ -31,24 +31,12 @@ import numpy as np
 from . import quat, quatf
 from ..core.errors import Deep4DError
 from .jointmap import (
-    BONES, CANONICAL_JOINTS, CANONICAL_PARENTS, ESSENTIAL_JOINTS, JOINT_MAPS, _NEXT, _PARENT_NAMES, detect,
+    BONES, CANONICAL_JOINTS, CANONICAL_PARENTS, ESSENTIAL_JOINTS, JOINT_MAPS, _NEXT, _PARENT_NAMES, detect, resolve,
 )
 from .skeleton import FrameKinematics, Motion, Skeleton, forward_kinematics
 
 __all__ = ["CANONICAL_JOINTS", "CANONICAL_PARENTS", "ESSENTIAL_JOINTS", "JOINT_MAPS", "BONES", "MIN_BONE_LENGTH",
-           "Retargeter", "detect_joint_map", "drop_zero_bones", "leg_length", "retarget_motion"]
-
-def _normal(name: str) -> str:
-    """Case-folded name without a namespace prefix (``mixamorig7:LeftArm`` -> ``leftarm``)."""
-    return name.replace("|", ":").rsplit(":", 1)[-1].strip().lower()
-
-
-def _lookup(skeleton: Skeleton) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for n in skeleton.names:
-        out.setdefault(_normal(n), n)
-    return out
-
+           "Retargeter", "detect_joint_map", "drop_zero_bones", "leg_length", "resolve_map", "retarget_motion"]
 
 def detect_joint_map(skeleton: Skeleton, *, source_name: str = "skeleton") -> dict[str, str]:
     """Canonical joint -> joint name of ``skeleton``, from the naming convention that fits best.
@@ -65,25 +53,10 @@ def detect_joint_map(skeleton: Skeleton, *, source_name: str = "skeleton") -> di
     return best
 
 
-def _resolve_map(skeleton: Skeleton, joint_map: dict, source_name: str) -> dict[str, str]:
-    """Check a caller's canonical -> joint name map against the skeleton (exact names, else as matched)."""
-    names = _lookup(skeleton)
-    out, unknown = {}, []
-    for c, n in joint_map.items():
-        if c not in _PARENT_NAMES:
-            raise Deep4DError(f"joint map: {c!r} is not a canonical joint ({', '.join(CANONICAL_JOINTS)})")
-        if n in skeleton.names:
-            out[c] = n
-        elif _normal(n) in names:
-            out[c] = names[_normal(n)]
-        else:
-            unknown.append(f"{c} -> {n}")
-    if unknown:
-        raise Deep4DError(f"{source_name}: the joint map names joints it does not have: {', '.join(unknown)}")
-    missing = [c for c in ESSENTIAL_JOINTS if c not in out]
-    if missing:
-        raise Deep4DError(f"{source_name}: the joint map lacks {', '.join(missing)}")
-    return out
+def resolve_map(skeleton: Skeleton, joint_map: dict, source_name: str) -> dict[str, str]:
+    """A caller's canonical -> joint name map checked against ``skeleton`` by the one rule of
+    :func:`deep4d_addon.rig.jointmap.resolve` (exact names, else loosely matched; every required joint)."""
+    return resolve(skeleton.names, joint_map, source_name=source_name)
 
 
 MIN_BONE_LENGTH = 1e-4          # metres: source joints closer than this in the rest pose give no bone direction
@@ -175,7 +148,7 @@ class Retargeter:
                  source_name: str = "source skeleton"):
         self.target, self.source = target_skeleton, source_skeleton
         smap = (detect_joint_map(source_skeleton, source_name=source_name) if joint_map is None
-                else _resolve_map(source_skeleton, joint_map, source_name))
+                else resolve_map(source_skeleton, joint_map, source_name))
         kept = drop_zero_bones(source_skeleton, smap, source_name)
         # Canonical joints left out for a zero-length bone: placed as if the source lacked them.
         self.dropped = [c for c in CANONICAL_JOINTS if c in smap and c not in kept]

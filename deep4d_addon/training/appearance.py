@@ -14,6 +14,7 @@ import numpy as np
 from .. import __version__
 from ..model import modelfile as mf
 from ..io.capture import Capture
+from ..evaluation.metrics import psnr
 from ..core.errors import Deep4DError
 from . import checkpoint
 from .config import (APPEARANCE_CHECKPOINT_FORMAT, LATENT_DIM, LEARNING_RATE, appearance_schedule,
@@ -28,12 +29,6 @@ from .shape import fit_pca
 
 UNSEEN_K = 16        # training frames blended for a pose far from them (measured on the demo under 5 unseen clips:
                      # PSNR +0.1 to +0.6 dB over the best of the mean and the nearest texture; k = 64 about the same)
-
-
-def psnr(mse):
-    if mse is None:
-        return None
-    return float(10.0 * math.log10(1.0 / max(float(mse), 1e-12)))
 
 
 def init_appearance(torch, model, Ztr: np.ndarray, store, tr_idx: np.ndarray) -> dict:
