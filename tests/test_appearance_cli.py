@@ -7,8 +7,6 @@ import signal
 import numpy as np
 import pytest
 
-pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.slow        # every test here trains
 
 from _support import cli as _cli, cli_until_sigterm, events as _events  # noqa: E402

@@ -11,8 +11,6 @@ from deep4d_addon.capture import Capture
 from deep4d_addon.decoding import AppearanceDecoder, to_rgb8
 from deep4d_addon.modelfile import ModelFolder
 
-pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
 
 
 def test_the_handler_writes_the_decoded_texture_of_each_frame(character, tiny_model):

@@ -7,8 +7,6 @@ import pytest
 
 from _support import FakeLayout, activate, import_bvh, run_blender_script
 
-pytest.importorskip("bpy")
-pytest.importorskip("onnxruntime")
 
 MOCAP_KEYS = ("deep4d_mocap_latents", "deep4d_mocap_root_position", "deep4d_mocap_root_rotation",
               "deep4d_mocap_distance")

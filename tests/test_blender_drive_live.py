@@ -7,8 +7,6 @@ import pytest
 
 from _support import FakeLayout, activate, image_pixels, import_bvh, mesh_co, run_blender_script
 
-pytest.importorskip("bpy")
-pytest.importorskip("onnxruntime")
 
 
 @pytest.fixture

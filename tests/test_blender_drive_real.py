@@ -7,8 +7,6 @@ import pytest
 
 from _support import activate, import_bvh
 
-pytest.importorskip("bpy")
-pytest.importorskip("onnxruntime")
 
 
 @pytest.mark.parametrize("convention, name", [("cmu_mb_fairmotion", "01_01.bvh"),

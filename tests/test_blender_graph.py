@@ -6,7 +6,6 @@ import pytest
 
 from _support import FakeLayout, cli, events, render_blend_in_fresh_process, run_blender_script
 
-pytest.importorskip("bpy")
 
 WAVE_AT = 10            # the scene frame of the request in the transition tests (the character starts at 1)
 

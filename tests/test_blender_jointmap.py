@@ -11,7 +11,6 @@ from _support import activate, import_bvh
 from test_blender_drive import baked
 from test_jointmap import STUDIO
 
-pytest.importorskip("bpy")
 
 CANON = list(STUDIO)
 

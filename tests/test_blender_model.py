@@ -12,8 +12,6 @@ from _support import ROOT, render_blend_in_fresh_process, run_blender_script
 from deep4d_addon import imageio
 from deep4d_addon.capture import Capture
 
-pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
 
 
 def world_vertices(bpy, obj):

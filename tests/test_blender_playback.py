@@ -9,8 +9,6 @@ from deep4d_addon import quat
 from deep4d_addon.decoding import AppearanceDecoder, ShapeDecoder
 from deep4d_addon.modelfile import ModelFolder
 
-pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
 
 
 

@@ -363,7 +363,7 @@ def test_write_round_trip_real_file(shared_data, tmp_path):
 # Cross-check with Blender's own importer
 
 def _blender_heads(path, names, frames, scale):
-    bpy = pytest.importorskip("bpy")
+    import bpy
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.import_anim.bvh(filepath=str(path), global_scale=scale)
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
@@ -379,7 +379,6 @@ def _blender_heads(path, names, frames, scale):
 @pytest.mark.parametrize("rel", ["xia_cmu_skeleton/angry_13_000.bvh", "cmu_3dsmax_bvh11/131_03.bvh",
                                  "cmu_iclone_cc3/002_03.bvh"])
 def test_matches_blender_importer(shared_data, rel):
-    pytest.importorskip("bpy")
     path = shared_data / "bvh" / rel
     sk, mo, s = _load(str(path))
     frames = [0, 1, 7, mo.num_frames // 2, mo.num_frames - 1]
@@ -389,7 +388,6 @@ def test_matches_blender_importer(shared_data, rel):
 
 
 def test_written_file_matches_blender_importer_defaults(tmp_path):
-    pytest.importorskip("bpy")
     rng = np.random.default_rng(7)
     sk, mo = _random_scene(rng, T=12, translations=True)
     out = tmp_path / "scene.bvh"

@@ -234,7 +234,6 @@ def _trained_copy(tiny_shape_cli, tmp_path):
 @pytest.mark.parametrize("how", ["message", "stdin closed"])
 def test_training_cancelled_by_message_saves_a_checkpoint_then_resume_finishes(tiny_capture, tiny_shape_cli,
                                                                                tmp_path, how):
-    pytest.importorskip("torch")
     model_dir, before = _trained_copy(tiny_shape_cli, tmp_path)
     p = popen(["train", tiny_capture, model_dir, "--preset", "tiny", "--epochs", "5000", "--seed", "7",
                "--parts", "shape"], stdin_cancel=True)
@@ -309,7 +308,6 @@ def test_a_managed_training_whose_stdout_reader_is_gone_stops_with_its_checkpoin
     reading (before the stdin reader has seen the end), the child still stops at its next step with its
     checkpoint, instead of dying of the broken pipe with nothing saved. Stdin stays open here, so only the
     stdout path can stop it."""
-    pytest.importorskip("torch")
     model_dir = tmp_path / "model"
     p = popen(["train", tiny_capture, model_dir, "--preset", "tiny", "--epochs", "5000", "--parts", "shape"],
               stdin_cancel=True)

@@ -70,8 +70,6 @@ def _skinned_capture(src, out):
 
 @pytest.fixture(scope="module")
 def skinned_model(tiny_capture, tmp_path_factory):
-    pytest.importorskip("torch")
-    pytest.importorskip("onnxruntime")
     base = tmp_path_factory.mktemp("skinned")
     cap = _skinned_capture(tiny_capture, base / "capture")
     r = cli("train", cap, base / "model", "--parts", "shape", "--preset", "tiny", "--split", "sequence:wave",
@@ -221,8 +219,7 @@ def _landmark_capture(src, out, landmarks=(0, 100, 200, 300, 400, 500, 600, 700,
 def test_a_landmark_model_has_a_linear_base_that_its_decoder_reproduces(tiny_capture, tmp_path):
     """Without rotations the base is the ridge from the landmarks; the exported decoder of [0 | pose code] is
     that base, and the trained model is no worse than it on the validation frames."""
-    torch = pytest.importorskip("torch")
-    pytest.importorskip("onnxruntime")
+    import torch
     from deep4d_addon.decoding import ShapeDecoder, ShapeEncoder
     from deep4d_addon.models.pose2shape import Pose2Shape, corrective_base
     cap_dir = _landmark_capture(tiny_capture, tmp_path / "landmarks")
@@ -292,7 +289,7 @@ def test_model_json_records_the_gradient_clip(tiny_model):
 def test_every_step_is_clipped_to_the_gradient_norm_setting(tiny_capture, tmp_path, monkeypatch, clip):
     """With ``grad_clip`` each Adam step sees a gradient of norm <= grad_clip (the demo's seed 4 diverged at the
     full rate without it); with 0 no step is clipped."""
-    torch = pytest.importorskip("torch")
+    import torch
     from deep4d_addon import training
     norms, clipped = [], []
     real_step, real_clip = torch.optim.Adam.step, torch.nn.utils.clip_grad_norm_
@@ -430,7 +427,7 @@ def test_velocity_dropout_trains_that_fraction_of_frames_at_the_mean_velocity(ti
     features zeroed (the training mean velocity), the rest as they are, and the model's velocity gate acts
     on the input; with 0 every frame is encoded as it is and the gate acts on the latent (the earlier
     models')."""
-    torch = pytest.importorskip("torch")
+    import torch
     from deep4d_addon import training
     from deep4d_addon.models.pose2shape import Pose2Shape
     scales = []

@@ -11,7 +11,6 @@ from _support import cli
 from deep4d_addon import modelfile as mf
 from deep4d_addon.capture import Capture
 
-pytest.importorskip("onnxruntime")
 
 
 def _drive(model, bvh, tmp_path, *extra):

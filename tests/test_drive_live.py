@@ -11,7 +11,6 @@ from deep4d_addon.capture import Capture
 from deep4d_addon.errors import Deep4DError
 from deep4d_addon.modelfile import ModelFolder
 
-pytest.importorskip("onnxruntime")
 
 
 @pytest.fixture(scope="module")

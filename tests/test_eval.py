@@ -5,8 +5,6 @@ import shutil
 import numpy as np
 import pytest
 
-pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.slow        # trains the tiny model (and more)
 
 from _support import cli as _cli  # noqa: E402

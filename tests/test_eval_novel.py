@@ -22,8 +22,6 @@ from deep4d_addon.errors import Deep4DError
 
 @pytest.mark.parametrize("backend", ["kdtree", "grid"])
 def test_index_hausdorff_equals_brute_force(backend):
-    if backend == "kdtree":
-        pytest.importorskip("scipy")
     rng = np.random.default_rng(0)
     ref = rng.normal(size=(400, 3)) * [0.3, 0.2, 0.9]            # a body-sized cloud
     for scale in (1e-4, 0.003, 0.05, 1.0):

@@ -31,7 +31,6 @@ def test_every_event_of_a_tiny_training_follows_the_schema(tiny_shape_cli):
 
 @pytest.mark.slow
 def test_every_event_of_a_tiny_two_part_training_follows_the_schema(tiny_capture, tmp_path):
-    pytest.importorskip("torch")
     r = cli("train", tiny_capture, tmp_path / "model", "--preset", "tiny", "--epochs", "3",
             "--appearance-epochs", "9")
     assert r.returncode == 0, r.stderr

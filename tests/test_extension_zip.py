@@ -11,7 +11,6 @@ import pytest
 
 from _support import ROOT, run_blender_script
 
-bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.slow        # builds the zips, installs one in a fresh Blender process
 
 

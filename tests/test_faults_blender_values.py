@@ -16,8 +16,6 @@ import pytest
 
 from _support import activate, cli, import_bvh
 
-pytest.importorskip("bpy")
-pytest.importorskip("onnxruntime")
 
 MOCAP_KEYS = ("deep4d_mocap_latents", "deep4d_mocap_root_position", "deep4d_mocap_root_rotation",
               "deep4d_mocap_distance", "deep4d_mocap_nearest")

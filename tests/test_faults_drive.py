@@ -33,7 +33,6 @@ from deep4d_addon import bvh, drive, importers
 from deep4d_addon.skeleton import Motion, Skeleton
 from deep4d_addon.synth.mocap import resample
 
-pytest.importorskip("onnxruntime")
 
 MOCAP_KEYS = ("deep4d_mocap_latents", "deep4d_mocap_root_position", "deep4d_mocap_root_rotation",
               "deep4d_mocap_distance")
@@ -167,7 +166,6 @@ def test_a_clip_of_one_frame_or_none_is_refused(tiny_capture, tiny_model, tmp_pa
 @pytest.fixture(scope="module")
 def landmark_model(tmp_path_factory):
     """A capture imported without a skeleton (5 landmark vertices as pose input) and a model trained on it."""
-    pytest.importorskip("torch")
     from test_landmark_input import _grid_folder
     tmp = tmp_path_factory.mktemp("landmark_model")
     cap, model = tmp / "cap", tmp / "model"

@@ -20,7 +20,6 @@ from _support import cli, run_blender_script, status_after_open, tree_digest
 from deep4d_addon.errors import Deep4DError
 from deep4d_addon.motiongraph import graph as mg
 
-pytest.importorskip("onnxruntime")
 
 
 @pytest.fixture(scope="module")
@@ -137,7 +136,6 @@ def test_the_planner_refuses_a_graph_made_in_code_with_a_negative_alpha(graph_fi
 def test_a_blend_saved_with_a_negative_alpha_graph_opens_and_plays_in_a_fresh_process(graph_file, tiny_capture,
                                                                                         tiny_model, tmp_path):
     """Before: ``open_mainfile`` of such a .blend never returned (a farm render would hang)."""
-    pytest.importorskip("bpy")
     bad = _tampered(graph_file, lambda d: (d["settings"].update(alpha=-0.5), _negative_costs(d)))
     bad_file = tmp_path / "bad.json"
     bad_file.write_text(json.dumps(bad))

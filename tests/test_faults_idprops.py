@@ -67,13 +67,11 @@ print("SURVIVED", flush=True)
                           "by a longer numpy array); an XPASS means Blender fixed it and idprops.store's delete "
                           "is no longer needed", strict=False)
 def test_canary_the_bare_blender_bug_replacing_an_array_by_a_longer_numpy_array():
-    pytest.importorskip("bpy")
     r = _fresh(BARE)
     assert r.returncode == 0 and "SURVIVED" in r.stdout, (r.returncode, r.stderr[-500:])
 
 
 def test_the_helper_replaces_top_level_and_nested_arrays_by_longer_ones_in_a_fresh_process(tmp_path):
-    pytest.importorskip("bpy")
     out = run_blender_script("""
         import gc, numpy as np, bpy, addon_utils
         addon_utils.enable("deep4d", default_set=True)
@@ -110,8 +108,6 @@ def _longer_bvh(src: Path, dst: Path, times: int) -> int:
 def test_drives_of_40_then_120_then_40_frames_and_a_longer_graph_in_a_fresh_process(tiny_capture, tiny_model,
                                                                                       tmp_path):
     """Issue 23 item 1: before, the second drive (a longer clip) aborted Blender 3 of 3 times."""
-    pytest.importorskip("bpy")
-    pytest.importorskip("onnxruntime")
     walk = tiny_capture / "bvh" / "walk.bvh"
     long_bvh = tmp_path / "walk120.bvh"
     assert _longer_bvh(walk, long_bvh, 3) == 120

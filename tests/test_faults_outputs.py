@@ -24,7 +24,6 @@ from _support import cli, tree_digest
 from deep4d_addon import fileio
 from deep4d_addon.errors import Deep4DError
 
-pytest.importorskip("onnxruntime")
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,6 @@ import pytest
 
 from _support import ROOT, cli_start, run_blender_script, status_after_open, tree_digest
 
-pytest.importorskip("onnxruntime")
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +98,6 @@ def test_rendering_in_chunks_is_bit_identical(tiny_model, graph_file, monkeypatc
 
 def test_far_requests_in_blender_are_refused_at_once_and_from_a_saved_blend(tiny_capture, tiny_model, graph_file,
                                                                           tmp_path):
-    pytest.importorskip("bpy")
     blend = tmp_path / "far.blend"
     out = run_blender_script(f"""
         import re, time, bpy, addon_utils

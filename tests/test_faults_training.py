@@ -31,8 +31,6 @@ import pytest
 
 from _support import ROOT, cli, cli_until_sigterm, events, tree_digest
 
-pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
 
 SHAPE = ["--parts", "shape", "--preset", "tiny", "--threads", "1"]
 RULE = "every value must be a finite number within +-10000 (metres for positions)"
@@ -350,7 +348,7 @@ def test_eval_refuses_a_model_with_an_infinite_number_in_its_manifest(tiny_captu
 @pytest.mark.slow
 @pytest.mark.parametrize("part", ["shape_encoder.onnx", "shape_decoder.onnx"])
 def test_eval_refuses_a_model_whose_weights_are_not_finite(tiny_capture, saved_model, part, unchanged):
-    onnx = pytest.importorskip("onnx")
+    import onnx
     from onnx import numpy_helper
     proto = onnx.load(saved_model / part)
     init = next(i for i in proto.graph.initializer

@@ -505,7 +505,7 @@ def test_1024_rgb_round_trip_and_all_paeth(tmp_path):
 
 def test_png_written_by_blender_reads_back(tmp_path):
     """Blender's own PNG writer (libpng, which picks Average/Paeth rows) is a real client."""
-    bpy = pytest.importorskip("bpy")
+    import bpy
     bpy.ops.wm.read_factory_settings(use_empty=True)
     img = test_image(96, 160, 3, seed=4)
     rgba = np.concatenate([img, np.full((96, 160, 1), 255, np.uint8)], axis=2)

@@ -116,8 +116,6 @@ def test_the_model_input_record_reads_the_manifest():
 
 @pytest.mark.slow
 def test_eval_and_inspect_say_a_landmark_model_takes_landmarks(tmp_path):
-    pytest.importorskip("torch")
-    pytest.importorskip("onnxruntime")
     cap, model = tmp_path / "cap", tmp_path / "model"
     importers.import_mesh_folder(_grid_folder(tmp_path / "wave", frames=10), cap, landmarks=5)
     r = cli("train", cap, model, "--preset", "tiny", "--epochs", "2", "--parts", "shape", "--threads", "1")

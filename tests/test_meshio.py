@@ -356,7 +356,7 @@ def test_ply_errors(tmp_path):
 # -- Blender's exporters as real clients ------------------------------------------------------------------------------
 
 def _blender_mesh():
-    bpy = pytest.importorskip("bpy")
+    import bpy
     bpy.ops.wm.read_factory_settings(use_empty=True)
     verts = [(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (1.0, 1.0, 0.5), (0.0, 1.0, 0.25), (2.0, 0.5, 1.0), (2.0, 1.5, -0.5)]
     polys = [(0, 1, 2, 3), (1, 4, 2), (4, 5, 2)]

@@ -124,7 +124,6 @@ def cancelled_in_appearance(tiny_capture, tmp_path_factory):
 @pytest.mark.parametrize("keep", [False, True])
 def test_a_cancelled_training_keeps_its_checkpoints_until_a_resume_finishes_it(cancelled_in_appearance,
                                                                              tiny_capture, tmp_path, keep):
-    pytest.importorskip("torch")
     from deep4d_addon import training
     model_dir = shutil.copytree(cancelled_in_appearance, tmp_path / "model")
     # Unfinished: the appearance checkpoint, and the finished shape part waiting with its own training files.
@@ -169,7 +168,6 @@ def test_resume_of_a_finished_appearance_part_says_it_is_finished(tiny_model, ti
 
 
 def test_resume_into_a_new_folder_still_says_train_without_resume(tiny_capture, tmp_path):
-    pytest.importorskip("torch")
     msg = one_error(cli("train", tiny_capture, tmp_path / "new", "--resume", *SHAPE))
     assert msg == f"error: {tmp_path / 'new' / 'checkpoint.pt'}: no checkpoint to resume from (train without --resume)"
 

@@ -9,13 +9,11 @@ import pytest
 from deep4d_addon.errors import Deep4DError
 from deep4d_addon.motiongraph import build, graph as mg, parametric, plan
 
-pytest.importorskip("onnxruntime")
 
 
 @pytest.fixture(scope="module")
 def locomotion(tmp_path_factory):
     """The demo capture (walk, run, jump, wave), a quickly trained shape model of it and its graph."""
-    pytest.importorskip("torch")
     from deep4d_addon import synth, training
     from deep4d_addon.modelfile import ModelFolder
     root = tmp_path_factory.mktemp("locomotion")

@@ -7,8 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-ort = pytest.importorskip("onnxruntime")
+import torch
+import onnxruntime as ort
 
 from deep4d_addon import appearance, imageio, metrics, onnx_prune, training  # noqa: E402
 from deep4d_addon.capture import Capture, CaptureWriter  # noqa: E402

@@ -6,8 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
+import torch
 
 from deep4d_addon import metrics, modelfile as mf, quat, synth, training  # noqa: E402
 from deep4d_addon.capture import Capture  # noqa: E402

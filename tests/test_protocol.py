@@ -251,8 +251,6 @@ def linear_capture(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["random", "block"])
 def test_ridge_baselines_are_exact_on_a_linear_capture_and_the_loop_is_flagged(linear_capture, tmp_path, kind):
-    pytest.importorskip("torch")
-    pytest.importorskip("onnxruntime")
     from deep4d_addon import evaluation, training
     out = tmp_path / "model"
     ev = []

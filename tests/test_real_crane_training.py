@@ -6,8 +6,6 @@ import time
 import numpy as np
 import pytest
 
-pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.slow
 
 from _support import cli  # noqa: E402

@@ -5,7 +5,6 @@ import pytest
 from _support import ROOT, render_blend_in_fresh_process, run_blender_script
 from deep4d_addon import imageio
 
-pytest.importorskip("bpy")
 pytestmark = pytest.mark.slow        # fresh Blender processes rendering with Cycles
 
 

@@ -9,8 +9,6 @@ import sys
 import numpy as np
 import pytest
 
-pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.slow        # every test here trains
 
 from _support import ROOT, cli, cli_until_sigterm, events as _events  # noqa: E402

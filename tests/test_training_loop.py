@@ -10,8 +10,7 @@ import pytest
 
 from _support import ROOT
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
+import torch
 
 from deep4d_addon import modelfile as mf, training  # noqa: E402
 from deep4d_addon.capture import Capture  # noqa: E402
