@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_bvh.py                         (the default sizes, with Blender)
     .venv/bin/python bench/bench_bvh.py --sizes 1000000x100 --no-blender
+    .venv/bin/python bench/bench_bvh.py --sizes 2x3000:x 20x10000 --no-blender    (many joints; all named x)
 
 Each case writes a synthetic BVH of FRAMES x JOINTS (a chain of joints, three rotation channels each, six on
 the root; values as ``%.4f``), then reads it in a fresh process (``read_bvh``: time and peak RSS from
@@ -20,15 +21,16 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from _common import ROOT
 
 
-def write_bvh(path: Path, frames: int, joints: int, seed: int = 0) -> int:
-    """A chain of ``joints`` joints, ``frames`` rows; returns the file's size in bytes."""
-    out = ["HIERARCHY", "ROOT j0", "{", "\tOFFSET 0 0 0",
+def write_bvh(path: Path, frames: int, joints: int, seed: int = 0, name: str | None = None) -> int:
+    """A chain of ``joints`` joints (``j0``, ``j1``, ... or all called ``name``), ``frames`` rows; returns the
+    file's size in bytes."""
+    out = ["HIERARCHY", f"ROOT {name or 'j0'}", "{", "\tOFFSET 0 0 0",
            "\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
     for j in range(1, joints):
-        out += [f"JOINT j{j}", "{", "\tOFFSET 0 0.05 0", "\tCHANNELS 3 Zrotation Xrotation Yrotation"]
+        out += [f"JOINT {name or f'j{j}'}", "{", "\tOFFSET 0 0.05 0", "\tCHANNELS 3 Zrotation Xrotation Yrotation"]
     out += ["End Site", "{", "\tOFFSET 0 0.05 0", "}"] + ["}"] * joints
     out += ["MOTION", f"Frames: {frames}", "Frame Time: 0.0083333"]
     rng = np.random.default_rng(seed)
@@ -86,16 +88,17 @@ def child(code: str, *args, timeout=3600) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", nargs="+", default=["1000x22", "10000x100", "2000x1000"],
-                    help="FRAMESxJOINTS cases (default: %(default)s)")
+                    help="FRAMESxJOINTS cases, FRAMESxJOINTS:NAME for joints all called NAME (default: %(default)s)")
     ap.add_argument("--no-blender", action="store_true", help="ours only")
     args = ap.parse_args(argv)
     print(f"{'case':<16} {'file MB':>8} {'ours s':>8} {'peak MiB':>9} {'grown/arrays':>12} {'Blender s':>10} "
           f"{'peak MiB':>9} {'ours/Blender':>12}")
     with tempfile.TemporaryDirectory() as tmp:
         for case in args.sizes:
-            frames, joints = (int(x) for x in case.split("x"))
-            path = Path(tmp) / f"{case}.bvh"
-            size = write_bvh(path, frames, joints)
+            dims, _, name = case.partition(":")
+            frames, joints = (int(x) for x in dims.split("x"))
+            path = Path(tmp) / f"{dims}_{name or 'j'}.bvh"
+            size = write_bvh(path, frames, joints, name=name or None)
             ours = child(OURS, path, ROOT)
             theirs = None if args.no_blender else child(BLENDER, path)
             line = (f"{case:<16} {size / 1e6:8.1f} {ours['s']:8.2f} {ours['peak_mb']:9.0f} "

@@ -14,26 +14,17 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from deep4d_addon import decoding  # noqa: E402
+from _common import timed
+from deep4d_addon import decoding
 
 
 def per_call(fn, n: int, repeats: int = 5) -> float:
-    fn()
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        for _ in range(n):
-            fn()
-        best = min(best, (time.perf_counter() - t) / n)
-    return best
+    """Seconds per call of ``fn()``: the best of ``repeats`` passes of ``n`` calls."""
+    return timed(lambda i: fn(), passes=repeats, calls=n).best
 
 
 class _FakeModel:

@@ -50,12 +50,10 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from deep4d_addon.errors import Deep4DError  # noqa: E402
+from _common import load_average
+from deep4d_addon.errors import Deep4DError
 
 SYNTH_FPS = 30.0
 STAMP = "bench_drive.json"
@@ -337,7 +335,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.frames < 2:
         ap.error("--frames must be at least 2")
-    print(f"load average at start: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print(f"{load_average()} at the start")
     present = []
     for path in args.bvh:
         if path.is_file():
@@ -368,7 +366,7 @@ def main(argv=None) -> int:
     print()
     print(table(result))
     result["load_average_end"] = list(os.getloadavg())
-    print(f"\nload average at end: {' '.join(f'{v:.2f}' for v in result['load_average_end'])}")
+    print(f"\n{load_average()} at the end")
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
         print(f"wrote {args.json}")

@@ -31,14 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-sys.path.insert(0, str(ROOT / "bench"))
-
-
-def load() -> str:
-    return "load average %.2f %.2f %.2f" % os.getloadavg()
+from _common import ROOT, activate, enable_addon_from_source, import_bvh, load_average as load
 
 
 def open_demo_copy(demo: Path, tmp: Path):
@@ -141,7 +134,6 @@ def main(argv=None):
         return 0
 
     import bpy
-    from _support import activate, enable_addon_from_source, import_bvh
     print(f"{load()} at the start")
     tmp = Path(tempfile.mkdtemp(prefix="bench_drive_handler_"))
     atexit.register(shutil.rmtree, tmp, ignore_errors=True)     # the copies and links made here

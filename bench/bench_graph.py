@@ -15,15 +15,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-
-from deep4d_addon.modelfile import ModelFolder  # noqa: E402
-from deep4d_addon.motiongraph import build, plan, similarity  # noqa: E402
+import _common  # noqa: F401 (the repository root on sys.path)
+from deep4d_addon.modelfile import ModelFolder
+from deep4d_addon.motiongraph import build, plan, similarity
 
 
 class Stages:
@@ -92,8 +90,9 @@ def main(argv=None):
             planner.path(node, lambda x, target=target: x[0] == target)
             ms.append(1000 * (time.perf_counter() - t))
         perf_t = time.perf_counter()
-        plan.performance(g, tracks, [(40, g.sequence_names[1]), (140, g.sequence_names[2])], 300,
-                         start_motion=g.sequence_names[0])
+        names = g.sequence_names                  # the demo's four motions, or a smaller model's two
+        plan.performance(g, tracks, [(40, names[1 % len(names)]), (140, names[2 % len(names)])], 300,
+                         start_motion=names[0])
         rows.append({"frames": sum(len(f["codes"]) for f in frames), "motions": len(frames),
                      "build_s": round(total, 2), "stages_s": stages.close(), "nodes": g.stats["nodes"],
                      "transitions": g.stats["transitions"], "candidates": g.stats["candidates"],

@@ -30,14 +30,11 @@ import shutil
 import struct
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
+from _common import ROOT, enable_addon_from_source, load_average, timed
 
 
 def write_pc2(path: Path, frames: np.ndarray, fps: float) -> None:
@@ -61,21 +58,19 @@ def timed_frames(scene, obj, frames, start, after=None):
     import bpy
     dg = bpy.context.evaluated_depsgraph_get()
     buf = np.empty(len(obj.data.vertices) * 3, np.float32)
-    rates = []
-    for _ in range(REPEATS):
+
+    def reset():
         handlers = sys.modules.get("deep4d.handlers")
         if handlers is not None:
             handlers.player_for(obj).close_textures()
         scene.frame_set(start)
-        t = time.perf_counter()
-        for k in range(frames):
-            scene.frame_set(start + 1 + k)
-            obj.evaluated_get(dg).data.vertices.foreach_get("co", buf)
-            if after is not None:
-                after(1 + k)
-        rates.append(frames / (time.perf_counter() - t))
-    rates.sort()
-    return rates[len(rates) // 2], rates[0], rates[-1]
+
+    def frame(k):
+        scene.frame_set(start + 1 + k)
+        obj.evaluated_get(dg).data.vertices.foreach_get("co", buf)
+        if after is not None:
+            after(1 + k)
+    return timed(frame, passes=REPEATS, calls=frames, setup=reset, warmup=False).rates
 
 
 def png_sequence_load(paths, buf):
@@ -94,7 +89,6 @@ def with_appearance_1024(model_dir: Path, tmp: Path) -> Path:
     weights): the handler's cost at the paper's texture size, on the demo's character."""
     import json
     import shutil
-    sys.path.insert(0, str(ROOT / "bench"))
     from bench_texture import build
     folder = tmp / "model_1024"
     shutil.copytree(model_dir, folder)
@@ -120,13 +114,11 @@ def main(argv=None):
     if not (cap_dir / "capture.json").is_file() or not (model_dir / "model.json").is_file():
         raise SystemExit("need a capture and a trained model: run `make demo` first, or pass --capture/--model")
 
-    import os
     import bpy
-    from _support import enable_addon_from_source
     from deep4d_addon import decoding, modelfile
     from deep4d_addon.capture import Capture
 
-    print(f"load average {os.getloadavg()[0]:.2f} at the start")
+    print(f"{load_average()} at the start")
     cap = Capture.open(cap_dir)
     seq = max(cap.sequences, key=lambda s: s.frames)
     n = min(args.frames, seq.frames - 1)
@@ -139,15 +131,7 @@ def main(argv=None):
     out = np.empty((model.num_vertices, 3), np.float32)
 
     def bare(fn, reps):
-        fn(0)
-        rates = []
-        for _ in range(REPEATS):
-            t = time.perf_counter()
-            for i in range(reps):
-                fn(i % len(mu))
-            rates.append(reps / (time.perf_counter() - t))
-        rates.sort()
-        return rates[len(rates) // 2], rates[0], rates[-1]
+        return timed(lambda i: fn(i % len(mu)), passes=REPEATS, calls=reps).rates
     rows = [("bare ONNX shape decode (batch 1)", bare(lambda i: dec.decode(mu[i], out=out), 2000))]
     S = 0
     if model.has_appearance:
@@ -225,7 +209,7 @@ def main(argv=None):
     if full is not None and with_png is not None:
         print(f"full frame {S}²: handler / (Mesh Cache + PNG sequence) {with_png[0] / full[0]:.2f}x "
               "(target <= 1x)")
-    print(f"load average {os.getloadavg()[0]:.2f} at the end")
+    print(f"{load_average()} at the end")
 
 
 if __name__ == "__main__":

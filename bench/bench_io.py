@@ -16,28 +16,21 @@ from __future__ import annotations
 
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from deep4d_addon import bvh, imageio, meshio  # noqa: E402
+from _common import ROOT, load_average, peer_row, timed
+from deep4d_addon import bvh, imageio, meshio
 
 
 def best(fn, n=5):
-    t_best = float("inf")
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        t_best = min(t_best, time.perf_counter() - t)
-    return t_best
+    """Seconds of one ``fn()``, the fastest of ``n`` (no warm-up call: a first read is a read too)."""
+    return timed(lambda i: fn(), passes=n, warmup=False).best
 
 
 def row(name, ours, theirs):
-    print(f"{name:<38} {ours * 1e3:9.1f} ms {theirs * 1e3:11.1f} ms {ours / theirs:8.2f}")
+    print(peer_row(name, ours, theirs))
 
 
 def frame_reads(tmp: Path) -> None:
@@ -60,13 +53,14 @@ def frame_reads(tmp: Path) -> None:
                 ours.read_into(t, out)
         a, b = best(every_frame(ours)) / T, best(every_frame(theirs)) / T
         c = best(every_frame_into) / T
-        print(f"{f'frame read a[i], {V:,} vertices':<38} {a * 1e6:9.1f} us {b * 1e6:11.1f} us {a / b:8.2f}")
-        print(f"{f'frame read_into, {V:,} vertices':<38} {c * 1e6:9.1f} us {b * 1e6:11.1f} us {c / b:8.2f}")
+        print(peer_row(f"frame read a[i], {V:,} vertices", a, b, scale=1e6, unit="us"))
+        print(peer_row(f"frame read_into, {V:,} vertices", c, b, scale=1e6, unit="us"))
         ours.close()
     print()
 
 
 def main():
+    print(load_average())
     tmp = Path(tempfile.mkdtemp())
     frame_reads(tmp)
     if "--frames" in sys.argv[1:]:

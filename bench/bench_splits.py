@@ -53,8 +53,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from _common import ROOT
 
 MODEL = "model"
 BASELINE_ORDER = ("ridge_joints", "ridge", "nearest", "mean", "lbs", "lbs_classic")   # eval's; others follow

@@ -10,19 +10,16 @@ Last, the time of one paper-scale (1024^2) texture frame from a baked layout (be
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from deep4d_addon import lbs, synth  # noqa: E402
-from deep4d_addon.synth import body, rig, texture  # noqa: E402
-from deep4d_addon.capture import Capture  # noqa: E402
+from _common import timed
+from deep4d_addon import lbs, synth
+from deep4d_addon.synth import body, rig, texture
+from deep4d_addon.capture import Capture
 
 
 def main(argv=None):
@@ -53,11 +50,8 @@ def main(argv=None):
     baker = texture.TextureBaker(big, 1024, 0)
     rng = np.random.default_rng(0)
     V = len(big.vertices)
-    best = np.inf
-    for _ in range(3):
-        t = time.perf_counter()
-        baker.frame(rng.uniform(size=V), rng.uniform(size=V), rng.uniform(size=V))
-        best = min(best, time.perf_counter() - t)
+    best = timed(lambda i: baker.frame(rng.uniform(size=V), rng.uniform(size=V), rng.uniform(size=V)), passes=3,
+                 warmup=False).best
     print(f"1024^2 texture frame from the baked layout: {1000 * best:.0f} ms (best of 3)")
 
 

@@ -17,35 +17,20 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from deep4d_addon import decoding  # noqa: E402
+import _common
+from _common import load_average
+from deep4d_addon import decoding
 
 
 def timed(fn, budget: float, min_runs: int = 5) -> tuple[float, float]:
-    """(best, median) seconds per call over runs of a few calls each, about ``budget`` seconds in all."""
-    fn()
-    t = time.perf_counter()
-    fn()
-    once = max(time.perf_counter() - t, 1e-6)
-    per_run = max(1, int(0.1 / once))
-    runs = max(min_runs, int(budget / (once * per_run)))
-    times = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        for _ in range(per_run):
-            fn()
-        times.append((time.perf_counter() - t) / per_run)
-    return min(times), statistics.median(times)
+    """(best, median) seconds per call over passes of about 0.1 s each, about ``budget`` seconds in all."""
+    t = _common.timed(lambda i: fn(), passes=min_runs, seconds=0.1, budget=budget)
+    return t.best, t.median
 
 
 class _Model:
@@ -110,7 +95,7 @@ def main():
     args = ap.parse_args()
     latent = np.random.default_rng(0).normal(size=128).astype(np.float32)
     print(f"onnxruntime {decoding._load_ort().__version__}, {args.threads} threads, {os.cpu_count()} cores; "
-          f"load average {os.getloadavg()[0]:.2f}")
+          f"{load_average()}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for size in args.sizes:
@@ -144,7 +129,7 @@ def main():
                 buf = np.empty((s, s, 4), dtype=np.float32)
                 best, med = timed(lambda: dec.decode(mu, lod=s, out=buf), args.budget)
                 print(f"  trained        {s:>5}^2: {best * 1000:8.2f} ms ({med * 1000:7.2f})  {1 / best:8.1f} /s")
-    print(f"\nload average {os.getloadavg()[0]:.2f}")
+    print(f"\n{load_average()}")
 
 
 if __name__ == "__main__":

@@ -41,14 +41,11 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import bench_drive as bd  # noqa: E402
-from deep4d_addon.errors import Deep4DError  # noqa: E402
+import bench_drive as bd
+from _common import ROOT
+from deep4d_addon.errors import Deep4DError
 
 COLUMNS = ("ground_truth", "model", "lbs_classic")
 PANEL_W, PANEL_H = 480, 360            # pixels per panel

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import atexit
-import os
 import shutil
 import subprocess
 import sys
@@ -29,25 +28,16 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-sys.path.insert(0, str(ROOT / "bench"))
+from _common import ROOT, enable_addon_from_source, load_average, timed
 
 
 def bare(decoder, codes, batch: int, seconds: float = 0.4) -> float:
-    """Seconds per frame of ``decoder.decode`` over ``codes`` in batches (best of 3 timings)."""
+    """Seconds per frame of ``decoder.decode`` over ``codes`` in batches (best of 3 passes of about
+    ``seconds`` each)."""
     n = len(codes) - batch + 1
-    decoder.decode(codes[0] if batch == 1 else codes[:batch])
-    best = float("inf")
-    for _ in range(3):
-        calls, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            i = calls % n
-            decoder.decode(codes[i] if batch == 1 else codes[i:i + batch])
-            calls += 1
-        best = min(best, (time.perf_counter() - t0) / (calls * batch))
-    return best
+    decode = (lambda i: decoder.decode(codes[i % n])) if batch == 1 else \
+        (lambda i: decoder.decode(codes[i % n:i % n + batch]))
+    return timed(decode, passes=3, seconds=seconds).best / batch
 
 
 def main(argv=None) -> int:
@@ -79,11 +69,10 @@ def main(argv=None) -> int:
 
     import bpy
     import bench_handler
-    from _support import enable_addon_from_source
     from deep4d_addon import decoding, modelfile
     from deep4d_addon.capture import Capture
 
-    print(f"load average {os.getloadavg()[0]:.2f} at the start")
+    print(f"{load_average()} at the start")
     cap = Capture.open(cap_dir)
     seq = max(cap.sequences, key=lambda s: s.frames)
     n = min(args.frames, seq.frames - 1)
@@ -120,7 +109,7 @@ def main(argv=None) -> int:
         print(f"{key:<30} {np.median(a):8.0f} ({a.min():.0f}-{a.max():.0f}){'':>3} {np.median(b):8.0f} "
               f"({b.min():.0f}-{b.max():.0f}){'':>3} {np.median(a) / np.median(b):6.2f}x  "
               f"{' '.join(f'{x:.2f}' for x in a / b)}")
-    print(f"load average {os.getloadavg()[0]:.2f} at the end")
+    print(f"{load_average()} at the end")
     return 0
 
 

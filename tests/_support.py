@@ -12,29 +12,9 @@ import subprocess
 import sys
 import textwrap
 
-ADDON = "deep4d"
-
-
-def addon_link_dir(base: Path) -> Path:
-    """A folder holding ``deep4d`` -> this checkout, so Blender can enable the add-on from source."""
-    base.mkdir(parents=True, exist_ok=True)
-    link = base / ADDON
-    if not link.exists():
-        os.symlink(ROOT, link, target_is_directory=True)
-    return base
-
-
-def enable_addon_from_source(base: Path):
-    """Factory settings, then the add-on enabled from this checkout in the running bpy module."""
-    import bpy
-    import addon_utils
-    d = str(addon_link_dir(base))
-    if d not in sys.path:
-        sys.path.insert(0, d)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    addon_utils.enable(ADDON, default_set=True, handle_error=None)
-    assert hasattr(bpy.ops.deep4d, "import_capture"), "the add-on did not register"
-    return sys.modules[ADDON]
+# The add-on's Blender-side set-up is the benches' too: one copy, in bench/_common.py (which imports no test;
+# conftest puts bench/ on sys.path).
+from _common import ADDON, activate, addon_link_dir, enable_addon_from_source, import_bvh  # noqa: F401,E402
 
 
 def run_blender_script(code: str, *, tmp: Path, timeout: int = 600, env=None) -> str:
@@ -181,28 +161,6 @@ class FakeLayout:
     def draw_panel(self, panel_type, context):
         panel_type.draw(type("P", (), {"layout": self})(), context)
         return self
-
-
-def import_bvh(path, name, *, update_scene_fps=True, **kw):
-    """Blender's own BVH importer as the tests and benches call it: Y up to Z up at 1 m a unit (the engine
-    guesses the units itself), the scene at the file's rate unless asked otherwise; the new armature,
-    renamed ``name``."""
-    import bpy
-    before = set(bpy.data.objects)
-    assert bpy.ops.import_anim.bvh(filepath=str(path), axis_forward='-Z', axis_up='Y', global_scale=1.0,
-                                   update_scene_fps=update_scene_fps, **kw) == {'FINISHED'}
-    arm = next(o for o in bpy.data.objects if o not in before and o.type == 'ARMATURE')
-    arm.name = name
-    return arm
-
-
-def activate(obj):
-    """Make ``obj`` the only selected and the active object."""
-    import bpy
-    for o in bpy.context.view_layer.objects:
-        o.select_set(False)
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
 
 
 def status_after_open(blend, tmp, frame: int = 5, timeout: float = 120) -> str:

@@ -1,4 +1,4 @@
-"""Shared test set-up: the repository root and tests/ on sys.path, the shared real data, Blender fixtures.
+"""Shared test set-up: the repository root, bench/ and tests/ on sys.path, the shared real data, Blender fixtures.
 
 Test tiers: ``make test`` runs everything; ``make test-fast`` (``pytest -m "not slow"``) skips tests marked
 ``slow``: trainings, renders, the extension build and fresh Blender processes.  A test that asks for a
@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 _TESTS = Path(__file__).resolve().parent
-for p in (_TESTS.parent, _TESTS):
+for p in (_TESTS.parent, _TESTS.parent / "bench", _TESTS):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
@@ -44,7 +44,6 @@ def blender(tmp_path_factory):
 
     Yields the add-on package (``deep4d``), whose ``deep4d_addon`` is the engine as Blender sees it.
     """
-    pytest.importorskip("bpy")
     from _support import enable_addon_from_source
     yield enable_addon_from_source(tmp_path_factory.getbasetemp() / "addon")
 
@@ -61,7 +60,6 @@ def tiny_capture(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_model(tiny_capture, tmp_path_factory):
     """Pose2Shape trained on the tiny capture with the tiny preset's whole budget, once per session."""
-    pytest.importorskip("torch")
     from deep4d_addon import training
     out = tmp_path_factory.mktemp("shared_tiny_model") / "model"
     training.train(tiny_capture, out, preset="tiny", emit=lambda e: None)
@@ -94,8 +92,6 @@ def character(blender, tiny_capture, tiny_model):
 def tiny_shape_cli(tiny_capture, tmp_path_factory):
     """``train TINY OUT --preset tiny --epochs 3 --parts shape`` through the CLI, once per session: (the model
     folder, the JSON lines it printed).  Treat the folder as read-only (copy it to change it)."""
-    pytest.importorskip("torch")
-    pytest.importorskip("onnxruntime")
     from _support import cli, events
     out = tmp_path_factory.mktemp("tiny_shape_cli") / "model"
     r = cli("train", tiny_capture, out, "--preset", "tiny", "--epochs", "3", "--parts", "shape")

@@ -1,15 +1,9 @@
 """bench/bench_drive.py's clipping (which is what makes the drive's frames and the ground truth's the same
 instants) and its table on made-up figures; the measurement itself needs a trained demo model (the bench)."""
-import importlib.util
-
 import numpy as np
 import pytest
 
-from _support import ROOT
-
-_spec = importlib.util.spec_from_file_location("bench_drive", ROOT / "bench" / "bench_drive.py")
-bd = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bd)
+import bench_drive as bd  # bench/ is on sys.path (conftest), as when the bench runs itself
 
 
 def test_source_frames_are_the_fewest_that_resample_to_the_frames_asked():

@@ -1,16 +1,11 @@
 """bench/bench_splits.py's numbers and table on made-up eval results (no training: the bench itself runs the
 CLI; this checks what it makes of the JSON it gets back)."""
-import importlib.util
 import math
 from types import SimpleNamespace
 
 import pytest
 
-from _support import ROOT
-
-_spec = importlib.util.spec_from_file_location("bench_splits", ROOT / "bench" / "bench_splits.py")
-bs = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bs)
+import bench_splits as bs  # bench/ is on sys.path (conftest), as when the bench runs itself
 
 
 def eval_result(model, novel=None, lbs=0.030, **baselines):

@@ -2,16 +2,11 @@
 on the tiny model driven by a motion it never saw (a procedural run; the tiny capture has walk and wave): the
 picture is there, every panel has a mesh drawn, the truth's panels are grey and the others coloured, and the
 JSON has each column's RMSE per shown frame."""
-import importlib.util
 import json
 
 import numpy as np
 
-from _support import ROOT
-
-_spec = importlib.util.spec_from_file_location("bench_unseen_picture", ROOT / "bench" / "bench_unseen_picture.py")
-bp = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bp)
+import bench_unseen_picture as bp  # bench/ is on sys.path (conftest), as when the bench runs itself
 
 
 def test_frames_far_from_training_are_apart_and_even_ones_inside_the_clip():
