@@ -14,15 +14,12 @@ import json
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
 from _support import ROOT
-
-sys.path.insert(0, str(ROOT / "bench"))
-from bench_bvh import write_bvh  # noqa: E402
+from bench_bvh import write_bvh
 
 READ = """
 import json, re, sys
@@ -44,11 +41,12 @@ print(json.dumps(out))
 
 
 def read_in_child(path, timeout=120):
-    t = time.perf_counter()
+    """What ``read_bvh`` made of ``path`` in a fresh process (``timeout``: a hang guard; how long a read takes
+    is bench/bench_bvh.py's)."""
     r = subprocess.run([sys.executable, "-c", READ, str(path)], capture_output=True, text=True, cwd=ROOT,
                        timeout=timeout)
     assert r.returncode == 0, r.stderr
-    return json.loads(r.stdout), time.perf_counter() - t
+    return json.loads(r.stdout)
 
 
 def hierarchy(names, frames=2, value="0.0"):
@@ -62,26 +60,24 @@ def hierarchy(names, frames=2, value="0.0"):
     return "\n".join(out + ["MOTION", f"Frames: {frames}", "Frame Time: 0.033333"] + [row] * frames) + "\n"
 
 
-def test_3000_joints_all_named_x_read_in_seconds(tmp_path):
+def test_3000_joints_all_named_x_are_numbered_as_blender_numbers_them(tmp_path):
     p = tmp_path / "xs.bvh"
     p.write_text(hierarchy(["x"] * 3000))
-    got, took = read_in_child(p, timeout=60)                   # before: past 90 s
+    got = read_in_child(p, timeout=60)                   # before: past 90 s (bench_bvh.py --sizes 2x3000:x)
     assert got["joints"] == 3000 and got["names"] == ["x", "x.001", "x.002", "x.003", "x.2998", "x.2999"]
-    assert took < 30, took
 
 
-def test_10000_distinct_joints_read_in_seconds(tmp_path):
+def test_10000_distinct_joints_keep_their_names(tmp_path):
     p = tmp_path / "many.bvh"
     p.write_text(hierarchy([f"j{k}" for k in range(10_000)], frames=20, value="1.5"))
-    got, took = read_in_child(p, timeout=60)
+    got = read_in_child(p, timeout=60)                   # bench_bvh.py --sizes 20x10000
     assert got["joints"] == 10_000 and got["frames"] == 20 and got["names"][-1] == "j9999"
-    assert took < 30, took
 
 
 def test_more_than_20000_joints_is_one_line(tmp_path):
     p = tmp_path / "too_many.bvh"
     p.write_text(hierarchy([f"j{k}" for k in range(20_001)]))
-    got, _ = read_in_child(p, timeout=60)
+    got = read_in_child(p, timeout=60)
     line = 6 + 4 * 19_999                                   # the JOINT line of the 20,001st joint
     assert got["error"] == f"too_many.bvh line {line}: more than 20,000 joints; not a figure's skeleton"
 
@@ -91,7 +87,7 @@ def test_past_10_8_joint_poses_is_refused_from_the_header(tmp_path):
     text = hierarchy([f"j{k}" for k in range(100)], frames=1).replace("Frames: 1", "Frames: 2000000")
     p = tmp_path / "long.bvh"
     p.write_text(text)
-    got, _ = read_in_child(p)
+    got = read_in_child(p)
     n = text.splitlines().index("Frames: 2000000") + 1
     assert got["error"] == (f"long.bvh line {n}: 2,000,000 frames of 100 joints are more than 100,000,000 joint "
                             "poses (their rotations would take 6.0 GiB); split the clip")
@@ -103,7 +99,7 @@ def test_a_large_clip_reads_within_3x_its_arrays(tmp_path):
     (a 25 MB file peaked at 1.1 GB)."""
     p = tmp_path / "big.bvh"
     size = write_bvh(p, 50_000, 100)
-    got, took = read_in_child(p, timeout=300)
+    got = read_in_child(p, timeout=300)
     assert got["frames"] == 50_000 and got["joints"] == 100
     grown = got["peak_mb"] - got["base_mb"]
     assert grown < 3 * got["arrays_mb"], (grown, got["arrays_mb"], size)
@@ -124,25 +120,44 @@ def test_the_values_are_those_of_the_file(tmp_path):
     np.testing.assert_allclose(motion.local_rotations[:, 5], quat.from_euler(data[:, 18:21], "ZXY", degrees=True))  # 6 + 3 x 4
 
 
+# The child says when the parse reaches its first cancel point (after the first block), then holds there until
+# the SIGTERM has come: the signal arrives mid-parse, whatever the machine's speed.
+SIGTERM_CHILD = """
+import sys, time
+from deep4d_addon import bvh, cancel
+check_active = cancel.check_active
+
+def first_point(at=None):
+    if cancel.check_active is first_point:
+        cancel.check_active = check_active
+        print('parsing', at, flush=True)
+        t0 = time.monotonic()
+        while cancel.active().requested is None and time.monotonic() - t0 < 60:
+            time.sleep(0.01)
+    check_active(at=at)
+
+cancel.check_active = first_point
+with cancel.CancelWatch(label='read') as w:
+    try:
+        bvh.read_bvh(sys.argv[1])
+    except cancel.Cancelled as e:
+        print('cancelled', e.exit_status, flush=True)
+        sys.exit(e.exit_status)
+print('finished')
+"""
+
+
 def test_sigterm_stops_a_long_parse(tmp_path):
     """Before: SIGTERM was ignored while parsing.  A cancel point comes with each 4 MiB block: exit 143."""
     p = tmp_path / "big.bvh"
-    write_bvh(p, 100_000, 100)                             # 250 MB of text: seconds of parsing
-    code = ("import sys\nfrom deep4d_addon import bvh, cancel\nprint('ready', flush=True)\n"
-            "with cancel.CancelWatch(label='read') as w:\n    try:\n        bvh.read_bvh(sys.argv[1])\n"
-            "    except cancel.Cancelled as e:\n        print('cancelled', e.exit_status, flush=True)\n"
-            "        sys.exit(e.exit_status)\nprint('finished')\n")
-    proc = subprocess.Popen([sys.executable, "-c", code, str(p)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, cwd=ROOT)
+    write_bvh(p, 10_000, 100)                              # 25 MB of text: several blocks
+    proc = subprocess.Popen([sys.executable, "-c", SIGTERM_CHILD, str(p)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
-        assert proc.stdout.readline().strip() == "ready"
-        time.sleep(1.0)
-        t = time.perf_counter()
+        assert proc.stdout.readline().startswith("parsing "), proc.stderr.read()
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=30)
-        stopped = time.perf_counter() - t
+        out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 143 and out.strip() == "cancelled 143", (proc.returncode, out, err)
-    assert stopped < 5, stopped

@@ -12,7 +12,6 @@ from _support import cli
 from deep4d_addon.errors import Deep4DError
 from deep4d_addon.motiongraph import build, graph as mg, plan, similarity
 
-pytest.importorskip("onnxruntime")
 
 
 # -- maths on hand-made cases ---------------------------------------------------------------------------------
@@ -132,7 +131,6 @@ def _all_pairs(n, src, dst, cost):
 def test_pruned_graph_keeps_the_full_digraphs_shortest_paths(tiny_model, tiny_graph):
     """Against scipy on the digraph of every transition that has a smooth blend: same costs between all
     pairs of nodes, strongly connected, and far fewer transitions."""
-    pytest.importorskip("scipy")
     from deep4d_addon.modelfile import ModelFolder
     g, S = tiny_graph
     t = g.transitions
@@ -237,15 +235,28 @@ def test_without_requests_the_motion_plays_as_captured_then_loops(tiny_model, ti
     assert any(s["kind"] == "transition" and s["from"] == s["to"] == "walk" for s in p.segments)
 
 
-def test_a_request_transitions_to_its_motion_and_the_root_does_not_jump(tiny_model, tiny_graph):
+def test_a_request_transitions_to_its_motion_and_the_root_does_not_jump(tiny_model, tiny_graph, monkeypatch):
     g, _ = tiny_graph
     tracks = _tracks(tiny_model)
+    plans = []                                      # per planning, the nodes its Dijkstra expanded, in order
+    path, out_edges = plan.Planner.path, mg.MotionGraph.out_edges
+
+    class Expanding(dict):
+        def get(self, node, default=None):
+            plans[-1].append(node)
+            return dict.get(self, node, default)
+
+    monkeypatch.setattr(mg.MotionGraph, "out_edges", lambda graph: Expanding(out_edges(graph)))
+    monkeypatch.setattr(plan.Planner, "path", lambda planner, *a: plans.append([]) or path(planner, *a))
     p = plan.performance(g, tracks, [plan.Request(15, "wave"), plan.Request(70, "walk")], 140, start_motion="walk")
     r1, r2 = p.requests
     assert r1["planned_at"] == 15 and r1["reached"] is not None and r1["reached"] < 15 + 2 * g.settings["b_max"]
     assert p.sources[r1["reached"], 2] == g.index("wave") and p.sources[r1["reached"], 4] == 1.0
     assert r2["reached"] is not None and p.sources[-1, 2] == g.index("walk")
-    assert all(ms < 10 for ms in p.plan_ms)
+    # Each planning expands a node at most once, so never more than the graph has (its time: bench_graph.py).
+    nodes = sum(q.core_end - q.core_start + 1 for q in g.sequences)
+    assert len(plans) == len(p.plan_ms) == 2
+    assert all(0 < len(seen) == len(set(seen)) <= nodes for seen in plans), [len(seen) for seen in plans]
     # Root: no step bigger than the largest captured one (ground plane and height).
     cap = max(np.linalg.norm(np.diff(tracks[n][1], axis=0), axis=1).max() for n in tracks)
     assert np.linalg.norm(np.diff(p.root_position, axis=0), axis=1).max() <= cap * 1.05

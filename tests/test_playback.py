@@ -12,6 +12,7 @@ from deep4d_addon import quat
 from deep4d_addon.appearance import to_blender_pixels
 from deep4d_addon.capture import Capture
 from deep4d_addon.errors import Deep4DError
+from deep4d_addon.framecache import FrameCache
 from deep4d_addon.playback import (BOUNCE, REPEAT, CapturedSequence, LatentTrack, ModelDecoders,
                                    MotionBuffers, Timing, baked_tracks, decoded_sequence, pick_lod,
                                    root_matrices)
@@ -329,7 +330,7 @@ def test_textures_come_at_the_level_asked_through_the_cache():
     src.close()
 
 
-def test_playing_forward_decodes_the_next_textures_ahead_on_a_worker():
+def test_playing_forward_decodes_the_next_textures_ahead_on_a_worker(monkeypatch):
     src = track(T=30, appearance=True, timing=Timing(start=1))
     src.prefetch = 4
     main = threading.get_ident()
@@ -344,11 +345,15 @@ def test_playing_forward_decodes_the_next_textures_ahead_on_a_worker():
     hits = cache.hits
     src.texture(src.at(3).key, 4)
     assert cache.hits == hits + 1
-    # A jump (scrubbing) decodes only the frame shown.
+    # A jump (scrubbing) decodes only the frame shown: the workers are asked for nothing (a request is made,
+    # and its workers started, inside texture(), so this is known when it returns).
     src.close()
+    asked = []
+    monkeypatch.setattr(FrameCache, "prefetch", lambda cache, keys: asked.append(list(keys)))
     src.texture(src.at(20).key, 4)
-    time.sleep(0.05)
-    assert ("track", 19) in src.texture_cache and ("track", 20) not in src.texture_cache
+    assert ("track", 19) in src.texture_cache and asked == []
+    src.texture(src.at(21).key, 4)                  # the next frame forward asks again
+    assert asked == [[("track", k) for k in range(21, 25)]]
     src.close()
 
 
