@@ -41,8 +41,6 @@ import pytest
 
 from _support import run_blender_script
 
-pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
 
 TESTS = Path(__file__).resolve().parent
 ODD = "Dossier été ✓"           # a folder name with spaces and non-ASCII characters, used throughout
@@ -154,7 +152,7 @@ def character(blender, capture, tiny_model):
 
 # -- item 11: a model of another capture is refused at load ------------------------------------------------
 @pytest.mark.parametrize("capture_here", [True, False], ids=["capture here", "capture moved away"])
-def test_11_a_model_trained_on_fewer_frames_is_refused_at_load_and_the_bake_kept(character, capture, tiny_model,
+def test_a_model_trained_on_fewer_frames_is_refused_at_load_and_the_bake_kept(character, capture, tiny_model,
                                                                                   tmp_path, capture_here):
     import bpy
     bad = copy_model(tiny_model, tmp_path, "fewer frames")
@@ -173,7 +171,7 @@ def test_11_a_model_trained_on_fewer_frames_is_refused_at_load_and_the_bake_kept
     np.testing.assert_allclose(mesh_co(character), decode(tiny_model, "walk", 35), atol=1e-5)
 
 
-def test_11_a_model_trained_on_another_capture_of_the_same_body_is_refused(blender, capture, tiny_model):
+def test_a_model_trained_on_another_capture_of_the_same_body_is_refused(blender, capture, tiny_model):
     import bpy
     other = capture.with_name("other capture")
     shutil.copytree(capture, other)
@@ -193,7 +191,7 @@ def test_11_a_model_trained_on_another_capture_of_the_same_body_is_refused(blend
     assert obj.deep4d.status == "" and obj.deep4d.playback == 'CAPTURE'
 
 
-def test_11_a_model_without_one_of_the_sequences_is_refused(character, capture, tiny_model, tmp_path):
+def test_a_model_without_one_of_the_sequences_is_refused(character, capture, tiny_model, tmp_path):
     import bpy
     bad = copy_model(tiny_model, tmp_path, "walk only")
     cut_sequence(bad, "wave", None)
@@ -205,7 +203,7 @@ def test_11_a_model_without_one_of_the_sequences_is_refused(character, capture, 
 
 
 @pytest.mark.parametrize("capture_here", [True, False], ids=["capture here", "capture moved away"])
-def test_11_a_model_of_other_triangles_is_refused(character, capture, tiny_model, tmp_path, capture_here):
+def test_a_model_of_other_triangles_is_refused(character, capture, tiny_model, tmp_path, capture_here):
     import bpy
     bad = copy_model(tiny_model, tmp_path, "other triangles")
     m = json.loads((bad / "model.json").read_text())
@@ -326,7 +324,7 @@ def apply_hostile(obj, change) -> None:
 
 
 @pytest.mark.parametrize("change, status", [h[1:] for h in HOSTILE], ids=[h[0] for h in HOSTILE])
-def test_11_15_hostile_id_properties_are_named_in_the_status_never_raised(character, capture, change, status):
+def test_hostile_id_properties_are_named_in_the_status_never_raised(character, capture, change, status):
     import bpy
     last, trees = mesh_co(character).copy(), tree(capture)
     apply_hostile(character, change)
@@ -338,7 +336,7 @@ def test_11_15_hostile_id_properties_are_named_in_the_status_never_raised(charac
     assert tree(capture) == trees
 
 
-def test_11_deleting_a_baked_property_needs_no_new_bake_version_and_loading_again_repairs_it(character,
+def test_deleting_a_baked_property_needs_no_new_bake_version_and_loading_again_repairs_it(character,
                                                                                              tiny_model):
     import bpy
     version = character.deep4d.bake_version
@@ -352,7 +350,7 @@ def test_11_deleting_a_baked_property_needs_no_new_bake_version_and_loading_agai
     np.testing.assert_allclose(mesh_co(character), decode(tiny_model, "walk", 4), atol=1e-5)
 
 
-def test_11_an_unexpected_error_of_any_type_is_a_status_and_one_traceback(blender, character, capfd):
+def test_an_unexpected_error_of_any_type_is_a_status_and_one_traceback(blender, character, capfd):
     import bpy
     pb = blender.deep4d_addon.playback
 
@@ -391,7 +389,7 @@ def test_11_an_unexpected_error_of_any_type_is_a_status_and_one_traceback(blende
 
 
 @pytest.mark.slow
-def test_11_15_hostile_id_properties_in_a_fresh_process_and_in_a_saved_blend(capture, tiny_model, tmp_path):
+def test_hostile_id_properties_in_a_fresh_process_and_in_a_saved_blend(capture, tiny_model, tmp_path):
     """The same changes in a new Blender, each read from scratch; one of them saved and opened again."""
     out = run_blender_script(f"""
         import sys, json
@@ -424,7 +422,7 @@ def test_11_15_hostile_id_properties_in_a_fresh_process_and_in_a_saved_blend(cap
 
 
 # -- item 14: the capture folder goes away during playback -------------------------------------------------
-def test_14_a_capture_folder_gone_during_playback_is_named_and_playback_resumes_when_it_is_back(blender,
+def test_a_capture_folder_gone_during_playback_is_named_and_playback_resumes_when_it_is_back(blender,
                                                                                                  capture):
     import bpy
     from deep4d_addon.capture import Capture
@@ -457,7 +455,7 @@ def test_14_a_capture_folder_gone_during_playback_is_named_and_playback_resumes_
     np.testing.assert_array_equal(mesh_co(obj), frames[7])
 
 
-def test_14_a_shape_only_model_plays_its_shapes_without_the_capture_and_says_so(blender, capture,
+def test_a_shape_only_model_plays_its_shapes_without_the_capture_and_says_so(blender, capture,
                                                                                 tiny_shape_cli):
     import bpy
     from deep4d_addon.appearance import to_blender_pixels
@@ -490,7 +488,7 @@ def test_14_a_shape_only_model_plays_its_shapes_without_the_capture_and_says_so(
 
 
 @pytest.mark.slow
-def test_14_a_capture_folder_deleted_while_rendering_frames_in_a_fresh_process(capture, tmp_path):
+def test_a_capture_folder_deleted_while_rendering_frames_in_a_fresh_process(capture, tmp_path):
     out = run_blender_script(f"""
         import shutil, bpy, addon_utils
         bpy.ops.wm.read_factory_settings(use_empty=True)

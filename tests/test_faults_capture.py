@@ -105,7 +105,7 @@ def _fill_disk_after(monkeypatch, budget: int):
     monkeypatch.setattr(os, "pwrite", pwrite)
 
 
-def test_4_1_a_full_disk_is_an_error_naming_the_file_and_leaves_the_folder_clean(tmp_path, monkeypatch, capsys):
+def test_a_full_disk_is_an_error_naming_the_file_and_leaves_the_folder_clean(tmp_path, monkeypatch, capsys):
     saved = saved_capture(tmp_path)
     src = mesh_folder(tmp_path / "src", frames=8, n=10)
     before = tree_digest(tmp_path)
@@ -141,7 +141,7 @@ def _unshare_available() -> bool:
 
 
 @pytest.mark.skipif(not _unshare_available(), reason="no unprivileged user and mount namespaces here")
-def test_4_2_a_real_full_tmpfs_is_exit_2_and_one_line(tmp_path):
+def test_a_real_full_tmpfs_is_exit_2_and_one_line(tmp_path):
     """A 256 KiB tmpfs in a user namespace, a 290 KB capture written into it by the command line."""
     src = mesh_folder(tmp_path / "src", frames=60, n=20)
     mnt = tmp_path / "mnt"
@@ -156,7 +156,7 @@ def test_4_2_a_real_full_tmpfs_is_exit_2_and_one_line(tmp_path):
     assert tree_digest(tmp_path) == before
 
 
-def test_4_3_the_scene_importer_on_a_full_disk_reports_and_leaves_nothing(blender, tmp_path, monkeypatch):
+def test_the_scene_importer_on_a_full_disk_reports_and_leaves_nothing(blender, tmp_path, monkeypatch):
     import bpy
     bpy.ops.mesh.primitive_plane_add()
     new = tmp_path / "new"
@@ -168,7 +168,7 @@ def test_4_3_the_scene_importer_on_a_full_disk_reports_and_leaves_nothing(blende
     assert tree_digest(tmp_path) == before
 
 
-def test_4_4_a_file_truncated_after_opening_is_an_error_not_a_crash(tmp_path):
+def test_a_file_truncated_after_opening_is_an_error_not_a_crash(tmp_path):
     cap_dir = saved_capture(tmp_path, frames=8, n=20)
     cap = Capture.open(cap_dir)
     frame3 = cap.vertices("walk")[3].copy()
@@ -188,7 +188,7 @@ def test_4_4_a_file_truncated_after_opening_is_an_error_not_a_crash(tmp_path):
 
 
 @pytest.mark.slow
-def test_4_5_blender_survives_a_truncated_capture_and_names_the_file(tmp_path):
+def test_blender_survives_a_truncated_capture_and_names_the_file(tmp_path):
     cap_dir = saved_capture(tmp_path, frames=8, n=20)
     path = vertices_file(cap_dir)
     size = path.stat().st_size
@@ -207,7 +207,7 @@ def test_4_5_blender_survives_a_truncated_capture_and_names_the_file(tmp_path):
     assert f"STATUS {expected!r}" in out, out
 
 
-def test_4_6_a_capture_truncated_before_opening_is_refused(tmp_path):
+def test_a_capture_truncated_before_opening_is_refused(tmp_path):
     cap = saved_capture(tmp_path)
     path = vertices_file(cap)
     size = path.stat().st_size
@@ -239,27 +239,27 @@ def _skeleton_npy(arr, reason):
 
 
 NUMBERS = {
-    "9.1 --fps 0": _flag("--fps", "0", "must be a positive finite number, got '0'"),
-    "9.2 --fps -3": _flag("--fps", "-3", "must be a positive finite number, got '-3'"),
-    "9.3 --fps nan": _flag("--fps", "nan", "must be a positive finite number, got 'nan'"),
-    "9.4 --fps inf": _flag("--fps", "inf", "must be a positive finite number, got 'inf'"),
-    "9.5 --fps thirty": _flag("--fps", "thirty", "must be a positive finite number, got 'thirty'"),
-    "9.6 --scale 0": _flag("--scale", "0", "must be a positive finite number, got '0'"),
-    "9.7 --scale nan": _flag("--scale", "nan", "must be a positive finite number, got 'nan'"),
-    "9.8 --landmarks 0": _flag("--landmarks", "0", "must be a whole number of at least 3 (landmarks are placed "
+    "--fps 0": _flag("--fps", "0", "must be a positive finite number, got '0'"),
+    "--fps -3": _flag("--fps", "-3", "must be a positive finite number, got '-3'"),
+    "--fps nan": _flag("--fps", "nan", "must be a positive finite number, got 'nan'"),
+    "--fps inf": _flag("--fps", "inf", "must be a positive finite number, got 'inf'"),
+    "--fps thirty": _flag("--fps", "thirty", "must be a positive finite number, got 'thirty'"),
+    "--scale 0": _flag("--scale", "0", "must be a positive finite number, got '0'"),
+    "--scale nan": _flag("--scale", "nan", "must be a positive finite number, got 'nan'"),
+    "--landmarks 0": _flag("--landmarks", "0", "must be a whole number of at least 3 (landmarks are placed "
                                "around their centroid), got '0'"),
-    "9.9 skeleton (T, 0, 3)": _skeleton_npy(np.zeros((T, 0, 3), np.float32),
+    "skeleton (T, 0, 3)": _skeleton_npy(np.zeros((T, 0, 3), np.float32),
                                             "joints array has shape (4, 0, 3), expected (frames, joints, 3) with at "
                                             "least one frame and one joint"),
-    "9.10 complex skeleton": _skeleton_npy(np.ones((T, 2, 3), np.complex128),
+    "complex skeleton": _skeleton_npy(np.ones((T, 2, 3), np.complex128),
                                            "joints hold complex128 values; expected real numbers"),
-    "9.11 bool skeleton": _skeleton_npy(np.ones((T, 2, 3), bool),
+    "bool skeleton": _skeleton_npy(np.ones((T, 2, 3), bool),
                                         "joints hold bool values; expected real numbers"),
 }
 
 
 @pytest.mark.parametrize("case", list(NUMBERS.values()), ids=list(NUMBERS))
-def test_9_numbers_from_flags_and_files(case, tmp_path):
+def test_a_bad_number_from_a_flag_or_a_file_is_one_line_naming_it(case, tmp_path):
     args, expected = case(tmp_path)
     run_cli_case(tmp_path, args, expected)
 
@@ -281,38 +281,38 @@ def _write_one(tmp, frame_vertices=None, frame_joints=None, **kw):
 
 
 WRITER = {
-    "9.12 fps nan": (lambda tmp: _write_one(tmp, fps=float("nan")),
+    "fps nan": (lambda tmp: _write_one(tmp, fps=float("nan")),
                      "{out}/capture.json: field 'fps' must be a positive finite number, got nan"),
-    "9.13 fps 0": (lambda tmp: _write_one(tmp, fps=0),
+    "fps 0": (lambda tmp: _write_one(tmp, fps=0),
                    "{out}/capture.json: field 'fps' must be a positive finite number, got 0"),
-    "9.14 fps '30'": (lambda tmp: _write_one(tmp, fps="30"),
+    "fps '30'": (lambda tmp: _write_one(tmp, fps="30"),
                       "{out}/capture.json: field 'fps' must be a positive finite number, got '30'"),
-    "9.15 fps True": (lambda tmp: _write_one(tmp, fps=True),
+    "fps True": (lambda tmp: _write_one(tmp, fps=True),
                       "{out}/capture.json: field 'fps' must be a positive finite number, got True"),
     "9.16b inf in an extra field": (lambda tmp: _write_one(tmp, extra={"note": float("inf")}),
                              "{out}/capture.json: field 'note' is not a finite number"),
-    "9.16 no joints": (lambda tmp: _write_one(tmp, joints=[], parents=[]),
+    "no joints": (lambda tmp: _write_one(tmp, joints=[], parents=[]),
                        "{out}/capture.json: field 'joints' must be a non-empty list of names"),
-    "9.17 parent 0.5": (lambda tmp: _write_one(tmp, parents=[-1, 0.5]),
+    "parent 0.5": (lambda tmp: _write_one(tmp, parents=[-1, 0.5]),
                         "{out}/capture.json: parents[1] = 0.5; must be -1 or the index of an earlier joint"),
-    "9.18 float faces": (lambda tmp: _write_one(tmp, faces=grid()[1] + 0.5),
+    "float faces": (lambda tmp: _write_one(tmp, faces=grid()[1] + 0.5),
                          "{out}/topology.npz: faces hold float64 values; expected integers"),
-    "9.19 complex vertices": (lambda tmp: _write_one(tmp, frame_vertices=grid()[0] * 1j),
+    "complex vertices": (lambda tmp: _write_one(tmp, frame_vertices=grid()[0] * 1j),
                               "sequence 'walk' frame 0: vertices hold complex128 values; expected real numbers"),
-    "9.20 bool joints": (lambda tmp: _write_one(tmp, frame_joints=np.ones((2, 3), bool)),
+    "bool joints": (lambda tmp: _write_one(tmp, frame_joints=np.ones((2, 3), bool)),
                          "sequence 'walk' frame 0: joints hold bool values; expected real numbers"),
-    "9.21 vertices beyond float32": (lambda tmp: _write_one(tmp, frame_vertices=grid()[0] * 1e300),
+    "vertices beyond float32": (lambda tmp: _write_one(tmp, frame_vertices=grid()[0] * 1e300),
                                      "sequence 'walk' frame 0: vertex 1 is too large for float32"),
-    "9.22 scale 0": (lambda tmp: importers.import_mesh_folder(mesh_folder(tmp / "src"), tmp / "out", scale=0),
+    "scale 0": (lambda tmp: importers.import_mesh_folder(mesh_folder(tmp / "src"), tmp / "out", scale=0),
                      "scale must be a positive finite number, got 0"),
-    "9.23 landmarks True": (lambda tmp: importers.import_mesh_folder(mesh_folder(tmp / "src"), tmp / "out",
+    "landmarks True": (lambda tmp: importers.import_mesh_folder(mesh_folder(tmp / "src"), tmp / "out",
                                                                      landmarks=True),
                             "landmarks must be a whole number of at least 1, got True"),
 }
 
 
 @pytest.mark.parametrize("case", list(WRITER.values()), ids=list(WRITER))
-def test_9_the_writer_refuses_what_the_reader_would(case, tmp_path):
+def test_the_writer_refuses_what_the_reader_would(case, tmp_path):
     run, expected = case
     before = tree_digest(tmp_path)
     with pytest.raises(Deep4DError) as e:
@@ -397,24 +397,24 @@ def _negative_split_index(tmp):
 
 
 INDICES = {
-    "10.1 validate --decode, negative face": _validate(_negative_face),
-    "10.2 import a capture, negative face": _import_copy(_negative_face),
-    "10.3 train, negative face": _train(_negative_face),
-    "10.4 append, negative landmark": _append(_negative_landmark),
-    "10.5 validate, negative landmark": _validate(_negative_landmark),
-    "10.6 PLY negative index": _ply_negative_index,
-    "10.7 OBJ index 0": _obj_index_zero,
-    "10.8 model split, negative frame": _negative_split_index,
+    "validate --decode, negative face": _validate(_negative_face),
+    "import a capture, negative face": _import_copy(_negative_face),
+    "train, negative face": _train(_negative_face),
+    "append, negative landmark": _append(_negative_landmark),
+    "validate, negative landmark": _validate(_negative_landmark),
+    "PLY negative index": _ply_negative_index,
+    "OBJ index 0": _obj_index_zero,
+    "model split, negative frame": _negative_split_index,
 }
 
 
 @pytest.mark.parametrize("case", list(INDICES.values()), ids=list(INDICES))
-def test_10_indices_are_checked_on_both_sides(case, tmp_path):
+def test_an_index_below_zero_or_past_the_end_is_refused_naming_it(case, tmp_path):
     args, expected = case(tmp_path)
     run_cli_case(tmp_path, args, expected)
 
 
-def test_10_one_index_check():
+def test_the_index_check_names_the_first_index_outside_the_range():
     a = np.array([[0, 1, 2], [2, 3, -1]])
     assert checks.first_outside(a, 4) == 5 and checks.first_outside(a.clip(0), 4) is None
     assert checks.first_outside(a.clip(0), 3) == 4
@@ -511,23 +511,23 @@ def _sequence_folder_link(tmp):
 
 
 MANIFESTS = {
-    "13.1 model.json entry '../'": _model_entry(lambda tmp: "../outside.onnx"),
-    "13.2 model.json entry absolute": _model_entry(lambda tmp: str(tmp / "outside.onnx")),
-    "13.3 model file linked outside": _model_link_outside,
-    "13.4 capture vertices.npy linked outside": _capture_link("walk/vertices.npy"),
-    "13.5 capture topology.npz linked outside": _capture_link("topology.npz", ("inspect",)),
-    "13.6 capture texture linked outside": _capture_texture_link,
-    "13.7 sequence folder linked outside": _sequence_folder_link,
+    "model.json entry '../'": _model_entry(lambda tmp: "../outside.onnx"),
+    "model.json entry absolute": _model_entry(lambda tmp: str(tmp / "outside.onnx")),
+    "model file linked outside": _model_link_outside,
+    "capture vertices.npy linked outside": _capture_link("walk/vertices.npy"),
+    "capture topology.npz linked outside": _capture_link("topology.npz", ("inspect",)),
+    "capture texture linked outside": _capture_texture_link,
+    "sequence folder linked outside": _sequence_folder_link,
 }
 
 
 @pytest.mark.parametrize("case", list(MANIFESTS.values()), ids=list(MANIFESTS))
-def test_13_files_inside_their_folder_only(case, tmp_path):
+def test_a_manifest_naming_a_file_outside_its_folder_is_refused(case, tmp_path):
     args, expected = case(tmp_path)
     run_cli_case(tmp_path, args, expected)
 
 
-def test_13_links_inside_the_folder_and_a_linked_folder_are_fine(tmp_path):
+def test_links_inside_the_folder_and_a_linked_folder_are_fine(tmp_path):
     cap = saved_capture(tmp_path)
     (tmp_path / "alias").symlink_to(cap, target_is_directory=True)
     (cap / "walk" / "joints.npy").rename(cap / "joints_walk.npy")
@@ -581,28 +581,28 @@ def _non_utf8_skeleton_name(tmp):
 CSV_ROWS = "".join(f"{t},0,1,0,{t},1\n" for t in range(T))
 
 MESSAGES = {
-    "15.1 NaN in a skeleton .npy": _nan_npy,
-    "15.2 NaN in a skeleton .csv": _skeleton_text("skel.csv", "Hips.x,Hips.y,Hips.z,Spine.x,Spine.y,Spine.z\n"
+    "NaN in a skeleton .npy": _nan_npy,
+    "NaN in a skeleton .csv": _skeleton_text("skel.csv", "Hips.x,Hips.y,Hips.z,Spine.x,Spine.y,Spine.z\n"
                                                   + CSV_ROWS.replace("2,0,1,0,2,1", "2,0,1,nan,2,1"),
                                                   lambda p: f"{p} line 4: column 4 is 'nan', not a finite number"),
-    "15.3 CSV header with 5 columns": _skeleton_text("skel.csv", "Hips.x,Hips.y,Hips.z,Spine.x,Spine.y\n" + CSV_ROWS,
+    "CSV header with 5 columns": _skeleton_text("skel.csv", "Hips.x,Hips.y,Hips.z,Spine.x,Spine.y\n" + CSV_ROWS,
                                                      lambda p: f"{p} line 1: the header has 5 columns, the frames "
                                                                "have 6"),
-    "15.4 non-UTF-8 CSV": _skeleton_text("skel.csv", b"H\xe9ps.x,y,z\n0,0,0\n",
+    "non-UTF-8 CSV": _skeleton_text("skel.csv", b"H\xe9ps.x,y,z\n0,0,0\n",
                                          lambda p: f"{p}: not UTF-8 text (byte 1)"),
-    "15.5 non-UTF-8 mesh file name": _non_utf8_mesh_name,
-    "15.6 non-UTF-8 skeleton file name": _non_utf8_skeleton_name,
+    "non-UTF-8 mesh file name": _non_utf8_mesh_name,
+    "non-UTF-8 skeleton file name": _non_utf8_skeleton_name,
 }
 
 
 @pytest.mark.parametrize("case", list(MESSAGES.values()), ids=list(MESSAGES))
-def test_15_messages_name_the_real_file_field_and_reason(case, tmp_path):
+def test_messages_name_the_real_file_field_and_reason(case, tmp_path):
     args, expected = case(tmp_path)
     run_cli_case(tmp_path, args, expected)
 
 
-@pytest.mark.parametrize("bom_header", [True, False], ids=["15.7 BOM before a header", "15.8 BOM before a frame"])
-def test_15_a_utf8_bom_is_not_part_of_the_first_name_or_number(tmp_path, bom_header):
+@pytest.mark.parametrize("bom_header", [True, False], ids=["BOM before a header", "BOM before a frame"])
+def test_a_utf8_bom_is_not_part_of_the_first_name_or_number(tmp_path, bom_header):
     src = mesh_folder(tmp_path / "src")
     skel = tmp_path / "skel.csv"
     header = "Hips.x,Hips.y,Hips.z,Spine.x,Spine.y,Spine.z\n" if bom_header else ""
@@ -614,7 +614,7 @@ def test_15_a_utf8_bom_is_not_part_of_the_first_name_or_number(tmp_path, bom_hea
     assert cap.sequences[0].frames == T
 
 
-def test_15_shown_replaces_what_is_not_utf8():
+def test_shown_replaces_what_is_not_utf8():
     from deep4d_addon.errors import shown
     assert shown(os.fsdecode(b"/data/caf\xe9/x.obj")) == "/data/caf\ufffd/x.obj"
     assert shown(Path("/d/\u00e9t\u00e9.obj")) == "/d/\u00e9t\u00e9.obj"
