@@ -16,12 +16,19 @@ BLENDER_EXT = $(shell $(PY) -c "import sysconfig, pathlib; print(next(pathlib.Pa
 
 venv: $(STAMP)
 
+# A .venv that is a link (a git worktree sharing another checkout's environment) is used as it is: nothing is
+# installed into it from here (a worktree's fresh requirements-dev.txt is always newer than the stamp).
 $(STAMP): requirements-dev.txt
-	@$(PYTHON) -c "import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else 'Python 3.11 is needed (bpy 5.0 is built for it); set PYTHON=/path/to/python3.11')"
-	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -r requirements-dev.txt
-	@touch $(STAMP)
+	@if [ -L $(VENV) ]; then \
+	  echo "$(VENV) links to a shared environment: not installing into it (make venv where it points)"; \
+	else \
+	  $(PYTHON) -c "import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else 'Python 3.11 is needed (bpy 5.0 is built for it); set PYTHON=/path/to/python3.11')" && \
+	  { test -x $(PY) || $(PYTHON) -m venv $(VENV); } && \
+	  echo "$(PY) -m pip install -r requirements-dev.txt" && \
+	  $(PY) -m pip install --quiet --upgrade pip && \
+	  $(PY) -m pip install --quiet -r requirements-dev.txt && \
+	  touch $(STAMP); \
+	fi
 
 wheels: $(STAMP)
 	$(PY) tools/fetch_wheels.py

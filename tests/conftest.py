@@ -21,7 +21,10 @@ from _support import ROOT, SHARED_DATA  # noqa: E402
 import os as _os, tempfile as _tempfile  # noqa: E401,E402
 _os.environ.setdefault("DEEP4D_CACHE_DIR", _tempfile.mkdtemp(prefix="deep4d-test-cache-"))
 
-SLOW_FIXTURES = {"tiny_model", "tiny_shape_cli"}
+# Fixtures that train a model with the tiny preset's budget or on a capture of its own (test_motiongraph_parametric's
+# demo capture, test_faults_drive's landmark capture).  A few-epoch training in a module fixture (quick_model,
+# shape_model) is not slow: it takes seconds and many fast tests read its folder.
+SLOW_FIXTURES = {"tiny_model", "tiny_shape_cli", "locomotion", "landmark_model"}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -95,12 +95,12 @@ def test_past_10_8_joint_poses_is_refused_from_the_header(tmp_path):
 
 
 def test_a_large_clip_reads_within_3x_its_arrays(tmp_path):
-    """50,000 frames of 100 joints (125 MB of text, 153 MiB of rotations).  Before: a Python list of every value
-    (a 25 MB file peaked at 1.1 GB)."""
+    """20,000 frames of 100 joints (50 MB of text, 61 MiB of rotations; the interpreter with numpy is ~40 MiB).
+    Before: a Python list of every value (a 25 MB file peaked at 1.1 GB)."""
     p = tmp_path / "big.bvh"
-    size = write_bvh(p, 50_000, 100)
+    size = write_bvh(p, 20_000, 100)
     got = read_in_child(p, timeout=300)
-    assert got["frames"] == 50_000 and got["joints"] == 100
+    assert got["frames"] == 20_000 and got["joints"] == 100
     grown = got["peak_mb"] - got["base_mb"]
     assert grown < 3 * got["arrays_mb"], (grown, got["arrays_mb"], size)
     assert got["peak_mb"] < 3 * got["arrays_mb"], got

@@ -126,10 +126,9 @@ def test_textures_change_with_the_pose_but_the_print_stays(tiny):
     assert 0.9 < corr < 1.0                                        # the same static print
 
 
-def test_generation_is_deterministic_per_seed(tiny, tmp_path):
+def test_generation_is_deterministic_per_seed(tiny, tiny_capture, tmp_path):
     out = tiny[0]
-    again = tmp_path / "again"
-    synth.generate(again, "tiny", seed=0)
+    again = tiny_capture                        # seed 0 generated again, by the session's fixture
     other = tmp_path / "other"
     synth.generate(other, "tiny", seed=1)
     for s in Capture.open(out).sequences:
