@@ -53,8 +53,7 @@ def write_bvh(path: Path, frames: int, joints: int, seed: int = 0, name: str | N
 
 OURS = """
 import json, re, sys, time
-sys.path.insert(0, sys.argv[2])
-from deep4d_addon import bvh
+from deep4d_addon import bvh          # python -c in the repository root: the engine is on sys.path
 status = lambda key: int(re.search(key + r':\\s*(\\d+)', open('/proc/self/status').read()).group(1)) / 1024
 base = status('VmRSS')
 t = time.perf_counter()
@@ -99,7 +98,7 @@ def main(argv=None):
             frames, joints = (int(x) for x in dims.split("x"))
             path = Path(tmp) / f"{dims}_{name or 'j'}.bvh"
             size = write_bvh(path, frames, joints, name=name or None)
-            ours = child(OURS, path, ROOT)
+            ours = child(OURS, path)
             theirs = None if args.no_blender else child(BLENDER, path)
             line = (f"{case:<16} {size / 1e6:8.1f} {ours['s']:8.2f} {ours['peak_mb']:9.0f} "
                     f"{(ours['peak_mb'] - ours['base_mb']) / max(ours['arrays_mb'], 1e-9):12.2f}")
