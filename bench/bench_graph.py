@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 import _common  # noqa: F401 (the repository root on sys.path)
-from deep4d_addon.modelfile import ModelFolder
+from deep4d_addon.model.modelfile import ModelFolder
 from deep4d_addon.motiongraph import build, plan, similarity
 
 

@@ -115,8 +115,8 @@ def main(argv=None):
         raise SystemExit("need a capture and a trained model: run `make demo` first, or pass --capture/--model")
 
     import bpy
-    from deep4d_addon import decoding, modelfile
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.model import decoding, modelfile
+    from deep4d_addon.io.capture import Capture
 
     print(f"{load_average()} at the start")
     cap = Capture.open(cap_dir)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from _common import ROOT, load_average, peer_row, timed
-from deep4d_addon import bvh, imageio, meshio
+from deep4d_addon.io import bvh, imageio, meshio
 
 
 def best(fn, n=5):
@@ -34,7 +34,7 @@ def row(name, ours, theirs):
 
 
 def frame_reads(tmp: Path) -> None:
-    from deep4d_addon.capture import FrameArray
+    from deep4d_addon.io.capture import FrameArray
     print(f"{'case':<38} {'read':>12} {'memmap':>14} {'ratio':>8}")
     rng = np.random.default_rng(2)
     for V, T in ((10_000, 240), (100_000, 48)):

@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from _common import timed
-from deep4d_addon import lbs, synth
+from deep4d_addon.rig import lbs
+from deep4d_addon import synth
 from deep4d_addon.synth import body, rig, texture
-from deep4d_addon.capture import Capture
+from deep4d_addon.io.capture import Capture
 
 
 def main(argv=None):

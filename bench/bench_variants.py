@@ -69,8 +69,8 @@ def main(argv=None) -> int:
 
     import bpy
     import bench_handler
-    from deep4d_addon import decoding, modelfile
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.model import decoding, modelfile
+    from deep4d_addon.io.capture import Capture
 
     print(f"{load_average()} at the start")
     cap = Capture.open(cap_dir)
