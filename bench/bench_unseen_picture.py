@@ -41,13 +41,10 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import bench_drive as bd  # noqa: E402
+import bench_drive as bd
+from _common import ROOT
 from deep4d_addon.core.errors import Deep4DError
 
 COLUMNS = ("ground_truth", "model", "lbs_classic")

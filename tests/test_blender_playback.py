@@ -9,8 +9,6 @@ from deep4d_addon.rig import quat
 from deep4d_addon.model.decoding import AppearanceDecoder, ShapeDecoder
 from deep4d_addon.model.modelfile import ModelFolder
 
-pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
 
 
 

@@ -11,7 +11,6 @@ from deep4d_addon.io.capture import Capture
 from deep4d_addon.core.errors import Deep4DError
 from deep4d_addon.model.modelfile import ModelFolder
 
-pytest.importorskip("onnxruntime")
 
 
 @pytest.fixture(scope="module")

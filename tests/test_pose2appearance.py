@@ -7,8 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-ort = pytest.importorskip("onnxruntime")
+import torch
+import onnxruntime as ort
 
 from deep4d_addon.io import textures as appearance, imageio
 from deep4d_addon.evaluation import metrics

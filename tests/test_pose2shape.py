@@ -6,8 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
+import torch
 
 from deep4d_addon.evaluation import metrics
 from deep4d_addon.geometry import spatial

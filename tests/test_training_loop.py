@@ -10,8 +10,7 @@ import pytest
 
 from _support import ROOT
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("onnxruntime")
+import torch
 
 from deep4d_addon.model import modelfile as mf
 from deep4d_addon import training
