@@ -139,25 +139,31 @@ def import_torch():
 def choose_preset(capture: Capture, preset: str) -> str:
     """The preset a training runs with: ``preset``, or for ``auto`` the one measured no slower than ``demo`` at
     the capture's size, which is ``demo`` itself (see above)."""
-    if preset != "auto":
-        if preset not in PRESETS:
-            raise Deep4DError(f"--preset {preset!r}: choose auto, {', '.join(PRESETS)}")
-        return preset
-    return "demo"
+    check_flags(preset=preset)
+    return preset if preset != "auto" else "demo"
+
+
+def check_flags(*, preset: str = "auto", device: str = "auto", threads: int | None = None) -> None:
+    """Refuse a bad ``--preset``, ``--device`` or ``--threads`` value, one line naming it; needs no torch, so
+    ``train`` refuses them before it spends seconds starting torch."""
+    if preset != "auto" and preset not in PRESETS:
+        raise Deep4DError(f"--preset {preset!r}: choose auto, {', '.join(PRESETS)}")
+    if device not in DEVICES:
+        raise Deep4DError(f"--device {device!r}: choose auto, cpu or cuda")
+    if threads is not None and int(threads) < 1:
+        raise Deep4DError(f"--threads {threads}: give at least 1")
 
 
 def use_cuda(torch, device: str) -> bool:
     """Whether to train on CUDA for ``--device`` (auto, cpu, cuda); ``cuda`` without a CUDA device is refused."""
-    if device not in DEVICES:
-        raise Deep4DError(f"--device {device!r}: choose auto, cpu or cuda")
+    check_flags(device=device)
     if device == "cuda" and not torch.cuda.is_available():
         raise Deep4DError(f"--device cuda: no CUDA device is available to the torch in {sys.executable}")
     return device == "cuda" or (device == "auto" and torch.cuda.is_available())
 
 
 def set_threads(torch, threads: int | None, default: int) -> None:
-    if threads is not None and int(threads) < 1:
-        raise Deep4DError(f"--threads {threads}: give at least 1")
+    check_flags(threads=threads)
     torch.set_num_threads(max(1, int(threads if threads is not None else default)))
 
 

@@ -10,8 +10,8 @@ from ..core.errors import Deep4DError
 from ..core.fileio import read_json
 from . import checkpoint, lock
 from .appearance import train_appearance
-from .config import APPEARANCE_CHECKPOINT_FORMAT, DEFAULT_APPEARANCE_WIDTHS, PARTS, PENDING_SHAPE, check_widths, \
-    import_torch
+from .config import APPEARANCE_CHECKPOINT_FORMAT, DEFAULT_APPEARANCE_WIDTHS, PARTS, PENDING_SHAPE, check_flags, \
+    check_widths, import_torch
 from .loop import Ranks, emit_stdout
 from .modelfolder import check_model_dir, check_model_writable, shape_digest
 from .shape import train_shape
@@ -81,12 +81,14 @@ def train(capture_path, model_dir, *, parts=None, preset: str = "auto", device: 
     manifest (``check_model_dir``), not overlapping the capture; no other training may hold its lock
     (``lock.py``; taken here, released on every way out); MODEL_DIR's place must take files.
     """
-    import_torch()
+    # Everything that can be refused without torch is refused first: starting torch costs seconds.
+    check_flags(preset=preset, device=device, threads=threads)
     emit = emit or emit_stdout
     capture = Capture.open(capture_path)
     from ..io.importers import check_landmark_count
     check_landmark_count(capture)           # before any file is written (one landmark trained into NaN)
     model_dir = check_model_dir(Path(model_dir).absolute(), [capture.root])
+    import_torch()
     rank = Ranks().rank
     with lock.held(model_dir, rank):
         if rank == 0:
