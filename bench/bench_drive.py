@@ -1,4 +1,4 @@
-"""Novel-motion mesh RMSE through the mocap retarget, against fitted LBS driven by the same motion (issue 11).
+"""Novel-motion mesh RMSE through the mocap retarget, against an LBS rig driven by the same motion (issue 11).
 
     .venv/bin/python bench/bench_drive.py MODEL_DIR BVH [BVH ...] [--frames N] [--workdir DIR]
         [--map PRESET] [--json OUT.json] [--keep-capture]
@@ -17,8 +17,12 @@ skipped with a message):
 3. **Drive**: :func:`deep4d_addon.mocap.drive.drive` (what the CLI ``drive`` and the Blender operator use) on the
    clipped file: retarget onto the capture's recovered skeleton, resample to the capture's fps, encode.
    Decoded with ``ShapeDecoder.decode`` and placed with ``to_world`` as ``drive --meshes`` does.
-4. **LBS**: :func:`deep4d_addon.rig.lbs.fit_lbs` fitted on the model's training frames (as eval's baseline is:
-   ``evaluate._training_set``), driven by the joints and rotations the drive returned.
+4. **LBS**: ``--baseline classic`` (the default): eval's ``lbs_classic``, the rig a practitioner would build
+   (:func:`deep4d_addon.rig.classic_lbs.choose_classic_lbs`: convex weights over each vertex's nearest joints,
+   k and smoothing by leave-one-motion-out cross-validation); ``--baseline free``: eval's ``lbs``, the
+   unconstrained fit of :func:`deep4d_addon.rig.lbs.fit_lbs`, which extrapolates on unseen motion.  Either is
+   fitted on the model's training frames (``evaluate._training_set``, as eval fits it) and driven by the joints
+   and rotations the drive returned; the reference column (5.) reads the same baseline of eval.
 5. **Reference**: ``evaluate.evaluate(MODEL, truth)``: the model and eval's fitted LBS fed the ground-truth
    joints of the synthetic capture (eval's ``novel`` figures), so the retarget's own share is visible.
 
@@ -199,10 +203,23 @@ def _rms_mm(a, b) -> float:
     return float(1000 * np.sqrt(np.mean(np.sum(d * d, axis=-1))))
 
 
-def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "auto") -> dict:
+BASELINES = {"classic": "lbs_classic", "free": "lbs"}      # --baseline -> eval's baseline of the same fit
+
+
+def fit_baseline(kind: str, train_set, faces):
+    """The LBS rig of ``--baseline kind`` fitted on eval's training set, as eval fits it."""
+    if kind == "free":
+        from deep4d_addon.rig import lbs
+        return lbs.fit_lbs(train_set.rotations, train_set.joints, train_set.world_vertices())
+    from deep4d_addon.rig import classic_lbs
+    return classic_lbs.choose_classic_lbs(train_set.rotations, train_set.joints, train_set.world_vertices(),
+                                          train_set.names, faces=faces)
+
+
+def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "auto", baseline: str = "classic"
+            ) -> dict:
     """Every figure of the module docstring for the clips {sequence name in truth: clipped BVH path}."""
     from deep4d_addon.evaluation import evaluate
-    from deep4d_addon.rig import lbs
     from deep4d_addon.io.capture import Capture
     from deep4d_addon.model.decoding import ShapeDecoder
     from deep4d_addon.mocap.drive import capture_skeleton
@@ -217,8 +234,8 @@ def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "aut
     train_set = evaluate._training_set(model, truth, match, {}, model.pose_input)
     if isinstance(train_set, str):
         raise Deep4DError(f"LBS cannot be fitted: {train_set}")
-    fitted = lbs.fit_lbs(train_set.rotations, train_set.joints, train_set.world_vertices())
-    print(f"LBS fitted on {len(train_set.X)} training frames in {time.monotonic() - t0:.1f} s")
+    fitted = fit_baseline(baseline, train_set, truth.faces)
+    print(f"{BASELINES[baseline]} fitted on {len(train_set.X)} training frames in {time.monotonic() - t0:.1f} s")
     t0 = time.monotonic()
     ref = evaluate.evaluate(model_dir, truth_dir, hausdorff=False, textures=False)
     print(f"eval (truth's joints) in {time.monotonic() - t0:.1f} s")
@@ -246,7 +263,7 @@ def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "aut
     seqs, overall = ours.report()
     bseqs, boverall = base.report()
     pm, pb = ours.part_report(part_info), base.part_report(part_info)
-    ref_lbs = ref.get("baselines", {}).get("lbs", {})
+    ref_lbs = ref.get("baselines", {}).get(BASELINES[baseline], {})
     for name, row in rows.items():
         row["model"] = seqs[name]["drive"]["mesh_rmse"]
         row["lbs"] = bseqs[name]["drive"]["mesh_rmse"]
@@ -262,7 +279,8 @@ def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "aut
         row["parts"] = {p: {"model": pm[p]["sequences"][name]["drive"]["mesh_rmse"],
                             "lbs": pb[p]["sequences"][name]["drive"]["mesh_rmse"],
                             "cloth": bool(part_info[p].get("cloth"))} for p in pm}
-    return {"model_dir": str(model_dir), "truth": str(truth_dir), "joint_map": joint_map, "motions": rows,
+    return {"model_dir": str(model_dir), "truth": str(truth_dir), "joint_map": joint_map,
+            "baseline": BASELINES[baseline], "motions": rows,
             "overall": {"model": overall["drive"]["mesh_rmse"], "lbs": boverall["drive"]["mesh_rmse"],
                         "frames": overall["drive"]["frames"],
                         "eval_model": ref["overall"]["novel"]["mesh_rmse"],
@@ -295,7 +313,8 @@ def table(result: dict) -> str:
             f"{'dist':>6} {'p90':>6} {'<=LBS':>6}")
     out = ["mesh RMSE (mm): through the retarget (drive) and fed the truth's joints (eval novel); retarget error "
            "of the joints and root (mm), rotations (deg), mean distance from the training poses (mm); per-frame RMSE of "
-           "the model through the drive: 90th percentile (mm) and the share of frames at or below LBS's", head,
+           "the model through the drive: 90th percentile (mm) and the share of frames at or below LBS's; LBS is eval's "
+           f"{result.get('baseline', 'lbs')}", head,
            "-" * len(head)]
     for name, r in result["motions"].items():
         dist = "-" if r["distance_mm"] is None else f"{r['distance_mm']:.0f}"
@@ -331,6 +350,9 @@ def main(argv=None) -> int:
                     help="frames of each motion at 30 fps (default 200; synth's demo preset keeps at most 200)")
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/bench_drive"))
     ap.add_argument("--map", default="auto", help="joint map preset passed to drive (default auto)")
+    ap.add_argument("--baseline", choices=sorted(BASELINES), default="classic",
+                    help="the LBS beside the model: classic (eval's lbs_classic, the default) or free (eval's "
+                         "unconstrained lbs)")
     ap.add_argument("--json", type=Path, help="write every figure (metres) to this file")
     ap.add_argument("--fresh", action="store_true", help="regenerate the ground truth even if it is there")
     args = ap.parse_args(argv)
@@ -363,7 +385,7 @@ def main(argv=None) -> int:
               f"{info['keep']} source frames kept -> {name}")
     truth = ground_truth(list(clips.values()), args.workdir / "truth", src["preset"], int(src["seed"]),
                          fresh=args.fresh)
-    result = measure(args.model_dir, truth, clips, args.map)
+    result = measure(args.model_dir, truth, clips, args.map, args.baseline)
     print()
     print(table(result))
     result["load_average_end"] = list(os.getloadavg())
