@@ -41,7 +41,8 @@ import numpy as np
 
 from .character import LATENT_DIM, LATENTS, ROOT_POSITION, ROOT_ROTATION, check_schema, resolve_path
 from .deep4d_addon.playback import frames as playback
-from .deep4d_addon.io.capture import CAPTURE_JSON, Capture
+from .deep4d_addon.io.capture import Capture
+from .deep4d_addon.io.capture_format import CAPTURE_JSON
 from .deep4d_addon.core.errors import Deep4DError
 from .deep4d_addon.motiongraph import ID_PROPERTY as GRAPH
 

@@ -41,7 +41,7 @@ def row(name, ours, theirs):
 
 
 def frame_reads(tmp: Path) -> None:
-    from deep4d_addon.io.capture import FrameArray
+    from deep4d_addon.io.frame_array import FrameArray
     print(f"{'case':<38} {'read':>12} {'memmap':>14} {'ratio':>8}")
     rng = np.random.default_rng(2)
     for V, T in ((10_000, 240), (100_000, 48)):

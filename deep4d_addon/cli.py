@@ -92,7 +92,8 @@ def cmd_synth(args) -> dict:
 
 def cmd_inspect(args) -> dict:
     from pathlib import Path
-    from .io.capture import CAPTURE_JSON, Capture
+    from .io.capture import Capture
+    from .io.capture_format import CAPTURE_JSON
     from .model.modelfile import MODEL_JSON
     folder = Path(args.capture)
     if (folder / MODEL_JSON).is_file() and not (folder / CAPTURE_JSON).is_file():

@@ -15,7 +15,8 @@ from _support import cli as _cli, cli_until_sigterm, events as _events  # noqa: 
 from deep4d_addon.io import textures as appearance, imageio
 from deep4d_addon.evaluation import metrics
 from deep4d_addon.model import modelfile as mf
-from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.io.capture_writer import CaptureWriter
 from deep4d_addon.model.decoding import AppearanceDecoder
 
 # The shared model gets the default preset's appearance budget (auto is demo: 52 epochs at most); a shorter one

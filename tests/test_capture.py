@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 
 from _support import cli
-from deep4d_addon.io import capture as capfmt
-from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.io import capture_format
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.io.capture_writer import CaptureWriter
+from deep4d_addon.io.frame_array import FrameArray
 from deep4d_addon.core.errors import Deep4DError
 
 V, J, T, S = 5, 3, 4, 8
@@ -47,7 +49,7 @@ def test_round_trip(tmp_path):
     np.testing.assert_array_equal(cap.vertices("run")[2], v)
     np.testing.assert_array_equal(cap.joints("walk")[2], j)
     np.testing.assert_array_equal(cap.texture("walk", 2), tex)
-    assert isinstance(cap.vertices("walk"), capfmt.FrameArray)      # read a frame at a time, no memory map
+    assert isinstance(cap.vertices("walk"), FrameArray)      # read a frame at a time, no memory map
     assert (path / "walk" / "textures" / "000003.png").is_file()
     cap.validate(decode_textures=True)
     assert not list(tmp_path.glob(".*")), "temporary folders left behind"
@@ -163,5 +165,5 @@ def test_inspect_cli_bad_input_is_one_line(tmp_path):
 def test_sequence_names_are_checked():
     for bad in ("", "a/b", "../x", "textures", " x"):
         with pytest.raises(Deep4DError):
-            capfmt.check_sequence_name(bad)
-    assert capfmt.check_sequence_name("walk_01") == "walk_01"
+            capture_format.check_sequence_name(bad)
+    assert capture_format.check_sequence_name("walk_01") == "walk_01"

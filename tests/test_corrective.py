@@ -11,7 +11,8 @@ import pytest
 from deep4d_addon.model import modelfile as mf
 from deep4d_addon.rig import quat
 from deep4d_addon.model import shapebase
-from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.io.capture_writer import CaptureWriter
 
 from _support import cli
 

@@ -16,7 +16,8 @@ from _support import cli
 from deep4d_addon.evaluation import metrics
 from deep4d_addon.geometry import spatial
 from deep4d_addon.model import duplicates
-from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.io.capture_writer import CaptureWriter
 from deep4d_addon.core.errors import Deep4DError
 
 

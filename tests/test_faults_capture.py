@@ -35,7 +35,8 @@ import pytest
 from _support import ROOT, cli, run_blender_script, tree_digest
 from deep4d_addon.core import checks
 from deep4d_addon.io import importers, meshio
-from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.io.capture_writer import CaptureWriter
 from deep4d_addon.core.errors import Deep4DError
 
 T = 4

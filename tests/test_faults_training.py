@@ -326,13 +326,13 @@ def test_train_refuses_number_flags_that_would_train_nonsense(tiny_capture, tmp_
 
 
 def test_the_capture_manifest_refuses_an_infinite_fps_itself(tmp_path):
-    from deep4d_addon.io.capture import _check_meta
+    from deep4d_addon.io.capture_format import check_meta
     from deep4d_addon.core.errors import Deep4DError
     meta = {"format": "deep4d-capture", "version": 1, "fps": float("inf"), "joints": ["a"], "parents": [-1],
             "texture_size": [0, 0], "sequences": [{"name": "s", "frames": 1}]}
     for fps in (float("inf"), float("nan"), 0.0, -30.0):
         with pytest.raises(Deep4DError) as e:
-            _check_meta({**meta, "fps": fps}, tmp_path / "capture.json")
+            check_meta({**meta, "fps": fps}, tmp_path / "capture.json")
         assert str(e.value) == f"{tmp_path / 'capture.json'}: field 'fps' must be a finite positive number"
 
 

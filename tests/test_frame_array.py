@@ -1,8 +1,8 @@
-"""capture.FrameArray answers every way the code base reads a capture's arrays as the memory map did."""
+"""frame_array.FrameArray answers every way the code base reads a capture's arrays as the memory map did."""
 import numpy as np
 import pytest
 
-from deep4d_addon.io.capture import FrameArray
+from deep4d_addon.io.frame_array import FrameArray
 from deep4d_addon.core.errors import Deep4DError
 
 

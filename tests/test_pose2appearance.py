@@ -14,7 +14,8 @@ from deep4d_addon.io import textures as appearance, imageio
 from deep4d_addon.evaluation import metrics
 from deep4d_addon.model import onnx_prune
 from deep4d_addon import training
-from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.io.capture_writer import CaptureWriter
 from deep4d_addon.core.errors import Deep4DError
 from deep4d_addon.training.networks import pose2appearance as pa
 

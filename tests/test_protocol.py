@@ -216,7 +216,7 @@ def _linear_capture(path):
     """A capture whose vertices are an exact affine map of the joints, rows of the map summing to one (so the
     root-frame vertices are an exact linear map of the root-relative joints): sequence ``loop`` is a 24-frame
     loop played twice, ``free`` a motion that never repeats."""
-    from deep4d_addon.io.capture import CaptureWriter
+    from deep4d_addon.io.capture_writer import CaptureWriter
     rng = np.random.default_rng(7)
     J, V = 6, 30
     W = rng.random((V, J))

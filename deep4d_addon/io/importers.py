@@ -11,7 +11,7 @@
 * :func:`import_source` — picks one of the two, as ``python -m deep4d_addon import`` does.
 
 Every function validates everything before anything is written in place and leaves no partial capture
-behind on failure (see :class:`capture.CaptureWriter`).  Inputs are only ever read: an output folder that
+behind on failure (see :class:`capture_writer.CaptureWriter`).  Inputs are only ever read: an output folder that
 overlaps one (links resolved) is refused, and ``overwrite`` replaces only a Deep4D capture or model folder.
 """
 from __future__ import annotations
@@ -25,7 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import capture as capfmt
+from .capture import Capture
+from .capture_format import CAPTURE_JSON, check_sequence_name
+from .capture_writer import CaptureWriter
 from ..core import checks
 from . import describe, imageio, meshio
 from ..rig import quat
@@ -286,9 +288,9 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
     it); a landmark capture's ``notes`` say in words that it cannot be driven by mocap.
     """
     progress = progress or (lambda *a: None)
-    name = capfmt.check_sequence_name(name)
+    name = check_sequence_name(name)
     landmarks = checks.whole_number(landmarks, "landmarks")
-    capfmt.CaptureWriter.check_target(capture_dir, inputs, overwrite=overwrite, append=append)
+    CaptureWriter.check_target(capture_dir, inputs, overwrite=overwrite, append=append)
     n = len(frames) if count is None else int(count)
     if n < 1:
         raise Deep4DError(f"{source}: no frames")
@@ -343,7 +345,7 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
             meta["appearance"] = False
 
     rotations = track is not None and track.rotations is not None
-    with capfmt.CaptureWriter(capture_dir, fps=fps, joints=joint_names, parents=parents, faces=faces, uv=uv,
+    with CaptureWriter(capture_dir, fps=fps, joints=joint_names, parents=parents, faces=faces, uv=uv,
                               texture_size=tex_size, append=append, overwrite=overwrite, extra=meta,
                               inputs=inputs) as writer:
         if writer.existing is not None and V != writer.existing.num_vertices:
@@ -378,9 +380,9 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
 
 def _existing_capture(capture_dir):
     """The capture an append goes into, or None where there is none yet."""
-    if not (Path(capture_dir) / capfmt.CAPTURE_JSON).is_file():
+    if not (Path(capture_dir) / CAPTURE_JSON).is_file():
         return None
-    return capfmt.Capture.open(capture_dir)
+    return Capture.open(capture_dir)
 
 
 def _check_frame(frame: MeshFrame, first: MeshFrame, faces: np.ndarray) -> None:
@@ -453,7 +455,7 @@ def import_mesh_folder(source_dir, capture_dir, *, skeleton=None, texture_dir=No
     mesh_files = list_files(source_dir, MESH_EXTENSIONS)
     if not mesh_files:
         raise Deep4DError(f"{source_dir}: no mesh files (.obj or .ply)")
-    name = capfmt.check_sequence_name(name or _default_name(source_dir))
+    name = check_sequence_name(name or _default_name(source_dir))
     convert_points(np.zeros((0, 3)), up_axis, scale)         # refuses an unknown up axis or a bad scale first
     checks.whole_number(landmarks, "landmarks")
     track = read_skeleton_file(skeleton, up_axis=up_axis, scale=scale) if skeleton is not None else None
@@ -488,14 +490,14 @@ def import_capture_folder(source_dir, capture_dir, *, name=None, append: bool = 
                           progress=None) -> dict:
     """Check a capture folder in depth and copy it (or its sequence ``name``) to ``capture_dir``."""
     progress = progress or (lambda *a: None)
-    capfmt.CaptureWriter.check_target(capture_dir, (source_dir,), overwrite=overwrite, append=append)
-    src = capfmt.Capture.open(source_dir)
+    CaptureWriter.check_target(capture_dir, (source_dir,), overwrite=overwrite, append=append)
+    src = Capture.open(source_dir)
     src.validate(progress=progress)
     names = [src.sequence(name).name] if name else src.sequence_names
     meta = {k: v for k, v in src.meta.items() if k not in ("sequences",)}
     total = sum(src.sequence(n).frames for n in names)
     done = 0
-    with capfmt.CaptureWriter(capture_dir, fps=src.fps, joints=src.joint_names, parents=src.parents,
+    with CaptureWriter(capture_dir, fps=src.fps, joints=src.joint_names, parents=src.parents,
                               faces=src.faces, uv=src.uv, texture_size=src.texture_size, append=append,
                               overwrite=overwrite, extra=meta, inputs=(source_dir,)) as writer:
         if append and writer.existing is not None and writer.existing.meta.get("landmarks") != src.meta.get("landmarks"):
@@ -518,7 +520,7 @@ def import_capture_folder(source_dir, capture_dir, *, name=None, append: bool = 
 def import_source(source_dir, capture_dir, **kw) -> dict:
     """What ``python -m deep4d_addon import`` does: a capture folder or a folder of meshes."""
     source_dir = Path(source_dir)
-    if (source_dir / capfmt.CAPTURE_JSON).is_file():
+    if (source_dir / CAPTURE_JSON).is_file():
         for opt in ("skeleton", "texture_dir"):
             if kw.get(opt) is not None:
                 raise Deep4DError(f"{source_dir}: is already a Deep4D capture; --{opt.replace('_', '-')} does not apply")

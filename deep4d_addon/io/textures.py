@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from . import imageio
-from .capture import CAPTURE_JSON
+from .capture_format import CAPTURE_JSON
 from ..core.errors import Deep4DError
 
 MIN_SIZE = 16

@@ -38,7 +38,7 @@ import numpy as np
 
 from ..core import checks
 from ..rig import quat
-from ..io.capture import CAPTURE_JSON
+from ..io.capture_format import CAPTURE_JSON
 from ..core.errors import Deep4DError
 from .framecache import FrameCache
 

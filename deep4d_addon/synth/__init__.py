@@ -222,7 +222,7 @@ def generate(out_dir, preset="tiny", seed=0, bvh_files=None, overwrite=False, pr
     "synthesize" once per frame with ``done``/``total`` counting all frames of all sequences.
     """
     from ..io.bvh import write_bvh
-    from ..io.capture import CaptureWriter
+    from ..io.capture_writer import CaptureWriter
     t_start = time.monotonic()
     p = _preset(preset)
     seed = _seed(seed)
