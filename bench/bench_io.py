@@ -24,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deep4d_addon.io import bvh, imageio, meshio
+from deep4d_addon.io import bvh, pngio, objio
 
 
 def best(fn, n=5):
@@ -79,13 +79,13 @@ def main():
     if not crane.is_file():
         rng = np.random.default_rng(0)
         crane = tmp / "mesh.obj"
-        meshio.write_obj(crane, rng.normal(size=(10002, 3)), rng.integers(0, 10002, (20000, 3)))
+        objio.write_obj(crane, rng.normal(size=(10002, 3)), rng.integers(0, 10002, (20000, 3)))
 
     def blender_obj():
         bpy.ops.wm.obj_import(filepath=str(crane))
         for o in list(bpy.data.objects):
             bpy.data.objects.remove(o)
-    row(f"OBJ {crane.name} (10k v, 20k f)", best(lambda: meshio.read_obj(crane)), best(blender_obj))
+    row(f"OBJ {crane.name} (10k v, 20k f)", best(lambda: objio.read_obj(crane)), best(blender_obj))
 
     big_bvh = ROOT.parent / "shared" / "data" / "bvh" / "cmu_mb_fairmotion" / "01_01.bvh"
     if big_bvh.is_file():
@@ -101,7 +101,7 @@ def main():
     for size in (256, 1024):
         img = (rng.random((size, size, 3)) * 40 + np.linspace(0, 200, size)[None, :, None]).astype(np.uint8)
         ours = tmp / f"ours_{size}.png"
-        imageio.write_png(ours, img)
+        pngio.write_png(ours, img)
         # Blender writes the same pixels with libpng (which picks Average/Paeth rows) for the second case.
         im = bpy.data.images.new(f"t{size}", size, size, alpha=False)
         rgba = np.concatenate([img, np.full((size, size, 1), 255, np.uint8)], axis=2)[::-1]
@@ -118,9 +118,9 @@ def main():
                 b.pixels.foreach_get(buf)
                 bpy.data.images.remove(b)
             return run
-        row(f"PNG {size}² (engine's file)", best(lambda: imageio.read_png(ours)), best(blender_png(ours)))
-        row(f"PNG {size}² (Blender's file)", best(lambda: imageio.read_png(theirs)), best(blender_png(theirs)))
-        row(f"PNG {size}² write", best(lambda: imageio.write_png(ours, img)),
+        row(f"PNG {size}² (engine's file)", best(lambda: pngio.read_png(ours)), best(blender_png(ours)))
+        row(f"PNG {size}² (Blender's file)", best(lambda: pngio.read_png(theirs)), best(blender_png(theirs)))
+        row(f"PNG {size}² write", best(lambda: pngio.write_png(ours, img)),
             best(lambda: im.save()))
 
 

@@ -12,7 +12,7 @@ pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.slow        # every test here trains
 
 from _support import cli as _cli, cli_until_sigterm, events as _events  # noqa: E402
-from deep4d_addon.io import textures as appearance, imageio
+from deep4d_addon.io import textures as appearance, pngio
 from deep4d_addon.evaluation import metrics
 from deep4d_addon.model import modelfile as mf
 from deep4d_addon.io.capture import Capture
@@ -216,9 +216,9 @@ def test_bad_appearance_input(tiny_capture, both, tmp_path):
     tex = bad / name / "textures" / "000007.png"
     good = tex.read_bytes()
     cases = [(lambda: tex.unlink(), f"{tex}: texture missing (sequence '{name}', frame 7)"),
-             (lambda: imageio.write_png(tex, np.zeros((32, 32, 3), np.uint8)), "texture is 32x32, capture.json says 64x64"),
-             (lambda: imageio.write_png(tex, np.zeros((64, 64), np.uint8)), "greyscale texture"),
-             (lambda: imageio.write_png(tex, np.zeros((64, 64, 3), np.uint16)), "16-bit texture")]
+             (lambda: pngio.write_png(tex, np.zeros((32, 32, 3), np.uint8)), "texture is 32x32, capture.json says 64x64"),
+             (lambda: pngio.write_png(tex, np.zeros((64, 64), np.uint8)), "greyscale texture"),
+             (lambda: pngio.write_png(tex, np.zeros((64, 64, 3), np.uint16)), "16-bit texture")]
     for damage, expected in cases:
         damage()
         out = tmp_path / "bad_model"

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from deep4d_addon.io import imageio, meshio
+from deep4d_addon.io import pngio, objio
 from deep4d_addon.io.capture import Capture
 from deep4d_addon.io.importers import import_mesh_folder
 
@@ -24,11 +24,11 @@ def small_capture(tmp_path):
     for t in range(T):
         v = verts.copy()
         v[:, 2] = 0.2 * np.sin(3 * v[:, 0] + t)
-        meshio.write_obj(src / f"f{t:03d}.obj", v, faces, uv)
+        objio.write_obj(src / f"f{t:03d}.obj", v, faces, uv)
         tex = np.zeros((8, 8, 3), np.uint8)
         tex[:, :, 0] = 30 * t
         tex[0, :, 1] = 255          # top row green: checks the vertical flip into Blender's image
-        imageio.write_png(src / f"f{t:03d}.png", tex)
+        pngio.write_png(src / f"f{t:03d}.png", tex)
     import_mesh_folder(src, tmp_path / "cap", landmarks=5)
     return tmp_path / "cap"
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from _support import render_blend_in_fresh_process, run_blender_script, image_pixels
-from deep4d_addon.io import imageio
+from deep4d_addon.io import pngio
 from deep4d_addon.io.capture import Capture
 from deep4d_addon.model.decoding import AppearanceDecoder, to_rgb8
 from deep4d_addon.model.modelfile import ModelFolder
@@ -190,7 +190,7 @@ def test_cycles_renders_the_decoded_texture_of_each_frame(tiny_capture, tiny_mod
     model = ModelFolder.open(tiny_model)
     mu = model.latents("walk")[0]
     want = {k: to_rgb8(AppearanceDecoder(model).decode(mu[k])).astype(int) for k in (0, 25)}
-    got = {k: imageio.read_png(tmp_path / f"f_{k + 1:04d}.png")[..., :3].astype(int) for k in (0, 25)}
+    got = {k: pngio.read_png(tmp_path / f"f_{k + 1:04d}.png")[..., :3].astype(int) for k in (0, 25)}
     for k in (0, 25):
         err = np.abs(got[k] - want[k])
         assert np.percentile(err, 99) <= 3 and err.mean() < 1.0, f"frame {k + 1}: render differs from the decode"

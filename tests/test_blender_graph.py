@@ -330,7 +330,7 @@ def test_graph_and_requests_survive_a_saved_blend_and_play_in_a_fresh_process(ti
 @pytest.mark.slow
 def test_headless_renders_across_a_transition_are_the_same_in_two_fresh_processes(tiny_capture, tiny_model,
                                                                                   tiny_graph, tmp_path):
-    from deep4d_addon.io import imageio
+    from deep4d_addon.io import pngio
     blend = tmp_path / "shot.blend"
     _save_shot(tiny_capture, tiny_model, tiny_graph[0], blend, tmp_path)
     frames = (WAVE_AT - 2, 40)          # before the request, and in the wave (after its transition)
@@ -342,7 +342,7 @@ def test_headless_renders_across_a_transition_are_the_same_in_two_fresh_processe
             scene.frame_step = {frames[1] - frames[0]}
             scene.render.filepath = {str(tmp_path / run)!r} + "/f_"
         """)
-        images.append([imageio.read_png(tmp_path / run / f"f_{f:04d}.png") for f in frames])
+        images.append([pngio.read_png(tmp_path / run / f"f_{f:04d}.png") for f in frames])
     (a0, a1), (b0, b1) = images
     assert a0.shape[:2] == (32, 32)
     assert np.abs(a0.astype(int) - a1.astype(int)).mean() > 0.5, "the walk and the wave look the same"

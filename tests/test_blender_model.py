@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from _support import ROOT, render_blend_in_fresh_process, run_blender_script
-from deep4d_addon.io import imageio
+from deep4d_addon.io import pngio
 from deep4d_addon.io.capture import Capture
 
 pytest.importorskip("torch")
@@ -123,12 +123,12 @@ def test_model_of_another_capture_is_refused(blender, tiny_model, tmp_path):
     import bpy
     # A capture of a different mesh: the model cannot decode onto it.
     grid = tmp_path / "grid"
-    from deep4d_addon.io import meshio
+    from deep4d_addon.io import objio
     from deep4d_addon.io.importers import import_mesh_folder
     (tmp_path / "g").mkdir()
     v = np.random.default_rng(0).random((10, 3))
     for t in range(3):
-        meshio.write_obj(tmp_path / "g" / f"f{t}.obj", v + t * 0.01, np.array([[0, 1, 2], [2, 3, 4]]))
+        objio.write_obj(tmp_path / "g" / f"f{t}.obj", v + t * 0.01, np.array([[0, 1, 2], [2, 3, 4]]))
     import_mesh_folder(tmp_path / "g", grid, landmarks=3)
     bpy.ops.deep4d.import_capture(directory=str(grid))
     with pytest.raises(RuntimeError, match="vertices"):
@@ -303,6 +303,6 @@ def test_saved_blend_renders_decoded_frames_in_a_fresh_process(tiny_capture, tin
         assert obj.deep4d.playback == 'MODEL' and obj.deep4d.model_dir.startswith("//"), obj.deep4d.model_dir
     """)
     assert "STATUS ''" in out
-    a = imageio.read_png(tmp_path / "f_0001.png")[..., :3].astype(int)
-    b = imageio.read_png(tmp_path / "f_0030.png")[..., :3].astype(int)
+    a = pngio.read_png(tmp_path / "f_0001.png")[..., :3].astype(int)
+    b = pngio.read_png(tmp_path / "f_0030.png")[..., :3].astype(int)
     assert np.abs(a - b).mean() > 1.0, "frames 1 and 30 of the walk rendered the same"

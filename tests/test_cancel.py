@@ -14,7 +14,7 @@ import pytest
 from _support import cli, cli_start, events as _events, tree_digest
 from deep4d_addon.core import cancel
 from deep4d_addon import cli as engine_cli
-from deep4d_addon.io import imageio, importers
+from deep4d_addon.io import pngio, importers
 from deep4d_addon.core.cancel import Cancelled, CancelWatch
 from deep4d_addon.core.events import check_event
 from deep4d_addon.core.progress import JsonProgress
@@ -32,7 +32,7 @@ def write_mesh_folder(folder: Path, frames: int, n: int = 6, tex: int = 128) -> 
                     f"f {a + 1}/{a + 1} {a + n + 2}/{a + n + 2} {a + n + 1}/{a + n + 1}\n"
                     for a in (r * n + c for r in range(n - 1) for c in range(n - 1)))
     png = folder.parent / f"{folder.name}-texture.png"
-    imageio.write_png(png, np.random.default_rng(0).integers(0, 255, (tex, tex, 3), dtype=np.uint8))
+    pngio.write_png(png, np.random.default_rng(0).integers(0, 255, (tex, tex, 3), dtype=np.uint8))
     for t in range(frames):
         v = verts + 0.01 * np.sin(verts * (t + 1))
         (folder / f"frame_{t:04d}.obj").write_text("".join(f"v {x:.5f} {y:.5f} {z:.5f}\n" for x, y, z in v) +

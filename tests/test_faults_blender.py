@@ -748,7 +748,7 @@ def test_a_job_child_whose_pipe_is_closed_exits_with_its_checkpoint(blender, cap
 def test_paths_with_spaces_and_non_ascii_characters_through_every_operator(blender, tiny_capture, tiny_model,
                                                                             tmp_path):
     import bpy
-    from deep4d_addon.io import meshio
+    from deep4d_addon.io import objio
     from deep4d_addon.io.capture import Capture
     base = tmp_path / ODD
     base.mkdir()
@@ -766,7 +766,7 @@ def test_paths_with_spaces_and_non_ascii_characters_through_every_operator(blend
     meshes.mkdir()
     v = np.random.default_rng(0).random((6, 3)).astype(np.float32)
     for t in range(3):
-        meshio.write_obj(meshes / f"f{t}.obj", v + 0.01 * t, np.array([[0, 1, 2], [2, 3, 4], [3, 4, 5]]))
+        objio.write_obj(meshes / f"f{t}.obj", v + 0.01 * t, np.array([[0, 1, 2], [2, 3, 4], [3, 4, 5]]))
     assert bpy.ops.deep4d.import_mesh_folder(directory=str(meshes), sequence_name="walk") == {'FINISHED'}
     obj = character_of(Path(str(meshes) + "_capture"))
 

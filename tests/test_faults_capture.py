@@ -34,7 +34,7 @@ import pytest
 
 from _support import ROOT, cli, run_blender_script, tree_digest
 from deep4d_addon.core import checks
-from deep4d_addon.io import importers, meshio
+from deep4d_addon.io import importers, objio
 from deep4d_addon.io.capture import Capture
 from deep4d_addon.io.capture_writer import CaptureWriter
 from deep4d_addon.core.errors import Deep4DError
@@ -59,7 +59,7 @@ def mesh_folder(folder: Path, frames: int = T, n: int = 3) -> Path:
     for t in range(frames):
         v = verts.copy()
         v[:, 2] = 0.1 * np.sin(3 * v[:, 0] + t)
-        meshio.write_obj(folder / f"frame_{t:04d}.obj", v, faces)
+        objio.write_obj(folder / f"frame_{t:04d}.obj", v, faces)
     return folder
 
 
@@ -485,17 +485,17 @@ def _capture_link(rel, command=("validate",)):
 
 
 def _capture_texture_link(tmp):
-    from deep4d_addon.io import imageio
+    from deep4d_addon.io import pngio
     cap = tmp / "cap"
     src = tmp / "src"
     src.mkdir()
     verts, faces = grid()
     for t in range(T):
-        meshio.write_obj(src / f"frame_{t:04d}.obj", verts, faces, verts[faces][:, :, :2])
-        imageio.write_png(src / f"frame_{t:04d}.png", np.full((4, 4, 3), 40 * t, np.uint8))
+        objio.write_obj(src / f"frame_{t:04d}.obj", verts, faces, verts[faces][:, :, :2])
+        pngio.write_png(src / f"frame_{t:04d}.png", np.full((4, 4, 3), 40 * t, np.uint8))
     importers.import_mesh_folder(src, cap, name="walk")
     stray = tmp / "stray.png"
-    imageio.write_png(stray, np.zeros((4, 4, 3), np.uint8))
+    pngio.write_png(stray, np.zeros((4, 4, 3), np.uint8))
     target = cap / "walk" / "textures" / "000002.png"
     target.unlink()
     target.symlink_to(stray)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from _support import cli, tree_digest
-from deep4d_addon.io import imageio, meshio
+from deep4d_addon.io import pngio, objio
 from deep4d_addon.io.capture import Capture
 from deep4d_addon.io.importers import import_mesh_folder
 
@@ -30,8 +30,8 @@ def mesh_folder(folder: Path, frames: int = T) -> Path:
                      [[r * 3 + c, r * 3 + c + 4, r * 3 + c + 3] for r in range(2) for c in range(2)], np.int32)
     uv = verts[faces][:, :, :2].astype(np.float32)
     for t in range(frames):
-        meshio.write_obj(folder / f"frame_{t:04d}.obj", verts + 0.01 * t, faces, uv)
-        imageio.write_png(folder / f"frame_{t:04d}.png", np.full((4, 4, 3), 40 * t, np.uint8))
+        objio.write_obj(folder / f"frame_{t:04d}.obj", verts + 0.01 * t, faces, uv)
+        pngio.write_png(folder / f"frame_{t:04d}.png", np.full((4, 4, 3), 40 * t, np.uint8))
     return folder
 
 
@@ -211,7 +211,7 @@ def test_the_scene_importer_goes_through_the_same_rule(blender, tmp_path):
     tex = tmp_path / "tex"
     tex.mkdir()
     for t in range(T):
-        imageio.write_png(tex / f"{t:04d}.png", np.full((4, 4, 3), 40 * t, np.uint8))
+        pngio.write_png(tex / f"{t:04d}.png", np.full((4, 4, 3), 40 * t, np.uint8))
     before = tree_digest(tmp_path)
     with pytest.raises(RuntimeError, match=rf"^Error: {tex / 'cap'}: is inside the input folder {tex}; "
                                            "choose an output folder outside it\n?$"):

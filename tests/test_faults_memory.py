@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from _support import ROOT, tree_digest
-from deep4d_addon.io import imageio, meshio
+from deep4d_addon.io import pngio, plyio
 
 # A Python with numpy and the engine imported stays far below this; every bomb claims gigabytes.
 PEAK_LIMIT_MB = 400
@@ -31,7 +31,7 @@ def png_claiming(path: Path, w: int, h: int, zeros: int) -> Path:
     comp = zlib.compressobj(9)
     chunk = b"\0" * (1 << 20)
     data = b"".join(comp.compress(chunk) for _ in range(zeros >> 20)) + comp.flush()
-    path.write_bytes(imageio.PNG_SIGNATURE + _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+    path.write_bytes(pngio.PNG_SIGNATURE + _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
                      + _chunk(b"IDAT", data) + _chunk(b"IEND", b""))
     return path
 
@@ -107,5 +107,5 @@ def test_memory_bomb_is_refused_from_its_header(tmp_path, name, make, message):
 
 
 def test_limits_are_what_the_docs_say():
-    assert imageio.MAX_IMAGE_SIDE == 16384 and meshio.MAX_PLY_ELEMENTS == 100_000_000
-    assert "MAX_IMAGE_SIDE" in imageio.__doc__ and "MAX_PLY_ELEMENTS" in meshio.__doc__
+    assert pngio.MAX_IMAGE_SIDE == 16384 and plyio.MAX_PLY_ELEMENTS == 100_000_000
+    assert "MAX_IMAGE_SIDE" in pngio.__doc__ and "MAX_PLY_ELEMENTS" in plyio.__doc__

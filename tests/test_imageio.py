@@ -1,4 +1,4 @@
-"""PNG reading/writing without Pillow, image info, conversions and sizes (deep4d_addon.io.imageio).
+"""PNG reading/writing without Pillow, image info, conversions and sizes (deep4d_addon.io.pngio and imageio).
 
 Test PNGs are made here by a small independent encoder (filters applied per row exactly as the PNG spec
 writes them), so the decoder is checked against data it did not produce.
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deep4d_addon.io import imageio
+from deep4d_addon.io import imageio, pngio
 from deep4d_addon.core.errors import Deep4DError
 
 ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
@@ -161,12 +161,12 @@ def test_write_png_is_valid_and_round_trips(tmp_path, shape):
     if len(shape) == 2:
         img = img[:, :, 0]
     path = tmp_path / "out.png"
-    imageio.write_png(path, img)
+    pngio.write_png(path, img)
     ref, ihdr = reference_decode(path.read_bytes())
     expected = img if img.ndim == 3 else img[:, :, None]
     assert np.array_equal(ref, expected)              # an independent decoder agrees
     assert ihdr[:4] == (shape[1], shape[0], 8, {1: 0, 2: 4, 3: 2, 4: 6}[expected.shape[2]])
-    assert np.array_equal(imageio.read_png(path), expected)
+    assert np.array_equal(pngio.read_png(path), expected)
     assert not list(tmp_path.glob(".*.tmp"))          # the temporary file was renamed
 
 
@@ -174,7 +174,7 @@ def test_write_png_top_row_first_and_uses_fast_filters(tmp_path):
     img = np.zeros((4, 3, 3), np.uint8)
     img[0] = [255, 0, 0]                                # top row red
     path = tmp_path / "top.png"
-    imageio.write_png(path, img)
+    pngio.write_png(path, img)
     raw = zlib.decompress(path.read_bytes()[8 + 25 + 8:-12 - 4])
     assert set(raw[i * 10] for i in range(4)) <= {0, 1, 2}   # only None/Sub/Up rows
     ref, _ = reference_decode(path.read_bytes())
@@ -184,20 +184,20 @@ def test_write_png_top_row_first_and_uses_fast_filters(tmp_path):
 def test_write_png_16_bit_and_levels(tmp_path):
     img = test_image(12, 9, 3, dtype=np.uint16)
     for level in (0, 1, 9):
-        imageio.write_png(tmp_path / f"l{level}.png", img, compress_level=level)
-        back = imageio.read_png(tmp_path / f"l{level}.png")
+        pngio.write_png(tmp_path / f"l{level}.png", img, compress_level=level)
+        back = pngio.read_png(tmp_path / f"l{level}.png")
         assert back.dtype == np.uint16 and np.array_equal(back, img)
-    info = imageio.png_info(tmp_path / "l1.png")
+    info = pngio.png_info(tmp_path / "l1.png")
     assert (info.bit_depth, info.color_type, info.channels) == (16, 2, 3)
 
 
 def test_write_png_rejects_bad_input(tmp_path):
     with pytest.raises(Deep4DError, match="uint8 or uint16"):
-        imageio.write_png(tmp_path / "x.png", np.zeros((2, 2, 3), np.float32))
+        pngio.write_png(tmp_path / "x.png", np.zeros((2, 2, 3), np.float32))
     with pytest.raises(Deep4DError, match="shape"):
-        imageio.write_png(tmp_path / "x.png", np.zeros((2, 2, 5), np.uint8))
+        pngio.write_png(tmp_path / "x.png", np.zeros((2, 2, 5), np.uint8))
     with pytest.raises(Deep4DError, match="compress_level"):
-        imageio.write_png(tmp_path / "x.png", np.zeros((2, 2, 3), np.uint8), compress_level=12)
+        pngio.write_png(tmp_path / "x.png", np.zeros((2, 2, 3), np.uint8), compress_level=12)
 
 
 # -- read_png on files from another encoder --------------------------------------------------------------------
@@ -211,7 +211,7 @@ def test_read_png_all_filters(tmp_path, ctype, depth, shape, kinds):
     img = test_image(shape[0], shape[1], spp, seed=ctype + depth, dtype=np.uint16 if depth == 16 else np.uint8)
     path = tmp_path / "f.png"
     path.write_bytes(make_png(img, ctype, depth, kinds))
-    out = imageio.read_png(path)
+    out = pngio.read_png(path)
     assert out.dtype == img.dtype and out.shape == img.shape
     assert np.array_equal(out, img)
 
@@ -221,15 +221,15 @@ def test_read_png_fast_rows_then_paeth_rows(tmp_path):
     kinds = [1, 2, 2, 0, 1] * 4 + [4, 3, 1, 2, 4] * 4         # a fast prefix, then anything
     path = tmp_path / "p.png"
     path.write_bytes(make_png(img, 2, 8, kinds))
-    assert np.array_equal(imageio.read_png(path), img)
+    assert np.array_equal(pngio.read_png(path), img)
 
 
 def test_read_png_wavefront_in_bands(tmp_path, monkeypatch):
-    monkeypatch.setattr(imageio, "_WAVEFRONT_BUDGET", 1)     # force the smallest bands (16 rows)
+    monkeypatch.setattr(pngio, "_WAVEFRONT_BUDGET", 1)     # force the smallest bands (16 rows)
     img = test_image(70, 21, 4, seed=5)
     path = tmp_path / "b.png"
     path.write_bytes(make_png(img, 6, 8, None))
-    assert np.array_equal(imageio.read_png(path), img)
+    assert np.array_equal(pngio.read_png(path), img)
 
 
 @pytest.mark.parametrize("depth", [1, 2, 4])
@@ -239,7 +239,7 @@ def test_read_png_low_bit_depth_grey(tmp_path, depth, width):
     vals = rng.integers(0, 1 << depth, (6, width, 1))
     path = tmp_path / "g.png"
     path.write_bytes(make_png(vals, 0, depth, None))
-    out = imageio.read_png(path)
+    out = pngio.read_png(path)
     assert out.dtype == np.uint8
     assert np.array_equal(out, vals * (255 // ((1 << depth) - 1)))
 
@@ -254,14 +254,14 @@ def test_read_png_palette(tmp_path, depth, with_trns):
     trns = [0, 128, 7][: min(3, n)] if with_trns else None
     path = tmp_path / "p.png"
     path.write_bytes(make_png(idx, 3, depth, None, palette=palette, trns=trns))
-    out = imageio.read_png(path)
+    out = pngio.read_png(path)
     expected = palette[idx[:, :, 0]]
     if with_trns:
         alpha = np.full(n, 255)
         alpha[:len(trns)] = trns
         expected = np.concatenate([expected, alpha[idx[:, :, 0]][:, :, None]], axis=2)
     assert np.array_equal(out, expected)
-    assert imageio.png_info(path).channels == (4 if with_trns else 3)
+    assert pngio.png_info(path).channels == (4 if with_trns else 3)
 
 
 @pytest.mark.parametrize("ctype,depth,size", [(2, 8, (1, 1)), (2, 8, (3, 2)), (6, 8, (9, 11)), (2, 16, (17, 8)),
@@ -277,7 +277,7 @@ def test_read_png_adam7_interlaced(tmp_path, ctype, depth, size):
     palette = rng.integers(0, 256, (1 << depth, 3)) if ctype == 3 else None
     path = tmp_path / "i.png"
     path.write_bytes(make_png(img, ctype, depth, None, palette=palette, interlace=True))
-    out = imageio.read_png(path)
+    out = pngio.read_png(path)
     if ctype == 3:
         expected = palette[img[:, :, 0]]
     elif depth < 8:
@@ -285,7 +285,7 @@ def test_read_png_adam7_interlaced(tmp_path, ctype, depth, size):
     else:
         expected = img
     assert np.array_equal(out, expected)
-    assert imageio.png_info(path).interlaced
+    assert pngio.png_info(path).interlaced
 
 
 def test_read_png_chunked_idat_and_ancillary_chunks(tmp_path):
@@ -293,7 +293,7 @@ def test_read_png_chunked_idat_and_ancillary_chunks(tmp_path):
     extra = chunk(b"tEXt", b"Software\x00test") + chunk(b"gAMA", struct.pack(">I", 45455))
     path = tmp_path / "c.png"
     path.write_bytes(make_png(img, 2, 8, None, idat_pieces=17, extra=extra))
-    assert np.array_equal(imageio.read_png(path), img)
+    assert np.array_equal(pngio.read_png(path), img)
 
 
 # -- corrupt files ---------------------------------------------------------------------------------------------
@@ -327,14 +327,14 @@ def test_corrupt_files_raise_naming_the_file(tmp_path):
         path = tmp_path / name
         path.write_bytes(data)
         with pytest.raises(Deep4DError) as e:
-            imageio.read_png(path)
+            pngio.read_png(path)
         assert str(path) in str(e.value) and msg in str(e.value), (name, str(e.value))
     with pytest.raises(Deep4DError, match="not a PNG file"):
-        imageio.png_info(tmp_path / "notpng.png")
+        pngio.png_info(tmp_path / "notpng.png")
     with pytest.raises(Deep4DError, match="CRC"):
-        imageio.png_info(tmp_path / "crc.png")
+        pngio.png_info(tmp_path / "crc.png")
     with pytest.raises(Deep4DError, match="cannot read"):
-        imageio.read_png(tmp_path / "missing.png")
+        pngio.read_png(tmp_path / "missing.png")
 
 
 def test_bad_header_and_palette_index(tmp_path):
@@ -342,11 +342,11 @@ def test_bad_header_and_palette_index(tmp_path):
     path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 4, 4, 3, 2, 0, 0, 0))
                      + chunk(b"IEND", b""))
     with pytest.raises(Deep4DError, match="bit depth 3"):
-        imageio.read_png(path)
+        pngio.read_png(path)
     idx = np.full((3, 3, 1), 5)
     path.write_bytes(make_png(idx, 3, 8, [0], palette=np.zeros((4, 3))))
     with pytest.raises(Deep4DError, match="palette entry 5"):
-        imageio.read_png(path)
+        pngio.read_png(path)
 
 
 # -- png_info, sizes --------------------------------------------------------------------------------------------
@@ -354,11 +354,11 @@ def test_bad_header_and_palette_index(tmp_path):
 def test_png_info_reads_only_the_header(tmp_path):
     img = test_image(48, 64, 4)
     full = tmp_path / "full.png"
-    imageio.write_png(full, img)
+    pngio.write_png(full, img)
     cut = tmp_path / "cut.png"
     cut.write_bytes(full.read_bytes()[:33])                 # the header alone
-    info = imageio.png_info(cut)
-    assert info == imageio.PngInfo(width=64, height=48, channels=4, bit_depth=8, color_type=6, interlaced=False)
+    info = pngio.png_info(cut)
+    assert info == pngio.PngInfo(width=64, height=48, channels=4, bit_depth=8, color_type=6, interlaced=False)
     assert imageio.image_size(cut) == (64, 48)
 
 
@@ -387,7 +387,7 @@ def test_image_size_jpeg_without_decoding(tmp_path):
 def test_read_image_rgb_is_returned_unchanged(tmp_path):
     img = test_image(10, 12, 3)
     path = tmp_path / "rgb.png"
-    imageio.write_png(path, img)
+    pngio.write_png(path, img)
     pixels, info = imageio.read_image(path)
     assert info.is_rgb8 and info.conversion is None and info.format == "PNG"
     assert (info.width, info.height, info.channels, info.bit_depth) == (12, 10, 3, 8)
@@ -411,7 +411,7 @@ def test_palette_without_alpha_counts_as_rgb8(tmp_path):
 ])
 def test_conversions_are_refused_unless_allowed(tmp_path, img, words):
     path = tmp_path / "x.png"
-    imageio.write_png(path, img)
+    pngio.write_png(path, img)
     pixels, info = imageio.read_image(path)
     with pytest.raises(Deep4DError) as e:
         imageio.to_rgb8(pixels, info)
@@ -496,11 +496,11 @@ def test_importing_imageio_does_not_load_pillow():
 def test_1024_rgb_round_trip_and_all_paeth(tmp_path):
     img = test_image(1024, 1024, 3, seed=1)
     path = tmp_path / "big.png"
-    imageio.write_png(path, img)
-    assert np.array_equal(imageio.read_png(path), img)
+    pngio.write_png(path, img)
+    assert np.array_equal(pngio.read_png(path), img)
     paeth = tmp_path / "paeth.png"
     paeth.write_bytes(make_png(img, 2, 8, [4]))
-    assert np.array_equal(imageio.read_png(paeth), img)
+    assert np.array_equal(pngio.read_png(paeth), img)
 
 
 def test_png_written_by_blender_reads_back(tmp_path):
@@ -515,7 +515,7 @@ def test_png_written_by_blender_reads_back(tmp_path):
     im.filepath_raw = str(path)
     im.file_format = "PNG"
     im.save()
-    info = imageio.png_info(path)
+    info = pngio.png_info(path)
     assert (info.width, info.height) == (160, 96)
     pixels, info = imageio.read_image(path)
     assert np.array_equal(imageio.to_rgb8(pixels, info, allow_conversion=True), img)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from _support import cli, tree_digest
-from deep4d_addon.io import imageio, meshio
+from deep4d_addon.io import pngio, meshio, objio
 from deep4d_addon.rig import quat
 from deep4d_addon.io.capture import Capture
 from deep4d_addon.core.errors import Deep4DError
@@ -39,10 +39,10 @@ def write_folder(folder: Path, *, frames=T, tex_size=8, with_textures=True, bvh=
     verts, faces, uv = _grid()
     for t in range(frames):
         v = verts + np.array([0.0, 0.0, 0.05 * t]) + 0.01 * np.sin(verts * (t + 1))
-        meshio.write_obj(folder / f"frame_{t:04d}.obj", v, faces, uv)
+        objio.write_obj(folder / f"frame_{t:04d}.obj", v, faces, uv)
         if with_textures:
             tex = np.full((tex_size, tex_size, 3), 20 * t, dtype=np.uint8)
-            imageio.write_png(folder / f"frame_{t:04d}.png", tex)
+            pngio.write_png(folder / f"frame_{t:04d}.png", tex)
     return verts, faces, uv
 
 
@@ -93,7 +93,7 @@ def test_blender_obj_export_sequence_imports_with_textures_and_bvh(blender, tmp_
     texdir = tmp_path / "walk_tex"
     texdir.mkdir()
     for t in range(T):
-        imageio.write_png(texdir / f"tex_{t:03d}.png", np.full((16, 16, 3), 40 * t, np.uint8))
+        pngio.write_png(texdir / f"tex_{t:03d}.png", np.full((16, 16, 3), 40 * t, np.uint8))
     # A 2-joint skeleton for the same frames, in the BVH's Y-up metres.
     sk = skeleton.Skeleton(["Hips", "Spine"], [-1, 0], [[0, 0, 0], [0, 0, 0.3]])
     mo = skeleton.Motion(np.array([[0.1 * f, 0, 1] for f in range(1, T + 1)]), quat.identity((T, 2)), 30.0)
@@ -189,7 +189,7 @@ def test_scene_object_sequence_imports(blender, tmp_path):
     texdir = tmp_path / "seq_tex"
     texdir.mkdir()
     for t in range(T):
-        imageio.write_png(texdir / f"{t:04d}.png", np.full((8, 8, 3), 30 * t, np.uint8))
+        pngio.write_png(texdir / f"{t:04d}.png", np.full((8, 8, 3), 30 * t, np.uint8))
     expected = []
     for f in range(1, T + 1):
         bpy.context.scene.frame_set(f)
@@ -275,12 +275,12 @@ def test_landmarks_are_spread_and_deterministic():
 
 def _differing_topology(src):
     v, f, uv = _grid()
-    meshio.write_obj(src / "frame_0003.obj", v, f[:-2], uv[:-2])
+    objio.write_obj(src / "frame_0003.obj", v, f[:-2], uv[:-2])
 
 
 def _differing_uv(src):
     v, f, uv = _grid()
-    meshio.write_obj(src / "frame_0002.obj", v, f, uv * 0.5)
+    objio.write_obj(src / "frame_0002.obj", v, f, uv * 0.5)
 
 
 def _nan_vertex(src):
@@ -302,7 +302,7 @@ def _short_bvh(src):
 
 
 def _grey_texture(src):
-    imageio.write_png(src / "frame_0002.png", np.zeros((8, 8), np.uint8))
+    pngio.write_png(src / "frame_0002.png", np.zeros((8, 8), np.uint8))
 
 
 @pytest.mark.parametrize("damage, extra, message", [
@@ -311,7 +311,7 @@ def _grey_texture(src):
     (_nan_vertex, [], r"frame_0001.obj.*NaN"),
     (lambda s: (s / "frame_0004.png").unlink(), [], r"frame_0004.obj \(frame 4\): no texture found"),
     (lambda s: (s / "frame_0002.png").write_bytes(b"not a png"), [], r"frame_0002.png"),
-    (lambda s: imageio.write_png(s / "frame_0003.png", np.zeros((16, 16, 3), np.uint8)), [],
+    (lambda s: pngio.write_png(s / "frame_0003.png", np.zeros((16, 16, 3), np.uint8)), [],
      r"frame_0003.png \(frame 3\): texture is 16x16, frame 0's is 8x8"),
     (_grey_texture, [], r"frame_0002.png: .*textures must be 8-bit RGB"),
     (_bad_bvh, ["--skeleton", "{parent}/bad.bvh"], r"bad.bvh"),
@@ -410,8 +410,8 @@ def test_mesh_folder_append_reuses_the_captures_landmarks_and_fps(tmp_path):
     rng = np.random.default_rng(3)
     for t in range(T):
         v = verts * np.array([2.0, 0.5, 1.0]) + 0.2 * rng.normal(size=verts.shape)
-        meshio.write_obj(src / f"frame_{t:04d}.obj", v, faces, uv)
-        imageio.write_png(src / f"frame_{t:04d}.png", np.full((8, 8, 3), 7 * t, dtype=np.uint8))
+        objio.write_obj(src / f"frame_{t:04d}.obj", v, faces, uv)
+        pngio.write_png(src / f"frame_{t:04d}.png", np.full((8, 8, 3), 7 * t, dtype=np.uint8))
     r = cli("import", tmp_path / "walk", tmp_path / "cap", "--fps", "24", "--landmarks", "5")
     assert r.returncode == 0, r.stderr
     lm = Capture.open(tmp_path / "cap").meta["landmarks"]

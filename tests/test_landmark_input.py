@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from _support import cli
-from deep4d_addon.io import describe, importers, meshio
+from deep4d_addon.io import describe, importers, objio
 
 T = 6
 
@@ -28,7 +28,7 @@ def _grid_folder(folder, frames=T, n=4):
     for t in range(frames):
         v = verts.copy()
         v[:, 2] = 0.1 * np.sin(3 * v[:, 0] + 0.5 * t)
-        meshio.write_obj(folder / f"f{t:03d}.obj", v, faces, None)
+        objio.write_obj(folder / f"f{t:03d}.obj", v, faces, None)
     return folder
 
 

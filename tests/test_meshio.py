@@ -1,10 +1,10 @@
-"""OBJ / PLY mesh reading and OBJ writing (deep4d_addon.io.meshio), on real sequences and on Blender's exporters."""
+"""OBJ / PLY mesh reading and OBJ writing (deep4d_addon.io.objio, plyio and meshio.read_mesh), on real sequences and on Blender's exporters."""
 import struct
 
 import numpy as np
 import pytest
 
-from deep4d_addon.io import meshio
+from deep4d_addon.io import meshio, objio, plyio
 from deep4d_addon.core.errors import Deep4DError
 
 
@@ -23,7 +23,7 @@ def err(fn, *args):
 
 def test_crane_parses_with_the_right_counts(shared_data):
     path = shared_data / "meshseq" / "vlasic_crane" / "mesh_0000.obj"
-    mesh = meshio.read_obj(path)
+    mesh = objio.read_obj(path)
     assert mesh.vertices.shape == (10002, 3) and mesh.vertices.dtype == np.float64
     assert mesh.faces.shape == (20000, 3) and mesh.faces.dtype == np.int32
     assert mesh.uv is None and mesh.materials is None and not mesh.triangulated and mesh.polygon_count == 20000
@@ -36,16 +36,16 @@ def test_crane_parses_with_the_right_counts(shared_data):
 
 def test_crane_frames_share_faces(shared_data):
     folder = shared_data / "meshseq" / "vlasic_crane"
-    first = meshio.read_obj(folder / "mesh_0000.obj")
+    first = objio.read_obj(folder / "mesh_0000.obj")
     for name in ("mesh_0001.obj", "mesh_0030.obj", "mesh_0059.obj"):
-        m = meshio.read_obj(folder / name)
+        m = objio.read_obj(folder / name)
         assert np.array_equal(m.faces, first.faces)
         assert not np.array_equal(m.vertices, first.vertices)      # it moves
 
 
 def test_cat_quads_are_triangulated_with_uv(shared_data):
     path = shared_data / "meshseq" / "lowpoly_cat_run" / "cat_000001.obj"
-    mesh = meshio.read_obj(path)
+    mesh = objio.read_obj(path)
     assert mesh.vertices.shape == (398, 3)
     assert mesh.polygon_count == 482 and np.bincount(mesh.polygon_sizes).tolist() == [0, 0, 0, 170, 312]
     assert mesh.faces.shape == (170 + 624, 3) and mesh.triangulated
@@ -69,9 +69,9 @@ def test_cat_quads_are_triangulated_with_uv(shared_data):
 def test_every_cat_frame_has_the_same_faces_and_uv(shared_data):
     files = sorted((shared_data / "meshseq" / "lowpoly_cat_run").glob("*.obj"))
     assert len(files) > 10
-    first = meshio.read_obj(files[0])
+    first = objio.read_obj(files[0])
     for f in files[1:]:
-        m = meshio.read_obj(f)
+        m = objio.read_obj(f)
         assert np.array_equal(m.faces, first.faces), f.name
         assert np.allclose(m.uv, first.uv), f.name
 
@@ -105,7 +105,7 @@ f 2/5/1 5/1/1 3/2/1
 
 
 def test_obj_corner_forms_agree(tmp_path):
-    ref = meshio.read_obj(write_text(tmp_path / "a.obj", SQUARE))
+    ref = objio.read_obj(write_text(tmp_path / "a.obj", SQUARE))
     assert ref.faces.tolist() == [[0, 1, 2], [0, 2, 3], [1, 4, 2]]
     assert ref.polygon_sizes.tolist() == [4, 3] and ref.face_polygon.tolist() == [0, 0, 1]
     assert np.allclose(ref.uv[2], [[0.5, 0.5], [0, 0], [1, 0]])
@@ -120,25 +120,25 @@ def test_obj_corner_forms_agree(tmp_path):
         "color.obj": SQUARE.replace("v 1 0 0\n", "v 1 0 0 0.5 0.5 0.5\n"),
     }
     for name, text in variants.items():
-        m = meshio.read_obj(write_text(tmp_path / name, text))
+        m = objio.read_obj(write_text(tmp_path / name, text))
         assert m.faces.tolist() == ref.faces.tolist(), name
         assert np.allclose(m.uv, ref.uv), name
-    nouv = meshio.read_obj(write_text(tmp_path / "vn.obj", SQUARE.replace("/1/1", "//1").replace("/2/1", "//1")
+    nouv = objio.read_obj(write_text(tmp_path / "vn.obj", SQUARE.replace("/1/1", "//1").replace("/2/1", "//1")
                                       .replace("/3/1", "//1").replace("/4/1", "//1").replace("/5/1", "//1")))
     assert nouv.faces.tolist() == ref.faces.tolist() and nouv.uv is None
-    plain = meshio.read_obj(write_text(tmp_path / "p.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf -1 -3 -2\n"))
+    plain = objio.read_obj(write_text(tmp_path / "p.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf -1 -3 -2\n"))
     assert plain.faces.tolist() == [[0, 1, 2], [3, 1, 2]] and plain.uv is None
 
 
 def test_obj_negative_indices_are_relative_to_their_line(tmp_path):
     text = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\nv 5 5 5\nv 6 6 6\nv 7 7 7\nf -3 -2 -1\nf 1 -1 3\n"
-    m = meshio.read_obj(write_text(tmp_path / "n.obj", text))
+    m = objio.read_obj(write_text(tmp_path / "n.obj", text))
     assert m.faces.tolist() == [[0, 1, 2], [3, 4, 5], [0, 5, 2]]
 
 
 def test_obj_faces_without_uv_next_to_faces_with_uv_warn(tmp_path):
     text = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0.25 0.75\nf 1/1 2/1 3/1\nf 1 2 3\n"
-    m = meshio.read_obj(write_text(tmp_path / "w.obj", text))
+    m = objio.read_obj(write_text(tmp_path / "w.obj", text))
     assert np.allclose(m.uv[0], 0.25 * np.array([[1, 3]] * 3)) and np.allclose(m.uv[1], 0)
     assert any("1 face(s) have no texture coordinates" in w for w in m.warnings)
 
@@ -149,7 +149,7 @@ def test_obj_material_texture_resolved_against_the_mtl(tmp_path):
                "newmtl plain\nKd 1 1 1\n\nnewmtl skin\nKd 1 1 1\nmap_Kd -s 1 1 1 -o 0.5 -bm 1 -clamp on tex\\my skin.png\n")
     write_text(tmp_path / "other.mtl", "newmtl x\nmap_Kd x.png\n")
     text = "mtllib mat/lib one.mtl\nmtllib other.mtl missing.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl plain\nusemtl skin\nf 1 2 3\n"
-    m = meshio.read_obj(write_text(tmp_path / "m.obj", text))
+    m = objio.read_obj(write_text(tmp_path / "m.obj", text))
     assert m.texture == tmp_path / "mat" / "tex" / "my skin.png"
     assert m.materials.used == ["plain", "skin"]
     assert m.materials.textures == {"skin": tmp_path / "mat" / "tex" / "my skin.png", "x": tmp_path / "x.png"}
@@ -175,13 +175,13 @@ def test_obj_material_texture_resolved_against_the_mtl(tmp_path):
 ])
 def test_obj_errors_name_file_and_line(tmp_path, text, message):
     path = write_text(tmp_path / "frame_0003.obj", text)
-    msg = err(meshio.read_obj, path)
+    msg = err(objio.read_obj, path)
     assert msg.startswith(str(path)) and message in msg, msg
 
 
 def test_obj_error_line_numbers_count_continuations(tmp_path):
     text = "v 0 0 0 \\\n\nv 1 0 0\nv 0 1 0\nf 1 2 \\\n 3\nf 1 2 9\n"
-    msg = err(meshio.read_obj, write_text(tmp_path / "c.obj", text))
+    msg = err(objio.read_obj, write_text(tmp_path / "c.obj", text))
     assert "line 7: face refers to vertex 9, file has 3" in msg
 
 
@@ -199,8 +199,8 @@ def test_write_obj_round_trip(tmp_path):
     uv = rng.random((40, 3, 2)).astype(np.float32)
     uv[5] = uv[4]                                                       # shared values are written once
     path = tmp_path / "w.obj"
-    meshio.write_obj(path, verts, faces, uv)
-    m = meshio.read_obj(path)
+    objio.write_obj(path, verts, faces, uv)
+    m = objio.read_obj(path)
     assert np.array_equal(m.vertices, verts)                            # exact: shortest round-trip floats
     assert np.array_equal(m.faces, faces) and np.array_equal(m.uv, uv)
     assert path.read_text().count("\nvt ") == 40 * 3 - 3
@@ -209,16 +209,16 @@ def test_write_obj_round_trip(tmp_path):
     quads = np.array([[0, 1, 2, 3], [4, 5, 6, 7]])
     vuv = rng.random((30, 2))
     (tmp_path / "tex").mkdir()
-    meshio.write_obj(tmp_path / "q.obj", verts, quads, vuv, mtl_texture=tmp_path / "tex" / "t 1.png")
-    q = meshio.read_obj(tmp_path / "q.obj")
+    objio.write_obj(tmp_path / "q.obj", verts, quads, vuv, mtl_texture=tmp_path / "tex" / "t 1.png")
+    q = objio.read_obj(tmp_path / "q.obj")
     assert q.faces.tolist() == [[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]]
     assert np.allclose(q.uv, vuv[q.faces])
     assert q.texture == tmp_path / "tex" / "t 1.png" and (tmp_path / "q.mtl").is_file()
     nouv = tmp_path / "n.obj"
-    meshio.write_obj(nouv, verts, faces)
-    assert meshio.read_obj(nouv).uv is None
+    objio.write_obj(nouv, verts, faces)
+    assert objio.read_obj(nouv).uv is None
     with pytest.raises(Deep4DError, match="outside"):
-        meshio.write_obj(nouv, verts, faces + 30)
+        objio.write_obj(nouv, verts, faces + 30)
 
 
 # -- PLY ---------------------------------------------------------------------------------------------------------------
@@ -280,7 +280,7 @@ def test_ply_triangles_with_vertex_uv(tmp_path, fmt, count_type, index_type):
     tris = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])
     vuv = np.arange(12, dtype=np.float64).reshape(6, 2) / 16
     path = write_ply(tmp_path / "t.ply", fmt, MESH_V, tris, vertex_uv=vuv, count_type=count_type, index_type=index_type)
-    m = meshio.read_ply(path)
+    m = plyio.read_ply(path)
     assert np.array_equal(m.vertices, MESH_V.astype(np.float32))
     assert m.faces.tolist() == tris.tolist() and m.faces.dtype == np.int32
     assert np.array_equal(m.uv, vuv[tris].astype(np.float32))
@@ -296,7 +296,7 @@ def test_ply_mixed_polygons(tmp_path, fmt, uv_kind):
     vuv = rng.random((6, 2)).round(3) if uv_kind not in ("face", None) else None
     path = write_ply(tmp_path / "m.ply", fmt, MESH_V, polys, face_uv=face_uv, vertex_uv=vuv,
                      uv_names=tuple(uv_kind.split()) if vuv is not None else ("s", "t"))
-    m = meshio.read_ply(path)
+    m = plyio.read_ply(path)
     assert m.polygon_sizes.tolist() == [4, 3, 3, 5] and m.triangulated
     assert m.faces.tolist() == [[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2], [0, 3, 2], [0, 2, 5], [0, 5, 4]]
     if uv_kind is None:
@@ -330,27 +330,27 @@ def test_ply_errors(tmp_path):
     good = write_ply(tmp_path / "g.ply", "binary_little_endian", MESH_V, tris, extra=False).read_bytes()
     bad = tmp_path / "bad.ply"
     bad.write_bytes(good[:-12])
-    msg = err(meshio.read_ply, bad)
+    msg = err(plyio.read_ply, bad)
     assert msg.startswith(str(bad)) and "truncated" in msg
     write_ply(bad, "ascii", MESH_V, [[0, 1, 6]])
-    assert "face 0 refers to vertex 6, file has 6" in err(meshio.read_ply, bad)
+    assert "face 0 refers to vertex 6, file has 6" in err(plyio.read_ply, bad)
     write_ply(bad, "binary_big_endian", MESH_V, [[0, 1, 2], [0, 1]])
-    assert "face 1 has 2 corner(s)" in err(meshio.read_ply, bad)
+    assert "face 1 has 2 corner(s)" in err(plyio.read_ply, bad)
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
                     b"end_header\n0 0 0\n")
-    assert "no faces" in err(meshio.read_ply, bad)
+    assert "no faces" in err(plyio.read_ply, bad)
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
                     b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 nan\n0 1 0\n3 0 1 2\n")
-    assert "vertex 1 has a NaN or infinite coordinate" in err(meshio.read_ply, bad)
+    assert "vertex 1 has a NaN or infinite coordinate" in err(plyio.read_ply, bad)
     bad.write_bytes(b"ply\nformat binary_middle_endian 1.0\nend_header\n")
-    assert "unknown PLY format" in err(meshio.read_ply, bad)
+    assert "unknown PLY format" in err(plyio.read_ply, bad)
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quad x\nend_header\n")
-    assert "line 4: malformed PLY header line 'property quad x'" in err(meshio.read_ply, bad)
+    assert "line 4: malformed PLY header line 'property quad x'" in err(plyio.read_ply, bad)
     bad.write_bytes(b"solid x\n")
-    assert "not a PLY file" in err(meshio.read_ply, bad)
+    assert "not a PLY file" in err(plyio.read_ply, bad)
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
                     b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n4 0 1 2\n")
-    assert "truncated" in err(meshio.read_ply, bad)
+    assert "truncated" in err(plyio.read_ply, bad)
 
 
 # -- Blender's exporters as real clients ------------------------------------------------------------------------------
@@ -385,7 +385,7 @@ def test_blender_obj_export_reads_back(tmp_path):
     path = tmp_path / "blender.obj"
     bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=False, export_uv=True, export_materials=True,
                           export_triangulated_mesh=False, forward_axis='NEGATIVE_Z', up_axis='Y')
-    m = meshio.read_obj(path)
+    m = objio.read_obj(path)
     assert np.allclose(m.vertices, y_up, atol=1e-6)
     assert m.polygon_sizes.tolist() == [4, 3, 3] and m.triangulated
     assert m.faces.tolist() == corners.tolist()
@@ -401,7 +401,7 @@ def test_blender_ply_export_reads_back(tmp_path):
         bpy.ops.wm.ply_export(filepath=str(path), export_selected_objects=False, export_uv=True,
                               export_normals=False, export_triangulated_mesh=False, ascii_format=ascii_format,
                               forward_axis='NEGATIVE_Z', up_axis='Y')
-        m = meshio.read_ply(path)
+        m = plyio.read_ply(path)
         # Blender splits vertices where UVs differ, so compare corner positions rather than indices
         assert m.faces.shape == corners.shape and m.polygon_sizes.tolist() == [4, 3, 3]
         assert np.allclose(m.vertices[m.faces], y_up[corners], atol=1e-6)
@@ -410,10 +410,10 @@ def test_blender_ply_export_reads_back(tmp_path):
 
 def test_blender_obj_export_with_image_texture(tmp_path):
     bpy, *_ = _blender_mesh()
-    from deep4d_addon.io import imageio
+    from deep4d_addon.io import pngio
     (tmp_path / "tex").mkdir()
     tex = tmp_path / "tex" / "skin 01.png"
-    imageio.write_png(tex, np.zeros((4, 4, 3), np.uint8))
+    pngio.write_png(tex, np.zeros((4, 4, 3), np.uint8))
     mat = bpy.data.materials.new("skin")
     if bpy.app.version < (5, 0, 0):
         mat.use_nodes = True
@@ -424,6 +424,6 @@ def test_blender_obj_export_with_image_texture(tmp_path):
     path = tmp_path / "textured.obj"
     bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=False, export_uv=True, export_materials=True,
                           export_triangulated_mesh=False, forward_axis='NEGATIVE_Z', up_axis='Y')
-    m = meshio.read_obj(path)
+    m = objio.read_obj(path)
     assert m.materials.used == ["skin"]
     assert m.texture.resolve() == tex.resolve()

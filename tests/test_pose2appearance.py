@@ -10,7 +10,7 @@ import pytest
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 
-from deep4d_addon.io import textures as appearance, imageio
+from deep4d_addon.io import textures as appearance, pngio
 from deep4d_addon.evaluation import metrics
 from deep4d_addon.model import onnx_prune
 from deep4d_addon import training
@@ -245,7 +245,7 @@ def test_texture_checks_name_the_file_and_the_problem(tmp_path):
         "texture is 32x32, capture.json says 16x16 (sequence 'walk', frame 1)": np.zeros((32, 32, 3), np.uint8),
     }
     for message, pixels in cases.items():
-        imageio.write_png(tex1, pixels)
+        pngio.write_png(tex1, pixels)
         with pytest.raises(Deep4DError) as e:
             appearance.check_textures(cap)
         assert str(e.value).startswith(f"{tex1}: ") and message in str(e.value), str(e.value)

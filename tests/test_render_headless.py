@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from _support import ROOT, render_blend_in_fresh_process, run_blender_script
-from deep4d_addon.io import imageio
+from deep4d_addon.io import pngio
 
 pytest.importorskip("bpy")
 pytestmark = pytest.mark.slow        # fresh Blender processes rendering with Cycles
@@ -14,7 +14,7 @@ def test_saved_blend_renders_captured_frames_in_a_fresh_process(tmp_path):
     run_blender_script(f"""
         import bpy, addon_utils, numpy as np, sys
         sys.path.insert(0, {str(ROOT)!r})
-        from deep4d_addon.io import meshio, imageio
+        from deep4d_addon.io import objio, pngio
         from deep4d_addon.io.importers import import_mesh_folder
         from pathlib import Path
         src = Path({str(tmp_path / 'src')!r}); src.mkdir()
@@ -25,8 +25,8 @@ def test_saved_blend_renders_captured_frames_in_a_fresh_process(tmp_path):
                          + [[r*n+c, (r+1)*n+c+1, (r+1)*n+c] for r in range(n-1) for c in range(n-1)], np.int32)
         uv = ((verts[faces][:, :, :2] - [-1, 0]) / 2).astype(np.float32)
         for t in range(2):
-            meshio.write_obj(src / f"f{{t}}.obj", verts + [0.6 * t, 0, 0], faces, uv)
-            imageio.write_png(src / f"f{{t}}.png", np.full((8, 8, 3), (230, 40, 40) if t == 0 else (40, 40, 230), np.uint8))
+            objio.write_obj(src / f"f{{t}}.obj", verts + [0.6 * t, 0, 0], faces, uv)
+            pngio.write_png(src / f"f{{t}}.png", np.full((8, 8, 3), (230, 40, 40) if t == 0 else (40, 40, 230), np.uint8))
         import_mesh_folder(src, {str(tmp_path / 'cap')!r})
         bpy.ops.wm.read_factory_settings(use_empty=True)
         addon_utils.enable("deep4d", default_set=True)
@@ -52,8 +52,8 @@ def test_saved_blend_renders_captured_frames_in_a_fresh_process(tmp_path):
     """, tmp=tmp_path)
     # ...and render it in another, as `blender -b shot.blend -a` does on a farm.
     render_blend_in_fresh_process(tmp_path / "shot.blend", tmp=tmp_path)
-    a = imageio.read_png(tmp_path / "frame_0001.png")[..., :3].astype(int)
-    b = imageio.read_png(tmp_path / "frame_0002.png")[..., :3].astype(int)
+    a = pngio.read_png(tmp_path / "frame_0001.png")[..., :3].astype(int)
+    b = pngio.read_png(tmp_path / "frame_0002.png")[..., :3].astype(int)
     # Frame 1 shows the red texture, frame 2 the blue one, and the wall moved between them.
     assert a[..., 0].mean() > a[..., 2].mean() + 20, "frame 1 should be red"
     assert b[..., 2].mean() > b[..., 0].mean() + 20, "frame 2 should be blue"
@@ -83,7 +83,7 @@ def test_motion_blur_comes_from_the_velocity_attribute(tmp_path):
         scene.render.filepath = {str(tmp_path / 'novel.png')!r}
         bpy.ops.render.render(write_still=True)   # motion blur on, velocity attribute gone
     """, tmp=tmp_path)
-    sharp, blur, novel = (imageio.read_png(tmp_path / f"{n}.png")[..., :3].astype(float)
+    sharp, blur, novel = (pngio.read_png(tmp_path / f"{n}.png")[..., :3].astype(float)
                           for n in ("sharp", "blur", "novel"))
     assert np.abs(blur - sharp).mean() > 3 * max(np.abs(novel - sharp).mean(), 0.5), \
         "motion blur did not come from the velocity attribute"

@@ -6,6 +6,7 @@
   refuses NaN and infinities (they are not JSON; a reader would refuse them), reading names the file and
   what is wrong with it.
 * :func:`save_npy_atomic` - a numpy array through the same temporary-then-rename path.
+* :func:`read_bytes` - a whole input file (a mesh, an image), a failed read named with its path.
 * :func:`build_dir_beside` / :func:`replace_folder` - a folder built under a hidden temporary name beside its
   target, then swapped into place by two renames (the previous folder is kept until the new one is in place);
   :func:`merge_into` moves a built folder's contents into an existing one (appending to a capture).
@@ -207,6 +208,15 @@ def read_json(path, *, what: str = "JSON file", kind: str = "other") -> dict:
     if bad:
         raise Deep4DError(f"{path}: field {bad!r} is not a finite number")
     return data
+
+
+def read_bytes(path) -> bytes:
+    """The whole file at ``path``; an OSError becomes ``"<path>: cannot read (<reason>)"``."""
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except OSError as e:
+        raise Deep4DError(f"{path}: cannot read ({e.strerror or e})") from None
 
 
 def save_npy_atomic(path, array) -> None:

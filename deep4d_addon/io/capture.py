@@ -135,11 +135,11 @@ class Capture:
 
     def texture(self, name: str, frame: int) -> np.ndarray:
         """The frame's texture, uint8 (H, W, 3), row 0 at the top of the image."""
-        from . import imageio
+        from . import pngio
         path = self.texture_path(name, frame)
         if not path.is_file():
             raise Deep4DError(f"{path}: texture missing (sequence {name!r}, frame {frame})")
-        pixels = imageio.read_png(path)
+        pixels = pngio.read_png(path)
         check_texture_pixels(pixels, path, self.texture_size)
         return pixels
 
@@ -173,7 +173,7 @@ class Capture:
 
         Texture headers are always read; ``decode_textures`` decodes every image as well.
         """
-        from . import imageio
+        from . import pngio
         self.check_arrays()
         total = self.total_frames
         done = 0
@@ -192,7 +192,7 @@ class Capture:
                 if decode_textures:
                     self.texture(s.name, t)
                 else:
-                    info = imageio.png_info(path)
+                    info = pngio.png_info(path)
                     if (info.width, info.height) != self.texture_size:
                         raise Deep4DError(f"{path}: texture is {info.width}x{info.height}, capture.json says "
                                           f"{self.texture_size[0]}x{self.texture_size[1]}")

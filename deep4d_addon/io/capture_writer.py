@@ -197,10 +197,10 @@ class SequenceWriter:
             if texture is not None or texture_file is not None:
                 raise Deep4DError(f"{where}: a texture for a capture without textures")
         elif texture is not None:
-            from . import imageio
+            from . import pngio
             texture = np.asarray(texture)
             check_texture_pixels(texture, source or shown, size)
-            _write_file(out, imageio.encode_png(np.ascontiguousarray(texture)), shown)
+            _write_file(out, pngio.encode_png(np.ascontiguousarray(texture)), shown)
         elif texture_file is not None:
             try:
                 data = Path(texture_file).read_bytes()

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import imageio
+from . import pngio
 from .capture_format import CAPTURE_JSON
 from ..core.errors import Deep4DError
 
@@ -58,7 +58,7 @@ def check_textures(capture, progress=None) -> int:
             if not path.is_file():
                 raise Deep4DError(f"{path}: texture missing (sequence {s.name!r}, frame {t}); every frame needs "
                                   "one for appearance training")
-            info = imageio.png_info(path)
+            info = pngio.png_info(path)
             if info.bit_depth != 8 and info.color_type != 3:       # palettes decode to 8-bit RGB
                 raise Deep4DError(f"{path}: {info.bit_depth}-bit texture (sequence {s.name!r}, frame {t}); "
                                   "textures must be 8-bit RGB")

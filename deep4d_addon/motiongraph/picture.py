@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.errors import Deep4DError
-from ..io.imageio import write_png
+from ..io.pngio import write_png
 
 STRIP = 6                       # width of the sequence-colour strips of the similarity image
 BACKGROUND = (250, 250, 250)
