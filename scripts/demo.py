@@ -305,7 +305,7 @@ def write_generated_bvh(cap: Capture, path: Path) -> Path:
     seed (its own speed, turn and arm swing), played 1.35x slower (resampled to the capture's rate), on the
     capture's own skeleton, Y up in metres as BVH files usually are."""
     import numpy as np
-    from deep4d_addon.io.bvh import write_bvh
+    from deep4d_addon.io.bvh_write import write_bvh
     from deep4d_addon.rig.skeleton import Motion
     from deep4d_addon.synth import motion as mocap, rig
     skel = rig.make_skeleton()

@@ -39,7 +39,8 @@ def test_a_clip_drops_the_lead_in_and_its_frames_are_the_originals_at_30_fps(tmp
     after that frame, so resampling the clip (what synth and drive both do) gives the original's frames
     1, 5, 9, ... exactly: truth frame k and drive frame k are the same instant."""
     from deep4d_addon.rig import quat
-    from deep4d_addon.io.bvh import load_bvh, write_bvh
+    from deep4d_addon.io.bvh import load_bvh
+    from deep4d_addon.io.bvh_write import write_bvh
     from deep4d_addon.rig.skeleton import Motion
     from deep4d_addon.synth import motion as mocap, rig
     from deep4d_addon.rig.timing import resample

@@ -58,7 +58,7 @@ def test_each_mesh_lands_in_its_panel():
 
 
 def test_the_picture_of_the_tiny_model_on_a_motion_it_never_saw(tiny_model, tmp_path):
-    from deep4d_addon.io.bvh import write_bvh
+    from deep4d_addon.io.bvh_write import write_bvh
     from deep4d_addon.io.pngio import read_png
     from deep4d_addon.synth import motion as mocap, rig
     skel = rig.make_skeleton()

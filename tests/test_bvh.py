@@ -1,10 +1,10 @@
-"""BVH reading, writing and unit inference (deep4d_addon.io.bvh)."""
+"""BVH reading, writing and unit inference (deep4d_addon.io.bvh, bvh_hierarchy and bvh_write)."""
 from functools import lru_cache
 
 import numpy as np
 import pytest
 
-from deep4d_addon.io import bvh
+from deep4d_addon.io import bvh, bvh_write
 from deep4d_addon.rig import quat
 from deep4d_addon.core.errors import Deep4DError
 from deep4d_addon.rig.skeleton import Motion, Skeleton, forward_kinematics
@@ -315,7 +315,7 @@ def test_write_read_round_trip(tmp_path, order, translations):
     rng = np.random.default_rng(len(order) + translations)
     sk, mo = _random_scene(rng, translations=translations)
     out = tmp_path / "out.bvh"
-    bvh.write_bvh(out, sk, mo, order=order)
+    bvh_write.write_bvh(out, sk, mo, order=order)
     assert not (tmp_path / "out.bvh.tmp").exists()
     sk2, mo2, info = bvh.read_bvh(out)
     assert info.rotation_orders == [order] * 7
@@ -342,17 +342,17 @@ def test_write_rejects_bad_input(tmp_path):
     sk = Skeleton(["a", "b"], [-1, -1], [[0, 0, 0], [1, 0, 0]])
     mo = Motion(np.zeros((1, 3)), quat.identity((1, 2)), 30.0)
     with pytest.raises(Deep4DError, match="x.bvh.*root"):
-        bvh.write_bvh(tmp_path / "x.bvh", sk, mo)
+        bvh_write.write_bvh(tmp_path / "x.bvh", sk, mo)
     sk = Skeleton(["a", "b"], [-1, 0], [[0, 0, 0], [1, 0, 0]])
     with pytest.raises(Deep4DError, match="rotation order"):
-        bvh.write_bvh(tmp_path / "x.bvh", sk, mo, order="XXY")
+        bvh_write.write_bvh(tmp_path / "x.bvh", sk, mo, order="XXY")
     assert not (tmp_path / "x.bvh").exists()
 
 
 def test_write_round_trip_real_file(shared_data, tmp_path):
     sk, mo, s = _load(str(shared_data / "bvh" / "cmu_daz_acrnn/salsa_10.bvh"))
     out = tmp_path / "salsa_m.bvh"
-    bvh.write_bvh(out, sk, mo)
+    bvh_write.write_bvh(out, sk, mo)
     zsk, zmo, s2 = bvh.load_bvh(out)
     assert s2 == 1.0                                    # written in metres, recognised as such
     want, _ = forward_kinematics(sk, mo)
@@ -394,7 +394,7 @@ def test_written_file_matches_blender_importer_defaults(tmp_path):
     rng = np.random.default_rng(7)
     sk, mo = _random_scene(rng, T=12, translations=True)
     out = tmp_path / "scene.bvh"
-    bvh.write_bvh(out, sk, mo)
+    bvh_write.write_bvh(out, sk, mo)
     frames = [0, 3, 11]
     heads = _blender_heads(out, sk.names, frames, 1.0)
     pos, _ = forward_kinematics(sk, mo)

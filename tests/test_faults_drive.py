@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 from _support import activate, cli, import_bvh, tree_digest
-from deep4d_addon.io import bvh, importers
+from deep4d_addon.io import bvh, bvh_write, importers
 from deep4d_addon.mocap import drive
 from deep4d_addon.rig.skeleton import Motion, Skeleton
 from deep4d_addon.rig.timing import resample
@@ -158,7 +158,7 @@ def test_a_utf16_bvh_reads_as_its_utf8_self(tiny_capture, tiny_model, tmp_path):
 def test_a_clip_of_one_frame_or_none_is_refused(tiny_capture, tiny_model, tmp_path):
     skel, motion, _ = bvh.load_bvh(walk_of(tiny_capture))
     for n, name in ((1, "one.bvh"), (0, "none.bvh")):
-        bvh.write_bvh(tmp_path / name, skel, Motion(motion.root_positions[:n], motion.local_rotations[:n],
+        bvh_write.write_bvh(tmp_path / name, skel, Motion(motion.root_positions[:n], motion.local_rotations[:n],
                                                    motion.fps))
         assert refused(tiny_model, tmp_path / name, tmp_path) == \
             f"{name}: needs at least 2 frames of motion, has {n}"
@@ -186,7 +186,7 @@ def test_a_landmark_model_is_refused_by_the_cli(landmark_model, tiny_capture, tm
 # -- 3. Zero-length bones (engine and CLI) ------------------------------------------------------------
 def test_a_zero_length_arm_bone_is_refused_naming_it(tiny_capture, tiny_model, tmp_path):
     skel, motion, _ = bvh.load_bvh(walk_of(tiny_capture))
-    bvh.write_bvh(tmp_path / "zero_hand.bvh", zeroed(skel, "LeftHand"), motion)
+    bvh_write.write_bvh(tmp_path / "zero_hand.bvh", zeroed(skel, "LeftHand"), motion)
     assert refused(tiny_model, tmp_path / "zero_hand.bvh", tmp_path) == (
         "zero_hand.bvh: zero-length bone LeftForeArm -> LeftHand (joints 'LeftForeArm' and 'LeftHand' at the "
         "same place in the rest pose): it has no direction to retarget; lengthen it (a non-zero OFFSET) or map "
@@ -217,13 +217,13 @@ def test_zero_length_optional_bones_are_placed_like_missing_joints(tiny_capture,
 # -- 4. Other frame rates ---------------------------------------------------------------------------------
 def test_the_same_motion_at_60_and_30_fps_drives_alike(tiny_capture, tiny_model, tmp_path):
     skel, motion, _ = bvh.load_bvh(walk_of(tiny_capture))
-    bvh.write_bvh(tmp_path / "walk60.bvh", skel, resample(motion, 60.0))
+    bvh_write.write_bvh(tmp_path / "walk60.bvh", skel, resample(motion, 60.0))
     res30, codes30 = driven(tiny_model, walk_of(tiny_capture), tmp_path)
     res60, codes60 = driven(tiny_model, tmp_path / "walk60.bvh", tmp_path)
     assert res60["fps"] == res30["fps"] == 30.0 and res60["frames"] == res30["frames"] == 40
     np.testing.assert_allclose(codes60, codes30, atol=1e-4)           # 1.4e-6 measured
     # 24 fps does not divide: the capture-rate drive covers the file's duration, joints within 2 cm.
-    bvh.write_bvh(tmp_path / "walk24.bvh", skel, resample(motion, 24.0))
+    bvh_write.write_bvh(tmp_path / "walk24.bvh", skel, resample(motion, 24.0))
     d24 = drive.drive(tiny_model, tmp_path / "walk24.bvh")
     d30 = drive.drive(tiny_model, walk_of(tiny_capture))
     assert d24["frames"] == int(np.floor(31 / 24 * 30 + 1e-6)) + 1 == 39
@@ -258,7 +258,7 @@ def test_drive_motion_at_the_callers_rate_has_a_code_for_every_source_frame(tiny
 # -- 5. Units ---------------------------------------------------------------------------------------------
 def test_mocap_in_centimetres_drives_like_metres(tiny_capture, tiny_model, tmp_path):
     skel, motion, _ = bvh.load_bvh(walk_of(tiny_capture))
-    bvh.write_bvh(tmp_path / "walk_cm.bvh", *scaled(skel, motion, 100.0))
+    bvh_write.write_bvh(tmp_path / "walk_cm.bvh", *scaled(skel, motion, 100.0))
     res_m, want = driven(tiny_model, walk_of(tiny_capture), tmp_path)
     res_cm, got = driven(tiny_model, tmp_path / "walk_cm.bvh", tmp_path)
     assert (res_m["scale"], res_cm["scale"]) == (1.0, 0.01)
@@ -272,7 +272,7 @@ def test_a_height_that_fits_no_unit_is_a_175_m_figure_and_none_is_refused(tiny_c
     """5.1 units tall (between metres and CMU units): scaled to 1.75 m, the documented choice; the drive is the
     metre file's (the root follows leg length).  A figure of no height cannot be given units: refused."""
     skel, motion, _ = bvh.load_bvh(walk_of(tiny_capture))
-    bvh.write_bvh(tmp_path / "walk_x3.bvh", *scaled(skel, motion, 3.0))
+    bvh_write.write_bvh(tmp_path / "walk_x3.bvh", *scaled(skel, motion, 3.0))
     height = bvh.figure_height(*bvh.read_bvh(tmp_path / "walk_x3.bvh")[:2])
     assert 2.1 < height < 15
     _, want = driven(tiny_model, walk_of(tiny_capture), tmp_path)
@@ -282,7 +282,7 @@ def test_a_height_that_fits_no_unit_is_a_175_m_figure_and_none_is_refused(tiny_c
     # Every joint on the root: write_bvh gives the leaves 5 cm End Sites, so the figure has a height, and what
     # is refused is the first bone of no length.
     flat = Skeleton(skel.names, skel.parents, np.zeros_like(skel.offsets), {})
-    bvh.write_bvh(tmp_path / "point.bvh", flat, Motion(np.zeros_like(motion.root_positions),
+    bvh_write.write_bvh(tmp_path / "point.bvh", flat, Motion(np.zeros_like(motion.root_positions),
                                                        motion.local_rotations, motion.fps))
     assert refused(tiny_model, tmp_path / "point.bvh", tmp_path) == (
         "point.bvh: zero-length bone Hips -> Head (joints 'Hips' and 'Head' at the same place in the rest pose): "
@@ -299,7 +299,7 @@ def test_a_height_that_fits_no_unit_is_a_175_m_figure_and_none_is_refused(tiny_c
 # -- 7. A BVH lacking an arm ------------------------------------------------------------------------------
 def test_a_bvh_without_the_left_arm_names_the_joints_it_lacks(tiny_capture, tiny_model, tmp_path):
     skel, motion, _ = bvh.load_bvh(walk_of(tiny_capture))
-    bvh.write_bvh(tmp_path / "one_arm.bvh", *without(skel, motion, "LeftArm"))
+    bvh_write.write_bvh(tmp_path / "one_arm.bvh", *without(skel, motion, "LeftArm"))
     msg = refused(tiny_model, tmp_path / "one_arm.bvh", tmp_path)
     assert msg == ("one_arm.bvh: cannot retarget, no joint found for LeftArm, LeftForeArm, LeftHand (closest "
                    "naming: canonical; its joints include Hips, Spine, Spine1, Spine2, Neck, Head ...)"), msg
@@ -312,7 +312,7 @@ def test_a_bvh_without_the_left_arm_names_the_joints_it_lacks(tiny_capture, tiny
 def test_skip_lead_in_drops_a_leading_t_pose_frame(tiny_capture, tiny_model, tmp_path):
     skel, motion, _ = bvh.load_bvh(walk_of(tiny_capture))
     rest = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (1, skel.num_joints, 1))
-    bvh.write_bvh(tmp_path / "tpose_walk.bvh", skel,
+    bvh_write.write_bvh(tmp_path / "tpose_walk.bvh", skel,
                   Motion(np.concatenate([motion.root_positions[:1], motion.root_positions]),
                          np.concatenate([rest, motion.local_rotations]), motion.fps))
     _, want = driven(tiny_model, walk_of(tiny_capture), tmp_path)
@@ -410,7 +410,7 @@ def test_a_bone_shortened_to_nothing_is_refused_naming_it(blender, baked, tiny_c
     skel, motion, _ = bvh.load_bvh(tiny_capture / "bvh" / "walk.bvh")
     from pathlib import Path
     zero = Path(bpy.app.tempdir or "/tmp") / "deep4d_zero_hand.bvh"
-    bvh.write_bvh(zero, zeroed(skel, "LeftHand"), motion)
+    bvh_write.write_bvh(zero, zeroed(skel, "LeftHand"), motion)
     import_bvh(zero, "ZeroHand", update_scene_fps=False)
     drive_refused(blender, obj, says.replace("ShortArm", "ZeroHand"), armature="ZeroHand")
 
@@ -426,7 +426,7 @@ def test_a_toe_on_its_foot_is_placed_as_missing_and_the_panel_says_so(blender, b
     assert obj.deep4d.mocap_dropped == ""
     skel, motion, _ = bvh.load_bvh(tiny_capture / "bvh" / "walk.bvh")
     zero = Path(bpy.app.tempdir or "/tmp") / "deep4d_zero_toe.bvh"
-    bvh.write_bvh(zero, zeroed(skel, "LeftToeBase"), motion)
+    bvh_write.write_bvh(zero, zeroed(skel, "LeftToeBase"), motion)
     import_bvh(zero, "ZeroToe", update_scene_fps=False)
     for live in (False, True):
         activate(obj)

@@ -78,7 +78,7 @@ def _evaluated_world_vertices(bpy, obj):
 
 def test_blender_obj_export_sequence_imports_with_textures_and_bvh(blender, tmp_path):
     import bpy
-    from deep4d_addon.io import bvh
+    from deep4d_addon.io import bvh_write
     from deep4d_addon.rig import skeleton
     obj = _animated_object(bpy, T)
     src = tmp_path / "walk_objs"
@@ -97,7 +97,7 @@ def test_blender_obj_export_sequence_imports_with_textures_and_bvh(blender, tmp_
     # A 2-joint skeleton for the same frames, in the BVH's Y-up metres.
     sk = skeleton.Skeleton(["Hips", "Spine"], [-1, 0], [[0, 0, 0], [0, 0, 0.3]])
     mo = skeleton.Motion(np.array([[0.1 * f, 0, 1] for f in range(1, T + 1)]), quat.identity((T, 2)), 30.0)
-    bvh.write_bvh(tmp_path / "walk.bvh", sk, mo)
+    bvh_write.write_bvh(tmp_path / "walk.bvh", sk, mo)
     before = tree_digest(src)
 
     r = cli("import", src, tmp_path / "cap", "--skeleton", tmp_path / "walk.bvh", "--texture-dir", texdir,
@@ -295,10 +295,10 @@ def _bad_bvh(src):
 
 
 def _short_bvh(src):
-    from deep4d_addon.io import bvh
+    from deep4d_addon.io import bvh_write
     from deep4d_addon.rig import skeleton
     sk = skeleton.Skeleton(["Hips"], [-1], [[0, 0, 0]])
-    bvh.write_bvh(src.parent / "bad.bvh", sk, skeleton.Motion(np.zeros((T - 1, 3)), quat.identity((T - 1, 1)), 30))
+    bvh_write.write_bvh(src.parent / "bad.bvh", sk, skeleton.Motion(np.zeros((T - 1, 3)), quat.identity((T - 1, 1)), 30))
 
 
 def _grey_texture(src):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from _support import cli
-from deep4d_addon.io import bvh
+from deep4d_addon.io import bvh, bvh_write
 from deep4d_addon.rig import jointmap
 from deep4d_addon.rig import retarget as rt
 from deep4d_addon.core.errors import Deep4DError
@@ -172,7 +172,7 @@ def test_a_custom_map_retargets_like_the_equivalent_preset(tiny_capture):
 def _prefixed_bvh(tiny_capture, tmp_path, names, stem):
     skel, motion, _ = bvh.load_bvh(tiny_capture / "bvh" / "walk.bvh")
     path = tmp_path / f"{stem}.bvh"
-    bvh.write_bvh(path, renamed(skel, names), motion)
+    bvh_write.write_bvh(path, renamed(skel, names), motion)
     return path
 
 

@@ -1,9 +1,9 @@
-"""BVH motion capture files: read, write, and load into Blender space.
+"""BVH motion capture files read, and loaded into Blender space.
 
-* :func:`read_bvh` returns the skeleton and motion exactly as the file states them (its own units and axes).
+* :func:`read_bvh` returns the skeleton and motion exactly as the file states them (its own units and axes):
+  the HIERARCHY is parsed by :mod:`.bvh_hierarchy`, the MOTION rows are streamed here into the arrays.
 * :func:`load_bvh` reads and converts to Blender space: Z up, metres (see :func:`guess_scale`).
-* :func:`write_bvh` takes a Blender-space skeleton and motion and writes the conventional Y-up, metres file,
-  so Blender's own importer with its default settings gives the same Z-up pose back.
+* Writing: :func:`.bvh_write.write_bvh`.
 
 BVH semantics used throughout: a joint's rotation channels are intrinsic Euler angles in the order the
 channels are listed (``Zrotation Xrotation Yrotation`` means ``R = Rz @ Rx @ Ry``); position channels on the
@@ -21,22 +21,16 @@ from pathlib import Path
 import numpy as np
 
 from ..rig import quat
-from ..core.fileio import atomic_open
 from ..core.errors import Deep4DError
+from .bvh_hierarchy import Tokens, parse_hierarchy
 from ..rig.skeleton import Motion, Skeleton, convert_y_up_to_z_up, forward_kinematics
 
-__all__ = ["BvhInfo", "read_bvh", "write_bvh", "load_bvh", "figure_height", "guess_scale", "CMU_UNIT"]
+__all__ = ["BvhInfo", "read_bvh", "load_bvh", "figure_height", "guess_scale", "CMU_UNIT"]
 
 # One CMU (cgspeed) unit is 1/0.45 inch.
 CMU_UNIT = 0.0254 / 0.45
-MAX_OFFSET = 1e6             # file units a bone at most (1 km in millimetres)
 MIN_FIGURE_M, MAX_FIGURE_M = 0.01, 1000.0      # a figure's height in metres at a given scale
 MAX_FRAME_TIME = 60.0         # seconds a frame at most (a Frame Time of 1e308 made the resampler overflow)
-
-_CHANNELS = {
-    "xposition": "Xposition", "yposition": "Yposition", "zposition": "Zposition",
-    "xrotation": "Xrotation", "yrotation": "Yrotation", "zrotation": "Zrotation",
-}
 
 
 @dataclass
@@ -64,191 +58,13 @@ class BvhInfo:
 # --------------------------------------------------------------------------------------------------------
 # Reading
 
-class _Tokens:
-    """The hierarchy as (token, line number) pairs, with braces split off into tokens of their own."""
-
-    def __init__(self, lines: list[str], first_line: int, label: str):
-        self.label = label
-        self.items: list[tuple[str, int]] = []
-        for n, line in enumerate(lines, start=first_line):
-            for tok in line.replace("{", " { ").replace("}", " } ").split():
-                self.items.append((tok, n))
-        self.i = 0
-        self.last_line = first_line + max(len(lines) - 1, 0)
-
-    def peek(self):
-        return self.items[self.i] if self.i < len(self.items) else (None, self.last_line)
-
-    def take(self):
-        item = self.peek()
-        self.i += 1
-        return item
-
-    def rest_of_line(self, line: int) -> list[str]:
-        out = []
-        while self.i < len(self.items) and self.items[self.i][1] == line and self.items[self.i][0] != "{":
-            out.append(self.items[self.i][0])
-            self.i += 1
-        return out
-
-    def error(self, line: int, msg: str) -> Deep4DError:
-        return Deep4DError(f"{self.label} line {line}: {msg}")
-
-
-def _parse_floats(tok: _Tokens, count: int, what: str, line: int) -> np.ndarray:
-    vals = []
-    for _ in range(count):
-        t, n = tok.peek()
-        if t is None or n != line:
-            raise tok.error(line, f"{what} needs {count} numbers, found {len(vals)}")
-        try:
-            vals.append(float(t))
-        except ValueError:
-            raise tok.error(n, f"{what}: {t!r} is not a number") from None
-        tok.take()
-    v = np.array(vals)
-    if not np.all(np.isfinite(v)):
-        raise tok.error(line, f"{what} is not finite")
-    return v
-
-
-def _parse_hierarchy(tok: _Tokens):
-    """Parse ``HIERARCHY ROOT ... }``; returns names, parents, offsets, end sites, channels, lines."""
-    t, n = tok.take()
-    if t is None:
-        raise Deep4DError(f"{tok.label}: the file is empty")
-    if t.upper() != "HIERARCHY":
-        raise tok.error(n, f"expected HIERARCHY, found {t!r}")
-
-    names: list[str] = []
-    parents: list[int] = []
-    offsets: list[np.ndarray | None] = []
-    channels: list[list[str]] = []
-    joint_lines: list[int] = []
-    end_sites: dict[int, np.ndarray] = {}
-    taken: set[str] = set()             # the names given so far
-    suffix: dict[str, int] = {}         # a repeated name -> the next number to try
-    # Stack of open blocks: (kind, joint index or parent index for End Site, line of the keyword).
-    stack: list[tuple[str, int, int]] = []
-
-    def open_joint(kind: str, line: int, parent: int):
-        parts = tok.rest_of_line(line)
-        if not parts:
-            raise tok.error(line, f"{kind} without a name")
-        if len(names) >= MAX_JOINTS:
-            raise tok.error(line, f"more than {MAX_JOINTS:,} joints; not a figure's skeleton")
-        name = "_".join(parts)
-        if name in taken:                                # dicts: 50,000 joints, or 3,000 all named x, at once
-            base, k = name, suffix.get(name, 1)
-            while (name := f"{base}.{k:03d}") in taken:
-                k += 1
-            suffix[base] = k + 1
-        taken.add(name)
-        b, bn = tok.take()
-        if b != "{":
-            raise tok.error(bn, f"expected '{{' after {kind} {name}" + ("" if b is None else f", found {b!r}"))
-        names.append(name)
-        parents.append(parent)
-        offsets.append(None)
-        channels.append([])
-        joint_lines.append(line)
-        stack.append(("joint", len(names) - 1, line))
-
-    t, n = tok.take()
-    if t is None:
-        raise tok.error(n, "HIERARCHY has no ROOT")
-    if t.upper() != "ROOT":
-        raise tok.error(n, f"expected ROOT, found {t!r}")
-    open_joint("ROOT", n, -1)
-
-    while stack:
-        t, n = tok.take()
-        kind, j, kw_line = stack[-1]
-        if t is None:
-            what = f"JOINT {names[j]}" if kind == "joint" else f"End Site of {names[j]}"
-            raise Deep4DError(f"{tok.label}: HIERARCHY ends at line {n} with {len(stack)} unclosed '{{' "
-                              f"(the innermost opened by {what} on line {kw_line})")
-        u = t.upper()
-        if u == "OFFSET":
-            off = _parse_floats(tok, 3, "OFFSET", n)
-            if np.abs(off).max() > MAX_OFFSET:          # else the unit guess shrinks every other bone to nothing
-                who = f"JOINT {names[j]}" if kind == "joint" else f"the End Site of {names[j]}"
-                shown = " ".join(f"{x:g}" for x in off)
-                raise tok.error(n, f"OFFSET of {who} is {shown}: more than {MAX_OFFSET:g} file units; not a "
-                                   "figure's bone")
-            if kind == "end":
-                end_sites.setdefault(j, off)
-            else:
-                offsets[j] = off
-        elif u == "CHANNELS":
-            if kind == "end":
-                raise tok.error(n, f"End Site of {names[j]} cannot have CHANNELS")
-            c, cn = tok.take()
-            try:
-                count = int(c)
-            except (TypeError, ValueError):
-                raise tok.error(n, f"CHANNELS of {names[j]}: expected a channel count, found {c!r}") from None
-            listed = tok.rest_of_line(n)
-            if len(listed) != count:
-                raise tok.error(n, f"CHANNELS of {names[j]} says {count} but lists {len(listed)}")
-            norm = []
-            for ch in listed:
-                if ch.lower() not in _CHANNELS:
-                    raise tok.error(n, f"unknown channel {ch!r} on {names[j]}")
-                norm.append(_CHANNELS[ch.lower()])
-            if len(set(norm)) != len(norm):
-                raise tok.error(n, f"CHANNELS of {names[j]} repeats a channel")
-            channels[j] = norm
-        elif u == "JOINT":
-            if kind == "end":
-                raise tok.error(n, f"JOINT inside the End Site of {names[j]}")
-            open_joint("JOINT", n, j)
-        elif u == "END":
-            if kind == "end":
-                raise tok.error(n, f"End Site inside the End Site of {names[j]}")
-            s, sn = tok.take()
-            if s is None or s.upper() != "SITE":
-                raise tok.error(n, f"expected 'End Site', found 'End {s}'")
-            tok.rest_of_line(n)          # some exporters name their end sites; ignore the name
-            b, bn = tok.take()
-            if b != "{":
-                raise tok.error(bn, f"expected '{{' after End Site of {names[j]}")
-            stack.append(("end", j, n))
-        elif t == "}":
-            stack.pop()
-            if kind == "joint" and offsets[j] is None:
-                raise tok.error(kw_line, f"JOINT {names[j]} has no OFFSET")
-            if kind == "end" and j not in end_sites:
-                raise tok.error(kw_line, f"End Site of {names[j]} has no OFFSET")
-        elif t == "{":
-            raise tok.error(n, "unexpected '{'")
-        else:
-            raise tok.error(n, f"unexpected {t!r} in {'JOINT ' + names[j] if kind == 'joint' else 'End Site'}")
-
-    t, n = tok.peek()
-    if t is not None:
-        if t.upper() == "ROOT":
-            raise tok.error(n, "a second ROOT; files with several skeletons are not supported")
-        if t == "}":
-            raise tok.error(n, "'}' without matching '{'")
-        raise tok.error(n, f"unexpected {t!r} after the hierarchy (is the MOTION line missing?)")
-    return names, parents, np.array(offsets), end_sites, channels, joint_lines
-
-
 _FRAMES_RE = re.compile(r"^\s*frames\s*:?\s*(\S*)\s*$", re.IGNORECASE)
 _FTIME_RE = re.compile(r"^\s*frame\s*time\s*:?\s*(\S*)\s*$", re.IGNORECASE)
-
-
-def _next_nonblank(lines: list[str], i: int) -> int:
-    while i < len(lines) and not lines[i].strip():
-        i += 1
-    return i
 
 
 BLOCK = 4 << 20                 # bytes of text read and parsed at a time
 MAX_HEAD = 64 << 20             # bytes of HIERARCHY at most (10,000 joints take ~1 MB)
 MAX_LINE = 64 << 20             # bytes a line at most
-MAX_JOINTS = 20_000             # joints (ROOT and JOINT) a file may declare
 MAX_POSES = 100_000_000         # frames x joints a file may hold (10^6 frames of 100 joints: 3 GiB of rotations)
 _MOTION_RE = re.compile(rb"^[ \t\x0b\x0c]*motion[ \t\x0b\x0c]*$", re.IGNORECASE | re.MULTILINE)
 NL = b"\n"
@@ -347,7 +163,7 @@ def read_bvh(path) -> tuple[Skeleton, Motion, BvhInfo]:
 
     In one pass and bounded memory: the MOTION rows are parsed :data:`BLOCK` bytes at a time by numpy
     straight into the motion's arrays (no Python list of the values), with a cancel point for each block; the
-    limits (:data:`MAX_JOINTS`, :data:`MAX_POSES`, :data:`MAX_HEAD`, :data:`MAX_LINE`) are refused with one
+    limits (:data:`.bvh_hierarchy.MAX_JOINTS`, :data:`MAX_POSES`, :data:`MAX_HEAD`, :data:`MAX_LINE`) are refused with one
     line before the rows are read.
     """
     path = Path(path)
@@ -382,7 +198,7 @@ def _read(f, path: Path, label: str):
     lines = text.split("\n")
     if lines and lines[-1] == "":
         lines.pop()                         # the head ends at a line's end (the MOTION line's start)
-    names, parents, offsets, end_sites, channels, joint_lines = _parse_hierarchy(_Tokens(lines, 1, label))
+    names, parents, offsets, end_sites, channels, joint_lines = parse_hierarchy(Tokens(lines, 1, label))
     if found is None:
         raise Deep4DError(f"{label}: no MOTION section after the HIERARCHY")
     motion_line, rest = found
@@ -643,119 +459,3 @@ def load_bvh(path, scale="auto") -> tuple[Skeleton, Motion, float]:
                               f"tall, not from {MIN_FIGURE_M:g} to {MAX_FIGURE_M:g} m; check the scale")
     sk, mo = convert_y_up_to_z_up(skeleton, motion, s)
     return sk, mo, s
-
-
-# --------------------------------------------------------------------------------------------------------
-# Writing
-
-def _to_euler(q: np.ndarray, order: str) -> np.ndarray:
-    """Inverse of ``quat.from_euler`` for three distinct axes: angles (..., 3) in radians, ``order`` order."""
-    i, j, k = ("XYZ".index(a) for a in order)
-    sign = 1.0 if (j - i) % 3 == 1 else -1.0            # even permutation of XYZ
-    m = quat.to_matrix(q)
-    sb = np.clip(sign * m[..., i, k], -1.0, 1.0)
-    b = np.arcsin(sb)
-    a = np.arctan2(-sign * m[..., j, k], m[..., k, k])
-    c = np.arctan2(-sign * m[..., i, j], m[..., i, i])
-    # Gimbal lock: the first and last axes coincide; put the whole turn on the first.
-    lock = np.abs(sb) > 1.0 - 1e-10
-    if np.any(lock):
-        a_lock = np.arctan2(sign * m[..., k, j], m[..., j, j])
-        a = np.where(lock, a_lock, a)
-        c = np.where(lock, 0.0, c)
-    return np.stack([a, b, c], axis=-1)
-
-
-def _fmt(v) -> str:
-    return " ".join(f"{x:.6f}" for x in v)
-
-
-def write_bvh(path, skeleton: Skeleton, motion: Motion, *, order: str = "ZXY") -> None:
-    """Write a Blender-space (Z up, metres) skeleton and motion as a Y-up, metres BVH file.
-
-    The root gets 6 channels; other joints 3 rotations, plus 3 positions where ``motion.local_translations``
-    moves them away from their offset.  ``order`` is the Euler order of every joint's rotation channels.
-    End Sites come from ``skeleton.end_sites``; a leaf joint without one gets a short End Site along its
-    bone.  The file is written to a temporary file beside ``path`` and then renamed over it.
-    """
-    path = str(path)
-    label = Path(path).name
-    order = order.upper()
-    if sorted(order) != ["X", "Y", "Z"]:
-        raise Deep4DError(f"{label}: rotation order must be a permutation of XYZ, got {order!r}")
-    J = skeleton.num_joints
-    roots = [j for j, p in enumerate(skeleton.parents) if p < 0]
-    if roots != [0]:
-        raise Deep4DError(f"{label}: a BVH needs exactly one root joint, first in the list; the skeleton has "
-                          f"{len(roots)} roots")
-    if motion.local_rotations.shape[1] != J:
-        raise Deep4DError(f"{label}: motion has {motion.local_rotations.shape[1]} joints, skeleton has {J}")
-    if not (np.isfinite(motion.fps) and motion.fps > 0):
-        raise Deep4DError(f"{label}: frame rate must be positive, got {motion.fps}")
-    names = [re.sub(r"\s+", "_", n.strip()) or f"joint{j}" for j, n in enumerate(skeleton.names)]
-    if len(set(names)) != J:
-        raise Deep4DError(f"{label}: joint names clash once spaces become '_'")
-
-    # Blender space -> Y up: the inverse of the change of basis in convert_y_up_to_z_up.
-    c = quat.Y_UP_TO_Z_UP
-    ci = quat.conjugate(c)
-    offsets = quat.rotate(ci, skeleton.offsets)
-    ends = {j: quat.rotate(ci, np.asarray(o, dtype=np.float64)) for j, o in skeleton.end_sites.items()}
-    rots = quat.multiply(quat.multiply(ci, motion.local_rotations), c)
-    root = quat.rotate(ci, motion.root_positions)
-    trans = None if motion.local_translations is None else quat.rotate(ci, motion.local_translations)
-    moving = set()
-    if trans is not None:
-        moving = {j for j in range(1, J) if np.any(np.abs(trans[:, j] - offsets[j]) > 1e-9)}
-
-    children = [[] for _ in range(J)]
-    for j, p in enumerate(skeleton.parents):
-        if p >= 0:
-            children[p].append(j)
-
-    out = ["HIERARCHY"]
-    dfs: list[int] = []
-    rot_axes = " ".join(f"{a}rotation" for a in order)
-
-    def emit(j: int, depth: int):
-        ind = "\t" * depth
-        out.append(f"{ind}{'ROOT' if j == 0 else 'JOINT'} {names[j]}")
-        out.append(ind + "{")
-        out.append(f"{ind}\tOFFSET {_fmt(offsets[j])}")
-        if j == 0 or j in moving:
-            out.append(f"{ind}\tCHANNELS 6 Xposition Yposition Zposition {rot_axes}")
-        else:
-            out.append(f"{ind}\tCHANNELS 3 {rot_axes}")
-        dfs.append(j)
-        for k in children[j]:
-            emit(k, depth + 1)
-        end = ends.get(j)
-        if end is None and not children[j]:
-            n = np.linalg.norm(offsets[j])
-            end = 0.25 * offsets[j] if n > 1e-6 else np.array([0.0, 0.05, 0.0])
-        if end is not None:
-            out.extend([f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {_fmt(end)}", f"{ind}\t}}"])
-        out.append(ind + "}")
-
-    emit(0, 0)
-
-    T = motion.num_frames
-    cols = []
-    for j in dfs:
-        if j == 0:
-            cols.append(root)
-        elif j in moving:
-            cols.append(trans[:, j])
-        deg = np.degrees(_to_euler(rots[:, j], order))
-        if T > 1:
-            deg = np.unwrap(deg, period=360.0, axis=0)
-        cols.append(deg)
-    table = np.concatenate(cols, axis=1) if T else np.zeros((0, 0))
-    out += ["MOTION", f"Frames: {T}", f"Frame Time: {1.0 / motion.fps:.10g}"]
-    body = "\n".join(out) + "\n"
-    rows = "\n".join(" ".join(f"{x:.6f}" for x in row) for row in table)
-
-    with atomic_open(path, "w", encoding="utf-8", newline="\n") as f:
-        f.write(body)
-        if rows:
-            f.write(rows + "\n")

@@ -221,7 +221,7 @@ def generate(out_dir, preset="tiny", seed=0, bvh_files=None, overwrite=False, pr
     ``progress(stage, done, total)``: stage "prepare" (0..3 of 3: character, motion, BVH files), then
     "synthesize" once per frame with ``done``/``total`` counting all frames of all sequences.
     """
-    from ..io.bvh import write_bvh
+    from ..io.bvh_write import write_bvh
     from ..io.capture_writer import CaptureWriter
     t_start = time.monotonic()
     p = _preset(preset)
