@@ -304,78 +304,109 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
     first = next(frames, None)
     if first is None:
         raise Deep4DError(f"{source}: no frames")
-    faces = np.ascontiguousarray(first.faces, dtype=np.int32)
-    _check_frame(first, first, faces)
-    V = len(first.vertices)
-    notes = []
-    if first.triangulated:
-        notes.append("polygons were triangulated")
-    has_tex = first.texture is not None
-    tex_size = (0, 0)
-    if has_tex:
-        if first.uv is None:
-            raise Deep4DError(f"{first.where}: a texture was found but the mesh has no UV coordinates")
-        tex_size = _texture_size(first)
-    else:
-        notes.append("no textures found: shape-only capture (appearance training needs textures)")
-    uv = first.uv if first.uv is not None else np.zeros((len(faces), 3, 2), dtype=np.float32)
-
-    lm = None
-    if track is None:
-        if existing is not None and existing.meta.get("landmarks"):
-            lm = np.asarray(existing.meta["landmarks"], dtype=np.int64)
-        else:
-            lm = select_landmarks(first.vertices, landmarks)
-        joint_names, parents = landmark_names(lm), [-1] * len(lm)
-    else:
-        joint_names, parents = track.names, track.parents
-
-    if fps is None and track is not None and track.fps:
-        fps = track.fps
-    if fps is None and existing is not None:
-        fps = existing.fps
-    fps = checks.positive_number(fps if fps is not None else default_fps, "fps")
-
+    layout = _SequenceLayout.of_first_frame(first)
+    lm, joint_names, parents = _pose_input(track, existing, first, landmarks)
+    fps = _sequence_fps(fps, track, existing, default_fps)
     meta = {}
     if existing is None:
         meta = dict(extra or {})
         if lm is not None:
             meta["landmarks"] = [int(i) for i in lm]
-        if not has_tex:
+        if not layout.has_textures:
             meta["appearance"] = False
 
     rotations = track is not None and track.rotations is not None
-    with CaptureWriter(capture_dir, fps=fps, joints=joint_names, parents=parents, faces=faces, uv=uv,
-                              texture_size=tex_size, append=append, overwrite=overwrite, extra=meta,
-                              inputs=inputs) as writer:
-        if writer.existing is not None and V != writer.existing.num_vertices:
-            raise Deep4DError(f"{first.where}: {V} vertices, the capture's meshes have "
+    with CaptureWriter(capture_dir, fps=fps, joints=joint_names, parents=parents, faces=layout.faces,
+                       uv=layout.uv, texture_size=layout.texture_size, append=append, overwrite=overwrite,
+                       extra=meta, inputs=inputs) as writer:
+        if writer.existing is not None and layout.num_vertices != writer.existing.num_vertices:
+            raise Deep4DError(f"{first.where}: {layout.num_vertices} vertices, the capture's meshes have "
                               f"{writer.existing.num_vertices}")
         seq = writer.add_sequence(name, n, with_rotations=rotations)
-        done = 0
-        for t, frame in enumerate(itertools.chain([first], frames)):
-            if t >= n:
-                raise Deep4DError(f"{source}: more than the {n} frames announced")
-            if t:
-                _check_frame(frame, first, faces)
-            pixels = _frame_pixels(frame, first, tex_size) if has_tex else None
-            if not has_tex and frame.texture is not None:
-                raise Deep4DError(f"{frame.where}: has a texture ({_texture_name(frame.texture)}) but "
-                                  f"{first.where} has none")
-            verts = frame.vertices
-            seq.write_frame(t, vertices=verts, joints=verts[lm] if track is None else track.positions[t],
-                            rotations=track.rotations[t] if rotations else None, texture=pixels,
-                            source=frame.where)
-            done = t + 1
-            progress("import", done, n)
-        if done < n:
-            raise Deep4DError(f"{source}: {done} frames, {n} were announced")
+        _write_frames(seq, itertools.chain([first], frames), n, layout, lm, track, source, progress)
     pose = describe.pose_input(landmarks=track is None, joints=len(joint_names))
+    notes = list(layout.notes)
     if not pose["mocap"]:
         notes.append(pose["note"])
-    return {"capture": str(Path(capture_dir)), "sequence": name, "frames": n, "vertices": int(V),
-            "faces": int(len(faces)), "joints": len(joint_names), "texture_size": list(tex_size),
+    return {"capture": str(Path(capture_dir)), "sequence": name, "frames": n, "vertices": int(layout.num_vertices),
+            "faces": int(len(layout.faces)), "joints": len(joint_names), "texture_size": list(layout.texture_size),
             "fps": fps, "pose_input": pose, "notes": notes}
+
+
+@dataclass
+class _SequenceLayout:
+    """What frame 0 fixes for the whole sequence: triangles, UVs, vertex count, textures and their size."""
+    first: MeshFrame
+    faces: np.ndarray
+    uv: np.ndarray
+    num_vertices: int
+    has_textures: bool
+    texture_size: tuple
+    notes: list
+
+    @classmethod
+    def of_first_frame(cls, first: MeshFrame) -> "_SequenceLayout":
+        faces = np.ascontiguousarray(first.faces, dtype=np.int32)
+        _check_frame(first, first, faces)
+        notes = []
+        if first.triangulated:
+            notes.append("polygons were triangulated")
+        has_tex = first.texture is not None
+        tex_size = (0, 0)
+        if has_tex:
+            if first.uv is None:
+                raise Deep4DError(f"{first.where}: a texture was found but the mesh has no UV coordinates")
+            tex_size = _texture_size(first)
+        else:
+            notes.append("no textures found: shape-only capture (appearance training needs textures)")
+        uv = first.uv if first.uv is not None else np.zeros((len(faces), 3, 2), dtype=np.float32)
+        return cls(first, faces, uv, len(first.vertices), has_tex, tex_size, notes)
+
+
+def _pose_input(track: SkeletonTrack | None, existing, first: MeshFrame, landmarks: int):
+    """``(landmark vertices or None, joint names, parents)``: the skeleton track's joints, else the landmark
+    vertices of the capture appended to, else ``landmarks`` vertices chosen on frame 0."""
+    if track is not None:
+        return None, track.names, track.parents
+    if existing is not None and existing.meta.get("landmarks"):
+        lm = np.asarray(existing.meta["landmarks"], dtype=np.int64)
+    else:
+        lm = select_landmarks(first.vertices, landmarks)
+    return lm, landmark_names(lm), [-1] * len(lm)
+
+
+def _sequence_fps(fps, track: SkeletonTrack | None, existing, default_fps) -> float:
+    """``fps``, else the skeleton file's, else (appending) the capture's, else ``default_fps``."""
+    if fps is None and track is not None and track.fps:
+        fps = track.fps
+    if fps is None and existing is not None:
+        fps = existing.fps
+    return checks.positive_number(fps if fps is not None else default_fps, "fps")
+
+
+def _write_frames(seq, frames, n: int, layout: _SequenceLayout, lm, track, source: str, progress) -> None:
+    """Every frame checked against frame 0 and written, joints from the skeleton track or the landmark
+    vertices ``lm``; exactly ``n`` of them."""
+    first = layout.first
+    rotations = track is not None and track.rotations is not None
+    done = 0
+    for t, frame in enumerate(frames):
+        if t >= n:
+            raise Deep4DError(f"{source}: more than the {n} frames announced")
+        if t:
+            _check_frame(frame, first, layout.faces)
+        pixels = _frame_pixels(frame, first, layout.texture_size) if layout.has_textures else None
+        if not layout.has_textures and frame.texture is not None:
+            raise Deep4DError(f"{frame.where}: has a texture ({_texture_name(frame.texture)}) but "
+                              f"{first.where} has none")
+        verts = frame.vertices
+        seq.write_frame(t, vertices=verts, joints=verts[lm] if track is None else track.positions[t],
+                        rotations=track.rotations[t] if rotations else None, texture=pixels,
+                        source=frame.where)
+        done = t + 1
+        progress("import", done, n)
+    if done < n:
+        raise Deep4DError(f"{source}: {done} frames, {n} were announced")
 
 
 def _existing_capture(capture_dir):
