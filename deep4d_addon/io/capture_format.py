@@ -71,7 +71,8 @@ class SequenceInfo:
 
 
 def first_nonfinite_frame(arr: np.ndarray, chunk: int = 256):
-    """Index of the first frame holding NaN/inf, or None; reads ``arr`` (a :class:`FrameArray`) in chunks."""
+    """Index of the first frame holding NaN/inf, or None; reads ``arr`` (a :class:`.frame_array.FrameArray`) in
+    chunks."""
     for start in range(0, arr.shape[0], chunk):
         block = np.asarray(arr[start:start + chunk])
         ok = np.isfinite(block).reshape(block.shape[0], -1).all(axis=1)
