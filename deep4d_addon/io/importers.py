@@ -11,7 +11,7 @@
 * :func:`import_source` — picks one of the two, as ``python -m deep4d_addon import`` does.
 
 Every function validates everything before anything is written in place and leaves no partial capture
-behind on failure (see :class:`capture.CaptureWriter`).  Inputs are only ever read: an output folder that
+behind on failure (see :class:`capture_writer.CaptureWriter`).  Inputs are only ever read: an output folder that
 overlaps one (links resolved) is refused, and ``overwrite`` replaces only a Deep4D capture or model folder.
 """
 from __future__ import annotations
@@ -25,7 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import capture as capfmt
+from .capture import Capture
+from .capture_format import CAPTURE_JSON, check_sequence_name
+from .capture_writer import CaptureWriter
 from ..core import checks
 from . import describe, imageio, meshio
 from ..rig import quat
@@ -286,9 +288,9 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
     it); a landmark capture's ``notes`` say in words that it cannot be driven by mocap.
     """
     progress = progress or (lambda *a: None)
-    name = capfmt.check_sequence_name(name)
+    name = check_sequence_name(name)
     landmarks = checks.whole_number(landmarks, "landmarks")
-    capfmt.CaptureWriter.check_target(capture_dir, inputs, overwrite=overwrite, append=append)
+    CaptureWriter.check_target(capture_dir, inputs, overwrite=overwrite, append=append)
     n = len(frames) if count is None else int(count)
     if n < 1:
         raise Deep4DError(f"{source}: no frames")
@@ -302,85 +304,116 @@ def write_mesh_sequence(capture_dir, frames, *, name: str, source: str, count: i
     first = next(frames, None)
     if first is None:
         raise Deep4DError(f"{source}: no frames")
-    faces = np.ascontiguousarray(first.faces, dtype=np.int32)
-    _check_frame(first, first, faces)
-    V = len(first.vertices)
-    notes = []
-    if first.triangulated:
-        notes.append("polygons were triangulated")
-    has_tex = first.texture is not None
-    tex_size = (0, 0)
-    if has_tex:
-        if first.uv is None:
-            raise Deep4DError(f"{first.where}: a texture was found but the mesh has no UV coordinates")
-        tex_size = _texture_size(first)
-    else:
-        notes.append("no textures found: shape-only capture (appearance training needs textures)")
-    uv = first.uv if first.uv is not None else np.zeros((len(faces), 3, 2), dtype=np.float32)
-
-    lm = None
-    if track is None:
-        if existing is not None and existing.meta.get("landmarks"):
-            lm = np.asarray(existing.meta["landmarks"], dtype=np.int64)
-        else:
-            lm = select_landmarks(first.vertices, landmarks)
-        joint_names, parents = landmark_names(lm), [-1] * len(lm)
-    else:
-        joint_names, parents = track.names, track.parents
-
-    if fps is None and track is not None and track.fps:
-        fps = track.fps
-    if fps is None and existing is not None:
-        fps = existing.fps
-    fps = checks.positive_number(fps if fps is not None else default_fps, "fps")
-
+    layout = _SequenceLayout.of_first_frame(first)
+    lm, joint_names, parents = _pose_input(track, existing, first, landmarks)
+    fps = _sequence_fps(fps, track, existing, default_fps)
     meta = {}
     if existing is None:
         meta = dict(extra or {})
         if lm is not None:
             meta["landmarks"] = [int(i) for i in lm]
-        if not has_tex:
+        if not layout.has_textures:
             meta["appearance"] = False
 
     rotations = track is not None and track.rotations is not None
-    with capfmt.CaptureWriter(capture_dir, fps=fps, joints=joint_names, parents=parents, faces=faces, uv=uv,
-                              texture_size=tex_size, append=append, overwrite=overwrite, extra=meta,
-                              inputs=inputs) as writer:
-        if writer.existing is not None and V != writer.existing.num_vertices:
-            raise Deep4DError(f"{first.where}: {V} vertices, the capture's meshes have "
+    with CaptureWriter(capture_dir, fps=fps, joints=joint_names, parents=parents, faces=layout.faces,
+                       uv=layout.uv, texture_size=layout.texture_size, append=append, overwrite=overwrite,
+                       extra=meta, inputs=inputs) as writer:
+        if writer.existing is not None and layout.num_vertices != writer.existing.num_vertices:
+            raise Deep4DError(f"{first.where}: {layout.num_vertices} vertices, the capture's meshes have "
                               f"{writer.existing.num_vertices}")
         seq = writer.add_sequence(name, n, with_rotations=rotations)
-        done = 0
-        for t, frame in enumerate(itertools.chain([first], frames)):
-            if t >= n:
-                raise Deep4DError(f"{source}: more than the {n} frames announced")
-            if t:
-                _check_frame(frame, first, faces)
-            pixels = _frame_pixels(frame, first, tex_size) if has_tex else None
-            if not has_tex and frame.texture is not None:
-                raise Deep4DError(f"{frame.where}: has a texture ({_texture_name(frame.texture)}) but "
-                                  f"{first.where} has none")
-            verts = frame.vertices
-            seq.write_frame(t, vertices=verts, joints=verts[lm] if track is None else track.positions[t],
-                            rotations=track.rotations[t] if rotations else None, texture=pixels,
-                            source=frame.where)
-            done = t + 1
-            progress("import", done, n)
-        if done < n:
-            raise Deep4DError(f"{source}: {done} frames, {n} were announced")
+        _write_frames(seq, itertools.chain([first], frames), n, layout, lm, track, source, progress)
     pose = describe.pose_input(landmarks=track is None, joints=len(joint_names))
+    notes = list(layout.notes)
     if not pose["mocap"]:
         notes.append(pose["note"])
-    return {"capture": str(Path(capture_dir)), "sequence": name, "frames": n, "vertices": int(V),
-            "faces": int(len(faces)), "joints": len(joint_names), "texture_size": list(tex_size),
+    return {"capture": str(Path(capture_dir)), "sequence": name, "frames": n, "vertices": int(layout.num_vertices),
+            "faces": int(len(layout.faces)), "joints": len(joint_names), "texture_size": list(layout.texture_size),
             "fps": fps, "pose_input": pose, "notes": notes}
+
+
+@dataclass
+class _SequenceLayout:
+    """What frame 0 fixes for the whole sequence: triangles, UVs, vertex count, textures and their size."""
+    first: MeshFrame
+    faces: np.ndarray
+    uv: np.ndarray
+    num_vertices: int
+    has_textures: bool
+    texture_size: tuple
+    notes: list
+
+    @classmethod
+    def of_first_frame(cls, first: MeshFrame) -> "_SequenceLayout":
+        faces = np.ascontiguousarray(first.faces, dtype=np.int32)
+        _check_frame(first, first, faces)
+        notes = []
+        if first.triangulated:
+            notes.append("polygons were triangulated")
+        has_tex = first.texture is not None
+        tex_size = (0, 0)
+        if has_tex:
+            if first.uv is None:
+                raise Deep4DError(f"{first.where}: a texture was found but the mesh has no UV coordinates")
+            tex_size = _texture_size(first)
+        else:
+            notes.append("no textures found: shape-only capture (appearance training needs textures)")
+        uv = first.uv if first.uv is not None else np.zeros((len(faces), 3, 2), dtype=np.float32)
+        return cls(first, faces, uv, len(first.vertices), has_tex, tex_size, notes)
+
+
+def _pose_input(track: SkeletonTrack | None, existing, first: MeshFrame, landmarks: int):
+    """``(landmark vertices or None, joint names, parents)``: the skeleton track's joints, else the landmark
+    vertices of the capture appended to, else ``landmarks`` vertices chosen on frame 0."""
+    if track is not None:
+        return None, track.names, track.parents
+    if existing is not None and existing.meta.get("landmarks"):
+        lm = np.asarray(existing.meta["landmarks"], dtype=np.int64)
+    else:
+        lm = select_landmarks(first.vertices, landmarks)
+    return lm, landmark_names(lm), [-1] * len(lm)
+
+
+def _sequence_fps(fps, track: SkeletonTrack | None, existing, default_fps) -> float:
+    """``fps``, else the skeleton file's, else (appending) the capture's, else ``default_fps``."""
+    if fps is None and track is not None and track.fps:
+        fps = track.fps
+    if fps is None and existing is not None:
+        fps = existing.fps
+    return checks.positive_number(fps if fps is not None else default_fps, "fps")
+
+
+def _write_frames(seq, frames, n: int, layout: _SequenceLayout, lm, track, source: str, progress) -> None:
+    """Every frame checked against frame 0 and written, joints from the skeleton track or the landmark
+    vertices ``lm``; exactly ``n`` of them."""
+    first = layout.first
+    rotations = track is not None and track.rotations is not None
+    done = 0
+    for t, frame in enumerate(frames):
+        if t >= n:
+            raise Deep4DError(f"{source}: more than the {n} frames announced")
+        if t:
+            _check_frame(frame, first, layout.faces)
+        pixels = _frame_pixels(frame, first, layout.texture_size) if layout.has_textures else None
+        if not layout.has_textures and frame.texture is not None:
+            raise Deep4DError(f"{frame.where}: has a texture ({_texture_name(frame.texture)}) but "
+                              f"{first.where} has none")
+        verts = frame.vertices
+        seq.write_frame(t, vertices=verts, joints=verts[lm] if track is None else track.positions[t],
+                        rotations=track.rotations[t] if rotations else None, texture=pixels,
+                        source=frame.where)
+        done = t + 1
+        progress("import", done, n)
+    if done < n:
+        raise Deep4DError(f"{source}: {done} frames, {n} were announced")
 
 
 def _existing_capture(capture_dir):
     """The capture an append goes into, or None where there is none yet."""
-    if not (Path(capture_dir) / capfmt.CAPTURE_JSON).is_file():
+    if not (Path(capture_dir) / CAPTURE_JSON).is_file():
         return None
-    return capfmt.Capture.open(capture_dir)
+    return Capture.open(capture_dir)
 
 
 def _check_frame(frame: MeshFrame, first: MeshFrame, faces: np.ndarray) -> None:
@@ -453,7 +486,7 @@ def import_mesh_folder(source_dir, capture_dir, *, skeleton=None, texture_dir=No
     mesh_files = list_files(source_dir, MESH_EXTENSIONS)
     if not mesh_files:
         raise Deep4DError(f"{source_dir}: no mesh files (.obj or .ply)")
-    name = capfmt.check_sequence_name(name or _default_name(source_dir))
+    name = check_sequence_name(name or _default_name(source_dir))
     convert_points(np.zeros((0, 3)), up_axis, scale)         # refuses an unknown up axis or a bad scale first
     checks.whole_number(landmarks, "landmarks")
     track = read_skeleton_file(skeleton, up_axis=up_axis, scale=scale) if skeleton is not None else None
@@ -488,14 +521,14 @@ def import_capture_folder(source_dir, capture_dir, *, name=None, append: bool = 
                           progress=None) -> dict:
     """Check a capture folder in depth and copy it (or its sequence ``name``) to ``capture_dir``."""
     progress = progress or (lambda *a: None)
-    capfmt.CaptureWriter.check_target(capture_dir, (source_dir,), overwrite=overwrite, append=append)
-    src = capfmt.Capture.open(source_dir)
+    CaptureWriter.check_target(capture_dir, (source_dir,), overwrite=overwrite, append=append)
+    src = Capture.open(source_dir)
     src.validate(progress=progress)
     names = [src.sequence(name).name] if name else src.sequence_names
     meta = {k: v for k, v in src.meta.items() if k not in ("sequences",)}
     total = sum(src.sequence(n).frames for n in names)
     done = 0
-    with capfmt.CaptureWriter(capture_dir, fps=src.fps, joints=src.joint_names, parents=src.parents,
+    with CaptureWriter(capture_dir, fps=src.fps, joints=src.joint_names, parents=src.parents,
                               faces=src.faces, uv=src.uv, texture_size=src.texture_size, append=append,
                               overwrite=overwrite, extra=meta, inputs=(source_dir,)) as writer:
         if append and writer.existing is not None and writer.existing.meta.get("landmarks") != src.meta.get("landmarks"):
@@ -518,7 +551,7 @@ def import_capture_folder(source_dir, capture_dir, *, name=None, append: bool = 
 def import_source(source_dir, capture_dir, **kw) -> dict:
     """What ``python -m deep4d_addon import`` does: a capture folder or a folder of meshes."""
     source_dir = Path(source_dir)
-    if (source_dir / capfmt.CAPTURE_JSON).is_file():
+    if (source_dir / CAPTURE_JSON).is_file():
         for opt in ("skeleton", "texture_dir"):
             if kw.get(opt) is not None:
                 raise Deep4DError(f"{source_dir}: is already a Deep4D capture; --{opt.replace('_', '-')} does not apply")
