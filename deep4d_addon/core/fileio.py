@@ -258,7 +258,7 @@ def manifest_member(folder, name, *, manifest, field: str, kind: str, real_folde
 
 # -- output folders ------------------------------------------------------------------------------------
 
-# The manifests that make a folder recognisably Deep4D's (capture.FORMAT, modelfile.FORMAT and
+# The manifests that make a folder recognisably Deep4D's (capture_format.FORMAT, modelfile.FORMAT and
 # modelfile.TRAINING_FORMAT: a model folder whose first training has not finished yet).  Nothing else does:
 # a folder holding a file named like a checkpoint is not a model folder.
 DEEP4D_MANIFESTS = {"capture.json": "deep4d-capture", "model.json": "deep4d-model",

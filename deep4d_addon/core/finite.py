@@ -12,7 +12,7 @@ item and the value:
   normalised where they are used, so their length is free);
 * the pose input built from them (:func:`check_features`: joint velocities scale with the frame rate).
 
-``capture.json``'s fps is checked when the capture opens (finite and positive, ``capture._check_meta``; a
+``capture.json``'s fps is checked when the capture opens (finite and positive, ``capture_format.check_meta``; a
 number too large for a float, such as 1e999, is refused by ``fileio.read_json``).
 """
 from __future__ import annotations
