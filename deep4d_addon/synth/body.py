@@ -17,6 +17,7 @@ normal of any texel analytically (:meth:`Part.surface`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -183,23 +184,48 @@ def _even(n):
     return n + (n % 2)
 
 
+class _BindPose(NamedTuple):
+    """The bind pose the parts are laid out on: joint positions, rotations and bone ends."""
+    pos: np.ndarray
+    rot: np.ndarray
+    ends: np.ndarray
+
+    def P(self, name):
+        return self.pos[rig.J[name]]
+
+    def E(self, name):
+        return self.ends[rig.J[name]]
+
+
+class _Sizes(NamedTuple):
+    """Ring and segment counts at a mesh density (never under a minimum; segment counts even)."""
+    density: float
+
+    def R(self, n, m=4):
+        return _scaled(n, self.density, m)
+
+    def S(self, n, m=6):
+        return _even(_scaled(n, self.density, m))
+
+
 def make_parts(skeleton: Skeleton, density: float = 1.0) -> list[Part]:
+    """The performer's parts on the bind pose of ``skeleton``: head, tunic, then each side's sleeve, arm,
+    hand, trousers, calf and shoe."""
     bpos, brot = rig.bind_pose(skeleton)
     ends = rig.bone_ends(bpos[None], brot[None])[0]
-    J = rig.J
-
-    def P(name):
-        return bpos[J[name]]
-
-    def E(name):
-        return ends[J[name]]
-
-    R = lambda n, m=4: _scaled(n, density, m)          # noqa: E731
-    S = lambda n, m=6: _even(_scaled(n, density, m))   # noqa: E731
+    bind = _BindPose(bpos, brot, ends)
+    sizes = _Sizes(density)
     front = np.array([0.0, -1.0, 0.0])
-    parts = []
+    parts = [_head(sizes, front), _tunic(sizes, front)]
+    for side, sx in (("L", 1.0), ("R", -1.0)):
+        parts += _arm_parts(bind, side, sizes, front)
+        parts += _leg_parts(bind, side, sx, sizes, front)
+    return parts
 
-    # Head and neck, one surface of revolution; profile rows (z, rx, ry, y of the centre).
+
+def _head(sizes: _Sizes, front) -> Part:
+    """Head and neck, one surface of revolution; profile rows (z, rx, ry, y of the centre)."""
+    R, S = sizes.R, sizes.S
     zb, zt = 1.40, 1.752
     head_prof = [(1.40, .060, .060, .012), (1.47, .057, .059, .012), (1.52, .057, .060, .010),
                  (1.545, .062, .072, .000), (1.57, .070, .088, -.010), (1.61, .077, .097, -.008),
@@ -207,15 +233,18 @@ def make_parts(skeleton: Skeleton, density: float = 1.0) -> list[Part]:
                  (1.745, .036, .046, .006), (1.752, 0.0, 0.0, .006)]
     prof = [((z - zb) / (zt - zb), rx, ry, -y) for z, rx, ry, y in head_prof]   # front axis is -Y
     fz = lambda z: (z - zb) / (zt - zb)                 # noqa: E731
-    parts.append(make_part(
+    return make_part(
         "head", "skin", [(0, 0, zb), (0, 0, zt)], prof, front, R(22, 8), S(20, 10), close_end=True,
         bones=["Spine2", "Neck", "Head"], sigma=0.035, smooth=0.0, density=1.7,
         bumps=[(fz(1.624), 0.045, 0.5 * np.pi, 0.20, 0.017),      # nose
                (fz(1.556), 0.035, 0.5 * np.pi, 0.45, 0.007),      # chin
                (fz(1.625), 0.05, 0.0, 0.16, 0.011), (fz(1.625), 0.05, np.pi, 0.16, 0.011),   # ears
-               (fz(1.70), 0.10, -0.5 * np.pi, 0.9, 0.008)]))     # hair volume at the back
+               (fz(1.70), 0.10, -0.5 * np.pi, 0.9, 0.008)])      # hair volume at the back
 
-    # The tunic: a loose long shirt from the collar to mid-thigh, hem free below the hips.
+
+def _tunic(sizes: _Sizes, front) -> Part:
+    """The tunic: a loose long shirt from the collar to mid-thigh, hem free below the hips."""
+    R, S = sizes.R, sizes.S
     tz0, tz1 = 1.478, 0.62
     tunic_prof = [(1.478, .076, .070, .012), (1.470, .095, .078, .012), (1.455, .148, .094, .010),
                   (1.435, .186, .110, .008), (1.41, .204, .121, .006), (1.38, .203, .128, .004),
@@ -223,86 +252,100 @@ def make_parts(skeleton: Skeleton, density: float = 1.0) -> list[Part]:
                   (1.05, .180, .134, .000), (0.95, .196, .142, .000), (0.82, .210, .152, .000),
                   (0.70, .225, .163, .000), (0.62, .238, .173, .000)]
     prof = [((tz0 - z) / (tz0 - tz1), rx, ry, -y) for z, rx, ry, y in tunic_prof]
-    parts.append(make_part(
+    return make_part(
         "tunic", "cloth", [(0, 0, tz0), (0, 0, tz1)], prof, front, R(28, 6), S(40, 12),
-        bones=["Hips", "Spine", "Spine1", "Spine2"], sigma=0.07, smooth=0.0))
+        bones=["Hips", "Spine", "Spine1", "Spine2"], sigma=0.07, smooth=0.0)
 
-    for side, sx in (("L", 1.0), ("R", -1.0)):
-        full = "Left" if side == "L" else "Right"
-        sh, el, wr = P(full + "Arm"), P(full + "ForeArm"), P(full + "Hand")
-        d_up = (el - sh) / np.linalg.norm(el - sh)
-        d_lo = (wr - el) / np.linalg.norm(wr - el)
-        upper = np.linalg.norm(el - sh)
-        # Sleeve: from inside the shoulder to just below the elbow, flaring like a bell.  The sleeve head is
-        # closed (a cap inside the shoulder), so no opening shows when the arm turns.
-        parts.append(make_part(
-            f"sleeve_{side}", "cloth", [sh - 0.03 * d_up, sh + 1.1 * upper * d_up],
-            [(0.0, 0.0, 0.0), (0.05, .048, .053), (0.13, .066, .071), (0.35, .074, .077), (0.7, .080, .083),
-             (1.0, .094, .097)],
-            front, R(13, 5), S(20, 8), close_start=True, bones=[full + "Arm"],
-            sigma=0.05, smooth=0.0))
-        # Bare arm from under the sleeve to the wrist (rows: distance from the shoulder joint, rx, ry).
-        arm_pts = [sh + 0.30 * upper * d_up, el, wr + 0.01 * d_lo]
-        start = 0.30 * upper
-        arm_prof = [(0.087, .046, .048), (0.15, .046, .049), (0.22, .043, .045), (0.28, .041, .042),
-                    (0.31, .044, .045), (0.38, .042, .043), (0.45, .036, .038), (0.50, .030, .034),
-                    (0.545, .023, .029)]
-        parts.append(make_part(
-            f"arm_{side}", "skin", arm_pts, [(d - start, a, b) for d, a, b in arm_prof], front, R(14, 5), S(12, 6),
-            bones=[full + "Arm", full + "ForeArm", full + "Hand"], sigma=0.045, profile_by="distance",
-            smooth=0.03))
-        # Hand: a mitten with a thumb, the back of the hand towards ``front``.
-        hand_dir = (E(full + "Hand") - wr) / np.linalg.norm(E(full + "Hand") - wr)
-        back = quat.rotate(brot[J[full + "Hand"]], np.array([0.0, 0.0, 1.0]))
-        hand_prof = [(0.0, 0, 0), (0.007, .020, .016), (0.015, .026, .019), (0.045, .036, .019),
-                     (0.085, .044, .017), (0.115, .045, .015), (0.145, .041, .013), (0.175, .037, .012),
-                     (0.192, .028, .010), (0.2, 0, 0)]
-        # The thumb points forward (-Y) in the T-pose; find its angle in the hand's frame, a little
-        # towards the palm (-back).
-        thumb = quat.rotate(brot[J[full + "Hand"]], np.array([0.0, -1.0, 0.0]))
-        hside = np.cross(hand_dir, back)
-        thumb_theta = float(np.arctan2(np.dot(thumb, back) - 0.45, np.dot(thumb, hside)))
-        parts.append(make_part(
-            f"hand_{side}", "skin", [wr - 0.015 * hand_dir, wr + 0.185 * hand_dir], hand_prof, back,
-            R(10, 5), S(10, 6), close_start=True, close_end=True, bones=[full + "ForeArm", full + "Hand"],
-            sigma=0.03, profile_by="distance", smooth=0.0, density=0.9,
-            bumps=[(0.3, 0.1, thumb_theta, 0.35, 0.012)]))
-        # Loose calf-length trousers from the waist (under the tunic) to below the knee.
-        hip, knee, ankle = P(full + "UpLeg"), P(full + "Leg"), P(full + "Foot")
-        top = np.array([sx * 0.078, 0.0, 1.0])
-        hem = knee + 0.36 * (ankle - knee)
-        tr_prof = [(1.00, .082, .090), (0.93, .090, .096), (0.85, .096, .101), (0.75, .097, .101), (0.60, .091, .095),
-                   (0.48, .083, .087), (0.40, .086, .090), (hem[2], .094, .097)]
-        pts = [top, hip, knee, hem]
-        zs = [p[2] for p in pts]
-        # profile rows by height -> arc fraction along this (nearly vertical) path
-        seglen = np.linalg.norm(np.diff(np.array(pts), axis=0), axis=1)
-        cum = np.concatenate([[0.0], np.cumsum(seglen)]) / seglen.sum()
-        prof = [(float(np.interp(-z, -np.array(zs), cum)), a, b) for z, a, b in tr_prof]
-        parts.append(make_part(
-            f"trousers_{side}", "cloth", pts, prof, front, R(19, 5), S(18, 8),
-            bones=["Hips", full + "UpLeg", full + "Leg"], sigma=0.09, smooth=0.05))
-        parts[-1].bias = {"Hips": 0.06}
-        # Bare calf from inside the trousers to inside the shoe; the calf muscle bulges at the back.
-        c_top, c_bot = knee + np.array([0, 0, -0.075]), ankle + np.array([0, 0, 0.005])
-        calf_prof = [(0.405, .054, .056, -.002), (0.37, .057, .060, -.006), (0.32, .055, .058, -.006),
-                     (0.26, .048, .050, -.003), (0.18, .039, .040, 0.0), (0.12, .034, .036, 0.0),
-                     (0.085, .033, .036, 0.0)]
-        zc0, zc1 = c_top[2], c_bot[2]
-        prof = [((zc0 - z) / (zc0 - zc1), a, b, o) for z, a, b, o in calf_prof]
-        parts.append(make_part(
-            f"calf_{side}", "skin", [c_top, c_bot], prof, front, R(10, 4), S(12, 6),
-            bones=[full + "Leg", full + "Foot"], sigma=0.03, smooth=0.0))
-        # Shoe: heel to toe along the foot, flat sole.
-        x = ankle[0]
-        shoe_prof = [(0.0, 0, 0, 0), (0.01, .028, .032, 0.0), (0.03, .036, .046, .005), (0.07, .040, .055, .012),
-                     (0.12, .044, .046, .005), (0.17, .047, .037, -.004), (0.22, .046, .031, -.009),
-                     (0.26, .038, .025, -.011), (0.28, .026, .018, -.012), (0.29, 0, 0, -.012)]
-        parts.append(make_part(
-            f"shoe_{side}", "skin", [(x, 0.075, 0.05), (x, -0.215, 0.035)], shoe_prof,
-            np.array([0.0, 0.0, 1.0]), R(12, 5), S(14, 8), close_start=True, close_end=True,
-            bones=[full + "Foot", full + "ToeBase"], sigma=0.03, weight_by="vertex", floor=0.0,
-            profile_by="distance", smooth=0.0, density=0.9))
+
+def _arm_parts(bind: _BindPose, side: str, sizes: _Sizes, front) -> list[Part]:
+    """One side's sleeve, bare arm and hand."""
+    R, S = sizes.R, sizes.S
+    P, E, brot, J = bind.P, bind.E, bind.rot, rig.J
+    full = "Left" if side == "L" else "Right"
+    parts = []
+    sh, el, wr = P(full + "Arm"), P(full + "ForeArm"), P(full + "Hand")
+    d_up = (el - sh) / np.linalg.norm(el - sh)
+    d_lo = (wr - el) / np.linalg.norm(wr - el)
+    upper = np.linalg.norm(el - sh)
+    # Sleeve: from inside the shoulder to just below the elbow, flaring like a bell.  The sleeve head is
+    # closed (a cap inside the shoulder), so no opening shows when the arm turns.
+    parts.append(make_part(
+        f"sleeve_{side}", "cloth", [sh - 0.03 * d_up, sh + 1.1 * upper * d_up],
+        [(0.0, 0.0, 0.0), (0.05, .048, .053), (0.13, .066, .071), (0.35, .074, .077), (0.7, .080, .083),
+         (1.0, .094, .097)],
+        front, R(13, 5), S(20, 8), close_start=True, bones=[full + "Arm"],
+        sigma=0.05, smooth=0.0))
+    # Bare arm from under the sleeve to the wrist (rows: distance from the shoulder joint, rx, ry).
+    arm_pts = [sh + 0.30 * upper * d_up, el, wr + 0.01 * d_lo]
+    start = 0.30 * upper
+    arm_prof = [(0.087, .046, .048), (0.15, .046, .049), (0.22, .043, .045), (0.28, .041, .042),
+                (0.31, .044, .045), (0.38, .042, .043), (0.45, .036, .038), (0.50, .030, .034),
+                (0.545, .023, .029)]
+    parts.append(make_part(
+        f"arm_{side}", "skin", arm_pts, [(d - start, a, b) for d, a, b in arm_prof], front, R(14, 5), S(12, 6),
+        bones=[full + "Arm", full + "ForeArm", full + "Hand"], sigma=0.045, profile_by="distance",
+        smooth=0.03))
+    # Hand: a mitten with a thumb, the back of the hand towards ``front``.
+    hand_dir = (E(full + "Hand") - wr) / np.linalg.norm(E(full + "Hand") - wr)
+    back = quat.rotate(brot[J[full + "Hand"]], np.array([0.0, 0.0, 1.0]))
+    hand_prof = [(0.0, 0, 0), (0.007, .020, .016), (0.015, .026, .019), (0.045, .036, .019),
+                 (0.085, .044, .017), (0.115, .045, .015), (0.145, .041, .013), (0.175, .037, .012),
+                 (0.192, .028, .010), (0.2, 0, 0)]
+    # The thumb points forward (-Y) in the T-pose; find its angle in the hand's frame, a little
+    # towards the palm (-back).
+    thumb = quat.rotate(brot[J[full + "Hand"]], np.array([0.0, -1.0, 0.0]))
+    hside = np.cross(hand_dir, back)
+    thumb_theta = float(np.arctan2(np.dot(thumb, back) - 0.45, np.dot(thumb, hside)))
+    parts.append(make_part(
+        f"hand_{side}", "skin", [wr - 0.015 * hand_dir, wr + 0.185 * hand_dir], hand_prof, back,
+        R(10, 5), S(10, 6), close_start=True, close_end=True, bones=[full + "ForeArm", full + "Hand"],
+        sigma=0.03, profile_by="distance", smooth=0.0, density=0.9,
+        bumps=[(0.3, 0.1, thumb_theta, 0.35, 0.012)]))
+    return parts
+
+
+def _leg_parts(bind: _BindPose, side: str, sx: float, sizes: _Sizes, front) -> list[Part]:
+    """One side's trousers, bare calf and shoe."""
+    R, S = sizes.R, sizes.S
+    P = bind.P
+    full = "Left" if side == "L" else "Right"
+    parts = []
+    # Loose calf-length trousers from the waist (under the tunic) to below the knee.
+    hip, knee, ankle = P(full + "UpLeg"), P(full + "Leg"), P(full + "Foot")
+    top = np.array([sx * 0.078, 0.0, 1.0])
+    hem = knee + 0.36 * (ankle - knee)
+    tr_prof = [(1.00, .082, .090), (0.93, .090, .096), (0.85, .096, .101), (0.75, .097, .101), (0.60, .091, .095),
+               (0.48, .083, .087), (0.40, .086, .090), (hem[2], .094, .097)]
+    pts = [top, hip, knee, hem]
+    zs = [p[2] for p in pts]
+    # profile rows by height -> arc fraction along this (nearly vertical) path
+    seglen = np.linalg.norm(np.diff(np.array(pts), axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seglen)]) / seglen.sum()
+    prof = [(float(np.interp(-z, -np.array(zs), cum)), a, b) for z, a, b in tr_prof]
+    parts.append(make_part(
+        f"trousers_{side}", "cloth", pts, prof, front, R(19, 5), S(18, 8),
+        bones=["Hips", full + "UpLeg", full + "Leg"], sigma=0.09, smooth=0.05))
+    parts[-1].bias = {"Hips": 0.06}
+    # Bare calf from inside the trousers to inside the shoe; the calf muscle bulges at the back.
+    c_top, c_bot = knee + np.array([0, 0, -0.075]), ankle + np.array([0, 0, 0.005])
+    calf_prof = [(0.405, .054, .056, -.002), (0.37, .057, .060, -.006), (0.32, .055, .058, -.006),
+                 (0.26, .048, .050, -.003), (0.18, .039, .040, 0.0), (0.12, .034, .036, 0.0),
+                 (0.085, .033, .036, 0.0)]
+    zc0, zc1 = c_top[2], c_bot[2]
+    prof = [((zc0 - z) / (zc0 - zc1), a, b, o) for z, a, b, o in calf_prof]
+    parts.append(make_part(
+        f"calf_{side}", "skin", [c_top, c_bot], prof, front, R(10, 4), S(12, 6),
+        bones=[full + "Leg", full + "Foot"], sigma=0.03, smooth=0.0))
+    # Shoe: heel to toe along the foot, flat sole.
+    x = ankle[0]
+    shoe_prof = [(0.0, 0, 0, 0), (0.01, .028, .032, 0.0), (0.03, .036, .046, .005), (0.07, .040, .055, .012),
+                 (0.12, .044, .046, .005), (0.17, .047, .037, -.004), (0.22, .046, .031, -.009),
+                 (0.26, .038, .025, -.011), (0.28, .026, .018, -.012), (0.29, 0, 0, -.012)]
+    parts.append(make_part(
+        f"shoe_{side}", "skin", [(x, 0.075, 0.05), (x, -0.215, 0.035)], shoe_prof,
+        np.array([0.0, 0.0, 1.0]), R(12, 5), S(14, 8), close_start=True, close_end=True,
+        bones=[full + "Foot", full + "ToeBase"], sigma=0.03, weight_by="vertex", floor=0.0,
+        profile_by="distance", smooth=0.0, density=0.9))
     return parts
 
 
