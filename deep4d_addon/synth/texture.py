@@ -13,6 +13,8 @@ compressed elbow gets darker creases.  A 1024^2 texture takes a few tens of mill
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from .body import Mesh, Part
@@ -210,137 +212,187 @@ class Palette:
         self.seed = int(seed)
 
 
+class _Texels(NamedTuple):
+    """Where a part's texels lie: chart coordinates, surface normals and points, metres along (s) and around
+    (c) the part, the fabric grain, and the side (1 left, -1 right)."""
+    u: np.ndarray
+    v: np.ndarray
+    n: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    s: np.ndarray
+    c: np.ndarray
+    noise: np.ndarray
+    side: float
+
+
 def paint(part: Part, u: np.ndarray, v: np.ndarray, pal: Palette, pixel: float = 0.003) -> np.ndarray:
     """Albedo (N, 3) in [0, 1] for texels at chart coordinates (u, v) of ``part``; ``pixel`` is the texel
     size on the surface (metres), for anti-aliasing."""
     P = part.surface(u, v)
     n = part.surface_normal(u, v)
-    x, y, z = P[:, 0], P[:, 1], P[:, 2]
-    N = len(u)
+    side = 1.0 if part.name.endswith("_L") else -1.0
     s = v * part.length                         # along the part, metres
     c = u * part.circumference                  # around the part, metres
-    kind = part.name.split("_")[0]
-    side = 1.0 if part.name.endswith("_L") else -1.0
     noise = _value_noise(c * 1.0, s * 1.0, pal.seed + len(part.name), 0.004)   # fabric grain
-    col = np.zeros((N, 3))
-    if kind in ("tunic", "sleeve"):
-        col[:] = pal.shirt
-        if kind == "tunic":
-            stripes = np.mod(z - 0.615, 0.056) < 0.021
-            col[stripes] = pal.stripe
-            # a plain chest panel carrying the print
-            front = n[:, 1] < -0.25
-            panel = front & (np.abs(x) < 0.135) & (z > 1.185) & (z < 1.335)
-            col[panel] = pal.shirt
-            ring = np.hypot(x, z - 1.29)
-            emblem = front & (np.abs(ring - 0.027) < 0.006)
-            col[emblem] = pal.logo
-            col[front & (ring < 0.011)] = pal.stripe
-            cov = front * text_coverage(x, z - 1.222, "DEEP4D", 0.046, pixel)
-            col = _mix(col, pal.logo, cov)
-            back = n[:, 1] > 0.25
-            col = _mix(col, pal.logo, back * text_coverage(-x, z - 1.02, "4D", 0.13, pixel))
-            collar = s < 0.03
-            col[collar] = pal.stripe
-            hem = z < 0.64
-            col[hem] = pal.stripe * 0.9
-        else:
-            stripes = np.mod(s + 0.01, 0.056) < 0.021
-            col[stripes] = pal.stripe
-            col[v > 0.93] = pal.stripe * 0.9        # cuff
-        col *= (1.0 + 0.05 * noise)[:, None]
-    elif kind == "trousers":
-        base, dark, red, yellow = pal.tartan
-
-        def sett(t):
-            t = np.mod(t, 0.095)
-            out = np.repeat(base[None], len(t), axis=0)
-            out[(t > 0.040) & (t < 0.068)] = dark
-            out[(t > 0.052) & (t < 0.056)] = base
-            out[(t > 0.078) & (t < 0.083)] = red
-            out[t > 0.090] = yellow
-            return out
-        warp, weft = sett(c + 0.02), sett(s)
-        # twill: the two thread directions alternate diagonally
-        tw = (np.mod((c + s) / 0.0025, 2.0) < 1.0)[:, None]
-        col = np.where(tw, 0.65 * warp + 0.35 * weft, 0.35 * warp + 0.65 * weft)
-        col *= (1.0 + 0.04 * noise)[:, None]
-        col[v < 0.04] = dark * 0.8                  # waistband
-        col[v > 0.965] = dark                       # hem
-    elif kind == "head":
-        col[:] = pal.skin
-        hx, hz = x, z
-        fwd = -n[:, 1]
-        face = (y < -0.035) & (fwd > 0.0)
-        # eyes, brows, nose, mouth, cheeks (projected on the front plane)
-        for ex in (0.031, -0.031):
-            d = ((hx - ex) / 0.0125) ** 2 + ((hz - 1.645) / 0.0062) ** 2
-            white = face & (d < 1.0)
-            col[white] = [0.95, 0.94, 0.92]
-            rr = np.hypot(hx - ex, hz - 1.6445)
-            col[white & (rr < 0.0058)] = pal.iris
-            col[white & (rr < 0.0026)] = [0.03, 0.03, 0.03]
-            lid = face & (np.abs(d - 1.0) < 0.35) & (hz > 1.645)
-            col[lid] = pal.skin * 0.45
-            bx = (hx - ex * 1.08) / 0.019
-            brow = face & (np.abs(bx) < 1.0) & (np.abs(hz - (1.664 + 0.004 * (1 - bx ** 2))) < 0.0028)
-            col[brow] = pal.hair * 0.9 + 0.05
-            cheek = np.exp(-((hx - ex * 1.45) ** 2 + (hz - 1.612) ** 2) / (2 * 0.012 ** 2))
-            col[face] = _mix(col[face], [0.85, 0.45, 0.42], 0.25 * cheek[face])
-        for nx in (0.0085, -0.0085):
-            nos = face & (np.hypot(hx - nx, hz - 1.607) < 0.0032)
-            col[nos] = pal.skin * 0.55
-        lips = face & (((hx / 0.022) ** 2 + ((hz - 1.586) / 0.0062) ** 2) < 1.0)
-        col[lips] = _mix(pal.skin[None], [0.70, 0.30, 0.30], 0.6)[0]
-        col[lips & (np.abs(hz - 1.586) < 0.0011)] = pal.skin * 0.4
-        # hair above a hairline that is high at the forehead and low at the nape
-        hairline = 1.575 + 0.12 * _sstep(-0.6, 0.9, fwd)
-        ear = (np.abs(n[:, 0]) > 0.8) & (hz < 1.655) & (hz > 1.59)
-        hair = (hz > hairline + 0.004 * np.sin(hx * 180.0)) & ~ear
-        strand = _value_noise(x * 1.0, z * 0.15, pal.seed + 5, 0.0015)
-        col[hair] = pal.hair * (0.85 + 0.15 * strand[hair])[:, None]
-        col[ear] *= 0.92
-        # under the jaw is in shadow in every capture
-        col[(hz < 1.55) & (hz > 1.50)] *= 0.85
-        col *= (1.0 + 0.025 * noise)[:, None]
-    elif kind in ("arm", "hand", "calf"):
-        col[:] = pal.skin
-        col *= (1.0 + 0.03 * _value_noise(c, s, pal.seed + 9, 0.01))[:, None]
-        if kind == "arm" and side > 0:
-            band = (v > 0.88) & (v < 0.95)
-            col[band] = [0.12, 0.10, 0.09]
-            face_ = band & (np.abs(np.mod(u - 0.25, 1.0) - 0.5) < 0.1)
-            col[face_] = [0.75, 0.76, 0.78]
-        if kind == "hand":
-            dist = v * part.length
-            back = np.sum(n * part.surface_normal(np.full_like(u, 0.5), v), axis=1) > 0.6
-            nails = back & (dist > part.length * 0.9)
-            col[nails] = _mix(pal.skin[None], [1.0, 0.85, 0.85], 0.5)[0]
-            # finger gaps on the back and the palm
-            lane = np.mod(u * 4.0 * 2.0, 2.0)
-            gaps = (dist > part.length * 0.68) & (np.abs(lane - 1.0) < 0.06)
-            col[gaps] *= 0.72
-        if kind == "calf":
-            sock = z < 0.175
-            col[sock] = pal.sock
-            col[sock & ((np.abs(z - 0.155) < 0.005) | (np.abs(z - 0.138) < 0.005))] = pal.stripe
-    elif kind == "shoe":
-        col[:] = pal.shoe
-        col *= (1.0 + 0.05 * noise)[:, None]
-        sole = z < 0.022
-        col[sole] = [0.92, 0.91, 0.88]
-        col[z < 0.006] = [0.35, 0.33, 0.3]
-        cap = (y < -0.175) & (z < 0.05)
-        col[cap] = [0.92, 0.91, 0.88]
-        top = (n[:, 2] > 0.55) & (y > -0.15) & (y < -0.035)
-        xm = np.mean(part.centre[:, 0])
-        lace_zone = top & (np.abs(x - xm) < 0.022)
-        laces = lace_zone & (np.mod(y + (x - xm) * 0.8, 0.022) < 0.005)
-        col[lace_zone] *= 0.8
-        col[laces] = [0.95, 0.95, 0.93]
-    else:
+    t = _Texels(u, v, n, P[:, 0], P[:, 1], P[:, 2], s, c, noise, side)
+    kind = part.name.split("_")[0]
+    painter = _PAINTERS.get(kind)
+    if painter is None:
+        col = np.zeros((len(u), 3))
         col[:] = 0.5
+    else:
+        col = painter(part, kind, t, pal, pixel)
     return np.clip(col, 0.0, 1.0)
+
+
+def _paint_shirt(part: Part, kind: str, t: _Texels, pal: Palette, pixel: float) -> np.ndarray:
+    """The tunic (Breton stripes, the chest print, "4D" on the back, collar and hem) and the sleeves."""
+    v, n, x, z, s, noise = t.v, t.n, t.x, t.z, t.s, t.noise
+    col = np.zeros((len(t.u), 3))
+    col[:] = pal.shirt
+    if kind == "tunic":
+        stripes = np.mod(z - 0.615, 0.056) < 0.021
+        col[stripes] = pal.stripe
+        # a plain chest panel carrying the print
+        front = n[:, 1] < -0.25
+        panel = front & (np.abs(x) < 0.135) & (z > 1.185) & (z < 1.335)
+        col[panel] = pal.shirt
+        ring = np.hypot(x, z - 1.29)
+        emblem = front & (np.abs(ring - 0.027) < 0.006)
+        col[emblem] = pal.logo
+        col[front & (ring < 0.011)] = pal.stripe
+        cov = front * text_coverage(x, z - 1.222, "DEEP4D", 0.046, pixel)
+        col = _mix(col, pal.logo, cov)
+        back = n[:, 1] > 0.25
+        col = _mix(col, pal.logo, back * text_coverage(-x, z - 1.02, "4D", 0.13, pixel))
+        collar = s < 0.03
+        col[collar] = pal.stripe
+        hem = z < 0.64
+        col[hem] = pal.stripe * 0.9
+    else:
+        stripes = np.mod(s + 0.01, 0.056) < 0.021
+        col[stripes] = pal.stripe
+        col[v > 0.93] = pal.stripe * 0.9        # cuff
+    col *= (1.0 + 0.05 * noise)[:, None]
+    return col
+
+
+def _paint_trousers(part: Part, kind: str, t: _Texels, pal: Palette, pixel: float) -> np.ndarray:
+    """Tartan in a twill weave, a dark waistband and hem."""
+    v, s, c, noise = t.v, t.s, t.c, t.noise
+    base, dark, red, yellow = pal.tartan
+
+    def sett(t):
+        t = np.mod(t, 0.095)
+        out = np.repeat(base[None], len(t), axis=0)
+        out[(t > 0.040) & (t < 0.068)] = dark
+        out[(t > 0.052) & (t < 0.056)] = base
+        out[(t > 0.078) & (t < 0.083)] = red
+        out[t > 0.090] = yellow
+        return out
+    warp, weft = sett(c + 0.02), sett(s)
+    # twill: the two thread directions alternate diagonally
+    tw = (np.mod((c + s) / 0.0025, 2.0) < 1.0)[:, None]
+    col = np.where(tw, 0.65 * warp + 0.35 * weft, 0.35 * warp + 0.65 * weft)
+    col *= (1.0 + 0.04 * noise)[:, None]
+    col[v < 0.04] = dark * 0.8                  # waistband
+    col[v > 0.965] = dark                       # hem
+    return col
+
+
+def _paint_head(part: Part, kind: str, t: _Texels, pal: Palette, pixel: float) -> np.ndarray:
+    """Skin, a face (eyes, brows, nose, lips, cheeks) and hair."""
+    n, x, y, z, noise = t.n, t.x, t.y, t.z, t.noise
+    col = np.zeros((len(t.u), 3))
+    col[:] = pal.skin
+    hx, hz = x, z
+    fwd = -n[:, 1]
+    face = (y < -0.035) & (fwd > 0.0)
+    # eyes, brows, nose, mouth, cheeks (projected on the front plane)
+    for ex in (0.031, -0.031):
+        d = ((hx - ex) / 0.0125) ** 2 + ((hz - 1.645) / 0.0062) ** 2
+        white = face & (d < 1.0)
+        col[white] = [0.95, 0.94, 0.92]
+        rr = np.hypot(hx - ex, hz - 1.6445)
+        col[white & (rr < 0.0058)] = pal.iris
+        col[white & (rr < 0.0026)] = [0.03, 0.03, 0.03]
+        lid = face & (np.abs(d - 1.0) < 0.35) & (hz > 1.645)
+        col[lid] = pal.skin * 0.45
+        bx = (hx - ex * 1.08) / 0.019
+        brow = face & (np.abs(bx) < 1.0) & (np.abs(hz - (1.664 + 0.004 * (1 - bx ** 2))) < 0.0028)
+        col[brow] = pal.hair * 0.9 + 0.05
+        cheek = np.exp(-((hx - ex * 1.45) ** 2 + (hz - 1.612) ** 2) / (2 * 0.012 ** 2))
+        col[face] = _mix(col[face], [0.85, 0.45, 0.42], 0.25 * cheek[face])
+    for nx in (0.0085, -0.0085):
+        nos = face & (np.hypot(hx - nx, hz - 1.607) < 0.0032)
+        col[nos] = pal.skin * 0.55
+    lips = face & (((hx / 0.022) ** 2 + ((hz - 1.586) / 0.0062) ** 2) < 1.0)
+    col[lips] = _mix(pal.skin[None], [0.70, 0.30, 0.30], 0.6)[0]
+    col[lips & (np.abs(hz - 1.586) < 0.0011)] = pal.skin * 0.4
+    # hair above a hairline that is high at the forehead and low at the nape
+    hairline = 1.575 + 0.12 * _sstep(-0.6, 0.9, fwd)
+    ear = (np.abs(n[:, 0]) > 0.8) & (hz < 1.655) & (hz > 1.59)
+    hair = (hz > hairline + 0.004 * np.sin(hx * 180.0)) & ~ear
+    strand = _value_noise(x * 1.0, z * 0.15, pal.seed + 5, 0.0015)
+    col[hair] = pal.hair * (0.85 + 0.15 * strand[hair])[:, None]
+    col[ear] *= 0.92
+    # under the jaw is in shadow in every capture
+    col[(hz < 1.55) & (hz > 1.50)] *= 0.85
+    col *= (1.0 + 0.025 * noise)[:, None]
+    return col
+
+
+def _paint_skin(part: Part, kind: str, t: _Texels, pal: Palette, pixel: float) -> np.ndarray:
+    """Bare arms (a watch on the left), hands (nails, finger gaps) and calves (socks)."""
+    u, v, n, z, s, c, side = t.u, t.v, t.n, t.z, t.s, t.c, t.side
+    col = np.zeros((len(t.u), 3))
+    col[:] = pal.skin
+    col *= (1.0 + 0.03 * _value_noise(c, s, pal.seed + 9, 0.01))[:, None]
+    if kind == "arm" and side > 0:
+        band = (v > 0.88) & (v < 0.95)
+        col[band] = [0.12, 0.10, 0.09]
+        face_ = band & (np.abs(np.mod(u - 0.25, 1.0) - 0.5) < 0.1)
+        col[face_] = [0.75, 0.76, 0.78]
+    if kind == "hand":
+        dist = v * part.length
+        back = np.sum(n * part.surface_normal(np.full_like(u, 0.5), v), axis=1) > 0.6
+        nails = back & (dist > part.length * 0.9)
+        col[nails] = _mix(pal.skin[None], [1.0, 0.85, 0.85], 0.5)[0]
+        # finger gaps on the back and the palm
+        lane = np.mod(u * 4.0 * 2.0, 2.0)
+        gaps = (dist > part.length * 0.68) & (np.abs(lane - 1.0) < 0.06)
+        col[gaps] *= 0.72
+    if kind == "calf":
+        sock = z < 0.175
+        col[sock] = pal.sock
+        col[sock & ((np.abs(z - 0.155) < 0.005) | (np.abs(z - 0.138) < 0.005))] = pal.stripe
+    return col
+
+
+def _paint_shoe(part: Part, kind: str, t: _Texels, pal: Palette, pixel: float) -> np.ndarray:
+    """Shoes: a white sole and toe cap, laces on top."""
+    n, x, y, z, noise = t.n, t.x, t.y, t.z, t.noise
+    col = np.zeros((len(t.u), 3))
+    col[:] = pal.shoe
+    col *= (1.0 + 0.05 * noise)[:, None]
+    sole = z < 0.022
+    col[sole] = [0.92, 0.91, 0.88]
+    col[z < 0.006] = [0.35, 0.33, 0.3]
+    cap = (y < -0.175) & (z < 0.05)
+    col[cap] = [0.92, 0.91, 0.88]
+    top = (n[:, 2] > 0.55) & (y > -0.15) & (y < -0.035)
+    xm = np.mean(part.centre[:, 0])
+    lace_zone = top & (np.abs(x - xm) < 0.022)
+    laces = lace_zone & (np.mod(y + (x - xm) * 0.8, 0.022) < 0.005)
+    col[lace_zone] *= 0.8
+    col[laces] = [0.95, 0.95, 0.93]
+    return col
+
+
+_PAINTERS = {"tunic": _paint_shirt, "sleeve": _paint_shirt, "trousers": _paint_trousers, "head": _paint_head,
+             "arm": _paint_skin, "hand": _paint_skin, "calf": _paint_skin, "shoe": _paint_shoe}
 
 
 class TextureBaker:
