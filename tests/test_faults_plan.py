@@ -84,13 +84,13 @@ def test_sigterm_stops_a_long_plan_at_its_next_cancel_point(tiny_model, graph_fi
 
 def test_rendering_in_chunks_is_bit_identical(tiny_model, graph_file, monkeypatch):
     from deep4d_addon.model.modelfile import ModelFolder
-    from deep4d_addon.motiongraph import graph as mg, plan
+    from deep4d_addon.motiongraph import graph as mg, plan, render
     m = ModelFolder.open(tiny_model)
     g = mg.read_graph(graph_file)
     tracks = {n: m.latents(n) for n in m.sequence_names}
     reqs = [plan.Request(20, "wave"), plan.Request(200, "walk"), plan.Request(201, "wave"), plan.Request(900, "walk")]
     whole = plan.performance(g, tracks, reqs, 3000)
-    monkeypatch.setattr(plan, "RENDER_CHUNK", 7)
+    monkeypatch.setattr(render, "RENDER_CHUNK", 7)
     chunked = plan.performance(g, tracks, reqs, 3000)
     for k in range(4):
         assert np.array_equal(whole[k], chunked[k]), k

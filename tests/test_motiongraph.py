@@ -10,7 +10,7 @@ import pytest
 
 from _support import cli
 from deep4d_addon.core.errors import Deep4DError
-from deep4d_addon.motiongraph import build, graph as mg, plan, similarity
+from deep4d_addon.motiongraph import build, graph as mg, plan, render, similarity
 
 pytest.importorskip("onnxruntime")
 
@@ -182,8 +182,8 @@ def test_every_kept_blend_is_smooth(tiny_model, tiny_graph):
         u = int(g.transitions["source_frame"][e])
         rows = [(g.transitions["source_sequence"][e], u, g.transitions["source_sequence"][e], u, 0.0, u, u)]
         plan._transition(g, e, rows)
-        tr = plan._Tracks.for_graph(g, tracks)
-        codes, pos, rot = plan._render(tr, np.array(rows, float))
+        tr = render.Tracks.for_graph(g, tracks)
+        codes, pos, rot = render.render(tr, np.array(rows, float))
         mu_step, v_step = steps(codes, pos, rot)
         lim = np.maximum(bound[a.name], bound[b.name])
         worst = max(worst, mu_step / lim[0], v_step / lim[1])

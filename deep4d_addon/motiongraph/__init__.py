@@ -8,8 +8,9 @@ Modules
 ``build``       candidate transitions, their DTW blend windows and costs (eq. 10-11), the digraph pruned to
                 the union of all-pairs shortest-path trees, loops; :func:`build.build_graph`.
 ``graph``       :class:`graph.MotionGraph`, its dict / JSON / ID-property form and its checks.
-``plan``        performances: least-cost paths to requested motions, latent blending (eq. 5), root motion;
+``plan``        performances: requests, least-cost paths to requested motions, the frames laid out;
                 :func:`plan.performance`.
+``render``      a planned performance's codes (latent blending, eq. 5) and root motion, frame by frame.
 ``parametric``  two cyclic motions (a walk and a run) blended by a speed parameter, aligned by DTW.
 ``picture``     the graph and the similarity matrix drawn as images.
 

@@ -360,14 +360,14 @@ class Smoothness:
 
     def __init__(self, model, frames, offsets, S, b_max, alpha_frame):
         from ..model.decoding import ShapeDecoder, to_world
-        from . import plan
+        from . import render
         self.decoder = ShapeDecoder(model)
-        self.plan, self.to_world = plan, to_world
+        self.render, self.to_world = render, to_world
         self.L = int(model.latent_dim)
         pi = model.pose_input
         quats = slice(self.L, self.L + 4 * pi.num_joints) if pi.code_kind == "lbs" else slice(0, 0)
-        self.tracks = plan._Tracks([f["codes"] for f in frames], [f["root_position"] for f in frames],
-                                   [f["root_rotation"] for f in frames], quats)
+        self.tracks = render.Tracks([f["codes"] for f in frames], [f["root_position"] for f in frames],
+                                    [f["root_rotation"] for f in frames], quats)
         self.frames, self.offsets, self.S, self.b_max, self.alpha_frame = frames, offsets, S, b_max, alpha_frame
         self.bound_mu = [_max_step(f["codes"][:, :self.L]) for f in frames]
         self.bound_v = [_max_step(self._world(f["vertices"], f["root_position"], f["root_rotation"]))
@@ -389,7 +389,7 @@ class Smoothness:
         rows[:, 4] = np.arange(n) / (n - 1)
         rows[1:, 5], rows[1:, 6] = fa[:-1], fb[:-1]
         rows[0, 5], rows[0, 6] = fa[0], fb[0]
-        codes, pos, rot = self.plan._render(self.tracks, rows)
+        codes, pos, rot = self.render.render(self.tracks, rows)
         verts = self._world(self.decoder.decode(codes), pos, rot)
         r_mu = _max_step(codes[:, :self.L]) / max(self.bound_mu[A], self.bound_mu[B], 1e-12)
         r_v = _max_step(verts) / max(self.bound_v[A], self.bound_v[B], 1e-12)

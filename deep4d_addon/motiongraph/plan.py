@@ -23,9 +23,8 @@ from typing import NamedTuple
 import numpy as np
 
 from ..core import checks
-from ..rig import quat
 from ..core.errors import Deep4DError
-from . import graph as mg, parametric
+from . import graph as mg, parametric, render
 
 
 class Request(NamedTuple):
@@ -164,63 +163,7 @@ class Planner:
         return moves[::-1]
 
 
-def _yaw(q: np.ndarray) -> np.ndarray:
-    return 2.0 * np.arctan2(q[..., 3], q[..., 0])
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
-def blend_codes(za: np.ndarray, zb: np.ndarray, w: float, quats: slice) -> np.ndarray:
-    """The code ``w`` of the way from ``za`` to ``zb``: linear, the joint rotations (``quats``, w x y z each)
-    by slerp."""
-    if w == 0.0:
-        return za
-    z = (1.0 - w) * za + w * zb
-    if quats.stop > quats.start:
-        qa = za[quats].reshape(-1, 4)
-        qb = zb[quats].reshape(-1, 4)
-        z[quats] = quat.slerp(qa, qb, w).reshape(-1)
-    return z
-
-
-def quat_slice(graph: mg.MotionGraph) -> slice:
-    q0, qn = (int(x) for x in graph.model.get("quaternions", [0, 0]))
-    return slice(q0, q0 + qn)
-
-
-class _Tracks:
-    """The captured motions' codes and root motion, indexed by motion number."""
-
-    def __init__(self, codes, positions, rotations, quats: slice):
-        self.codes = [np.asarray(c, dtype=np.float64) for c in codes]
-        self.pos = [np.asarray(p, dtype=np.float64) for p in positions]
-        self.yaw = [np.unwrap(_yaw(np.asarray(r, dtype=np.float64))) for r in rotations]
-        self.quats = quats
-
-    @classmethod
-    def for_graph(cls, graph: mg.MotionGraph, tracks: dict) -> "_Tracks":
-        arrays = []
-        for s in graph.sequences:
-            if s.name not in tracks:
-                raise Deep4DError(f"no baked codes for motion {s.name!r}, which the motion graph has; load the "
-                                  "model again")
-            codes, pos, rot = (np.asarray(a) for a in tracks[s.name][:3])
-            if len(codes) != s.frames or codes.shape[1:] != (int(graph.model["code_dim"]),):
-                raise Deep4DError(f"motion {s.name!r}: {len(codes)} baked codes of {codes.shape[1:]} values, the "
-                                  f"motion graph was built for {s.frames} of ({graph.model['code_dim']},); build "
-                                  "the motion graph again")
-            arrays.append((codes, pos, rot))
-        return cls(*zip(*arrays), quat_slice(graph))
-
-    def blend(self, a, fa, b, fb, w) -> np.ndarray:
-        return blend_codes(self.codes[a][fa], self.codes[b][fb], w, self.quats)
-
-
-
 MAX_FRAMES = 2_000_000          # the longest performance planned (18.5 hours at 30 fps; the issue asks >= 10^6)
-RENDER_CHUNK = 16384            # output frames rendered at a time (float64 intermediates stay ~40 MB)
 CANCEL_EVERY = 4096             # planned frames between two cancel points
 
 
@@ -241,12 +184,12 @@ def performance(graph: mg.MotionGraph, tracks: dict, requests, frames: int, *, s
     """The latent track of ``frames`` frames planned from ``requests`` (see the module docstring).
 
     Memory stays bounded beyond the output itself: each planned frame is 7 float64 in one buffer, runs of
-    natural frames are laid out at once, and the codes are rendered :data:`RENDER_CHUNK` frames at a time into
+    natural frames are laid out at once, and the codes are rendered :data:`.render.RENDER_CHUNK` frames at a time into
     the float32 output.  Every loop has a cancel point (:func:`..cancel.check_active`)."""
     from ..core import cancel
     frames = check_frames(frames)
     reqs = check_requests(graph, requests, frames)
-    tr = _Tracks.for_graph(graph, tracks)           # a mismatched bake is refused before the planning
+    tr = render.Tracks.for_graph(graph, tracks)           # a mismatched bake is refused before the planning
     p = _Performer(graph, planner or Planner(graph), graph.index(start_motion) if start_motion else 0)
     r_next = 0
     next_check = CANCEL_EVERY
@@ -265,7 +208,7 @@ def performance(graph: mg.MotionGraph, tracks: dict, requests, frames: int, *, s
                 progress("plan", min(len(p.sources), frames), frames)
             next_check = len(p.sources) + CANCEL_EVERY
     sources = p.sources.array(frames)
-    codes, pos, rot = _render(tr, sources, progress=progress)
+    codes, pos, rot = render.render(tr, sources, progress=progress)
     return Performance(codes, pos, rot, sources[:, :5], p.segments, p.resolved, p.warnings, p.plan_ms)
 
 
@@ -508,110 +451,3 @@ def _transition(graph, e, sources):
     for k in range(1, L):
         sources.append((a, int(fa[k]), b, int(fb[k]), k / (L - 1), int(fa[k - 1]), int(fb[k - 1])))
     return b, v, L - 1
-
-
-def _gather(arrays: list, motion: np.ndarray, frame: np.ndarray) -> np.ndarray:
-    """Row t: ``arrays[motion[t]]`` at ``frame[t]``, linearly between frames where it is fractional (a
-    parametric blend plays motions at fractional frames)."""
-    out = np.empty((len(motion),) + arrays[0].shape[1:])
-    frame = np.asarray(frame, dtype=np.float64)
-    for m in np.unique(motion):
-        rows = motion == m
-        arr, x = arrays[int(m)], frame[rows]
-        i0 = np.clip(np.floor(x).astype(np.int64), 0, len(arr) - 1)
-        t = np.clip(x - i0, 0.0, 1.0)
-        if not t.any():
-            out[rows] = arr[i0]
-            continue
-        i1 = np.minimum(i0 + 1, len(arr) - 1)
-        t = t.reshape((-1,) + (1,) * (arr.ndim - 1))
-        out[rows] = (1.0 - t) * arr[i0] + t * arr[i1]
-    return out
-
-
-def _render(tr: _Tracks, sources: np.ndarray, chunk: int | None = None, progress=None):
-    """Codes and root of every output frame; ``sources`` rows are (a, fa, b, fb, w, fa_prev, fb_prev): the
-    frames of both sides and where each side was on the frame before.  Rendered ``chunk`` rows at a time into
-    the float32 outputs; the running sums of turn and ground step are carried from one chunk to the next, so
-    the result is the same to the bit whatever the chunk."""
-    from ..core import cancel
-    chunk = chunk or RENDER_CHUNK
-    N = len(sources)
-    codes = np.empty((N, tr.codes[0].shape[1]), np.float32)
-    pos = np.empty((N, 3), np.float32)
-    rot = np.zeros((N, 4), np.float32)
-    a0 = sources[:1, 0].astype(np.int64)
-    yaw0 = float(_gather(tr.yaw, a0, sources[:1, 1])[0])
-    xy0 = _gather(tr.pos, a0, sources[:1, 1])[0, :2]
-    carry = dict(turn=0.0, step=np.zeros(2), heading=yaw0, yaw0=yaw0)
-    for i0 in range(0, N, chunk):
-        i1 = min(N, i0 + chunk)
-        rows = sources[i0:i1]
-        codes[i0:i1] = _render_codes(tr, rows)
-        yaw, xy = _render_root(tr, rows, carry, first=i0 == 0)
-        pos[i0:i1, :2] = xy0 + xy
-        pos[i0:i1, 2] = _height(tr, rows)
-        yaw = yaw0 + yaw
-        rot[i0:i1, 0] = np.cos(0.5 * yaw)
-        rot[i0:i1, 3] = np.sin(0.5 * yaw)
-        cancel.check_active(at=f"rendering frame {i1}")
-        if progress is not None:
-            progress("render", i1, N)
-    return codes, pos, rot
-
-
-def _render_codes(tr: _Tracks, sources: np.ndarray) -> np.ndarray:
-    """The codes of the rows: side a's where the weight is 0 (natural frames, most of a performance), else
-    the blend of both sides (linear, the joint rotations by slerp)."""
-    a, fa, w = sources[:, 0].astype(np.int64), sources[:, 1], sources[:, 4]
-    codes = _gather(tr.codes, a, fa)
-    rows = np.flatnonzero(w != 0.0)
-    if len(rows):
-        wb = w[rows]
-        za = codes[rows]
-        zb = _gather(tr.codes, sources[rows, 2].astype(np.int64), sources[rows, 3])
-        z = (1.0 - wb)[:, None] * za + wb[:, None] * zb
-        q = tr.quats
-        if q.stop > q.start:
-            n = len(rows)
-            qa, qb = za[:, q].reshape(n, -1, 4), zb[:, q].reshape(n, -1, 4)
-            z[:, q] = quat.slerp(qa, qb, np.broadcast_to(wb[:, None], qa.shape[:2])).reshape(n, -1)
-        codes[rows] = z
-    return codes
-
-
-def _render_root(tr: _Tracks, sources: np.ndarray, carry: dict, *, first: bool):
-    """One chunk's running turn (to add to the first heading) and ground step (to add to the first position),
-    ``carry`` holding the sums, the first heading and the heading the chunk starts from (updated).  The first row of the
-    performance turns and moves by nothing."""
-    a, b = sources[:, 0].astype(np.int64), sources[:, 2].astype(np.int64)
-    fa, fb, w, pa, pb = (sources[:, k] for k in (1, 3, 4, 5, 6))
-    turn = (1.0 - w) * (_gather(tr.yaw, a, fa) - _gather(tr.yaw, a, pa)) + \
-        w * (_gather(tr.yaw, b, fb) - _gather(tr.yaw, b, pb))
-    d = (1.0 - w)[:, None] * _local_step(tr, a, pa, fa) + w[:, None] * _local_step(tr, b, pb, fb)
-    if first:
-        turn[0] = 0.0
-    cum = np.cumsum(np.concatenate([[carry["turn"]], turn]))[1:]
-    yaw = carry["yaw0"] + cum
-    before = np.concatenate([[carry["heading"]], yaw[:-1]])  # each step turns by the heading it starts from
-    c, sn = np.cos(before), np.sin(before)
-    step = np.stack([c * d[:, 0] - sn * d[:, 1], sn * d[:, 0] + c * d[:, 1]], axis=1)
-    if first:
-        step[0] = 0.0
-    xy = np.cumsum(np.concatenate([carry["step"][None], step]), axis=0)[1:]
-    carry.update(turn=float(cum[-1]), step=xy[-1].copy(), heading=float(yaw[-1]))
-    return cum, xy
-
-
-def _height(tr: _Tracks, sources: np.ndarray) -> np.ndarray:
-    a, b = sources[:, 0].astype(np.int64), sources[:, 2].astype(np.int64)
-    w = sources[:, 4]
-    return (1.0 - w) * _gather(tr.pos, a, sources[:, 1])[:, 2] + w * _gather(tr.pos, b, sources[:, 3])[:, 2]
-
-
-def _local_step(tr: _Tracks, motion, f0, f1) -> np.ndarray:
-    """(N, 2) ground-plane root displacement from frame f0 to f1 of each row's motion, in f0's heading."""
-    d = _gather(tr.pos, motion, f1)[:, :2] - _gather(tr.pos, motion, f0)[:, :2]
-    y = _gather(tr.yaw, motion, f0)
-    c, sn = np.cos(y), np.sin(y)
-    return np.stack([c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]], axis=1)
