@@ -15,8 +15,9 @@ Everything is deterministic per seed.  The mocap is also written as BVH files in
 ``preset``, ``seed``, ``motion`` ("procedural" or "bvh"), ``bvh`` ({sequence: "bvh/<sequence>.bvh"}),
 ``parts`` ({part: [first vertex, end vertex]}, e.g. "head", "tunic") and ``cloth_parts`` (the simulated ones).
 
-Modules: :mod:`.rig` (skeleton, joint-angle vocabulary), :mod:`.mocap` (procedural motion, root solver),
-:mod:`.body` (mesh, UV atlas, skinning weights), :mod:`.deform` (skinning, bulges, cloth simulation, folds),
+Modules: :mod:`.rig` (skeleton, joint-angle vocabulary), :mod:`.motion` (procedural motion, root solver),
+:mod:`.body` (mesh, UV atlas, skinning weights), :mod:`.deform` (skinning, bulges, folds, occlusion, frame by
+frame), :mod:`.cloth` (the cloth simulation), :mod:`.capsules` (the body's collision capsules),
 :mod:`.texture` (rasterised atlas, painted albedo, per-frame shading).
 """
 from __future__ import annotations
