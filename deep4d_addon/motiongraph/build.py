@@ -26,13 +26,12 @@
 """
 from __future__ import annotations
 
-import heapq
 import time
 
 import numpy as np
 
 from ..core.errors import Deep4DError
-from . import graph as mg
+from . import graph as mg, shortest
 from .parametric import find_pairs
 from .similarity import decode_frames, dissimilarity
 
@@ -235,25 +234,19 @@ def shortest_path_edges(n: int, src: np.ndarray, dst: np.ndarray, cost: np.ndarr
 
 
 def _dijkstra_all(n, src, dst, cost):
+    """All-pairs least costs (n, n) and predecessors (-9999: none), :func:`.shortest.dijkstra` from every node
+    (where scipy is missing)."""
     adj = [[] for _ in range(n)]
     for a, b, w in zip(src.tolist(), dst.tolist(), cost.tolist()):
-        adj[a].append((b, w))
+        adj[a].append((b, w, None))
     dist = np.full((n, n), np.inf)
     pred = np.full((n, n), -9999, np.int64)
     for s in range(n):
-        d = dist[s]
-        d[s] = 0.0
-        heap = [(0.0, s)]
-        while heap:
-            du, a = heapq.heappop(heap)
-            if du > d[a]:
-                continue
-            for b, w in adj[a]:
-                nd = du + w
-                if nd < d[b]:
-                    d[b] = nd
-                    pred[s, b] = a
-                    heapq.heappush(heap, (nd, b))
+        d, back, _ = shortest.dijkstra(s, adj.__getitem__, ties_by_node=True)
+        for b, c in d.items():
+            dist[s, b] = c
+        for b, (a, _label) in back.items():
+            pred[s, b] = a
     return dist, pred
 
 

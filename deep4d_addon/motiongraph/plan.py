@@ -16,7 +16,6 @@ the two heights.  A performance with no request plays its motion's captured root
 """
 from __future__ import annotations
 
-import heapq
 import time
 from typing import NamedTuple
 
@@ -24,7 +23,7 @@ import numpy as np
 
 from ..core import checks
 from ..core.errors import Deep4DError
-from . import graph as mg, parametric, render
+from . import graph as mg, parametric, render, shortest
 
 
 class Request(NamedTuple):
@@ -106,7 +105,8 @@ class Performance(NamedTuple):
 
 
 class Planner:
-    """Dijkstra over a motion graph's nodes (core frames) with natural edges and transitions."""
+    """Least-cost paths (:func:`.shortest.dijkstra`) over a motion graph's nodes (core frames) with natural
+    edges and transitions."""
 
     def __init__(self, graph: mg.MotionGraph):
         self.graph = graph
@@ -126,41 +126,19 @@ class Planner:
     def path(self, start: tuple, goal) -> list:
         """Least-cost moves from node ``start`` to the first node satisfying ``goal(node)``, each
         ``("natural", node)`` or ``("transition", e)``, and their cost.  Raises if no node can be reached."""
-        seqs = self.graph.sequences
-        dist = {start: 0.0}
-        back = {}
-        heap = [(0.0, 0, start)]
-        tie = 1
-        while heap:
-            d, _, x = heapq.heappop(heap)
-            if d > dist.get(x, np.inf):
-                continue
-            if goal(x) and x != start:
-                return self._moves(back, start, x), d
-            s, f = x
-            nexts = []
-            if f < seqs[s].core_end:
-                nexts.append(((s, f + 1), self.alpha_frame, None))
-            for e in self.out.get(x, ()):
-                nexts.append((self.target[e], float(self.cost[e]), e))
-            for y, w, e in nexts:
-                nd = d + w
-                if nd < dist.get(y, np.inf):
-                    dist[y] = nd
-                    back[y] = (x, e)
-                    heapq.heappush(heap, (nd, tie, y))
-                    tie += 1
-        raise Deep4DError(f"the motion graph has no path from {seqs[start[0]].name!r} frame {start[1]}; build the "
-                          "motion graph again")
+        dist, back, reached = shortest.dijkstra(start, self._edges, goal)
+        if reached is None:
+            raise Deep4DError(f"the motion graph has no path from {self.graph.sequences[start[0]].name!r} frame "
+                              f"{start[1]}; build the motion graph again")
+        return shortest.moves(back, start, reached), dist[reached]
 
-    @staticmethod
-    def _moves(back, start, x) -> list:
-        moves = []
-        while x != start:
-            prev, e = back[x]
-            moves.append(("natural", x) if e is None else ("transition", e))
-            x = prev
-        return moves[::-1]
+    def _edges(self, x):
+        """The edges out of node ``x``: the natural one inside the core, then the transitions."""
+        s, f = x
+        if f < self.graph.sequences[s].core_end:
+            yield (s, f + 1), self.alpha_frame, ("natural", (s, f + 1))
+        for e in self.out.get(x, ()):
+            yield self.target[e], float(self.cost[e]), ("transition", e)
 
 
 MAX_FRAMES = 2_000_000          # the longest performance planned (18.5 hours at 30 fps; the issue asks >= 10^6)
