@@ -11,6 +11,7 @@ Modules
 ``plan``        performances: requests, least-cost paths to requested motions, the frames laid out;
                 :func:`plan.performance`.
 ``render``      a planned performance's codes (latent blending, eq. 5) and root motion, frame by frame.
+``shortest``    Dijkstra, the one implementation the build's pruning and the planner share.
 ``parametric``  two cyclic motions (a walk and a run) blended by a speed parameter, aligned by DTW.
 ``picture``     the graph and the similarity matrix drawn as images.
 
