@@ -189,20 +189,31 @@ def _seed_sign(rng) -> float:
     return 1.0 if rng.uniform() < 0.5 else -1.0
 
 
+# A gait's style: the ranges its speed (relative), amplitude, arm swing and abduction, elbow flexion, lean, yaw,
+# list and turn rate (degrees a second) are drawn from, its cycle at speed 1 (seconds), elbow swing and noise.
+_WALK_STYLE = dict(period=1.08, speed=(0.94, 1.06), amp=(0.92, 1.08), arm_swing=(13, 20), arm_abd=(8, 11),
+                   elbow=(14, 20), elbow_swing=8.0, lean=(2, 5), yaw=(4, 7), list_=(2, 4), turn=(6, 14), noise=1.2)
+_RUN_STYLE = dict(period=0.70, speed=(0.95, 1.05), amp=(0.93, 1.07), arm_swing=(28, 38), arm_abd=(10, 14),
+                  elbow=(80, 92), elbow_swing=14.0, lean=(8, 12), yaw=(6, 9), list_=(3, 5), turn=(10, 22), noise=1.5)
+
+
+def _styled_gait(rng, total: int, fps: float, spec: dict, style: dict):
+    """A gait of ``spec`` in a style drawn from ``style``'s ranges (in this order: the seeds depend on it)."""
+    speed = rng.uniform(*style["speed"])
+    return _gait(rng, total, fps, spec, cycle=style["period"] / speed, amp=rng.uniform(*style["amp"]),
+                 arm_swing=rng.uniform(*style["arm_swing"]), arm_abd=rng.uniform(*style["arm_abd"]),
+                 elbow=rng.uniform(*style["elbow"]), elbow_swing=style["elbow_swing"],
+                 lean=rng.uniform(*style["lean"]), yaw=rng.uniform(*style["yaw"]),
+                 list_=rng.uniform(*style["list_"]),
+                 turn_rate=_seed_sign(rng) * np.radians(rng.uniform(*style["turn"])), noise=style["noise"])
+
+
 def walk(rng, total: int, fps: float = FPS):
-    speed = rng.uniform(0.94, 1.06)
-    return _gait(rng, total, fps, _WALK, cycle=1.08 / speed, amp=rng.uniform(0.92, 1.08),
-                 arm_swing=rng.uniform(13, 20), arm_abd=rng.uniform(8, 11), elbow=rng.uniform(14, 20),
-                 elbow_swing=8.0, lean=rng.uniform(2, 5), yaw=rng.uniform(4, 7), list_=rng.uniform(2, 4),
-                 turn_rate=_seed_sign(rng) * np.radians(rng.uniform(6, 14)), noise=1.2)
+    return _styled_gait(rng, total, fps, _WALK, _WALK_STYLE)
 
 
 def run(rng, total: int, fps: float = FPS):
-    speed = rng.uniform(0.95, 1.05)
-    return _gait(rng, total, fps, _RUN, cycle=0.70 / speed, amp=rng.uniform(0.93, 1.07),
-                 arm_swing=rng.uniform(28, 38), arm_abd=rng.uniform(10, 14), elbow=rng.uniform(80, 92),
-                 elbow_swing=14.0, lean=rng.uniform(8, 12), yaw=rng.uniform(6, 9), list_=rng.uniform(3, 5),
-                 turn_rate=_seed_sign(rng) * np.radians(rng.uniform(10, 22)), noise=1.5)
+    return _styled_gait(rng, total, fps, _RUN, _RUN_STYLE)
 
 
 def jump(rng, total: int, fps: float = FPS):
