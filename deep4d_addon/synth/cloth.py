@@ -253,11 +253,7 @@ class ClothSim:
     def _constraints(self, x, iterations=2, stretch=1.0, compress=0.5):
         e0, e1 = self.c_edges[:, 0], self.c_edges[:, 1]
         rest = self.c_rest
-        wi, wj = self.inv_mass[e0], self.inv_mass[e1]
-        wsum = wi + wj
-        ok = wsum > 0
-        fi = np.where(ok, wi / np.where(ok, wsum, 1.0), 0.0)
-        fj = np.where(ok, wj / np.where(ok, wsum, 1.0), 0.0)
+        fi, fj = self._shares(e0, e1)
         Vc = len(x)
         for _ in range(iterations):
             d = x[e1] - x[e0]
@@ -271,6 +267,13 @@ class ClothSim:
                              - np.bincount(e1, weights=fj * corr[:, ax], minlength=Vc))
             x = x + 1.5 * dx * self.inv_deg[:, None]
         return x
+
+    def _shares(self, e0, e1):
+        """The share of an edge's correction each end takes: by inverse mass, none for a pinned end."""
+        wi, wj = self.inv_mass[e0], self.inv_mass[e1]
+        wsum = wi + wj
+        ok = wsum > 0
+        return np.where(ok, wi / np.where(ok, wsum, 1.0), 0.0), np.where(ok, wj / np.where(ok, wsum, 1.0), 0.0)
 
     def _collide(self, x, pts, rad, tgt):
         """Push cloth vertices out of the capsules, on the side where their target lies: cloth that a limb
@@ -337,11 +340,7 @@ class ClothSim:
             colour[k] = c
             used[a].add(c)
             used[b].add(c)
-        wi, wj = self.inv_mass[e[:, 0]], self.inv_mass[e[:, 1]]
-        wsum = wi + wj
-        ok = wsum > 0
-        fi = np.where(ok, wi / np.where(ok, wsum, 1.0), 0.0)
-        fj = np.where(ok, wj / np.where(ok, wsum, 1.0), 0.0)
+        fi, fj = self._shares(e[:, 0], e[:, 1])
         groups = []
         for c in range(int(colour.max()) + 1):
             m = colour == c
