@@ -26,13 +26,12 @@
 """
 from __future__ import annotations
 
-import heapq
 import time
 
 import numpy as np
 
 from ..core.errors import Deep4DError
-from . import graph as mg
+from . import graph as mg, shortest
 from .parametric import find_pairs
 from .similarity import decode_frames, dissimilarity
 
@@ -235,25 +234,19 @@ def shortest_path_edges(n: int, src: np.ndarray, dst: np.ndarray, cost: np.ndarr
 
 
 def _dijkstra_all(n, src, dst, cost):
+    """All-pairs least costs (n, n) and predecessors (-9999: none), :func:`.shortest.dijkstra` from every node
+    (where scipy is missing)."""
     adj = [[] for _ in range(n)]
     for a, b, w in zip(src.tolist(), dst.tolist(), cost.tolist()):
-        adj[a].append((b, w))
+        adj[a].append((b, w, None))
     dist = np.full((n, n), np.inf)
     pred = np.full((n, n), -9999, np.int64)
     for s in range(n):
-        d = dist[s]
-        d[s] = 0.0
-        heap = [(0.0, s)]
-        while heap:
-            du, a = heapq.heappop(heap)
-            if du > d[a]:
-                continue
-            for b, w in adj[a]:
-                nd = du + w
-                if nd < d[b]:
-                    d[b] = nd
-                    pred[s, b] = a
-                    heapq.heappush(heap, (nd, b))
+        d, back, _ = shortest.dijkstra(s, adj.__getitem__, ties_by_node=True)
+        for b, c in d.items():
+            dist[s, b] = c
+        for b, (a, _label) in back.items():
+            pred[s, b] = a
     return dist, pred
 
 
@@ -360,14 +353,14 @@ class Smoothness:
 
     def __init__(self, model, frames, offsets, S, b_max, alpha_frame):
         from ..model.decoding import ShapeDecoder, to_world
-        from . import plan
+        from . import render
         self.decoder = ShapeDecoder(model)
-        self.plan, self.to_world = plan, to_world
+        self.render, self.to_world = render, to_world
         self.L = int(model.latent_dim)
         pi = model.pose_input
         quats = slice(self.L, self.L + 4 * pi.num_joints) if pi.code_kind == "lbs" else slice(0, 0)
-        self.tracks = plan._Tracks([f["codes"] for f in frames], [f["root_position"] for f in frames],
-                                   [f["root_rotation"] for f in frames], quats)
+        self.tracks = render.Tracks([f["codes"] for f in frames], [f["root_position"] for f in frames],
+                                    [f["root_rotation"] for f in frames], quats)
         self.frames, self.offsets, self.S, self.b_max, self.alpha_frame = frames, offsets, S, b_max, alpha_frame
         self.bound_mu = [_max_step(f["codes"][:, :self.L]) for f in frames]
         self.bound_v = [_max_step(self._world(f["vertices"], f["root_position"], f["root_rotation"]))
@@ -389,7 +382,7 @@ class Smoothness:
         rows[:, 4] = np.arange(n) / (n - 1)
         rows[1:, 5], rows[1:, 6] = fa[:-1], fb[:-1]
         rows[0, 5], rows[0, 6] = fa[0], fb[0]
-        codes, pos, rot = self.plan._render(self.tracks, rows)
+        codes, pos, rot = self.render.render(self.tracks, rows)
         verts = self._world(self.decoder.decode(codes), pos, rot)
         r_mu = _max_step(codes[:, :self.L]) / max(self.bound_mu[A], self.bound_mu[B], 1e-12)
         r_v = _max_step(verts) / max(self.bound_v[A], self.bound_v[B], 1e-12)
