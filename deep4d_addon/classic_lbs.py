@@ -254,7 +254,7 @@ class _Problem:
     """A capture's frames prepared for fitting rigs: unit rotations as matrices, the rest shape, each vertex's
     ``K`` nearest joints in it (nearest first) and its rest position in each of their frames."""
 
-    def __init__(self, rotations, joints, vertices, rest_pose, K: int):
+    def __init__(self, rotations, joints, vertices, rest_pose, K: int, order=None):
         _check(rotations, joints, vertices)
         q = np.asarray(rotations, dtype=np.float64)
         q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
@@ -267,7 +267,7 @@ class _Problem:
         if not np.isfinite(v0).all():
             raise Deep4DError("classic LBS: the rest frame holds NaN or infinite vertices")
         self.rest = (v0, q0 / np.maximum(np.linalg.norm(q0, axis=-1, keepdims=True), 1e-12), p0)
-        self.order = nearest_order(v0, p0, K)
+        self.order = nearest_order(v0, p0, K) if order is None else _check_order(order, len(v0), len(p0), K)
         R0 = quat.to_matrix(self.rest[1])
         self.local = np.einsum("vkji,vkj->vki", R0[self.order], v0[:, None, :] - p0[self.order])
 
@@ -288,10 +288,12 @@ class _Problem:
 
 
 def fit_classic_lbs(rotations, joints, vertices, k: int = 4, rest: int = 0,
-                    iterations: int = FISTA_ITERATIONS, rest_pose=None) -> ClassicLbs:
+                    iterations: int = FISTA_ITERATIONS, rest_pose=None, order=None) -> ClassicLbs:
     """Fit the convex rig with ``k`` joints per vertex on frames (T, J, 4), (T, J, 3), (T, V, 3) (any
     array-like for the vertices: read in chunks of frames).  ``rest``: the index of the rest frame, or
-    ``rest_pose`` (vertices (V, 3), rotations (J, 4), joints (J, 3)) a rest shape from elsewhere.
+    ``rest_pose`` (vertices (V, 3), rotations (J, 4), joints (J, 3)) a rest shape from elsewhere.  ``order``
+    (V, K >= k): each vertex's candidate joints, nearest first (default :func:`nearest_order`, by distance
+    to the joints; a skeleton fit gives them by distance to the bones).
 
     Measured on the demo capture (4 motions) under five unseen mocap clips, k = 6: the first frame as the rest
     shape gives 35.3 / 16.7 / 24.4 / 14.2 / 27.3 mm, the frame nearest the mean pose 35.6 / 17.8 / 24.2 / 14.6 /
@@ -300,10 +302,21 @@ def fit_classic_lbs(rotations, joints, vertices, k: int = 4, rest: int = 0,
     t0 = int(rest)
     if rest_pose is None:
         rest_pose = (np.asarray(vertices[t0]), np.asarray(rotations)[t0], np.asarray(joints)[t0])
-    problem = _Problem(rotations, joints, vertices, rest_pose, k)
-    rig = problem.rig(problem.stats(), problem.order.shape[1], iterations)
+    problem = _Problem(rotations, joints, vertices, rest_pose, k, order)
+    rig = problem.rig(problem.stats(), min(int(k), problem.order.shape[1]), iterations)
     rig.rest_index = t0
     return rig
+
+
+def _check_order(order, V: int, J: int, K: int) -> np.ndarray:
+    order = np.asarray(order)
+    if order.ndim != 2 or order.shape[0] != V or order.shape[1] < min(K, J) or not np.issubdtype(order.dtype,
+                                                                                                 np.integer):
+        raise Deep4DError(f"classic LBS: candidate joints have shape {order.shape}, expected ({V}, >= {min(K, J)}) "
+                          "integers")
+    if order.size and (order.min() < 0 or order.max() >= J):
+        raise Deep4DError(f"classic LBS: candidate joints outside 0..{J - 1}")
+    return order[:, :min(K, J)].astype(np.int64)
 
 
 def _fold_labels(sequences, T: int, blocks: int = 5) -> np.ndarray:
@@ -423,8 +436,8 @@ def _piece_stretch(pred, edges, log_ref, edge_piece, pieces) -> list:
 
 
 def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K_CANDIDATES,
-                       progress=None, faces=None, smoothing=SMOOTHING_CANDIDATES, prefer: str = "accurate"
-                       ) -> ClassicLbs:
+                       progress=None, faces=None, smoothing=SMOOTHING_CANDIDATES, prefer: str = "accurate",
+                       order=None) -> ClassicLbs:
     """The rig with ``k`` (and, given the mesh's ``faces``, the weight smoothing of :func:`smooth_weights`,
     per connected piece of the mesh) chosen by cross-validation over the training motions: each sequence of
     ``sequences`` (T,) (a name per frame) held out in turn (5 contiguous blocks when there is one sequence), the
@@ -434,8 +447,8 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     ``"accurate"`` (a baseline: the least smoothing within 0.1 % of the piece's lowest error) or ``"smooth"``
     (a base to build on: among the levels within 2 % of it, the one whose held-out frames' edges stretch
     least, p99.9 of :data:`deep4d_addon.metrics.STRETCH`; its surface then stretches like the capture's on
-    motion never seen, at about the same held-out error).  ``cv`` on the result records the RMSE of each
-    choice."""
+    motion never seen, at about the same held-out error).  ``order``: each vertex's candidate joints, nearest
+    first, as :func:`fit_classic_lbs` takes them.  ``cv`` on the result records the RMSE of each choice."""
     _check(rotations, joints, vertices)
     J = np.shape(joints)[1]
     ks = sorted({min(int(k), J) for k in candidates if int(k) >= 1})
@@ -452,7 +465,7 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     rot, pos = np.asarray(rotations), np.asarray(joints)
     # One rest shape for every fold, the first frame's, as a rigger builds the rig once (the held-out fold
     # that holds it still has its other frames predicted from it, never fitted on).
-    problem = _Problem(rot, pos, V, (V[0], rot[0], pos[0]), max(ks))
+    problem = _Problem(rot, pos, V, (V[0], rot[0], pos[0]), max(ks), order)
     held = {f: np.flatnonzero(folds == f) for f in labels}
     fold_stats = {f: problem.stats(held[f]) for f in labels}
     total = fold_stats[labels[0]]

@@ -265,6 +265,13 @@ def cmd_drive(args) -> dict:
             "stretch": _stretch_summary(d.get("stretch"), d.get("capture_stretch"))}
 
 
+def cmd_rig(args) -> dict:
+    from . import skeleton_fit_capture
+    return skeleton_fit_capture.rig_capture(args.capture, args.out, template=args.template,
+                                            rest_frame=args.rest_frame, max_rmse=args.max_rmse,
+                                            overwrite=args.overwrite, progress=_progress(args))
+
+
 def _stretch_summary(st, captured) -> dict | None:
     """The drive's per-frame stretch p99.9, with the training capture's own for comparison (model.json)."""
     import numpy as np
@@ -459,6 +466,27 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--overwrite", action="store_true", help="replace the output files if they exist")
     dr.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     dr.set_defaults(func=cmd_drive)
+    rg = sub.add_parser("rig", help="fit a skeleton and skinning to a mesh-only capture and write it as a new "
+                                    "skeleton capture",
+                        description="Fit an articulated skeleton (the canonical humanoid placed on a rest-like "
+                                    "frame, or --template FILE.bvh), constant bone lengths, per-frame joints and "
+                                    "rotations and convex skinning weights to CAPTURE's meshes, and write "
+                                    "OUT_CAPTURE: the same meshes and textures with the fitted joints, rotations "
+                                    "and skeleton, and the weights in skinning.npz.  CAPTURE is not modified.")
+    rg.add_argument("capture", metavar="CAPTURE")
+    rg.add_argument("out", metavar="OUT_CAPTURE")
+    rg.add_argument("--template", metavar="FILE.bvh",
+                    help="a skeleton whose first frame is aligned to the mesh on the rest frame (needed for a "
+                         "non-humanoid); its joint names are kept")
+    rg.add_argument("--rest-frame", metavar="N|SEQUENCE:N", default=None,
+                    help="the frame the template is placed on (default: detected for the humanoid, the first "
+                         "frame with --template)")
+    rg.add_argument("--max-rmse", type=positive_number, default=None, metavar="METRES",
+                    help="refuse a fit whose held-out reconstruction RMSE is larger (default 4 %% of the figure's "
+                         "height)")
+    rg.add_argument("--overwrite", action="store_true", help="replace OUT_CAPTURE if it is a capture")
+    rg.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    rg.set_defaults(func=cmd_rig)
     return p
 
 

@@ -1,0 +1,108 @@
+"""Skeleton fit (issue 25) against ground truth: the synthetic demo's true joints, and classic LBS with the true
+skeleton on the same held-out frames; or, for a real capture (no truth), its held-out RMSE and time.
+
+    .venv/bin/python bench/bench_skeleton_fit.py [--capture DIR] [--workdir /tmp/bench_rig] [--seed 1]
+    .venv/bin/python bench/bench_skeleton_fit.py --capture /tmp/crane_capture --no-truth [--template F.bvh]
+
+Without ``--capture`` it makes ``synth --preset demo --seed SEED`` in the work folder (600 frames) once.  The fit
+reads the meshes only (the capture's joints are the truth it is scored against).  Prints, as JSON: the rest
+frame found, the template's joint error on it, the fitted joints' mean error over every frame (mm: mean over
+joints, and the worst joint's), the limb bones' direction error (degrees, mean over frames and limb bones:
+upper arm, forearm, thigh, shin), the held-out RMSE of the fitted rig beside classic LBS with the true
+joints and rotations (weights by the same ``choose_classic_lbs`` on the same training frames), and seconds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from deep4d_addon import classic_lbs, skeleton_fit, skeleton_fit_template  # noqa: E402
+from deep4d_addon.capture import Capture  # noqa: E402
+from deep4d_addon.progress import ConsoleProgress  # noqa: E402
+
+LIMBS = [(f"{s}{a}", f"{s}{b}") for s in ("Left", "Right")
+         for a, b in (("Arm", "ForeArm"), ("ForeArm", "Hand"), ("UpLeg", "Leg"), ("Leg", "Foot"))]
+
+
+def _angle(a, b):
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--capture", type=Path)
+    ap.add_argument("--workdir", type=Path, default=Path("/tmp/bench_rig"))
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-truth", action="store_true", help="a real capture: no joint figures")
+    ap.add_argument("--template", type=Path, help="a BVH template (first frame aligned to the mesh)")
+    ap.add_argument("--rest-frame", type=int, default=None)
+    args = ap.parse_args(argv)
+    cap_dir = args.capture
+    if cap_dir is None:
+        from deep4d_addon import synth
+        cap_dir = args.workdir / f"demo_seed{args.seed}"
+        if not (cap_dir / "capture.json").is_file():
+            synth.generate(cap_dir, "demo", seed=args.seed, progress=ConsoleProgress())
+    cap = Capture.open(cap_dir)
+    X = np.concatenate([np.asarray(cap.vertices(s), dtype=np.float64) for s in cap.sequence_names])
+    seq = np.concatenate([np.full(s.frames, i) for i, s in enumerate(cap.sequences)])
+    out = {"capture": str(cap_dir), "frames": int(len(X)), "vertices": int(X.shape[1])}
+    t0 = time.monotonic()
+    if args.template:
+        r = args.rest_frame or 0
+        tpl = skeleton_fit_template.bvh_template(args.template, X[r], f"frame {r}")
+    else:
+        r = skeleton_fit_template.detect_rest_frame(X) if args.rest_frame is None else args.rest_frame
+        tpl = skeleton_fit_template.place_humanoid(X[r])
+    out["template_seconds"] = round(time.monotonic() - t0, 2)
+    out["rest_frame"] = int(r)
+    truth = None if args.no_truth else np.concatenate([np.asarray(cap.joints(s), dtype=np.float64)
+                                                       for s in cap.sequence_names])
+    if truth is not None:
+        out["template_error_mm"] = round(float(np.linalg.norm(tpl.joints - truth[r], axis=1).mean()) * 1000, 1)
+    t0 = time.monotonic()
+    fit = skeleton_fit.fit_skeleton(X, tpl, r, seq, faces=cap.faces, progress=ConsoleProgress())
+    out["fit_seconds"] = round(time.monotonic() - t0, 1)
+    out["held_out_frames"] = fit.report["held_out_frames"]
+    out["rig_held_out_rmse_mm"] = round(fit.report["held_out_rmse"] * 1000, 2)
+    out["weights_k"] = int(fit.rig.k)
+    if truth is not None:
+        names = fit.names
+        err = np.linalg.norm(fit.joints - truth, axis=-1).mean(axis=0)
+        out["joints_mean_mm"] = round(float(err.mean()) * 1000, 1)
+        out["worst_joint"] = {"name": names[int(np.argmax(err))], "mean_mm": round(float(err.max()) * 1000, 1)}
+        out["joints_mm"] = {n: round(float(e) * 1000, 1) for n, e in zip(names, err)}
+        idx = {n: i for i, n in enumerate(names)}
+        ang = [_angle(fit.joints[:, idx[b]] - fit.joints[:, idx[a]], truth[:, idx[b]] - truth[:, idx[a]])
+               for a, b in LIMBS]
+        out["limb_bone_deg_mean"] = round(float(np.mean(ang)), 2)
+        out["limb_bone_deg"] = {f"{a}->{b}": round(float(np.mean(x)), 2) for (a, b), x in zip(LIMBS, ang)}
+        # Classic LBS with the true skeleton, weights fitted on the same training frames (the rest frame first).
+        train = fit.train
+        tr = np.concatenate([[r], np.flatnonzero(train & (np.arange(len(X)) != r))])
+        ho = np.flatnonzero(~train)
+        rot = np.concatenate([np.asarray(cap.rotations(s), dtype=np.float64) for s in cap.sequence_names])
+        t0 = time.monotonic()
+        true_rig = classic_lbs.choose_classic_lbs(rot[tr], truth[tr], X[tr], sequences=seq[tr], faces=cap.faces,
+                                                  candidates=(1, 2, 3, 4, 6))
+        d = true_rig.predict(rot[ho], truth[ho]) - X[ho]
+        true_rmse = float(np.sqrt(np.mean(np.sum(d * d, axis=-1))))
+        out["true_skeleton_lbs_held_out_rmse_mm"] = round(true_rmse * 1000, 2)
+        out["rmse_ratio"] = round(fit.report["held_out_rmse"] / true_rmse, 3)
+        out["true_lbs_seconds"] = round(time.monotonic() - t0, 1)
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,258 @@
+"""Fitting a skeleton and skinning to a mesh-only capture (issue 25): the solve recovers an exact LBS rig, the
+humanoid template and the round trip on the tiny synthetic capture, the ``rig`` command's capture and each
+of its refusals."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from _support import cli
+from deep4d_addon import quat, skeleton_fit, skeleton_fit_template
+from deep4d_addon.bvh import write_bvh
+from deep4d_addon.capture import Capture, CaptureWriter
+from deep4d_addon.errors import Deep4DError
+from deep4d_addon.jointmap import CANONICAL_JOINTS, CANONICAL_PARENTS
+from deep4d_addon.skeleton import Motion, Skeleton, forward_kinematics
+from deep4d_addon.skeleton_fit_capture import SKINNING_FILE, read_skinning
+from deep4d_addon.synth import rig as synth_rig
+
+_NEXT = {"Hips": "Spine", "Spine": "Spine1", "Spine1": "Spine2", "Spine2": "Neck", "Neck": "Head"}
+for _s in ("Left", "Right"):
+    _NEXT.update({_s + "Shoulder": _s + "Arm", _s + "Arm": _s + "ForeArm", _s + "ForeArm": _s + "Hand",
+                  _s + "UpLeg": _s + "Leg", _s + "Leg": _s + "Foot", _s + "Foot": _s + "ToeBase"})
+
+
+def stick_rig(frames=60, seed=0, rings=4, around=6, radius=0.04):
+    """A capture made by exact LBS: the canonical skeleton (the synthetic body's T-pose joints), a tube of
+    vertices around every bone, each vertex on its bone and, near the joint it starts at, blended with the
+    parent bone (convex, two bones); every joint turning about all three axes.  Returns (frames (T, V, 3),
+    true weights (V, J), joints (T, J, 3), rotations (T, J, 4), skeleton, motion, rest joints (J, 3))."""
+    rng = np.random.default_rng(seed)
+    names, parents = list(CANONICAL_JOINTS), list(CANONICAL_PARENTS)
+    C, ends = synth_rig.rest_positions(), synth_rig.end_offsets()
+    J = len(names)
+    verts, W = [], []
+    for j, n in enumerate(names):
+        a = C[j]
+        b = C[names.index(_NEXT[n])] if n in _NEXT else a + ends[j]
+        ax = (b - a) / np.linalg.norm(b - a)
+        e1 = np.cross(ax, [0.3, 0.5, 0.8])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(ax, e1)
+        for s in np.linspace(0.05, 0.95, rings):
+            for k in range(around):
+                ang = 2 * np.pi * (k + 0.5 * s) / around
+                verts.append(a + s * (b - a) + radius * (np.cos(ang) * e1 + np.sin(ang) * e2))
+                w = np.zeros(J)
+                if parents[j] >= 0 and s < 0.3:
+                    w[j] = 0.5 + 0.5 * s / 0.3
+                    w[parents[j]] = 1.0 - w[j]
+                else:
+                    w[j] = 1.0
+                W.append(w)
+    U, W = np.array(verts), np.array(W)
+    skel = Skeleton(names, parents, np.array([C[j] if p < 0 else C[j] - C[p] for j, p in enumerate(parents)]),
+                    {j: e for j, e in ends.items()})
+    t = np.arange(frames) / 30.0
+    amp = np.radians(rng.uniform(15, 35, (J, 3)))
+    om, ph = rng.uniform(2, 6, (J, 3)), rng.uniform(0, 2 * np.pi, (J, 3))
+    ang = amp[None] * (np.sin(om[None] * t[:, None, None] + ph[None]) - np.sin(ph[None]))     # 0 at frame 0
+    motion = Motion(C[0] + np.stack([0.5 * t, 0.2 * np.sin(t), 0.02 * np.sin(3 * t)], 1),
+                    quat.from_euler(ang, "XYZ"), 30.0)
+    pos, rot = forward_kinematics(skel, motion)
+    R = quat.to_matrix(rot)
+    X = np.einsum("vj,tjab,vjb->tva", W, R, U[:, None, :] - C[None]) + np.einsum("vj,tja->tva", W, pos)
+    return X, W, pos, rot, skel, motion, C
+
+
+def _dense(rig, J):
+    W = np.zeros((len(rig.rest), J))
+    np.add.at(W, (np.arange(len(rig.rest))[:, None], rig.support), rig.weights)
+    return W
+
+
+def test_exact_lbs_rig_is_recovered():
+    X, W, pos, rot, skel, _motion, C = stick_rig()
+    rng = np.random.default_rng(1)
+    guess = C + rng.normal(0.0, 0.02, C.shape)          # a template 2 cm off (3.5 cm apart) on every joint
+    guess[0] = C[0]                                      # but the root, which no motion can place
+    fit = skeleton_fit.fit_skeleton(X, skeleton_fit.Template(skel.names, skel.parents, guess), 0)
+    err = np.linalg.norm(fit.joints - pos, axis=-1).mean(axis=0)
+    assert np.linalg.norm(guess - C, axis=1).max() > 0.02
+    assert err.max() < 0.005, dict(zip(skel.names, np.round(err * 1000, 2)))
+    assert np.abs(_dense(fit.rig, len(C)) - W).max() < 0.05
+    # Bone lengths are constant and the rotations are unit quaternions, identity on the rest frame.
+    lengths = np.linalg.norm(fit.joints[:, 1:] - fit.joints[:, np.array(skel.parents[1:])], axis=-1)
+    assert np.ptp(lengths, axis=0).max() < 1e-9
+    assert np.allclose(np.linalg.norm(fit.rotations, axis=-1), 1.0)
+    assert fit.report["held_out_rmse"] < 0.002
+
+
+def test_held_out_blocks_are_per_sequence():
+    seq = np.repeat([0, 1], [40, 100])
+    held = skeleton_fit.held_out_frames(seq)
+    assert 0.1 < held[:40].mean() < 0.3 and 0.1 < held[40:].mean() < 0.3
+    assert not held[0] and not held[40]
+
+
+# -- the command ----------------------------------------------------------------------------------------
+
+def _mesh_only(path, X, faces=None, names=("walk",), fps=30.0):
+    """A landmark (mesh-only) capture of frames X, split into ``names`` sequences."""
+    V = X.shape[1]
+    if faces is None:
+        faces = np.array([[i, (i + 1) % V, (i + 2) % V] for i in range(0, V - 2, 3)], dtype=np.int32)
+    lm = [0, V // 3, 2 * V // 3]
+    parts = np.array_split(np.arange(len(X)), len(names))
+    with CaptureWriter(path, fps=fps, joints=[f"landmark_{i:04d}" for i in lm], parents=[-1] * 3, faces=faces,
+                       uv=np.zeros((len(faces), 3, 2), np.float32), texture_size=(0, 0),
+                       extra={"landmarks": lm, "appearance": False}) as w:
+        for name, idx in zip(names, parts):
+            s = w.add_sequence(name, len(idx))
+            for k, t in enumerate(idx):
+                s.write_frame(k, vertices=X[t], joints=X[t][lm])
+    return Path(path)
+
+
+def _error_line(r):
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def stick(tmp_path_factory):
+    X, W, pos, rot, skel, motion, C = stick_rig()
+    root = tmp_path_factory.mktemp("stick")
+    cap = _mesh_only(root / "mesh_only", X.astype(np.float32), names=("a", "b"))
+    bvh = root / "template.bvh"
+    write_bvh(bvh, skel, Motion(motion.root_positions[:1], motion.local_rotations[:1], 30.0))
+    return {"capture": cap, "bvh": bvh, "skel": skel, "motion": motion, "pos": pos, "root": root}
+
+
+def _snapshot(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(Path(folder).rglob("*")) if p.is_file()}
+
+
+def test_rig_with_a_bvh_template_writes_a_skeleton_capture(stick, tmp_path):
+    before = _snapshot(stick["capture"])
+    out = tmp_path / "rigged"
+    r = cli("rig", stick["capture"], out, "--template", stick["bvh"], "--json-progress")
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(x) for x in r.stdout.splitlines() if x.strip()]
+    assert any(e.get("event") == "progress" for e in lines)
+    result = lines[-1]
+    assert result["event"] == "result" and result["template"] == "bvh:template.bvh"
+    assert _snapshot(stick["capture"]) == before                  # the input is never modified
+    cap = Capture.open(out)
+    assert cap.has_skeleton and "landmarks" not in cap.meta
+    assert cap.joint_names == list(CANONICAL_JOINTS) and cap.parents == list(CANONICAL_PARENTS)
+    joints = np.concatenate([np.asarray(cap.joints(s)) for s in cap.sequence_names])
+    assert np.linalg.norm(joints - stick["pos"], axis=-1).mean(axis=0).max() < 0.005
+    assert all(cap.rotations(s) is not None for s in cap.sequence_names)
+    assert np.array_equal(np.asarray(cap.vertices("b")), np.asarray(Capture.open(stick["capture"]).vertices("b")))
+    sk = read_skinning(out)
+    assert sk["weights"].shape == sk["joints"].shape and np.allclose(sk["weights"].sum(axis=1), 1.0, atol=1e-5)
+    assert (sk["weights"] >= 0).all() and sk["rest_sequence"] == "a" and sk["rest_frame"] == 0
+    assert cap.meta["skeleton_fit"]["skinning"] == SKINNING_FILE
+    summary = json.loads(cli("inspect", out).stdout)
+    assert summary["pose_input"]["kind"] == "skeleton"
+
+
+def test_refuses_a_capture_too_short(stick, tmp_path):
+    X = np.asarray(Capture.open(stick["capture"]).vertices("a"))[:skeleton_fit.MIN_FRAMES - 1]
+    short = _mesh_only(tmp_path / "short", X)
+    line = _error_line(cli("rig", short, tmp_path / "out", "--template", stick["bvh"]))
+    assert "needs at least" in line and "frames" in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_refuses_a_template_off_the_body(stick, tmp_path):
+    m = stick["motion"]
+    moved = Motion(m.root_positions[:1] + np.array([1.5, 0.0, 0.0]), m.local_rotations[:1], 30.0)
+    bvh = tmp_path / "off.bvh"
+    write_bvh(bvh, stick["skel"], moved)
+    line = _error_line(cli("rig", stick["capture"], tmp_path / "out", "--template", bvh))
+    assert "off the body" in line and "from the mesh" in line
+    assert not (tmp_path / "out").exists()
+
+
+def _box_animal(frames=20):
+    """A four-legged box (a horse-like shape: longer than tall, four legs), walking stiffly."""
+    rng = np.random.default_rng(0)
+    body = rng.uniform([-0.8, -0.2, 0.7], [0.8, 0.2, 1.1], (400, 3))
+    legs = [rng.uniform([x - 0.06, y - 0.06, 0.0], [x + 0.06, y + 0.06, 0.7], (80, 3))
+            for x in (-0.6, 0.6) for y in (-0.15, 0.15)]
+    V = np.concatenate([body] + legs)
+    t = np.arange(frames)[:, None, None]
+    return V[None] + np.array([0.02, 0.0, 0.0]) * t
+
+
+def test_refuses_a_non_humanoid_without_a_template(tmp_path):
+    cap = _mesh_only(tmp_path / "animal", _box_animal().astype(np.float32))
+    line = _error_line(cli("rig", cap, tmp_path / "out"))
+    assert "does not look like an upright person" in line and "--template" in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_refuses_a_fit_over_the_rmse_limit_naming_the_worst_region(stick, tmp_path):
+    cap = Capture.open(stick["capture"])
+    X = np.concatenate([np.asarray(cap.vertices(s)) for s in cap.sequence_names]).copy()
+    # The left hand's tube (the last vertices of joint 9's bone) flaps like no rig can.
+    per_bone = len(X[0]) // len(CANONICAL_JOINTS)
+    hand = np.arange(9 * per_bone, 10 * per_bone)
+    X[:, hand] += np.random.default_rng(2).normal(0.0, 0.05, (len(X), len(hand), 3)).astype(np.float32)
+    noisy = _mesh_only(tmp_path / "noisy", X, names=("a", "b"))
+    line = _error_line(cli("rig", noisy, tmp_path / "out", "--template", stick["bvh"], "--max-rmse", "0.005"))
+    assert "over the limit of 5.0 mm" in line and "worst region 'LeftHand'" in line
+    assert not (tmp_path / "out").exists()
+
+
+# -- the humanoid template and the synthetic round trip ------------------------------------------------------
+
+def _landmark_copy(src, dst):
+    """The tiny capture with its skeleton stripped: its meshes (and textures) as a landmark capture."""
+    cap = Capture.open(src)
+    lm = [0, 100, 200]
+    extra = {"landmarks": lm, "source": {"stripped_from": str(src)}}
+    with CaptureWriter(dst, fps=cap.fps, joints=[f"landmark_{i:04d}" for i in lm], parents=[-1] * 3,
+                       faces=cap.faces, uv=cap.uv, texture_size=cap.texture_size, extra=extra) as w:
+        for s in cap.sequences:
+            out = w.add_sequence(s.name, s.frames)
+            verts = cap.vertices(s.name)
+            for k in range(s.frames):
+                out.write_frame(k, vertices=verts[k], joints=verts[k][lm], texture_file=cap.texture_path(s.name, k))
+    return Path(dst)
+
+
+def test_humanoid_template_on_the_synthetic_body(tiny_capture):
+    cap = Capture.open(tiny_capture)
+    X = np.concatenate([np.asarray(cap.vertices(s), dtype=np.float64) for s in cap.sequence_names])
+    true = np.concatenate([np.asarray(cap.joints(s), dtype=np.float64) for s in cap.sequence_names])
+    r = skeleton_fit_template.detect_rest_frame(X)
+    tpl = skeleton_fit_template.place_humanoid(X[r])
+    err = np.linalg.norm(tpl.joints - true[r], axis=1)
+    assert tpl.names == list(CANONICAL_JOINTS) and tpl.kind == "humanoid"
+    assert err.mean() < 0.05, dict(zip(tpl.names, np.round(err * 1000)))
+    # Turned to face another way and moved, it is placed alike.
+    q = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), 2.0)
+    turned = skeleton_fit_template.place_humanoid(quat.rotate(q, X[r]) + np.array([3.0, -1.0, 0.0]))
+    back = quat.rotate(quat.conjugate(q), turned.joints - np.array([3.0, -1.0, 0.0]))
+    assert np.linalg.norm(back - true[r], axis=1).mean() < 0.05
+
+
+def test_synthetic_round_trip(tiny_capture, tmp_path):
+    stripped = _landmark_copy(tiny_capture, tmp_path / "mesh_only")
+    out = tmp_path / "rigged"
+    r = cli("rig", stripped, out)
+    assert r.returncode == 0, r.stderr
+    cap, truth = Capture.open(out), Capture.open(tiny_capture)
+    assert cap.has_skeleton and cap.joint_names == truth.joint_names and cap.has_textures
+    fitted = np.concatenate([np.asarray(cap.joints(s)) for s in cap.sequence_names])
+    true = np.concatenate([np.asarray(truth.joints(s)) for s in truth.sequence_names])
+    err = np.linalg.norm(fitted - true, axis=-1).mean(axis=0)
+    assert err.mean() < 0.06, dict(zip(cap.joint_names, np.round(err * 1000)))
+    assert cap.texture_path("walk", 3).read_bytes() == truth.texture_path("walk", 3).read_bytes()
