@@ -393,7 +393,7 @@ def fit_skeleton(frames, template: Template, rest_index: int, sequence_ids=None,
     tr = np.concatenate([[r], np.flatnonzero(train & (np.arange(len(X)) != r))])
     rot_r = rot.copy()
     rig = classic_lbs.choose_classic_lbs(rot_r[tr], joints[tr], X[tr], sequences=seq[tr], faces=faces,
-                                         candidates=(1, 2, 3, 4, 6), progress=progress,
+                                         candidates=(1, 2, 3, 4, 6), smoothing=(0,), progress=progress,
                                          order=s.order(6))
     rig.rest_index = r
     report = _report(X, rig, rot, joints, held, s.rho)

@@ -154,6 +154,24 @@ def _trace_arm(L, H, sgn, start, thigh, chest_f):
     return path
 
 
+def _elbow(S, W, path, H):
+    """The elbow between the shoulder joint ``S`` and the wrist ``W``: on a straight arm (the two at least
+    0.29 H apart) the upper arm and forearm in the proportion 0.56 : 0.44 (Drillis & Contini: 0.186 H and
+    0.146 H) on the line between them (the traced path's own points lie towards the body where a sleeve
+    hangs); on a bent arm, where the traced ``path`` is an upper arm's length from the shoulder."""
+    d_vec = W - S
+    d = float(np.linalg.norm(d_vec))
+    if d < 1e-9:
+        return S.copy()
+    u = d_vec / d
+    if d >= 0.29 * H:                                  # a straight arm: on the line, in proportion
+        return S + 0.56 * d_vec
+    # A bent arm: where the traced path is an upper arm's length (0.56 x 0.31 H) from the shoulder.
+    reach = np.maximum.accumulate(np.linalg.norm(path - S, axis=1))
+    at = min(0.56 * 0.31 * H, float(reach[-1]))
+    return np.array([np.interp(at, reach + 1e-9 * np.arange(len(reach)), path[:, c]) for c in range(3)])
+
+
 def _centred(X, guess, axis, w, H):
     """``guess`` moved across ``axis`` to the centre of the mesh's slice there."""
     d = X - guess
@@ -226,6 +244,9 @@ def place_humanoid(X: np.ndarray, where: str = "rest frame") -> Template:
         P[side + "Leg"] = at(k[0], k[1], 0.28 * H)
         # Up the line from the knee through the thigh's centre, at most 2 % of H past the thigh's centre.
         hip_l = th[0] + float(np.clip((th[0] - k[0]) * (0.52 - TH) / (TH - 0.28), -0.02 * H, 0.02 * H))
+        # Hip joints sit about 0.052 H either side of the middle (0.1 H apart): a thigh slice widened by
+        # cloth, or legs apart, moves them at most 1 % of H from there.
+        hip_l = sgn * 0.052 * H + float(np.clip(hip_l - sgn * 0.052 * H, -0.01 * H, 0.01 * H))
         P[side + "UpLeg"] = at(hip_l, torso(0.52 * H, 0.1), 0.52 * H)
         P[side + "Foot"] = at(sh[0], sh[1], 0.045 * H)
         foot = low[foot_of == i]
@@ -253,10 +274,7 @@ def place_humanoid(X: np.ndarray, where: str = "rest frame") -> Template:
             pts = np.array([at(*p) for p in path])
             arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
             P[side + "Hand"] = np.array([np.interp(0.75 * arc[-1], arc, pts[:, c]) for c in range(3)])
-            # The elbow: where the path is an upper arm's length (0.17 H) from the shoulder.
-            reach = np.maximum.accumulate(np.linalg.norm(pts - S, axis=1))
-            P[side + "ForeArm"] = np.array([np.interp(min(0.17 * H, reach[-1]), reach + 1e-9 * np.arange(len(reach)),
-                                                      pts[:, c]) for c in range(3)])
+            P[side + "ForeArm"] = _elbow(S, P[side + "Hand"], pts, H)
             F = pts[-1]
         else:               # an arm held out (a T-pose): the line from the shoulder to the farthest point
             cand = (L[:, 2] > 0.60 * H) & (sgn * L[:, 0] > 0.15 * H)

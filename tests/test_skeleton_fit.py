@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _support import cli
+from _support import cli, cli_until_sigterm, tree_digest
 from deep4d_addon import quat, skeleton_fit, skeleton_fit_template
 from deep4d_addon.bvh import write_bvh
 from deep4d_addon.capture import Capture, CaptureWriter
@@ -160,6 +160,18 @@ def test_rig_with_a_bvh_template_writes_a_skeleton_capture(stick, tmp_path):
     assert cap.meta["skeleton_fit"]["skinning"] == SKINNING_FILE
     summary = json.loads(cli("inspect", out).stdout)
     assert summary["pose_input"]["kind"] == "skeleton"
+
+
+def test_cancel_during_the_fit_leaves_nothing(stick, tmp_path):
+    before = tree_digest(stick["capture"])
+    out = tmp_path / "rigged"
+    rc, seen, err = cli_until_sigterm(["rig", stick["capture"], out, "--template", stick["bvh"], "--json-progress"],
+                                      lambda evs: any(str(e.get("stage", "")).startswith("fit skeleton")
+                                                      for e in evs))
+    assert rc == 143 and "cancelled" in err
+    assert seen[-1]["event"] == "cancelled"
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    assert tree_digest(stick["capture"]) == before
 
 
 def test_refuses_a_capture_too_short(stick, tmp_path):
