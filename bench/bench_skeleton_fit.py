@@ -46,6 +46,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-truth", action="store_true", help="a real capture: no joint figures")
     ap.add_argument("--template", type=Path, help="a BVH template (first frame aligned to the mesh)")
     ap.add_argument("--rest-frame", type=int, default=None)
+    ap.add_argument("--dem-bones", metavar="PYTHON",
+                    help="also time py-dem-bones (SSDR without a skeleton: as many bones as joints, 4 influences, "
+                         "30 iterations) on the same frames, run by this interpreter (a throwaway venv with it)")
     args = ap.parse_args(argv)
     cap_dir = args.capture
     if cap_dir is None:
@@ -100,8 +103,42 @@ def main(argv=None) -> int:
         out["true_skeleton_lbs_held_out_rmse_mm"] = round(true_rmse * 1000, 2)
         out["rmse_ratio"] = round(fit.report["held_out_rmse"] / true_rmse, 3)
         out["true_lbs_seconds"] = round(time.monotonic() - t0, 1)
+    if args.dem_bones:
+        out["dem_bones"] = dem_bones(args.dem_bones, X, r, len(fit.names), cap.faces, args.workdir)
+        pred = fit.rig.predict(fit.rotations, fit.joints)
+        out["rig_all_frames_rmse_mm"] = round(float(np.sqrt(np.mean(np.sum((pred - X) ** 2, axis=-1)))) * 1000, 2)
     print(json.dumps(out, indent=1))
     return 0
+
+
+_DEM_BONES = """
+import json, sys, time
+import numpy as np
+import py_dem_bones
+z = np.load(sys.argv[1])
+X, r, bones, faces = z["X"], int(z["r"]), int(z["bones"]), z["faces"]
+t0 = time.monotonic()
+res = py_dem_bones.solve_skinning(X[r], X, bones, faces=faces, max_influences=4, iterations=30)
+sec = time.monotonic() - t0
+W, M = np.asarray(res.weights), np.asarray(res.transforms)        # (B, V), (F, B, 4, 4) column vectors
+u = X[r]
+rec = np.einsum("bv,fbij,vj->fvi", W, M[:, :, :3, :3], u) + np.einsum("bv,fbi->fvi", W, M[:, :, :3, 3])
+out = {"seconds": round(sec, 1), "bones": int(W.shape[0]),
+       "all_frames_rmse_mm": round(float(np.sqrt(np.mean(np.sum((rec - X) ** 2, axis=-1)))) * 1000, 2)}
+print(json.dumps(out))
+"""
+
+
+def dem_bones(python: str, X, r, bones, faces, workdir: Path) -> dict:
+    """py-dem-bones' time (and all-frames RMSE where its result reconstructs) on the same frames."""
+    import subprocess
+    workdir.mkdir(parents=True, exist_ok=True)
+    data = workdir / "dem_bones_input.npz"
+    np.savez(data, X=X, r=r, bones=bones, faces=faces)
+    p = subprocess.run([python, "-c", _DEM_BONES, str(data)], capture_output=True, text=True)
+    if p.returncode != 0:
+        return {"error": p.stderr.strip().splitlines()[-1] if p.stderr.strip() else f"exit {p.returncode}"}
+    return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 if __name__ == "__main__":
