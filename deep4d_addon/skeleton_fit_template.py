@@ -31,6 +31,7 @@ __all__ = ["place_humanoid", "bvh_template", "check_on_body", "detect_rest_frame
 NOT_HUMANOID = ("does not look like an upright person; fit a non-humanoid (or a person in another pose) from a "
                 "skeleton aligned to the mesh on that frame: --template FILE.bvh")
 TH = 0.38                    # height of the thigh slice, of H
+DETECT_VERTICES = 4000       # vertices the rest-frame detection looks at
 OFF_BODY = 0.12              # a template joint farther than this fraction of the mesh's size from every vertex
 
 
@@ -338,10 +339,12 @@ def detect_rest_frame(X: np.ndarray, candidates: int = 60) -> int:
     X = np.asarray(X)
     T = len(X)
     idx = np.unique(np.linspace(0, T - 1, min(T, candidates)).round().astype(int))
+    # The choice needs no more than a few thousand vertices (evenly spread over the vertex list).
+    keep = np.unique(np.linspace(0, X.shape[1] - 1, min(X.shape[1], DETECT_VERTICES)).round().astype(int))
     placed, first_error = [], None
     for t in idx:
         try:
-            tpl = place_humanoid(np.asarray(X[t], dtype=np.float64), f"frame {t}")
+            tpl = place_humanoid(np.asarray(X[t][keep], dtype=np.float64), f"frame {t}")
         except Deep4DError as e:
             first_error = first_error or e
             continue
