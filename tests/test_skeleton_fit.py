@@ -266,5 +266,5 @@ def test_synthetic_round_trip(tiny_capture, tmp_path):
     fitted = np.concatenate([np.asarray(cap.joints(s)) for s in cap.sequence_names])
     true = np.concatenate([np.asarray(truth.joints(s)) for s in truth.sequence_names])
     err = np.linalg.norm(fitted - true, axis=-1).mean(axis=0)
-    assert err.mean() < 0.06, dict(zip(cap.joint_names, np.round(err * 1000)))
+    assert err.mean() < 0.05, dict(zip(cap.joint_names, np.round(err * 1000)))
     assert cap.texture_path("walk", 3).read_bytes() == truth.texture_path("walk", 3).read_bytes()
