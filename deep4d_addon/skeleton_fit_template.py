@@ -315,17 +315,23 @@ def check_on_body(template: Template, X: np.ndarray, where: str) -> None:
 
 def bvh_template(path, X: np.ndarray, where: str) -> Template:
     """A user template from a BVH whose first frame is aligned to the mesh (Y up in the file, as OBJ and BVH
-    are; units guessed from the figure as :func:`deep4d_addon.bvh.load_bvh` does), checked against ``X``."""
+    are), checked against ``X``.  Its units: of metres, centimetres, millimetres, inches and CMU units, the
+    one whose figure is nearest the mesh's size (a template is aligned to a mesh, whatever its height)."""
     from . import quat
-    from .bvh import load_bvh
-    from .skeleton import Motion, forward_kinematics
-    skel, motion, _scale = load_bvh(path)
+    from .bvh import CMU_UNIT, read_bvh
+    from .skeleton import Motion, convert_y_up_to_z_up, forward_kinematics
+    skel, motion, _info = read_bvh(path)
     first = Motion(motion.root_positions[:1], motion.local_rotations[:1], motion.fps,
                    None if motion.local_translations is None else motion.local_translations[:1])
-    pos, rot = forward_kinematics(skel, first)
-    ends = {j: pos[0, j] + quat.rotate(rot[0, j], np.asarray(e, dtype=np.float64))
-            for j, e in skel.end_sites.items() if np.linalg.norm(e) > 1e-9}
-    t = Template(list(skel.names), list(skel.parents), pos[0], ends, kind="user")
+    sk, mo = convert_y_up_to_z_up(skel, first, 1.0)
+    pos, rot = forward_kinematics(sk, mo)
+    size = float(np.ptp(np.asarray(X, dtype=np.float64), axis=0).max())
+    span = float(np.ptp(pos[0], axis=0).max())
+    scales = (1.0, 0.01, 0.001, 0.0254, CMU_UNIT)
+    s = min(scales, key=lambda k: abs(np.log(max(span * k, 1e-30) / max(size, 1e-30))))
+    ends = {j: s * (pos[0, j] + quat.rotate(rot[0, j], np.asarray(e, dtype=np.float64)))
+            for j, e in sk.end_sites.items() if np.linalg.norm(e) > 1e-9}
+    t = Template(list(sk.names), list(sk.parents), s * pos[0], ends, kind="user")
     check_on_body(t, X, f"{where} ({path})")
     return t
 

@@ -19,25 +19,22 @@ from deep4d_addon.skeleton import Motion, Skeleton, forward_kinematics
 from deep4d_addon.skeleton_fit_capture import SKINNING_FILE, read_skinning
 from deep4d_addon.synth import rig as synth_rig
 
-_NEXT = {"Hips": "Spine", "Spine": "Spine1", "Spine1": "Spine2", "Spine2": "Neck", "Neck": "Head"}
-for _s in ("Left", "Right"):
-    _NEXT.update({_s + "Shoulder": _s + "Arm", _s + "Arm": _s + "ForeArm", _s + "ForeArm": _s + "Hand",
-                  _s + "UpLeg": _s + "Leg", _s + "Leg": _s + "Foot", _s + "Foot": _s + "ToeBase"})
-
-
-def stick_rig(frames=60, seed=0, rings=4, around=6, radius=0.04):
-    """A capture made by exact LBS: the canonical skeleton (the synthetic body's T-pose joints), a tube of
-    vertices around every bone, each vertex on its bone and, near the joint it starts at, blended with the
-    parent bone (convex, two bones); every joint turning about all three axes.  Returns (frames (T, V, 3),
-    true weights (V, J), joints (T, J, 3), rotations (T, J, 4), skeleton, motion, rest joints (J, 3))."""
+def tube_rig(names, parents, C, ends, frames=60, seed=0, rings=4, around=6, radius=0.04, amplitude=35.0):
+    """A capture made by exact LBS: a tube of vertices around every bone (from each joint to its first
+    child, or to its end ``ends[j]`` (J, 3 offsets) for a leaf), each vertex on its bone and, near the joint
+    it starts at, blended with the parent bone (convex, two bones); every joint turning about all three axes
+    (up to ``amplitude`` degrees), the root travelling.  Returns (frames (T, V, 3), true weights (V, J), joints
+    (T, J, 3), rotations (T, J, 4), skeleton, motion)."""
     rng = np.random.default_rng(seed)
-    names, parents = list(CANONICAL_JOINTS), list(CANONICAL_PARENTS)
-    C, ends = synth_rig.rest_positions(), synth_rig.end_offsets()
     J = len(names)
+    child = {}
+    for j, p in enumerate(parents):
+        if p >= 0:
+            child.setdefault(p, j)
     verts, W = [], []
-    for j, n in enumerate(names):
+    for j in range(J):
         a = C[j]
-        b = C[names.index(_NEXT[n])] if n in _NEXT else a + ends[j]
+        b = C[child[j]] if j in child else a + ends[j]
         ax = (b - a) / np.linalg.norm(b - a)
         e1 = np.cross(ax, [0.3, 0.5, 0.8])
         e1 /= np.linalg.norm(e1)
@@ -54,10 +51,11 @@ def stick_rig(frames=60, seed=0, rings=4, around=6, radius=0.04):
                     w[j] = 1.0
                 W.append(w)
     U, W = np.array(verts), np.array(W)
-    skel = Skeleton(names, parents, np.array([C[j] if p < 0 else C[j] - C[p] for j, p in enumerate(parents)]),
-                    {j: e for j, e in ends.items()})
+    skel = Skeleton(list(names), list(parents),
+                    np.array([C[j] if p < 0 else C[j] - C[p] for j, p in enumerate(parents)]),
+                    {j: ends[j] for j in range(J) if j not in child})
     t = np.arange(frames) / 30.0
-    amp = np.radians(rng.uniform(15, 35, (J, 3)))
+    amp = np.radians(rng.uniform(0.4 * amplitude, amplitude, (J, 3)))
     om, ph = rng.uniform(2, 6, (J, 3)), rng.uniform(0, 2 * np.pi, (J, 3))
     ang = amp[None] * (np.sin(om[None] * t[:, None, None] + ph[None]) - np.sin(ph[None]))     # 0 at frame 0
     motion = Motion(C[0] + np.stack([0.5 * t, 0.2 * np.sin(t), 0.02 * np.sin(3 * t)], 1),
@@ -65,6 +63,15 @@ def stick_rig(frames=60, seed=0, rings=4, around=6, radius=0.04):
     pos, rot = forward_kinematics(skel, motion)
     R = quat.to_matrix(rot)
     X = np.einsum("vj,tjab,vjb->tva", W, R, U[:, None, :] - C[None]) + np.einsum("vj,tja->tva", W, pos)
+    return X, W, pos, rot, skel, motion
+
+
+def stick_rig(frames=60, seed=0):
+    """:func:`tube_rig` on the canonical skeleton (the synthetic body's T-pose joints; each joint's first
+    child is the one its bone points at); also returns the rest joints."""
+    names, parents = list(CANONICAL_JOINTS), list(CANONICAL_PARENTS)
+    C, ends = synth_rig.rest_positions(), synth_rig.end_offsets()
+    X, W, pos, rot, skel, motion = tube_rig(names, parents, C, ends, frames, seed)
     return X, W, pos, rot, skel, motion, C
 
 
@@ -208,6 +215,37 @@ def test_refuses_a_non_humanoid_without_a_template(tmp_path):
     line = _error_line(cli("rig", cap, tmp_path / "out"))
     assert "does not look like an upright person" in line and "--template" in line
     assert not (tmp_path / "out").exists()
+
+
+def test_a_non_humanoid_is_fitted_from_its_template(tmp_path):
+    # A four-legged animal with its own joint names: refused without a template, fitted from one.
+    names = ["pelvis", "chest", "neck", "head", "hip_l", "knee_l", "hip_r", "knee_r", "shoulder_l", "elbow_l",
+             "shoulder_r", "elbow_r"]
+    parents = [-1, 0, 1, 2, 0, 4, 0, 6, 1, 8, 1, 10]
+    C = np.array([[-0.4, 0.0, 0.8], [0.4, 0.0, 0.8], [0.6, 0.0, 0.9], [0.75, 0.0, 1.1], [-0.45, 0.12, 0.75],
+                  [-0.45, 0.12, 0.4], [-0.45, -0.12, 0.75], [-0.45, -0.12, 0.4], [0.45, 0.12, 0.75],
+                  [0.45, 0.12, 0.4], [0.45, -0.12, 0.75], [0.45, -0.12, 0.4]])
+    ends = {3: np.array([0.2, 0.0, 0.0]), 5: np.array([0.0, 0.0, -0.35]), 7: np.array([0.0, 0.0, -0.35]),
+            9: np.array([0.0, 0.0, -0.35]), 11: np.array([0.0, 0.0, -0.35])}
+    X, W, pos, rot, skel, motion = tube_rig(names, parents, C, ends, frames=40, amplitude=25.0)
+    cap = _mesh_only(tmp_path / "animal", X.astype(np.float32))
+    assert "--template" in _error_line(cli("rig", cap, tmp_path / "out"))
+    rng = np.random.default_rng(3)
+    off = Skeleton(names, parents, skel.offsets + np.where(np.arange(len(names))[:, None] > 0,
+                                                           rng.normal(0.0, 0.01, skel.offsets.shape), 0.0),
+                   skel.end_sites)
+    bvh = tmp_path / "animal.bvh"
+    write_bvh(bvh, off, Motion(motion.root_positions[:1], motion.local_rotations[:1], 30.0))
+    r = cli("rig", cap, tmp_path / "out", "--template", bvh)
+    assert r.returncode == 0, r.stderr
+    out = Capture.open(tmp_path / "out")
+    # The joints come in the file's order (a BVH lists each subtree in turn), with their names and hierarchy.
+    order = [names.index(n) for n in out.joint_names]
+    assert sorted(order) == list(range(len(names)))
+    assert [names[parents[j]] if parents[j] >= 0 else None for j in order] == \
+        [out.joint_names[p] if p >= 0 else None for p in out.parents]
+    err = np.linalg.norm(np.asarray(out.joints("walk")) - pos[:, order], axis=-1).mean(axis=0)
+    assert err.max() < 0.005, dict(zip(out.joint_names, np.round(err * 1000, 1)))
 
 
 def test_refuses_a_fit_over_the_rmse_limit_naming_the_worst_region(stick, tmp_path):
