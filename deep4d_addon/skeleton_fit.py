@@ -7,7 +7,7 @@ such that classic linear blend skinning of the rest frame (:mod:`.classic_lbs`) 
 
     v_i(t) = sum_j w_ij (R_j(t) (v_i(r) - c_j) + p_j(t)),   p_j(t) = p_parent(t) + R_parent(t) (c_j - c_parent)
 
-(``r`` the rest frame, ``c_j`` the rest joints, ``R_j(r) = I``).  A bone's transform is ``x -> R_j x + d_j``;
+(``r`` the rest frame, ``c_j`` the rest joints, ``R_j(r) ~ I``: the rest frame is the rest pose).  A bone's transform is ``x -> R_j x + d_j``;
 joint ``j`` is where its parent's transform carries ``c_j``, so the hierarchy and the bone lengths hold
 exactly on every frame.
 
@@ -46,7 +46,6 @@ MIN_FRAMES = 10             # fewer frames cannot show every joint bending
 SMOOTH_FRAMES = 0.3         # sigma, frames, of the temporal blend of the Procrustes cross-covariances
 CENTRE_PRIOR = 1e-3         # a joint's pull towards its template position, of the joints' mean curvature
 ROBUST_QUANTILE = 0.5       # robustness scale: twice this quantile of the vertices' RMS errors
-FREE_SWEEP_PIVOTED = False
 MIN_WEIGHT = 0.02           # a vertex takes part in a bone's Procrustes from this weight up
 MAX_SHIFT = 0.05           # of the template's size (a person: ~9 cm): the farthest the motion moves a joint
 ITERATIONS = 8              # with joint refinement (a user template); 5 without (the humanoid)
@@ -89,7 +88,7 @@ class SkeletonFit:
     parents: list
     rest_joints: np.ndarray         # (J, 3) on the rest frame
     joints: np.ndarray              # (T, J, 3) world
-    rotations: np.ndarray           # (T, J, 4) world (w, x, y, z), identity on the rest frame
+    rotations: np.ndarray           # (T, J, 4) world (w, x, y, z), about identity on the rest frame
     rig: classic_lbs.ClassicLbs     # weights over the rest frame (its vertices, identity rotations, rest_joints)
     rest_index: int
     train: np.ndarray               # (T,) bool: the frames the weights were fitted on
@@ -179,7 +178,6 @@ class _Solver:
         self.D = np.zeros((self.T, self.J, 3))
         self.W = self._initial_weights()
         self.rho = np.ones(self.V)
-        self.residual = np.inf
         self.P = self.predict()
 
     # -- distances to the bones (segments from each joint to its children, or to its end) ------------------
@@ -292,10 +290,7 @@ class _Solver:
         MM = np.einsum("taki,tbkl->abil", M, M)
         A = (G[:, :, None, None] * MM).transpose(0, 2, 1, 3).reshape(3 * J, 3 * J)
         b = np.einsum("taki,tak->ai", M, Z).reshape(-1)
-        # The prior's weight grows with what the rig leaves unexplained (cloth, a wrong template): the less
-        # the frames are a rig's, the less they move its joints.
-        strength = CENTRE_PRIOR
-        lam = max(strength * float(np.trace(A)) / (3 * J), 1e-12)
+        lam = max(CENTRE_PRIOR * float(np.trace(A)) / (3 * J), 1e-12)
         c = np.linalg.solve(A + lam * np.eye(3 * J), b + lam * self.C0.reshape(-1)).reshape(J, 3)
         for j, p in enumerate(self.parents):
             if p < 0:
@@ -342,7 +337,6 @@ class _Solver:
         e = np.sqrt(np.mean(np.sum((self.P[tr] - self.X[tr]) ** 2, axis=-1), axis=0))
         scale = 2.0 * max(float(np.quantile(e, ROBUST_QUANTILE)), 1e-9)
         self.rho = 1.0 / (1.0 + (e / scale) ** 2)
-        self.residual = float(np.sqrt(np.sum(self.rho * e ** 2) / np.sum(self.rho)))
 
 
 def _check_frames(X, rest_index, sequence_ids) -> None:
@@ -379,7 +373,7 @@ def fit_skeleton(frames, template: Template, rest_index: int, sequence_ids=None,
         iterations = ITERATIONS if template.refine else 5
     for it in range(int(iterations)):
         if template.refine and it < CENTRE_ITERATIONS:
-            s.sweep(FREE_SWEEP_PIVOTED, f"fit skeleton {it + 1}/{iterations}: joints")
+            s.sweep(False, f"fit skeleton {it + 1}/{iterations}: joints")
             s.solve_centres()
         s.sweep(True, f"fit skeleton {it + 1}/{iterations}: bones")
         s.sweep(True, f"fit skeleton {it + 1}/{iterations}: bones")
@@ -391,8 +385,7 @@ def fit_skeleton(frames, template: Template, rest_index: int, sequence_ids=None,
     # The final rig: k and weight smoothing chosen by cross-validation on the training frames, the rest frame
     # first (choose_classic_lbs takes the first frame it is given as the rest shape).
     tr = np.concatenate([[r], np.flatnonzero(train & (np.arange(len(X)) != r))])
-    rot_r = rot.copy()
-    rig = classic_lbs.choose_classic_lbs(rot_r[tr], joints[tr], X[tr], sequences=seq[tr], faces=faces,
+    rig = classic_lbs.choose_classic_lbs(rot[tr], joints[tr], X[tr], sequences=seq[tr], faces=faces,
                                          candidates=(1, 2, 3, 4, 6), smoothing=(0,), progress=progress,
                                          order=s.order(6))
     rig.rest_index = r
