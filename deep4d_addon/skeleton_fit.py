@@ -7,9 +7,9 @@ such that classic linear blend skinning of the rest frame (:mod:`.classic_lbs`) 
 
     v_i(t) = sum_j w_ij (R_j(t) (v_i(r) - c_j) + p_j(t)),   p_j(t) = p_parent(t) + R_parent(t) (c_j - c_parent)
 
-(``r`` the rest frame, ``c_j`` the rest joints, ``R_j(r) ~ I``: the rest frame is the rest pose).  A bone's transform is ``x -> R_j x + d_j``;
-joint ``j`` is where its parent's transform carries ``c_j``, so the hierarchy and the bone lengths hold
-exactly on every frame.
+(``r`` the rest frame, ``c_j`` the rest joints, ``R_j(r) ~ I``: the rest frame is the rest pose).  A bone's
+transform is ``x -> R_j x + d_j``; joint ``j`` is where its parent's transform carries ``c_j``, so the
+hierarchy and the bone lengths hold exactly on every frame.
 
 The solve alternates, as skinning decompositions do (SSDR, Le & Deng 2012; with a skeleton, 2014):
 

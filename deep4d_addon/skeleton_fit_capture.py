@@ -105,10 +105,10 @@ def rig_capture(capture, out, *, template=None, rest_frame=None, max_rmse=None, 
     if rmse is not None and rmse > limit:
         by = fit.report["held_out_rmse_by_joint"]
         worst = max(by, key=by.get)
-        raise Deep4DError(f"{cap.root}: the fitted rig reproduces the held-out frames with RMSE {rmse * 1000:.1f} mm, over "
-                          f"the limit of {limit * 1000:.1f} mm (--max-rmse); worst region {fit.names[worst]!r} (the "
-                          f"vertices weighted most to it) at {by[worst] * 1000:.1f} mm: check the template there, or "
-                          "give --template FILE.bvh; nothing was written")
+        raise Deep4DError(f"{cap.root}: the fitted rig reproduces the held-out frames with RMSE "
+                          f"{rmse * 1000:.1f} mm, over the limit of {limit * 1000:.1f} mm (--max-rmse); worst region "
+                          f"{fit.names[worst]!r} (the vertices weighted most to it) at {by[worst] * 1000:.1f} mm: "
+                          "check the template there, or give --template FILE.bvh; nothing was written")
     info = {
         "input": str(cap.root),
         "template": "humanoid" if not template else f"bvh:{Path(template).name}",

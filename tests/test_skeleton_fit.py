@@ -13,7 +13,6 @@ from _support import cli, cli_until_sigterm, tree_digest
 from deep4d_addon import quat, skeleton_fit, skeleton_fit_template
 from deep4d_addon.bvh import write_bvh
 from deep4d_addon.capture import Capture, CaptureWriter
-from deep4d_addon.errors import Deep4DError
 from deep4d_addon.jointmap import CANONICAL_JOINTS, CANONICAL_PARENTS
 from deep4d_addon.skeleton import Motion, Skeleton, forward_kinematics
 from deep4d_addon.skeleton_fit_capture import SKINNING_FILE, read_skinning
