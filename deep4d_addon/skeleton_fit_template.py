@@ -276,7 +276,7 @@ def place_humanoid(X: np.ndarray, where: str = "rest frame") -> Template:
             arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
             P[side + "Hand"] = np.array([np.interp(0.75 * arc[-1], arc, pts[:, c]) for c in range(3)])
             reach = float(np.linalg.norm(pts[-1] - S))
-            if reach < 0.38 * H:         # the trace stopped early (a hand against the thigh): the wrist at an
+            if reach < 0.32 * H:         # the trace stopped early (a hand against the thigh): the wrist at an
                 direction = (pts[-1] - S) / max(reach, 1e-9)     # arm's length (0.31 H) the way it points
                 P[side + "Hand"] = S + 0.31 * H * direction
                 pts = np.concatenate([pts, (S + 0.42 * H * direction)[None]])
