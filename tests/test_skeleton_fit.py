@@ -305,3 +305,43 @@ def test_synthetic_round_trip(tiny_capture, tmp_path):
     err = np.linalg.norm(fitted - true, axis=-1).mean(axis=0)
     assert err.mean() < 0.05, dict(zip(cap.joint_names, np.round(err * 1000)))
     assert cap.texture_path("walk", 3).read_bytes() == truth.texture_path("walk", 3).read_bytes()
+
+
+# -- real data: the crane ----------------------------------------------------------------------------------
+
+def _pose_rig(rigged, bvh_path):
+    """The fitted rig (skinning.npz over the capture's rest frame) driven by a BVH through the retarget the
+    drive uses: world meshes (T, V, 3) and the driving skeleton's height."""
+    from deep4d_addon.bvh import load_bvh
+    from deep4d_addon.classic_lbs import ClassicLbs
+    from deep4d_addon.retarget import retarget_motion
+    cap = Capture.open(rigged)
+    sk = read_skinning(rigged)
+    rest = sk["rest_joints"].astype(np.float64)
+    offsets = np.array([rest[j] - rest[p] if p >= 0 else np.zeros(3) for j, p in enumerate(cap.parents)])
+    target = Skeleton(cap.joint_names, cap.parents, offsets)
+    src_skel, src_motion, _scale = load_bvh(bvh_path)
+    m = retarget_motion(target, src_skel, src_motion, source_name=Path(bvh_path).name)
+    pos, rot = forward_kinematics(target, m)
+    rig = ClassicLbs(sk["weights"].astype(np.float64), sk["joints"].astype(np.int64),
+                     sk["rest_vertices"].astype(np.float64), quat.identity((len(rest),)), rest, 0)
+    return rig.predict(rot, pos), pos
+
+
+@pytest.mark.slow
+def test_the_crane_fit_drives_without_nan(shared_data, tmp_path):
+    src = shared_data / "meshseq" / "vlasic_crane"
+    bvh = shared_data / "bvh" / "cmu_mb_fairmotion" / "01_01.bvh"
+    if not (src / "mesh_0000.obj").is_file() or not bvh.is_file():
+        pytest.skip("the crane or the CMU BVH is not in the shared data")
+    part = tmp_path / "crane_obj"                      # its first 20 frames keep the test short
+    part.mkdir()
+    for k in range(20):
+        (part / f"mesh_{k:04d}.obj").symlink_to(src / f"mesh_{k:04d}.obj")
+    assert cli("import", part, tmp_path / "crane").returncode == 0
+    r = cli("rig", tmp_path / "crane", tmp_path / "rigged")
+    assert r.returncode == 0, r.stderr
+    meshes, joints = _pose_rig(tmp_path / "rigged", bvh)
+    assert np.isfinite(meshes).all() and len(meshes) > 100
+    height = float(np.ptp(np.asarray(Capture.open(tmp_path / "crane").vertices("crane_obj"))[0][:, 2]))
+    assert 0.8 * height < np.ptp(meshes[0][:, 2]) < 1.2 * height
