@@ -345,3 +345,20 @@ def test_the_crane_fit_drives_without_nan(shared_data, tmp_path):
     assert np.isfinite(meshes).all() and len(meshes) > 100
     height = float(np.ptp(np.asarray(Capture.open(tmp_path / "crane").vertices("crane_obj"))[0][:, 2]))
     assert 0.8 * height < np.ptp(meshes[0][:, 2]) < 1.2 * height
+
+
+def test_classic_lbs_takes_the_candidate_joints_it_is_given():
+    from deep4d_addon import classic_lbs
+    from deep4d_addon.errors import Deep4DError
+    X, W, pos, rot, _skel, _motion, _C = stick_rig(frames=20)
+    # A shin vertex near the knee: its nearest joints by distance leave out the thigh it is blended with;
+    # given candidates that include it (here its true joints), the exact weights come back.
+    i = int(np.flatnonzero((W[:, CANONICAL_JOINTS.index("LeftUpLeg")] > 0.1)
+                           & (W[:, CANONICAL_JOINTS.index("LeftLeg")] > 0.5))[0])
+    by_joint = classic_lbs.nearest_order(X[0], pos[0], 4)
+    assert CANONICAL_JOINTS.index("LeftUpLeg") not in by_joint[i]
+    order = np.argsort(-W, axis=1, kind="stable")[:, :4]
+    rig = classic_lbs.fit_classic_lbs(rot, pos, X, k=4, order=order)
+    assert np.abs(_dense(rig, W.shape[1]) - W).max() < 1e-3
+    with pytest.raises(Deep4DError, match="candidate joints"):
+        classic_lbs.fit_classic_lbs(rot, pos, X, k=4, order=order[:, :2])
