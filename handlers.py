@@ -1,6 +1,6 @@
 """Persistent application handlers: every frame change writes each Deep4D character's frame.
 
-What a frame shows is the engine's answer (:mod:`.deep4d_addon.playback`): the character's frame source
+What a frame shows is the engine's answer (:mod:`.deep4d_addon.playback.frames`): the character's frame source
 (made from its settings by :mod:`.sources`: the decoded sequence, the captured frames, or a track a script
 attached) says which frame the scene frame shows, its vertices and point velocity, the root transform and
 the texture at the level of detail asked for.  This module only copies those arrays into Blender data:
@@ -31,8 +31,8 @@ from bpy.app.handlers import persistent
 from mathutils import Matrix
 
 from . import character, sources
-from .deep4d_addon.errors import Deep4DError
-from .deep4d_addon.playback import MotionBuffers, pick_lod
+from .deep4d_addon.core.errors import Deep4DError
+from .deep4d_addon.playback.frames import MotionBuffers, pick_lod
 
 _rendering = False
 _paused = 0

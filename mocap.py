@@ -10,17 +10,17 @@ and the live drive (``sources.py`` plays it, ``handlers.py`` evaluates it each f
 * :func:`sample_armature`: the poses of an action's frame range (the bake), with the characters paused.
 * :class:`LiveMocap`: a frame source that evaluates the armature at the scene's frame (through the
   depsgraph, after it was evaluated for that frame: ``frame_change_post``), retargets and encodes that pose
-  with the engine's :class:`..deep4d_addon.drive.LiveDrive` and shows its code.
+  with the engine's :class:`..deep4d_addon.mocap.drive.LiveDrive` and shows its code.
 """
 from __future__ import annotations
 
 import bpy
 import numpy as np
 
-from .deep4d_addon import quat
-from .deep4d_addon.errors import Deep4DError
-from .deep4d_addon.playback import LiveTrack
-from .deep4d_addon.skeleton import Motion, Skeleton
+from .deep4d_addon.rig import quat
+from .deep4d_addon.core.errors import Deep4DError
+from .deep4d_addon.playback.frames import LiveTrack
+from .deep4d_addon.rig.skeleton import Motion, Skeleton
 
 MIN_BONE_LENGTH = 1e-6          # metres (armature space): a bone shorter than this has no direction
 
@@ -169,7 +169,7 @@ class LiveMocap(LiveTrack):
     (metres; None where the model does not measure it)."""
 
     def __init__(self, obj, decoders, model, arm_name: str, joint_map, *, in_place_xy=None, strength: float):
-        from .deep4d_addon.drive import LiveDrive
+        from .deep4d_addon.mocap.drive import LiveDrive
         super().__init__(decoders, name=f"live mocap drive ({arm_name})")
         arm = find_armature(arm_name)
         self.arm_name = arm.name

@@ -24,9 +24,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deep4d_addon import classic_lbs, skeleton_fit, skeleton_fit_template  # noqa: E402
-from deep4d_addon.capture import Capture  # noqa: E402
-from deep4d_addon.progress import ConsoleProgress  # noqa: E402
+from deep4d_addon.rig import classic_lbs, skeleton_fit, skeleton_template as skeleton_fit_template
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.core.progress import ConsoleProgress
 
 LIMBS = [(f"{s}{a}", f"{s}{b}") for s in ("Left", "Right")
          for a, b in (("Arm", "ForeArm"), ("ForeArm", "Hand"), ("UpLeg", "Leg"), ("Leg", "Foot"))]

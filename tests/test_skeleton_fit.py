@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from _support import cli, cli_until_sigterm, tree_digest
-from deep4d_addon import quat, skeleton_fit, skeleton_fit_template
-from deep4d_addon.bvh import write_bvh
-from deep4d_addon.capture import Capture, CaptureWriter
-from deep4d_addon.jointmap import CANONICAL_JOINTS, CANONICAL_PARENTS
-from deep4d_addon.skeleton import Motion, Skeleton, forward_kinematics
-from deep4d_addon.skeleton_fit_capture import SKINNING_FILE, read_skinning
+from deep4d_addon.rig import quat, skeleton_fit, skeleton_template as skeleton_fit_template
+from deep4d_addon.io.bvh import write_bvh
+from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.rig.jointmap import CANONICAL_JOINTS, CANONICAL_PARENTS
+from deep4d_addon.rig.skeleton import Motion, Skeleton, forward_kinematics
+from deep4d_addon.io.fitted_skeleton import SKINNING_FILE, read_skinning
 from deep4d_addon.synth import rig as synth_rig
 
 def tube_rig(names, parents, C, ends, frames=60, seed=0, rings=4, around=6, radius=0.04, amplitude=35.0):
@@ -312,9 +312,9 @@ def test_synthetic_round_trip(tiny_capture, tmp_path):
 def _pose_rig(rigged, bvh_path):
     """The fitted rig (skinning.npz over the capture's rest frame) driven by a BVH through the retarget the
     drive uses: world meshes (T, V, 3) and the driving skeleton's height."""
-    from deep4d_addon.bvh import load_bvh
-    from deep4d_addon.classic_lbs import ClassicLbs
-    from deep4d_addon.retarget import retarget_motion
+    from deep4d_addon.io.bvh import load_bvh
+    from deep4d_addon.rig.classic_lbs import ClassicLbs
+    from deep4d_addon.rig.retarget import retarget_motion
     cap = Capture.open(rigged)
     sk = read_skinning(rigged)
     rest = sk["rest_joints"].astype(np.float64)
@@ -348,8 +348,8 @@ def test_the_crane_fit_drives_without_nan(shared_data, tmp_path):
 
 
 def test_classic_lbs_takes_the_candidate_joints_it_is_given():
-    from deep4d_addon import classic_lbs
-    from deep4d_addon.errors import Deep4DError
+    from deep4d_addon.rig import classic_lbs
+    from deep4d_addon.core.errors import Deep4DError
     X, W, pos, rot, _skel, _motion, _C = stick_rig(frames=20)
     # A shin vertex near the knee: its nearest joints by distance leave out the thigh it is blended with;
     # given candidates that include it (here its true joints), the exact weights come back.
