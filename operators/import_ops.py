@@ -12,9 +12,10 @@ from ..deep4d_addon.core.errors import Deep4DError
 from .common import fail as _fail, float_problem, launch
 
 
-def _run_job(op, context, label: str, argv: list[str], capture_dir: str, refresh_only: bool = False):
+def _run_job(op, context, label: str, argv: list[str], capture_dir: str, refresh_only: bool = False, then=None):
     """Start (or, in background mode, run to the end) an engine job that writes ``capture_dir``, then load
-    the capture as the character (or refresh the character of that capture when sequences were appended)."""
+    the capture as the character (or refresh the character of that capture when sequences were appended);
+    ``then(job)``, when given, runs after that (the next job of a chain)."""
     def on_done(job):
         ctx = bpy.context
         if job.error:
@@ -29,6 +30,9 @@ def _run_job(op, context, label: str, argv: list[str], capture_dir: str, refresh
         except Deep4DError as e:
             job.error = f"{label}: {e}"
             print(f"Deep4D: {job.error}")
+            return
+        if then is not None:
+            then(job)
             return
         note = character.pose_input_note((job.result or {}).get("pose_input"))
         if note and not bpy.app.background:     # the operator has reported already; the panel says it too
@@ -115,6 +119,9 @@ class DEEP4D_OT_import_mesh_folder(bpy.types.Operator):
     up_axis: bpy.props.EnumProperty(name="Up Axis", items=_UP_ITEMS, default='Y')
     scale: bpy.props.FloatProperty(name="Scale", description="Source units to metres", default=1.0,
                                    min=1e-6, soft_max=100.0)
+    fit_skeleton: bpy.props.BoolProperty(
+        name="Fit Skeleton", description="Without a skeleton file: fit one to the meshes after the import (the "
+                                         "capture <capture>_rigged, which mocap can drive once trained)")
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -138,7 +145,25 @@ class DEEP4D_OT_import_mesh_folder(bpy.types.Operator):
             argv += ["--name", self.sequence_name]
         if self.append:
             argv += ["--append"]
-        return _run_job(self, context, "Import meshes", argv, out, refresh_only=self.append)
+        then = None
+        if self.fit_skeleton and not self.skeleton:
+            from .rig_ops import default_out, fit_job, rig_argv
+            rigged = default_out(out)
+
+            def then(job):
+                fit = fit_job(bpy.context, "Fit Skeleton", rig_argv(out, rigged), rigged)
+                if bpy.app.background:
+                    jobs.run_blocking(fit)
+                    if fit.error:
+                        job.error = fit.error
+                else:                       # after this job's timer has let go of it
+                    def start_fit():
+                        try:
+                            jobs.start(fit)
+                        except RuntimeError as e:
+                            print(f"Deep4D: Fit Skeleton: {e}")
+                    bpy.app.timers.register(start_fit, first_interval=0.1)
+        return _run_job(self, context, "Import meshes", argv, out, refresh_only=self.append, then=then)
 
 
 class DEEP4D_OT_synthesize_capture(bpy.types.Operator):

@@ -62,6 +62,7 @@ class DEEP4D_PT_character(bpy.types.Panel):
                 col = layout.box().column(align=True)
                 for i, line in enumerate(lines):
                     col.label(text=line, icon='INFO' if i == 0 else 'BLANK1')
+                col.operator("deep4d.fit_skeleton", icon='ARMATURE_DATA')
         layout.prop(s, "playback")
         if s.playback not in ('NONE', 'MOCAP'):
             layout.prop(s, "sequence")

@@ -1,0 +1,91 @@
+"""Fit Skeleton: a mesh-only capture becomes a skeleton capture that mocap can drive.
+
+The fit runs the engine's ``rig`` command in a child process (``jobs.py``: progress in the panel, *Cancel*
+leaves nothing half written), in Blender's own Python (the fit needs numpy only).  The fitted capture is a
+new folder; the character of the mesh-only capture is kept as it is, and the fitted capture comes in as a new
+character beside it, ready to train.
+"""
+from __future__ import annotations
+
+import os
+
+import bpy
+
+from .. import character, jobs
+from ..deep4d_addon.core.errors import Deep4DError
+from .common import active_character, fail as _fail, launch
+
+RIGGED_SUFFIX = "_rigged"
+
+
+def rig_argv(capture: str, out: str, *, template: str = "", rest_frame: str = "") -> list[str]:
+    """The ``rig`` command line for a capture folder (``python -m deep4d_addon rig --help``)."""
+    argv = ["rig", capture, out]
+    if template:
+        argv += ["--template", template]
+    if rest_frame.strip():
+        argv += ["--rest-frame", rest_frame.strip()]
+    return argv
+
+
+def default_out(capture: str) -> str:
+    return os.path.normpath(capture) + RIGGED_SUFFIX
+
+
+def fit_job(context, label: str, argv: list[str], out: str) -> jobs.Job:
+    """The job that fits and, when it is done, brings the fitted capture in as a character."""
+    def on_done(job):
+        if job.error:
+            print(f"Deep4D: {job.error}")
+            return
+        try:
+            obj = character.build_character(bpy.context, out)
+        except Deep4DError as e:
+            job.error = f"{label}: {e}"
+            print(f"Deep4D: {job.error}")
+            return
+        print(f"Deep4D: {label}: {obj.name} is the fitted capture ({out})")
+
+    return jobs.Job(label, argv, on_done=on_done, scene=context.scene)
+
+
+class DEEP4D_OT_fit_skeleton(bpy.types.Operator):
+    """Fit an articulated skeleton and skinning weights to the active character's meshes (a capture without a
+    skeleton), written as a new capture that mocap can drive once trained"""
+    bl_idname = "deep4d.fit_skeleton"
+    bl_label = "Fit Skeleton"
+
+    out_dir: bpy.props.StringProperty(
+        name="Fitted Capture", subtype='DIR_PATH',
+        description="Where the fitted capture is written (empty: beside the capture, named <capture>_rigged); "
+                    "the capture itself is never changed")
+    template: bpy.props.StringProperty(
+        name="Template", subtype='FILE_PATH',
+        description="A BVH skeleton whose first frame stands as the person does on the rest frame (needed for "
+                    "an animal; empty: the humanoid template, placed automatically)")
+    rest_frame: bpy.props.StringProperty(
+        name="Rest Frame", description="The frame the template is placed on, N or SEQUENCE:N (empty: detected "
+                                       "for the humanoid, the first frame with a template)")
+
+    @classmethod
+    def poll(cls, context):
+        return active_character(context) is not None and jobs.current() is None
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_props_dialog(self)
+
+    def execute(self, context):
+        obj = active_character(context)
+        if obj is None:
+            return _fail(self, "Select a Deep4D character")
+        capture = character.resolve_path(obj.deep4d.capture_dir, obj)
+        if not os.path.isfile(os.path.join(capture, "capture.json")):
+            return _fail(self, f"{obj.name}: capture folder not found: {capture}")
+        out = bpy.path.abspath(self.out_dir) if self.out_dir else default_out(capture)
+        template = bpy.path.abspath(self.template) if self.template else ""
+        argv = rig_argv(capture, out, template=template, rest_frame=self.rest_frame)
+        job = fit_job(context, "Fit Skeleton", argv, out)
+        return launch(self, job, lambda: f"Fit Skeleton: done; the fitted capture is {out}")
+
+
+classes = (DEEP4D_OT_fit_skeleton,)
