@@ -10,7 +10,7 @@ import os
 import bpy
 import numpy as np
 
-from . import idprops
+from . import idprops, playstate
 from .deep4d_addon import describe
 from .deep4d_addon.capture import Capture
 from .deep4d_addon.errors import Deep4DError
@@ -192,8 +192,8 @@ def build_character(context, capture_dir: str, *, name: str | None = None) -> bp
     context.view_layer.objects.active = obj
     # Frame handlers write mesh and image data while the render thread reads them.
     context.scene.render.use_lock_interface = True
-    from . import handlers
-    handlers.refresh_object(context.scene, obj)
+    playstate.mark_all_stale()             # a new character: the handler's list of them is made again
+    playstate.refresh_object(context.scene, obj)
     return obj
 
 

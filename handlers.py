@@ -15,6 +15,13 @@ message of an unexpected error, whose traceback goes to the console) and the con
 per change.  After a failure the character's frame source is built again on the next frame, so what was put
 right in the meantime (a capture folder back in place, a property repaired) plays again by itself.
 
+The frame handler is told of changes (:mod:`.playstate`) instead of looking for them on every frame: the
+characters of a scene are listed once (:func:`characters`) and listed again after a load, an undo or redo, a
+scene or collection edit (depsgraph updates) or a character made; what each one plays is looked at again
+when a property's ``update=`` or an operator marks it stale.  What tells nothing (files on disk, an ID
+property a script replaced) is looked at once every ``playback.CHECK_EVERY`` seconds, or as soon as a read
+fails.
+
 A character whose data would not keep what the handler writes is not played, and its status says why
 (:func:`.character.read_only_reason`): one linked from another .blend (library data is read-only) or whose
 mesh is linked.  A library override of a character with a local mesh plays, from its library's bake, with
@@ -22,7 +29,6 @@ its own playback settings (they are overridable).
 """
 from __future__ import annotations
 
-import contextlib
 import os
 import traceback
 
@@ -30,26 +36,14 @@ import bpy
 from bpy.app.handlers import persistent
 from mathutils import Matrix
 
-from . import character, sources
+from . import character, playstate, sources
+from .deep4d_addon import playback
 from .deep4d_addon.errors import Deep4DError
 from .deep4d_addon.playback import MotionBuffers, pick_lod
 
 _rendering = False
-_paused = 0
 _IDENTITY = Matrix.Identity(4)
-
-
-@contextlib.contextmanager
-def paused():
-    """No character is played inside this block: frame changes write nothing (an operator stepping the scene
-    through an armature's action to sample it).  The caller sets the scene's frame back afterwards, which
-    shows the characters that frame again."""
-    global _paused
-    _paused += 1
-    try:
-        yield
-    finally:
-        _paused -= 1
+paused = playstate.paused           # (public here too) no character is played inside this block
 
 
 def is_live(obj) -> bool:
@@ -163,6 +157,8 @@ def clear_players() -> None:
     for p in _players.values():
         p.sources.close()
     _players.clear()
+    sources.detach_all()
+    _roster.clear()
     _printed.clear()                # a file opened afresh reports its messages again
 
 
@@ -214,12 +210,27 @@ def refresh_object(scene, obj, depsgraph=None) -> None:
         try:
             player.apply(scene, obj, depsgraph)
         except Exception as e:
+            e = gone_instead(player.source, e)
             player.after_error()
             _report(obj, player, failure_text(e), e)
             return
         _report(obj, player, getattr(player.source, "note", ""))
     except Exception as e:              # even the status could not be written (a removed object, ...)
         _print_once(f"{getattr(obj, 'name_full', '?')}: {failure_text(e)}", e)
+
+
+def gone_instead(source, error: BaseException) -> BaseException:
+    """A read that failed (an OSError) where the source's files are gone: the source's own check says so
+    (``capture folder not found: ...``, the message a person acts on); else the error itself."""
+    check = getattr(source, "check", None)
+    if isinstance(error, OSError) and check is not None:
+        try:
+            check()
+        except Deep4DError as gone:
+            return gone
+        except Exception:
+            pass
+    return error
 
 
 def _print(message: str, error: BaseException | None = None) -> None:
@@ -247,16 +258,38 @@ def guarded(fn):
     return persistent(handler)
 
 
+_roster: dict = {}      # scene session_uid -> ((epoch, objects in the file), clock(), [character objects])
+
+
+def characters(scene) -> list:
+    """The scene's characters (mesh objects with ``deep4d.is_character``), listed again only when told
+    (:func:`.playstate.mark_all_stale`), when the file's number of objects changed (a script linking,
+    appending or overriding one outside the event loop, where no depsgraph update tells), or
+    :data:`~.deep4d_addon.playback.CHECK_EVERY` seconds after the last listing; not on every frame."""
+    key = scene.session_uid
+    entry = _roster.get(key)
+    told = (playstate.epoch(), len(bpy.data.objects))
+    now = playback.clock()
+    if entry is None or entry[0] != told or not 0.0 <= now - entry[1] < playback.CHECK_EVERY:
+        entry = _roster[key] = (told, now, [o for o in scene.objects if o.type == 'MESH' and o.deep4d.is_character])
+    return entry[2]
+
+
 def refresh_scene(scene, live=None, depsgraph=None) -> None:
     """Write every character's frame (``live`` True / False: only those driven live / the others)."""
-    for obj in scene.objects:
-        if obj.type == 'MESH' and obj.deep4d.is_character and (live is None or is_live(obj) == live):
-            refresh_object(scene, obj, depsgraph)
+    for obj in characters(scene):
+        try:
+            if live is not None and is_live(obj) != live:
+                continue
+        except ReferenceError:          # removed since it was listed: list them again next time
+            playstate.mark_all_stale()
+            continue
+        refresh_object(scene, obj, depsgraph)
 
 
 @guarded
 def on_frame_change_pre(scene, depsgraph=None):
-    if not _paused:
+    if not playstate.is_paused():
         refresh_scene(scene, live=False)
 
 
@@ -264,18 +297,34 @@ def on_frame_change_pre(scene, depsgraph=None):
 def on_frame_change_post(scene, depsgraph=None):
     """Characters driven live: the armatures are evaluated for the new frame now.  What is written here is
     evaluated in the frame change's second pass, so viewport and render (``-a`` too) show it."""
-    if not _paused:
+    if not playstate.is_paused():
         refresh_scene(scene, live=True, depsgraph=depsgraph)
 
 
 @guarded
 def on_depsgraph_update_post(scene, depsgraph=None):
-    """A live drive's armature, its pose or action edited: forget its poses and show the edit."""
-    if _paused or depsgraph is None or not _players:
+    """A scene or collection edited (objects linked or removed, the frame range, the frame rate): every
+    character is looked at again; a character tagged (its custom properties edited in the panel,
+    ``update_tag``): that one.  A live drive's armature, its pose or action edited: forget its poses and show
+    the edit.  (Frame changes send no depsgraph update: what the handler writes there tells nothing.)"""
+    if playstate.is_paused() or depsgraph is None:
         return
     ids = None
-    for obj in scene.objects:
-        if obj.type != 'MESH' or not obj.deep4d.is_character or not is_live(obj):
+    for u in depsgraph.updates:
+        if isinstance(u.id, (bpy.types.Scene, bpy.types.Collection)):
+            playstate.mark_all_stale()
+        elif isinstance(u.id, bpy.types.Object):
+            obj = u.id.original
+            if obj.type == 'MESH' and obj.deep4d.is_character:
+                playstate.mark_stale(obj)       # tagged: e.g. a custom property removed in its panel
+    if not _players:
+        return
+    for obj in characters(scene):
+        try:
+            if not is_live(obj):
+                continue
+        except ReferenceError:
+            playstate.mark_all_stale()
             continue
         player = existing_player(obj)
         source = player.source if player is not None else None
@@ -290,6 +339,13 @@ def on_depsgraph_update_post(scene, depsgraph=None):
         if edited:
             source.forget()
             refresh_object(scene, obj, depsgraph)
+
+
+@guarded
+def on_undo_redo(*_args):
+    """An undo or redo gives back other data (the settings, the bakes, which objects there are): every
+    character is looked at again."""
+    playstate.mark_all_stale()
 
 
 @guarded
@@ -322,6 +378,7 @@ def on_load_post_migrate(*_args):
 @guarded
 def on_load_post(*_args):
     clear_players()
+    playstate.mark_all_stale()
     for scene in bpy.data.scenes:
         if any(o.deep4d.is_character for o in scene.objects):
             if scene.library is None:
@@ -361,10 +418,16 @@ _handlers = (
     (bpy.app.handlers.render_init, on_render_init),
     (bpy.app.handlers.render_complete, on_render_end),
     (bpy.app.handlers.render_cancel, on_render_end),
+    (bpy.app.handlers.undo_post, on_undo_redo),
+    (bpy.app.handlers.redo_post, on_undo_redo),
 )
 
 
+playstate.set_refresher(refresh_object)
+
+
 def register():
+    playstate.set_refresher(refresh_object)
     for lst, fn in _handlers:
         if fn not in lst:
             lst.append(fn)
@@ -374,4 +437,5 @@ def unregister():
     for lst, fn in _handlers:
         while fn in lst:
             lst.remove(fn)
+    playstate.set_refresher(None)
     clear_players()

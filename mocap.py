@@ -8,6 +8,9 @@ and the live drive (``sources.py`` plays it, ``handlers.py`` evaluates it each f
   local rotation ``parent^-1 * world``.  Forward kinematics of that skeleton and motion gives back the bones'
   world heads.
 * :func:`sample_armature`: the poses of an action's frame range (the bake), with the characters paused.
+* the drive's joint names: :data:`PRESETS` (the presets the operators offer, :data:`PRESET_ITEMS`) and the
+  character's joint map list (:func:`list_map`, :func:`resolve_preset`, :func:`panel_lines`; the operators of
+  ``operators/jointmap_ops.py`` fill, import and export it);
 * :class:`LiveMocap`: a frame source that evaluates the armature at the scene's frame (through the
   depsgraph, after it was evaluated for that frame: ``frame_change_post``), retargets and encodes that pose
   with the engine's :class:`..deep4d_addon.drive.LiveDrive` and shows its code.
@@ -17,12 +20,27 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from .deep4d_addon import quat
+from . import playstate
+from .deep4d_addon import jointmap, quat
 from .deep4d_addon.errors import Deep4DError
 from .deep4d_addon.playback import LiveTrack
 from .deep4d_addon.skeleton import Motion, Skeleton
 
 MIN_BONE_LENGTH = 1e-6          # metres (armature space): a bone shorter than this has no direction
+
+# The drive's joint-name presets: operator enum id -> the engine's name (:data:`..deep4d_addon.jointmap.
+# PRESETS`); CUSTOM is the character's own joint map list (:func:`resolve_preset`).
+PRESETS = {'AUTO': "auto", 'CANONICAL': "canonical", 'CMU': "cmu_motionbuilder", 'DAZ': "daz",
+           'CC': "reallusion_cc", 'MIXAMO': "mixamo", 'CUSTOM': "custom"}
+PRESET_ITEMS = [
+    ('AUTO', "Automatic", "Detect the naming convention from the bone names"),
+    ('CANONICAL', "Mixamo / Deep4D", "Mixamo names and the project's own synthetic skeleton"),
+    ('CMU', "CMU (MotionBuilder)", "The CMU database as converted for MotionBuilder (cgspeed)"),
+    ('DAZ', "Daz", "Daz Studio figures"),
+    ('CC', "Character Creator", "Reallusion Character Creator / iClone"),
+    ('MIXAMO', "Mixamo", "Mixamo rigs (the canonical names behind a namespace prefix such as mixamorig:)"),
+    ('CUSTOM', "Custom (Joint Map)", "The character's own joint map list (Joint Map in its Mocap Drive box)"),
+]
 
 
 def find_armature(name: str):
@@ -131,21 +149,70 @@ class ArmatureRest:
         return quat.normalize(local), root
 
 
+# -- the character's joint map list ----------------------------------------------------------------------
+def list_map(obj) -> dict:
+    """The character's joint map list as canonical joint -> bone name (unmapped rows left out)."""
+    return {it.target: it.source for it in obj.deep4d.joint_map if it.target and it.source.strip()}
+
+
+def resolve_preset(obj, preset: str):
+    """What ``drive_motion(joint_map=)`` takes for a drive preset of :data:`PRESETS`: its engine name, or for
+    'CUSTOM' the character's list (a Deep4DError naming the required joints it leaves unmapped)."""
+    if preset != 'CUSTOM':
+        return PRESETS[preset]
+    if not len(obj.deep4d.joint_map):
+        raise Deep4DError(f"{obj.name}: its joint map list is empty: fill it from a preset (Fill Joint Map) or "
+                          "import a preset file, or pick a naming preset")
+    m = list_map(obj)
+    jointmap.check_required(m, source_name=obj.name, what="joint map list")
+    return m
+
+
+def armature_bones(name: str) -> list | None:
+    """The bone names of the armature object called ``name``; None where there is no such armature."""
+    arm = bpy.data.objects.get(name) if name else None
+    return [b.name for b in arm.data.bones] if arm is not None and arm.type == 'ARMATURE' else None
+
+
+def panel_lines(obj) -> list:
+    """(icon, text) lines for the panel: required joints the list leaves unmapped, optional ones and what they
+    get, bones the armature lacks, and the capture's joints outside the canonical set."""
+    s = obj.deep4d
+    m = list_map(obj)
+    capture = [n for n in str(obj.get("deep4d_joint_names", "")).split(",") if n]
+    d = jointmap.describe(m, capture)
+    out = []
+    if d["required"]:
+        out.append(('ERROR', f"Required, unmapped: {', '.join(d['required'])}"))
+    for c, what in d["optional"].items():
+        out.append(('INFO', f"{c} unmapped: {what}"))
+    bones = armature_bones(s.joint_map_armature or s.mocap_armature)
+    if bones is not None:
+        lookup = {jointmap.normal_name(b) for b in bones}
+        wrong = [f"{c} -> {n}" for c, n in m.items() if n not in bones and jointmap.normal_name(n) not in lookup]
+        if wrong:
+            out.append(('ERROR', f"Not bones of {s.joint_map_armature or s.mocap_armature}: {', '.join(wrong)}"))
+    if d["capture_extra"]:
+        out.append(('INFO', f"Capture joints outside the map (follow their parent): "
+                    f"{', '.join(d['capture_extra'])}"))
+    return out
+
+
+# -- the armature, frame by frame ----------------------------------------------------------------------
 def scene_fps(scene) -> float:
     return scene.render.fps / scene.render.fps_base
 
 
 def sample_armature(arm, scene, frames: tuple[int, int] | None = None) -> tuple[Skeleton, Motion]:
     """The armature's rest skeleton (its transform at the first frame) and its action's motion, Blender
-    space; the characters are not played meanwhile (``handlers.paused``: 10x faster, no decode each frame)
+    space; the characters are not played meanwhile (``playstate.paused``: 10x faster, no decode each frame)
     and the scene's frame is set back afterwards, which shows them that frame again."""
-    from . import handlers
     start, end = frames if frames is not None else action_frames(arm)
     frame, subframe = scene.frame_current, scene.frame_subframe
     depsgraph = bpy.context.evaluated_depsgraph_get()
     rest, world = None, []
     try:
-        with handlers.paused():
+        with playstate.paused():
             for f in range(start, end + 1):
                 scene.frame_set(f)
                 ev = arm.evaluated_get(depsgraph)

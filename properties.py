@@ -17,6 +17,8 @@ import contextlib
 
 import bpy
 
+from . import playstate
+
 # Blender 4.5+ wants path properties that may hold "//" paths to say so; 4.2-4.4 lack the option.
 PATH_OPTIONS = {'PATH_SUPPORTS_BLEND_RELATIVE'} if bpy.app.version >= (4, 5, 0) else set()
 OVERRIDABLE = {'LIBRARY_OVERRIDABLE'}
@@ -48,10 +50,22 @@ def quiet_updates():
 
 
 def _tag_redraw(self, context):
+    """What the character plays changed: it is marked stale and shown now (outside :func:`quiet_updates`)."""
     if _quiet:
+        playstate.mark_stale(self.id_data)
         return
-    from . import handlers
-    handlers.refresh_object(context.scene, self.id_data)
+    playstate.refresh_object(context.scene, self.id_data)
+
+
+def _stale(self, context):
+    """A setting the source is made from changed (a path, a version bumped by an operator): the character's
+    source is looked at again before its next frame; the operator that set it shows the frame."""
+    playstate.mark_stale(self.id_data)
+
+
+def _roster_stale(self, context):
+    """An object became (or stopped being) a character: the handler lists the characters again."""
+    playstate.mark_all_stale()
 
 
 def _request_motion_search(self, context, edit_text):
@@ -99,10 +113,10 @@ _texture_items = [('FULL', "Full", "The model's full texture size", 0)] + [
 
 
 class Deep4DObjectSettings(bpy.types.PropertyGroup):
-    is_character: bpy.props.BoolProperty(name="Deep4D Character", default=False)
+    is_character: bpy.props.BoolProperty(name="Deep4D Character", default=False, update=_roster_stale)
     capture_dir: bpy.props.StringProperty(
         name="Capture", description="Capture folder of this character (relative to the .blend when saved)",
-        subtype='DIR_PATH', options=PATH_OPTIONS)
+        subtype='DIR_PATH', options=PATH_OPTIONS, update=_stale)
     sequences: bpy.props.CollectionProperty(type=Deep4DSequence)
     num_vertices: bpy.props.IntProperty(name="Vertices", min=0)
     playback: bpy.props.EnumProperty(
@@ -118,10 +132,11 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
         default='CAPTURE', update=_tag_redraw, override=OVERRIDABLE)
     model_dir: bpy.props.StringProperty(
         name="Model", description="Trained model folder (relative to the .blend when saved)",
-        subtype='DIR_PATH', options=PATH_OPTIONS)
+        subtype='DIR_PATH', options=PATH_OPTIONS, update=_stale)
     model_info: bpy.props.StringProperty(name="Model Info", description="What the attached model is")
     bake_version: bpy.props.IntProperty(
-        name="Bake Version", description="Changes whenever latents are baked, so playback reloads them", min=0)
+        name="Bake Version", description="Changes whenever latents are baked, so playback reloads them", min=0,
+        update=_stale)
     sequence: bpy.props.StringProperty(
         name="Sequence", description="Captured sequence to play", search=_sequence_search,
         update=_tag_redraw, override=OVERRIDABLE)
@@ -142,7 +157,7 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
     motion_requests_index: bpy.props.IntProperty(name="Active Motion Request", min=0)
     graph_version: bpy.props.IntProperty(
         name="Graph Version", description="Changes whenever the motion graph is stored, so playback plans again",
-        min=0)
+        min=0, update=_stale)
     graph_theta: bpy.props.FloatProperty(
         name="Shape vs Appearance", description="Weight of the shape against the appearance in the frame "
         "dissimilarity (1: shape only, 0: appearance only)", default=0.5, min=0.0, max=1.0, subtype='FACTOR')
@@ -164,13 +179,14 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
                                              "its preset file)")
     # -- mocap drive (operators/drive_ops.py bakes it: the deep4d_mocap_* ID properties) ---------------------
     mocap_armature: bpy.props.StringProperty(
-        name="Mocap Armature", description="Armature whose action the mocap drive was baked from")
+        name="Mocap Armature", description="Armature whose action the mocap drive was baked from",
+        update=_stale)
     mocap_frame_start: bpy.props.IntProperty(
         name="Mocap Start Frame", description="Scene frame that shows the mocap drive's first frame", default=1,
         update=_tag_redraw)
     mocap_version: bpy.props.IntProperty(
         name="Mocap Version", description="Changes whenever a mocap drive is baked, so playback reloads it",
-        min=0)
+        min=0, update=_stale)
     mocap_live: bpy.props.BoolProperty(
         name="Live", description="Evaluate the armature at every frame (its action or pose edits show at once) "
         "instead of playing the bake; a farm render plays the bake", update=_tag_redraw,
@@ -181,18 +197,19 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
         "is the learnt detail (cloth, hair)", default=0.0, min=0.0, max=1.0, subtype='FACTOR',
         update=_tag_redraw, override=OVERRIDABLE)
     mocap_preset: bpy.props.StringProperty(
-        name="Mocap Joint Names", description="Joint-name preset the drive was set up with (drive_from_armature)")
+        name="Mocap Joint Names", description="Joint-name preset the drive was set up with (drive_from_armature)",
+        update=_stale)
     mocap_in_place: bpy.props.BoolProperty(name="Mocap In Place", description="The drive keeps the root on its "
-                                           "spot")
+                                           "spot", update=_stale)
     mocap_origin: bpy.props.FloatVectorProperty(
         name="Mocap Spot", description="Where an in-place live drive keeps the root (x, y; the retargeted root at "
-        "the action's first frame)", size=2, subtype='TRANSLATION', unit='LENGTH')
+        "the action's first frame)", size=2, subtype='TRANSLATION', unit='LENGTH', update=_stale)
     mocap_dropped: bpy.props.StringProperty(
         name="Mocap Joints Placed", description="Capture joints the drive placed as if the armature lacked them, "
         "for a zero-length bone (two bone heads at one place); comma-separated, empty when none")
     mocap_model_digest: bpy.props.StringProperty(
         name="Mocap Model", description="Digest of the model the mocap bake was encoded with (another model "
-        "cannot play its codes)")
+        "cannot play its codes)", update=_stale)
     status: bpy.props.StringProperty(name="Status", description="Why playback is not updating (or what it "
                                      "cannot show, such as a shape-only model's textures), if anything")
 

@@ -27,7 +27,8 @@ them and builds the source.  Per playback setting:
 
 A script can play any other source (a motion-graph performance or a mocap drive built as a LatentTrack of
 its own arrays) with :func:`attach`; it plays through the same handler until :func:`detach`.  It is not
-saved with the .blend.  Opened captures and model decoders are kept while their paths stay the same (and,
+saved with the .blend.  A script that replaces a character's baked ID properties without a new version
+number calls :func:`changed` (else it is seen within a second: :class:`ObjectSources`).  Opened captures and model decoders are kept while their paths stay the same (and,
 for a capture, while its capture.json is the same file: one that went away, came back or was replaced by a
 copy is opened afresh).  A shape-only model whose capture is not here plays its shapes without textures, and
 the status says so.
@@ -39,6 +40,7 @@ import os
 import bpy
 import numpy as np
 
+from . import playstate
 from .character import LATENT_DIM, LATENTS, ROOT_POSITION, ROOT_ROTATION, check_schema, resolve_path
 from .deep4d_addon import playback
 from .deep4d_addon.capture import CAPTURE_JSON, Capture
@@ -82,8 +84,8 @@ def read_id_table(obj, key: str):
 
 def bake_layout(obj) -> tuple:
     """A cheap fingerprint of the baked properties (which there are, their sequences and lengths, the latent
-    size), asked on every frame: deleting or replacing one without a new ``bake_version`` still reloads the
-    bake.  (Values changed in place, same lengths, are seen once ``bake_version`` changes.)"""
+    size), asked whenever the source is looked at (:class:`ObjectSources`): deleting or replacing one without a
+    new ``bake_version`` still reloads the bake.  (Values changed in place, same lengths, are seen once ``bake_version`` changes.)"""
     out = []
     for key in (LATENTS, ROOT_POSITION, ROOT_ROTATION):
         value = obj.get(key)
@@ -112,8 +114,8 @@ def read_baked(obj) -> dict:
 
 # -- the mocap drive ----------------------------------------------------------------------------------
 def mocap_layout(obj) -> tuple:
-    """A cheap fingerprint of the mocap bake (each property's length or type), asked on every frame: a bake
-    replaced or deleted by a script without a new ``mocap_version`` is read again."""
+    """A cheap fingerprint of the mocap bake (each property's length or type), asked whenever the source is
+    looked at: a bake replaced or deleted by a script without a new ``mocap_version`` is read again."""
     out = []
     for key in (MOCAP_LATENTS, MOCAP_ROOT_POSITION, MOCAP_ROOT_ROTATION, MOCAP_NEAREST):
         value = obj.get(key)
@@ -160,14 +162,15 @@ def baked_series(obj, key: str):
 # -- the motion graph ---------------------------------------------------------------------------------
 def motion_requests(obj) -> tuple:
     """The character's motion requests as ((scene frame, motion, speed or 0), ...), sorted by frame: part of
-    the performance's signature, asked on every frame."""
+    the performance's signature, asked whenever the source is looked at."""
     return tuple(sorted((int(r.frame), str(r.motion), round(float(r.speed), 6))
                         for r in obj.deep4d.motion_requests))
 
 
 def graph_layout(obj) -> tuple | None:
-    """A cheap fingerprint of the stored graph (its model digest, transition count and build time), asked on
-    every frame: a graph replaced or deleted by a script, without a new ``graph_version``, is read again."""
+    """A cheap fingerprint of the stored graph (its model digest, transition count and build time), asked
+    whenever the source is looked at: a graph replaced or deleted by a script, without a new
+    ``graph_version``, is read again."""
     g = obj.get(GRAPH)
     if g is None:
         return None
@@ -243,7 +246,8 @@ def stored_graph_digest(obj):
 def capture_stamp(path: str):
     """Which capture.json is at ``path`` now (device, inode, modification time), None where there is none:
     part of the source's signature, so a capture that goes away, comes back or is replaced by a copy is
-    opened afresh before the next frame (files opened earlier still read the deleted ones)."""
+    opened afresh (files opened earlier still read the deleted ones) once it is looked at again: within
+    :data:`~.deep4d_addon.playback.CHECK_EVERY` seconds, or at once after a read failed."""
     try:
         st = os.stat(os.path.join(path, CAPTURE_JSON)) if path else None
     except OSError:
@@ -252,7 +256,12 @@ def capture_stamp(path: str):
 
 
 class ObjectSources:
-    """One character's frame source, rebuilt when its playback settings change."""
+    """One character's frame source, rebuilt when its playback settings change.
+
+    What it plays is looked at again (its settings' signature, the capture's stamp, the bake's layout) only
+    when the handler was told of a change (:mod:`.playstate`: a property's update, an operator, a load or
+    undo) or at most once every :data:`~.deep4d_addon.playback.CHECK_EVERY` seconds (files on disk and ID
+    properties replaced by a script tell nothing); other frames ask :meth:`current` for the source it has."""
 
     def __init__(self):
         self.capture = self.capture_path = None
@@ -261,11 +270,33 @@ class ObjectSources:
         self.graph_cache = None
         self.source = None
         self.signature = None
-        self.attached = None
+        self.uid = None                 # the character's session_uid (its attached source is kept by it)
+        self.told = None                # playstate.stamp of the character when its source was looked at
+        self.looked = None              # playback.clock() then
+
+    @property
+    def attached(self):
+        """The source a script attached (:func:`attach`), None when the settings say what plays."""
+        return _attached.get(self.uid) if self.uid is not None else None
 
     # -- what plays ----------------------------------------------------------------------------------
     def current(self, obj) -> playback.FrameSource:
         """The source the character plays now, its timing following the character's Start Frame."""
+        uid = obj.session_uid
+        told, now = playstate.stamp(obj), playback.clock()
+        looked = self.looked
+        if (uid == self.uid and told == self.told and looked is not None
+                and 0.0 <= now - looked < playback.CHECK_EVERY):
+            source = _attached.get(uid) or self.source
+            if source is not None:
+                return source           # nothing told, and checked less than a second ago
+        self.uid = uid
+        source = self.look(obj)
+        self.told, self.looked = told, now
+        return source
+
+    def look(self, obj) -> playback.FrameSource:
+        """:meth:`current` in full: the settings' signature, the source built again where it changed."""
         s = obj.deep4d
         source = self.attached
         if source is None:
@@ -381,9 +412,8 @@ class ObjectSources:
             raise Deep4DError(f"Stay Near Captured must be a finite number from 0 to 1, got {strength!r}")
         if s.mocap_live:
             from . import mocap
-            from .operators.jointmap_ops import resolve_preset
             track = mocap.LiveMocap(obj, decoders, decoders.model, s.mocap_armature,
-                                    resolve_preset(obj, s.mocap_preset or 'AUTO'),
+                                    mocap.resolve_preset(obj, s.mocap_preset or 'AUTO'),
                                     in_place_xy=tuple(s.mocap_origin) if s.mocap_in_place else None,
                                     strength=s.mocap_learnt_space)
             track.note = note
@@ -409,16 +439,6 @@ class ObjectSources:
             self.graph_cache = None
             self.graph_cache = (key, read_graph(obj))
         return self.graph_cache[1]
-
-    def attach(self, source: playback.FrameSource) -> None:
-        if self.attached is not None and self.attached is not source:
-            self.attached.close()
-        self.attached = source
-
-    def detach(self) -> None:
-        if self.attached is not None:
-            self.attached.close()
-        self.attached = None
 
     # -- what is opened once -------------------------------------------------------------------------
     def open_capture(self, path: str) -> Capture:
@@ -457,7 +477,7 @@ class ObjectSources:
     def drop_source(self) -> None:
         if self.source is not None:
             self.source.close()
-        self.source = self.signature = None
+        self.source = self.signature = self.looked = None
 
     def after_error(self) -> None:
         """After a frame failed: build the source again on the next frame (an attached one stays), so what
@@ -471,19 +491,39 @@ class ObjectSources:
                 source.close()
 
 
+_attached: dict = {}        # session_uid -> the source a script attached to that character
+
+
 def attach(obj, source: playback.FrameSource) -> None:
     """Play ``source`` on the character (while its playback is not Off) instead of what its settings say,
     from its Start Frame, through the same frame handler; until :func:`detach`.  Not saved with the .blend."""
-    from . import handlers
     if source.num_vertices != len(obj.data.vertices):
         raise Deep4DError(f"{source.name}: {source.num_vertices:,} vertices per frame, {obj.name} has "
                           f"{len(obj.data.vertices):,}")
-    handlers.player_for(obj).sources.attach(source)
-    handlers.refresh_object(bpy.context.scene, obj)
+    old = _attached.get(obj.session_uid)
+    if old is not None and old is not source:
+        old.close()
+    _attached[obj.session_uid] = source
+    playstate.refresh_object(bpy.context.scene, obj)
 
 
 def detach(obj) -> None:
     """Back to what the character's settings say it plays."""
-    from . import handlers
-    handlers.player_for(obj).sources.detach()
-    handlers.refresh_object(bpy.context.scene, obj)
+    old = _attached.pop(obj.session_uid, None)
+    if old is not None:
+        old.close()
+    playstate.refresh_object(bpy.context.scene, obj)
+
+
+def detach_all() -> None:
+    """Every attached source closed and forgotten (a file opened afresh: they are not saved with a .blend)."""
+    for source in _attached.values():
+        source.close()
+    _attached.clear()
+
+
+def changed(obj) -> None:
+    """Tell the frame handler that a script changed the character's baked ID properties (``deep4d_latents``,
+    ``deep4d_graph``, the mocap bake ...) without a new ``bake_version`` / ``graph_version`` /
+    ``mocap_version``: its source is looked at again before the next frame (untold, within a second)."""
+    playstate.mark_stale(obj)

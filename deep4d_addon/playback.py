@@ -22,16 +22,19 @@ performance, a mocap drive through the pose encoder) is a :class:`LatentTrack` b
 plays through the same handler; a source of another kind subclasses :class:`FrameSource`.  :class:`Timing` is the one place that maps scene frames to source frames
 (start frame; hold, repeat or bounce outside the source's range).
 
-Every :meth:`FrameSource.at` first asks the source whether what it reads is still there
-(:meth:`FrameSource.check`): a source that reads a capture (its meshes, or its PNGs under a shape-only model)
-raises ``capture folder not found: ROOT`` (:func:`check_capture_folder`) while the folder is gone, even where
-the frame itself would come from an open file or from frames decoded ahead.
+:meth:`FrameSource.at` asks the source whether what it reads is still there (:meth:`FrameSource.check`) on
+its first frame, then at most once every :data:`CHECK_EVERY` seconds of :func:`clock` (files on disk are not
+events: a stat per frame was part of every frame's cost), and on every frame once a check failed: a source
+that reads a capture (its meshes, or its PNGs under a shape-only model) raises ``capture folder not found:
+ROOT`` (:func:`check_capture_folder`) while the folder is gone, even where the frame itself would come from an
+open file or from frames decoded ahead.
 """
 from __future__ import annotations
 
 import math
 import numbers
 import os
+import time
 from typing import Hashable, NamedTuple
 
 import numpy as np
@@ -45,6 +48,8 @@ PREFETCH = 8                    # frames decoded ahead on the workers while play
 TEXTURE_WORKERS = 2             # decode-ahead threads, each with its own appearance decoder ...
 WORKER_THREADS = 1              # ... of one onnxruntime thread (2 x 1 beats 1 x 2 threads on 2 cores)
 TEXTURE_CACHE_BYTES = 256 << 20     # decoded textures kept per source (16 frames at 1024^2, 64 at 512^2)
+CHECK_EVERY = 1.0               # seconds: what is on disk (a capture folder) is looked at no more often
+clock = time.monotonic          # the clock of CHECK_EVERY (tests set their own instead of sleeping)
 
 HOLD, REPEAT, BOUNCE = "HOLD", "REPEAT", "BOUNCE"
 MODES = (HOLD, REPEAT, BOUNCE)
@@ -147,7 +152,8 @@ def interpolate_root(p0, q0, p1, q1, f: float, out: np.ndarray) -> np.ndarray:
 
 def check_capture_folder(root) -> None:
     """The one message for a capture that is not there (moved, renamed, deleted, its drive unmounted):
-    ``capture folder not found: ROOT``, at open and on every frame played from it."""
+    ``capture folder not found: ROOT``, at open and whenever a source playing from it checks
+    (:meth:`FrameSource.check_due`)."""
     root = os.fspath(root) if root else ""
     if not root or not os.path.isfile(os.path.join(root, CAPTURE_JSON)):
         raise Deep4DError(f"capture folder not found: {root or '(none)'}")
@@ -187,6 +193,7 @@ class FrameSource:
         self._cache_lod = None
         self._last_frame = None         # the integer scene frame of the last whole-frame at()
         self._asked = None              # the Frame of the last at()
+        self._checked = None            # clock() of the last check() that passed
 
     # -- what subclasses give ------------------------------------------------------------------------
     def shape(self, key, out: np.ndarray) -> None:
@@ -203,12 +210,23 @@ class FrameSource:
         return IDENTITY
 
     def check(self) -> None:
-        """Raise a Deep4DError when what the frames are read from is gone (asked on every frame: a file
-        opened earlier can still be read after its folder was deleted, shapes and textures decoded ahead
-        are in memory, and neither must hide that the capture is gone)."""
+        """Raise a Deep4DError when what the frames are read from is gone (asked by :meth:`at` at most once
+        every :data:`CHECK_EVERY` seconds: a file opened earlier can still be read after its folder was
+        deleted, shapes and textures decoded ahead are in memory, and neither must hide that the capture is
+        gone)."""
         check = getattr(self.textures, "check", None)
         if check is not None:
             check()
+
+    def check_due(self) -> None:
+        """:meth:`check` when it is due: the first frame, :data:`CHECK_EVERY` seconds after the last check
+        that passed, and every frame after one that failed."""
+        now = clock()
+        last = self._checked
+        if last is None or not 0.0 <= now - last < CHECK_EVERY:
+            self._checked = None
+            self.check()
+            self._checked = now
 
     # -- the interface -------------------------------------------------------------------------------
     def key(self, index: int):
@@ -220,7 +238,7 @@ class FrameSource:
         The shape and texture follow the integer frame; the root follows the subframe too (motion blur).
         ``playing``: the timeline is playing (decode ahead even when frames are skipped).
         """
-        self.check()
+        self.check_due()
         frame = int(frame)
         frames, timing = self.frames, self.timing
         ahead = playing or (self._last_frame is not None and frame == self._last_frame + 1)
@@ -540,7 +558,7 @@ class LiveTrack(FrameSource):
         return (self.name, 0, self.revision)
 
     def at(self, frame: int, subframe: float = 0.0, *, playing: bool = False) -> Frame:
-        self.check()
+        self.check_due()
         if not self.is_set:
             raise Deep4DError(f"{self.name}: no pose evaluated yet")
         key = self.key(0)

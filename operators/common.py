@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import bpy
 
-from .. import jobs
+from .. import jobs, playstate
 
 
 def active_character(context):
@@ -22,8 +22,7 @@ class OnCharacter:
 
 def refresh(context, obj) -> None:
     """Show what the character plays now (after its settings changed)."""
-    from .. import handlers
-    handlers.refresh_object(context.scene, obj)
+    playstate.refresh_object(context.scene, obj)
 
 
 def fail(op, message: str):

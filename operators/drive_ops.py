@@ -25,21 +25,10 @@ import numpy as np
 
 from .. import character, idprops, sources
 from ..deep4d_addon.errors import Deep4DError
-from ..mocap import (MIN_BONE_LENGTH, ArmatureRest, action_frames, find_armature,  # noqa: F401  (public here too)
-                     sample_armature, scene_fps)
+from ..mocap import (MIN_BONE_LENGTH, PRESET_ITEMS as _PRESET_ITEMS, PRESETS,  # noqa: F401  (public here too)
+                     ArmatureRest, action_frames, find_armature, resolve_preset, sample_armature, scene_fps)
 from .common import active_character, refresh, fail as _fail
 
-PRESETS = {'AUTO': "auto", 'CANONICAL': "canonical", 'CMU': "cmu_motionbuilder", 'DAZ': "daz",
-           'CC': "reallusion_cc", 'MIXAMO': "mixamo", 'CUSTOM': "custom"}     # CUSTOM: jointmap_ops.resolve_preset
-_PRESET_ITEMS = [
-    ('AUTO', "Automatic", "Detect the naming convention from the bone names"),
-    ('CANONICAL', "Mixamo / Deep4D", "Mixamo names and the project's own synthetic skeleton"),
-    ('CMU', "CMU (MotionBuilder)", "The CMU database as converted for MotionBuilder (cgspeed)"),
-    ('DAZ', "Daz", "Daz Studio figures"),
-    ('CC', "Character Creator", "Reallusion Character Creator / iClone"),
-    ('MIXAMO', "Mixamo", "Mixamo rigs (the canonical names behind a namespace prefix such as mixamorig:)"),
-    ('CUSTOM', "Custom (Joint Map)", "The character's own joint map list (Joint Map in its Mocap Drive box)"),
-]
 MAXFRAME = sources.MAXFRAME     # Blender's last scene frame (and -MAXFRAME its first)
 _versions_issued: dict = {}     # session_uid -> the highest mocap_version given out this session
 
@@ -87,7 +76,6 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
     s = obj.deep4d
     if preset not in PRESETS:
         raise Deep4DError(f"joint map preset {preset!r} unknown ({', '.join(PRESETS)})")
-    from .jointmap_ops import resolve_preset
     joint_map = resolve_preset(obj, preset)          # CUSTOM: the list, refused here when it lacks joints
     arm = find_armature(arm_name)
     start, end = action_frames(arm)

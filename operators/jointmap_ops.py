@@ -6,8 +6,11 @@ per canonical joint in canonical order) and exchanged with preset files (``deep4
 * ``deep4d.export_joint_map(filepath, overwrite=False)`` writes it as a preset file (an existing file is kept
   unless ``overwrite``);
 * ``deep4d.import_joint_map(filepath)`` fills it from a preset file;
-* ``deep4d.drive_from_armature(preset='CUSTOM')`` drives with it (:func:`resolve_preset`); a list that leaves
-  required joints unmapped is refused, naming them, and nothing is stored.
+* ``deep4d.drive_from_armature(preset='CUSTOM')`` drives with it (:func:`..mocap.resolve_preset`); a list that
+  leaves required joints unmapped is refused, naming them, and nothing is stored.
+
+Reading the list (:func:`..mocap.list_map`, :func:`..mocap.panel_lines`) is not an operator: it is in
+``mocap.py``, below the operators and ``sources.py`` (which resolves a live drive's preset).
 """
 import os
 
@@ -18,13 +21,9 @@ from .. import character
 from ..deep4d_addon import jointmap
 from ..deep4d_addon.errors import Deep4DError
 from ..deep4d_addon.retarget import CANONICAL_JOINTS
+from ..mocap import (PRESET_ITEMS as _PRESET_ITEMS, PRESETS, armature_bones, list_map,  # noqa: F401 (public here too)
+                     panel_lines, resolve_preset)
 from .common import OnCharacter, active_character, fail as _fail
-from .drive_ops import PRESETS, _PRESET_ITEMS
-
-
-def list_map(obj) -> dict:
-    """The character's joint map list as canonical joint -> bone name (unmapped rows left out)."""
-    return {it.target: it.source for it in obj.deep4d.joint_map if it.target and it.source.strip()}
 
 
 def set_map(obj, joints: dict) -> None:
@@ -36,48 +35,6 @@ def set_map(obj, joints: dict) -> None:
         it.name = it.target = c
         it.source = joints.get(c, "")
     obj.deep4d.joint_map_index = 0
-
-
-def resolve_preset(obj, preset: str):
-    """What ``drive_motion(joint_map=)`` takes for a drive preset of ``drive_ops.PRESETS``: its engine name,
-    or for 'CUSTOM' the character's list (a Deep4DError naming the required joints it leaves unmapped)."""
-    if preset != 'CUSTOM':
-        return PRESETS[preset]
-    if not len(obj.deep4d.joint_map):
-        raise Deep4DError(f"{obj.name}: its joint map list is empty: fill it from a preset (Fill Joint Map) or "
-                          "import a preset file, or pick a naming preset")
-    m = list_map(obj)
-    jointmap.check_required(m, source_name=obj.name, what="joint map list")
-    return m
-
-
-def armature_bones(name: str) -> list | None:
-    arm = bpy.data.objects.get(name) if name else None
-    return [b.name for b in arm.data.bones] if arm is not None and arm.type == 'ARMATURE' else None
-
-
-def panel_lines(obj) -> list:
-    """(icon, text) lines for the panel: required joints the list leaves unmapped, optional ones and what they
-    get, bones the armature lacks, and the capture's joints outside the canonical set."""
-    s = obj.deep4d
-    m = list_map(obj)
-    capture = [n for n in str(obj.get("deep4d_joint_names", "")).split(",") if n]
-    d = jointmap.describe(m, capture)
-    out = []
-    if d["required"]:
-        out.append(('ERROR', f"Required, unmapped: {', '.join(d['required'])}"))
-    for c, what in d["optional"].items():
-        out.append(('INFO', f"{c} unmapped: {what}"))
-    bones = armature_bones(s.joint_map_armature or s.mocap_armature)
-    if bones is not None:
-        lookup = {jointmap.normal_name(b) for b in bones}
-        wrong = [f"{c} -> {n}" for c, n in m.items() if n not in bones and jointmap.normal_name(n) not in lookup]
-        if wrong:
-            out.append(('ERROR', f"Not bones of {s.joint_map_armature or s.mocap_armature}: {', '.join(wrong)}"))
-    if d["capture_extra"]:
-        out.append(('INFO', f"Capture joints outside the map (follow their parent): "
-                    f"{', '.join(d['capture_extra'])}"))
-    return out
 
 
 def _pick_armature(context, obj) -> str:

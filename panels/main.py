@@ -275,7 +275,7 @@ def current_stretch(context, obj):
 
 def draw_joint_map(box, context, obj) -> None:
     """The character's joint map list (Joint Names: Custom drives with it) and what it leaves unmapped."""
-    from ..operators.jointmap_ops import panel_lines
+    from ..mocap import panel_lines
     s = obj.deep4d
     row = box.row(align=True)
     row.label(text=f"Joint Map{': ' + s.joint_map_name if s.joint_map_name else ''}", icon='BONE_DATA')

@@ -252,10 +252,12 @@ def test_a_stale_graph_is_named_on_the_character(blender, character, tiny_graph)
     store_graph(blender, obj, tiny_graph[0])
     d = obj["deep4d_graph"].to_dict()
     d["model"]["digest"] = "0" * 32
-    obj["deep4d_graph"] = d
+    obj["deep4d_graph"] = d                 # a script replacing an ID property tells the handler so
+    blender.sources.changed(obj)
     bpy.context.scene.frame_set(4)
     assert obj.deep4d.status.startswith("the motion graph is out of date: the model changed")
     del obj["deep4d_graph"]
+    blender.sources.changed(obj)
     bpy.context.scene.frame_set(5)
     assert obj.deep4d.status.startswith(f"{obj.name} has no motion graph (deep4d_graph); build it")
     assert "deep4d_latents" in obj, "nothing baked is lost"

@@ -19,8 +19,9 @@ The rules under test:
   frame; the next frame builds the source again, so what was put right plays by itself.
 * baked properties: each message names the property and sequence (``deep4d_root_rotation['walk']``) and the
   reason, never a numpy message.
-* a capture folder that is gone is named (``capture folder not found: PATH``) on every frame, whatever was
-  decoded ahead or is still open, and playback resumes when it is back.
+* a capture folder that is gone is named (``capture folder not found: PATH``) within a second (it is looked
+  at once a second, and when a read fails) and then on every frame, whatever was decoded ahead or is still
+  open, and playback resumes when it is back.
 * library data is read-only: a linked character is not played or baked and its status says why; a library
   override with a local mesh plays its library's bake with its own (overridable, saved) settings.
 * a bake never reuses a ``bake_version`` of this session, so an undo followed by a new bake plays the new one.
@@ -150,6 +151,20 @@ def character(blender, capture, tiny_model):
     bpy.context.scene.frame_set(3)
     assert obj.deep4d.status == ""
     return obj
+
+
+@pytest.fixture
+def clock(blender, monkeypatch):
+    """The add-on's ``playback.clock`` moved by hand: what is on disk is looked at once a second, not on every
+    frame (``advance()``: a second goes by), without sleeping."""
+    class Clock:
+        now = 100.0
+
+        def advance(self, seconds=blender.deep4d_addon.playback.CHECK_EVERY):
+            self.now += seconds
+    c = Clock()
+    monkeypatch.setattr(blender.deep4d_addon.playback, "clock", lambda: c.now)
+    return c
 
 
 # -- item 11: a model of another capture is refused at load ------------------------------------------------
@@ -342,7 +357,9 @@ def test_11_deleting_a_baked_property_needs_no_new_bake_version_and_loading_agai
                                                                                              tiny_model):
     import bpy
     version = character.deep4d.bake_version
-    del character["deep4d_root_rotation"]           # as a person would in the Custom Properties panel
+    del character["deep4d_root_rotation"]           # as a person would in the Custom Properties panel, ...
+    character.update_tag()                          # ... which tags the object: a depsgraph update tells
+    bpy.context.view_layer.update()
     bpy.context.scene.frame_set(4)
     assert character.deep4d.status == f"deep4d_root_rotation is missing (the character has deep4d_latents){AGAIN}"
     assert character.deep4d.bake_version == version
@@ -425,7 +442,7 @@ def test_11_15_hostile_id_properties_in_a_fresh_process_and_in_a_saved_blend(cap
 
 # -- item 14: the capture folder goes away during playback -------------------------------------------------
 def test_14_a_capture_folder_gone_during_playback_is_named_and_playback_resumes_when_it_is_back(blender,
-                                                                                                 capture):
+                                                                                                 capture, clock):
     import bpy
     from deep4d_addon.capture import Capture
     frames = np.asarray(Capture.open(capture).vertices("walk"))
@@ -437,6 +454,7 @@ def test_14_a_capture_folder_gone_during_playback_is_named_and_playback_resumes_
     last = mesh_co(obj).copy()
     away = capture.with_name("moved away")
     capture.rename(away)
+    clock.advance()                         # the folder is looked at once a second (or when a read fails)
     for f in (4, 5):
         scene.frame_set(f)
         assert obj.deep4d.status == f"capture folder not found: {capture}"
@@ -448,6 +466,7 @@ def test_14_a_capture_folder_gone_during_playback_is_named_and_playback_resumes_
     copy = capture.with_name("kept")
     shutil.copytree(capture, copy)
     shutil.rmtree(capture)                  # deleted: the files it had open are still readable
+    clock.advance()
     scene.frame_set(7)
     assert obj.deep4d.status == f"capture folder not found: {capture}"
     np.testing.assert_array_equal(mesh_co(obj), frames[5])
@@ -458,7 +477,7 @@ def test_14_a_capture_folder_gone_during_playback_is_named_and_playback_resumes_
 
 
 def test_14_a_shape_only_model_plays_its_shapes_without_the_capture_and_says_so(blender, capture,
-                                                                                tiny_shape_cli):
+                                                                                tiny_shape_cli, clock):
     import bpy
     from deep4d_addon.appearance import to_blender_pixels
     from deep4d_addon.capture import Capture
@@ -479,11 +498,13 @@ def test_14_a_shape_only_model_plays_its_shapes_without_the_capture_and_says_so(
     assert obj.deep4d.status == ""
     np.testing.assert_allclose(pixels(), to_blender_pixels(textures.texture("walk", 2)), atol=1e-6)
     capture.rename(capture.with_name("away"))
+    clock.advance()
     scene.frame_set(4)
     assert obj.deep4d.status == (f"capture folder not found: {capture}; the model's shapes play without the "
                                  "capture's textures")
     np.testing.assert_allclose(mesh_co(obj), decode(model, "walk", 3), atol=1e-5)
     capture.with_name("away").rename(capture)
+    clock.advance()                         # the shapes play on: the capture is found back within a second
     scene.frame_set(5)
     assert obj.deep4d.status == ""
     np.testing.assert_allclose(pixels(), to_blender_pixels(textures.texture("walk", 4)), atol=1e-6)
@@ -498,9 +519,13 @@ def test_14_a_capture_folder_deleted_while_rendering_frames_in_a_fresh_process(c
         bpy.ops.deep4d.import_capture(directory={str(capture)!r})
         obj = bpy.context.active_object
         scene = bpy.context.scene
+        from deep4d.deep4d_addon import playback        # a second goes by while the frames render:
+        now = [100.0]
+        playback.clock = lambda: now[0]
         for f in range(1, 6):
             scene.frame_set(f)
         shutil.rmtree({str(capture)!r})
+        now[0] += playback.CHECK_EVERY
         for f in range(6, 12):
             scene.frame_set(f)
         print("STATUS", repr(obj.deep4d.status))

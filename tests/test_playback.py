@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from deep4d_addon import quat
+from deep4d_addon import playback, quat
 from deep4d_addon.appearance import to_blender_pixels
 from deep4d_addon.capture import Capture
 from deep4d_addon.errors import Deep4DError
@@ -383,26 +383,49 @@ def test_the_captured_sequence_is_a_source_with_its_meshes_and_pngs(tiny_capture
     src.close()
 
 
-def test_a_captured_sequence_names_its_folder_on_every_frame_while_the_folder_is_gone(tiny_capture, tmp_path):
-    """Frames decoded ahead and files still open must not hide that the capture went away (item 14)."""
+@pytest.fixture
+def clock(monkeypatch):
+    """``playback.clock`` moved by hand: the once-a-second look at files on disk, without sleeping."""
+    class Clock:
+        now = 100.0
+
+        def advance(self, seconds=playback.CHECK_EVERY):
+            self.now += seconds
+    c = Clock()
+    monkeypatch.setattr(playback, "clock", lambda: c.now)
+    return c
+
+
+def test_a_captured_sequence_names_its_folder_within_a_second_and_on_every_frame_while_it_is_gone(
+        tiny_capture, tmp_path, clock, monkeypatch):
+    """Frames decoded ahead and files still open must not hide that the capture went away (item 14); the
+    folder is looked at on the first frame, then at most once a second (not on every frame)."""
     import shutil
     root = tmp_path / "cap"
     shutil.copytree(tiny_capture, root)
     cap = Capture.open(root)
     src = CapturedSequence(cap, "walk", timing=Timing(start=1))
     motion = MotionBuffers(src.num_vertices, ahead=8)
+    looked = []
+    check = src.check
+    monkeypatch.setattr(src, "check", lambda: (looked.append(clock.now), check()))
     for f in (1, 2):                            # forward: the next 8 shapes and textures are read ahead
         frame = src.at(f)
         motion.load(src, frame, 30.0)
         src.texture(frame.key, src.lods[0])
+    assert looked == [100.0], "the folder is looked at on the first frame only, within the second"
     root.rename(tmp_path / "away")
-    for f in (3, 4):
+    motion.load(src, src.at(3), 30.0)           # within the second: from the files still open
+    np.testing.assert_array_equal(motion.co, cap.vertices("walk")[2])
+    clock.advance()
+    for f in (4, 5):                            # a second later, and every frame while it is gone
         with pytest.raises(Deep4DError) as e:
             src.at(f)
         assert str(e.value) == f"capture folder not found: {root}"
+    assert looked == [100.0, 101.0, 101.0]
     (tmp_path / "away").rename(root)
-    motion.load(src, src.at(3), 30.0)
-    np.testing.assert_array_equal(motion.co, cap.vertices("walk")[2])
+    motion.load(src, src.at(4), 30.0)
+    np.testing.assert_array_equal(motion.co, cap.vertices("walk")[3])
     src.close()
 
 
