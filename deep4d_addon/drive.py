@@ -260,7 +260,15 @@ class LearntSpace:
     positions, RMS over joints as everywhere in the project), weighted by inverse distance, so a captured
     pose gets its own latent back.  Only the latent is pulled: a corrective model's pose code (the joint
     rotations that skin its base) stays the mocap's, so the limbs keep following the mocap while the
-    corrective (cloth, hair) keeps to what the capture showed."""
+    corrective (cloth, hair) keeps to what the capture showed.
+
+    The nearest frames of a few poses (a live drive: one a frame) are found without measuring every captured
+    pose: the poses are grouped around :attr:`centres` (farthest-point picks), each group with the radius of
+    its farthest pose, and only the groups that can hold a pose nearer than the ``k``-th nearest found so far
+    are measured (the triangle inequality: exact, the same frames as measuring them all).  Many poses at once
+    (a bake) are measured against every captured pose in one product (:meth:`nearest_all`)."""
+
+    PRUNED_ROWS = 8             # up to this many poses at once: the grouped search, one pose at a time
 
     def __init__(self, model, capture=None, k: int = NEAREST):
         from .modelfile import to_root_frame
@@ -277,31 +285,95 @@ class LearntSpace:
         self.latents = np.concatenate(latents)
         self.k = max(1, min(int(k), len(self.poses)))
         self._sq = np.einsum("ij,ij->i", self.poses, self.poses)
+        self._group()
+
+    def _group(self) -> None:
+        """About sqrt(N) (at most 64) groups of captured poses around farthest-point centres, stored group by
+        group (``_members`` the poses' indices, ``_counts`` the poses of each group, ``_radius`` its radius)."""
+        P = self.poses
+        n = len(P)
+        c = int(min(64, max(1, np.ceil(np.sqrt(n)))))
+        picks = [0]
+        d = np.sqrt(np.einsum("ij,ij->i", P - P[0], P - P[0]))
+        nearest = np.zeros(n, dtype=np.intp)
+        for g in range(1, c):
+            far = int(np.argmax(d))
+            if d[far] == 0.0:
+                break
+            picks.append(far)
+            dg = np.sqrt(np.einsum("ij,ij->i", P - P[far], P - P[far]))
+            closer = dg < d
+            nearest[closer], d[closer] = g, dg[closer]
+        self.centres = P[picks]
+        order = np.argsort(nearest, kind="stable")
+        self._members = order
+        self._member_poses = P[order]
+        self._counts = np.bincount(nearest, minlength=len(picks))
+        self._radius = np.array([d[nearest == g].max() if self._counts[g] else 0.0 for g in range(len(picks))])
+        self._diff = np.empty_like(self.centres)
+        self._prev = None               # the frames found for the pose asked before (nearest)
 
     @property
     def latent_dim(self) -> int:
         return int(self.latents.shape[1])
 
-    def targets(self, joints, rotations=None) -> np.ndarray:
-        """(T, latent size) float32: each frame's blend of its nearest captured frames' latents."""
+    def targets(self, joints, rotations=None, *, pruned: bool = True) -> np.ndarray:
+        """(T, latent size) float32: each frame's blend of its nearest captured frames' latents.  ``pruned``
+        False: every captured pose measured for every frame (:meth:`nearest_all`, as before the groups)."""
         from .modelfile import to_root_frame
         joints = np.asarray(joints, dtype=np.float64)
         pos, r = self.pose_input.roots(joints, None if rotations is None else np.asarray(rotations, np.float64))
         q = to_root_frame(joints, pos, r).reshape(len(joints), -1).astype(np.float64)
         J = max(q.shape[1] // 3, 1)
         out = np.empty((len(q), self.latent_dim), dtype=np.float32)
+        if pruned and len(q) <= self.PRUNED_ROWS and self.k < len(self.poses):
+            for i in range(len(q)):
+                self._blend(q[i:i + 1], self.nearest(q[i])[None], J, out[i:i + 1])
+            return out
         rows = max(1, (1 << 22) // len(self.poses))
         for s in range(0, len(q), rows):
             qs = q[s:s + rows]
-            g = np.einsum("ij,ij->i", qs, qs)[:, None] + self._sq[None, :] - 2.0 * qs @ self.poses.T
-            idx = np.argpartition(g, self.k - 1, axis=1)[:, :self.k] if self.k < len(self.poses) else \
-                np.broadcast_to(np.arange(len(self.poses)), g.shape)
-            d = qs[:, None, :] - self.poses[idx]                   # exact distances among the candidates
-            dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d) / J)
-            w = 1.0 / (dist + 1e-4)                                # 0.1 mm: a captured pose is its own target
-            w /= w.sum(axis=1, keepdims=True)
-            out[s:s + rows] = np.einsum("ij,ijk->ik", w, self.latents[idx])
+            self._blend(qs, self.nearest_all(qs), J, out[s:s + rows])
         return out
+
+    def nearest_all(self, qs: np.ndarray) -> np.ndarray:
+        """(n, k) indices of the captured poses nearest each root-frame pose of ``qs`` (n, 3J), every
+        captured pose measured (squared distances expanded: one matrix product)."""
+        g = np.einsum("ij,ij->i", qs, qs)[:, None] + self._sq[None, :] - 2.0 * qs @ self.poses.T
+        return np.argpartition(g, self.k - 1, axis=1)[:, :self.k] if self.k < len(self.poses) else \
+            np.broadcast_to(np.arange(len(self.poses)), g.shape)
+
+    def nearest(self, q: np.ndarray) -> np.ndarray:
+        """(k,) indices of the captured poses nearest one root-frame pose ``q`` (3J,), measuring only the
+        groups that can hold one (class docstring); the same frames as :meth:`nearest_all`.  How far to look
+        comes from the frames found for the pose before (a live drive's poses follow each other): the k-th
+        nearest is no farther than the farthest of those, so one pass measures all it needs."""
+        k = self.k
+        diff = np.subtract(self.centres, q, out=self._diff)
+        lower = np.sqrt(np.einsum("ij,ij->i", diff, diff)) - self._radius     # no pose of a group is nearer
+        prev = self._prev
+        if prev is None:                                    # the nearest groups holding k poses say how far
+            order = np.argsort(lower)
+            m = int(np.searchsorted(np.cumsum(self._counts[order]), k)) + 1
+            prev = self._members[np.repeat(np.isin(np.arange(len(lower)), order[:m]), self._counts)][:k]
+        d = self.poses[prev] - q
+        reach = np.sqrt(np.einsum("ij,ij->i", d, d).max()) * (1.0 + 1e-9) + 1e-12    # rounding: keep ties
+        rows = np.repeat(lower <= reach, self._counts)
+        d = self._member_poses[rows] - q
+        d2 = np.einsum("ij,ij->i", d, d)
+        pick = np.argpartition(d2, k - 1)[:k]
+        pick = pick[np.argsort(d2[pick], kind="stable")]
+        found = self._members[rows][pick]
+        self._prev = found
+        return found
+
+    def _blend(self, qs: np.ndarray, idx: np.ndarray, J: int, out: np.ndarray) -> None:
+        """Each pose's latent target from its nearest captured frames ``idx``, weighted by inverse distance."""
+        d = qs[:, None, :] - self.poses[idx]                   # exact distances among the candidates
+        dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d) / J)
+        w = 1.0 / (dist + 1e-4)                                # 0.1 mm: a captured pose is its own target
+        w /= w.sum(axis=1, keepdims=True)
+        out[...] = np.einsum("ij,ijk->ik", w, self.latents[idx])
 
 
 def pull(codes, targets, strength: float) -> np.ndarray:
@@ -366,6 +438,7 @@ class LiveDrive:
         self.encoder = ShapeEncoder(model)
         self.learnt = LearntSpace(model, cap) if learnt_space else None
         self._poses: dict = {}
+        self._window_buffers = None     # (lag + 1, J, 3) and (lag + 1, J, 4): the code's window (_window)
         self._between: dict = {}        # scene frame f -> {fraction w: the pose at f + w}, interpolated once
         self._origin = None if in_place_xy is None else np.asarray(in_place_xy, dtype=np.float64).reshape(2)
         if in_place_origin is not None:
@@ -449,14 +522,7 @@ class LiveDrive:
         frame = int(frame)
         if frame not in self._poses:
             raise Deep4DError(f"{self.name}: no pose given for frame {frame}")
-        window = []
-        for n in range(self.lag + 1):
-            p = self._at(frame - n * self.step)
-            if p is None:
-                break
-            window.append(p)
-        window.reverse()
-        joints, rotations = np.array([p[2] for p in window]), np.array([p[3] for p in window])
+        joints, rotations = self._window(frame)
         # Only the last frame is encoded (the window is there for its velocity features).
         pose_input = self.encoder.pose_input
         pos, rot = pose_input.roots(joints, rotations)
@@ -473,4 +539,20 @@ class LiveDrive:
             nearest = nearest[0]
         return {"code": codes[-1], "root_position": pos[-1], "root_rotation": rot[-1],
                 "distance": None if dist is None else float(dist[-1]), "nearest": nearest,
-                "history": len(window) - 1}
+                "history": len(joints) - 1}
+
+    def _window(self, frame: int):
+        """The joint positions (n, J, 3) and world rotations (n, J, 4) of the frames the code of ``frame``
+        sees, oldest first (n <= lag + 1: back to the first known one), in two buffers reused from frame to
+        frame (views: read before the next call)."""
+        p = self._at(frame)
+        buf = self._window_buffers
+        if buf is None or buf[0].shape[1:] != p[2].shape or buf[1].shape[1:] != p[3].shape:
+            buf = self._window_buffers = (np.empty((self.lag + 1,) + p[2].shape),
+                                          np.empty((self.lag + 1,) + p[3].shape))
+        n = 0
+        while p is not None:
+            buf[0][self.lag - n], buf[1][self.lag - n] = p[2], p[3]
+            n += 1
+            p = self._at(frame - n * self.step) if n <= self.lag else None
+        return buf[0][self.lag + 1 - n:], buf[1][self.lag + 1 - n:]

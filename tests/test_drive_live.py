@@ -184,6 +184,33 @@ def test_a_captured_pose_is_its_own_learnt_space_target(tiny_capture, tiny_model
     assert np.abs(t - mu).max() < 0.02 * np.abs(mu).max()
 
 
+def test_the_grouped_learnt_space_search_finds_what_measuring_every_captured_pose_finds(tiny_capture, tiny_model):
+    """LearntSpace.nearest (groups pruned by the triangle inequality, one pose at a time) against
+    nearest_all (every captured pose measured): the same frames, the same targets, for captured poses, poses
+    near them, poses far from all of them and a jump between the two."""
+    model = ModelFolder.open(tiny_model)
+    cap = Capture.open(tiny_capture)
+    space = drive.LearntSpace(model, cap)
+    assert 1 < len(space.centres) < len(space.poses), "the tiny capture makes several groups"
+    rng = np.random.default_rng(3)
+    measured = []
+    for name in model.sequence_names:
+        joints, rot = np.asarray(cap.joints(name)), cap.rotations(name)
+        rot = None if rot is None else np.asarray(rot)
+        for scale in (0.0, 0.01, 0.1, 1.0):
+            moved = joints + rng.normal(0.0, scale, joints.shape)
+            order = np.r_[np.arange(len(moved)), rng.permutation(len(moved))]   # in order, then jumps
+            for f in order:
+                one = (moved[f:f + 1], None if rot is None else rot[f:f + 1])
+                np.testing.assert_array_equal(space.targets(*one), space.targets(*one, pruned=False))
+                measured.append(f)
+    from deep4d_addon.modelfile import to_root_frame
+    q = to_root_frame(joints, *space.pose_input.roots(joints, rot)).reshape(len(joints), -1)
+    for i in range(len(q)):
+        assert set(space.nearest(q[i])) == set(space.nearest_all(q[i:i + 1])[0])
+    assert len(measured) > 100
+
+
 def test_pull_moves_only_the_latent_by_the_strength(tiny_model, wave):
     skel, motion = wave
     res = drive.drive_motion(tiny_model, skel, motion, learnt_space=0.0)
