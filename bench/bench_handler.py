@@ -1,7 +1,7 @@
 """Frames per second through the frame handler, beside Blender's own way of playing the same frames.
 
     .venv/bin/python bench/bench_handler.py [--capture out/demo/capture --model out/demo/model] [--frames 240]
-                                            [--no-1024]
+                                            [--no-1024] [--repeats 3] [--profile]
 
 Defaults to what ``make demo`` made.  Rows, all measured in this run on this machine (``scene.frame_set``
 forward through the longest sequence, reading the evaluated vertices back after each frame change, so
@@ -19,8 +19,11 @@ lazily evaluated paths cannot look faster than they are):
     frame; in background mode an image sequence is otherwise never loaded).  The latter is the baseline.
 Prints frames per second (the median of ``--repeats`` passes, with the slowest and fastest), ms per frame
 and the ratio to the baseline, then the two targets as ratios of frame times: the handler's shape-only frame
-to the Mesh Cache modifier's (target at most 2x) and its full frame at the demo's texture size to Mesh Cache +
-PNG sequence (target at most 1x).
+to the Mesh Cache modifier's (target at most 1.3x, issue 24; also measured in ``--pair-rounds`` rounds of one
+pass of each, the median of the rounds' ratios, which a change of load on a shared machine moves less) and
+its full frame at the demo's texture size to
+Mesh Cache + PNG sequence (target at most 1x).  ``--profile``: cProfile of one more shape-only pass (the
+functions that cost most, by their own time), where the handler's per-frame Python shows.
 """
 from __future__ import annotations
 
@@ -114,6 +117,9 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=240)
     ap.add_argument("--no-1024", action="store_true", help="skip the 1024^2 row")
     ap.add_argument("--repeats", type=int, default=REPEATS, help="passes per case (the median is printed)")
+    ap.add_argument("--profile", action="store_true", help="cProfile one more shape-only pass")
+    ap.add_argument("--pair-rounds", type=int, default=5,
+                    help="rounds of one shape-only handler pass and one Mesh Cache pass (the target's ratio)")
     args = ap.parse_args(argv)
     REPEATS = max(1, args.repeats)
     cap_dir, model_dir = Path(args.capture), Path(args.model)
@@ -167,6 +173,15 @@ def main(argv=None):
     obj.deep4d.texture = None
     shape_only = timed_frames(scene, obj, n, 1)
     rows.append(("handler: shape decode + foreach_set + root", shape_only))
+    if args.profile:
+        import cProfile
+        import pstats
+        prof = cProfile.Profile()
+        prof.enable()
+        timed_frames(scene, obj, n, 1)
+        prof.disable()
+        print(f"cProfile of {REPEATS} shape-only passes of {n} frames:")
+        pstats.Stats(prof).sort_stats("tottime").print_stats(15)
     obj.deep4d.texture = image
     full = None
     if S:
@@ -214,6 +229,23 @@ def main(argv=None):
     with_png = baseline
     baseline = (baseline or rows[-1][1])[0]
 
+    # The shape-only target in rounds: one handler pass, then one Mesh Cache pass, so that a change of load
+    # on a shared machine falls on both; the ratio of each round, their median printed.
+    pair = []
+    if args.pair_rounds:
+        global_repeats, REPEATS = REPEATS, 1
+        for _ in range(args.pair_rounds):
+            mod.show_viewport = False
+            obj.deep4d.texture = None
+            obj.deep4d.playback = 'MODEL'
+            handler_fps = timed_frames(scene, obj, n, 1)[0]
+            obj.deep4d.playback = 'NONE'
+            obj.matrix_basis.identity()
+            mod.show_viewport = True
+            pair.append(timed_frames(scene, obj, n, 1)[0] / handler_fps)
+        REPEATS = global_repeats
+        pair.sort()
+
     V = model.num_vertices
     print(f"demo character: {V:,} vertices, sequence {seq.name!r}, {n} frames, {model.variant}")
     print(f"median of {REPEATS} passes (slowest-fastest in brackets)")
@@ -221,7 +253,10 @@ def main(argv=None):
     for name, (fps, lo, hi) in rows:
         print(f"{name:<52} {fps:10.0f} {f'({lo:.0f}-{hi:.0f})':>13} {1000 / fps:9.2f} {fps / baseline:12.2f}")
     # Targets, as ratios of median frame times (lower is better).
-    print(f"shape only: handler / Mesh Cache {mesh_cache[0] / shape_only[0]:.2f}x (target <= 2x)")
+    print(f"shape only: handler / Mesh Cache {mesh_cache[0] / shape_only[0]:.2f}x (target <= 1.3x)")
+    if pair:
+        print(f"shape only, {len(pair)} rounds of one pass each: handler / Mesh Cache median "
+              f"{pair[len(pair) // 2]:.2f}x ({pair[0]:.2f}-{pair[-1]:.2f}; target <= 1.3x)")
     if full is not None and with_png is not None:
         print(f"full frame {S}²: handler / (Mesh Cache + PNG sequence) {with_png[0] / full[0]:.2f}x "
               "(target <= 1x)")

@@ -85,6 +85,45 @@ def test_a_track_of_another_mesh_is_refused_when_attached(blender, character, ti
         blender.sources.attach(character, Other())
 
 
+def test_the_frame_handler_looks_again_only_when_told_or_once_a_second(blender, character, tiny_model,
+                                                                      monkeypatch):
+    """Frames nobody changed anything for: the source is not looked at again (no signature: bake layout,
+    capture stat, motion requests) and the scene's characters are not listed again; a property update, a
+    second gone by, or being told that everything changed (a load, an undo) each look once."""
+    import bpy
+    obj, scene = character, bpy.context.scene
+    handlers, sources, playstate = blender.handlers, blender.sources, blender.playstate
+    clock = [100.0]
+    monkeypatch.setattr(blender.deep4d_addon.playback, "clock", lambda: clock[0])
+    looked = []
+    look = sources.ObjectSources.look
+    monkeypatch.setattr(sources.ObjectSources, "look", lambda self, o: (looked.append(o.name), look(self, o))[1])
+    scene.frame_set(4)                          # the clock went back: looked at once
+    assert looked == [obj.name]
+    listed = handlers._roster[scene.session_uid]
+    shown = []
+    for f in range(5, 9):
+        scene.frame_set(f)
+        shown.append(mesh_co(obj).copy())
+    assert looked == [obj.name], "nothing was told: the frames play from the source it has"
+    assert handlers._roster[scene.session_uid] is listed, "the characters were not listed again"
+    np.testing.assert_allclose(shown[-1], ShapeDecoder(ModelFolder.open(tiny_model)).decode(
+        ModelFolder.open(tiny_model).latents("walk")[0][7]), atol=1e-5)
+    obj.deep4d.frame_start = 2                  # a property update: looked at (and shown) at once
+    assert looked == [obj.name] * 2
+    scene.frame_set(9)
+    assert looked == [obj.name] * 2
+    clock[0] += blender.deep4d_addon.playback.CHECK_EVERY
+    scene.frame_set(10)                         # a second later: looked at (files on disk tell nothing)
+    assert looked == [obj.name] * 3
+    assert handlers._roster[scene.session_uid] is not listed
+    listed = handlers._roster[scene.session_uid]
+    playstate.mark_all_stale()                  # what load_post, undo and a scene edit tell
+    scene.frame_set(11)
+    assert looked == [obj.name] * 4 and handlers._roster[scene.session_uid] is not listed
+    assert obj.deep4d.status == ""
+
+
 def test_characters_carry_the_schema_they_were_made_with(blender, tiny_capture, tiny_model):
     import bpy
     bpy.ops.deep4d.import_capture(directory=str(tiny_capture))
