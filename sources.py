@@ -28,10 +28,10 @@ them and builds the source.  Per playback setting:
 A script can play any other source (a motion-graph performance or a mocap drive built as a LatentTrack of
 its own arrays) with :func:`attach`; it plays through the same handler until :func:`detach`.  It is not
 saved with the .blend.  A script that replaces a character's baked ID properties without a new version
-number calls :func:`changed` (else it is seen within a second: :class:`ObjectSources`).  Opened captures and model decoders are kept while their paths stay the same (and,
-for a capture, while its capture.json is the same file: one that went away, came back or was replaced by a
-copy is opened afresh).  A shape-only model whose capture is not here plays its shapes without textures, and
-the status says so.
+number calls :func:`changed` (else it is seen within a second: :class:`ObjectSources`).  Opened captures
+and model decoders are kept while their paths stay the same (and, for a capture, while its capture.json is
+the same file: one that went away, came back or was replaced by a copy is opened afresh).  A shape-only
+model whose capture is not here plays its shapes without textures, and the status says so.
 """
 from __future__ import annotations
 
@@ -85,7 +85,8 @@ def read_id_table(obj, key: str):
 def bake_layout(obj) -> tuple:
     """A cheap fingerprint of the baked properties (which there are, their sequences and lengths, the latent
     size), asked whenever the source is looked at (:class:`ObjectSources`): deleting or replacing one without a
-    new ``bake_version`` still reloads the bake.  (Values changed in place, same lengths, are seen once ``bake_version`` changes.)"""
+    new ``bake_version`` still reloads the bake.  (Values changed in place, same lengths, are seen once
+    ``bake_version`` changes.)"""
     out = []
     for key in (LATENTS, ROOT_POSITION, ROOT_ROTATION):
         value = obj.get(key)
