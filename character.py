@@ -11,9 +11,9 @@ import bpy
 import numpy as np
 
 from . import idprops, playstate
-from .deep4d_addon import describe
-from .deep4d_addon.capture import Capture
-from .deep4d_addon.errors import Deep4DError
+from .deep4d_addon.io import describe
+from .deep4d_addon.io.capture import Capture
+from .deep4d_addon.core.errors import Deep4DError
 
 # Baked model state on the character, as plain ID properties so a saved .blend describes itself:
 #   obj["deep4d_latents"][seq]        float32 array, T x latent_dim (row-major)
@@ -200,7 +200,7 @@ def build_character(context, capture_dir: str, *, name: str | None = None) -> bp
 def mesh_topology_digest(mesh) -> str | None:
     """The topology digest (:func:`modelfile.topology_digest`) of a mesh's triangles, None where it has a
     face that is not a triangle."""
-    from .deep4d_addon import modelfile
+    from .deep4d_addon.model import modelfile
     F = len(mesh.polygons)
     sizes = np.empty(F, dtype=np.int32)
     mesh.polygons.foreach_get("loop_total", sizes)
@@ -220,7 +220,7 @@ def check_model_fits(obj, model, model_dir: str) -> None:
     (``ModelFolder.check_capture``) when the capture folder is here; the mesh's vertex count and triangles;
     each sequence's frame count against the character's sequence table; and, when the capture is here, the
     checksum of its files (another capture of the same body, or this one changed since the training)."""
-    from .deep4d_addon import modelfile
+    from .deep4d_addon.model import modelfile
     recorded = model.manifest["capture"]
     s = obj.deep4d
     cap_path = resolve_path(s.capture_dir, obj)
@@ -268,7 +268,7 @@ def bake_model(obj, model_dir: str) -> str:
     it was trained on this character: :func:`check_model_fits`), so a refusal says why and leaves the
     previous bake (and model) as they were.  Returns a one-line description of the model.
     """
-    from .deep4d_addon import decoding, modelfile
+    from .deep4d_addon.model import decoding, modelfile
     check_local(obj)
     check_schema(obj)
     model = modelfile.ModelFolder.open(model_dir)

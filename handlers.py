@@ -1,6 +1,6 @@
 """Persistent application handlers: every frame change writes each Deep4D character's frame.
 
-What a frame shows is the engine's answer (:mod:`.deep4d_addon.playback`): the character's frame source
+What a frame shows is the engine's answer (:mod:`.deep4d_addon.playback.frames`): the character's frame source
 (made from its settings by :mod:`.sources`: the decoded sequence, the captured frames, or a track a script
 attached) says which frame the scene frame shows, its vertices and point velocity, the root transform and
 the texture at the level of detail asked for.  This module only copies those arrays into Blender data:
@@ -37,9 +37,9 @@ from bpy.app.handlers import persistent
 from mathutils import Matrix
 
 from . import character, playstate, sources
-from .deep4d_addon import playback
-from .deep4d_addon.errors import Deep4DError
-from .deep4d_addon.playback import MotionBuffers, pick_lod
+from .deep4d_addon.playback import frames as playback
+from .deep4d_addon.core.errors import Deep4DError
+from .deep4d_addon.playback.frames import MotionBuffers, pick_lod
 
 _rendering = False
 _IDENTITY = Matrix.Identity(4)
@@ -265,7 +265,7 @@ def characters(scene) -> list:
     """The scene's characters (mesh objects with ``deep4d.is_character``), listed again only when told
     (:func:`.playstate.mark_all_stale`), when the file's number of objects changed (a script linking,
     appending or overriding one outside the event loop, where no depsgraph update tells), or
-    :data:`~.deep4d_addon.playback.CHECK_EVERY` seconds after the last listing; not on every frame."""
+    :data:`~.deep4d_addon.playback.frames.CHECK_EVERY` seconds after the last listing; not on every frame."""
     key = scene.session_uid
     entry = _roster.get(key)
     told = (playstate.epoch(), len(bpy.data.objects))

@@ -31,8 +31,8 @@ import time
 
 import bpy
 
-from .deep4d_addon import events
-from .deep4d_addon.cancel import CANCEL_LINE, STDIN_ENV
+from .deep4d_addon.core import events
+from .deep4d_addon.core.cancel import CANCEL_LINE, STDIN_ENV
 
 ENGINE_ROOT = os.path.dirname(os.path.abspath(__file__))  # the folder that holds deep4d_addon/
 

@@ -13,7 +13,7 @@ and the live drive (``sources.py`` plays it, ``handlers.py`` evaluates it each f
   ``operators/jointmap_ops.py`` fill, import and export it);
 * :class:`LiveMocap`: a frame source that evaluates the armature at the scene's frame (through the
   depsgraph, after it was evaluated for that frame: ``frame_change_post``), retargets and encodes that pose
-  with the engine's :class:`..deep4d_addon.drive.LiveDrive` and shows its code.
+  with the engine's :class:`..deep4d_addon.mocap.drive.LiveDrive` and shows its code.
 """
 from __future__ import annotations
 
@@ -21,14 +21,14 @@ import bpy
 import numpy as np
 
 from . import playstate
-from .deep4d_addon import jointmap, quat
-from .deep4d_addon.errors import Deep4DError
-from .deep4d_addon.playback import LiveTrack
-from .deep4d_addon.skeleton import Motion, Skeleton
+from .deep4d_addon.rig import jointmap, quat
+from .deep4d_addon.core.errors import Deep4DError
+from .deep4d_addon.playback.frames import LiveTrack
+from .deep4d_addon.rig.skeleton import Motion, Skeleton
 
 MIN_BONE_LENGTH = 1e-6          # metres (armature space): a bone shorter than this has no direction
 
-# The drive's joint-name presets: operator enum id -> the engine's name (:data:`..deep4d_addon.jointmap.
+# The drive's joint-name presets: operator enum id -> the engine's name (:data:`..deep4d_addon.rig.jointmap.
 # PRESETS`); CUSTOM is the character's own joint map list (:func:`resolve_preset`).
 PRESETS = {'AUTO': "auto", 'CANONICAL': "canonical", 'CMU': "cmu_motionbuilder", 'DAZ': "daz",
            'CC': "reallusion_cc", 'MIXAMO': "mixamo", 'CUSTOM': "custom"}
@@ -236,7 +236,7 @@ class LiveMocap(LiveTrack):
     (metres; None where the model does not measure it)."""
 
     def __init__(self, obj, decoders, model, arm_name: str, joint_map, *, in_place_xy=None, strength: float):
-        from .deep4d_addon.drive import LiveDrive
+        from .deep4d_addon.mocap.drive import LiveDrive
         super().__init__(decoders, name=f"live mocap drive ({arm_name})")
         arm = find_armature(arm_name)
         self.arm_name = arm.name

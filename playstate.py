@@ -9,8 +9,8 @@ plays, nor look for characters in the scene, unless it was told that something c
   redo, a scene or collection changed (depsgraph updates), a character made or removed.
 
 What is not an event (files on disk, ID properties a script replaced without saying so) is looked at by a
-check at most once every :data:`~.deep4d_addon.playback.CHECK_EVERY` seconds of
-:func:`~.deep4d_addon.playback.clock` (tests replace that clock instead of sleeping), or when a read fails.
+check at most once every :data:`~.deep4d_addon.playback.frames.CHECK_EVERY` seconds of
+:func:`~.deep4d_addon.playback.frames.clock` (tests replace that clock instead of sleeping), or when a read fails.
 
 :func:`paused` stops the characters from playing while an operator steps the scene (sampling an armature), and
 :func:`refresh_object` shows one character now: it calls what :mod:`.handlers` registered

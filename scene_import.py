@@ -8,8 +8,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from .deep4d_addon import importers
-from .deep4d_addon.errors import Deep4DError
+from .deep4d_addon.io import importers
+from .deep4d_addon.core.errors import Deep4DError
 
 
 def _triangles(mesh, where: str):

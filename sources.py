@@ -1,8 +1,8 @@
 """Blender glue: the frame source a character plays, made from its settings and baked ID properties.
 
-The frame handler asks :meth:`ObjectSources.current` for the character's :class:`~.deep4d_addon.playback.
+The frame handler asks :meth:`ObjectSources.current` for the character's :class:`~.deep4d_addon.playback.frames.
 FrameSource` and copies what it answers into Blender data; this module only reads the object's settings and
-properties into plain values and hands them to the engine (:mod:`.deep4d_addon.playback`), which checks
+properties into plain values and hands them to the engine (:mod:`.deep4d_addon.playback.frames`), which checks
 them and builds the source.  Per playback setting:
 
   * ``MODEL`` (*Decoded Sequence*): a LatentTrack of the sequence's baked latents, decoded by the attached
@@ -42,9 +42,9 @@ import numpy as np
 
 from . import playstate
 from .character import LATENT_DIM, LATENTS, ROOT_POSITION, ROOT_ROTATION, check_schema, resolve_path
-from .deep4d_addon import playback
-from .deep4d_addon.capture import CAPTURE_JSON, Capture
-from .deep4d_addon.errors import Deep4DError
+from .deep4d_addon.playback import frames as playback
+from .deep4d_addon.io.capture import CAPTURE_JSON, Capture
+from .deep4d_addon.core.errors import Deep4DError
 from .deep4d_addon.motiongraph import ID_PROPERTY as GRAPH
 
 AFTER_LAST_REQUEST_S = 5.0      # a performance lasts at least this long after its last request
@@ -248,7 +248,7 @@ def capture_stamp(path: str):
     """Which capture.json is at ``path`` now (device, inode, modification time), None where there is none:
     part of the source's signature, so a capture that goes away, comes back or is replaced by a copy is
     opened afresh (files opened earlier still read the deleted ones) once it is looked at again: within
-    :data:`~.deep4d_addon.playback.CHECK_EVERY` seconds, or at once after a read failed."""
+    :data:`~.deep4d_addon.playback.frames.CHECK_EVERY` seconds, or at once after a read failed."""
     try:
         st = os.stat(os.path.join(path, CAPTURE_JSON)) if path else None
     except OSError:
@@ -261,7 +261,7 @@ class ObjectSources:
 
     What it plays is looked at again (its settings' signature, the capture's stamp, the bake's layout) only
     when the handler was told of a change (:mod:`.playstate`: a property's update, an operator, a load or
-    undo) or at most once every :data:`~.deep4d_addon.playback.CHECK_EVERY` seconds (files on disk and ID
+    undo) or at most once every :data:`~.deep4d_addon.playback.frames.CHECK_EVERY` seconds (files on disk and ID
     properties replaced by a script tell nothing); other frames ask :meth:`current` for the source it has."""
 
     def __init__(self):
@@ -424,7 +424,7 @@ class ObjectSources:
             raise Deep4DError("the mocap bake was encoded with another model (the model changed since); drive "
                               "it again (Drive from Armature, in the Character panel)")
         if s.mocap_learnt_space > 0.0 and MOCAP_NEAREST in obj:
-            from .deep4d_addon.drive import pull
+            from .deep4d_addon.mocap.drive import pull
             nearest = playback.baked_numbers(obj.get(MOCAP_NEAREST), MOCAP_NEAREST, decoders.model.latent_dim,
                                              len(codes), " (the model's latent size)", MOCAP_AGAIN)
             codes = pull(codes, nearest, s.mocap_learnt_space)

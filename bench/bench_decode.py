@@ -22,7 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deep4d_addon import decoding  # noqa: E402
+from deep4d_addon.model import decoding
 
 
 def per_call(fn, n: int, repeats: int = 5) -> float:
@@ -80,15 +80,15 @@ def main():
     ap.add_argument("-n", type=int, default=500, help="decodes per timing")
     args = ap.parse_args()
     import torch
-    from deep4d_addon.models.pose2shape import export_onnx, random_model
+    from deep4d_addon.training.networks.pose2shape import export_onnx, random_model
     from deep4d_addon.training import PRESETS, VARIANT_SETTINGS, LATENT_DIM
 
     torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp())
     models = {}
     if args.model_dir:
-        from deep4d_addon.modelfile import ModelFolder
-        from deep4d_addon.models.pose2shape import Pose2Shape
+        from deep4d_addon.model.modelfile import ModelFolder
+        from deep4d_addon.training.networks.pose2shape import Pose2Shape
         mf = ModelFolder.open(args.model_dir)
         if not mf.file("weights").is_file():
             sys.exit(f"{args.model_dir}: no shape.pt (a finished training keeps it only with --keep-checkpoint)")

@@ -14,10 +14,10 @@ skipped with a message):
 2. **Ground truth**: ``synth.generate(<workdir>/truth, preset, seed, bvh_files=clips)`` with the preset and
    seed of the model's training capture: the same body (mesh, skeleton, texture seed) performing the clip.
    Reused when a previous run made it from byte-identical clips (``bench_drive.json`` stamp in it).
-3. **Drive**: :func:`deep4d_addon.drive.drive` (what the CLI ``drive`` and the Blender operator use) on the
+3. **Drive**: :func:`deep4d_addon.mocap.drive.drive` (what the CLI ``drive`` and the Blender operator use) on the
    clipped file: retarget onto the capture's recovered skeleton, resample to the capture's fps, encode.
    Decoded with ``ShapeDecoder.decode`` and placed with ``to_world`` as ``drive --meshes`` does.
-4. **LBS**: :func:`deep4d_addon.lbs.fit_lbs` fitted on the model's training frames (as eval's baseline is:
+4. **LBS**: :func:`deep4d_addon.rig.lbs.fit_lbs` fitted on the model's training frames (as eval's baseline is:
    ``evaluation._training_set``), driven by the joints and rotations the drive returned.
 5. **Reference**: ``evaluation.evaluate(MODEL, truth)``: the model and eval's fitted LBS fed the ground-truth
    joints of the synthetic capture (eval's ``novel`` figures), so the retarget's own share is visible.
@@ -55,7 +55,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from deep4d_addon.errors import Deep4DError  # noqa: E402
+from deep4d_addon.core.errors import Deep4DError
 
 SYNTH_FPS = 30.0
 STAMP = "bench_drive.json"
@@ -100,7 +100,7 @@ def clip_bvh_text(text: str, skip: int, keep: int) -> str:
 
 def clip_bvh(path: Path, out: Path, frames: int) -> dict:
     """Write the clip of ``path`` (module docstring, step 1) to ``out``; {"skip", "keep", "source_fps"}."""
-    from deep4d_addon.bvh import load_bvh
+    from deep4d_addon.io.bvh import load_bvh
     from deep4d_addon.synth import _lead_in
     _, motion, _ = load_bvh(path)
     skip = _lead_in(motion)
@@ -148,8 +148,8 @@ def ground_truth(clips: list[Path], out: Path, preset: str, seed: int, fresh: bo
 def stage_offset(skeleton, joints: np.ndarray, rotations: np.ndarray) -> np.ndarray:
     """The translation ``synth._place_on_stage`` gives the drive's motion (world joints and rotations of
     ``skeleton``, root joint 0 at the root position), (3,)."""
-    from deep4d_addon import quat
-    from deep4d_addon.skeleton import Motion
+    from deep4d_addon.rig import quat
+    from deep4d_addon.rig.skeleton import Motion
     from deep4d_addon.synth import _place_on_stage
     local = rotations.copy()
     for j, p in enumerate(skeleton.parents):
@@ -162,14 +162,14 @@ def stage_offset(skeleton, joints: np.ndarray, rotations: np.ndarray) -> np.ndar
 
 def drive_on_stage(model, clip: Path, truth_frames: int, joint_map: str = "auto", skeleton=None,
                    decoder=None) -> dict:
-    """Steps 3 and the frame alignment of the module docstring for one clip: :func:`deep4d_addon.drive.drive`
+    """Steps 3 and the frame alignment of the module docstring for one clip: :func:`deep4d_addon.mocap.drive.drive`
     on it, cut to the frames the truth has too, moved by :func:`stage_offset` and decoded into the world.
     {"drive": drive's result, "frames": n, "shift" (3,), "joints" (n, J, 3) and "rotations" (n, J, 4) (what
     a rig is driven by), "root" (n, 3), "vertices" (n, V, 3) world}.  ``skeleton`` and ``decoder`` (the
-    model's :func:`~deep4d_addon.drive.capture_skeleton` and :class:`~deep4d_addon.decoding.ShapeDecoder`)
+    model's :func:`~deep4d_addon.mocap.drive.capture_skeleton` and :class:`~deep4d_addon.model.decoding.ShapeDecoder`)
     are made when not given."""
-    from deep4d_addon.decoding import ShapeDecoder, to_world
-    from deep4d_addon.drive import capture_skeleton, drive
+    from deep4d_addon.model.decoding import ShapeDecoder, to_world
+    from deep4d_addon.mocap.drive import capture_skeleton, drive
     skeleton = capture_skeleton(model) if skeleton is None else skeleton
     decoder = ShapeDecoder(model) if decoder is None else decoder
     d = drive(model, clip, joint_map=joint_map)
@@ -185,7 +185,7 @@ def drive_on_stage(model, clip: Path, truth_frames: int, joint_map: str = "auto"
 def synthetic_source(model) -> dict | str:
     """The ``source`` of the model's training capture (capture.json) when ``synth`` made it (so the same
     character performing any BVH can be generated as ground truth); else the reason, a sentence."""
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.io.capture import Capture
     cap_path = model.manifest["capture"].get("path")
     try:
         src = Capture.open(cap_path).meta.get("source", {})
@@ -203,11 +203,12 @@ def _rms_mm(a, b) -> float:
 
 def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "auto") -> dict:
     """Every figure of the module docstring for the clips {sequence name in truth: clipped BVH path}."""
-    from deep4d_addon import evaluation, lbs
-    from deep4d_addon.capture import Capture
-    from deep4d_addon.decoding import ShapeDecoder
-    from deep4d_addon.drive import capture_skeleton
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.evaluation import evaluate as evaluation
+    from deep4d_addon.rig import lbs
+    from deep4d_addon.io.capture import Capture
+    from deep4d_addon.model.decoding import ShapeDecoder
+    from deep4d_addon.mocap.drive import capture_skeleton
+    from deep4d_addon.model.modelfile import ModelFolder
     model = ModelFolder.open(model_dir)
     truth = Capture.open(truth_dir)
     match = evaluation.capture_match(model, truth)
@@ -347,7 +348,7 @@ def main(argv=None) -> int:
     if not present:
         print("no BVH file found: nothing to measure")
         return 1
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.model.modelfile import ModelFolder
     from deep4d_addon.synth import _sequence_name
     model = ModelFolder.open(args.model_dir)
     src = synthetic_source(model)

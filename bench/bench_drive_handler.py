@@ -157,7 +157,7 @@ def main(argv=None):
     activate(obj)
     s = obj.deep4d
     seq = s.sequence or "walk"
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.io.capture import Capture
     seq_frames = next(q.frames for q in Capture.open(demo / "capture").sequences if q.name == seq)
     a0, a1 = (int(round(f)) for f in arm.animation_data.action.frame_range)
     n = min(args.frames, seq_frames - 1, a1 - 1)
@@ -181,7 +181,7 @@ def main(argv=None):
             src.prefetch = PREFETCH if prefetch else 0
         return setup
 
-    from deep4d.deep4d_addon.playback import PREFETCH
+    from deep4d.deep4d_addon.playback.frames import PREFETCH
     cases = [("CAPTURE: captured mesh + PNG texture", playing('CAPTURE')),
              ("MODEL: decoded sequence (decode-ahead)", playing('MODEL')),
              ("MODEL: decoded sequence, no decode-ahead", playing('MODEL', prefetch=False)),

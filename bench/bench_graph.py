@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from deep4d_addon.modelfile import ModelFolder  # noqa: E402
+from deep4d_addon.model.modelfile import ModelFolder
 from deep4d_addon.motiongraph import build, plan, similarity  # noqa: E402
 
 

@@ -129,8 +129,8 @@ def main(argv=None):
     import os
     import bpy
     from _support import enable_addon_from_source
-    from deep4d_addon import decoding, modelfile
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.model import decoding, modelfile
+    from deep4d_addon.io.capture import Capture
 
     print(f"load average {os.getloadavg()[0]:.2f} at the start")
     cap = Capture.open(cap_dir)

@@ -24,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deep4d_addon import bvh, imageio, meshio  # noqa: E402
+from deep4d_addon.io import bvh, imageio, meshio
 
 
 def best(fn, n=5):
@@ -41,7 +41,7 @@ def row(name, ours, theirs):
 
 
 def frame_reads(tmp: Path) -> None:
-    from deep4d_addon.capture import FrameArray
+    from deep4d_addon.io.capture import FrameArray
     print(f"{'case':<38} {'read':>12} {'memmap':>14} {'ratio':>8}")
     rng = np.random.default_rng(2)
     for V, T in ((10_000, 240), (100_000, 48)):

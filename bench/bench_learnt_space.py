@@ -66,9 +66,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if not (Path(args.capture) / "capture.json").is_file() or not (Path(args.model) / "model.json").is_file():
         raise SystemExit("need a capture and a trained model: run `make demo` first, or pass --capture/--model")
-    from deep4d_addon import drive
-    from deep4d_addon.capture import Capture
-    from deep4d_addon.modelfile import ModelFolder, to_root_frame
+    from deep4d_addon.mocap import drive
+    from deep4d_addon.io.capture import Capture
+    from deep4d_addon.model.modelfile import ModelFolder, to_root_frame
     print(f"{load()} at the start")
     model, cap = ModelFolder.open(args.model), Capture.open(args.capture)
     name = max(model.sequence_names, key=lambda n: cap.sequence(n).frames)

@@ -549,8 +549,8 @@ def main(argv=None) -> int:
     print(f"\nload average {load_end[0]:.2f} at the end ({load_start[0]:.2f} at the start); "
           f"{time.time() - started:.0f} s in all")
     if opts.json:
-        from deep4d_addon.fileio import write_json_atomic     # noqa: E402 (the engine, from the repository root)
-        from deep4d_addon.errors import Deep4DError
+        from deep4d_addon.core.fileio import write_json_atomic
+        from deep4d_addon.core.errors import Deep4DError
         data = {"bench": "bench_splits", "argv": sys.argv[1:] if argv is None else list(argv), "units": "m",
                 "settings": {k: getattr(opts, k) for k in ("captures", "variants", "splits", "seeds", "folds",
                                                            "init_seed", "preset", "epochs", "extra_train",

@@ -20,9 +20,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deep4d_addon import lbs, synth  # noqa: E402
+from deep4d_addon.rig import lbs
+from deep4d_addon import synth
 from deep4d_addon.synth import body, rig, texture  # noqa: E402
-from deep4d_addon.capture import Capture  # noqa: E402
+from deep4d_addon.io.capture import Capture
 
 
 def main(argv=None):

@@ -4,7 +4,7 @@
 
 For each texture size, decoders with random weights are built for the default widths (``basis``) and the
 paper's (``paper``, the PGGAN-width generator) in the same run (speed does not depend on the weights), and
-each level of detail is decoded through :class:`deep4d_addon.decoding.AppearanceDecoder` (one session per
+each level of detail is decoded through :class:`deep4d_addon.model.decoding.AppearanceDecoder` (one session per
 level, on the graph cut down to that level).  Printed per level: ms per decode (best of several timed runs;
 the median in brackets), decodes per second, and the ratio paper / basis (how many times faster the
 default is).  Also printed: the decoder sizes and parameter counts, and the same level fetched from ONE
@@ -28,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deep4d_addon import decoding  # noqa: E402
+from deep4d_addon.model import decoding
 
 
 def timed(fn, budget: float, min_runs: int = 5) -> tuple[float, float]:
@@ -63,7 +63,7 @@ class _Model:
 
 
 def build(widths: str, size: int, folder: Path) -> tuple[Path, int, list]:
-    from deep4d_addon.models import pose2appearance as pa
+    from deep4d_addon.training.networks import pose2appearance as pa
     from deep4d_addon.training import APPEARANCE_PRESETS
     p = APPEARANCE_PRESETS[widths]
     cfg = pa.make_config(p["arch"], size, conv_widths=p.get("conv_widths"), basis_k=p.get("basis_k", 64),
@@ -132,7 +132,7 @@ def main():
                       f"only lod_{hi}: {un[hi][0] * 1000:.2f} ms; pruned lod_{lo}: {res[widths][lo][0] * 1000:.2f} ms "
                       f"({un[lo][0] / res[widths][lo][0]:.1f}x less)")
         if args.model_dir:
-            from deep4d_addon.modelfile import ModelFolder
+            from deep4d_addon.model.modelfile import ModelFolder
             model = ModelFolder.open(args.model_dir)
             a = model.appearance
             path = model.file("appearance_decoder")

@@ -7,8 +7,8 @@ For a model trained on a synthetic capture (``synth``), as :mod:`bench_drive` do
 the BVH clipped to ``--clip-frames`` frames at 30 fps after its lead-in (``bench_drive.clip_bvh``), the same
 character performing the clip generated as ground truth (``bench_drive.ground_truth``, reused from
 ``--workdir`` when made from the same clip), and the model driven by the clip through
-:func:`deep4d_addon.drive.drive`, placed as synth places the truth (``bench_drive.drive_on_stage``).  The
-classic rig is eval's ``baselines.lbs_classic``: :func:`deep4d_addon.classic_lbs.choose_classic_lbs` on the
+:func:`deep4d_addon.mocap.drive.drive`, placed as synth places the truth (``bench_drive.drive_on_stage``).  The
+classic rig is eval's ``baselines.lbs_classic``: :func:`deep4d_addon.rig.classic_lbs.choose_classic_lbs` on the
 model's training frames (``evaluation._training_set``), ``k`` and the weight smoothing by leave-one-motion-out
 cross-validation; driven by the joints and rotations the drive returned, so both columns read the same
 retargeted motion.  The fitted rig is cached in ``--workdir`` (keyed by model.json and classic_lbs.py).
@@ -21,7 +21,7 @@ poses (the drive's pose distance, which reads neither method's output), each at 
 apart; ``--pick even``: evenly spaced inside the clip; or the frames ``--at``.  Each row is
 seen flat on (orthographic) from 25 degrees off the truth's facing at that frame and 8 degrees above, the same
 view and placement for its three meshes (centred on the truth's bounding box, so a model that drifts shows it).
-Stretch is eval's (:data:`deep4d_addon.metrics.STRETCH`): |log(edge length / that edge's mean length over the
+Stretch is eval's (:data:`deep4d_addon.evaluation.metrics.STRETCH`): |log(edge length / that edge's mean length over the
 training frames)|, p99.9 over the frame's edges.  Rendered by Blender's Workbench in a child process
 (``bench/render_panels.py``, run with this Python, which must have the bpy module).
 
@@ -48,7 +48,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 import numpy as np  # noqa: E402
 
 import bench_drive as bd  # noqa: E402
-from deep4d_addon.errors import Deep4DError  # noqa: E402
+from deep4d_addon.core.errors import Deep4DError
 
 COLUMNS = ("ground_truth", "model", "lbs_classic")
 PANEL_W, PANEL_H = 480, 360            # pixels per panel
@@ -112,7 +112,7 @@ def tick_step(top: float) -> float:
 
 def frame_figures(pred, truth, edges, reference) -> dict:
     """RMSE, largest vertex error and stretch (p99.9, max) of one frame (V, 3) against the truth's."""
-    from deep4d_addon import metrics
+    from deep4d_addon.evaluation import metrics
     err = np.linalg.norm(np.asarray(pred, np.float64) - np.asarray(truth, np.float64), axis=-1)
     st = metrics.stretch(np.asarray(pred)[None], edges, reference)
     return {"rmse": float(np.sqrt(np.mean(err ** 2))), "error_max": float(err.max()),
@@ -124,7 +124,7 @@ def frame_figures(pred, truth, edges, reference) -> dict:
 def classic_rig(model_dir: Path, train_set, faces, cache: Path, fresh: bool = False):
     """Eval's ``lbs_classic`` rig of the model (module docstring), from ``cache`` when made there for the same
     model.json and classic_lbs.py; (rig, seconds spent fitting, 0 when read)."""
-    from deep4d_addon import classic_lbs
+    from deep4d_addon.rig import classic_lbs
     h = hashlib.sha256()
     for p in (Path(model_dir) / "model.json", Path(classic_lbs.__file__)):
         h.update(p.read_bytes())
@@ -291,9 +291,9 @@ def make_picture(model_dir: Path, bvh: Path, *, frames: int = 3, clip_frames: in
                  out: Path | None = None, workdir: Path = Path("/tmp/bench_unseen_picture"),
                  joint_map: str = "auto", scale_mm: float | None = None, fresh: bool = False) -> dict:
     """Everything of the module docstring; the figures (the JSON's content), ``picture`` the PNG's path."""
-    from deep4d_addon import evaluation
-    from deep4d_addon.capture import Capture
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.evaluation import evaluate as evaluation
+    from deep4d_addon.io.capture import Capture
+    from deep4d_addon.model.modelfile import ModelFolder
     from deep4d_addon.synth import _sequence_name
     seconds = {}
     t_all = time.monotonic()
@@ -340,7 +340,7 @@ def make_picture(model_dir: Path, bvh: Path, *, frames: int = 3, clip_frames: in
     else:
         shown = pick_frames(n, frames, distance if pick == "far" else None)
 
-    from deep4d_addon import metrics
+    from deep4d_addon.evaluation import metrics
     overall = {}
     for col in COLUMNS:
         d = pred[col] - gt_all

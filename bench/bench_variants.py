@@ -80,8 +80,8 @@ def main(argv=None) -> int:
     import bpy
     import bench_handler
     from _support import enable_addon_from_source
-    from deep4d_addon import decoding, modelfile
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.model import decoding, modelfile
+    from deep4d_addon.io.capture import Capture
 
     print(f"load average {os.getloadavg()[0]:.2f} at the start")
     cap = Capture.open(cap_dir)

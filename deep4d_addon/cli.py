@@ -1,12 +1,12 @@
 """The command line of the engine, ``python -m deep4d_addon COMMAND …``.
 
 Commands print their result as JSON on stdout and progress on stderr (``--json-progress`` puts progress on
-stdout as JSON lines instead, for programs: the events of ``deep4d_addon/events.py``).  Bad input exits with
+stdout as JSON lines instead, for programs: the events of ``deep4d_addon/core/events.py``).  Bad input exits with
 status 2 and one line on stderr that says what is wrong and where; no traceback.  That includes a bad
 argument: a number flag is checked for type, range and finiteness as it is parsed (``--fps`` and ``--scale``
-positive and finite, ``--landmarks`` a whole number of at least 3; the rules of ``deep4d_addon/checks.py``).
+positive and finite, ``--landmarks`` a whole number of at least 3; the rules of ``deep4d_addon/core/checks.py``).
 
-Every command runs inside one :class:`~deep4d_addon.cancel.CancelWatch`: SIGTERM, SIGINT or (with
+Every command runs inside one :class:`~deep4d_addon.core.cancel.CancelWatch`: SIGTERM, SIGINT or (with
 ``DEEP4D_CANCEL_ON_STDIN=1``) a ``cancel`` line on stdin or its end stop the work at its next progress point
 (training: after the current step, with a checkpoint), leave no temporary folder behind, print one line
 ``error: … cancelled …`` on stderr (and, with JSON progress, a ``cancelled`` event) and exit with status
@@ -17,10 +17,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import __version__, checks, events
-from .cancel import Cancelled, CancelWatch
-from .errors import Deep4DError, shown
-from .progress import ConsoleProgress, JsonProgress
+from . import __version__
+from .core import checks, events
+from .core.cancel import Cancelled, CancelWatch
+from .core.errors import Deep4DError, shown
+from .core.progress import ConsoleProgress, JsonProgress
 
 EXIT_BAD_INPUT = 2
 
@@ -72,7 +73,7 @@ def _progress(args):
 
 
 def cmd_import(args) -> dict:
-    from . import importers
+    from .io import importers
     result = importers.import_source(
         args.source_dir, args.capture_dir, skeleton=args.skeleton, texture_dir=args.texture_dir, name=args.name,
         append=args.append, overwrite=args.overwrite, up_axis=args.up, scale=args.scale, fps=args.fps,
@@ -91,17 +92,17 @@ def cmd_synth(args) -> dict:
 
 def cmd_inspect(args) -> dict:
     from pathlib import Path
-    from .capture import CAPTURE_JSON, Capture
-    from .modelfile import MODEL_JSON
+    from .io.capture import CAPTURE_JSON, Capture
+    from .model.modelfile import MODEL_JSON
     folder = Path(args.capture)
     if (folder / MODEL_JSON).is_file() and not (folder / CAPTURE_JSON).is_file():
-        from . import describe
+        from .io import describe
         return describe.model_summary(args.capture)
     return Capture.open(args.capture).summary()
 
 
 def cmd_validate(args) -> dict:
-    from .capture import Capture
+    from .io.capture import Capture
     cap = Capture.open(args.capture)
     cap.validate(decode_textures=args.decode, progress=_progress(args))
     return {"capture": str(cap.root), "valid": True, "frames": cap.total_frames}
@@ -123,7 +124,7 @@ def cmd_train(args) -> dict:
 
 
 def _split_arg(args) -> dict:
-    from .modelfile import parse_split
+    from .model.modelfile import parse_split
     kind, held = parse_split(args.split)
     return {"kind": kind, "held_out": held, "seed": args.split_seed, "val_fraction": args.val_fraction,
             "test_fraction": args.test_fraction}
@@ -138,7 +139,7 @@ def fraction(text: str) -> float:
 
 
 def cmd_eval(args) -> dict:
-    from . import evaluation
+    from .evaluation import evaluate as evaluation
     return evaluation.evaluate(args.model_dir, args.capture, hausdorff=not args.no_hausdorff,
                                baselines=not args.no_baselines, textures=not args.no_textures,
                                progress=_progress(args))
@@ -147,7 +148,7 @@ def cmd_eval(args) -> dict:
 def _outputs(args, outputs, *, input_files=(), input_folders=()):
     """Every output of a command checked by the one rule (:func:`fileio.check_output_files`) before any work;
     ``outputs`` are (path or None, what, keep_kind) triples.  Returns the paths (None where not asked for)."""
-    from .fileio import Output, check_output_files
+    from .core.fileio import Output, check_output_files
     given = [Output(p, what, keep) if p else None for p, what, keep in outputs]
     check_output_files(given, input_files=input_files, input_folders=input_folders,
                        overwrite=getattr(args, "overwrite", False))
@@ -157,7 +158,7 @@ def _outputs(args, outputs, *, input_files=(), input_folders=()):
 def _training_capture_path(model_dir):
     """The capture folder a model's model.json names (read by drive for its skeleton), or None."""
     from pathlib import Path
-    from .fileio import read_json
+    from .core.fileio import read_json
     try:
         path = read_json(Path(model_dir) / "model.json", kind="model").get("capture", {}).get("path")
     except (Deep4DError, AttributeError):
@@ -166,7 +167,7 @@ def _training_capture_path(model_dir):
 
 
 def _is_graph_file(path) -> bool:
-    from .fileio import read_json
+    from .core.fileio import read_json
     from .motiongraph import FORMAT
     try:
         return read_json(path, kind="graph").get("format") == FORMAT
@@ -175,7 +176,7 @@ def _is_graph_file(path) -> bool:
 
 
 def cmd_graph(args) -> dict:
-    from .modelfile import ModelFolder
+    from .model.modelfile import ModelFolder
     from .motiongraph import build, graph as mg
     images = [(f"{args.image}_graph.png", "graph picture", None), (f"{args.image}_similarity.png",
                                                                     "similarity picture", None)] \
@@ -199,8 +200,8 @@ def cmd_graph(args) -> dict:
 
 def cmd_animate(args) -> dict:
     import numpy as np
-    from .fileio import save_npy_atomic
-    from .modelfile import ModelFolder
+    from .core.fileio import save_npy_atomic
+    from .model.modelfile import ModelFolder
     from .motiongraph import graph as mg, plan
     plan.check_frames(args.frames)          # from the request alone, before anything is read
     out, roots = _outputs(args, [(args.out, "latent track", None), (args.roots, "root track", None)],
@@ -229,14 +230,14 @@ def fraction_closed(text: str) -> float:
 
 def cmd_drive(args) -> dict:
     import numpy as np
-    from .decoding import ShapeDecoder, to_world
-    from .drive import drive
-    from .fileio import save_npy_atomic
-    from .modelfile import ModelFolder
+    from .model.decoding import ShapeDecoder, to_world
+    from .mocap.drive import drive
+    from .core.fileio import save_npy_atomic
+    from .model.modelfile import ModelFolder
     from pathlib import Path
     asked = [("codes", args.out, "latent track"), ("roots", args.roots, "root track"),
              ("meshes", args.meshes, "mesh track")]
-    from .jointmap import is_preset_file
+    from .rig.jointmap import is_preset_file
     map_file = args.map if is_preset_file(args.map) else None
     paths = _outputs(args, [(path, what, None) for _, path, what in asked], input_files=[args.mocap, map_file],
                      input_folders=[args.model_dir, _training_capture_path(args.model_dir)])
@@ -254,7 +255,7 @@ def cmd_drive(args) -> dict:
         local = ShapeDecoder(model).decode(d["codes"])
         save_npy_atomic(outs["meshes"], to_world(local, d["root_position"], d["root_rotation"]))
     dist = d["distance"]
-    from .jointmap import describe
+    from .rig.jointmap import describe
     unmapped = describe(d["joint_map"], model.manifest["capture"]["joint_names"])
     return {"joint_map": d["joint_map"], "unmapped": unmapped, "learnt_space": args.learnt_space,
             "track": str(outs["codes"]), **{k: str(v) for k, v in outs.items() if k != "codes"},

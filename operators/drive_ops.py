@@ -1,7 +1,7 @@
 """Drive the active character from an armature's action (issue 11, the Blender side).
 
 * Bake (the default): sample the armature over its action's frame range (:func:`..mocap.sample_armature`),
-  retarget and encode it with the engine (:func:`..deep4d_addon.drive.drive_motion`) and bake the codes on
+  retarget and encode it with the engine (:func:`..deep4d_addon.mocap.drive.drive_motion`) and bake the codes on
   the character, so playback *Mocap Drive* plays them (``sources.py``) and a farm renders without evaluating
   the armature again.
 * ``live=True``: nothing is baked; the character evaluates the armature at every frame (``mocap.LiveMocap``,
@@ -24,7 +24,7 @@ import bpy
 import numpy as np
 
 from .. import character, idprops, sources
-from ..deep4d_addon.errors import Deep4DError
+from ..deep4d_addon.core.errors import Deep4DError
 from ..mocap import (MIN_BONE_LENGTH, PRESET_ITEMS as _PRESET_ITEMS, PRESETS,  # noqa: F401  (public here too)
                      ArmatureRest, action_frames, find_armature, resolve_preset, sample_armature, scene_fps)
 from .common import active_character, refresh, fail as _fail
@@ -70,7 +70,8 @@ def drive_character(obj, arm_name: str, *, preset: str = 'AUTO', frame_offset: i
                     in_place: bool = False, live: bool = False, scene=None) -> str:
     """Bake (module docstring), or with ``live`` set the character to evaluate the armature each frame; a
     one-line report.  Raises Deep4DError, storing nothing."""
-    from ..deep4d_addon import drive, modelfile
+    from ..deep4d_addon.mocap import drive
+    from ..deep4d_addon.model import modelfile
     scene = scene or bpy.context.scene
     model_dir = check_drivable(obj)
     s = obj.deep4d

@@ -13,7 +13,7 @@ import tempfile
 import bpy
 
 from .. import character, idprops, jobs, sources
-from ..deep4d_addon.errors import Deep4DError
+from ..deep4d_addon.core.errors import Deep4DError
 from ..deep4d_addon.motiongraph import ID_PROPERTY
 from ..preferences import training_python
 from .common import OnCharacter, active_character, float_problem, refresh, fail as _fail, launch

@@ -8,7 +8,7 @@ import os
 import bpy
 
 from .. import character, jobs
-from ..deep4d_addon.errors import Deep4DError
+from ..deep4d_addon.core.errors import Deep4DError
 from .common import fail as _fail, float_problem, launch
 
 
@@ -39,7 +39,7 @@ def _run_job(op, context, label: str, argv: list[str], capture_dir: str, refresh
 
 
 def _with_note(text: str, summary) -> str:
-    """A report, and the note of a capture whose models mocap cannot drive (see deep4d_addon/describe.py)."""
+    """A report, and the note of a capture whose models mocap cannot drive (see deep4d_addon/io/describe.py)."""
     note = character.pose_input_note((summary or {}).get("pose_input"))
     return f"{text}; {note}" if note else text
 
@@ -53,7 +53,7 @@ def _character_of(scene, capture_dir: str):
 
 
 def _refresh_sequences(obj) -> None:
-    from ..deep4d_addon.capture import Capture
+    from ..deep4d_addon.io.capture import Capture
     cap = Capture.open(character.resolve_path(obj.deep4d.capture_dir, obj))
     s = obj.deep4d
     s.sequences.clear()

@@ -1,6 +1,6 @@
 """A character's joint map list (issue 11): which bone of the driving armature drives which joint of the
 capture's skeleton, editable in the Mocap Drive box, saved in the .blend (``obj.deep4d.joint_map``, one row
-per canonical joint in canonical order) and exchanged with preset files (``deep4d_addon/jointmap.py``).
+per canonical joint in canonical order) and exchanged with preset files (``deep4d_addon/rig/jointmap.py``).
 
 * ``deep4d.fill_joint_map(armature, preset)`` fills the list from a naming preset and the armature's bones;
 * ``deep4d.export_joint_map(filepath, overwrite=False)`` writes it as a preset file (an existing file is kept
@@ -18,9 +18,9 @@ import bpy
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from .. import character
-from ..deep4d_addon import jointmap
-from ..deep4d_addon.errors import Deep4DError
-from ..deep4d_addon.retarget import CANONICAL_JOINTS
+from ..deep4d_addon.rig import jointmap
+from ..deep4d_addon.core.errors import Deep4DError
+from ..deep4d_addon.rig.retarget import CANONICAL_JOINTS
 from ..mocap import (PRESET_ITEMS as _PRESET_ITEMS, PRESETS, armature_bones, list_map,  # noqa: F401 (public here too)
                      panel_lines, resolve_preset)
 from .common import OnCharacter, active_character, fail as _fail

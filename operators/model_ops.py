@@ -6,7 +6,7 @@ import os
 import bpy
 
 from .. import character, jobs
-from ..deep4d_addon.errors import Deep4DError
+from ..deep4d_addon.core.errors import Deep4DError
 from ..preferences import training_python
 from .common import OnCharacter, active_character, refresh, fail as _fail, launch
 

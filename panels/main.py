@@ -4,8 +4,8 @@ import bpy
 import numpy as np
 
 from .. import character, sources
-from ..deep4d_addon import describe
-from ..deep4d_addon.errors import Deep4DError
+from ..deep4d_addon.io import describe
+from ..deep4d_addon.core.errors import Deep4DError
 from ..operators.graph_ops import graph_stats_text
 
 
@@ -231,7 +231,7 @@ _STRETCH_REFERENCES = {}        # model folder -> (edges, reference lengths, cap
 def _stretch_reference(model):
     """(edges, reference lengths, the captured frames' stretch, vertices) of ``model``, None where its training
     capture cannot give them."""
-    from ..deep4d_addon import drive
+    from ..deep4d_addon.mocap import drive
     try:
         cap = drive.training_capture(model)
         ref = drive.stretch_reference(model, cap)
@@ -253,7 +253,7 @@ def current_stretch(context, obj):
         i = min(max(context.scene.frame_current - s.mocap_frame_start, 0), len(st) - 1)
         return float(st[i]), (None if cap is None or len(cap) != 2 else (float(cap[0]), float(cap[1])))
     from .. import handlers
-    from ..deep4d_addon import metrics
+    from ..deep4d_addon.evaluation import metrics
     player = handlers.existing_player(obj)
     model = getattr(getattr(player, "sources", None), "decoders", None)
     model = getattr(model, "model", None)
@@ -296,7 +296,7 @@ class DEEP4D_UL_joint_map(bpy.types.UIList):
     """A character's joint map: capture joint and the armature bone that drives it (required ones marked)."""
 
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
-        from ..deep4d_addon.retarget import ESSENTIAL_JOINTS
+        from ..deep4d_addon.rig.retarget import ESSENTIAL_JOINTS
         row = layout.row(align=True)
         missing = not item.source.strip()
         row.alert = missing and item.target in ESSENTIAL_JOINTS

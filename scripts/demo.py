@@ -20,9 +20,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deep4d_addon.capture import Capture  # noqa: E402
-from deep4d_addon.errors import Deep4DError  # noqa: E402
-from deep4d_addon.progress import ConsoleProgress  # noqa: E402
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.core.progress import ConsoleProgress
 
 
 def step(msg):
@@ -156,7 +156,7 @@ def train_model(cap: Capture, model_dir: Path, preset: str, force: bool) -> None
     appearance`` keeps its shape part).
     """
     import bpy
-    from deep4d_addon import modelfile
+    from deep4d_addon.model import modelfile
     obj = next(o for o in bpy.context.scene.objects if o.deep4d.is_character)
     bpy.context.view_layer.objects.active = obj
     parts = None
@@ -305,9 +305,9 @@ def write_generated_bvh(cap: Capture, path: Path) -> Path:
     seed (its own speed, turn and arm swing), played 1.35x slower (resampled to the capture's rate), on the
     capture's own skeleton, Y up in metres as BVH files usually are."""
     import numpy as np
-    from deep4d_addon.bvh import write_bvh
-    from deep4d_addon.skeleton import Motion
-    from deep4d_addon.synth import mocap, rig
+    from deep4d_addon.io.bvh import write_bvh
+    from deep4d_addon.rig.skeleton import Motion
+    from deep4d_addon.synth import motion as mocap, rig
     skel = rig.make_skeleton()
     frames = int(np.ceil(MOCAP_FRAMES / MOCAP_SLOWER)) + 2
     clip = mocap.make_clip("walk", skel, np.random.default_rng(2024), frames, 0, cap.fps).captured()

@@ -12,9 +12,11 @@ pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.slow        # every test here trains
 
 from _support import cli as _cli, cli_until_sigterm, events as _events  # noqa: E402
-from deep4d_addon import appearance, imageio, metrics, modelfile as mf  # noqa: E402
-from deep4d_addon.capture import Capture, CaptureWriter  # noqa: E402
-from deep4d_addon.decoding import AppearanceDecoder  # noqa: E402
+from deep4d_addon.io import textures as appearance, imageio
+from deep4d_addon.evaluation import metrics
+from deep4d_addon.model import modelfile as mf
+from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.model.decoding import AppearanceDecoder
 
 # The shared model gets the default preset's appearance budget (auto is demo: 52 epochs at most); a shorter one
 # where only the mechanics matter (64^2 grows through 9 phases, one epoch each at least).

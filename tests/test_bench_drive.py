@@ -13,8 +13,8 @@ _spec.loader.exec_module(bd)
 
 
 def test_source_frames_are_the_fewest_that_resample_to_the_frames_asked():
-    from deep4d_addon.skeleton import Motion
-    from deep4d_addon.synth.mocap import resample
+    from deep4d_addon.rig.skeleton import Motion
+    from deep4d_addon.synth.motion import resample
     for fps in (120.00048, 120.0, 60.0, 59.9988, 30.0, 24.0):
         keep = bd.source_frames(200, fps)
         m = Motion(np.zeros((keep, 3)), np.tile([1.0, 0, 0, 0], (keep, 2, 1)), fps)
@@ -38,11 +38,11 @@ def test_a_clip_drops_the_lead_in_and_its_frames_are_the_originals_at_30_fps(tmp
     """A 120 fps walk with a T-pose frame glued before it (as the cgspeed CMU files have): the clip starts
     after that frame, so resampling the clip (what synth and drive both do) gives the original's frames
     1, 5, 9, ... exactly: truth frame k and drive frame k are the same instant."""
-    from deep4d_addon import quat
-    from deep4d_addon.bvh import load_bvh, write_bvh
-    from deep4d_addon.skeleton import Motion
-    from deep4d_addon.synth import mocap, rig
-    from deep4d_addon.synth.mocap import resample
+    from deep4d_addon.rig import quat
+    from deep4d_addon.io.bvh import load_bvh, write_bvh
+    from deep4d_addon.rig.skeleton import Motion
+    from deep4d_addon.synth import motion as mocap, rig
+    from deep4d_addon.synth.motion import resample
     skel = rig.make_skeleton()
     walk = mocap.make_clip("walk", skel, np.random.default_rng(3), 120, 0, 120.0).captured()
     tpose = quat.identity((1, skel.num_joints))

@@ -58,9 +58,9 @@ def test_each_mesh_lands_in_its_panel():
 
 
 def test_the_picture_of_the_tiny_model_on_a_motion_it_never_saw(tiny_model, tmp_path):
-    from deep4d_addon.bvh import write_bvh
-    from deep4d_addon.imageio import read_png
-    from deep4d_addon.synth import mocap, rig
+    from deep4d_addon.io.bvh import write_bvh
+    from deep4d_addon.io.imageio import read_png
+    from deep4d_addon.synth import motion as mocap, rig
     skel = rig.make_skeleton()
     run = mocap.make_clip("run", skel, np.random.default_rng(5), 30, 0, 30.0).captured()
     bvh = tmp_path / "run.bvh"

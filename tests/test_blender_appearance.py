@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from _support import render_blend_in_fresh_process, run_blender_script, image_pixels
-from deep4d_addon import imageio
-from deep4d_addon.capture import Capture
-from deep4d_addon.decoding import AppearanceDecoder, to_rgb8
-from deep4d_addon.modelfile import ModelFolder
+from deep4d_addon.io import imageio
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.model.decoding import AppearanceDecoder, to_rgb8
+from deep4d_addon.model.modelfile import ModelFolder
 
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")

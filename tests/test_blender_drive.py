@@ -35,8 +35,8 @@ def walk(character, tiny_capture):
 def test_the_sampled_armature_is_the_bvh_files_motion(blender, walk, tiny_capture):
     """Forward kinematics of the sampled skeleton and motion gives the file's joints (within 1 mm)."""
     import bpy
-    from deep4d_addon.bvh import load_bvh
-    from deep4d_addon.skeleton import forward_kinematics
+    from deep4d_addon.io.bvh import load_bvh
+    from deep4d_addon.rig.skeleton import forward_kinematics
     scene = bpy.context.scene
     scene.frame_set(7)
     drive_ops = blender.operators.drive_ops
@@ -59,7 +59,7 @@ def test_the_sampled_armature_is_the_bvh_files_motion(blender, walk, tiny_captur
 def test_driving_from_the_imported_walk_bakes_the_engines_codes_and_plays_them(blender, walk, character,
                                                                              tiny_capture, tiny_model):
     import bpy
-    from deep4d_addon import drive
+    from deep4d_addon.mocap import drive
     obj, scene = character, bpy.context.scene
     latents_before = np.array(obj["deep4d_latents"]["walk"])
     assert bpy.ops.deep4d.drive_from_armature(armature="WalkMocap", preset='CANONICAL') == {'FINISHED'}
@@ -83,7 +83,7 @@ def test_driving_from_the_imported_walk_bakes_the_engines_codes_and_plays_them(b
     assert now == pytest.approx(want["stretch"][4], abs=2e-3) and cap == pytest.approx(tuple(captured))
     np.testing.assert_array_equal(np.array(obj["deep4d_latents"]["walk"]), latents_before)
     # The mesh follows the root: the object sits on the BVH root, the mesh is the decoded code.
-    shape = blender.deep4d_addon.decoding.ShapeDecoder(blender.deep4d_addon.modelfile.ModelFolder.open(
+    shape = blender.deep4d_addon.model.decoding.ShapeDecoder(blender.deep4d_addon.model.modelfile.ModelFolder.open(
         str(tiny_model)))
     for k in (0, 20, T - 1):
         scene.frame_set(1 + k)
@@ -118,8 +118,8 @@ def test_driving_from_the_imported_walk_bakes_the_engines_codes_and_plays_them(b
 
 def test_the_wave_raises_the_hands_above_the_walks(blender, walk, character, tiny_capture):
     import bpy
-    from deep4d_addon.capture import Capture
-    from deep4d_addon.evaluation import capture_parts
+    from deep4d_addon.io.capture import Capture
+    from deep4d_addon.evaluation.evaluate import capture_parts
     ranges, _, _ = capture_parts(Capture.open(tiny_capture))
     hands = np.concatenate([np.arange(*r) for k, r in ranges.items() if "hand" in k.lower()])
     obj, scene = character, bpy.context.scene

@@ -16,8 +16,8 @@ pytest.importorskip("onnxruntime")
 def test_real_mocap_imported_in_blender_drives_the_character(blender, shared_data, character, tiny_capture,
                                                              tiny_model, convention, name):
     import bpy
-    from deep4d_addon import drive
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.mocap import drive
+    from deep4d_addon.io.capture import Capture
     path = shared_data / "bvh" / convention / name
     arm = import_bvh(path, "RealMocap")
     activate(character)

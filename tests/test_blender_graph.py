@@ -185,7 +185,7 @@ def test_a_request_for_wave_plays_the_wave_after_the_planned_transition(blender,
     after = next(k for k in range(WAVE_AT - 1, frames) if is_wave[k:k + 5].all())
     k = after + 2
     assert not np.allclose(perf.codes[k], walk_only.codes[k]), "the request changes the performance"
-    shape = blender.deep4d_addon.decoding.ShapeDecoder(blender.deep4d_addon.modelfile.ModelFolder.open(
+    shape = blender.deep4d_addon.model.decoding.ShapeDecoder(blender.deep4d_addon.model.modelfile.ModelFolder.open(
         str(tiny_model)))
     j = int(np.argmin(np.abs(wave - perf.codes[k]).max(axis=1)))
 
@@ -332,7 +332,7 @@ def test_graph_and_requests_survive_a_saved_blend_and_play_in_a_fresh_process(ti
 @pytest.mark.slow
 def test_headless_renders_across_a_transition_are_the_same_in_two_fresh_processes(tiny_capture, tiny_model,
                                                                                   tiny_graph, tmp_path):
-    from deep4d_addon import imageio
+    from deep4d_addon.io import imageio
     blend = tmp_path / "shot.blend"
     _save_shot(tiny_capture, tiny_model, tiny_graph[0], blend, tmp_path)
     frames = (WAVE_AT - 2, 40)          # before the request, and in the wave (after its transition)

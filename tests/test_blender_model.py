@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from _support import ROOT, render_blend_in_fresh_process, run_blender_script
-from deep4d_addon import imageio
-from deep4d_addon.capture import Capture
+from deep4d_addon.io import imageio
+from deep4d_addon.io.capture import Capture
 
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
@@ -123,8 +123,8 @@ def test_model_of_another_capture_is_refused(blender, tiny_model, tmp_path):
     import bpy
     # A capture of a different mesh: the model cannot decode onto it.
     grid = tmp_path / "grid"
-    from deep4d_addon import meshio
-    from deep4d_addon.importers import import_mesh_folder
+    from deep4d_addon.io import meshio
+    from deep4d_addon.io.importers import import_mesh_folder
     (tmp_path / "g").mkdir()
     v = np.random.default_rng(0).random((10, 3))
     for t in range(3):
@@ -267,7 +267,7 @@ def test_a_job_that_finished_before_it_read_the_cancel_is_done(blender, tmp_path
 
 def test_progress_text_of_the_child_is_the_panel_message(blender, tmp_path):
     jobs = blender.jobs
-    from deep4d_addon.events import progress_text
+    from deep4d_addon.core.events import progress_text
     epoch = {"event": "epoch", "part": "shape", "epoch": 3, "epochs": 200, "val_rmse": 0.00425, "eta_s": 31.4}
     lines = [{"event": "start", "part": "shape", "epochs": 200, "start_epoch": 0}, epoch,
              {"event": "checkpoint", "part": "shape", "epoch": 3, "path": "/m/checkpoint.pt"}]

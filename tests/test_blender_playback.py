@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from _support import image_pixels, mesh_co, run_blender_script
-from deep4d_addon import quat
-from deep4d_addon.decoding import AppearanceDecoder, ShapeDecoder
-from deep4d_addon.modelfile import ModelFolder
+from deep4d_addon.rig import quat
+from deep4d_addon.model.decoding import AppearanceDecoder, ShapeDecoder
+from deep4d_addon.model.modelfile import ModelFolder
 
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
@@ -37,7 +37,7 @@ def test_a_latent_track_that_is_no_captured_sequence_plays_through_the_frame_han
                                                                                     tiny_model):
     import bpy
     obj, scene = character, bpy.context.scene
-    pb = blender.deep4d_addon.playback          # the engine as the add-on sees it
+    pb = blender.deep4d_addon.playback.frames          # the engine as the add-on sees it
     model = ModelFolder.open(tiny_model)
     latents, pos, rot = performance(model)
     track = pb.LatentTrack(latents, pos, rot, pb.ModelDecoders.open(str(tiny_model)), name="performance")
@@ -74,14 +74,14 @@ def test_a_latent_track_that_is_no_captured_sequence_plays_through_the_frame_han
 
 
 def test_a_track_of_another_mesh_is_refused_when_attached(blender, character, tiny_model):
-    pb = blender.deep4d_addon.playback
+    pb = blender.deep4d_addon.playback.frames
 
     class Other(pb.FrameSource):
         name, frames, num_vertices = "other", 3, 12
 
         def shape(self, key, out):
             out[...] = 0.0
-    with pytest.raises(blender.deep4d_addon.errors.Deep4DError, match="other: 12 vertices per frame"):
+    with pytest.raises(blender.deep4d_addon.core.errors.Deep4DError, match="other: 12 vertices per frame"):
         blender.sources.attach(character, Other())
 
 
@@ -94,7 +94,7 @@ def test_the_frame_handler_looks_again_only_when_told_or_once_a_second(blender, 
     obj, scene = character, bpy.context.scene
     handlers, sources, playstate = blender.handlers, blender.sources, blender.playstate
     clock = [100.0]
-    monkeypatch.setattr(blender.deep4d_addon.playback, "clock", lambda: clock[0])
+    monkeypatch.setattr(blender.deep4d_addon.playback.frames, "clock", lambda: clock[0])
     looked = []
     look = sources.ObjectSources.look
     monkeypatch.setattr(sources.ObjectSources, "look", lambda self, o: (looked.append(o.name), look(self, o))[1])
@@ -113,7 +113,7 @@ def test_the_frame_handler_looks_again_only_when_told_or_once_a_second(blender, 
     assert looked == [obj.name] * 2
     scene.frame_set(9)
     assert looked == [obj.name] * 2
-    clock[0] += blender.deep4d_addon.playback.CHECK_EVERY
+    clock[0] += blender.deep4d_addon.playback.frames.CHECK_EVERY
     scene.frame_set(10)                         # a second later: looked at (files on disk tell nothing)
     assert looked == [obj.name] * 3
     assert handlers._roster[scene.session_uid] is not listed

@@ -1,12 +1,13 @@
-"""BVH reading, writing and unit inference (deep4d_addon.bvh)."""
+"""BVH reading, writing and unit inference (deep4d_addon.io.bvh)."""
 from functools import lru_cache
 
 import numpy as np
 import pytest
 
-from deep4d_addon import bvh, quat
-from deep4d_addon.errors import Deep4DError
-from deep4d_addon.skeleton import Motion, Skeleton, forward_kinematics
+from deep4d_addon.io import bvh
+from deep4d_addon.rig import quat
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.rig.skeleton import Motion, Skeleton, forward_kinematics
 
 # file -> (joints, frames, fps) as SOURCES.md states them
 REAL_FILES = {

@@ -12,10 +12,12 @@ import numpy as np
 import pytest
 
 from _support import cli, cli_start, events as _events, tree_digest
-from deep4d_addon import cancel, cli as engine_cli, imageio, importers
-from deep4d_addon.cancel import Cancelled, CancelWatch
-from deep4d_addon.events import check_event
-from deep4d_addon.progress import JsonProgress
+from deep4d_addon.core import cancel
+from deep4d_addon import cli as engine_cli
+from deep4d_addon.io import imageio, importers
+from deep4d_addon.core.cancel import Cancelled, CancelWatch
+from deep4d_addon.core.events import check_event
+from deep4d_addon.core.progress import JsonProgress
 
 FRAMES = 1000       # an import of this many frames takes seconds; a cancel is handled within a frame or two
 
@@ -286,7 +288,7 @@ def test_a_killed_import_leaves_a_folder_that_the_next_run_removes(tmp_path):
 
 
 def test_the_sweep_keeps_running_processes_and_other_hosts_folders(tmp_path):
-    from deep4d_addon import fileio
+    from deep4d_addon.core import fileio
     target = tmp_path / "cap"
     host = fileio._host_tag()
     dead = subprocess.Popen(["true"])

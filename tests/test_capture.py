@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from _support import cli
-from deep4d_addon import capture as capfmt
-from deep4d_addon.capture import Capture, CaptureWriter
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.io import capture as capfmt
+from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.core.errors import Deep4DError
 
 V, J, T, S = 5, 3, 4, 8
 

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from deep4d_addon import classic_lbs, metrics, quat
+from deep4d_addon.rig import classic_lbs, quat
+from deep4d_addon.evaluation import metrics
 
 
 def _chain(T, rng, joints=4, bone=0.3):
@@ -98,7 +99,7 @@ def test_stretch_on_a_hand_made_square():
 
 
 def test_the_pose_gate_of_a_model_of_several_motions_is_shut_where_a_held_out_motion_sits():
-    from deep4d_addon import shapebase
+    from deep4d_addon.model import shapebase
     # Two motions on a line of poses: a at 0..0.09 m, b at 0.5..0.59 m (one joint, so distance = offset).
     table = np.zeros((20, 1, 3))
     table[:, 0, 0] = np.r_[np.arange(10) * 0.01, 0.5 + np.arange(10) * 0.01]
@@ -116,7 +117,7 @@ def test_the_pose_gate_of_a_model_of_several_motions_is_shut_where_a_held_out_mo
 
 
 def test_textures_of_poses_far_from_the_capture_fall_back_to_the_nearest_captured_latents():
-    from deep4d_addon.decoding import PoseSpace
+    from deep4d_addon.model.decoding import PoseSpace
     # Two joints; training poses along x, each with its own latent.  The gate falls off from 0.1 m to 0 by 0.4 m.
     poses = np.zeros((5, 6))
     poses[:, 0] = np.arange(5) * 0.05

@@ -8,9 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from deep4d_addon import modelfile as mf
-from deep4d_addon import quat, shapebase
-from deep4d_addon.capture import Capture, CaptureWriter
+from deep4d_addon.model import modelfile as mf
+from deep4d_addon.rig import quat
+from deep4d_addon.model import shapebase
+from deep4d_addon.io.capture import Capture, CaptureWriter
 
 from _support import cli
 
@@ -24,7 +25,7 @@ def _skinned_capture(src, out):
     of its two nearest joints, rigidly from frame 0 of the first sequence.  Its sequences: the tiny capture's
     (walk, wave), and "poses", 120 frames in which every joint turns by up to 45 degrees about a random axis
     from the walk's pose (so that training on it sees every joint move on its own)."""
-    from deep4d_addon.skeleton import Motion, Skeleton, forward_kinematics
+    from deep4d_addon.rig.skeleton import Motion, Skeleton, forward_kinematics
     cap = Capture.open(src)
     s0 = cap.sequences[0].name
     j0 = np.asarray(cap.joints(s0)[0], np.float64)
@@ -133,7 +134,7 @@ def test_gate_falls_from_its_scale_to_zero():
 
 @pytest.mark.slow
 def test_exactly_skinned_capture_is_reproduced_on_an_unseen_motion(skinned_model):
-    from deep4d_addon.decoding import ShapeDecoder, ShapeEncoder, to_world
+    from deep4d_addon.model.decoding import ShapeDecoder, ShapeEncoder, to_world
     cap_dir, model_dir = skinned_model
     model = mf.ModelFolder.open(model_dir)
     manifest = json.loads((model_dir / "model.json").read_text())
@@ -150,7 +151,7 @@ def test_exactly_skinned_capture_is_reproduced_on_an_unseen_motion(skinned_model
 def test_corrective_is_zero_far_from_the_training_poses(tiny_model, tiny_capture):
     """Far from anything captured the model decodes its base: the latent is gated to zero, and a zero latent
     adds nothing.  Near the training poses the corrective is active."""
-    from deep4d_addon.decoding import ShapeDecoder, ShapeEncoder
+    from deep4d_addon.model.decoding import ShapeDecoder, ShapeEncoder
     model = mf.ModelFolder.open(tiny_model)
     assert model.variant == "corrective"
     enc, dec = ShapeEncoder(model), ShapeDecoder(model)
@@ -223,8 +224,8 @@ def test_a_landmark_model_has_a_linear_base_that_its_decoder_reproduces(tiny_cap
     that base, and the trained model is no worse than it on the validation frames."""
     torch = pytest.importorskip("torch")
     pytest.importorskip("onnxruntime")
-    from deep4d_addon.decoding import ShapeDecoder, ShapeEncoder
-    from deep4d_addon.models.pose2shape import Pose2Shape, corrective_base
+    from deep4d_addon.model.decoding import ShapeDecoder, ShapeEncoder
+    from deep4d_addon.training.networks.pose2shape import Pose2Shape, corrective_base
     cap_dir = _landmark_capture(tiny_capture, tmp_path / "landmarks")
     model_dir = tmp_path / "model"
     r = cli("train", cap_dir, model_dir, "--parts", "shape", "--preset", "tiny", "--threads", "1",
@@ -273,7 +274,7 @@ def test_the_base_skins_what_rides_a_bone_and_keeps_what_does_not_near_its_mean(
 
 
 def _free_fit(code, verts, J):
-    from deep4d_addon import lbs
+    from deep4d_addon.rig import lbs
     q, p = shapebase.split_code("lbs", code, J)
     qa = np.concatenate([q, np.broadcast_to(quat.identity((1, 1)), (len(q), 1, 4))], axis=1)
     pa = np.concatenate([p, np.zeros((len(p), 1, 3))], axis=1)
@@ -325,7 +326,7 @@ def _velocity_gated_model(seed: int, rng_seed: int, enc_skip: bool, vgate_on: st
     its gates measure against: (model, training features, each velocity feature's spread, position width).
     With ``vgate_on`` its input normalisation is random too (position std 1, velocity std the spread)."""
     import torch
-    from deep4d_addon.models.pose2shape import random_model
+    from deep4d_addon.training.networks.pose2shape import random_model
     J, lags, M = 3, 2, 20
     D3, Dv = 3 * J, 3 * J * lags
     cfg = {"variant": "deep4d+", "in_dim": D3 + Dv, "latent_dim": 128, "num_vertices": 10, "enc_hidden": [16],
@@ -353,7 +354,7 @@ def test_the_velocity_gate_falls_off_with_unseen_velocities_and_exports_as_train
     the exported encoder computes the same gated mu and the pose distance, with the second gate or without."""
     import onnxruntime as ort
     import torch
-    from deep4d_addon.models.pose2shape import encoder_onnx
+    from deep4d_addon.training.networks.pose2shape import encoder_onnx
     m, train, spread, D3 = _velocity_gated_model(seed=3, rng_seed=0, enc_skip=False)
     seen = train[:4].copy()
     unseen = seen.copy()
@@ -388,7 +389,7 @@ def test_a_velocity_gate_on_the_input_falls_back_to_the_pose_only_prediction_and
     the latent, and the exported encoder gives the same mu and distance."""
     import onnxruntime as ort
     import torch
-    from deep4d_addon.models.pose2shape import encoder_onnx
+    from deep4d_addon.training.networks.pose2shape import encoder_onnx
     m, train, spread, D3 = _velocity_gated_model(seed=4, rng_seed=1, enc_skip=True, vgate_on="input")
     seen = train[:4].copy()
     seen[:, :D3] += 0.1                                   # near, not at, training poses (a distance to compare)
@@ -432,7 +433,7 @@ def test_velocity_dropout_trains_that_fraction_of_frames_at_the_mean_velocity(ti
     models')."""
     torch = pytest.importorskip("torch")
     from deep4d_addon import training
-    from deep4d_addon.models.pose2shape import Pose2Shape
+    from deep4d_addon.training.networks.pose2shape import Pose2Shape
     scales = []
     real_forward = Pose2Shape.forward
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from _support import cli
-from deep4d_addon import modelfile as mf
-from deep4d_addon.capture import Capture
+from deep4d_addon.model import modelfile as mf
+from deep4d_addon.io.capture import Capture
 
 pytest.importorskip("onnxruntime")
 
@@ -38,8 +38,8 @@ def test_its_own_walk_as_mocap_gives_back_the_captured_walk(tiny_capture, tiny_m
     assert res["distance_m"]["max"] < 0.1
     # Each frame's surface stretch, measured on the meshes it decodes (as eval's): its own captured walk
     # stretches about as the captured frames do.
-    from deep4d_addon import metrics
-    from deep4d_addon.drive import stretch_reference
+    from deep4d_addon.evaluation import metrics
+    from deep4d_addon.mocap.drive import stretch_reference
     st = res["stretch"]
     assert len(st["per_frame"]) == res["frames"] and st["max"] == pytest.approx(max(st["per_frame"]), abs=1e-4)
     edges, ref = stretch_reference(mf.ModelFolder.open(tiny_model), cap)
@@ -48,7 +48,7 @@ def test_its_own_walk_as_mocap_gives_back_the_captured_walk(tiny_capture, tiny_m
 
 
 def test_a_raised_arm_in_the_mocap_raises_the_characters_hand(tiny_capture, tiny_model, tmp_path):
-    from deep4d_addon.evaluation import capture_parts
+    from deep4d_addon.evaluation.evaluate import capture_parts
     ranges, _, _ = capture_parts(Capture.open(tiny_capture))
     hands = np.concatenate([np.arange(*r) for k, r in ranges.items() if "hand" in k.lower()])
     assert len(hands)

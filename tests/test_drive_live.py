@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deep4d_addon import drive
-from deep4d_addon.bvh import load_bvh
-from deep4d_addon.capture import Capture
-from deep4d_addon.errors import Deep4DError
-from deep4d_addon.modelfile import ModelFolder
+from deep4d_addon.mocap import drive
+from deep4d_addon.io.bvh import load_bvh
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.model.modelfile import ModelFolder
 
 pytest.importorskip("onnxruntime")
 
@@ -42,7 +42,7 @@ def test_frame_by_frame_gives_the_bakes_codes(tiny_model, wave):
 
 def _upsampled(motion, factor):
     """The motion at ``factor`` times its rate: the original frames at every ``factor``-th frame, slerped between."""
-    from deep4d_addon import quat
+    from deep4d_addon.rig import quat
     T = (motion.num_frames - 1) * factor + 1
     t = np.arange(T) / factor
     f0 = np.minimum(np.floor(t).astype(int), motion.num_frames - 2)
@@ -105,8 +105,8 @@ def test_interpolated_windows_decode_within_a_millimetre_of_solving_them_again(t
     """Between two scene frames the window's joints are lerped and world rotations nlerped from the two
     frames' solved poses, instead of slerping the local rotations and solving forward kinematics again: the
     decoded meshes stay within 1 mm (RMS per frame) of that exact window's, on a fast wave at 24 fps."""
-    from deep4d_addon import quat
-    from deep4d_addon.decoding import ShapeDecoder
+    from deep4d_addon.rig import quat
+    from deep4d_addon.model.decoding import ShapeDecoder
     skel, motion = wave
     root, local = _upsampled(motion, 4)
     pick = np.round(np.arange(0, (motion.num_frames - 1) / motion.fps, 1 / 24) * 120).astype(int)
@@ -204,7 +204,7 @@ def test_the_grouped_learnt_space_search_finds_what_measuring_every_captured_pos
                 one = (moved[f:f + 1], None if rot is None else rot[f:f + 1])
                 np.testing.assert_array_equal(space.targets(*one), space.targets(*one, pruned=False))
                 measured.append(f)
-    from deep4d_addon.modelfile import to_root_frame
+    from deep4d_addon.model.modelfile import to_root_frame
     q = to_root_frame(joints, *space.pose_input.roots(joints, rot)).reshape(len(joints), -1)
     for i in range(len(q)):
         assert set(space.nearest(q[i])) == set(space.nearest_all(q[i:i + 1])[0])

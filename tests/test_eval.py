@@ -11,7 +11,7 @@ pytestmark = pytest.mark.slow        # trains the tiny model (and more)
 
 from _support import cli as _cli  # noqa: E402
 from deep4d_addon import synth, training  # noqa: E402
-from deep4d_addon.capture import Capture, CaptureWriter  # noqa: E402
+from deep4d_addon.io.capture import Capture, CaptureWriter
 
 FIGURES = {"mesh_rmse", "mesh_std", "mesh_hausdorff", "frames"}
 

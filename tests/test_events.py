@@ -1,4 +1,4 @@
-"""The JSON-lines events, defined once in ``deep4d_addon/events.py``: what commands print follows the schema,
+"""The JSON-lines events, defined once in ``deep4d_addon/core/events.py``: what commands print follows the schema,
 and the one progress text the console, Blender's console and the panel show."""
 import io
 import json
@@ -6,9 +6,9 @@ import json
 import pytest
 
 from _support import cli, events as _events
-from deep4d_addon import events
-from deep4d_addon.events import check_event, event_problems, progress_fraction, progress_text
-from deep4d_addon.progress import ConsoleProgress, JsonProgress
+from deep4d_addon.core import events
+from deep4d_addon.core.events import check_event, event_problems, progress_fraction, progress_text
+from deep4d_addon.core.progress import ConsoleProgress, JsonProgress
 
 SHAPE_EPOCH = {"event": "epoch", "part": "shape", "epoch": 3, "epochs": 200, "loss": 0.01, "recon": 0.009,
                "kl": 210.0, "val_rmse": 0.00425, "best_val_rmse": 0.00425, "best_epoch": 3, "lr": 0.001,

@@ -43,7 +43,7 @@ def test_one_zip_per_platform_with_its_wheels_only(built):
     assert zips == {f"deep4d-{m['version']}-{p.replace('-', '_')}.zip" for p in m["platforms"]}
     with zipfile.ZipFile(built / f"deep4d-{m['version']}-linux_x64.zip") as z:
         names = z.namelist()
-    assert "blender_manifest.toml" in names and "__init__.py" in names and "deep4d_addon/capture.py" in names
+    assert "blender_manifest.toml" in names and "__init__.py" in names and "deep4d_addon/io/capture.py" in names
     assert not [n for n in names if n.startswith(("tests/", "bench/", ".venv/", ".git/", "tools/", "scripts/"))]
     assert not [n for n in names if n.endswith(".pyc")]
     wheels = [n for n in names if n.endswith(".whl")]
@@ -70,7 +70,7 @@ def test_zip_installs_enables_and_round_trips(built, tmp_path):
         prefs = bpy.context.preferences.addons[mod].preferences
         assert hasattr(prefs, "training_python")
         import importlib
-        engine = importlib.import_module(mod + ".deep4d_addon.capture")
+        engine = importlib.import_module(mod + ".deep4d_addon.io.capture")
         assert engine.FORMAT == "deep4d-capture"
         addon_utils.disable(mod, default_set=True)
         assert not hasattr(bpy.types, "DEEP4D_PT_main") and not hasattr(bpy.types.Object, "deep4d")

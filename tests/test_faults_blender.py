@@ -124,8 +124,8 @@ def cut_sequence(model: Path, sequence: str, frames: int | None) -> None:
 
 
 def decode(model_dir, sequence, frame, shift=0.0):
-    from deep4d_addon.decoding import ShapeDecoder
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.model.decoding import ShapeDecoder
+    from deep4d_addon.model.modelfile import ModelFolder
     model = ModelFolder.open(model_dir)
     code = model.latents(sequence)[0][frame].copy()
     code[:model.latent_dim] += np.float32(shift)          # the latent; a corrective model's pose code follows
@@ -160,10 +160,10 @@ def clock(blender, monkeypatch):
     class Clock:
         now = 100.0
 
-        def advance(self, seconds=blender.deep4d_addon.playback.CHECK_EVERY):
+        def advance(self, seconds=blender.deep4d_addon.playback.frames.CHECK_EVERY):
             self.now += seconds
     c = Clock()
-    monkeypatch.setattr(blender.deep4d_addon.playback, "clock", lambda: c.now)
+    monkeypatch.setattr(blender.deep4d_addon.playback.frames, "clock", lambda: c.now)
     return c
 
 
@@ -371,7 +371,7 @@ def test_11_deleting_a_baked_property_needs_no_new_bake_version_and_loading_agai
 
 def test_11_an_unexpected_error_of_any_type_is_a_status_and_one_traceback(blender, character, capfd):
     import bpy
-    pb = blender.deep4d_addon.playback
+    pb = blender.deep4d_addon.playback.frames
 
     class Broken(pb.FrameSource):
         name, frames, num_vertices = "broken", 10, 935
@@ -444,7 +444,7 @@ def test_11_15_hostile_id_properties_in_a_fresh_process_and_in_a_saved_blend(cap
 def test_14_a_capture_folder_gone_during_playback_is_named_and_playback_resumes_when_it_is_back(blender,
                                                                                                  capture, clock):
     import bpy
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.io.capture import Capture
     frames = np.asarray(Capture.open(capture).vertices("walk"))
     assert bpy.ops.deep4d.import_capture(directory=str(capture)) == {'FINISHED'}
     obj = bpy.context.active_object
@@ -479,8 +479,8 @@ def test_14_a_capture_folder_gone_during_playback_is_named_and_playback_resumes_
 def test_14_a_shape_only_model_plays_its_shapes_without_the_capture_and_says_so(blender, capture,
                                                                                 tiny_shape_cli, clock):
     import bpy
-    from deep4d_addon.appearance import to_blender_pixels
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.io.textures import to_blender_pixels
+    from deep4d_addon.io.capture import Capture
     model = tiny_shape_cli[0]
     textures = Capture.open(capture)
     assert bpy.ops.deep4d.import_capture(directory=str(capture)) == {'FINISHED'}
@@ -773,8 +773,8 @@ def test_a_job_child_whose_pipe_is_closed_exits_with_its_checkpoint(blender, cap
 def test_paths_with_spaces_and_non_ascii_characters_through_every_operator(blender, tiny_capture, tiny_model,
                                                                             tmp_path):
     import bpy
-    from deep4d_addon import meshio
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.io import meshio
+    from deep4d_addon.io.capture import Capture
     base = tmp_path / ODD
     base.mkdir()
     scene = bpy.context.scene

@@ -103,7 +103,7 @@ def test_a_valid_request_is_never_played_half_filled(blender, graph_character, c
 
 
 def test_a_request_past_the_performance_names_scene_frames(blender, graph_character):
-    from deep4d_addon.errors import Deep4DError
+    from deep4d_addon.core.errors import Deep4DError
     from deep4d_addon.motiongraph import graph as mg, plan
     g = mg.MotionGraph.from_dict(graph_character["deep4d_graph"].to_dict())
     with pytest.raises(Deep4DError) as e:

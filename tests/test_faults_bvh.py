@@ -27,7 +27,7 @@ from bench_bvh import write_bvh  # noqa: E402
 READ = """
 import json, re, sys
 from deep4d_addon import bvh
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.core.errors import Deep4DError
 status = lambda key: int(re.search(key + r':\\s*(\\d+)', open('/proc/self/status').read()).group(1)) / 1024
 base = status('VmRSS')
 try:
@@ -112,7 +112,7 @@ def test_a_large_clip_reads_within_3x_its_arrays(tmp_path):
 
 def test_the_values_are_those_of_the_file(tmp_path):
     """The streaming parse reads what a whole-file parse does: every row across block boundaries."""
-    from deep4d_addon import bvh
+    from deep4d_addon.io import bvh
     p = tmp_path / "rows.bvh"
     write_bvh(p, 30_000, 30)                               # 24 MB: six blocks
     skel, motion, info = bvh.read_bvh(p)
@@ -120,7 +120,7 @@ def test_the_values_are_those_of_the_file(tmp_path):
     data = np.loadtxt(lines[lines.index("MOTION") + 3:])
     assert data.shape == (30_000, 93)
     np.testing.assert_array_equal(motion.root_positions, data[:, :3])
-    from deep4d_addon import quat
+    from deep4d_addon.rig import quat
     np.testing.assert_allclose(motion.local_rotations[:, 5], quat.from_euler(data[:, 18:21], "ZXY", degrees=True))  # 6 + 3 x 4
 
 

@@ -33,9 +33,10 @@ import numpy as np
 import pytest
 
 from _support import ROOT, cli, run_blender_script, tree_digest
-from deep4d_addon import checks, importers, meshio
-from deep4d_addon.capture import Capture, CaptureWriter
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.core import checks
+from deep4d_addon.io import importers, meshio
+from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.core.errors import Deep4DError
 
 T = 4
 HELP = "(see python -m deep4d_addon import --help)"
@@ -429,7 +430,7 @@ def test_10_one_index_check():
 def fake_model(folder: Path, cap_dir: Path, files=None) -> Path:
     """A model folder of the capture ``cap_dir`` good enough for ModelFolder.open and check_capture (its ONNX
     files are not real)."""
-    from deep4d_addon.modelfile import topology_digest
+    from deep4d_addon.model.modelfile import topology_digest
     cap = Capture.open(cap_dir)
     folder.mkdir()
     manifest = {"format": "deep4d-model", "version": 1, "latent_dim": 4,
@@ -483,7 +484,7 @@ def _capture_link(rel, command=("validate",)):
 
 
 def _capture_texture_link(tmp):
-    from deep4d_addon import imageio
+    from deep4d_addon.io import imageio
     cap = tmp / "cap"
     src = tmp / "src"
     src.mkdir()
@@ -615,7 +616,7 @@ def test_15_a_utf8_bom_is_not_part_of_the_first_name_or_number(tmp_path, bom_hea
 
 
 def test_15_shown_replaces_what_is_not_utf8():
-    from deep4d_addon.errors import shown
+    from deep4d_addon.core.errors import shown
     assert shown(os.fsdecode(b"/data/caf\xe9/x.obj")) == "/data/caf\ufffd/x.obj"
     assert shown(Path("/d/\u00e9t\u00e9.obj")) == "/d/\u00e9t\u00e9.obj"
     assert shown(b"a\xffb") == "a\ufffdb"

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from _support import cli, tree_digest
-from deep4d_addon import imageio, meshio
-from deep4d_addon.capture import Capture
-from deep4d_addon.importers import import_mesh_folder
+from deep4d_addon.io import imageio, meshio
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.io.importers import import_mesh_folder
 
 T = 3
 

@@ -29,9 +29,10 @@ import numpy as np
 import pytest
 
 from _support import activate, cli, import_bvh, tree_digest
-from deep4d_addon import bvh, drive, importers
-from deep4d_addon.skeleton import Motion, Skeleton
-from deep4d_addon.synth.mocap import resample
+from deep4d_addon.io import bvh, importers
+from deep4d_addon.mocap import drive
+from deep4d_addon.rig.skeleton import Motion, Skeleton
+from deep4d_addon.synth.motion import resample
 
 pytest.importorskip("onnxruntime")
 
@@ -191,7 +192,7 @@ def test_a_zero_length_arm_bone_is_refused_naming_it(tiny_capture, tiny_model, t
         "same place in the rest pose): it has no direction to retarget; lengthen it (a non-zero OFFSET) or map "
         "other joints")
     # A map naming one joint for two canonical joints is the same bone of no length.
-    from deep4d_addon import jointmap
+    from deep4d_addon.rig import jointmap
     jm = tmp_path / "doubled.json"
     jointmap.write_preset(jm, dict({c: c for c in skel.names}, LeftHand="LeftForeArm"))
     msg = refused(tiny_model, walk_of(tiny_capture), tmp_path, "--map", jm)
@@ -526,8 +527,8 @@ def test_the_check_hashes_the_capture_once_then_reads_stamps(tiny_capture, tiny_
     """Cheap at paper scale: the first drive hashes the capture's files, later ones (this process or another:
     the stamps are in the user's cache) stat them only; a rewritten file, even with its modification time put
     back (ctime moves), is hashed again and refused."""
-    from deep4d_addon import modelfile
-    from deep4d_addon.errors import Deep4DError
+    from deep4d_addon.model import modelfile
+    from deep4d_addon.core.errors import Deep4DError
     cap, model = _own_copy(tiny_capture, tiny_model, tmp_path)
     monkeypatch.setenv("DEEP4D_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setattr(modelfile, "_VERIFIED", {})
@@ -566,7 +567,7 @@ def test_a_frame_time_past_a_minute_is_one_line(tiny_capture, tiny_model, tmp_pa
 
 def test_the_resampler_refuses_a_motion_past_its_frame_limit(tiny_capture):
     """Any caller (a Blender scene, code): a motion whose resampled frames overflow or pass the limit."""
-    from deep4d_addon.errors import Deep4DError
+    from deep4d_addon.core.errors import Deep4DError
     _, motion, _ = bvh.load_bvh(walk_of(tiny_capture))
     for fps, count in ((1e-308, "infinitely many"), (1e-4, "1.17e+07")):
         with pytest.raises(Deep4DError) as e:

@@ -17,7 +17,7 @@ import math
 import pytest
 
 from _support import cli, run_blender_script, status_after_open, tree_digest
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.core.errors import Deep4DError
 from deep4d_addon.motiongraph import graph as mg
 
 pytest.importorskip("onnxruntime")

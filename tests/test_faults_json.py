@@ -19,7 +19,7 @@ import sys
 import pytest
 
 from _support import ROOT, cli, tree_digest
-from deep4d_addon import fileio
+from deep4d_addon.core import fileio
 
 DEEP = 100_000
 GRAPH_WHAT = "motion graph JSON file"
@@ -70,7 +70,7 @@ def test_a_200_mb_graph_is_refused_from_its_size_in_bounded_memory(tmp_path):
     footprint, whatever the file holds."""
     g = tmp_path / "big.json"
     sparse(g, 200 * 1000 * 1000)
-    rc, out, peak = measured("import sys\nfrom deep4d_addon.motiongraph import graph\nfrom deep4d_addon.errors "
+    rc, out, peak = measured("import sys\nfrom deep4d_addon.motiongraph import graph\nfrom deep4d_addon.core.errors "
                              "import Deep4DError\ntry:\n    graph.read_graph(sys.argv[1])\nexcept Deep4DError as e:\n"
                              "    print(e)\n", g)
     assert rc == 0 and out == too_large(g, 200_000_000, GRAPH_WHAT, 64)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from _support import ROOT, tree_digest
-from deep4d_addon import imageio, meshio
+from deep4d_addon.io import imageio, meshio
 
 # A Python with numpy and the engine imported stays far below this; every bomb claims gigabytes.
 PEAK_LIMIT_MB = 400

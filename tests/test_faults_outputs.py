@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 from _support import cli, tree_digest
-from deep4d_addon import fileio
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.core import fileio
+from deep4d_addon.core.errors import Deep4DError
 
 pytest.importorskip("onnxruntime")
 

@@ -83,7 +83,7 @@ def test_sigterm_stops_a_long_plan_at_its_next_cancel_point(tiny_model, graph_fi
 
 
 def test_rendering_in_chunks_is_bit_identical(tiny_model, graph_file, monkeypatch):
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.model.modelfile import ModelFolder
     from deep4d_addon.motiongraph import graph as mg, plan
     m = ModelFolder.open(tiny_model)
     g = mg.read_graph(graph_file)

@@ -19,9 +19,9 @@ from pathlib import Path
 import pytest
 
 from _support import cli, tree_digest
-from deep4d_addon import fileio
-from deep4d_addon.capture import Capture
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.core import fileio
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.core.errors import Deep4DError
 from test_faults_data_loss import capture, mesh_folder
 
 STILL_ACTIVE, ACCESS_DENIED, INVALID_PARAMETER = 259, 5, 87
@@ -146,7 +146,7 @@ def test_os_kill_is_called_in_one_place_only():
             if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "kill" \
                     and isinstance(node.func.value, ast.Name) and node.func.value.id == "os":
                 found.append(f"{f.relative_to(root)}:{node.lineno}")
-    assert [f.split(":")[0] for f in found] == ["deep4d_addon/fileio.py"], found        # pid_alive's POSIX branch
+    assert [f.split(":")[0] for f in found] == ["deep4d_addon/core/fileio.py"], found        # pid_alive's POSIX branch
 
 
 # -- item 15 ---------------------------------------------------------------------------------------------------

@@ -265,7 +265,7 @@ def test_disk_full_when_a_checkpoint_is_written(tiny_capture, saved_model, uncha
 
 def _damage(cap: Path, case: str) -> str:
     """Damage the capture copy; returns the expected message (without "error: ")."""
-    from deep4d_addon.capture import Capture
+    from deep4d_addon.io.capture import Capture
     names = Capture.open(cap).joint_names
     if case == "fps 1e999":
         meta = (cap / "capture.json").read_text()
@@ -326,8 +326,8 @@ def test_train_refuses_number_flags_that_would_train_nonsense(tiny_capture, tmp_
 
 
 def test_the_capture_manifest_refuses_an_infinite_fps_itself(tmp_path):
-    from deep4d_addon.capture import _check_meta
-    from deep4d_addon.errors import Deep4DError
+    from deep4d_addon.io.capture import _check_meta
+    from deep4d_addon.core.errors import Deep4DError
     meta = {"format": "deep4d-capture", "version": 1, "fps": float("inf"), "joints": ["a"], "parents": [-1],
             "texture_size": [0, 0], "sequences": [{"name": "s", "frames": 1}]}
     for fps in (float("inf"), float("nan"), 0.0, -30.0):
@@ -371,8 +371,8 @@ def test_eval_refuses_a_model_whose_weights_are_not_finite(tiny_capture, saved_m
 
 @pytest.mark.slow
 def test_no_figure_of_eval_is_ever_nan(tiny_capture, tiny_shape_cli, monkeypatch):
-    from deep4d_addon import evaluation, metrics
-    from deep4d_addon.errors import Deep4DError
+    from deep4d_addon.evaluation import evaluate as evaluation, metrics
+    from deep4d_addon.core.errors import Deep4DError
     real = metrics.ErrorStats.result
     monkeypatch.setattr(metrics.ErrorStats, "result", lambda self: {**real(self), "mesh_std": float("nan")})
     with pytest.raises(Deep4DError) as e:
@@ -479,8 +479,8 @@ class _Runs:
 
 def test_a_checkpoint_holding_code_is_refused_without_running_it(tiny_capture, tmp_path, unchanged):
     import torch
-    from deep4d_addon import modelfile as mf
-    from deep4d_addon.fileio import write_json_atomic
+    from deep4d_addon.model import modelfile as mf
+    from deep4d_addon.core.fileio import write_json_atomic
     model_dir = tmp_path / "model"
     model_dir.mkdir()
     write_json_atomic(model_dir / mf.TRAINING_JSON, {"format": mf.TRAINING_FORMAT, "version": 1})
@@ -496,8 +496,8 @@ def test_a_checkpoint_holding_code_is_refused_without_running_it(tiny_capture, t
 
 
 def test_a_checkpoint_that_is_no_pickle_is_named_without_torchs_advice(tiny_capture, tmp_path, unchanged):
-    from deep4d_addon import modelfile as mf
-    from deep4d_addon.fileio import write_json_atomic
+    from deep4d_addon.model import modelfile as mf
+    from deep4d_addon.core.fileio import write_json_atomic
     model_dir = tmp_path / "model"
     model_dir.mkdir()
     write_json_atomic(model_dir / mf.TRAINING_JSON, {"format": mf.TRAINING_FORMAT, "version": 1})

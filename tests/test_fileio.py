@@ -1,8 +1,8 @@
 """Atomic writes: the old file survives a failed write, no temporary file is left, errors name the file."""
 import pytest
 
-from deep4d_addon.fileio import atomic_open
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.core.fileio import atomic_open
+from deep4d_addon.core.errors import Deep4DError
 
 
 def test_a_failed_write_keeps_the_previous_file_and_leaves_nothing(tmp_path):
@@ -28,7 +28,7 @@ def test_an_unwritable_place_is_a_deep4d_error_naming_the_file(tmp_path):
 
 
 def test_json_with_nan_is_refused_by_field_and_nothing_is_written(tmp_path):
-    from deep4d_addon.fileio import write_json_atomic
+    from deep4d_addon.core.fileio import write_json_atomic
     target = tmp_path / "capture.json"
     with pytest.raises(Deep4DError, match=r"capture\.json: field 'sequences\[1\]\.fps' is not a finite number"):
         write_json_atomic(target, {"sequences": [{"fps": 1.0}, {"fps": float("nan")}]})
@@ -42,7 +42,7 @@ def test_json_with_nan_is_refused_by_field_and_nothing_is_written(tmp_path):
     ('{"fps": ', r"unreadable JSON \(line 1, column 9"),
 ])
 def test_read_json_names_the_file_and_the_reason(tmp_path, text, reason):
-    from deep4d_addon.fileio import read_json
+    from deep4d_addon.core.fileio import read_json
     p = tmp_path / "capture.json"
     p.write_text(text)
     with pytest.raises(Deep4DError, match=r"capture\.json: .*" + reason):
@@ -50,14 +50,14 @@ def test_read_json_names_the_file_and_the_reason(tmp_path, text, reason):
 
 
 def test_read_json_accepts_a_utf8_bom(tmp_path):
-    from deep4d_addon.fileio import read_json
+    from deep4d_addon.core.fileio import read_json
     p = tmp_path / "m.json"
     p.write_bytes(b"\xef\xbb\xbf" + b'{"a": 1}')
     assert read_json(p) == {"a": 1}
 
 
 def test_replace_folder_swaps_and_keeps_nothing_of_the_old(tmp_path):
-    from deep4d_addon.fileio import build_dir_beside, replace_folder
+    from deep4d_addon.core.fileio import build_dir_beside, replace_folder
     target = tmp_path / "model"
     target.mkdir()
     (target / "old.txt").write_text("old")
@@ -69,7 +69,7 @@ def test_replace_folder_swaps_and_keeps_nothing_of_the_old(tmp_path):
 
 
 def test_merge_into_moves_new_folders_whole_merges_existing_ones_and_removes_the_build(tmp_path):
-    from deep4d_addon.fileio import build_dir_beside, merge_into
+    from deep4d_addon.core.fileio import build_dir_beside, merge_into
     target = tmp_path / "cap"
     (target / "bvh").mkdir(parents=True)
     (target / "bvh" / "walk.bvh").write_text("walk")
@@ -85,8 +85,9 @@ def test_merge_into_moves_new_folders_whole_merges_existing_ones_and_removes_the
 
 
 def test_the_manifests_fileio_recognises_are_the_capture_and_model_formats(tmp_path):
-    from deep4d_addon import capture, modelfile
-    from deep4d_addon.fileio import DEEP4D_MANIFESTS, deep4d_folder_kind
+    from deep4d_addon.io import capture
+    from deep4d_addon.model import modelfile
+    from deep4d_addon.core.fileio import DEEP4D_MANIFESTS, deep4d_folder_kind
     assert DEEP4D_MANIFESTS == {capture.CAPTURE_JSON: capture.FORMAT, modelfile.MODEL_JSON: modelfile.FORMAT,
                                 modelfile.TRAINING_JSON: modelfile.TRAINING_FORMAT}
     (tmp_path / "model.json").write_text('{"format": "deep4d-model"}')

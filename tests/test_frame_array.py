@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from deep4d_addon.capture import FrameArray
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.io.capture import FrameArray
+from deep4d_addon.core.errors import Deep4DError
 
 
 @pytest.fixture

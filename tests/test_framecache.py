@@ -4,7 +4,7 @@ import time
 
 import numpy as np
 
-from deep4d_addon.framecache import FrameCache
+from deep4d_addon.playback.framecache import FrameCache
 
 
 def test_bounded_lru_and_hits():

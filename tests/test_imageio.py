@@ -1,4 +1,4 @@
-"""PNG reading/writing without Pillow, image info, conversions and sizes (deep4d_addon.imageio).
+"""PNG reading/writing without Pillow, image info, conversions and sizes (deep4d_addon.io.imageio).
 
 Test PNGs are made here by a small independent encoder (filters applied per row exactly as the PNG spec
 writes them), so the decoder is checked against data it did not produce.
@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deep4d_addon import imageio
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.io import imageio
+from deep4d_addon.core.errors import Deep4DError
 
 ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
 SPP = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
@@ -487,7 +487,7 @@ def test_other_formats_go_through_pillow_when_present(tmp_path, monkeypatch):
 
 
 def test_importing_imageio_does_not_load_pillow():
-    code = "import sys, deep4d_addon.imageio; assert 'PIL' not in sys.modules"
+    code = "import sys, deep4d_addon.io.imageio; assert 'PIL' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
 
 

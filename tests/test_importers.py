@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from _support import cli, tree_digest
-from deep4d_addon import imageio, meshio, quat
-from deep4d_addon.capture import Capture
-from deep4d_addon.errors import Deep4DError
-from deep4d_addon.importers import import_mesh_folder, import_source, select_landmarks
+from deep4d_addon.io import imageio, meshio
+from deep4d_addon.rig import quat
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.io.importers import import_mesh_folder, import_source, select_landmarks
 
 T = 5
 
@@ -77,7 +78,8 @@ def _evaluated_world_vertices(bpy, obj):
 
 def test_blender_obj_export_sequence_imports_with_textures_and_bvh(blender, tmp_path):
     import bpy
-    from deep4d_addon import bvh, skeleton
+    from deep4d_addon.io import bvh
+    from deep4d_addon.rig import skeleton
     obj = _animated_object(bpy, T)
     src = tmp_path / "walk_objs"
     src.mkdir()
@@ -293,7 +295,8 @@ def _bad_bvh(src):
 
 
 def _short_bvh(src):
-    from deep4d_addon import bvh, skeleton
+    from deep4d_addon.io import bvh
+    from deep4d_addon.rig import skeleton
     sk = skeleton.Skeleton(["Hips"], [-1], [[0, 0, 0]])
     bvh.write_bvh(src.parent / "bad.bvh", sk, skeleton.Motion(np.zeros((T - 1, 3)), quat.identity((T - 1, 1)), 30))
 

@@ -1,4 +1,4 @@
-"""Joint maps (deep4d_addon.jointmap): presets, preset files and what a map leaves unmapped (issue 11)."""
+"""Joint maps (deep4d_addon.rig.jointmap): presets, preset files and what a map leaves unmapped (issue 11)."""
 from __future__ import annotations
 
 import json
@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from _support import cli
-from deep4d_addon import bvh, jointmap
-from deep4d_addon import retarget as rt
-from deep4d_addon.errors import Deep4DError
-from deep4d_addon.skeleton import Skeleton
+from deep4d_addon.io import bvh
+from deep4d_addon.rig import jointmap
+from deep4d_addon.rig import retarget as rt
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.rig.skeleton import Skeleton
 
 CANON = list(rt.CANONICAL_JOINTS)
 # A studio rig's names (Unreal-like): the preset file is the only way to drive from it.
@@ -176,7 +177,7 @@ def _prefixed_bvh(tiny_capture, tmp_path, names, stem):
 
 
 def test_drive_with_a_preset_file_or_mixamo_gives_the_presets_codes(tiny_capture, tiny_model, tmp_path):
-    from deep4d_addon import drive
+    from deep4d_addon.mocap import drive
     want = drive.drive(tiny_model, tiny_capture / "bvh" / "walk.bvh", joint_map="canonical")
     # CUSTOM: a studio rig's names and the preset file that maps them (the engine and the CLI).
     studio_bvh = _prefixed_bvh(tiny_capture, tmp_path, STUDIO, "studio")

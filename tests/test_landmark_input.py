@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from _support import cli
-from deep4d_addon import describe, importers, meshio
+from deep4d_addon.io import describe, importers, meshio
 
 T = 6
 

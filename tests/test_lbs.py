@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from deep4d_addon import lbs, quat
-from deep4d_addon.errors import Deep4DError
-from deep4d_addon.skeleton import Motion, Skeleton, forward_kinematics
+from deep4d_addon.rig import lbs, quat
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.rig.skeleton import Motion, Skeleton, forward_kinematics
 
 
 def _random_rig(rng, J=9, T=150):

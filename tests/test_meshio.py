@@ -1,11 +1,11 @@
-"""OBJ / PLY mesh reading and OBJ writing (deep4d_addon.meshio), on real sequences and on Blender's exporters."""
+"""OBJ / PLY mesh reading and OBJ writing (deep4d_addon.io.meshio), on real sequences and on Blender's exporters."""
 import struct
 
 import numpy as np
 import pytest
 
-from deep4d_addon import meshio
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.io import meshio
+from deep4d_addon.core.errors import Deep4DError
 
 
 def write_text(path, text):
@@ -410,7 +410,7 @@ def test_blender_ply_export_reads_back(tmp_path):
 
 def test_blender_obj_export_with_image_texture(tmp_path):
     bpy, *_ = _blender_mesh()
-    from deep4d_addon import imageio
+    from deep4d_addon.io import imageio
     (tmp_path / "tex").mkdir()
     tex = tmp_path / "tex" / "skin 01.png"
     imageio.write_png(tex, np.zeros((4, 4, 3), np.uint8))

@@ -8,8 +8,8 @@ from types import SimpleNamespace
 import pytest
 
 from _support import cli, events as _events
-from deep4d_addon import modelfile as mf
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.model import modelfile as mf
+from deep4d_addon.core.errors import Deep4DError
 from deep4d_addon.training import config
 
 PLAYBACK = {"model.json", "shape_encoder.onnx", "shape_decoder.onnx", "latents.npz"}

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from _support import cli
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.core.errors import Deep4DError
 from deep4d_addon.motiongraph import build, graph as mg, plan, similarity
 
 pytest.importorskip("onnxruntime")
@@ -133,7 +133,7 @@ def test_pruned_graph_keeps_the_full_digraphs_shortest_paths(tiny_model, tiny_gr
     """Against scipy on the digraph of every transition that has a smooth blend: same costs between all
     pairs of nodes, strongly connected, and far fewer transitions."""
     pytest.importorskip("scipy")
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.model.modelfile import ModelFolder
     g, S = tiny_graph
     t = g.transitions
     kept = list(zip(t["source_sequence"], t["source_frame"], t["target_sequence"], t["target_frame"], t["cost"]))
@@ -162,8 +162,8 @@ def test_pruned_graph_keeps_the_full_digraphs_shortest_paths(tiny_model, tiny_gr
 def test_every_kept_blend_is_smooth(tiny_model, tiny_graph):
     """No step of a transition's latent or world-space mesh is larger than the largest captured step of the
     two motions (decoded here independently of the build's own check)."""
-    from deep4d_addon.decoding import ShapeDecoder, to_world
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.model.decoding import ShapeDecoder, to_world
+    from deep4d_addon.model.modelfile import ModelFolder
     g, _ = tiny_graph
     model = ModelFolder.open(tiny_model)
     dec = ShapeDecoder(model)
@@ -219,7 +219,7 @@ def test_a_damaged_graph_is_refused_naming_the_field(tiny_graph, change, message
 
 # -- planning -------------------------------------------------------------------------------------------------
 def _tracks(tiny_model):
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.model.modelfile import ModelFolder
     m = ModelFolder.open(tiny_model)
     return {n: m.latents(n) for n in m.sequence_names}
 
@@ -277,7 +277,7 @@ def test_a_request_before_the_last_was_reached_is_replanned_with_a_warning(tiny_
 
 
 def test_short_motions_and_one_motion_captures(tiny_model):
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.model.modelfile import ModelFolder
     m = ModelFolder.open(tiny_model)
     frames = similarity.decode_frames(m)
     with pytest.raises(Deep4DError, match=r"motion 'walk' has 40 frames: blends of at least 21"):
@@ -342,7 +342,7 @@ def test_graph_stops_on_a_cancel_message_and_writes_nothing(tiny_model, tmp_path
     import os
     import subprocess
     from _support import cli_start
-    from deep4d_addon import cancel
+    from deep4d_addon.core import cancel
     env = dict(os.environ, **{cancel.STDIN_ENV: "1"})
     out = tmp_path / "graph.json"
     p = cli_start(["graph", tiny_model, out, "--json-progress", "--candidates", "all"], env=env,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.core.errors import Deep4DError
 from deep4d_addon.motiongraph import build, graph as mg, parametric, plan
 
 pytest.importorskip("onnxruntime")
@@ -17,7 +17,7 @@ def locomotion(tmp_path_factory):
     """The demo capture (walk, run, jump, wave), a quickly trained shape model of it and its graph."""
     pytest.importorskip("torch")
     from deep4d_addon import synth, training
-    from deep4d_addon.modelfile import ModelFolder
+    from deep4d_addon.model.modelfile import ModelFolder
     root = tmp_path_factory.mktemp("locomotion")
     synth.generate(root / "capture", "demo", seed=0)
     training.train(root / "capture", root / "model", parts="shape", preset="tiny", emit=lambda e: None)
@@ -63,7 +63,7 @@ def test_a_requested_speed_is_planned_within_ten_percent(locomotion, speed):
 def test_blend_steps_stay_within_the_transitions_bound(locomotion):
     """Latent and world-space mesh steps of a performance that speeds up, slows down and leaves the blend
     for the jump: none larger than the largest captured step of the motions it plays."""
-    from deep4d_addon.decoding import ShapeDecoder, to_world
+    from deep4d_addon.model.decoding import ShapeDecoder, to_world
     model, g, _, tracks = locomotion
     dec = ShapeDecoder(model)
     L = model.latent_dim

@@ -8,8 +8,8 @@ and nowhere else, loops thicker, cost colours ordered, big matrices reduced by b
 import numpy as np
 import pytest
 
-from deep4d_addon.errors import Deep4DError
-from deep4d_addon.imageio import read_png
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.io.imageio import read_png
 from deep4d_addon.motiongraph import picture as P
 
 SEQS = [("walk", 5), ("run_2", 7), ("jump", 4)]

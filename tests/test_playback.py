@@ -8,13 +8,15 @@ import time
 import numpy as np
 import pytest
 
-from deep4d_addon import playback, quat
-from deep4d_addon.appearance import to_blender_pixels
-from deep4d_addon.capture import Capture
-from deep4d_addon.errors import Deep4DError
-from deep4d_addon.playback import (BOUNCE, REPEAT, CapturedSequence, LatentTrack, ModelDecoders,
-                                   MotionBuffers, Timing, baked_tracks, decoded_sequence, pick_lod,
-                                   root_matrices)
+from deep4d_addon.playback import frames as playback
+from deep4d_addon.rig import quat
+from deep4d_addon.io.textures import to_blender_pixels
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.playback.frames import (
+    BOUNCE, REPEAT, CapturedSequence, LatentTrack, ModelDecoders, MotionBuffers, Timing, baked_tracks,
+    decoded_sequence, pick_lod, root_matrices,
+)
 
 D, V = 4, 5
 BASE = np.arange(V * 3, dtype=np.float32).reshape(V, 3)
@@ -433,7 +435,7 @@ def test_a_live_track_decodes_each_code_once_on_the_calling_thread_into_one_buff
     """LiveTrack (the live mocap drive's source): the texture of the code set last, decoded where it is asked
     for (no worker), once per code, into one buffer per level of detail; a failed decode is not taken for
     the next frame's texture."""
-    from deep4d_addon.playback import LiveTrack
+    from deep4d_addon.playback.frames import LiveTrack
     app = FakeAppearanceDecoder(fail={9.0})
     workers = [FakeAppearanceDecoder() for _ in range(2)]
     src = LiveTrack(ModelDecoders(FakeShapeDecoder(), app, workers), name="live")

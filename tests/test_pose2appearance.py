@@ -10,10 +10,13 @@ import pytest
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 
-from deep4d_addon import appearance, imageio, metrics, onnx_prune, training  # noqa: E402
-from deep4d_addon.capture import Capture, CaptureWriter  # noqa: E402
-from deep4d_addon.errors import Deep4DError  # noqa: E402
-from deep4d_addon.models import pose2appearance as pa  # noqa: E402
+from deep4d_addon.io import textures as appearance, imageio
+from deep4d_addon.evaluation import metrics
+from deep4d_addon.model import onnx_prune
+from deep4d_addon import training
+from deep4d_addon.io.capture import Capture, CaptureWriter
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.training.networks import pose2appearance as pa
 
 SMALL_CONV = [32, 32, 16, 16, 8]          # the paper's structure at 64^2 with narrow widths (fast)
 
@@ -140,7 +143,7 @@ class _FakeModel:
 
 
 def test_decoder_levels_buffers_and_errors(basis_model, tmp_path):
-    from deep4d_addon.decoding import AppearanceDecoder
+    from deep4d_addon.model.decoding import AppearanceDecoder
     path = tmp_path / "appearance_decoder.onnx"
     pa.export_onnx(basis_model, path)
     dec = AppearanceDecoder(_FakeModel(path, [16, 32, 64]))

@@ -9,12 +9,15 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
-from deep4d_addon import metrics, modelfile as mf, quat, synth, training  # noqa: E402
-from deep4d_addon.capture import Capture  # noqa: E402
-from deep4d_addon.decoding import ShapeDecoder, ShapeEncoder, to_world  # noqa: E402
-from deep4d_addon.errors import Deep4DError  # noqa: E402
-from deep4d_addon.evaluation import RidgeCV  # noqa: E402
-from deep4d_addon.models.pose2shape import decoder_onnx, encoder_onnx, random_model  # noqa: E402
+from deep4d_addon.evaluation import metrics
+from deep4d_addon.model import modelfile as mf
+from deep4d_addon.rig import quat
+from deep4d_addon import synth, training
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.model.decoding import ShapeDecoder, ShapeEncoder, to_world
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.evaluation.evaluate import RidgeCV
+from deep4d_addon.training.networks.pose2shape import decoder_onnx, encoder_onnx, random_model
 
 
 @pytest.fixture(scope="session")

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from deep4d_addon import metrics
-from deep4d_addon import modelfile as mf
-from deep4d_addon.errors import Deep4DError
+from deep4d_addon.evaluation import metrics
+from deep4d_addon.model import modelfile as mf
+from deep4d_addon.core.errors import Deep4DError
 
 SEQS = [("walk", 120), ("run", 41), ("hop", 9), ("one", 1)]
 
@@ -215,7 +215,7 @@ def _linear_capture(path):
     """A capture whose vertices are an exact affine map of the joints, rows of the map summing to one (so the
     root-frame vertices are an exact linear map of the root-relative joints): sequence ``loop`` is a 24-frame
     loop played twice, ``free`` a motion that never repeats."""
-    from deep4d_addon.capture import CaptureWriter
+    from deep4d_addon.io.capture import CaptureWriter
     rng = np.random.default_rng(7)
     J, V = 6, 30
     W = rng.random((V, J))
@@ -253,7 +253,8 @@ def linear_capture(tmp_path_factory):
 def test_ridge_baselines_are_exact_on_a_linear_capture_and_the_loop_is_flagged(linear_capture, tmp_path, kind):
     pytest.importorskip("torch")
     pytest.importorskip("onnxruntime")
-    from deep4d_addon import evaluation, training
+    from deep4d_addon.evaluation import evaluate as evaluation
+    from deep4d_addon import training
     out = tmp_path / "model"
     ev = []
     res = training.train(linear_capture, out, parts="shape", preset="tiny", epochs=2, threads=1, emit=ev.append,

@@ -1,11 +1,11 @@
-"""Plain-float quaternions (deep4d_addon.quatf) against their numpy twins (deep4d_addon.quat), and the
+"""Plain-float quaternions (deep4d_addon.rig.quatf) against their numpy twins (deep4d_addon.rig.quat), and the
 one-frame forward kinematics built on them."""
 import numpy as np
 import pytest
 
-from deep4d_addon import quat, quatf
-from deep4d_addon.retarget import _frame
-from deep4d_addon.skeleton import FrameKinematics, Motion, Skeleton, forward_kinematics
+from deep4d_addon.rig import quat, quatf
+from deep4d_addon.rig.retarget import _frame
+from deep4d_addon.rig.skeleton import FrameKinematics, Motion, Skeleton, forward_kinematics
 
 RNG = np.random.default_rng(7)
 

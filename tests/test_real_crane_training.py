@@ -11,7 +11,8 @@ pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.slow
 
 from _support import cli  # noqa: E402
-from deep4d_addon import importers, training  # noqa: E402
+from deep4d_addon.io import importers
+from deep4d_addon import training
 
 
 def test_crane_pose2shape_beats_the_mean_shape(shared_data, tmp_path):

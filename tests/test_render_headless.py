@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from _support import ROOT, render_blend_in_fresh_process, run_blender_script
-from deep4d_addon import imageio
+from deep4d_addon.io import imageio
 
 pytest.importorskip("bpy")
 pytestmark = pytest.mark.slow        # fresh Blender processes rendering with Cycles
@@ -15,7 +15,7 @@ def test_saved_blend_renders_captured_frames_in_a_fresh_process(tmp_path):
         import bpy, addon_utils, numpy as np, sys
         sys.path.insert(0, {str(ROOT)!r})
         from deep4d_addon import meshio, imageio
-        from deep4d_addon.importers import import_mesh_folder
+        from deep4d_addon.io.importers import import_mesh_folder
         from pathlib import Path
         src = Path({str(tmp_path / 'src')!r}); src.mkdir()
         n = 6

@@ -1,13 +1,14 @@
-"""Position-based retargeting (deep4d_addon.retarget)."""
+"""Position-based retargeting (deep4d_addon.rig.retarget)."""
 from functools import lru_cache
 
 import numpy as np
 import pytest
 
-from deep4d_addon import bvh, quat
-from deep4d_addon import retarget as rt
-from deep4d_addon.errors import Deep4DError
-from deep4d_addon.skeleton import Motion, Skeleton, forward_kinematics
+from deep4d_addon.io import bvh
+from deep4d_addon.rig import quat
+from deep4d_addon.rig import retarget as rt
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.rig.skeleton import Motion, Skeleton, forward_kinematics
 
 REAL_FILES = [
     "cmu_mb_fairmotion/01_01.bvh", "xia_cmu_skeleton/neutral_01_000.bvh", "xia_cmu_skeleton/angry_13_000.bvh",

@@ -4,12 +4,13 @@ import json
 import numpy as np
 import pytest
 
-from deep4d_addon import lbs, quat, synth
-from deep4d_addon.capture import Capture
-from deep4d_addon.errors import Deep4DError
-from deep4d_addon.retarget import CANONICAL_JOINTS, CANONICAL_PARENTS
-from deep4d_addon.skeleton import Motion, forward_kinematics
-from deep4d_addon.synth import body, mocap, rig, texture
+from deep4d_addon.rig import lbs, quat
+from deep4d_addon import synth
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.core.errors import Deep4DError
+from deep4d_addon.rig.retarget import CANONICAL_JOINTS, CANONICAL_PARENTS
+from deep4d_addon.rig.skeleton import Motion, forward_kinematics
+from deep4d_addon.synth import body, motion as mocap, rig, texture
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +79,7 @@ def test_the_performer_is_a_person_of_about_1_75_m(tiny):
 
 
 def test_bvh_written_beside_the_capture_replays_the_joints(tiny):
-    from deep4d_addon import bvh
+    from deep4d_addon.io import bvh
     out = tiny[0]
     cap = Capture.open(out)
     for s in cap.sequences:

@@ -14,8 +14,9 @@ pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.slow        # every test here trains
 
 from _support import ROOT, cli, cli_until_sigterm, events as _events  # noqa: E402
-from deep4d_addon import modelfile as mf, synth  # noqa: E402
-from deep4d_addon.capture import Capture  # noqa: E402
+from deep4d_addon.model import modelfile as mf
+from deep4d_addon import synth
+from deep4d_addon.io.capture import Capture
 
 EPOCH_KEYS = {"event", "epoch", "epochs", "loss", "recon", "kl", "val_rmse", "best_val_rmse", "eta_s", "elapsed_s"}
 

@@ -13,9 +13,10 @@ from _support import ROOT
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
-from deep4d_addon import modelfile as mf, training  # noqa: E402
-from deep4d_addon.capture import Capture  # noqa: E402
-from deep4d_addon.errors import Deep4DError  # noqa: E402
+from deep4d_addon.model import modelfile as mf
+from deep4d_addon import training
+from deep4d_addon.io.capture import Capture
+from deep4d_addon.core.errors import Deep4DError
 from deep4d_addon.training import loop as training_loop  # noqa: E402
 
 PARTS = ["shape", "appearance"]

@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from ..errors import Deep4DError
+from ..core.errors import Deep4DError
 from . import graph as mg
 from .parametric import find_pairs
 from .similarity import decode_frames, dissimilarity
@@ -261,7 +261,7 @@ def _dijkstra_all(n, src, dst, cost):
 def build_graph(model, *, theta=None, alpha=None, b_min_s=None, b_max_s=None, appearance_size=None,
                 candidates_mode=None, progress=None, frames=None) -> tuple[mg.MotionGraph, np.ndarray]:
     """The motion graph of a model folder (a path or a ModelFolder) and the similarity matrix it used."""
-    from ..modelfile import ModelFolder
+    from ..model.modelfile import ModelFolder
     t0 = time.perf_counter()
     if not hasattr(model, "file"):
         model = ModelFolder.open(model)
@@ -359,7 +359,7 @@ class Smoothness:
     that cannot be made smooth is dropped."""
 
     def __init__(self, model, frames, offsets, S, b_max, alpha_frame):
-        from ..decoding import ShapeDecoder, to_world
+        from ..model.decoding import ShapeDecoder, to_world
         from . import plan
         self.decoder = ShapeDecoder(model)
         self.plan, self.to_world = plan, to_world
@@ -432,7 +432,7 @@ def _max_step(X: np.ndarray) -> float:
 
 
 def _assemble(model, frames, core, cands, fitted, kept, loops, o, fps, b_min, b_max) -> mg.MotionGraph:
-    from .. import modelfile
+    from ..model import modelfile
     t = {k: [] for k in mg.TRANSITION_INT + mg.TRANSITION_FLOAT + ("warp",)}
     index = {}
     for k in kept:

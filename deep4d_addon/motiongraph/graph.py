@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import checks
-from ..errors import Deep4DError
+from ..core import checks
+from ..core.errors import Deep4DError
 from . import FORMAT, VERSION
 
 TRANSITION_INT = ("source_sequence", "source_frame", "target_sequence", "target_frame", "la", "lb", "frames",
@@ -29,7 +29,7 @@ def warp_cells(steps) -> np.ndarray:
 
 def model_digest(model) -> str:
     """What a graph was built from: the model's baked codes and its decoders (sha256 over their bytes)."""
-    from ..modelfile import ModelFolder, _hash_file
+    from ..model.modelfile import ModelFolder, _hash_file
     if not hasattr(model, "file"):
         model = ModelFolder.open(model)
     h = hashlib.sha256()
@@ -308,10 +308,10 @@ def _parametric(pairs, sequences: list, where: str) -> list:
 
 
 def read_graph(path) -> MotionGraph:
-    from ..fileio import read_json
+    from ..core.fileio import read_json
     return MotionGraph.from_dict(read_json(path, what="motion graph JSON file", kind="graph"), where=str(path))
 
 
 def write_graph(path, graph: MotionGraph) -> None:
-    from ..fileio import write_json_atomic
+    from ..core.fileio import write_json_atomic
     write_json_atomic(Path(path), graph.to_dict())

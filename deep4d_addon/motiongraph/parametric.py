@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import Deep4DError
+from ..core.errors import Deep4DError
 from .graph import warp_cells
 
 CYCLE_DIP = 0.35          # a cycle's score is at most this fraction of the largest score at shorter periods

@@ -3,7 +3,7 @@
 Blender has neither matplotlib nor Pillow, so everything is rasterised here: a perceptual colour ramp built
 from a few control points, sequence colours spread around the hue circle, curves sampled as points and
 stamped with numpy indexing, and a tiny 5x7 bitmap font for the names.  Pixel arrays are ``(H, W, 3)``
-uint8, row 0 at the top (what :func:`deep4d_addon.imageio.write_png` takes).
+uint8, row 0 at the top (what :func:`deep4d_addon.io.imageio.write_png` takes).
 
 * :func:`similarity_image`: the (N, N) dissimilarity matrix, dark = similar, white lines at sequence
   boundaries and a strip of sequence colours along the top and left edges.
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import Deep4DError
-from ..imageio import write_png
+from ..core.errors import Deep4DError
+from ..io.imageio import write_png
 
 STRIP = 6                       # width of the sequence-colour strips of the similarity image
 BACKGROUND = (250, 250, 250)

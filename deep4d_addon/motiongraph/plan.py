@@ -22,8 +22,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .. import checks, quat
-from ..errors import Deep4DError
+from ..core import checks
+from ..rig import quat
+from ..core.errors import Deep4DError
 from . import graph as mg, parametric
 
 
@@ -242,7 +243,7 @@ def performance(graph: mg.MotionGraph, tracks: dict, requests, frames: int, *, s
     Memory stays bounded beyond the output itself: each planned frame is 7 float64 in one buffer, runs of
     natural frames are laid out at once, and the codes are rendered :data:`RENDER_CHUNK` frames at a time into
     the float32 output.  Every loop has a cancel point (:func:`..cancel.check_active`)."""
-    from .. import cancel
+    from ..core import cancel
     frames = check_frames(frames)
     reqs = check_requests(graph, requests, frames)
     tr = _Tracks.for_graph(graph, tracks)           # a mismatched bake is refused before the planning
@@ -533,7 +534,7 @@ def _render(tr: _Tracks, sources: np.ndarray, chunk: int | None = None, progress
     frames of both sides and where each side was on the frame before.  Rendered ``chunk`` rows at a time into
     the float32 outputs; the running sums of turn and ground step are carried from one chunk to the next, so
     the result is the same to the bit whatever the chunk."""
-    from .. import cancel
+    from ..core import cancel
     chunk = chunk or RENDER_CHUNK
     N = len(sources)
     codes = np.empty((N, tr.codes[0].shape[1]), np.float32)

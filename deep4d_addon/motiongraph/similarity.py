@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import Deep4DError
+from ..core.errors import Deep4DError
 
 
 def decode_frames(model, *, appearance_size: int = 16, progress=None) -> list[dict]:
     """Per sequence of the model: ``name``, ``codes`` (T, D), ``root_position``, ``root_rotation``, ``mu``,
     ``vertices`` (T, V, 3) float32 in the root frame and ``textures`` (T, s*s*3) float32 or None."""
-    from ..decoding import AppearanceDecoder, ShapeDecoder
+    from ..model.decoding import AppearanceDecoder, ShapeDecoder
     shape = ShapeDecoder(model)
     appearance, lod = None, None
     if model.has_appearance:

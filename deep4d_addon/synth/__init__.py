@@ -6,7 +6,7 @@ capture rather than like skinned geometry: the clothes are simulated (they lag, 
 muscles bulge non-linearly with the joint angles, folds appear where cloth compresses, and the texture of
 every frame carries pose-dependent shading (creases, occlusion, baked studio light) on top of a static
 print, so a fitted linear-blend-skinning model leaves a clearly measurable residual (see
-:mod:`deep4d_addon.lbs`).
+:mod:`deep4d_addon.rig.lbs`).
 
     generate(out_dir, preset="tiny" | "demo" | "full", seed=0, bvh_files=None, overwrite=False, progress=None)
 
@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import Deep4DError
-from ..skeleton import Motion, Skeleton, forward_kinematics
-from . import body, deform, mocap, rig, texture
+from ..core.errors import Deep4DError
+from ..rig.skeleton import Motion, Skeleton, forward_kinematics
+from . import body, deform, motion as mocap, rig, texture
 
 __all__ = ["PRESETS", "Preset", "Character", "build_character", "generate", "make_motions"]
 
@@ -161,8 +161,8 @@ def _lead_in(motion: Motion) -> int:
 
 def bvh_motions(paths, preset="tiny", skeleton: Skeleton | None = None) -> list[Sequence]:
     """External BVH files retargeted onto the performer, resampled to 30 fps, cropped to the preset."""
-    from ..bvh import load_bvh
-    from ..retarget import retarget_motion
+    from ..io.bvh import load_bvh
+    from ..rig.retarget import retarget_motion
     p = _preset(preset)
     skel = skeleton or rig.make_skeleton()
     out = []
@@ -236,8 +236,8 @@ def generate(out_dir, preset="tiny", seed=0, bvh_files=None, overwrite=False, pr
     ``progress(stage, done, total)``: stage "prepare" (0..3 of 3: character, motion, BVH files), then
     "synthesize" once per frame with ``done``/``total`` counting all frames of all sequences.
     """
-    from ..bvh import write_bvh
-    from ..capture import CaptureWriter
+    from ..io.bvh import write_bvh
+    from ..io.capture import CaptureWriter
     t_start = time.monotonic()
     p = _preset(preset)
     seed = _seed(seed)

@@ -20,10 +20,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import quat
-from ..skeleton import Skeleton
+from ..rig import quat
+from ..rig.skeleton import Skeleton
 from . import rig
-from .mocap import curve
+from .motion import curve
 
 TWO_PI = 2.0 * np.pi
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import quat
+from ..rig import quat
 from . import rig
 from .body import Mesh, Part
 

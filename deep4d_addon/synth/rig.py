@@ -1,6 +1,6 @@
 """The synthetic performer's skeleton and the joint-angle vocabulary the procedural mocap is written in.
 
-The skeleton uses the 22 canonical joints of :mod:`deep4d_addon.retarget` (names, parents and order), so any
+The skeleton uses the 22 canonical joints of :mod:`deep4d_addon.rig.retarget` (names, parents and order), so any
 BVH the retargeting understands can drive it.  Blender space: Z up, metres, the performer faces -Y, its left
 is +X.  The rest pose (all local rotations identity) is a T-pose: arms along +-X with the palms down, legs
 straight down, feet pointing -Y.  A person of about 1.75 m.
@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import quat
-from ..retarget import CANONICAL_JOINTS, CANONICAL_PARENTS
-from ..skeleton import Motion, Skeleton, forward_kinematics
+from ..rig import quat
+from ..rig.retarget import CANONICAL_JOINTS, CANONICAL_PARENTS
+from ..rig.skeleton import Motion, Skeleton, forward_kinematics
 
 JOINTS = list(CANONICAL_JOINTS)
 PARENTS = list(CANONICAL_PARENTS)

@@ -20,14 +20,14 @@ The package
   beside MODEL_DIR and swapped into place, the pending shape folder, which folders may be MODEL_DIR;
   ``lock.py`` - one training at a time per model folder; ``parts.py`` - :func:`train`.
 
-torch is imported lazily here (and in ``deep4d_addon.models``) only; an interpreter without it gets a
+torch is imported lazily here (and in ``deep4d_addon.training.networks``) only; an interpreter without it gets a
 Deep4DError telling the user to choose a training Python in the add-on preferences.
 
 What it does
 ------------
 1. Opens the capture; splits the frames of EACH sequence at random (seeded) into ~80 % training and ~20 %
    validation frames (``model.json: split``).
-2. Builds the pose input (:class:`deep4d_addon.modelfile.PoseInput`): joints relative to the root frame
+2. Builds the pose input (:class:`deep4d_addon.model.modelfile.PoseInput`): joints relative to the root frame
    (root position and heading removed; landmarks: centroid), plus joint velocities for ``deep4d+``;
    normalisation (mean/std over the training frames) is baked into the encoder and kept in model.json.
 3. ``deep4d+``: PCA of the training meshes in the root frame (mean + K components) becomes the decoder's
@@ -35,7 +35,7 @@ What it does
    The network starts at the ridge regression from the pose input (factored through the latent code by
    the linear skip paths of encoder and decoder, see :func:`linear_init`), so it only learns what is not
    linear in the pose.
-   ``corrective`` (the default): first a base is fitted on the training frames (``deep4d_addon.shapebase``:
+   ``corrective`` (the default): first a base is fitted on the training frames (``deep4d_addon.model.shapebase``:
    skinning in the root frame where the capture has joint rotations, else a ridge from the landmarks), and
    the network above learns what the base misses (each vertex's offset, in the root frame by default),
    with the velocity lags chosen on the validation frames; after training the gate that fades the
@@ -47,13 +47,13 @@ What it does
    when validation stalls.
 5. Writes MODEL_DIR atomically (built beside it under a temporary name, then renamed into place; the
    previous model stays until the new one is complete) with what playback reads: model.json,
-   shape_encoder.onnx, shape_decoder.onnx and latents.npz (see ``deep4d_addon.modelfile``); with
+   shape_encoder.onnx, shape_decoder.onnx and latents.npz (see ``deep4d_addon.model.modelfile``); with
    ``--keep-checkpoint`` also the training files shape.pt and checkpoint.pt.
 
 Checkpoints (``MODEL_DIR/checkpoint.pt`` for the shape part, ``MODEL_DIR/appearance_checkpoint.pt`` for the
 appearance part, written temp-then-rename) are saved every few epochs and when the process is asked to stop
 (SIGTERM, SIGINT, or a ``cancel`` line on stdin when started with ``DEEP4D_CANCEL_ON_STDIN=1``, see
-``deep4d_addon.cancel``): it finishes the current optimiser step, writes the checkpoint, prints
+``deep4d_addon.core.cancel``): it finishes the current optimiser step, writes the checkpoint, prints
 ``{"event": "cancelled"}`` and exits with status 128 + the signal number (143 for a request by message); the
 model files already in MODEL_DIR are left as they were.  ``--resume`` continues from the checkpoint (same
 capture, and for the appearance the same textures, required; a checkpoint of another format, version or
@@ -111,7 +111,7 @@ Before anything is written
   host is stale and taken over; released on every way out (cancel included); under torchrun rank 0 holds it.
 * The place is writable: creating the lock is the first write beside MODEL_DIR, and a file is created and
   removed in an existing MODEL_DIR; a read-only, full or impossible place (a path under a file) fails now.
-* Every array of the capture is finite and within +-1e4 (``deep4d_addon.finite``), checked as it is read.
+* Every array of the capture is finite and within +-1e4 (``deep4d_addon.core.finite``), checked as it is read.
 
 Errors a user can act on print ``error: ...`` on stderr and exit 2, as every command does; a write that fails
 later (disk full) is one of them: ``MODEL_DIR/checkpoint.pt: cannot write (No space left on device)``, or
@@ -119,7 +119,7 @@ later (disk full) is one of them: ``MODEL_DIR/checkpoint.pt: cannot write (No sp
 """
 from __future__ import annotations
 
-from ..cancel import Cancelled, CancelWatch  # noqa: F401 (Cancelled is part of this package's API)
+from ..core.cancel import Cancelled, CancelWatch
 from .appearance import AppearancePart, init_appearance, psnr, train_appearance  # noqa: F401
 from .config import (APPEARANCE_BUDGETS, APPEARANCE_CHECKPOINT_FORMAT, APPEARANCE_PRESETS,  # noqa: F401
                      CHECKPOINT_FORMAT, DEFAULT_APPEARANCE_WIDTHS, DEFAULT_VARIANT, LATENT_DIM, LEARNING_RATE, PARTS,

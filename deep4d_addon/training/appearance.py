@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from .. import modelfile as mf
-from ..capture import Capture
-from ..errors import Deep4DError
+from ..model import modelfile as mf
+from ..io.capture import Capture
+from ..core.errors import Deep4DError
 from . import checkpoint
 from .config import (APPEARANCE_CHECKPOINT_FORMAT, LATENT_DIM, LEARNING_RATE, appearance_schedule,
                      appearance_settings, appearance_threads, epoch_plan, import_torch, scale_schedule, set_threads,
@@ -39,7 +39,7 @@ def psnr(mse):
 def init_appearance(torch, model, Ztr: np.ndarray, store, tr_idx: np.ndarray) -> dict:
     """Latent normalisation; basis architecture: patterns from the mean texture, offset maps from the PCA of
     the training textures at the map resolution, coefficients from the ridge regression onto it."""
-    from ..ridge import RIDGE_BIAS, RidgeCV
+    from ..model.ridge import RIDGE_BIAS, RidgeCV
     F = torch.nn.functional
     mean_z = Ztr.mean(axis=0)
     std_z = Ztr.std(axis=0)
@@ -118,7 +118,7 @@ class AppearancePart(Part):
 
     def _frames(self, cache_mb) -> None:
         """Every frame's latent (the shape part's mu), its split, and the textures read once."""
-        from ..appearance import TextureStore
+        from ..io.textures import TextureStore
         capture, split = self.capture, self.shape.split
         # The shape part's split: training frames train, validation frames choose the epoch, test frames are
         # never looked at (a model from before test splits has none: every other frame validates, as then).
@@ -150,7 +150,7 @@ class AppearancePart(Part):
         self.read_seconds = time.monotonic() - t_read
 
     def _model(self, ckpt) -> None:
-        from ..models import pose2appearance as pa
+        from .networks import pose2appearance as pa
         torch, cfg = self.torch, self.cfg
         if ckpt is not None:
             self.config = dict(ckpt["config"])
@@ -245,7 +245,7 @@ class AppearancePart(Part):
                 "read_seconds": round(self.read_seconds, 2), "deep4d": __version__, "torch": self.torch.__version__}
 
     def run_epoch(self, e: int, stop) -> dict | None:
-        from ..appearance import Prefetcher
+        from ..io.textures import Prefetcher
         torch, F, tr_idx = self.torch, self.torch.nn.functional, self.tr_idx
         r, phase, i_phase, n_phase = self.plan[e]
         self._set_lr(e)
@@ -421,7 +421,7 @@ def train_appearance(capture: Capture, model_dir: Path, shape_dir: Path, *, resu
 
 def _train_appearance(torch, capture, model_dir, shape_dir, say, t_start, cuda, *, resume, widths, preset, epochs,
                       seed, emit, settings, cache_mb, keep_checkpoint=False) -> dict:
-    from ..appearance import check_textures, texture_digest
+    from ..io.textures import check_textures, texture_digest
     S = check_textures(capture)
     source = {"texture_size": S, "shape": check_shape_source(shape_dir, capture),
               "checksum": mf.capture_checksum(capture), "texture_digest": texture_digest(capture)}

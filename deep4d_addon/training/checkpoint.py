@@ -17,9 +17,9 @@ import time
 from pathlib import Path
 
 from .. import __version__
-from .. import modelfile as mf
-from ..errors import Deep4DError
-from ..fileio import WriteError, _reason, atomic_open, deep4d_folder_kind, write_json_atomic
+from ..model import modelfile as mf
+from ..core.errors import Deep4DError
+from ..core.fileio import WriteError, _reason, atomic_open, deep4d_folder_kind, write_json_atomic
 
 VERSION = 1
 

@@ -9,8 +9,8 @@ import sys
 
 import numpy as np
 
-from ..capture import Capture
-from ..errors import Deep4DError
+from ..io.capture import Capture
+from ..core.errors import Deep4DError
 
 LATENT_DIM = 128
 LEARNING_RATE = 1e-3
@@ -38,7 +38,7 @@ PRESETS = {
 # 23 MB); KL weight (400-epoch runs) 1e-6: 4.49 mm, 1e-5: 4.65 mm, 1e-4: 5.95 mm.  Baselines: ridge from
 # the same input 4.91 mm, fitted LBS 16.55 mm.
 # K = 128 = the latent size lets the start at the ridge solution be exact.
-# corrective (issue 13): deep4d+ trained on what a base misses (deep4d_addon/shapebase.py); the velocity lags
+# corrective (issue 13): deep4d+ trained on what a base misses (deep4d_addon/model/shapebase.py); the velocity lags
 # are chosen on the validation frames among ``lag_choices`` (a ridge from each input to the residual).  The
 # skinned base's residual takes ``pca_scale`` times the preset's principal components, stored as float16.
 # Measured on the demo capture (seed 1, 390 training frames, 2 busy cores): the components' floor on the test
@@ -177,7 +177,7 @@ def appearance_threads() -> int:
 
 def shape_settings(capture: Capture, variant: str | None, preset: str, kl_weight, settings) -> tuple:
     """(variant, preset, settings) of a new shape training: the preset's and the variant's, then overrides."""
-    from ..models.pose2shape import VARIANTS
+    from .networks.pose2shape import VARIANTS
     variant = variant or DEFAULT_VARIANT
     if variant not in VARIANTS:
         raise Deep4DError(f"--variant {variant!r}: choose {' or '.join(VARIANTS)}")

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import modelfile as mf
-from ..errors import Deep4DError
+from ..model import modelfile as mf
+from ..core.errors import Deep4DError
 
 
 def _onnxruntime():
@@ -20,7 +20,7 @@ def _onnxruntime():
 def export_shape(torch, model, folder: Path, features: np.ndarray, codes: np.ndarray | None = None) -> None:
     """shape_encoder.onnx and shape_decoder.onnx in ``folder``, checked on ``features`` (a few frames; with
     their pose ``codes`` for a corrective model)."""
-    from ..models.pose2shape import export_onnx
+    from .networks.pose2shape import export_onnx
     enc_path, dec_path = folder / mf.ENCODER_ONNX, folder / mf.DECODER_ONNX
     export_onnx(model, enc_path, dec_path)
     verify_shape(torch, model, enc_path, dec_path, features, codes)
@@ -32,7 +32,7 @@ def verify_shape(torch, model, enc_path: Path, dec_path: Path, features: np.ndar
     ort = _onnxruntime()
     if ort is None:
         return
-    from ..models.pose2shape import corrective_vertices
+    from .networks.pose2shape import corrective_vertices
     x = np.ascontiguousarray(features, dtype=np.float32)
     with torch.no_grad():
         mu_t = model.encode_gated(torch.as_tensor(x))
@@ -55,7 +55,7 @@ def verify_shape(torch, model, enc_path: Path, dec_path: Path, features: np.ndar
 
 def export_appearance(torch, model, folder: Path, z: np.ndarray) -> None:
     """appearance_decoder.onnx in ``folder``, checked on the latents ``z`` (a few frames)."""
-    from ..models.pose2appearance import export_onnx
+    from .networks.pose2appearance import export_onnx
     path = folder / mf.APPEARANCE_ONNX
     export_onnx(model, path)
     verify_appearance(torch, model, path, z)

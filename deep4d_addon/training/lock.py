@@ -22,8 +22,8 @@ import time
 import uuid
 from pathlib import Path
 
-from ..errors import Deep4DError
-from ..fileio import WriteError, _reason, pid_alive
+from ..core.errors import Deep4DError
+from ..core.fileio import WriteError, _reason, pid_alive
 
 SUFFIX = ".train.lock"
 _held: dict = {}          # lock path -> how many times this process holds it

@@ -1,7 +1,7 @@
 """The one training loop both parts run (:class:`Loop`), and what a part supplies to it (:class:`Part`).
 
 The loop owns everything the parts share: the cancel watch (SIGTERM/SIGINT, or a ``cancel`` line on stdin,
-see ``deep4d_addon.cancel``) polled after every optimiser step; the checkpoint (every ``checkpoint_every``
+see ``deep4d_addon.core.cancel``) polled after every optimiser step; the checkpoint (every ``checkpoint_every``
 epochs, and on cancel: written, the ``cancelled`` line printed, :class:`Cancelled` raised); resuming from a
 checkpoint (read with every check by ``checkpoint.load`` before the part is built); keeping the best epoch's
 weights; early stopping after ``patience`` epochs without improvement; the ``start``, ``warning``,
@@ -19,13 +19,13 @@ import os
 import signal
 import time
 
-from .. import events
-from ..cancel import Cancelled, CancelWatch
+from ..core import events
+from ..core.cancel import Cancelled, CancelWatch
 from . import checkpoint
 
 
 def emit_stdout(obj: dict) -> None:
-    """The default ``emit``: one JSON object a line on stdout (:func:`deep4d_addon.events.emit`)."""
+    """The default ``emit``: one JSON object a line on stdout (:func:`deep4d_addon.core.events.emit`)."""
     events.emit(obj)
 
 

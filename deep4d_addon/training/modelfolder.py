@@ -16,11 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import modelfile as mf
-from ..capture import Capture
-from ..errors import Deep4DError
-from ..fileio import (WriteError, _reason, build_dir_beside, check_output_folder, check_writable, read_json,
-                      remove_tree, replace_folder, write_json_atomic)
+from ..model import modelfile as mf
+from ..io.capture import Capture
+from ..core.errors import Deep4DError
+from ..core.fileio import (
+    WriteError, _reason, build_dir_beside, check_output_folder, check_writable, read_json, remove_tree,
+    replace_folder, write_json_atomic,
+)
 from .checkpoint import mark_training, state_to_cpu, write_torch
 from .config import PENDING_SHAPE
 from .export import export_appearance, export_shape

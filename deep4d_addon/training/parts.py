@@ -4,10 +4,10 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .. import modelfile as mf
-from ..capture import Capture
-from ..errors import Deep4DError
-from ..fileio import read_json
+from ..model import modelfile as mf
+from ..io.capture import Capture
+from ..core.errors import Deep4DError
+from ..core.fileio import read_json
 from . import checkpoint, lock
 from .appearance import train_appearance
 from .config import APPEARANCE_CHECKPOINT_FORMAT, DEFAULT_APPEARANCE_WIDTHS, PARTS, PENDING_SHAPE, check_widths, \
@@ -84,7 +84,7 @@ def train(capture_path, model_dir, *, parts=None, preset: str = "auto", device: 
     import_torch()
     emit = emit or emit_stdout
     capture = Capture.open(capture_path)
-    from ..importers import check_landmark_count
+    from ..io.importers import check_landmark_count
     check_landmark_count(capture)           # before any file is written (one landmark trained into NaN)
     model_dir = check_model_dir(Path(model_dir).absolute(), [capture.root])
     rank = Ranks().rank
@@ -104,7 +104,7 @@ def _train(capture, capture_path, model_dir, rank, *, parts, preset, device, res
            texture_cache_mb, split=None, keep_checkpoint=False) -> dict:
     parts = resolve_parts(parts, capture)
     if "appearance" in parts:
-        from ..appearance import check_textures
+        from ..io.textures import check_textures
         check_textures(capture)            # fail before a long shape training, not after it
         check_widths(appearance_widths or DEFAULT_APPEARANCE_WIDTHS)
     t0 = time.monotonic()

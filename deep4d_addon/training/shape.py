@@ -11,10 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__, finite, metrics, shapebase
-from .. import modelfile as mf
-from ..capture import Capture
-from ..errors import Deep4DError
+from .. import __version__
+from ..core import finite
+from ..evaluation import metrics
+from ..model import shapebase
+from ..model import modelfile as mf
+from ..io.capture import Capture
+from ..core.errors import Deep4DError
 from . import checkpoint
 from .config import (CHECKPOINT_FORMAT, LATENT_DIM, LEARNING_RATE, import_torch, set_threads, shape_settings,
                      shape_threads, use_cuda)
@@ -31,7 +34,7 @@ SPLIT_MARGIN = 32
 
 class Data:
     """Every frame of the capture as the network sees it: raw pose features and root-frame vertices.  Every
-    array is checked as it enters (finite, within ``finite.CEILING``; see ``deep4d_addon.finite``)."""
+    array is checked as it enters (finite, within ``finite.CEILING``; see ``deep4d_addon.core.finite``)."""
 
     def __init__(self, capture: Capture, pose: mf.PoseInput, split: dict | None = None):
         feats, verts, roots_p, roots_r, codes = [], [], [], [], []
@@ -141,7 +144,7 @@ def linear_init(torch, model, X: np.ndarray, C: np.ndarray, sigma: np.ndarray) -
     intercept; the non-linear branches start near zero.  Training then only has to learn what is not linear
     in the pose, and starts from a model as good as the best linear one.
     """
-    from ..ridge import RIDGE_BIAS, RidgeCV
+    from ..model.ridge import RIDGE_BIAS, RidgeCV
     r = RidgeCV().fit(X, C * sigma)          # in metres, so cross-validation weighs as the loss does
     Wm, b = r.W[:-1], r.W[-1] * RIDGE_BIAS / sigma
     L = model.latent_dim
@@ -187,7 +190,7 @@ def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarr
                seed: int, corrective: dict | None = None):
     """A fresh Pose2Shape: normalisation and PCA from the training frames, then (deep4d+) the ridge start.
     ``corrective``: {"base", "pca"} fitted by :meth:`ShapePart._fit_base` (``Ytr`` is then the residual)."""
-    from ..models.pose2shape import Pose2Shape
+    from .networks.pose2shape import Pose2Shape
     config = {"variant": variant, "in_dim": pose.dim, "latent_dim": LATENT_DIM, "num_vertices": V,
               "enc_hidden": list(cfg["enc_hidden"]), "dec_hidden": list(cfg["dec_hidden"]),
               "decoder": cfg["decoder"], "skip": bool(cfg["skip"]), "enc_skip": bool(cfg.get("enc_skip")),
@@ -384,7 +387,7 @@ class ShapePart(Part):
         choices = [list(c) for c in cfg.get("lag_choices") or [lags] if set(c) <= set(lags)]
         if len(data.val_idx) == 0 or len(choices) < 2:
             return
-        from ..ridge import RidgeCV
+        from ..model.ridge import RidgeCV
         mean, comps = self.pca[:2]
         Y = {k: data.targets[i].astype(np.float64) - mean for k, i in (("tr", data.train_idx), ("va", data.val_idx))}
         C = {k: y @ comps.T for k, y in Y.items()}
@@ -415,7 +418,7 @@ class ShapePart(Part):
                                                  self.data.targets[self.data.train_idx], self.V, self.seed,
                                                  corrective)
         else:
-            from ..models.pose2shape import Pose2Shape, corrective_base
+            from .networks.pose2shape import Pose2Shape, corrective_base
             self.config = dict(ckpt["config"])
             self.model = Pose2Shape(self.config)
             self.model.load_state_dict(ckpt["model"])
@@ -534,7 +537,7 @@ class ShapePart(Part):
         return order
 
     def run_epoch(self, e: int, stop) -> dict | None:
-        from ..models.pose2shape import kl_divergence
+        from .networks.pose2shape import kl_divergence
         torch, V = self.torch, self.V
         order = self._order(e)
         sums = torch.zeros(3, dtype=torch.float64, device=self.dev)

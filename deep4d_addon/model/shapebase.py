@@ -6,7 +6,7 @@ what the base needs (see :func:`pose_code`):
 
 ``lbs`` (captures with joint rotations)
     The pose code is every joint's rotation (w, x, y, z) and position in the root frame of the frame, 7J
-    floats.  The base is the free-weight linear blend skinning of :mod:`deep4d_addon.lbs` fitted on the
+    floats.  The base is the free-weight linear blend skinning of :mod:`deep4d_addon.rig.lbs` fitted on the
     training frames *in the root frame*, with a constant per vertex (a pseudo-joint that never moves):
     ``base_i = sum_j (R_j a_ij + p_j b_ij) + c_i``, each vertex with its own ridge penalty chosen by
     cross-validation over the training motions (:func:`fit_lbs_base`).  In the root frame the base does not depend on where the
@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import lbs, quat
-from .errors import Deep4DError
+from ..rig import lbs, quat
+from ..core.errors import Deep4DError
 
 KINDS = ("lbs", "linear")
 _CHUNK = 2_000_000          # float values handled at once
@@ -207,12 +207,12 @@ def fit_lbs_base(code: np.ndarray, vertices: np.ndarray, joints: int, folds=None
 
 def fit_classic_base(code: np.ndarray, vertices: np.ndarray, joints: int, sequences=None,
                      joint_frames: bool = False, faces=None) -> LbsBase:
-    """The skinned base as a classic rig (:mod:`deep4d_addon.classic_lbs`: convex weights over each vertex's
+    """The skinned base as a classic rig (:mod:`deep4d_addon.rig.classic_lbs`: convex weights over each vertex's
     k nearest joints smoothed over the mesh ``faces``, one rest shape, k and the smoothing by cross-validation
     over the training motions ``sequences`` (T,)),
     fitted in the root frame (a convex rig moves with a rigid motion of the whole, so it is the same rig) and
     written as the free base's coefficients with no constant."""
-    from . import classic_lbs
+    from ..rig import classic_lbs
     q, p = split_code("lbs", code, joints)
     rig = classic_lbs.choose_classic_lbs(q, p, vertices, sequences, faces=faces, prefer="smooth")
     V = np.shape(vertices)[1]

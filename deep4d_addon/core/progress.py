@@ -3,11 +3,11 @@
 Engine functions take an optional ``progress(stage, done, total)`` callable.  The CLI passes one of the
 reporters below: :class:`ConsoleProgress` for people (a line every second or so on stderr) or
 :class:`JsonProgress` for programs (one ``progress`` event a line on stdout, what the Blender operators
-read).  Both build the same event (``deep4d_addon.events``) and show it through ``events.progress_text`` or
+read).  Both build the same event (``deep4d_addon.core.events``) and show it through ``events.progress_text`` or
 ``events.emit``.
 
-Every call is also a cancel point: inside the CLI's :class:`~deep4d_addon.cancel.CancelWatch`, a requested
-cancel (SIGTERM, SIGINT, a ``cancel`` line on stdin) raises :class:`~deep4d_addon.cancel.Cancelled` from the
+Every call is also a cancel point: inside the CLI's :class:`~deep4d_addon.core.cancel.CancelWatch`, a requested
+cancel (SIGTERM, SIGINT, a ``cancel`` line on stdin) raises :class:`~deep4d_addon.core.cancel.Cancelled` from the
 reporter, so the work stops between two frames and its ``with`` blocks clean up (a capture being written
 leaves nothing behind).
 """

@@ -1,7 +1,7 @@
 """Running a trained model's ONNX parts with onnxruntime (no torch, no bpy): latent -> mesh, pose -> latent.
 
-    from deep4d_addon.modelfile import ModelFolder
-    from deep4d_addon.decoding import ShapeDecoder, to_world
+    from deep4d_addon.model.modelfile import ModelFolder
+    from deep4d_addon.model.decoding import ShapeDecoder, to_world
 
     model = ModelFolder.open("/data/model")
     decoder = ShapeDecoder(model)                  # one onnxruntime session, 2 threads, sequential
@@ -15,7 +15,7 @@ array) to decode straight into memory of your own (e.g. the array handed to ``fo
 
 Textures (a model with an appearance part)::
 
-    from deep4d_addon.decoding import AppearanceDecoder, to_rgb8
+    from deep4d_addon.model.decoding import AppearanceDecoder, to_rgb8
 
     tex = AppearanceDecoder(model)                 # sessions opened per level of detail, on first use
     tex.lods                                       # [16, 32, 64, 128, 256]: sizes available
@@ -24,7 +24,7 @@ Textures (a model with an appearance part)::
     rgb8 = to_rgb8(pixels)                         # uint8 (256, 256, 3), top row first (the capture's layout)
 
 onnxruntime runs every node of a graph whatever outputs are fetched, so each level of detail gets its own
-session on the graph cut down to that output (:mod:`deep4d_addon.onnx_prune`): a 64x64 decode never
+session on the graph cut down to that output (:mod:`deep4d_addon.model.onnx_prune`): a 64x64 decode never
 computes the larger levels.
 """
 from __future__ import annotations
@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import quat
-from .errors import Deep4DError
+from ..rig import quat
+from ..core.errors import Deep4DError
 from .onnx_prune import graph_outputs, prune_outputs
 
 INTRA_OP_THREADS = 2

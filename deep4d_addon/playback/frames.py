@@ -4,7 +4,7 @@ A :class:`FrameSource` answers, for a scene frame and subframe, a :class:`Frame`
 (a hashable key), which one the next scene frame shows (for the point velocity and decode-ahead) and the
 root transform (4x4, interpolated at subframes).  It writes a frame's vertices into a caller's buffer
 (:meth:`FrameSource.shape`) and gives its texture at a level of detail (:meth:`FrameSource.texture`) through a
-bounded :class:`~deep4d_addon.framecache.FrameCache` that decodes the next frames ahead on worker threads
+bounded :class:`~deep4d_addon.playback.framecache.FrameCache` that decodes the next frames ahead on worker threads
 while playback goes forward (the workers get plain arrays only).  The frame handler only copies the arrays
 into Blender data::
 
@@ -39,9 +39,10 @@ from typing import Hashable, NamedTuple
 
 import numpy as np
 
-from . import checks, quat
-from .capture import CAPTURE_JSON
-from .errors import Deep4DError
+from ..core import checks
+from ..rig import quat
+from ..io.capture import CAPTURE_JSON
+from ..core.errors import Deep4DError
 from .framecache import FrameCache
 
 PREFETCH = 8                    # frames decoded ahead on the workers while playing forward
@@ -399,7 +400,7 @@ class CapturedTextures:
         check_capture_folder(self.capture.root)
 
     def decode(self, index: int, lod: int, worker: int | None = None) -> np.ndarray:
-        from .appearance import to_blender_pixels
+        from ..io.textures import to_blender_pixels
         return to_blender_pixels(self.capture.texture(self.sequence, index))
 
 
@@ -423,7 +424,7 @@ class ModelDecoders:
     @classmethod
     def open(cls, model) -> "ModelDecoders":
         """The onnxruntime decoders of a model folder (a path or a ModelFolder)."""
-        from . import decoding, modelfile
+        from ..model import decoding, modelfile
         if not hasattr(model, "file"):
             model = modelfile.ModelFolder.open(model)
         appearance, workers = None, []

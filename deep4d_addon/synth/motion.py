@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import quat
-from ..errors import Deep4DError
-from ..skeleton import Motion, Skeleton, forward_kinematics
+from ..rig import quat
+from ..core.errors import Deep4DError
+from ..rig.skeleton import Motion, Skeleton, forward_kinematics
 from . import rig
 
 FPS = 30.0

@@ -5,11 +5,11 @@ the capture's own skeleton, encoded with the Pose2Shape encoder, one code a fram
   capture's joints and world rotations (``offset_j = R_parent^-1 (p_j - p_parent)``, the median over the
   training frames), so the retarget keeps the capture's own bone lengths.  A model whose capture has no
   joint rotations (landmarks, or joints alone) cannot be driven: it says so.
-* The mocap: read with :func:`deep4d_addon.bvh.load_bvh` (Y up to Z up, units to metres, guessed from the
-  figure's height unless ``scale`` is given), retargeted with :func:`deep4d_addon.retarget.retarget_motion`
+* The mocap: read with :func:`deep4d_addon.io.bvh.load_bvh` (Y up to Z up, units to metres, guessed from the
+  figure's height unless ``scale`` is given), retargeted with :func:`deep4d_addon.rig.retarget.retarget_motion`
   (joint maps by name for the common conventions, pelvis scaled by leg length), resampled to the capture's
   frame rate, optionally kept in place (the root's ground-plane motion removed).
-* The codes: :meth:`deep4d_addon.decoding.ShapeEncoder.encode_motion` with the distance of every frame's
+* The codes: :meth:`deep4d_addon.model.decoding.ShapeEncoder.encode_motion` with the distance of every frame's
   pose from the nearest training pose, so a caller can see how far the mocap is from anything captured.
 """
 from __future__ import annotations
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import quat
-from .errors import Deep4DError
-from .skeleton import FrameKinematics, Motion, Skeleton, forward_kinematics
+from ..rig import quat
+from ..core.errors import Deep4DError
+from ..rig.skeleton import FrameKinematics, Motion, Skeleton, forward_kinematics
 
 
 def capture_skeleton(model, capture=None) -> Skeleton:
@@ -54,9 +54,9 @@ def capture_skeleton(model, capture=None) -> Skeleton:
 
 def training_capture(model):
     """The capture a model was trained on, opened and checked against the model: its skeleton, triangles and
-    the checksum of its files (:func:`deep4d_addon.modelfile.check_trained_capture`)."""
-    from .capture import Capture
-    from .modelfile import check_trained_capture
+    the checksum of its files (:func:`deep4d_addon.model.modelfile.check_trained_capture`)."""
+    from ..io.capture import Capture
+    from ..model.modelfile import check_trained_capture
     path = model.manifest["capture"].get("path")
     if not path or not (Path(path) / "capture.json").is_file():
         raise Deep4DError(f"{model.path}: the training capture ({path or 'not recorded'}) is not there; its "
@@ -68,10 +68,10 @@ def training_capture(model):
 
 def preset_map(skeleton: Skeleton, preset: str, source_name: str) -> dict | None:
     """Canonical joint -> the mocap's joint name: "auto" (detected by the retarget, None), a preset name of
-    :data:`deep4d_addon.jointmap.PRESETS` ("mixamo", or a convention of :data:`deep4d_addon.retarget.
-    JOINT_MAPS`) or a preset file (``*.json``); see :func:`deep4d_addon.jointmap.resolve`.  A map leaving
+    :data:`deep4d_addon.rig.jointmap.PRESETS` ("mixamo", or a convention of :data:`deep4d_addon.rig.retarget.
+    JOINT_MAPS`) or a preset file (``*.json``); see :func:`deep4d_addon.rig.jointmap.resolve`.  A map leaving
     required joints unmapped is refused, naming them."""
-    from . import jointmap
+    from ..rig import jointmap
     if preset == "auto":
         return None
     return jointmap.resolve(skeleton.names, preset, source_name=source_name)
@@ -86,14 +86,14 @@ def drive(model, bvh_path, *, joint_map="auto", scale="auto", in_place: bool = F
     CMU files start with one T-pose frame) or a lead-in that snaps into the motion, found as
     :func:`deep4d_addon.synth._lead_in` finds them for the synthetic capture's BVH motions.  Off by default:
     the drive then has one code for every frame of the file."""
-    from .bvh import load_bvh
+    from ..io.bvh import load_bvh
     name = Path(bvh_path).name
     if progress is not None:
         progress("retarget", 0, 1)
     src_skel, src_motion, scale = load_bvh(bvh_path, scale=scale)
     skip = 0
     if skip_lead_in:
-        from .synth import _lead_in
+        from ..synth import _lead_in
         skip = _lead_in(src_motion)
         if skip:
             lt = src_motion.local_translations
@@ -123,10 +123,10 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
     interpolated at ``fps``: ``floor(duration * fps) + 1`` frames, the source's own frame count when ``fps``
     is the source's rate, the first and last at the source's first and last frames.  "joints" and
     "rotations" stay at the capture's rate."""
-    from .decoding import ShapeEncoder
-    from .modelfile import ModelFolder
-    from .retarget import Retargeter
-    from .synth.mocap import resample
+    from ..model.decoding import ShapeEncoder
+    from ..model.modelfile import ModelFolder
+    from ..rig.retarget import Retargeter
+    from ..synth.motion import resample
     if not hasattr(model, "file"):
         model = ModelFolder.open(model)
     cap = training_capture(model)
@@ -136,7 +136,7 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
     if isinstance(joint_map, str):
         joint_map = preset_map(src_skel, joint_map, name)
     if joint_map is None:
-        from .retarget import detect_joint_map
+        from ..rig.retarget import detect_joint_map
         joint_map = detect_joint_map(src_skel, source_name=name)
     if fps is not None and not (np.isfinite(fps) and fps > 0):
         raise Deep4DError(f"{name}: output frame rate must be positive, got {fps}")
@@ -178,7 +178,7 @@ def drive_motion(model, src_skel: Skeleton, src_motion: Motion, *, joint_map="au
 def captured_stretch(model, cap, reference) -> dict | None:
     """The training frames' own per-frame stretch p99.9 (the captured surface, against the same reference):
     {"median", "max"}, what a driven frame's ``stretch`` compares with; None without triangles."""
-    from . import metrics
+    from ..evaluation import metrics
     if reference is None:
         return None
     names = set(cap.sequence_names)
@@ -193,7 +193,7 @@ def captured_stretch(model, cap, reference) -> dict | None:
 def stretch_reference(model, cap):
     """(edges (E, 2), each edge's mean length over the model's training frames): what ``stretch`` measures
     against (as eval's ``stretch``), or None for a capture without triangles."""
-    from . import metrics
+    from ..evaluation import metrics
     if not len(cap.faces):
         return None
     edges = metrics.mesh_edges(cap.faces)
@@ -203,11 +203,11 @@ def stretch_reference(model, cap):
 
 
 def surface_stretch(model, cap, codes, reference=None, chunk: int = 64):
-    """(T,) float32 each frame's stretch p99.9 (:data:`deep4d_addon.metrics.STRETCH`) of the meshes the
+    """(T,) float32 each frame's stretch p99.9 (:data:`deep4d_addon.evaluation.metrics.STRETCH`) of the meshes the
     model decodes from ``codes``: about the capture's own on motion like the captured, higher where a mocap
     frame is out of the model's depth.  None without triangles."""
-    from . import metrics
-    from .decoding import ShapeDecoder
+    from ..evaluation import metrics
+    from ..model.decoding import ShapeDecoder
     ref = reference if reference is not None else stretch_reference(model, cap)
     if ref is None:
         return None
@@ -271,7 +271,7 @@ class LearntSpace:
     PRUNED_ROWS = 8             # up to this many poses at once: the grouped search, one pose at a time
 
     def __init__(self, model, capture=None, k: int = NEAREST):
-        from .modelfile import to_root_frame
+        from ..model.modelfile import to_root_frame
         cap = capture if capture is not None else training_capture(model)
         self.pose_input = model.pose_input
         poses, latents = [], []
@@ -320,7 +320,7 @@ class LearntSpace:
     def targets(self, joints, rotations=None, *, pruned: bool = True) -> np.ndarray:
         """(T, latent size) float32: each frame's blend of its nearest captured frames' latents.  ``pruned``
         False: every captured pose measured for every frame (:meth:`nearest_all`, as before the groups)."""
-        from .modelfile import to_root_frame
+        from ..model.modelfile import to_root_frame
         joints = np.asarray(joints, dtype=np.float64)
         pos, r = self.pose_input.roots(joints, None if rotations is None else np.asarray(rotations, np.float64))
         q = to_root_frame(joints, pos, r).reshape(len(joints), -1).astype(np.float64)
@@ -410,9 +410,9 @@ class LiveDrive:
 
     def __init__(self, model, src_skel: Skeleton, fps: float, *, joint_map="auto", in_place_origin=None,
                  in_place_xy=None, name: str = "mocap", learnt_space: bool = True):
-        from .decoding import ShapeEncoder
-        from .modelfile import ModelFolder
-        from .retarget import Retargeter, _resolve_map, detect_joint_map
+        from ..model.decoding import ShapeEncoder
+        from ..model.modelfile import ModelFolder
+        from ..rig.retarget import Retargeter, _resolve_map, detect_joint_map
         if not hasattr(model, "file"):
             model = ModelFolder.open(model)
         self.model, self.src_skel, self.name = model, src_skel, name

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import checks
-from .fileio import atomic_open
-from .errors import Deep4DError
+from ..core import checks
+from ..core.fileio import atomic_open
+from ..core.errors import Deep4DError
 
 
 @dataclass

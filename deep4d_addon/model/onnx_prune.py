@@ -14,7 +14,7 @@ whole, since their nodes can read outer values.
 """
 from __future__ import annotations
 
-from .errors import Deep4DError
+from ..core.errors import Deep4DError
 
 # Field numbers (onnx/onnx.proto).
 _MODEL_GRAPH = 7

@@ -2,7 +2,7 @@
 
 eval reports it as ``baselines.lbs``.  It is fair on training motion and not on motion the capture never
 showed: free coefficients on every joint extrapolate (0.1-0.2 m on the demo under unseen mocap).  The rig a
-practitioner would build, convex weights over a vertex's nearest joints, is :mod:`deep4d_addon.classic_lbs`
+practitioner would build, convex weights over a vertex's nearest joints, is :mod:`deep4d_addon.rig.classic_lbs`
 (``baselines.lbs_classic``).
 
 Linear blend skinning puts vertex ``i`` at ``v_i(t) = sum_j w_ij (R_j(t) p_ij + t_j(t))`` with joint world
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import quat
-from .errors import Deep4DError
+from ..core.errors import Deep4DError
 
 __all__ = ["LbsModel", "fit_lbs", "rmse", "per_vertex_rmse"]
 

@@ -1,7 +1,7 @@
 """``python -m deep4d_addon eval MODEL_DIR CAPTURE --json``: how well a trained model reproduces a capture.
 
 numpy + onnxruntime only (what users get: the ONNX encoder and decoder, not torch); scipy, where installed,
-only speeds the Hausdorff distance up (:class:`deep4d_addon.metrics.PointIndex`).
+only speeds the Hausdorff distance up (:class:`deep4d_addon.evaluation.metrics.PointIndex`).
 
 Every frame of every sequence is encoded from its captured pose through the model's encoder
 (``ShapeEncoder.encode_motion``: the code and the root transform; ``"latents": "encoded"``; for the model's
@@ -27,11 +27,11 @@ Never is a subset of a sequence evaluated silently::
                       "warnings": [one sentence per difference; empty when the capture is the model's own]}
 
 Numbers: every array read from the capture is checked first (finite, within ``finite.CEILING``; see
-:mod:`deep4d_addon.finite`), and so is what the model makes of it (its encoder's codes, its decoders'
+:mod:`deep4d_addon.core.finite`), and so is what the model makes of it (its encoder's codes, its decoders'
 vertices and textures): a model whose own numbers are not finite is refused, naming the part and the frame.
 No figure in the report is ever NaN or infinite (one that would be is a Deep4DError).
 
-Figures (metres; see :mod:`deep4d_addon.metrics`): ``mesh_rmse``, ``mesh_std`` (spread of the per-vertex
+Figures (metres; see :mod:`deep4d_addon.evaluation.metrics`): ``mesh_rmse``, ``mesh_std`` (spread of the per-vertex
 Euclidean errors) and ``mesh_hausdorff`` (symmetric Hausdorff distance between the decoded and captured
 vertex sets, computed per frame and averaged over the frames).
 
@@ -64,7 +64,7 @@ whether it is cloth (``source.cloth_parts``)::
 Distance from the captured space (``pose_distance``): for every evaluated frame, the RMS over joints of the
 Euclidean distance between its root-frame joint positions (``modelfile.PoseInput.roots`` and
 ``to_root_frame``; landmark positions for a landmark capture) and those of the nearest training frame
-(:func:`deep4d_addon.metrics.nearest_pose_distance`), metres: 0 for a training frame, small for a
+(:func:`deep4d_addon.evaluation.metrics.nearest_pose_distance`), metres: 0 for a training frame, small for a
 validation frame between training frames, large for a pose the model never saw::
 
     "pose_distance": {"definition": ..., "units": "m", "training_frames": N,
@@ -77,12 +77,12 @@ validation frame between training frames, large for a pose the model never saw::
 Baselines, fitted on the model's training frames (``training_set``) and evaluated on the same frames as the
 model, novel ones included:
 
-* ``lbs_classic``: the classic rig (:func:`deep4d_addon.classic_lbs.choose_classic_lbs`: convex weights over
+* ``lbs_classic``: the classic rig (:func:`deep4d_addon.rig.classic_lbs.choose_classic_lbs`: convex weights over
   each vertex's k nearest joints, one rest shape, the weights smoothed over each connected piece of the mesh;
   k and the smoothing by cross-validation over the training motions, leave one sequence out), from the world
   joint rotations and positions, with ``k`` and ``cross_validation``; only for captures with rotations (else
   the same skip as ``lbs``).  The baseline for motion the capture never showed;
-* ``lbs``: the *unconstrained* linear blend skinning fit (:func:`deep4d_addon.lbs.fit_lbs`, free weights
+* ``lbs``: the *unconstrained* linear blend skinning fit (:func:`deep4d_addon.rig.lbs.fit_lbs`, free weights
   and rest positions per bone on every joint) from the world joint rotations and positions: the best linear
   fit of the training frames, fair on training motion, a straw man on unseen motion; only for captures with
   rotations;
@@ -98,7 +98,7 @@ Surface (``stretch``, beside every group's RMSE, the model's and every baseline'
 frame of the group, |log(edge length / that edge's mean length over the model's training frames)|, as
 ``p99``, ``p99_9``, ``max`` and ``over_2x`` (the share over log 2); ``capture_stretch`` gives the same for the
 captured meshes (``overall.<group>`` and ``sequences.<name>.<group>``), so a model's stretch reads against the
-real surface's (:mod:`deep4d_addon.metrics`, ``STRETCH``).
+real surface's (:mod:`deep4d_addon.evaluation.metrics`, ``STRETCH``).
 
 Output keys: ``sequences.<name>.<group>.{mesh_rmse, mesh_std, mesh_hausdorff, frames, stretch}``,
 ``overall.<group>.…``, ``parts.<part>.<group>`` and ``parts.<part>.sequences.<name>.<group>``,
@@ -109,10 +109,10 @@ and ``baselines.<…>.parts.<part>.…`` (as the model's); a baseline that canno
 
 Textures (a model with an appearance part, a capture with textures; ``--no-textures`` skips them): each
 frame's texture is decoded at the full size by ``appearance_decoder.onnx`` from the same encoded code,
-rounded to 8 bits as Blender stores it (:func:`deep4d_addon.decoding.to_rgb8`) and compared with the
+rounded to 8 bits as Blender stores it (:func:`deep4d_addon.model.decoding.to_rgb8`) and compared with the
 captured texture, frame by frame (nothing is held in memory but one frame): ``tex_mse``, ``tex_psnr`` and
 ``tex_ssim`` join the mesh figures under ``sequences.<name>.<group>`` and ``overall.<group>`` (definitions in
-:mod:`deep4d_addon.metrics`: MSE of RGB values in [0, 1]; PSNR = 10 log10(1 / MSE) over the group's frames;
+:mod:`deep4d_addon.evaluation.metrics`: MSE of RGB values in [0, 1]; PSNR = 10 log10(1 / MSE) over the group's frames;
 SSIM with the standard 11x11 Gaussian window, sigma 1.5, on each of R, G, B and averaged over the channels,
 then over the frames).  Baselines ``baselines.mean_texture``: the mean of the model's training frames'
 textures (rounded to 8 bits, read from where ``training_set`` says) shown for every frame, and
@@ -129,13 +129,15 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import classic_lbs, finite, metrics
-from .ridge import RIDGE_BIAS, RidgeCV  # noqa: F401  (RIDGE_BIAS: eval's public names)
-from .capture import Capture
-from .decoding import ShapeDecoder, ShapeEncoder, to_world
-from .errors import Deep4DError
-from .fileio import first_nonfinite_field
-from .modelfile import ModelFolder, capture_checksum, sequence_digests, to_root_frame
+from ..rig import classic_lbs
+from ..core import finite
+from . import metrics
+from ..model.ridge import RIDGE_BIAS, RidgeCV
+from ..io.capture import Capture
+from ..model.decoding import ShapeDecoder, ShapeEncoder, to_world
+from ..core.errors import Deep4DError
+from ..core.fileio import first_nonfinite_field
+from ..model.modelfile import ModelFolder, capture_checksum, sequence_digests, to_root_frame
 
 CHUNK = 64
 BASELINES = ("lbs", "lbs_classic", "ridge", "ridge_joints", "nearest", "mean")
@@ -422,8 +424,8 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
 
 def _add_input_summary(result: dict, model: ModelFolder) -> None:
     """``input``: which pose input the model takes (landmarks or skeleton joints, how many, its velocity
-    lags and root mode, whether mocap can drive it; :func:`deep4d_addon.describe.model_input`)."""
-    from .describe import model_input
+    lags and root mode, whether mocap can drive it; :func:`deep4d_addon.io.describe.model_input`)."""
+    from ..io.describe import model_input
     result["input"] = model_input(model.manifest)
 
 
@@ -441,7 +443,7 @@ def _check_output(values: np.ndarray, path, sequence: str, frames=None) -> None:
 def _texture_figures(result: dict, model: ModelFolder, capture: Capture, groups: dict, per_seq: dict,
                      baselines: bool, progress, train_set=None) -> None:
     """Adds tex_mse / tex_psnr / tex_ssim to ``result`` (and ``baselines.mean_texture``), streamed."""
-    from .decoding import AppearanceDecoder, to_rgb8
+    from ..model.decoding import AppearanceDecoder, to_rgb8
     S = model.texture_size
     if tuple(capture.texture_size) != (S, S):
         raise Deep4DError(f"{capture.root}: textures are {capture.texture_size[0]}x{capture.texture_size[1]}, "
@@ -743,9 +745,9 @@ def _baselines(capture, groups, per_seq, hausdorff, parts, pose, progress, train
         out["lbs"] = {"skipped": "the capture has no joint rotations (landmark or position-only skeleton)"}
     else:
         try:
-            from . import lbs
+            from ..rig import lbs
         except ImportError as e:
-            out["lbs"] = {"skipped": f"deep4d_addon.lbs unavailable ({e})"}
+            out["lbs"] = {"skipped": f"deep4d_addon.rig.lbs unavailable ({e})"}
         else:
             world_vertices = train_set.world_vertices()
             fitted = lbs.fit_lbs(train_set.rotations, train_set.joints, world_vertices)

@@ -23,8 +23,8 @@ import numpy as np
 
 from . import imageio
 from .capture import CAPTURE_JSON
-from .decoding import to_rgb8  # noqa: F401  (the decoder's layout -> the capture's; defined with the decoder)
-from .errors import Deep4DError
+from ..model.decoding import to_rgb8
+from ..core.errors import Deep4DError
 
 MIN_SIZE = 16
 MAX_SIZE = 4096

@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .fileio import atomic_open
-from .errors import Deep4DError
+from ..core.fileio import atomic_open
+from ..core.errors import Deep4DError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SIGNATURE = b"\xff\xd8\xff"

@@ -1,14 +1,14 @@
 """Joint maps: which joint of a mocap skeleton drives which canonical joint of the capture (issue 11).
 
 A joint map is a dict ``canonical joint -> source joint name`` (the canonical joints are
-:data:`deep4d_addon.retarget.CANONICAL_JOINTS`, the synthetic character's; Mixamo uses the same names).
+:data:`deep4d_addon.rig.retarget.CANONICAL_JOINTS`, the synthetic character's; Mixamo uses the same names).
 
 * :func:`resolve` - a map for a source skeleton's joint names from a preset name (``"auto"``: the naming
-  convention that fits best; ``"mixamo"``; a key of :data:`deep4d_addon.retarget.JOINT_MAPS`), a preset file
+  convention that fits best; ``"mixamo"``; a key of :data:`deep4d_addon.rig.retarget.JOINT_MAPS`), a preset file
   (``*.json``) or an explicit dict; source names match exactly, else ignoring case and any namespace prefix
   ending in ``:`` or ``|`` (``mixamorig7:LeftArm``).
 * :func:`unmapped` / :func:`check_required` / :func:`describe` - what a map leaves out: the required joints
-  (:data:`deep4d_addon.retarget.ESSENTIAL_JOINTS`; a map without one of them is refused, naming all of them)
+  (:data:`deep4d_addon.rig.retarget.ESSENTIAL_JOINTS`; a map without one of them is refused, naming all of them)
   and the optional ones, with what they get (interpolated between their mapped neighbours, or following their
   parent); and which *capture* joints are outside the canonical set (they keep an identity local rotation and
   follow their parent).
@@ -25,7 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import Deep4DError
+from ..core.errors import Deep4DError
 
 __all__ = ["FORMAT", "VERSION", "PRESETS", "Preset", "normal_name", "match_preset", "detect", "resolve",
            "unmapped", "check_required", "fate", "extra_target_joints", "describe", "read_preset",
@@ -174,7 +174,7 @@ def match_preset(names, preset: str) -> dict[str, str]:
 
 def detect(names) -> tuple[str, dict[str, str]]:
     """The convention that fits ``names`` best and its (possibly incomplete) map.  A convention scores the
-    joints it finds minus those it misses, as :func:`deep4d_addon.retarget.detect_joint_map` does."""
+    joints it finds minus those it misses, as :func:`deep4d_addon.rig.retarget.detect_joint_map` does."""
     best_key, best, best_score = None, {}, None
     for key, conv in JOINT_MAPS.items():
         found = match_preset(names, key)
@@ -327,7 +327,7 @@ def _check_joints(joints, where: str) -> dict[str, str]:
 
 def read_preset(path) -> Preset:
     """A preset file, checked: a Deep4DError names the file and the field that is wrong."""
-    from .fileio import read_json
+    from ..core.fileio import read_json
     path = Path(path)
     data = read_json(path, what="joint map preset", kind="joint map")
     if data.get("format") != FORMAT:
@@ -355,7 +355,7 @@ def write_preset(path, joints: dict, *, name: str | None = None, source: str | N
     """Write a preset file atomically; an existing file is kept unless ``overwrite``.  Returns the path.  The
     path passes the rule of every output (:func:`..fileio.check_output_files`): never a file inside the
     ``input_folders`` (the character's capture and model folders), an input file, or a device or folder."""
-    from .fileio import Output, check_output_files, write_json_atomic
+    from ..core.fileio import Output, check_output_files, write_json_atomic
     path = Path(path)
     joints = _check_joints(dict(joints), "joint map")
     check_output_files([Output(path, "joint map preset")], input_files=input_files,

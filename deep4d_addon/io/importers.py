@@ -26,8 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from . import capture as capfmt
-from . import checks, describe, imageio, meshio, quat
-from .errors import Deep4DError
+from ..core import checks
+from . import describe, imageio, meshio
+from ..rig import quat
+from ..core.errors import Deep4DError
 
 MESH_EXTENSIONS = (".obj", ".ply")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
@@ -124,7 +126,8 @@ def read_skeleton_file(path, *, up_axis: str = "Y", scale: float = 1.0) -> Skele
         raise Deep4DError(f"{path}: skeleton file not found")
     ext = path.suffix.lower()
     if ext == ".bvh":
-        from . import bvh, skeleton
+        from . import bvh
+        from ..rig import skeleton
         skel, motion, _info = bvh.read_bvh(path)
         if up_axis.upper() == "Y":
             skel, motion = skeleton.convert_y_up_to_z_up(skel, motion, scale)
@@ -154,7 +157,7 @@ def read_skeleton_file(path, *, up_axis: str = "Y", scale: float = 1.0) -> Skele
 
 
 def _scaled(skel, motion, scale):
-    from .skeleton import Motion, Skeleton
+    from ..rig.skeleton import Motion, Skeleton
     ends = {j: np.asarray(o) * scale for j, o in skel.end_sites.items()}
     trans = None if motion.local_translations is None else motion.local_translations * scale
     return (Skeleton(skel.names, skel.parents, skel.offsets * scale, ends),

@@ -1,6 +1,6 @@
 """Position-based retargeting of human motion capture onto another skeleton.
 
-Both skeletons are in Blender space (Z up, metres), e.g. from :func:`deep4d_addon.bvh.load_bvh`.  Joints are
+Both skeletons are in Blender space (Z up, metres), e.g. from :func:`deep4d_addon.io.bvh.load_bvh`.  Joints are
 matched through the canonical human joints below (the synthetic character's; they are also Mixamo's names)
 and name maps for the common mocap conventions.  Only joint *positions* of the source are used, so the two
 rest poses may differ freely (T-pose, A-pose, a Reallusion rig whose rest pose lies on its back).
@@ -29,9 +29,10 @@ from __future__ import annotations
 import numpy as np
 
 from . import quat, quatf
-from .errors import Deep4DError
-from .jointmap import (BONES, CANONICAL_JOINTS, CANONICAL_PARENTS, ESSENTIAL_JOINTS, JOINT_MAPS,  # noqa: F401
-                       _NEXT, _PARENT_NAMES, detect)
+from ..core.errors import Deep4DError
+from .jointmap import (
+    BONES, CANONICAL_JOINTS, CANONICAL_PARENTS, ESSENTIAL_JOINTS, JOINT_MAPS, _NEXT, _PARENT_NAMES, detect,
+)
 from .skeleton import FrameKinematics, Motion, Skeleton, forward_kinematics
 
 __all__ = ["CANONICAL_JOINTS", "CANONICAL_PARENTS", "ESSENTIAL_JOINTS", "JOINT_MAPS", "BONES", "MIN_BONE_LENGTH",

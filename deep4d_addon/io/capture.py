@@ -23,7 +23,7 @@ import leaves nothing behind.
 
 Every file of a capture is inside its folder: a file that resolves, links followed, outside it is refused
 (:func:`fileio.inside_folder`).  The writer runs the reader's own checks on what it is about to write
-(:func:`_check_meta`, :func:`check_topology`, the index and number rules of :mod:`deep4d_addon.checks`), so
+(:func:`_check_meta`, :func:`check_topology`, the index and number rules of :mod:`deep4d_addon.core.checks`), so
 it never writes a capture the reader refuses.
 """
 from __future__ import annotations
@@ -39,11 +39,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import checks, describe
-from .fileio import (atomic_open, build_dir_beside, check_output_folder, first_nonfinite_field,  # noqa: F401
-                     inside_folder, merge_into, read_json, remove_tree, replace_folder, save_npy_atomic,
-                     write_json_atomic)
-from .errors import Deep4DError
+from ..core import checks
+from . import describe
+from ..core.fileio import (
+    atomic_open, build_dir_beside, check_output_folder, first_nonfinite_field, inside_folder, merge_into,
+    read_json, remove_tree, replace_folder, save_npy_atomic, write_json_atomic,
+)
+from ..core.errors import Deep4DError
 
 FORMAT = "deep4d-capture"
 VERSION = 1
@@ -463,7 +465,7 @@ class Capture:
 
     def summary(self) -> dict:
         """What ``python -m deep4d_addon inspect`` prints; ``pose_input`` says whether mocap can drive a model
-        trained on it (see :mod:`deep4d_addon.describe`)."""
+        trained on it (see :mod:`deep4d_addon.io.describe`)."""
         return {
             "path": str(self.root),
             "format": FORMAT,

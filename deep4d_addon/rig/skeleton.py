@@ -18,7 +18,7 @@ import functools
 import numpy as np
 
 from . import quat, quatf
-from .errors import Deep4DError
+from ..core.errors import Deep4DError
 
 
 @dataclass

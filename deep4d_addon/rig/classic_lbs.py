@@ -4,7 +4,7 @@ Vertex ``i`` of a frame is ``v_i(t) = sum_j w_ij (R_j(t) R_j(0)^T (v_i(0) - p_j(
 shape ``v(0)`` (the first training frame, as a rigger would take the capture's first frame), world joint
 rotations ``R_j`` and positions ``p_j``, and
 per vertex **convex** weights (``w_ij >= 0``, ``sum_j w_ij = 1``) over its ``k`` joints nearest in the rest
-frame.  Unlike the free fit of :mod:`deep4d_addon.lbs`, whose coefficients are unconstrained and extrapolate
+frame.  Unlike the free fit of :mod:`deep4d_addon.rig.lbs`, whose coefficients are unconstrained and extrapolate
 wildly on poses the training frames never had, a convex rig cannot leave the span of rigid motions of its
 rest shape: on motion the capture never showed it degrades the way a rig does, not by exploding.
 
@@ -13,7 +13,7 @@ The weights are the least-squares fit on the training frames under the simplex c
 polish on the support found).  ``k`` is chosen by cross-validation over the training *motions* (leave one
 sequence out; contiguous blocks when there is one): :func:`choose_classic_lbs`.
 
-The fitted rig is returned in the coefficient form of :class:`deep4d_addon.lbs.LbsModel`
+The fitted rig is returned in the coefficient form of :class:`deep4d_addon.rig.lbs.LbsModel`
 (``a_ij = w_ij R_j(0)^T (v_i(0) - p_j(0))``, ``b_ij = w_ij``), so it predicts, and exports, like the free fit.
 """
 from __future__ import annotations
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import lbs, quat
-from .errors import Deep4DError
+from ..core.errors import Deep4DError
 
 __all__ = ["ClassicLbs", "fit_classic_lbs", "choose_classic_lbs", "smooth_weights", "K_CANDIDATES"]
 
@@ -59,7 +59,7 @@ class ClassicLbs:
         return np.einsum("vkji,vkj->vki", R0[self.support], d)                      # R0^T d
 
     def coefficients(self) -> np.ndarray:
-        """(4J, V) the rig as :class:`deep4d_addon.lbs.LbsModel` coefficients."""
+        """(4J, V) the rig as :class:`deep4d_addon.rig.lbs.LbsModel` coefficients."""
         V, J = len(self.rest), self.num_joints
         C = np.zeros((J, 4, V))
         r = self.local() * self.weights[..., None]
@@ -69,7 +69,7 @@ class ClassicLbs:
         return C.reshape(4 * J, V)
 
     def model(self) -> lbs.LbsModel:
-        """The rig as a :class:`deep4d_addon.lbs.LbsModel` (made once: a rig's fields are not changed after)."""
+        """The rig as a :class:`deep4d_addon.rig.lbs.LbsModel` (made once: a rig's fields are not changed after)."""
         if getattr(self, "_model", None) is None:
             self._model = lbs.LbsModel(self.coefficients())
         return self._model
@@ -417,7 +417,7 @@ SMOOTH_TOLERANCE = 1.02        # "smooth": the least held-out stretch among leve
 
 def _piece_stretch(pred, edges, log_ref, edge_piece, pieces) -> list:
     """Per piece, the stretch of its edges over the frames ``pred`` (float32, flat)."""
-    from .metrics import edge_stretch
+    from ..evaluation.metrics import edge_stretch
     st = edge_stretch(pred, edges, log_ref).astype(np.float32)
     return [st[:, edge_piece == c].ravel() for c in range(pieces)]
 
@@ -433,7 +433,7 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     total (unsmoothed; the fewest joints within 0.1 %), then each piece takes its smoothing.  ``prefer``:
     ``"accurate"`` (a baseline: the least smoothing within 0.1 % of the piece's lowest error) or ``"smooth"``
     (a base to build on: among the levels within 2 % of it, the one whose held-out frames' edges stretch
-    least, p99.9 of :data:`deep4d_addon.metrics.STRETCH`; its surface then stretches like the capture's on
+    least, p99.9 of :data:`deep4d_addon.evaluation.metrics.STRETCH`; its surface then stretches like the capture's on
     motion never seen, at about the same held-out error).  ``cv`` on the result records the RMSE of each
     choice."""
     _check(rotations, joints, vertices)
@@ -441,7 +441,7 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     ks = sorted({min(int(k), J) for k in candidates if int(k) >= 1})
     edges = None
     if faces is not None and len(faces):
-        from .metrics import mesh_edges
+        from ..evaluation.metrics import mesh_edges
         edges = mesh_edges(faces)
     levels = sorted({int(n) for n in smoothing} | {0}) if edges is not None else [0]
     neighbours = _Neighbours(edges, np.shape(vertices)[1]) if edges is not None else None
@@ -478,7 +478,7 @@ def choose_classic_lbs(rotations, joints, vertices, sequences=None, candidates=K
     err = np.zeros((len(levels), NV))
     want_stretch = prefer == "smooth" and edges is not None
     if want_stretch:
-        from .metrics import log_reference, reference_from
+        from ..evaluation.metrics import log_reference, reference_from
         log_ref = log_reference(reference_from([(V, np.arange(0, T, 4))], edges))     # every 4th frame
         edge_piece = piece_of[edges[:, 0]]
         values = [[[] for _ in range(len(ids))] for _ in levels]

@@ -16,7 +16,7 @@ N(0, I), trained with vertex error + omega * KL):
     plus the constant part of the frame outside the basis: training runs on K numbers per frame instead of
     3V, and the exported decoder is small and fast.
 
-``corrective`` (default since issue 13; see :mod:`deep4d_addon.shapebase`)
+``corrective`` (default since issue 13; see :mod:`deep4d_addon.model.shapebase`)
     The deep4d+ network, trained on what a base misses: a skinned base driven by the joint rotations where
     the capture has them (each vertex's corrective in the root frame, or in the frame of the joint it moves
     with), else a ridge from the landmark positions.  The corrective is zero at a zero latent, and the encoder scales its latent
@@ -422,7 +422,7 @@ def _skinned_root(g: Graph, w: dict, coeff: str, pc: str, B: np.ndarray, sigma: 
 
 def corrective_decoder_onnx(model: Pose2Shape):
     """code = [latent (L) | pose code (P)] -> vertices: base(pose code) + corrective(latent) (shapebase)."""
-    from ..shapebase import pose_code_dim
+    from ...model.shapebase import pose_code_dim
     w = _weights(model)
     L, V = model.latent_dim, model.num_vertices
     J = int(model.config["base_joints"])
@@ -497,7 +497,7 @@ def random_model(config: dict, seed: int = 0) -> Pose2Shape:
 
 def corrective_base(model: Pose2Shape):
     """The base of a corrective model (``shapebase.LbsBase`` or ``LinearBase``) from its buffers."""
-    from .. import shapebase
+    from ...model import shapebase
     w = _weights(model)
     J = int(model.config["base_joints"])
     if model.config["base"] == "lbs":

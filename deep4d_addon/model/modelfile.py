@@ -36,7 +36,7 @@ Layout (schema version 1; readers ignore keys they don't know)::
                                                   with velocity features: the same fields and "acts_on":
                                                   "input" | "latent"; absent "acts_on": "latent")}}; its
                                           "input" has "code":
-                                          {"kind", "dim", "layout"} (see deep4d_addon.shapebase),
+                                          {"kind", "dim", "layout"} (see deep4d_addon.model.shapebase),
                            "files": {the files the folder holds: "encoder": "shape_encoder.onnx",
                                      "decoder": "shape_decoder.onnx", "latents": "latents.npz"
                                      + with an appearance part: "appearance_decoder": "appearance_decoder.onnx"
@@ -55,7 +55,7 @@ Layout (schema version 1; readers ignore keys they don't know)::
       shape_encoder.onnx  raw pose features (N, D) float32 -> "mu" (N, 128), "logvar" (N, 128)
       shape_decoder.onnx  "latent" (N, C) float32 -> "vertices" (N, V, 3), root-relative (see below); C is the
                           code width: 128 (the latent), or for the ``corrective`` variant 128 + the pose code
-                          (``input.code.dim``: what the base needs, see ``deep4d_addon.shapebase``)
+                          (``input.code.dim``: what the base needs, see ``deep4d_addon.model.shapebase``)
       latents.npz         per sequence: "<seq>.mu" (T, 128) float32, "<seq>.root_position" (T, 3) float32,
                           "<seq>.root_rotation" (T, 4) float32 (w, x, y, z); corrective models also
                           "<seq>.pose_code" (T, P) float32.  ``ModelFolder.latents`` gives the code the
@@ -86,7 +86,7 @@ An unfinished folder (a first training cancelled or interrupted before it wrote 
 checkpoint.pt: what marks it as a Deep4D folder that ``train --resume`` continues and ``train`` may replace.
 
 Root frame: the decoder outputs vertices in the root frame of the frame; world vertices are
-``R(root_rotation) @ v + root_position`` (:func:`deep4d_addon.decoding.to_world`).  For a skeleton the root
+``R(root_rotation) @ v + root_position`` (:func:`deep4d_addon.model.decoding.to_world`).  For a skeleton the root
 position is the root joint's and the rotation is the heading (a rotation about Z) of the pelvis, taken from
 the vector between the thigh joints where those are found by name, else from the twist about Z of the root
 joint's world rotation, else none.  For a landmark capture the root is the landmarks' centroid, with no
@@ -104,9 +104,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import checks, quat
-from .errors import Deep4DError
-from .fileio import inside_folder, manifest_member, read_json
+from ..core import checks
+from ..rig import quat
+from ..core.errors import Deep4DError
+from ..core.fileio import inside_folder, manifest_member, read_json
 
 FORMAT = "deep4d-model"
 VERSION = 1
@@ -187,7 +188,7 @@ _VERIFIED_KEEP = 64
 
 
 def _verified_file() -> Path | None:
-    from .fileio import cache_dir
+    from ..core.fileio import cache_dir
     folder = cache_dir()
     return None if folder is None else folder / VERIFIED_JSON
 
@@ -199,7 +200,7 @@ def _recorded_stamps(key: str):
     if path is None or not path.is_file():
         return None
     try:
-        from .fileio import read_json
+        from ..core.fileio import read_json
         entry = read_json(path, what="cache of verified captures").get(key)
     except Deep4DError:
         return None
@@ -211,7 +212,7 @@ def _record_stamps(key: str, stamps: list) -> None:
     path = _verified_file()
     if path is None:
         return
-    from .fileio import read_json, write_json_atomic
+    from ..core.fileio import read_json, write_json_atomic
     try:
         data = read_json(path, what="cache of verified captures") if path.is_file() else {}
     except Deep4DError:
@@ -432,7 +433,7 @@ class PoseInput:
         return 0 if self.code_kind is None else pose_code_dim(self.code_kind, self.num_joints)
 
     def code(self, joints, rotations=None, roots=None) -> np.ndarray:
-        """The pose code (T, P) float32 of a corrective model (``deep4d_addon.shapebase.pose_code``)."""
+        """The pose code (T, P) float32 of a corrective model (``deep4d_addon.model.shapebase.pose_code``)."""
         from .shapebase import pose_code
         joints = np.asarray(joints, dtype=np.float64)
         pos, rot = roots if roots is not None else self.roots(joints, rotations)
@@ -631,7 +632,7 @@ class ModelFolder:
         """Raise a Deep4DError naming the difference when ``capture`` is not the character trained on: other
         vertices, triangles, skeleton (joint names, and the hierarchy where model.json records ``parents``) or
         landmarks.  The same character with other frames passes (``eval`` reports those frames as unseen, see
-        ``deep4d_addon.evaluation.capture_match``)."""
+        ``deep4d_addon.evaluation.evaluate.capture_match``)."""
         c = self.manifest["capture"]
         where = f"{capture.root}"
         V = capture.num_vertices

@@ -56,7 +56,7 @@ def pose_input(*, landmarks: bool, joints: int) -> dict:
 
 
 def capture_pose_input(capture) -> dict:
-    """The ``pose_input`` record of an opened :class:`~deep4d_addon.capture.Capture`."""
+    """The ``pose_input`` record of an opened :class:`~deep4d_addon.io.capture.Capture`."""
     return pose_input(landmarks=not capture.has_skeleton, joints=capture.num_joints)
 
 
@@ -108,7 +108,7 @@ def model_input_text(info: dict) -> str:
 def model_summary(model_dir) -> dict:
     """What ``python -m deep4d_addon inspect MODEL_DIR`` prints: the model folder (opened and checked as
     playback opens it) in brief, with its ``input``."""
-    from .modelfile import FORMAT, ModelFolder
+    from ..model.modelfile import FORMAT, ModelFolder
     model = ModelFolder.open(model_dir)
     m = model.manifest
     trained_on = m["capture"]

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import quat
-from .fileio import atomic_open
-from .errors import Deep4DError
-from .skeleton import Motion, Skeleton, convert_y_up_to_z_up, forward_kinematics
+from ..rig import quat
+from ..core.fileio import atomic_open
+from ..core.errors import Deep4DError
+from ..rig.skeleton import Motion, Skeleton, convert_y_up_to_z_up, forward_kinematics
 
 __all__ = ["BvhInfo", "read_bvh", "write_bvh", "load_bvh", "figure_height", "guess_scale", "CMU_UNIT"]
 
@@ -503,7 +503,7 @@ def _read_rows(blocks, out: _MotionArrays, label: str, T: int, C: int, frames_li
     """Parse the MOTION rows into ``out``; the checks and messages of a whole-file read, in its order: the
     row count (truncated, or rows past Frames), a row of another length, then a value that is not a number."""
     import warnings
-    from . import cancel
+    from ..core import cancel
     rows = 0
     last = None                 # (line, values) of the last non-blank row
     extra_line = None           # line of frame T (one row past the count)

@@ -1,0 +1,1 @@
+"""What every stage shares: the one error type, input checks, finite-value rules, JSON-lines events, cancelling, progress, and the file helpers every reader and writer uses (atomic writes, JSON limits, output-path rules)."""
