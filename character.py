@@ -198,9 +198,9 @@ def build_character(context, capture_dir: str, *, name: str | None = None) -> bp
 
 
 def mesh_topology_digest(mesh) -> str | None:
-    """The topology digest (:func:`modelfile.topology_digest`) of a mesh's triangles, None where it has a
+    """The topology digest (:func:`checksums.topology_digest`) of a mesh's triangles, None where it has a
     face that is not a triangle."""
-    from .deep4d_addon.model import modelfile
+    from .deep4d_addon.model import checksums
     F = len(mesh.polygons)
     sizes = np.empty(F, dtype=np.int32)
     mesh.polygons.foreach_get("loop_total", sizes)
@@ -211,7 +211,7 @@ def mesh_topology_digest(mesh) -> str | None:
     starts = np.empty(F, dtype=np.int32)
     mesh.polygons.foreach_get("loop_start", starts)
     faces = loops[starts[:, None] + np.arange(3)] if F else np.zeros((0, 3), np.int32)
-    return modelfile.topology_digest(faces)
+    return checksums.topology_digest(faces)
 
 
 def check_model_fits(obj, model, model_dir: str) -> None:
@@ -220,7 +220,7 @@ def check_model_fits(obj, model, model_dir: str) -> None:
     (``ModelFolder.check_capture``) when the capture folder is here; the mesh's vertex count and triangles;
     each sequence's frame count against the character's sequence table; and, when the capture is here, the
     checksum of its files (another capture of the same body, or this one changed since the training)."""
-    from .deep4d_addon.model import modelfile
+    from .deep4d_addon.model import checksums
     recorded = model.manifest["capture"]
     s = obj.deep4d
     cap_path = resolve_path(s.capture_dir, obj)
@@ -244,7 +244,7 @@ def check_model_fits(obj, model, model_dir: str) -> None:
         if trained[q.name] != q.frames:
             raise Deep4DError(f"{model_dir}: model trained on {trained[q.name]} frames of sequence {q.name!r}, "
                               f"{obj.name}'s has {q.frames}; train it on this capture")
-    if cap is not None and recorded.get("checksum") and modelfile.capture_checksum(cap) != recorded["checksum"]:
+    if cap is not None and recorded.get("checksum") and checksums.capture_checksum(cap) != recorded["checksum"]:
         raise Deep4DError(f"{model_dir}: model trained on another capture than {cap_path} (the checksum of its "
                           "files differs: another capture of the same body, or this one changed since); train "
                           "it on this capture")

@@ -24,7 +24,7 @@ A failed train or eval is a row with its stage and its one-line error, never a t
 Seeds: ``--seeds N`` runs split seeds 0..N-1 for every split kind (``block`` places its blocks by the seed;
 ``sequence`` holds out the same sequence every time, the seed moving only its validation blocks, so its
 spread is that of training alone).  ``--split-seed`` is passed, the initialisation seed stays ``--init-seed``.
-``--folds K``: the CLI's split (``modelfile.make_split``) has no folds, so the random split runs as K
+``--folds K``: the CLI's split (``protocol.make_split``) has no folds, so the random split runs as K
 *repeats* (split seeds 0..K-1, whose test sets may overlap, unlike k disjoint folds) and is labelled so.
 ``sequence`` runs only for captures with more than one sequence.  Each group says how many distinct test
 sets its runs had (from ``model.json: split.<seq>.test``): on a short sequence the block split has no room to

@@ -125,7 +125,7 @@ def cmd_train(args) -> dict:
 
 
 def _split_arg(args) -> dict:
-    from .model.modelfile import parse_split
+    from .model.protocol import parse_split
     kind, held = parse_split(args.split)
     return {"kind": kind, "held_out": held, "seed": args.split_seed, "val_fraction": args.val_fraction,
             "test_fraction": args.test_fraction}

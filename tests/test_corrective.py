@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from deep4d_addon.model import modelfile as mf
+from deep4d_addon.model import poseinput
 from deep4d_addon.rig import quat
 from deep4d_addon.model import shapebase
 from deep4d_addon.io.capture import Capture, CaptureWriter
@@ -85,13 +86,13 @@ def test_pose_code_is_root_frame_rotations_then_positions(tiny_capture):
     cap = Capture.open(tiny_capture)
     j = np.asarray(cap.joints("walk"))
     r = np.asarray(cap.rotations("walk"))
-    spec = {"root": mf.root_spec_for(cap), "joints": cap.num_joints}
-    pos, rot = mf.root_transforms(spec["root"], j, r)
+    spec = {"root": poseinput.root_spec_for(cap), "joints": cap.num_joints}
+    pos, rot = poseinput.root_transforms(spec["root"], j, r)
     code = shapebase.pose_code("lbs", j, r, pos, rot)
     J = cap.num_joints
     assert code.shape == (len(j), 7 * J)
     q, p = shapebase.split_code("lbs", code, J)
-    np.testing.assert_allclose(p, mf.to_root_frame(j, pos, rot), atol=1e-5)
+    np.testing.assert_allclose(p, poseinput.to_root_frame(j, pos, rot), atol=1e-5)
     # the root-frame rotation, turned back by the heading, is the world rotation (up to sign)
     back = quat.multiply(np.broadcast_to(rot[:, None], q.shape), q)
     assert np.allclose(np.abs((back * r).sum(-1)), 1.0, atol=1e-5)

@@ -430,7 +430,7 @@ def test_10_one_index_check():
 def fake_model(folder: Path, cap_dir: Path, files=None) -> Path:
     """A model folder of the capture ``cap_dir`` good enough for ModelFolder.open and check_capture (its ONNX
     files are not real)."""
-    from deep4d_addon.model.modelfile import topology_digest
+    from deep4d_addon.model.checksums import topology_digest
     cap = Capture.open(cap_dir)
     folder.mkdir()
     manifest = {"format": "deep4d-model", "version": 1, "latent_dim": 4,

@@ -527,24 +527,24 @@ def test_the_check_hashes_the_capture_once_then_reads_stamps(tiny_capture, tiny_
     """Cheap at paper scale: the first drive hashes the capture's files, later ones (this process or another:
     the stamps are in the user's cache) stat them only; a rewritten file, even with its modification time put
     back (ctime moves), is hashed again and refused."""
-    from deep4d_addon.model import modelfile
+    from deep4d_addon.model import checksums, modelfile
     from deep4d_addon.core.errors import Deep4DError
     cap, model = _own_copy(tiny_capture, tiny_model, tmp_path)
     monkeypatch.setenv("DEEP4D_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setattr(modelfile, "_VERIFIED", {})
+    monkeypatch.setattr(checksums, "_VERIFIED", {})
     hashed = []
-    real = modelfile._hash_file
-    monkeypatch.setattr(modelfile, "_hash_file", lambda h, p, *a: (hashed.append(p.name), real(h, p, *a)))
+    real = checksums._hash_file
+    monkeypatch.setattr(checksums, "_hash_file", lambda h, p, *a: (hashed.append(p.name), real(h, p, *a)))
     mf = modelfile.ModelFolder.open(model)
     drive.training_capture(mf)
     files = len(hashed)
     assert files >= 2 + 2 * len(mf.sequence_names) and "vertices.npy" in hashed
     hashed.clear()
     drive.training_capture(mf)                                      # this process
-    monkeypatch.setattr(modelfile, "_VERIFIED", {})
+    monkeypatch.setattr(checksums, "_VERIFIED", {})
     drive.training_capture(mf)                                      # another process: the cache file
     assert hashed == [], "stamps unchanged: nothing hashed"
-    assert (tmp_path / "cache" / modelfile.VERIFIED_JSON).is_file()
+    assert (tmp_path / "cache" / checksums.VERIFIED_JSON).is_file()
     _move_joint(cap, keep_times=True)
     with pytest.raises(Deep4DError) as e:
         drive.training_capture(mf)

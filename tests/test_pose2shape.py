@@ -12,6 +12,7 @@ pytest.importorskip("onnxruntime")
 from deep4d_addon.evaluation import metrics
 from deep4d_addon.geometry import spatial
 from deep4d_addon.model import modelfile as mf
+from deep4d_addon.model import poseinput, protocol
 from deep4d_addon.rig import quat
 from deep4d_addon import synth, training
 from deep4d_addon.io.capture import Capture
@@ -43,7 +44,7 @@ def _yaw(angle):
 def test_heading_from_the_thigh_joints_and_from_the_root_rotation(tiny):
     joints = np.asarray(tiny.joints(tiny.sequences[0].name), dtype=np.float64)
     rots = np.asarray(tiny.rotations(tiny.sequences[0].name), dtype=np.float64)
-    spec = mf.root_spec_for(tiny)
+    spec = poseinput.root_spec_for(tiny)
     assert spec["mode"] == "hips" and tiny.joint_names[spec["left"]] == "LeftUpLeg"
     # Turning the whole motion by 70 degrees about Z (and moving it) turns the heading by 70 degrees and
     # leaves the root-frame joints unchanged.
@@ -52,24 +53,24 @@ def test_heading_from_the_thigh_joints_and_from_the_root_rotation(tiny):
     moved_rots = quat.multiply(np.broadcast_to(q, rots.shape), rots)
     for mode in ({"mode": "hips", "joint": 0, "left": spec["left"], "right": spec["right"]},
                  {"mode": "twist", "joint": 0}):
-        p0, r0 = mf.root_transforms(mode, joints, rots)
-        p1, r1 = mf.root_transforms(mode, moved, moved_rots)
+        p0, r0 = poseinput.root_transforms(mode, joints, rots)
+        p1, r1 = poseinput.root_transforms(mode, moved, moved_rots)
         np.testing.assert_allclose(p1, quat.rotate(q, p0) + [2.0, -1.0, 0.0], atol=1e-9)
         rel = quat.multiply(r1, quat.conjugate(r0))
         assert np.allclose(np.abs(rel), np.abs(q), atol=1e-6), mode
-        np.testing.assert_allclose(mf.to_root_frame(moved, p1, r1), mf.to_root_frame(joints, p0, r0), atol=1e-5)
+        np.testing.assert_allclose(poseinput.to_root_frame(moved, p1, r1), poseinput.to_root_frame(joints, p0, r0), atol=1e-5)
         assert np.allclose(r0[:, 1:3], 0.0)            # a pure rotation about Z
     # to_world undoes to_root_frame.
-    p, r = mf.root_transforms(spec, joints, rots)
+    p, r = poseinput.root_transforms(spec, joints, rots)
     verts = np.asarray(tiny.vertices(tiny.sequences[0].name))
-    local = mf.to_root_frame(verts, p, r)
+    local = poseinput.to_root_frame(verts, p, r)
     np.testing.assert_allclose(to_world(local, p, r), verts, atol=1e-5)
     np.testing.assert_allclose(to_world(local[3], p[3], r[3]), verts[3], atol=1e-5)
 
 
 def test_landmark_root_is_the_centroid_without_rotation():
     pts = np.random.default_rng(0).normal(size=(5, 7, 3))
-    p, r = mf.root_transforms({"mode": "centroid"}, pts)
+    p, r = poseinput.root_transforms({"mode": "centroid"}, pts)
     np.testing.assert_allclose(p, pts.mean(axis=1))
     np.testing.assert_allclose(r, np.tile([1.0, 0, 0, 0], (5, 1)))
 
@@ -82,7 +83,7 @@ def test_velocity_features_are_root_frame_metres_per_second():
     joints[:, :, 1] = (np.arange(T) * 0.1)[:, None]   # moving along +Y at 0.1 m a frame
     spec = {"root": {"mode": "hips", "joint": 0, "left": 1, "right": 2}, "joints": J, "velocity_lags": [1, 2],
             "fps": 30.0}
-    f = mf.PoseInput(spec).features(joints)
+    f = poseinput.PoseInput(spec).features(joints)
     assert f.shape == (T, J * 3 * 3)
     vel1 = f[:, J * 3:2 * J * 3].reshape(T, J, 3)
     vel2 = f[:, 2 * J * 3:].reshape(T, J, 3)
@@ -91,14 +92,14 @@ def test_velocity_features_are_root_frame_metres_per_second():
     np.testing.assert_allclose(vel2[2:, :, 1], 3.0, atol=1e-5)
     # Seen from a root turned by 90 degrees, the same motion is along the root's -X.
     q = _yaw(np.pi / 2)
-    f2 = mf.PoseInput(spec).features(quat.rotate(q, joints))
+    f2 = poseinput.PoseInput(spec).features(quat.rotate(q, joints))
     np.testing.assert_allclose(f2, f, atol=1e-5)
 
 
 def test_split_is_per_sequence_seeded_and_about_80_20():
-    a = mf.sequence_split([("walk", 100), ("run", 41)], seed=3)
-    b = mf.sequence_split([("walk", 100), ("run", 41)], seed=3)
-    c = mf.sequence_split([("walk", 100), ("run", 41)], seed=4)
+    a = protocol.sequence_split([("walk", 100), ("run", 41)], seed=3)
+    b = protocol.sequence_split([("walk", 100), ("run", 41)], seed=3)
+    c = protocol.sequence_split([("walk", 100), ("run", 41)], seed=4)
     assert a == b and a != c
     for name, T in (("walk", 100), ("run", 41)):
         tr, va = set(a[name]["train"]), set(a[name]["val"])
@@ -310,8 +311,8 @@ def test_model_module_is_the_only_torch_user():
     """modelfile, decoding, metrics, evaluation, appearance and onnx_prune import without torch (Blender has none)."""
     import ast
     from _support import ROOT
-    for name in ("model/modelfile", "model/decoding", "evaluation/metrics", "evaluation/evaluate", "io/textures",
-                 "model/onnx_prune"):
+    for name in ("model/modelfile", "model/checksums", "model/poseinput", "model/protocol", "model/decoding",
+                 "evaluation/metrics", "evaluation/evaluate", "io/textures", "model/onnx_prune"):
         tree = ast.parse((ROOT / "deep4d_addon" / f"{name}.py").read_text())
         mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
         mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module

@@ -7,7 +7,7 @@ import pytest
 
 from deep4d_addon.evaluation import metrics
 from deep4d_addon.model import duplicates
-from deep4d_addon.model import modelfile as mf
+from deep4d_addon.model import poseinput, protocol
 from deep4d_addon.core.errors import Deep4DError
 
 SEQS = [("walk", 120), ("run", 41), ("hop", 9), ("one", 1)]
@@ -24,20 +24,20 @@ def _runs(idx):
 
 @pytest.mark.parametrize("kind", ["random", "block", "sequence"])
 def test_split_kinds_cover_every_frame_once_and_reproduce(kind):
-    split, proto = mf.make_split(SEQS, kind=kind, seed=5, margin=16)
+    split, proto = protocol.make_split(SEQS, kind=kind, seed=5, margin=16)
     for name, T in SEQS:
         sp = split[name]
         sets = [set(sp[k]) for k in ("train", "val", "test")]
         assert sum(len(s) for s in sets) == T and set().union(*sets) == set(range(T))
         assert all(sp[k] == sorted(sp[k]) for k in sp)
     assert proto["kind"] == kind and proto["frames"]["test"] > 0
-    again, proto2 = mf.make_split(SEQS, **mf.protocol_args(proto))
+    again, proto2 = protocol.make_split(SEQS, **protocol.protocol_args(proto))
     assert again == split and proto2 == proto
-    assert mf.make_split(SEQS, **{**mf.protocol_args(proto), "seed": 6})[0] != split
+    assert protocol.make_split(SEQS, **{**protocol.protocol_args(proto), "seed": 6})[0] != split
 
 
 def test_block_split_is_contiguous_and_away_from_the_ends():
-    split, proto = mf.make_split(SEQS, kind="block", seed=1, margin=16)
+    split, proto = protocol.make_split(SEQS, kind="block", seed=1, margin=16)
     walk = split["walk"]
     assert _runs(walk["val"]) == [tuple(proto["blocks"]["walk"]["val"])]
     assert _runs(walk["test"]) == [tuple(proto["blocks"]["walk"]["test"])]
@@ -48,25 +48,25 @@ def test_block_split_is_contiguous_and_away_from_the_ends():
 
 
 def test_random_split_keeps_the_old_validation_frames():
-    old = mf.sequence_split(SEQS[:2], seed=3)
-    new, _ = mf.make_split(SEQS[:2], seed=3)
+    old = protocol.sequence_split(SEQS[:2], seed=3)
+    new, _ = protocol.make_split(SEQS[:2], seed=3)
     for name, _ in SEQS[:2]:
         assert new[name]["val"] == old[name]["val"] and not set(new[name]["test"]) & set(old[name]["val"])
 
 
 def test_sequence_split_holds_out_whole_sequences():
-    split, proto = mf.make_split(SEQS, kind="sequence", held_out=["run"], seed=0)
+    split, proto = protocol.make_split(SEQS, kind="sequence", held_out=["run"], seed=0)
     assert split["run"]["test"] == list(range(41)) and not split["run"]["train"]
     assert all(not split[n]["test"] for n in ("walk", "hop", "one"))
     assert proto["held_out"] == ["run"]
-    assert mf.parse_split("sequence:run,hop") == ("sequence", ["run", "hop"])
+    assert protocol.parse_split("sequence:run,hop") == ("sequence", ["run", "hop"])
     for bad in ("blocks", "random:run", "sequence:"):
         with pytest.raises(Deep4DError, match="--split"):
-            mf.parse_split(bad)
+            protocol.parse_split(bad)
     with pytest.raises(Deep4DError, match="no sequence named 'jog'"):
-        mf.make_split(SEQS, kind="sequence", held_out=["jog"])
+        protocol.make_split(SEQS, kind="sequence", held_out=["jog"])
     with pytest.raises(Deep4DError, match="fewer than all"):
-        mf.make_split(SEQS[:1], kind="sequence")
+        protocol.make_split(SEQS[:1], kind="sequence")
 
 
 def test_near_duplicates_find_a_replayed_loop():
@@ -111,17 +111,17 @@ def test_split_never_cuts_a_group_and_reports_it(kind):
     poses, groups = _replayed()
     seqs = [(n, len(P)) for n, P in poses.items()]
     for seed in range(6):
-        split, proto = mf.make_split(seqs, kind=kind, seed=seed, margin=16, groups=groups)
+        split, proto = protocol.make_split(seqs, kind=kind, seed=seed, margin=16, groups=groups)
         where = {(n, t): k for n, sp in split.items() for k in sp for t in sp[k]}
         assert len(where) == sum(T for _, T in seqs)                                  # every frame, once
         assert all(len({where[tuple(m)] for m in g}) == 1 for g in groups), (kind, seed)
         rep = proto["duplicate_groups"]
         assert rep["groups"] == 24 and rep["frames"] == 48 and rep["split_across"] == 0
-        plain, _ = mf.make_split(seqs, kind=kind, seed=seed, margin=16)
+        plain, _ = protocol.make_split(seqs, kind=kind, seed=seed, margin=16)
         moved = sum(where[(n, t)] != k for n, sp in plain.items() for k in sp for t in sp[k])
         assert sum(rep["moved"].values()) == moved > 0
         assert split["free"] == plain["free"]                        # the sequence without repeats keeps its split
-        assert mf.make_split(seqs, **mf.protocol_args(json.loads(json.dumps(proto)))) == (split, proto)
+        assert protocol.make_split(seqs, **protocol.protocol_args(json.loads(json.dumps(proto)))) == (split, proto)
         # The sets keep about their sizes (a block is cut to take its twins along).
         for k in ("val", "test"):
             assert abs(len(split["loop"][k]) - len(plain["loop"][k])) <= 1
@@ -130,7 +130,7 @@ def test_split_never_cuts_a_group_and_reports_it(kind):
             assert set(range(b0, b1)) <= set(split["loop"]["test"])
             assert set(split["loop"]["test"]) == {t % 24 for t in range(b0, b1)} | {t % 24 + 24 for t in range(b0, b1)}
     # The training report of a replayed loop: no test frame has a training twin any more.
-    split, proto = mf.make_split(seqs, kind=kind, seed=0, margin=16, groups=groups)
+    split, proto = protocol.make_split(seqs, kind=kind, seed=0, margin=16, groups=groups)
     P = poses["loop"]
     r = duplicates.near_duplicates(P[split["loop"]["test"]], P[split["loop"]["train"]])
     assert r["near_duplicates"] == 0
@@ -144,12 +144,12 @@ STORED_SPLITS = {"random": "894ac4e422ffad4d", "block": "99429e36a88ab136"}
 def test_a_capture_without_repeats_keeps_its_stored_split(kind):
     import hashlib
     for groups in ((), [[["walk", 3]], [["run", 0]]]):            # none, or only single frames
-        split, proto = mf.make_split(SEQS, kind=kind, seed=5, margin=16, groups=groups)
+        split, proto = protocol.make_split(SEQS, kind=kind, seed=5, margin=16, groups=groups)
         assert hashlib.sha256(json.dumps(split, sort_keys=True).encode()).hexdigest()[:16] == STORED_SPLITS[kind]
         assert "groups" not in proto and "duplicate_groups" not in proto
-    assert split["run"] == mf.make_split(SEQS, kind=kind, seed=5, margin=16)[0]["run"]
+    assert split["run"] == protocol.make_split(SEQS, kind=kind, seed=5, margin=16)[0]["run"]
     with pytest.raises(Deep4DError, match="not in the capture"):
-        mf.make_split(SEQS, kind=kind, groups=[[["walk", 3], ["walk", 120]]])
+        protocol.make_split(SEQS, kind=kind, groups=[[["walk", 3], ["walk", 120]]])
 
 
 def _hips_spec(lags, start="one-sided"):
@@ -163,20 +163,20 @@ def test_velocity_of_frame_zero_is_the_motion_not_rest():
     joints[:, 1, 0], joints[:, 2, 0] = 1.0, -1.0
     joints[:, :, 1] = (np.arange(T) * 0.1)[:, None]        # constant 3 m/s along +Y
     lags = [1, 4, 8, 16]
-    f = mf.PoseInput(_hips_spec(lags)).features(joints)
+    f = poseinput.PoseInput(_hips_spec(lags)).features(joints)
     vel = f[:, J * 3:].reshape(T, len(lags), J, 3)
     np.testing.assert_allclose(vel[..., 1], 3.0, atol=1e-5)   # every frame, frame 0 included, every lag
     np.testing.assert_allclose(vel[..., [0, 2]], 0.0, atol=1e-6)
     # Model folders trained before keep the features they were trained on (frames before the start repeat 0).
-    old = mf.PoseInput(_hips_spec(lags, start=None) | {"velocity_start": "repeat"}).features(joints)
+    old = poseinput.PoseInput(_hips_spec(lags, start=None) | {"velocity_start": "repeat"}).features(joints)
     assert np.allclose(old[0, J * 3:], 0.0)
     spec = _hips_spec(lags)
     del spec["velocity_start"]
-    np.testing.assert_array_equal(mf.PoseInput(spec).features(joints), old)
+    np.testing.assert_array_equal(poseinput.PoseInput(spec).features(joints), old)
     # A one-frame motion has no velocity to read: zero, not NaN.
-    assert np.all(mf.PoseInput(_hips_spec(lags)).features(joints[:1])[:, J * 3:] == 0)
+    assert np.all(poseinput.PoseInput(_hips_spec(lags)).features(joints[:1])[:, J * 3:] == 0)
     with pytest.raises(Deep4DError, match="velocity_start"):
-        mf.PoseInput(_hips_spec(lags, start="mirror"))
+        poseinput.PoseInput(_hips_spec(lags, start="mirror"))
 
 
 @pytest.mark.parametrize("start", ["one-sided", "repeat"])
@@ -185,7 +185,7 @@ def test_last_frames_features_alone_equal_the_windows_last_row(start):
     window length, shorter than the longest lag or not, heading degenerate on some frames or not."""
     rng = np.random.default_rng(3)
     spec = _hips_spec([1, 4, 8, 16], start)
-    pin = mf.PoseInput(spec)
+    pin = poseinput.PoseInput(spec)
     for T in (1, 2, 3, 5, 8, 9, 16, 17, 25):
         joints = rng.normal(size=(T, 3, 3))
         if T > 3:
@@ -262,7 +262,7 @@ def test_ridge_baselines_are_exact_on_a_linear_capture_and_the_loop_is_flagged(l
                          split={"kind": kind, "seed": 3})
     m = json.loads((out / "model.json").read_text())
     frames = [(s["name"], s["frames"]) for s in m["capture"]["sequences"]]
-    assert mf.make_split(frames, **mf.protocol_args(m["protocol"]))[0] == m["split"]     # stored split reproduces
+    assert protocol.make_split(frames, **protocol.protocol_args(m["protocol"]))[0] == m["split"]     # stored split reproduces
     assert m["protocol"]["kind"] == kind and m["metrics"]["test_rmse"] == res["test_rmse"] is not None
     # The replayed loop: each frame and its twin a cycle away are one group, kept in one set, so no test frame
     # has a training twin and the train command has nothing to warn about.

@@ -62,7 +62,7 @@ whether it is cloth (``source.cloth_parts``)::
                          "sequences": {"<name>": {"<group>": {"frames", "mesh_rmse"}}}}}
 
 Distance from the captured space (``pose_distance``): for every evaluated frame, the RMS over joints of the
-Euclidean distance between its root-frame joint positions (``modelfile.PoseInput.roots`` and
+Euclidean distance between its root-frame joint positions (``poseinput.PoseInput.roots`` and
 ``to_root_frame``; landmark positions for a landmark capture) and those of the nearest training frame
 (:func:`deep4d_addon.model.duplicates.nearest_pose_distance`), metres: 0 for a training frame, small for a
 validation frame between training frames, large for a pose the model never saw::
@@ -139,7 +139,9 @@ from ..io.capture import Capture
 from ..model.decoding import ShapeDecoder, ShapeEncoder, to_world
 from ..core.errors import Deep4DError
 from ..core.fileio import first_nonfinite_field
-from ..model.modelfile import ModelFolder, capture_checksum, sequence_digests, to_root_frame
+from ..model.checksums import capture_checksum, sequence_digests
+from ..model.modelfile import ModelFolder
+from ..model.poseinput import to_root_frame
 
 CHUNK = 64
 BASELINES = ("lbs", "lbs_classic", "ridge", "ridge_joints", "nearest", "mean")
@@ -405,7 +407,7 @@ def evaluate(model_dir, capture_path, *, hausdorff: bool = True, baselines: bool
     result["training_set"] = train_set.summary() if isinstance(train_set, _TrainingSet) else {"skipped": train_set}
     result["split_report"] = _split_report(capture, groups, per_seq, pose, train_set)
     dup_groups = (model.manifest.get("split_report") or {}).get("duplicate_groups")
-    if isinstance(dup_groups, dict):     # the near-duplicate groups the split kept whole (modelfile.make_split)
+    if isinstance(dup_groups, dict):     # the near-duplicate groups the split kept whole (protocol.make_split)
         result["split_report"]["duplicate_groups"] = dup_groups
     result["pose_distance"] = _pose_distance(capture, groups, per_seq, pose, train_set)
     if baselines:

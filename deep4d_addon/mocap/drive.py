@@ -54,9 +54,9 @@ def capture_skeleton(model, capture=None) -> Skeleton:
 
 def training_capture(model):
     """The capture a model was trained on, opened and checked against the model: its skeleton, triangles and
-    the checksum of its files (:func:`deep4d_addon.model.modelfile.check_trained_capture`)."""
+    the checksum of its files (:func:`deep4d_addon.model.checksums.check_trained_capture`)."""
     from ..io.capture import Capture
-    from ..model.modelfile import check_trained_capture
+    from ..model.checksums import check_trained_capture
     path = model.manifest["capture"].get("path")
     if not path or not (Path(path) / "capture.json").is_file():
         raise Deep4DError(f"{model.path}: the training capture ({path or 'not recorded'}) is not there; its "
@@ -263,7 +263,7 @@ class LearntSpace:
     corrective (cloth, hair) keeps to what the capture showed."""
 
     def __init__(self, model, capture=None, k: int = NEAREST):
-        from ..model.modelfile import to_root_frame
+        from ..model.poseinput import to_root_frame
         cap = capture if capture is not None else training_capture(model)
         self.pose_input = model.pose_input
         poses, latents = [], []
@@ -284,7 +284,7 @@ class LearntSpace:
 
     def targets(self, joints, rotations=None) -> np.ndarray:
         """(T, latent size) float32: each frame's blend of its nearest captured frames' latents."""
-        from ..model.modelfile import to_root_frame
+        from ..model.poseinput import to_root_frame
         joints = np.asarray(joints, dtype=np.float64)
         pos, r = self.pose_input.roots(joints, None if rotations is None else np.asarray(rotations, np.float64))
         q = to_root_frame(joints, pos, r).reshape(len(joints), -1).astype(np.float64)

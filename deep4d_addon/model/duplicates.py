@@ -20,7 +20,7 @@ def nearest_pose_distance(query: np.ndarray, train: np.ndarray, chunk: int | Non
     pose's index: (distance (N,) metres, index (N,)).
 
     The distance is the RMS over joints of the Euclidean joint distance, ``sqrt(mean_j |q_j - t_j|^2)``, of
-    root-frame joint positions (:func:`deep4d_addon.model.modelfile.to_root_frame`).  Exact: the ``candidates``
+    root-frame joint positions (:func:`deep4d_addon.model.poseinput.to_root_frame`).  Exact: the ``candidates``
     nearest by the Gram form (fast, float64) are compared by their differences, so a query equal to a
     training pose is at distance 0.  Chunked: at most about 4 M distances in memory at once."""
     q = np.asarray(query, dtype=np.float64).reshape(len(query), -1)

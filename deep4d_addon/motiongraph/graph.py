@@ -29,7 +29,8 @@ def warp_cells(steps) -> np.ndarray:
 
 def model_digest(model) -> str:
     """What a graph was built from: the model's baked codes and its decoders (sha256 over their bytes)."""
-    from ..model.modelfile import ModelFolder, _hash_file
+    from ..model.checksums import _hash_file
+    from ..model.modelfile import ModelFolder
     if not hasattr(model, "file"):
         model = ModelFolder.open(model)
     h = hashlib.sha256()

@@ -27,7 +27,7 @@ What it does
 ------------
 1. Opens the capture; splits the frames of EACH sequence at random (seeded) into ~80 % training and ~20 %
    validation frames (``model.json: split``).
-2. Builds the pose input (:class:`deep4d_addon.model.modelfile.PoseInput`): joints relative to the root frame
+2. Builds the pose input (:class:`deep4d_addon.model.poseinput.PoseInput`): joints relative to the root frame
    (root position and heading removed; landmarks: centroid), plus joint velocities for ``deep4d+``;
    normalisation (mean/std over the training frames) is baked into the encoder and kept in model.json.
 3. ``deep4d+``: PCA of the training meshes in the root frame (mean + K components) becomes the decoder's

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..model import checksums
 from ..model import modelfile as mf
 from ..io.capture import Capture
 from ..core.errors import Deep4DError
@@ -424,7 +425,7 @@ def _train_appearance(torch, capture, model_dir, shape_dir, say, t_start, cuda, 
     from ..io.textures import check_textures, texture_digest
     S = check_textures(capture)
     source = {"texture_size": S, "shape": check_shape_source(shape_dir, capture),
-              "checksum": mf.capture_checksum(capture), "texture_digest": texture_digest(capture)}
+              "checksum": checksums.capture_checksum(capture), "texture_digest": texture_digest(capture)}
     ckpt = None
     if resume:
         ckpt = checkpoint.load(torch, model_dir / mf.APPEARANCE_CHECKPOINT, APPEARANCE_CHECKPOINT_FORMAT,

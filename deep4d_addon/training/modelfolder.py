@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..model import checksums
 from ..model import modelfile as mf
 from ..io.capture import Capture
 from ..core.errors import Deep4DError
@@ -166,7 +167,7 @@ def shape_digest(shape_dir: Path) -> str:
     """What an appearance part depends on in its shape part: the decoder and the latents."""
     h = hashlib.sha256()
     for name in (mf.DECODER_ONNX, mf.LATENTS):
-        mf._hash_file(h, shape_dir / name)
+        checksums._hash_file(h, shape_dir / name)
     return h.hexdigest()
 
 
@@ -177,7 +178,7 @@ def check_shape_source(shape_dir: Path, capture: Capture) -> mf.ModelFolder:
         raise Deep4DError(f"{where}: no trained shape model to build the appearance part on (train with --parts "
                           "shape,appearance, or --parts shape first)")
     model = mf.ModelFolder.open(shape_dir)
-    if model.manifest["capture"].get("checksum") != mf.capture_checksum(capture):
+    if model.manifest["capture"].get("checksum") != checksums.capture_checksum(capture):
         raise Deep4DError(f"{where}: the shape model was trained on another capture (or {capture.root} changed "
                           "since); train both parts on this capture")
     model.check_capture(capture)

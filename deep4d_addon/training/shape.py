@@ -16,7 +16,9 @@ from ..core import finite
 from ..evaluation import metrics
 from ..model import duplicates
 from ..model import shapebase
+from ..model import checksums, poseinput
 from ..model import modelfile as mf
+from ..model.protocol import TEST_FRACTION, VAL_FRACTION, make_split
 from ..io.capture import Capture
 from ..core.errors import Deep4DError
 from . import checkpoint
@@ -37,7 +39,7 @@ class Data:
     """Every frame of the capture as the network sees it: raw pose features and root-frame vertices.  Every
     array is checked as it enters (finite, within ``finite.CEILING``; see ``deep4d_addon.core.finite``)."""
 
-    def __init__(self, capture: Capture, pose: mf.PoseInput, split: dict | None = None):
+    def __init__(self, capture: Capture, pose: poseinput.PoseInput, split: dict | None = None):
         feats, verts, roots_p, roots_r, codes = [], [], [], [], []
         self.sequences = []
         for s in capture.sequences:
@@ -48,7 +50,7 @@ class Data:
             pos, rot = pose.roots(joints, rots)
             feats.append(pose.features(joints, rots, roots=(pos, rot)))
             finite.check_features(feats[-1], capture, s.name, pose.fps)
-            verts.append(mf.to_root_frame(capture.vertices(s.name), pos, rot).reshape(s.frames, -1))
+            verts.append(poseinput.to_root_frame(capture.vertices(s.name), pos, rot).reshape(s.frames, -1))
             if pose.code_kind:
                 codes.append(pose.code(joints, rots, roots=(pos, rot)))
             roots_p.append(pos.astype(np.float32))
@@ -92,7 +94,7 @@ def split_report(data: Data, protocol: dict | None = None) -> dict:
     """``split_report`` of model.json: for the test and validation frames, the nearest training frame by pose
     (root-frame joint positions) and its mesh (``duplicates.near_duplicates``); ``near_duplicates`` at the top
     counts the test frames (the validation frames when there is no test set).  ``duplicate_groups``: the
-    near-duplicate groups the split kept whole (``protocol.duplicate_groups``, see ``modelfile.make_split``;
+    near-duplicate groups the split kept whole (``protocol.duplicate_groups``, see ``protocol.make_split``;
     zeros for a capture without repeats, or a split made before groups existed)."""
     J3 = data.pose_dims
     tr = data.features[data.train_idx, :J3].reshape(len(data.train_idx), J3 // 3, 3)
@@ -177,7 +179,7 @@ def _has_rotations(capture: Capture) -> bool:
 
 def _pose_spec(capture: Capture, cfg: dict) -> dict:
     lags = list(cfg["velocity_lags"])
-    spec = {"root": mf.root_spec_for(capture), "joints": capture.num_joints, "velocity_lags": lags,
+    spec = {"root": poseinput.root_spec_for(capture), "joints": capture.num_joints, "velocity_lags": lags,
             "velocity_start": "one-sided", "fps": capture.fps, "features": _features_text(lags)}
     if cfg.get("corrective"):
         kind = shapebase.base_kind(_has_rotations(capture))
@@ -187,7 +189,7 @@ def _pose_spec(capture: Capture, cfg: dict) -> dict:
     return spec
 
 
-def _new_model(torch, cfg: dict, variant: str, pose: mf.PoseInput, Xtr: np.ndarray, Ytr: np.ndarray, V: int,
+def _new_model(torch, cfg: dict, variant: str, pose: poseinput.PoseInput, Xtr: np.ndarray, Ytr: np.ndarray, V: int,
                seed: int, corrective: dict | None = None):
     """A fresh Pose2Shape: normalisation and PCA from the training frames, then (deep4d+) the ridge start.
     ``corrective``: {"base", "pca"} fitted by :meth:`ShapePart._fit_base` (``Ytr`` is then the residual)."""
@@ -310,7 +312,7 @@ class ShapePart(Part):
         self.torch, self.capture, self.model_dir, self.ranks, self.t_start = torch, capture, model_dir, ranks, t_start
         self.variant, self.preset, self.cfg, self.seed, self.cuda, self.dev = variant, preset, cfg, seed, cuda, dev
         self.ckpt_path = model_dir / mf.CHECKPOINT
-        self.checksum = mf.capture_checksum(capture)
+        self.checksum = checksums.capture_checksum(capture)
         self.epochs, self.patience = int(cfg["epochs"]), int(cfg["patience"])
         self.checkpoint_every = int(cfg["checkpoint_every"])
         self._data(ckpt)
@@ -329,15 +331,15 @@ class ShapePart(Part):
             self.protocol = ckpt.get("protocol")
         else:
             self.pose_spec = _pose_spec(capture, self.cfg)
-        self.pose = mf.PoseInput(self.pose_spec)
+        self.pose = poseinput.PoseInput(self.pose_spec)
         self.data = data = Data(capture, self.pose)
         if ckpt is None:        # the split needs every frame's pose: near-duplicate frames stay in one set
             sp = self.split_spec
-            self.split, self.protocol = mf.make_split(
+            self.split, self.protocol = make_split(
                 [(s.name, s.frames) for s in capture.sequences], kind=sp.get("kind", "random"),
                 seed=self.seed if sp.get("seed") is None else int(sp["seed"]), held_out=sp.get("held_out", ()),
-                val_fraction=mf.VAL_FRACTION if sp.get("val_fraction") is None else float(sp["val_fraction"]),
-                test_fraction=mf.TEST_FRACTION if sp.get("test_fraction") is None else float(sp["test_fraction"]),
+                val_fraction=VAL_FRACTION if sp.get("val_fraction") is None else float(sp["val_fraction"]),
+                test_fraction=TEST_FRACTION if sp.get("test_fraction") is None else float(sp["test_fraction"]),
                 margin=SPLIT_MARGIN, groups=data.duplicate_groups())
         data.set_split(self.split)
         self.base = self.pca = self.input_choice = self.gate_choice = None
@@ -353,7 +355,7 @@ class ShapePart(Part):
             std = self.Xtr_np.std(axis=0)
             self.pose_spec["mean"] = [float(v) for v in self.Xtr_np.mean(axis=0)]
             self.pose_spec["std"] = [float(v) for v in np.where(std < 1e-6, 1.0, std)]
-            self.pose = mf.PoseInput(self.pose_spec)
+            self.pose = poseinput.PoseInput(self.pose_spec)
 
     def _fit_base(self) -> None:
         """The base on the training frames, the residual the network learns, and the velocity lags chosen on
@@ -407,7 +409,7 @@ class ShapePart(Part):
         if best[1] != lags:
             self.pose_spec["velocity_lags"] = best[1]
             self.pose_spec["features"] = _features_text(best[1])
-            self.pose = mf.PoseInput(self.pose_spec)
+            self.pose = poseinput.PoseInput(self.pose_spec)
             data.features = np.ascontiguousarray(data.features[:, best[2]])
 
     def _model(self, ckpt) -> None:
@@ -771,13 +773,13 @@ class ShapePart(Part):
 
     def manifest(self, loop: Loop, train_rmse: float, val_rmse, test_rmse=None) -> dict:
         capture, config, cfg, data = self.capture, self.config, self.cfg, self.data
-        digests = mf.sequence_digests(capture)
+        digests = checksums.sequence_digests(capture)
         return {
             "format": mf.FORMAT, "version": mf.VERSION, "kind": "pose2shape", "variant": self.variant,
             "deep4d": __version__, "torch": self.torch.__version__, "latent_dim": LATENT_DIM,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "capture": {"path": str(capture.root), "checksum": self.checksum,
-                        "topology": mf.topology_digest(capture.faces), "vertices": self.V,
+                        "topology": checksums.topology_digest(capture.faces), "vertices": self.V,
                         "faces": int(len(capture.faces)), "joints": capture.num_joints,
                         "joint_names": list(capture.joint_names), "parents": list(capture.parents),
                         "landmarks": capture.meta.get("landmarks"), "fps": capture.fps,
@@ -815,7 +817,7 @@ def train_shape(capture_path, model_dir, *, preset: str = "auto", device: str = 
     ``settings`` overrides preset/variant settings by key (experiments and tests).  ``pending``: the finished
     shape part goes to MODEL_DIR/.pending-shape (an appearance part follows, see ``train``) instead of
     replacing MODEL_DIR.  ``split``: how to split the frames, ``{"kind", "held_out", "seed" (default: ``seed``),
-    "val_fraction", "test_fraction"}`` (see ``modelfile.make_split``); a resumed training keeps its own.
+    "val_fraction", "test_fraction"}`` (see ``protocol.make_split``); a resumed training keeps its own.
     ``keep_checkpoint``: the finished folder keeps checkpoint.pt and shape.pt (else only what playback reads).
     """
     torch = import_torch()
@@ -842,7 +844,7 @@ def _train_shape(torch, capture, model_dir, ranks, cuda, dev, t_start, *, preset
     ckpt = None
     if resume:
         ckpt = checkpoint.load(torch, model_dir / mf.CHECKPOINT, CHECKPOINT_FORMAT, what="training checkpoint",
-                               capture_root=capture.root, checksum=mf.capture_checksum(capture),
+                               capture_root=capture.root, checksum=checksums.capture_checksum(capture),
                                expect={"variant": variant})
         variant, preset, cfg, seed = ckpt["variant"], ckpt["preset"], dict(ckpt["settings"]), int(ckpt["seed"])
     else:
