@@ -18,7 +18,7 @@ skipped with a message):
    clipped file: retarget onto the capture's recovered skeleton, resample to the capture's fps, encode.
    Decoded with ``ShapeDecoder.decode`` and placed with ``to_world`` as ``drive --meshes`` does.
 4. **LBS**: :func:`deep4d_addon.rig.lbs.fit_lbs` fitted on the model's training frames (as eval's baseline is:
-   ``evaluate._training_set``), driven by the joints and rotations the drive returned.
+   ``trainingset.training_set``), driven by the joints and rotations the drive returned.
 5. **Reference**: ``evaluate.evaluate(MODEL, truth)``: the model and eval's fitted LBS fed the ground-truth
    joints of the synthetic capture (eval's ``novel`` figures), so the retarget's own share is visible.
 
@@ -203,7 +203,7 @@ def _rms_mm(a, b) -> float:
 
 def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "auto") -> dict:
     """Every figure of the module docstring for the clips {sequence name in truth: clipped BVH path}."""
-    from deep4d_addon.evaluation import evaluate
+    from deep4d_addon.evaluation import evaluate, matching, sequences, trainingset
     from deep4d_addon.rig import lbs
     from deep4d_addon.io.capture import Capture
     from deep4d_addon.model.decoding import ShapeDecoder
@@ -211,12 +211,12 @@ def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "aut
     from deep4d_addon.model.modelfile import ModelFolder
     model = ModelFolder.open(model_dir)
     truth = Capture.open(truth_dir)
-    match = evaluate.capture_match(model, truth)
-    parts, part_info, problem = evaluate.capture_parts(truth)
+    match = matching.capture_match(model, truth)
+    parts, part_info, problem = matching.capture_parts(truth)
     if problem:
         print(f"no per-part figures: {problem}")
     t0 = time.monotonic()
-    train_set = evaluate._training_set(model, truth, match, {}, model.pose_input)
+    train_set = trainingset.training_set(model, truth, match, {}, model.pose_input)
     if isinstance(train_set, str):
         raise Deep4DError(f"LBS cannot be fitted: {train_set}")
     fitted = lbs.fit_lbs(train_set.rotations, train_set.joints, train_set.world_vertices())
@@ -226,8 +226,8 @@ def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "aut
     print(f"eval (truth's joints) in {time.monotonic() - t0:.1f} s")
     skeleton = capture_skeleton(model)
     decoder = ShapeDecoder(model)
-    ours = evaluate._Collector(False, parts)
-    base = evaluate._Collector(False, parts)
+    ours = sequences.Collector(False, parts)
+    base = sequences.Collector(False, parts)
     rows = {}
     for name, clip in clips.items():
         gt_joints = np.asarray(truth.joints(name), dtype=np.float64)

@@ -9,7 +9,7 @@ character performing the clip generated as ground truth (``bench_drive.ground_tr
 ``--workdir`` when made from the same clip), and the model driven by the clip through
 :func:`deep4d_addon.mocap.drive.drive`, placed as synth places the truth (``bench_drive.drive_on_stage``).  The
 classic rig is eval's ``baselines.lbs_classic``: :func:`deep4d_addon.rig.classic_lbs.choose_classic_lbs` on the
-model's training frames (``evaluate._training_set``), ``k`` and the weight smoothing by leave-one-motion-out
+model's training frames (``trainingset.training_set``), ``k`` and the weight smoothing by leave-one-motion-out
 cross-validation; driven by the joints and rotations the drive returned, so both columns read the same
 retargeted motion.  The fitted rig is cached in ``--workdir`` (keyed by model.json and classic_lbs.py).
 
@@ -291,7 +291,7 @@ def make_picture(model_dir: Path, bvh: Path, *, frames: int = 3, clip_frames: in
                  out: Path | None = None, workdir: Path = Path("/tmp/bench_unseen_picture"),
                  joint_map: str = "auto", scale_mm: float | None = None, fresh: bool = False) -> dict:
     """Everything of the module docstring; the figures (the JSON's content), ``picture`` the PNG's path."""
-    from deep4d_addon.evaluation import evaluate
+    from deep4d_addon.evaluation import matching, trainingset
     from deep4d_addon.io.capture import Capture
     from deep4d_addon.model.modelfile import ModelFolder
     from deep4d_addon.synth import _sequence_name
@@ -309,15 +309,15 @@ def make_picture(model_dir: Path, bvh: Path, *, frames: int = 3, clip_frames: in
     truth_dir = bd.ground_truth([clip], workdir / "truth" / name, src["preset"], int(src["seed"]), fresh=fresh)
     seconds["ground_truth"] = time.monotonic() - t0
     truth = Capture.open(truth_dir)
-    match = evaluate.capture_match(model, truth)
-    train_set = evaluate._training_set(model, truth, match, {}, model.pose_input)
+    match = matching.capture_match(model, truth)
+    train_set = trainingset.training_set(model, truth, match, {}, model.pose_input)
     if isinstance(train_set, str):
         raise Deep4DError(f"the classic rig cannot be fitted: {train_set}")
     if train_set.rotations is None:
         raise Deep4DError("the training capture has no joint rotations: no classic rig")
     rig, seconds["lbs_classic_fit"] = classic_rig(model_dir, train_set, truth.faces,
                                                   workdir / "lbs_classic.npz", fresh)
-    reference = evaluate._stretch_reference(truth, train_set)
+    reference = trainingset.stretch_reference(truth, train_set)
     if reference is None:
         raise Deep4DError("the capture has no faces: no stretch figure")
     edges, ref = reference

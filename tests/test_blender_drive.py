@@ -119,7 +119,7 @@ def test_driving_from_the_imported_walk_bakes_the_engines_codes_and_plays_them(b
 def test_the_wave_raises_the_hands_above_the_walks(blender, walk, character, tiny_capture):
     import bpy
     from deep4d_addon.io.capture import Capture
-    from deep4d_addon.evaluation.evaluate import capture_parts
+    from deep4d_addon.evaluation.matching import capture_parts
     ranges, _, _ = capture_parts(Capture.open(tiny_capture))
     hands = np.concatenate([np.arange(*r) for k, r in ranges.items() if "hand" in k.lower()])
     obj, scene = character, bpy.context.scene

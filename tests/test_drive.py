@@ -48,7 +48,7 @@ def test_its_own_walk_as_mocap_gives_back_the_captured_walk(tiny_capture, tiny_m
 
 
 def test_a_raised_arm_in_the_mocap_raises_the_characters_hand(tiny_capture, tiny_model, tmp_path):
-    from deep4d_addon.evaluation.evaluate import capture_parts
+    from deep4d_addon.evaluation.matching import capture_parts
     ranges, _, _ = capture_parts(Capture.open(tiny_capture))
     hands = np.concatenate([np.arange(*r) for k, r in ranges.items() if "hand" in k.lower()])
     assert len(hands)

@@ -113,7 +113,7 @@ def test_part_rmse_is_the_rmse_over_the_parts_vertices():
 
 
 def test_capture_parts_are_read_from_the_synthetic_capture(tiny_capture, tmp_path):
-    from deep4d_addon.evaluation.evaluate import capture_parts
+    from deep4d_addon.evaluation.matching import capture_parts
     cap = Capture.open(tiny_capture)
     ranges, info, problem = capture_parts(cap)
     assert problem is None and {"head", "hand_L", "hand_R", "shoe_L", "shoe_R", "tunic"} <= set(ranges)
@@ -322,7 +322,7 @@ def test_eval_refuses_another_character_by_its_joint_names(tiny_model, tiny_capt
     (other / "capture.json").write_text(json.dumps(meta))
     msg = _one_error(cli("eval", tiny_model, other, "--json"))
     assert msg == f"error: {other}: another character: the capture's joint {k} is 'R_Wrist', the model's is 'RightHand'"
-    from deep4d_addon.evaluation.evaluate import capture_match
+    from deep4d_addon.evaluation.matching import capture_match
     from deep4d_addon.model.modelfile import ModelFolder
     with pytest.raises(Deep4DError, match="another character"):
         capture_match(ModelFolder.open(tiny_model), Capture.open(other))

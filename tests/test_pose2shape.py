@@ -18,7 +18,7 @@ from deep4d_addon import synth, training
 from deep4d_addon.io.capture import Capture
 from deep4d_addon.model.decoding import ShapeDecoder, ShapeEncoder, to_world
 from deep4d_addon.core.errors import Deep4DError
-from deep4d_addon.evaluation.evaluate import RidgeCV
+from deep4d_addon.model.ridge import RidgeCV
 from deep4d_addon.training.networks.pose2shape import decoder_onnx, encoder_onnx, random_model
 
 
@@ -312,7 +312,9 @@ def test_model_module_is_the_only_torch_user():
     import ast
     from _support import ROOT
     for name in ("model/modelfile", "model/checksums", "model/poseinput", "model/protocol", "model/decoding",
-                 "evaluation/metrics", "evaluation/evaluate", "io/textures", "model/onnx_prune"):
+                 "evaluation/metrics", "evaluation/evaluate", "evaluation/matching", "evaluation/sequences",
+                 "evaluation/trainingset", "evaluation/baselines", "evaluation/textures", "io/textures",
+                 "model/onnx_prune"):
         tree = ast.parse((ROOT / "deep4d_addon" / f"{name}.py").read_text())
         mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
         mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module

@@ -274,7 +274,7 @@ class ModelFolder:
         """Raise a Deep4DError naming the difference when ``capture`` is not the character trained on: other
         vertices, triangles, skeleton (joint names, and the hierarchy where model.json records ``parents``) or
         landmarks.  The same character with other frames passes (``eval`` reports those frames as unseen, see
-        ``deep4d_addon.evaluation.evaluate.capture_match``)."""
+        ``deep4d_addon.evaluation.matching.capture_match``)."""
         c = self.manifest["capture"]
         where = f"{capture.root}"
         V = capture.num_vertices
