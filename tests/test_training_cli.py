@@ -54,7 +54,7 @@ def test_train_prints_json_lines_and_writes_the_model_folder(trained, tiny):
     result = events[-1]
     # The best epoch's validation RMSE, or better: a corrective model's gate, chosen on the validation frames after
     # training, may lower it, or give up to 0.2% of it for a gate that falls back to the base sooner
-    # (training/shape.py ShapePart.choose_gate).
+    # (training/gates.py ShapeGates.choose_gate).
     best = min(e["val_rmse"] for e in epochs)
     assert result["model_dir"] == str(out) and 0 < result["val_rmse"] <= best * 1.002 + 1e-9
 

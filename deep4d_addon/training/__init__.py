@@ -15,7 +15,10 @@ The package
   format or version, other capture or textures, other variant or widths).
 * ``config.py`` - presets, variant settings, appearance widths/budgets and growth schedule, device (``--device
   cuda`` without CUDA is refused) and threads.
-* ``shape.py``, ``appearance.py`` - each part's data, model, step, validation and model-folder content.
+* ``shape.py``, ``appearance.py`` - each part's data, model, step, validation and model-folder content; the
+  shape part's jobs beside it: ``shapedata.py`` (the frames, the split and its report, a corrective model's
+  base), ``shapenet.py`` (the network's start: PCA, ridge start), ``gates.py`` (a corrective model's gates,
+  chosen on validation) and ``shapemanifest.py`` (its figures, model.json and model folder).
 * ``export.py`` - ONNX export of both parts, checked against torch; ``modelfolder.py`` - the model folder built
   beside MODEL_DIR and swapped into place, the pending shape folder, which folders may be MODEL_DIR;
   ``lock.py`` - one training at a time per model folder; ``parts.py`` - :func:`train`.
@@ -129,7 +132,9 @@ from .loop import Loop, Part, Ranks  # noqa: F401
 from . import lock  # noqa: F401
 from .modelfolder import check_model_dir, write_appearance_part, write_shape_folder  # noqa: F401
 from .parts import resolve_parts, train  # noqa: F401
-from .shape import Data, ShapePart, fit_pca, linear_init, train_shape  # noqa: F401
+from .shape import ShapePart, train_shape  # noqa: F401
+from .shapedata import Data  # noqa: F401
+from .shapenet import fit_pca, linear_init  # noqa: F401
 
 # Earlier names, kept for callers of the single-module version.
 _scale_schedule = scale_schedule

@@ -24,7 +24,7 @@ from . import lock
 from .loop import Loop, Part, emit_stdout
 from .modelfolder import (PENDING_SHAPE, check_model_dir, check_model_writable, check_shape_source, shape_digest,
                           write_appearance_part)
-from .shape import fit_pca
+from .shapenet import fit_pca
 
 
 UNSEEN_K = 16        # training frames blended for a pose far from them (measured on the demo under 5 unseen clips:
