@@ -160,8 +160,9 @@ def _training_capture_path(model_dir):
     """The capture folder a model's model.json names (read by drive for its skeleton), or None."""
     from pathlib import Path
     from .core.fileio import read_json
+    from .model.modelfile import MODEL_JSON
     try:
-        path = read_json(Path(model_dir) / "model.json", kind="model").get("capture", {}).get("path")
+        path = read_json(Path(model_dir) / MODEL_JSON, kind="model").get("capture", {}).get("path")
     except (Deep4DError, AttributeError):
         return None
     return path if isinstance(path, str) and path else None

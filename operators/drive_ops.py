@@ -25,6 +25,7 @@ import numpy as np
 
 from .. import character, idprops, sources
 from ..deep4d_addon.core.errors import Deep4DError
+from ..deep4d_addon.model.modelfile import MODEL_JSON
 from ..mocap import (MIN_BONE_LENGTH, ArmatureRest, action_frames, find_armature,  # noqa: F401  (public here too)
                      sample_armature, scene_fps)
 from .common import active_character, refresh, fail as _fail
@@ -61,7 +62,7 @@ def check_drivable(obj) -> str:
     character.check_schema(obj)
     s = obj.deep4d
     model_dir = character.resolve_path(s.model_dir, obj)
-    if not s.model_dir or not os.path.isfile(os.path.join(model_dir, "model.json")):
+    if not s.model_dir or not os.path.isfile(os.path.join(model_dir, MODEL_JSON)):
         raise Deep4DError(f"{obj.name}: no model to drive (model folder not found: {model_dir or '(none)'}); "
                           "train or load one")
     return model_dir

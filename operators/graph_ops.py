@@ -14,6 +14,7 @@ import bpy
 
 from .. import character, idprops, jobs, sources
 from ..deep4d_addon.core.errors import Deep4DError
+from ..deep4d_addon.model.modelfile import MODEL_JSON
 from ..deep4d_addon.motiongraph import ID_PROPERTY
 from ..preferences import training_python
 from .common import OnCharacter, active_character, float_problem, refresh, fail as _fail, launch
@@ -112,7 +113,7 @@ class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
             return _fail(self, str(e))
         s = obj.deep4d
         model_dir = character.resolve_path(s.model_dir, obj)
-        if not s.model_dir or not os.path.isfile(os.path.join(model_dir, "model.json")):
+        if not s.model_dir or not os.path.isfile(os.path.join(model_dir, MODEL_JSON)):
             return _fail(self, f"{obj.name}: no model to build a motion graph of (model folder not found: "
                                f"{model_dir or '(none)'}); train or load one")
         try:
