@@ -21,7 +21,7 @@ skipped with a message):
    (:func:`deep4d_addon.rig.classic_lbs.choose_classic_lbs`: convex weights over each vertex's nearest joints,
    k and smoothing by leave-one-motion-out cross-validation); ``--baseline free``: eval's ``lbs``, the
    unconstrained fit of :func:`deep4d_addon.rig.lbs.fit_lbs`, which extrapolates on unseen motion.  Either is
-   fitted on the model's training frames (``evaluate._training_set``, as eval fits it) and driven by the joints
+   fitted on the model's training frames (``trainingset.training_set``, as eval fits it) and driven by the joints
    and rotations the drive returned; the reference column (5.) reads the same baseline of eval.
 5. **Reference**: ``evaluate.evaluate(MODEL, truth)``: the model and eval's fitted LBS fed the ground-truth
    joints of the synthetic capture (eval's ``novel`` figures), so the retarget's own share is visible.
@@ -219,19 +219,19 @@ def fit_baseline(kind: str, train_set, faces):
 def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "auto", baseline: str = "classic"
             ) -> dict:
     """Every figure of the module docstring for the clips {sequence name in truth: clipped BVH path}."""
-    from deep4d_addon.evaluation import evaluate
+    from deep4d_addon.evaluation import evaluate, matching, sequences, trainingset
     from deep4d_addon.io.capture import Capture
     from deep4d_addon.model.decoding import ShapeDecoder
     from deep4d_addon.mocap.drive import capture_skeleton
     from deep4d_addon.model.modelfile import ModelFolder
     model = ModelFolder.open(model_dir)
     truth = Capture.open(truth_dir)
-    match = evaluate.capture_match(model, truth)
-    parts, part_info, problem = evaluate.capture_parts(truth)
+    match = matching.capture_match(model, truth)
+    parts, part_info, problem = matching.capture_parts(truth)
     if problem:
         print(f"no per-part figures: {problem}")
     t0 = time.monotonic()
-    train_set = evaluate._training_set(model, truth, match, {}, model.pose_input)
+    train_set = trainingset.training_set(model, truth, match, {}, model.pose_input)
     if isinstance(train_set, str):
         raise Deep4DError(f"LBS cannot be fitted: {train_set}")
     fitted = fit_baseline(baseline, train_set, truth.faces)
@@ -241,8 +241,8 @@ def measure(model_dir: Path, truth_dir: Path, clips: dict, joint_map: str = "aut
     print(f"eval (truth's joints) in {time.monotonic() - t0:.1f} s")
     skeleton = capture_skeleton(model)
     decoder = ShapeDecoder(model)
-    ours = evaluate._Collector(False, parts)
-    base = evaluate._Collector(False, parts)
+    ours = sequences.Collector(False, parts)
+    base = sequences.Collector(False, parts)
     rows = {}
     for name, clip in clips.items():
         gt_joints = np.asarray(truth.joints(name), dtype=np.float64)

@@ -68,7 +68,8 @@ def main(argv=None):
         raise SystemExit("need a capture and a trained model: run `make demo` first, or pass --capture/--model")
     from deep4d_addon.mocap import drive
     from deep4d_addon.io.capture import Capture
-    from deep4d_addon.model.modelfile import ModelFolder, to_root_frame
+    from deep4d_addon.model.modelfile import ModelFolder
+    from deep4d_addon.model.poseinput import to_root_frame
     print(f"{load()} at the start")
     model, cap = ModelFolder.open(args.model), Capture.open(args.capture)
     name = max(model.sequence_names, key=lambda n: cap.sequence(n).frames)

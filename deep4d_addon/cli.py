@@ -126,7 +126,7 @@ def cmd_train(args) -> dict:
 
 
 def _split_arg(args) -> dict:
-    from .model.modelfile import parse_split
+    from .model.protocol import parse_split
     kind, held = parse_split(args.split)
     return {"kind": kind, "held_out": held, "seed": args.split_seed, "val_fraction": args.val_fraction,
             "test_fraction": args.test_fraction}
@@ -161,8 +161,9 @@ def _training_capture_path(model_dir):
     """The capture folder a model's model.json names (read by drive for its skeleton), or None."""
     from pathlib import Path
     from .core.fileio import read_json
+    from .model.modelfile import MODEL_JSON
     try:
-        path = read_json(Path(model_dir) / "model.json", kind="model").get("capture", {}).get("path")
+        path = read_json(Path(model_dir) / MODEL_JSON, kind="model").get("capture", {}).get("path")
     except (Deep4DError, AttributeError):
         return None
     return path if isinstance(path, str) and path else None

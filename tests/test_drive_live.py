@@ -203,7 +203,7 @@ def test_the_grouped_learnt_space_search_finds_what_measuring_every_captured_pos
                 one = (moved[f:f + 1], None if rot is None else rot[f:f + 1])
                 np.testing.assert_array_equal(space.targets(*one), space.targets(*one, pruned=False))
                 measured.append(f)
-    from deep4d_addon.model.modelfile import to_root_frame
+    from deep4d_addon.model.poseinput import to_root_frame
     q = to_root_frame(joints, *space.pose_input.roots(joints, rot)).reshape(len(joints), -1)
     for i in range(len(q)):
         assert set(space.nearest(q[i])) == set(space.nearest_all(q[i:i + 1])[0])
