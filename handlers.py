@@ -39,7 +39,8 @@ from mathutils import Matrix
 from . import character, playstate, sources
 from .deep4d_addon.playback import frames as playback
 from .deep4d_addon.core.errors import Deep4DError
-from .deep4d_addon.playback.frames import MotionBuffers, pick_lod
+from .deep4d_addon.playback.decoders import MotionBuffers
+from .deep4d_addon.playback.frames import pick_lod
 
 _rendering = False
 _IDENTITY = Matrix.Identity(4)

@@ -14,9 +14,10 @@ from deep4d_addon.io.textures import to_blender_pixels
 from deep4d_addon.io.capture import Capture
 from deep4d_addon.core.errors import Deep4DError
 from deep4d_addon.playback.framecache import FrameCache
+from deep4d_addon.playback.baked import baked_tracks
+from deep4d_addon.playback.decoders import ModelDecoders, MotionBuffers
 from deep4d_addon.playback.frames import (
-    BOUNCE, REPEAT, CapturedSequence, LatentTrack, ModelDecoders, MotionBuffers, Timing, baked_tracks,
-    decoded_sequence, pick_lod, root_matrices,
+    BOUNCE, REPEAT, CapturedSequence, LatentTrack, Timing, decoded_sequence, pick_lod, root_matrices,
 )
 
 D, V = 4, 5

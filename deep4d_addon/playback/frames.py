@@ -32,22 +32,18 @@ open file or from frames decoded ahead.
 from __future__ import annotations
 
 import math
-import numbers
-import os
 import time
 from typing import Hashable, NamedTuple
 
 import numpy as np
 
-from ..core import checks
 from ..rig import quat
-from ..io.capture_format import CAPTURE_JSON
 from ..core.errors import Deep4DError
+from .baked import track_arrays
 from .framecache import FrameCache
+from .decoders import SHAPES_AHEAD, CapturedTextures, ModelDecoders, check_capture_folder
 
 PREFETCH = 8                    # frames decoded ahead on the workers while playing forward
-TEXTURE_WORKERS = 2             # decode-ahead threads, each with its own appearance decoder ...
-WORKER_THREADS = 1              # ... of one onnxruntime thread (2 x 1 beats 1 x 2 threads on 2 cores)
 TEXTURE_CACHE_BYTES = 256 << 20     # decoded textures kept per source (16 frames at 1024^2, 64 at 512^2)
 CHECK_EVERY = 1.0               # seconds: what is on disk (a capture folder) is looked at no more often
 clock = time.monotonic          # the clock of CHECK_EVERY (tests set their own instead of sleeping)
@@ -151,16 +147,6 @@ def interpolate_root(p0, q0, p1, q1, f: float, out: np.ndarray) -> np.ndarray:
     return out
 
 
-def check_capture_folder(root) -> None:
-    """The one message for a capture that is not there (moved, renamed, deleted, its drive unmounted):
-    ``capture folder not found: ROOT``, at open and whenever a source playing from it checks
-    (:meth:`FrameSource.check_due`)."""
-    root = os.fspath(root) if root else ""
-    if not root or not os.path.isfile(os.path.join(root, CAPTURE_JSON)):
-        raise Deep4DError(f"capture folder not found: {root or '(none)'}")
-
-
-# -- frames and sources ----------------------------------------------------------------------------------
 class Frame(NamedTuple):
     """What a source shows at one scene time."""
     frame: int              # the integer scene frame asked for
@@ -303,172 +289,6 @@ class FrameSource:
         return f"{type(self).__name__}({self.name!r}, {self.frames} frames, {self.timing!r})"
 
 
-SHAPES_AHEAD = 8                # shapes decoded in one batch while playing forward
-
-
-class MotionBuffers:
-    """A frame's vertices and point velocity (object space, per second) in reused float32 buffers.
-
-    After :meth:`load`, ``co_flat`` and ``velocity_flat`` are flat float32 views for ``foreach_set``
-    (``co``/``velocity`` the same memory as (V, 3)).  The velocity is the next scene frame's shape minus this
-    one's, times the frame rate (zero where playback holds).  While playback goes forward the shapes of the
-    next ``ahead`` scene frames are decoded in one batch (a batch of 8 costs about what 2 single decodes do)
-    and the following frames take theirs from it.
-    """
-
-    def __init__(self, num_vertices: int, ahead: int = SHAPES_AHEAD):
-        V, B = int(num_vertices), max(2, int(ahead))
-        self.ahead = B
-        self._ring = np.zeros((B, V, 3), dtype=np.float32)
-        self._ring_flat = [r.reshape(-1) for r in self._ring]
-        self._slots: dict = {}          # key -> ring slot, for self._source
-        self._source = None
-        self.velocity = np.zeros((V, 3), dtype=np.float32)
-        self.velocity_flat = self.velocity.reshape(-1)
-        self.co, self.co_flat = self._ring[0], self._ring_flat[0]
-
-    @property
-    def num_vertices(self) -> int:
-        return self._ring.shape[1]
-
-    def load(self, source: FrameSource, frame: Frame, fps: float) -> None:
-        if source.num_vertices != self.num_vertices:
-            raise Deep4DError(f"{source.name}: {source.num_vertices:,} vertices per frame, the buffers hold "
-                              f"{self.num_vertices:,}")
-        slots = self._slots if self._source is source else {}
-        i, j = slots.get(frame.key), slots.get(frame.next)
-        if i is None or j is None:
-            keys = source.upcoming(frame.frame, self.ahead) if frame.ahead else source.upcoming(frame.frame, 2)
-            self._source, self._slots = None, {}
-            source.shapes(keys, self._ring[:len(keys)])
-            slots = self._slots = {k: n for n, k in enumerate(keys)}
-            self._source = source
-            i, j = slots[frame.key], slots[frame.next]
-        self.co, self.co_flat = self._ring[i], self._ring_flat[i]
-        if i == j:
-            self.velocity.fill(0.0)
-        else:
-            np.subtract(self._ring[j], self.co, out=self.velocity)
-            self.velocity *= np.float32(fps)
-
-    def forget(self) -> None:
-        """Drop the shapes decoded ahead (the source's frames changed)."""
-        self._source, self._slots = None, {}
-
-
-# -- textures --------------------------------------------------------------------------------------------
-class DecodedTextures:
-    """Textures decoded from per-frame latents by the appearance decoder: the main thread's, and one per
-    decode-ahead worker (a decoder holds buffers, so each thread has its own)."""
-
-    def __init__(self, latents: np.ndarray, decoder, worker_decoders=()):
-        self.latents = latents
-        self.decoder = decoder
-        self.worker_decoders = list(worker_decoders) or [decoder]
-        self.workers = len(self.worker_decoders)
-        self.lods = tuple(int(s) for s in decoder.lods)
-
-    def check_lod(self, lod: int) -> None:
-        if lod not in self.lods:
-            raise Deep4DError(f"{getattr(self.decoder, 'path', 'appearance decoder')}: no {lod}x{lod} level "
-                              f"of detail (model has "
-                              f"{', '.join(str(v) for v in self.lods)})")
-
-    def decode(self, index: int, lod: int, worker: int | None = None) -> np.ndarray:
-        """A new float32 (lod, lod, 4) texture of frame ``index``, by worker ``worker``'s decoder (None: the
-        main thread's)."""
-        out = np.empty((lod, lod, 4), dtype=np.float32)
-        dec = self.decoder if worker is None else self.worker_decoders[worker]
-        return dec.decode(self.latents[index], lod=lod, out=out)
-
-
-class CapturedTextures:
-    """A captured sequence's PNG textures, one level of detail (their size)."""
-
-    workers = 1                         # reading and checking a PNG is mostly Python: one thread is enough
-
-    def __init__(self, capture, sequence: str):
-        self.capture = capture
-        self.sequence = sequence
-        w, h = capture.texture_size
-        self.lods = (int(max(w, h)),)
-
-    def check_lod(self, lod: int) -> None:
-        pass                                # one size: whatever was asked, the PNG is what there is
-
-    def check(self) -> None:
-        check_capture_folder(self.capture.root)
-
-    def decode(self, index: int, lod: int, worker: int | None = None) -> np.ndarray:
-        from ..io.textures import to_blender_pixels
-        return to_blender_pixels(self.capture.texture(self.sequence, index))
-
-
-# -- sources ---------------------------------------------------------------------------------------------
-class ModelDecoders:
-    """The decoders a latent track plays through: a shape decoder (``latent_dim``, ``num_vertices``,
-    ``decode(latents, out=)``) and, for textures, an appearance decoder (``lods``, ``decode(latent, lod=,
-    out=)``) with one copy per decode-ahead worker.
-
-    :meth:`open` opens a model folder's ONNX decoders once; every track played with that model shares them.
-    """
-
-    def __init__(self, shape, appearance=None, appearance_workers=(), *, model=None):
-        self.model = model
-        self.shape = shape
-        self.latent_dim = int(shape.latent_dim)
-        self.num_vertices = int(shape.num_vertices)
-        self.appearance = appearance
-        self.appearance_workers = list(appearance_workers)
-
-    @classmethod
-    def open(cls, model) -> "ModelDecoders":
-        """The onnxruntime decoders of a model folder (a path or a ModelFolder)."""
-        from ..model import decoding, modelfile
-        if not hasattr(model, "file"):
-            model = modelfile.ModelFolder.open(model)
-        appearance, workers = None, []
-        if model.has_appearance:
-            appearance = decoding.AppearanceDecoder(model)
-            workers = [decoding.AppearanceDecoder(model, threads=WORKER_THREADS) for _ in range(TEXTURE_WORKERS)]
-        return cls(decoding.ShapeDecoder(model), appearance, workers, model=model)
-
-    def textures(self, latents: np.ndarray):
-        """The textures of these latents (None: the model has no appearance part)."""
-        if self.appearance is None:
-            return None
-        return DecodedTextures(latents, self.appearance, self.appearance_workers)
-
-
-def _track_arrays(name, latents, root_position, root_rotation, latent_dim):
-    """The three arrays of a latent track as C-contiguous float32, or a Deep4DError naming the track."""
-    what = f"track {name!r}" if name else "latent track"
-    mu = np.ascontiguousarray(latents, dtype=np.float32)
-    if mu.ndim != 2 or mu.shape[1] != latent_dim:
-        raise Deep4DError(f"{what}: latents have shape {mu.shape}, expected (frames, {latent_dim})")
-    T = len(mu)
-    if T == 0:
-        raise Deep4DError(f"{what}: no frames")
-    if root_position is None:
-        pos = np.zeros((T, 3), np.float32)
-    else:
-        pos = np.ascontiguousarray(root_position, dtype=np.float32)
-    if root_rotation is None:
-        rot = np.tile(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (T, 1))
-    else:
-        rot = np.ascontiguousarray(root_rotation, dtype=np.float32)
-    for label, a, width in (("root positions", pos, 3), ("root rotations", rot, 4)):
-        if a.shape != (T, width):
-            raise Deep4DError(f"{what}: {label} have shape {a.shape}, expected ({T}, {width}) for its {T} "
-                              "frames")
-    for label, a in (("latents", mu), ("root positions", pos), ("root rotations", rot)):
-        if not np.isfinite(a).all():
-            raise Deep4DError(f"{what}: {label} hold NaN or infinite values")
-    if (np.abs(np.linalg.norm(rot, axis=1) - 1.0) > 1e-3).any():
-        raise Deep4DError(f"{what}: root rotations are not unit quaternions (w, x, y, z)")
-    return mu, pos, rot
-
-
 class LatentTrack(FrameSource):
     """Per-frame latent codes played through a model: the shape decoder gives each frame's vertices (in the
     root's frame), the root moves the object, and the textures are the appearance decoder's (or ``textures``,
@@ -484,7 +304,7 @@ class LatentTrack(FrameSource):
         super().__init__(timing=timing)
         self.name = str(name)
         self.decoders = decoders
-        self.latents, self.root_position, self.root_rotation = _track_arrays(
+        self.latents, self.root_position, self.root_rotation = track_arrays(
             self.name, latents, root_position, root_rotation, decoders.latent_dim)
         self.frames = len(self.latents)
         self.num_vertices = decoders.num_vertices
@@ -622,114 +442,6 @@ class CapturedSequence(FrameSource):
 
 
 # -- baked latents ---------------------------------------------------------------------------------------
-AGAIN = "; load the model again"
-BAKED_PROPERTIES = ("deep4d_latents", "deep4d_root_position", "deep4d_root_rotation")
-_FLOAT32_MAX = float(np.finfo(np.float32).max)
-
-
-def describe_value(value) -> str:
-    """What a value that should have been something else is, in words ("text", "a table", "the number 3")."""
-    if value is None:
-        return "missing"
-    if isinstance(value, (str, bytes)):
-        return "text"
-    if isinstance(value, (bool, np.bool_)):
-        return f"{bool(value)} (true/false)"
-    if isinstance(value, numbers.Number):
-        return f"the single number {value!r}"
-    if hasattr(value, "keys"):
-        return "a table"
-    try:
-        return f"a list of {len(value):,} items"
-    except TypeError:
-        return f"a {type(value).__name__}"
-
-
-def baked_numbers(value, where: str, width: int, frames: int | None, unit: str, again: str = AGAIN) -> np.ndarray:
-    """One baked array as float32 (T, width), or a Deep4DError naming ``where`` (property and sequence) and
-    ending with ``again`` (what to do about it)."""
-    if value is None:
-        raise Deep4DError(f"{where} is missing{again}")
-    a = None
-    if not isinstance(value, (str, bytes, numbers.Number)) and not hasattr(value, "keys"):
-        try:
-            a = np.asarray(value)
-        except (TypeError, ValueError):
-            a = None
-    if a is None or a.ndim == 0:
-        raise Deep4DError(f"{where} is {describe_value(value)}, not an array of numbers{again}")
-    if a.dtype.kind not in "fiu":
-        what = "mixed items" if a.dtype.kind == "O" else ("true/false values" if a.dtype.kind == "b" else
-                                                          f"{a.dtype} values")
-        raise Deep4DError(f"{where} holds {what}, not numbers{again}")
-    if a.ndim == 2 and a.shape[1] == width:
-        a = a.reshape(-1)
-    if a.ndim != 1:
-        raise Deep4DError(f"{where} is an array of shape {a.shape}, expected {width} numbers per frame{again}")
-    n = a.size
-    if frames is not None and n != frames * width:
-        raise Deep4DError(f"{where} holds {n:,} numbers; the character's sequence has {frames:,} frames of "
-                          f"{width}{unit}, {frames * width:,} numbers{again}")
-    if n % width:
-        raise Deep4DError(f"{where} holds {n:,} numbers, not whole frames of {width}{unit}{again}")
-    if n == 0:
-        raise Deep4DError(f"{where} holds no frames{again}")
-    rows = a.reshape(-1, width)
-    wide = rows.astype(np.float64, copy=False)
-    bad = ~np.isfinite(wide) | (np.abs(wide) > _FLOAT32_MAX)
-    if bad.any():
-        k, j = divmod(int(np.argmax(bad.reshape(-1))), width)
-        raise Deep4DError(f"{where}: frame {k} holds {float(wide[k, j])!r} (number {j}), not a finite float32"
-                          f"{again}")
-    return np.ascontiguousarray(rows, dtype=np.float32)
-
-
-def baked_tracks(latents, root_position, root_rotation, latent_dim, *, frames: dict | None = None) -> dict:
-    """Check the baked state read from a character's ID properties and return {sequence: (mu (T, D),
-    root_position (T, 3), root_rotation (T, 4))} as float32 arrays.
-
-    ``latents``, ``root_position`` and ``root_rotation`` are {sequence: flat array} (None where the property
-    is missing; any other value is described in the message); ``latent_dim`` the stored latent size;
-    ``frames`` {sequence: frame count} of the character's sequence table.  Every mismatch is a Deep4DError
-    that names the property and sequence (``deep4d_root_rotation['walk']``) and the reason, never a numpy
-    message: the values come from ID properties a person or a script may have changed.
-    """
-    if latents is None:
-        raise Deep4DError("no latents baked on this character (no deep4d_latents); train or load a model")
-    tables = dict(zip(BAKED_PROPERTIES, (latents, root_position, root_rotation)))
-    for prop, table in tables.items():
-        if table is None:
-            raise Deep4DError(f"{prop} is missing (the character has deep4d_latents){AGAIN}")
-        if not isinstance(table, dict):
-            raise Deep4DError(f"{prop} is {describe_value(table)}, not a table of sequences{AGAIN}")
-    if not latents:
-        raise Deep4DError(f"deep4d_latents holds no sequence{AGAIN}")
-    if latent_dim is None:
-        raise Deep4DError(f"deep4d_latent_dim is missing (the character has deep4d_latents){AGAIN}")
-    problem = checks.number_problem(latent_dim, integer=True, minimum=1)
-    if problem:
-        shown = repr(latent_dim) if isinstance(latent_dim, (numbers.Number, str)) else describe_value(latent_dim)
-        raise Deep4DError(f"deep4d_latent_dim {problem}, got {shown}{AGAIN}")
-    dim = int(latent_dim)
-    out = {}
-    for seq in latents:
-        T = (frames or {}).get(seq)
-        T = int(T) if T is not None else None
-        mu, pos, rot = (baked_numbers(tables[prop].get(seq), f"{prop}[{seq!r}]", width, T, unit)
-                        for prop, width, unit in (("deep4d_latents", dim, " (deep4d_latent_dim)"),
-                                                  ("deep4d_root_position", 3, ""),
-                                                  ("deep4d_root_rotation", 4, "")))
-        if not (len(mu) == len(pos) == len(rot)):
-            raise Deep4DError(f"sequence {seq!r}: {len(mu)} frames in deep4d_latents, {len(pos)} in "
-                              f"deep4d_root_position and {len(rot)} in deep4d_root_rotation{AGAIN}")
-        off = np.abs(np.linalg.norm(rot.astype(np.float64), axis=1) - 1.0) > 1e-3
-        if off.any():
-            raise Deep4DError(f"deep4d_root_rotation[{seq!r}]: frame {int(np.argmax(off))} is not a unit "
-                              f"quaternion (w, x, y, z){AGAIN}")
-        out[seq] = (mu, pos, rot)
-    return out
-
-
 def decoded_sequence(baked: dict, sequence: str, decoders: ModelDecoders, *, timing: Timing | None = None,
                      textures=None) -> LatentTrack:
     """The LatentTrack of one captured sequence's baked latents (from :func:`baked_tracks`)."""
