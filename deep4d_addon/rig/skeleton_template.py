@@ -189,6 +189,41 @@ def _refuse(where: str, why: str):
     raise Deep4DError(f"{where}: {why}; the mesh {NOT_HUMANOID}")
 
 
+def _place_arms(X, L, H, at, chest_f, thigh_s, w, where, P, ends) -> float:
+    """The shoulders, arms, forearms and hands into ``P`` (and the hands' ends into ``ends``): each arm
+    traced down from the shoulder (a hand against the thigh: the wrist an arm's length the way it points),
+    or, for an arm held out, along the line to its farthest point; returns how far the traced arms drop
+    (over H), the rest-likeness :func:`place_humanoid` scores."""
+    arm_drop = 0.0
+    for i, side in enumerate(("Left", "Right")):
+        sgn = 1.0 if i == 0 else -1.0
+        P[side + "Shoulder"] = at(sgn * 0.02 * H, chest_f, 0.81 * H)
+        S = at(sgn * 0.105 * H, chest_f, 0.81 * H)
+        P[side + "Arm"] = S
+        path = _trace_arm(L, H, sgn, (sgn * 0.105 * H, chest_f), thigh_s[i][:, :2].mean(axis=0), chest_f)
+        arm_drop += 0.0 if path is None else (path[0][2] - path[-1][2]) / H
+        if path is not None:
+            pts = np.array([at(*p) for p in path])
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            P[side + "Hand"] = np.array([np.interp(0.75 * arc[-1], arc, pts[:, c]) for c in range(3)])
+            reach = float(np.linalg.norm(pts[-1] - S))
+            if reach < 0.32 * H:         # the trace stopped early (a hand against the thigh): the wrist at an
+                direction = (pts[-1] - S) / max(reach, 1e-9)     # arm's length (0.31 H) the way it points
+                P[side + "Hand"] = S + 0.31 * H * direction
+                pts = np.concatenate([pts, (S + 0.42 * H * direction)[None]])
+            P[side + "ForeArm"] = _elbow(S, P[side + "Hand"], pts, H)
+            F = pts[-1]
+        else:               # an arm held out (a T-pose): the line from the shoulder to the farthest point
+            cand = (L[:, 2] > 0.60 * H) & (sgn * L[:, 0] > 0.15 * H)
+            if cand.sum() < 3:
+                _refuse(where, f"no {side.lower()} arm")
+            F = X[cand][np.argmax(np.linalg.norm(X[cand] - S, axis=1))]
+            for name, frac in (("ForeArm", 0.42), ("Hand", 0.75)):
+                P[side + name] = _centred(X, S + frac * (F - S), (F - S) / max(np.linalg.norm(F - S), 1e-9), w, H)
+        ends[side + "Hand"] = F
+    return arm_drop
+
+
 def place_humanoid(X: np.ndarray, where: str = "rest frame") -> Template:
     """The canonical humanoid placed on one frame's vertices (V, 3); refuses a mesh that is not a person."""
     X = np.asarray(X, dtype=np.float64)
@@ -263,33 +298,7 @@ def place_humanoid(X: np.ndarray, where: str = "rest frame") -> Template:
     mid_hips = 0.5 * (P["LeftUpLeg"] + P["RightUpLeg"])
     P["Hips"] = mid_hips + np.array([0.0, 0.0, 0.03 * H])
     chest_f = torso(0.80 * H)
-    arm_drop = 0.0
-    for i, side in enumerate(("Left", "Right")):
-        sgn = 1.0 if i == 0 else -1.0
-        P[side + "Shoulder"] = at(sgn * 0.02 * H, chest_f, 0.81 * H)
-        S = at(sgn * 0.105 * H, chest_f, 0.81 * H)
-        P[side + "Arm"] = S
-        path = _trace_arm(L, H, sgn, (sgn * 0.105 * H, chest_f), thigh_s[i][:, :2].mean(axis=0), chest_f)
-        arm_drop += 0.0 if path is None else (path[0][2] - path[-1][2]) / H
-        if path is not None:
-            pts = np.array([at(*p) for p in path])
-            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-            P[side + "Hand"] = np.array([np.interp(0.75 * arc[-1], arc, pts[:, c]) for c in range(3)])
-            reach = float(np.linalg.norm(pts[-1] - S))
-            if reach < 0.32 * H:         # the trace stopped early (a hand against the thigh): the wrist at an
-                direction = (pts[-1] - S) / max(reach, 1e-9)     # arm's length (0.31 H) the way it points
-                P[side + "Hand"] = S + 0.31 * H * direction
-                pts = np.concatenate([pts, (S + 0.42 * H * direction)[None]])
-            P[side + "ForeArm"] = _elbow(S, P[side + "Hand"], pts, H)
-            F = pts[-1]
-        else:               # an arm held out (a T-pose): the line from the shoulder to the farthest point
-            cand = (L[:, 2] > 0.60 * H) & (sgn * L[:, 0] > 0.15 * H)
-            if cand.sum() < 3:
-                _refuse(where, f"no {side.lower()} arm")
-            F = X[cand][np.argmax(np.linalg.norm(X[cand] - S, axis=1))]
-            for name, frac in (("ForeArm", 0.42), ("Hand", 0.75)):
-                P[side + name] = _centred(X, S + frac * (F - S), (F - S) / max(np.linalg.norm(F - S), 1e-9), w, H)
-        ends[side + "Hand"] = F
+    arm_drop = _place_arms(X, L, H, at, chest_f, thigh_s, w, where, P, ends)
     names = list(CANONICAL_JOINTS)
     J = np.array([P[n] for n in names])
     stride = sum(abs(float((P["Left" + n] - P["Right" + n]) @ front)) for n in ("Leg", "Foot")) / H
