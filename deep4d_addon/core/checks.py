@@ -110,3 +110,19 @@ def check_index_range(indices, count: int | None, where: str, item: str = "face"
     else:
         span = f"outside 0..{count - 1}"
     raise Deep4DError(f"{where}: {item} {row} refers to {target} {value}, {span}")
+
+
+def check_format(meta, path, *, format: str, version: int, what: str, newer_where=None) -> int:
+    """A Deep4D manifest's ``format`` and schema ``version`` (a capture.json, a model.json): one line naming
+    ``path`` when it is not one, or written by a newer Deep4D; returns its version.  ``newer_where``: how the
+    newer-version line names the file (default ``path``)."""
+    if not isinstance(meta, dict) or meta.get("format") != format:
+        raise Deep4DError(f"{path}: not a Deep4D {what} (format is "
+                          f"{meta.get('format') if isinstance(meta, dict) else None!r})")
+    v = meta.get("version")
+    if not isinstance(v, int):
+        raise Deep4DError(f"{path}: 'version' missing or not an integer")
+    if v > version:
+        raise Deep4DError(f"{path if newer_where is None else newer_where}: {what} schema version {v} is newer "
+                          f"than this Deep4D understands ({version}); update the add-on")
+    return v

@@ -106,14 +106,7 @@ def check_landmarks(meta, num_vertices: int, path) -> None:
 def check_meta(meta, path, *, partial: bool = False) -> None:
     """What the reader refuses in ``capture.json``; ``partial`` (a writer, before any sequence is added)
     leaves out the sequences."""
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise Deep4DError(f"{path}: not a Deep4D capture (format is {meta.get('format') if isinstance(meta, dict) else None!r})")
-    version = meta.get("version")
-    if not isinstance(version, int):
-        raise Deep4DError(f"{path}: 'version' missing or not an integer")
-    if version > VERSION:
-        raise Deep4DError(f"{path}: capture schema version {version} is newer than this Deep4D understands "
-                          f"({VERSION}); update the add-on")
+    checks.check_format(meta, path, format=FORMAT, version=VERSION, what="capture")
     for key in ("fps", "joints", "parents", "texture_size", "sequences"):
         if key not in meta:
             raise Deep4DError(f"{path}: field {key!r} missing")

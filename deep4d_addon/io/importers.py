@@ -217,14 +217,21 @@ def _read_joints_csv(path: Path, up_axis: str, scale: float) -> SkeletonTrack:
 
 # -- textures ---------------------------------------------------------------------------------------
 
+def _files_in(folder: Path, extensions, folder_kind: str, files_kind: str) -> list:
+    """The files of ``folder`` with one of ``extensions`` (natural order); one line when the folder is missing
+    (``PATH: <folder_kind> not found``) or holds none (``PATH: no <files_kind>``)."""
+    if not folder.is_dir():
+        raise Deep4DError(f"{folder}: {folder_kind} not found")
+    files = list_files(folder, extensions)
+    if not files:
+        raise Deep4DError(f"{folder}: no {files_kind}")
+    return files
+
+
 def _texture_dir_plan(mesh_files, texture_dir):
     """One image of ``texture_dir`` per frame: matched by file stem, else in natural order."""
     texture_dir = Path(texture_dir)
-    if not texture_dir.is_dir():
-        raise Deep4DError(f"{texture_dir}: texture folder not found")
-    images = list_files(texture_dir, IMAGE_EXTENSIONS)
-    if not images:
-        raise Deep4DError(f"{texture_dir}: no texture images (.png, .jpg)")
+    images = _files_in(texture_dir, IMAGE_EXTENSIONS, "texture folder", "texture images (.png, .jpg)")
     by_stem = {p.stem: p for p in images}
     if all(m.stem in by_stem for m in mesh_files):
         return [by_stem[m.stem] for m in mesh_files]
@@ -481,11 +488,7 @@ def import_mesh_folder(source_dir, capture_dir, *, skeleton=None, texture_dir=No
                        fps: float | None = None, landmarks: int = DEFAULT_LANDMARKS, progress=None) -> dict:
     """Import one sequence from a folder of per-frame meshes (read one at a time).  Returns a summary dict."""
     source_dir = Path(source_dir)
-    if not source_dir.is_dir():
-        raise Deep4DError(f"{source_dir}: folder not found")
-    mesh_files = list_files(source_dir, MESH_EXTENSIONS)
-    if not mesh_files:
-        raise Deep4DError(f"{source_dir}: no mesh files (.obj or .ply)")
+    mesh_files = _files_in(source_dir, MESH_EXTENSIONS, "folder", "mesh files (.obj or .ply)")
     name = check_sequence_name(name or _default_name(source_dir))
     convert_points(np.zeros((0, 3)), up_axis, scale)         # refuses an unknown up axis or a bad scale first
     checks.whole_number(landmarks, "landmarks")

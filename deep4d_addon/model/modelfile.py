@@ -296,15 +296,7 @@ class ModelFolder:
 
 
 def _check_manifest(m, path) -> None:
-    if not isinstance(m, dict) or m.get("format") != FORMAT:
-        raise Deep4DError(f"{path}: not a Deep4D model (format is "
-                          f"{m.get('format') if isinstance(m, dict) else None!r})")
-    version = m.get("version")
-    if not isinstance(version, int):
-        raise Deep4DError(f"{path}: 'version' missing or not an integer")
-    if version > VERSION:
-        raise Deep4DError(f"{path.name}: model schema version {version} is newer than this Deep4D understands "
-                          f"({VERSION}); update the add-on")
+    checks.check_format(m, path, format=FORMAT, version=VERSION, what="model", newer_where=path.name)
     for key in ("latent_dim", "capture", "input", "split"):
         if key not in m:
             raise Deep4DError(f"{path}: field {key!r} missing")
