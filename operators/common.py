@@ -1,9 +1,13 @@
 """What every Deep4D operator does the same way: report a failure, run a child-process job."""
 from __future__ import annotations
 
+import os
+
 import bpy
 
-from .. import jobs, playstate
+from .. import character, jobs, playstate
+from ..deep4d_addon.core.errors import Deep4DError
+from ..deep4d_addon.io.capture_format import CAPTURE_JSON
 
 
 def active_character(context):
@@ -18,6 +22,26 @@ class OnCharacter:
     @classmethod
     def poll(cls, context):
         return active_character(context) is not None
+
+
+class CharacterJob:
+    """Mixin: a dialog of the operator's settings, then a child-process job on the active character (one job
+    at a time)."""
+
+    @classmethod
+    def poll(cls, context):
+        return active_character(context) is not None and jobs.current() is None
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_props_dialog(self)
+
+
+def capture_of(obj) -> str:
+    """The character's capture folder; a Deep4DError naming it when it holds no capture."""
+    capture = character.resolve_path(obj.deep4d.capture_dir, obj)
+    if not os.path.isfile(os.path.join(capture, CAPTURE_JSON)):
+        raise Deep4DError(f"{obj.name}: capture folder not found: {capture}")
+    return capture
 
 
 def refresh(context, obj) -> None:

@@ -8,7 +8,7 @@ import bpy
 from .. import character, jobs
 from ..deep4d_addon.core.errors import Deep4DError
 from ..preferences import training_python
-from .common import OnCharacter, active_character, refresh, fail as _fail, launch
+from .common import CharacterJob, OnCharacter, active_character, capture_of, refresh, fail as _fail, launch
 
 
 _PRESETS = [('tiny', "Tiny", "A few epochs, small networks: seconds (tests)"),
@@ -16,7 +16,7 @@ _PRESETS = [('tiny', "Tiny", "A few epochs, small networks: seconds (tests)"),
             ('full', "Full", "Paper-scale captures; use a GPU")]
 
 
-class DEEP4D_OT_train(bpy.types.Operator):
+class DEEP4D_OT_train(CharacterJob, bpy.types.Operator):
     """Train the active character's model in a separate Python process with PyTorch, then load it"""
     bl_idname = "deep4d.train"
     bl_label = "Train"
@@ -41,24 +41,15 @@ class DEEP4D_OT_train(bpy.types.Operator):
         description="Keep the training files (checkpoint and torch weights) in the finished model folder, to "
                     "train it on later with Resume; by default it holds only what playback needs")
 
-    @classmethod
-    def poll(cls, context):
-        return active_character(context) is not None and jobs.current() is None
-
-    def invoke(self, context, event):
-        return context.window_manager.invoke_props_dialog(self)
-
     def execute(self, context):
         obj = active_character(context)
         if obj is None:
             return _fail(self, "Select a Deep4D character")
         try:
             character.check_local(obj)      # refused before hours of training, not after
+            capture = capture_of(obj)
         except Deep4DError as e:
             return _fail(self, str(e))
-        capture = character.resolve_path(obj.deep4d.capture_dir, obj)
-        if not os.path.isfile(os.path.join(capture, "capture.json")):
-            return _fail(self, f"{obj.name}: capture folder not found: {capture}")
         python = training_python(context)
         if not python:
             return _fail(self, "No training Python with PyTorch: set one in Preferences > Add-ons > Deep4D")

@@ -13,7 +13,7 @@ import bpy
 
 from .. import character, jobs
 from ..deep4d_addon.core.errors import Deep4DError
-from .common import active_character, fail as _fail, launch
+from .common import CharacterJob, active_character, capture_of, fail as _fail, launch
 
 RIGGED_SUFFIX = "_rigged"
 
@@ -49,7 +49,7 @@ def fit_job(context, label: str, argv: list[str], out: str) -> jobs.Job:
     return jobs.Job(label, argv, on_done=on_done, scene=context.scene)
 
 
-class DEEP4D_OT_fit_skeleton(bpy.types.Operator):
+class DEEP4D_OT_fit_skeleton(CharacterJob, bpy.types.Operator):
     """Fit an articulated skeleton and skinning weights to the active character's meshes (a capture without a
     skeleton), written as a new capture that mocap can drive once trained"""
     bl_idname = "deep4d.fit_skeleton"
@@ -67,20 +67,14 @@ class DEEP4D_OT_fit_skeleton(bpy.types.Operator):
         name="Rest Frame", description="The frame the template is placed on, N or SEQUENCE:N (empty: detected "
                                        "for the humanoid, the first frame with a template)")
 
-    @classmethod
-    def poll(cls, context):
-        return active_character(context) is not None and jobs.current() is None
-
-    def invoke(self, context, event):
-        return context.window_manager.invoke_props_dialog(self)
-
     def execute(self, context):
         obj = active_character(context)
         if obj is None:
             return _fail(self, "Select a Deep4D character")
-        capture = character.resolve_path(obj.deep4d.capture_dir, obj)
-        if not os.path.isfile(os.path.join(capture, "capture.json")):
-            return _fail(self, f"{obj.name}: capture folder not found: {capture}")
+        try:
+            capture = capture_of(obj)
+        except Deep4DError as e:
+            return _fail(self, str(e))
         out = bpy.path.abspath(self.out_dir) if self.out_dir else default_out(capture)
         template = bpy.path.abspath(self.template) if self.template else ""
         argv = rig_argv(capture, out, template=template, rest_frame=self.rest_frame)
