@@ -12,8 +12,10 @@ import subprocess
 import sys
 import textwrap
 
-# The add-on's Blender-side set-up is the benches' too: one copy, in bench/_common.py (which imports no test;
-# conftest puts bench/ on sys.path).
+# The add-on's Blender-side set-up is the benches' too: one copy, in bench/_common.py (which imports no test).
+# conftest puts bench/ on sys.path; a fresh process that imports this module (run_blender_script) needs it too.
+if str(ROOT / "bench") not in sys.path:
+    sys.path.insert(0, str(ROOT / "bench"))
 from _common import ADDON, activate, addon_link_dir, enable_addon_from_source, import_bvh  # noqa: F401,E402
 
 

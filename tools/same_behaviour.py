@@ -321,7 +321,7 @@ def compare_renders(a: Path, b: Path) -> list[tuple[str, bool, str]]:
     if na != nb:
         rows.append(("renders: frames", False, f"{na} vs {nb}"))
     for name in [n for n in na if n in nb]:
-        x, y = np.load(a / f"{name}.npy"), np.load(b / f"{name}.npy")
+        x, y = np.load(a / f"{name}.npy", allow_pickle=False), np.load(b / f"{name}.npy", allow_pickle=False)
         if x.shape != y.shape:
             rows.append((f"render {name}", False, f"size {x.shape[1]}x{x.shape[0]} vs {y.shape[1]}x{y.shape[0]}"))
             continue
