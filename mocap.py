@@ -87,6 +87,25 @@ def _bone_order(arm) -> list:
     return max(trees, key=len)
 
 
+def armature_template(arm, obj, depsgraph) -> dict:
+    """The armature as posed now, as a skeleton template for the engine's ``rig`` (``--template FILE.json``):
+    its largest bone hierarchy's names and parents, each bone's head as a joint and each leaf bone's tail as
+    its end, in the character ``obj``'s own space (where its captured meshes are)."""
+    ev = arm.evaluated_get(depsgraph)
+    to_local = np.array(obj.matrix_world.inverted(), dtype=np.float64) @ np.array(ev.matrix_world, dtype=np.float64)
+
+    def local(v) -> list:
+        return [float(x) for x in (to_local @ np.array([v[0], v[1], v[2], 1.0]))[:3]]
+
+    order = _bone_order(arm)
+    index = {b.name: i for i, b in enumerate(order)}
+    pose = ev.pose.bones
+    return {"format": "deep4d-skeleton-template", "version": 1, "names": [b.name for b in order],
+            "parents": [index[b.parent.name] if b.parent is not None else -1 for b in order],
+            "joints": [local(pose[b.name].head) for b in order],
+            "ends": {b.name: local(pose[b.name].tail) for b in order if not b.children}}
+
+
 def _rotation(m: np.ndarray) -> np.ndarray:
     """The rotation of 3 x 3 matrices (..., 3, 3) whose columns may be scaled."""
     return m / np.linalg.norm(m, axis=-2, keepdims=True)

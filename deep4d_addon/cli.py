@@ -479,9 +479,11 @@ def build_parser() -> argparse.ArgumentParser:
                                     "and skeleton, and the weights in skinning.npz.  CAPTURE is not modified.")
     rg.add_argument("capture", metavar="CAPTURE")
     rg.add_argument("out", metavar="OUT_CAPTURE")
-    rg.add_argument("--template", metavar="FILE.bvh",
-                    help="a skeleton whose first frame is aligned to the mesh on the rest frame (needed for a "
-                         "non-humanoid); its joint names are kept")
+    rg.add_argument("--template", metavar="FILE.bvh|FILE.json",
+                    help="a skeleton aligned to the mesh on the rest frame (needed for a non-humanoid), its joint "
+                         "names kept: a BVH whose first frame stands so, or a deep4d-skeleton-template JSON of "
+                         "joint positions in the capture's space (what Blender's Fit Skeleton writes from an "
+                         "armature)")
     rg.add_argument("--rest-frame", metavar="N|SEQUENCE:N", default=None,
                     help="the frame the template is placed on (default: detected for the humanoid, the first "
                          "frame with --template)")

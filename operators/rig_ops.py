@@ -7,7 +7,10 @@ character beside it, ready to train.
 """
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import tempfile
 
 import bpy
 
@@ -32,9 +35,12 @@ def default_out(capture: str) -> str:
     return os.path.normpath(capture) + RIGGED_SUFFIX
 
 
-def fit_job(context, label: str, argv: list[str], out: str) -> jobs.Job:
-    """The job that fits and, when it is done, brings the fitted capture in as a character."""
+def fit_job(context, label: str, argv: list[str], out: str, scratch: str | None = None) -> jobs.Job:
+    """The job that fits and, when it is done, brings the fitted capture in as a character; ``scratch``: a
+    folder of the job's own (the armature's template) removed when it ends."""
     def on_done(job):
+        if scratch:
+            shutil.rmtree(scratch, ignore_errors=True)
         if job.error:
             print(f"Deep4D: {job.error}")
             return
@@ -47,6 +53,30 @@ def fit_job(context, label: str, argv: list[str], out: str) -> jobs.Job:
         print(f"Deep4D: {label}: {obj.name} is the fitted capture ({out})")
 
     return jobs.Job(label, argv, on_done=on_done, scene=context.scene)
+
+
+def armature_template_file(context, obj, name: str, rest_frame: str) -> tuple[str, str, str]:
+    """(template file, rest frame, scratch folder): the armature ``name`` as posed at the current frame, written
+    as a template in a folder of its own; the rest frame is the captured frame the character shows now (unless
+    ``rest_frame`` names one)."""
+    from ..mocap import armature_template
+    arm = bpy.data.objects.get(name)
+    if arm is None or arm.type != 'ARMATURE':
+        raise Deep4DError(f"{name!r} is not an armature in this file")
+    s = obj.deep4d
+    if not rest_frame.strip():
+        k = context.scene.frame_current - s.frame_start
+        frames = {q.name: q.frames for q in s.sequences}
+        if s.sequence not in frames or not 0 <= k < frames[s.sequence]:
+            raise Deep4DError(f"{obj.name}: frame {context.scene.frame_current} shows no captured frame of "
+                              f"{s.sequence!r}; go to the frame the armature is posed on, or give the Rest Frame")
+        rest_frame = f"{s.sequence}:{k}"
+    data = armature_template(arm, obj, context.evaluated_depsgraph_get())
+    scratch = tempfile.mkdtemp(prefix="deep4d_template_")
+    path = os.path.join(scratch, "template.json")
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(data, f)
+    return path, rest_frame, scratch
 
 
 class DEEP4D_OT_fit_skeleton(CharacterJob, bpy.types.Operator):
@@ -66,6 +96,17 @@ class DEEP4D_OT_fit_skeleton(CharacterJob, bpy.types.Operator):
     rest_frame: bpy.props.StringProperty(
         name="Rest Frame", description="The frame the template is placed on, N or SEQUENCE:N (empty: detected "
                                        "for the humanoid, the first frame with a template)")
+    armature: bpy.props.StringProperty(
+        name="Armature", description="An armature of any convention posed on the character as it stands at "
+                                     "the current frame: the template (its bone names are kept); empty: the "
+                                     "humanoid template, or the Template file")
+
+    def draw(self, context):
+        layout = self.layout
+        layout.prop(self, "out_dir")
+        layout.prop_search(self, "armature", context.scene, "objects")
+        layout.prop(self, "template")
+        layout.prop(self, "rest_frame")
 
     def execute(self, context):
         obj = active_character(context)
@@ -77,8 +118,14 @@ class DEEP4D_OT_fit_skeleton(CharacterJob, bpy.types.Operator):
             return _fail(self, str(e))
         out = bpy.path.abspath(self.out_dir) if self.out_dir else default_out(capture)
         template = bpy.path.abspath(self.template) if self.template else ""
-        argv = rig_argv(capture, out, template=template, rest_frame=self.rest_frame)
-        job = fit_job(context, "Fit Skeleton", argv, out)
+        rest_frame, scratch = self.rest_frame, None
+        if self.armature:
+            try:
+                template, rest_frame, scratch = armature_template_file(context, obj, self.armature, rest_frame)
+            except Deep4DError as e:
+                return _fail(self, str(e))
+        argv = rig_argv(capture, out, template=template, rest_frame=rest_frame)
+        job = fit_job(context, "Fit Skeleton", argv, out, scratch)
         return launch(self, job, lambda: f"Fit Skeleton: done; the fitted capture is {out}")
 
 

@@ -86,3 +86,55 @@ def test_import_mesh_folder_with_fit_skeleton_ticked_fits_in_the_same_step(blend
     kinds = sorted(blender.character.pose_input(o)["mocap"] for n, o in _characters(bpy).items() if n not in seen)
     assert kinds == [False, True]
     assert _files(folder) == before
+
+
+def test_an_armature_posed_on_the_character_is_the_template(blender, tiny_capture, tmp_path):
+    import bpy
+    cap = Capture.open(tiny_capture)
+    seq = cap.sequences[0].name
+    true = np.asarray(cap.joints(seq)[0], dtype=np.float64)
+    src = _landmark_copy(tiny_capture, tmp_path / "meshes_only")
+    seen = set(_characters(bpy))
+    bpy.ops.deep4d.import_capture(directory=str(src))
+    (obj,) = [o for n, o in _characters(bpy).items() if n not in seen]
+    obj.deep4d.sequence, obj.deep4d.frame_start = seq, 1
+    bpy.context.scene.frame_set(1)                  # the character shows captured frame 0
+    # An armature of the capture's own joint names, its bones' heads on the true joints of that frame.
+    data = bpy.data.armatures.new("Posed")
+    arm = bpy.data.objects.new("Posed", data)
+    bpy.context.scene.collection.objects.link(arm)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode='EDIT')
+    bones = []
+    for j, name in enumerate(cap.joint_names):
+        b = data.edit_bones.new(name)
+        b.head = true[j].tolist()
+        children = [c for c, p in enumerate(cap.parents) if p == j]
+        b.tail = (true[children[0]] if children else true[j] + [0.0, 0.0, 0.05]).tolist()
+        if np.linalg.norm(np.asarray(b.tail) - np.asarray(b.head)) < 1e-4:
+            b.tail = (true[j] + [0.0, 0.0, 0.05]).tolist()
+        if cap.parents[j] >= 0:
+            b.parent = bones[cap.parents[j]]
+        bones.append(b)
+    bpy.ops.object.mode_set(mode='OBJECT')
+    bpy.context.view_layer.objects.active = obj
+
+    assert bpy.ops.deep4d.fit_skeleton(armature=arm.name, out_dir=str(tmp_path / "from_armature")) == {'FINISHED'}
+
+    fitted = Capture.open(tmp_path / "from_armature")
+    names = fitted.joint_names                      # the armature's bones, parents before children
+    assert sorted(names) == sorted(cap.joint_names)
+    parent_of = {n: (names[p] if p >= 0 else None) for n, p in zip(names, fitted.parents)}
+    assert parent_of == {n: (cap.joint_names[p] if p >= 0 else None) for n, p in zip(cap.joint_names, cap.parents)}
+    assert fitted.meta["skeleton_fit"]["template"].startswith("json:")
+    got = np.asarray(fitted.joints(seq)[0], dtype=np.float64)[[names.index(n) for n in cap.joint_names]]
+    # Placed where the armature stood, then moved by the motion as every user template is (on this body in
+    # loose clothes by a few cm; the humanoid template is not refined, see docs/results.md); the root stays.
+    err = np.linalg.norm(got - true, axis=1)
+    assert err[0] < 0.005 and err.mean() < 0.1
+    assert not list(Path(tempfile_dir()).glob("deep4d_template_*"))   # its scratch folder is gone
+
+
+def tempfile_dir():
+    import tempfile
+    return tempfile.gettempdir()

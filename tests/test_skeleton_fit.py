@@ -169,6 +169,49 @@ def test_rig_with_a_bvh_template_writes_a_skeleton_capture(stick, tmp_path):
     assert summary["pose_input"]["kind"] == "skeleton"
 
 
+def _json_template(stick, path, shift=(0.0, 0.0, 0.0), **change):
+    d = {"format": "deep4d-skeleton-template", "version": 1, "names": list(stick["skel"].names),
+         "parents": list(stick["skel"].parents), "joints": (stick["pos"][0] + np.array(shift)).tolist()}
+    d.update(change)
+    path.write_text(json.dumps(d))
+    return path
+
+
+def test_rig_with_a_json_template_in_the_captures_space_keeps_its_names(stick, tmp_path):
+    tpl = _json_template(stick, tmp_path / "template.json")
+    out = tmp_path / "rigged"
+    r = cli("rig", stick["capture"], out, "--template", tpl, "--rest-frame", "a:0")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["template"] == "json:template.json"
+    cap = Capture.open(out)
+    assert cap.joint_names == list(stick["skel"].names) and cap.parents == list(stick["skel"].parents)
+    joints = np.concatenate([np.asarray(cap.joints(s)) for s in cap.sequence_names])
+    assert np.linalg.norm(joints - stick["pos"], axis=-1).mean(axis=0).max() < 0.005
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"names": ["a", "a"]}, "field 'names' names a joint twice"),
+    ({"parents": "x"}, "field 'parents' must give each joint's parent index"),
+    ({"joints": [[0.0, 0.0]]}, "field 'joints' must be"),
+    ({"joints": None}, "field 'joints' hold object values; expected real numbers"),
+    ({"format": "x"}, "not a Deep4D skeleton template"),
+])
+def test_a_bad_json_template_is_one_line_naming_the_field(stick, tmp_path, change, words):
+    if change.get("names") == ["a", "a"]:
+        change = {**change, "parents": [-1, 0], "joints": [[0.0, 0.0, 1.0], [0.0, 0.0, 0.5]]}
+    tpl = _json_template(stick, tmp_path / "bad.json", **change)
+    line = _error_line(cli("rig", stick["capture"], tmp_path / "out", "--template", tpl))
+    assert words in line and "bad.json" in line, line
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_json_template_off_the_body_is_refused(stick, tmp_path):
+    tpl = _json_template(stick, tmp_path / "off.json", shift=(1.5, 0.0, 0.0))
+    line = _error_line(cli("rig", stick["capture"], tmp_path / "out", "--template", tpl))
+    assert "off the body" in line
+    assert not (tmp_path / "out").exists()
+
+
 def test_cancel_during_the_fit_leaves_nothing(stick, tmp_path):
     before = tree_digest(stick["capture"])
     out = tmp_path / "rigged"

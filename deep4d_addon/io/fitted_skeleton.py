@@ -73,7 +73,7 @@ def rig_capture(capture, out, *, template=None, rest_frame=None, max_rmse=None, 
     cap = Capture.open(capture)
     inputs = [cap.root] + ([Path(template)] if template else [])
     if template and not Path(template).is_file():
-        raise Deep4DError(f"{template}: template BVH file not found")
+        raise Deep4DError(f"{template}: template file not found")
     CaptureWriter.check_target(out, inputs, overwrite=overwrite)
     if cap.total_frames < MIN_FRAMES:
         raise Deep4DError(f"{cap.root}: {cap.total_frames} frames; fitting a skeleton needs at least {MIN_FRAMES} "
@@ -94,7 +94,8 @@ def rig_capture(capture, out, *, template=None, rest_frame=None, max_rmse=None, 
     name, t = _where(cap, r)
     where = f"{cap.root} sequence {name!r} frame {t}"
     if template:
-        tpl = bvh_template(template, X[r], where)
+        read = json_template if str(template).lower().endswith(".json") else bvh_template
+        tpl = read(template, X[r], where)
     else:
         tpl = st.place_humanoid(X[r], where)
         st.check_on_body(tpl, X[r], where)
@@ -112,7 +113,8 @@ def rig_capture(capture, out, *, template=None, rest_frame=None, max_rmse=None, 
                           "check the template there, or give --template FILE.bvh; nothing was written")
     info = {
         "input": str(cap.root),
-        "template": "humanoid" if not template else f"bvh:{Path(template).name}",
+        "template": "humanoid" if not template else
+        f"{'json' if str(template).lower().endswith('.json') else 'bvh'}:{Path(template).name}",
         "rest_frame": {"sequence": name, "frame": int(t)},
         "held_out_rmse_m": None if rmse is None else round(rmse, 6),
         "max_rmse_m": round(limit, 6),
@@ -211,3 +213,55 @@ def bvh_template(path, X: np.ndarray, where: str) -> Template:
     t = Template(list(sk.names), list(sk.parents), s * pos[0], ends, kind="user")
     check_on_body(t, X, f"{where} ({path})")
     return t
+
+
+TEMPLATE_FORMAT = "deep4d-skeleton-template"
+
+
+def json_template(path, X: np.ndarray, where: str) -> Template:
+    """A user template written as JSON in the capture's own space (Z up, metres), e.g. by Blender's *Fit
+    Skeleton* from a posed armature: ``{"format": "deep4d-skeleton-template", "version": 1, "names": [...],
+    "parents": [...] (-1 for the root, parents before children), "joints": [[x, y, z], ...], "ends": {name:
+    [x, y, z]} (optional: where a leaf bone ends)}``; checked against ``X`` (on the body, of its size)."""
+    from ..core import checks
+    from ..core.fileio import read_json
+    from ..rig.skeleton_fit import Template
+    from ..rig.skeleton_template import check_on_body
+    path = Path(path)
+    d = read_json(path, what="skeleton template", kind="other")
+    checks.check_format(d, path, format=TEMPLATE_FORMAT, version=1, what="skeleton template")
+    names, parents = d.get("names"), d.get("parents")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
+        raise Deep4DError(f"{path}: field 'names' must list the joints' names")
+    if len(set(names)) != len(names):
+        raise Deep4DError(f"{path}: field 'names' names a joint twice")
+    if not isinstance(parents, list) or len(parents) != len(names) or not all(
+            isinstance(q, int) and not isinstance(q, bool) and -1 <= q < j for j, q in enumerate(parents)):
+        raise Deep4DError(f"{path}: field 'parents' must give each joint's parent index (-1 for the root), "
+                          "parents before children")
+    joints = _points(d.get("joints"), path, "field 'joints'")
+    if joints.shape != (len(names), 3):
+        raise Deep4DError(f"{path}: field 'joints' must be {len(names)} points [x, y, z], not shape {joints.shape}")
+    ends = {}
+    for name, e in (d.get("ends") or {}).items():
+        if name not in names:
+            raise Deep4DError(f"{path}: field 'ends' names {name!r}, which is not a joint")
+        e = _points(e, path, f"field 'ends' of {name}")
+        if e.shape != (3,):
+            raise Deep4DError(f"{path}: field 'ends' of {name} must be a point [x, y, z]")
+        ends[names.index(name)] = e
+    t = Template(list(names), list(parents), joints, ends, kind="user")
+    check_on_body(t, X, f"{where} ({path})")
+    return t
+
+
+def _points(value, path, what: str) -> np.ndarray:
+    """Real, finite numbers (float64), or one line naming ``what`` in ``path``."""
+    from ..core import checks
+    try:
+        arr = checks.check_real_array(value, f"{path}", what).astype(np.float64)
+    except (TypeError, ValueError):
+        raise Deep4DError(f"{path}: {what} must hold numbers") from None
+    if not np.isfinite(arr).all():
+        raise Deep4DError(f"{path}: {what} holds a value that is not finite")
+    return arr
