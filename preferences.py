@@ -50,12 +50,5 @@ def training_python(context=None) -> str:
 
 classes = (DEEP4D_AP_preferences,)
 
-
-def register():
-    for c in classes:
-        bpy.utils.register_class(c)
-
-
-def unregister():
-    for c in reversed(classes):
-        bpy.utils.unregister_class(c)
+# Blender's own pair: register in order, unregister in reverse.
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -5,12 +5,5 @@ from . import main
 
 classes = (*main.classes,)
 
-
-def register():
-    for c in classes:
-        bpy.utils.register_class(c)
-
-
-def unregister():
-    for c in reversed(classes):
-        bpy.utils.unregister_class(c)
+# Blender's own pair: register in order, unregister in reverse.
+register, unregister = bpy.utils.register_classes_factory(classes)
