@@ -42,7 +42,9 @@ import numpy as np
 
 from . import playstate
 from .character import LATENT_DIM, LATENTS, ROOT_POSITION, ROOT_ROTATION, check_schema, resolve_path
-from .deep4d_addon.playback import baked, decoders, frames as playback
+from .deep4d_addon.playback import frames as playback
+from .deep4d_addon.playback.baked import baked_numbers, baked_tracks, describe_value
+from .deep4d_addon.playback.decoders import CapturedTextures, ModelDecoders, check_capture_folder
 from .deep4d_addon.io.capture import Capture
 from .deep4d_addon.io.capture_format import CAPTURE_JSON
 from .deep4d_addon.core.errors import Deep4DError
@@ -109,7 +111,7 @@ def bake_layout(obj) -> tuple:
 
 def read_baked(obj) -> dict:
     """{sequence: (mu (T, D), root_position (T, 3), root_rotation (T, 4))} from the character's properties."""
-    return baked.baked_tracks(read_id_table(obj, LATENTS), read_id_table(obj, ROOT_POSITION),
+    return baked_tracks(read_id_table(obj, LATENTS), read_id_table(obj, ROOT_POSITION),
                                  read_id_table(obj, ROOT_ROTATION), obj.get(LATENT_DIM),
                                  frames={q.name: q.frames for q in obj.deep4d.sequences})
 
@@ -134,7 +136,7 @@ def read_mocap(obj, latent_dim: int) -> tuple:
     if MOCAP_LATENTS not in obj:
         raise Deep4DError(f"{obj.name} has no mocap drive baked ({MOCAP_LATENTS}); drive it from an armature "
                           "(Drive from Armature, in the Character panel)")
-    arrays = [baked.baked_numbers(obj.get(key), key, width, None, unit, MOCAP_AGAIN) for key, width, unit in (
+    arrays = [baked_numbers(obj.get(key), key, width, None, unit, MOCAP_AGAIN) for key, width, unit in (
         (MOCAP_LATENTS, latent_dim, " (the model's code size)"), (MOCAP_ROOT_POSITION, 3, ""),
         (MOCAP_ROOT_ROTATION, 4, ""))]
     if len({len(a) for a in arrays}) != 1:
@@ -198,7 +200,7 @@ def stored_graph_dict(obj) -> dict:
         raise Deep4DError(f"{obj.name} has no motion graph ({GRAPH}); build it (Build Motion Graph, in the "
                           "Character panel)")
     if not hasattr(g, "to_dict"):
-        raise Deep4DError(f"{GRAPH} is {baked.describe_value(g)}, expected the motion graph's properties; "
+        raise Deep4DError(f"{GRAPH} is {describe_value(g)}, expected the motion graph's properties; "
                           "build it again")
     return g.to_dict()
 
@@ -348,7 +350,7 @@ class ObjectSources:
                 except Deep4DError as e:
                     cap, note = None, f"{e}; the model's shapes play without the capture's textures"
                 if cap is not None and cap.has_textures:
-                    textures = decoders.CapturedTextures(cap, seq.name)
+                    textures = CapturedTextures(cap, seq.name)
             track = playback.decoded_sequence(self.baked_latents(obj), seq.name, decoders, timing=timing,
                                               textures=textures)
             track.note = note
@@ -426,7 +428,7 @@ class ObjectSources:
                               "it again (Drive from Armature, in the Character panel)")
         if s.mocap_learnt_space > 0.0 and MOCAP_NEAREST in obj:
             from .deep4d_addon.mocap.drive import pull
-            nearest = baked.baked_numbers(obj.get(MOCAP_NEAREST), MOCAP_NEAREST, decoders.model.latent_dim,
+            nearest = baked_numbers(obj.get(MOCAP_NEAREST), MOCAP_NEAREST, decoders.model.latent_dim,
                                              len(codes), " (the model's latent size)", MOCAP_AGAIN)
             codes = pull(codes, nearest, s.mocap_learnt_space)
         name = f"mocap drive ({s.mocap_armature or 'armature'})"
@@ -447,7 +449,7 @@ class ObjectSources:
         """The capture at ``path``, opened once; asked again on every build, so one that went away is
         dropped (its files are opened afresh when it is back) and named: ``capture folder not found``."""
         try:
-            decoders.check_capture_folder(path)
+            check_capture_folder(path)
         except Deep4DError:
             self.capture = self.capture_path = None
             raise
@@ -457,13 +459,13 @@ class ObjectSources:
             self.capture_path = path
         return self.capture
 
-    def open_model(self, path: str) -> decoders.ModelDecoders:
+    def open_model(self, path: str) -> ModelDecoders:
         if not path or not os.path.isfile(os.path.join(path, "model.json")):
             self.decoders = self.model_path = None
             raise Deep4DError(f"model folder not found: {path or '(none)'}")
         if self.decoders is None or self.model_path != path:
             self.decoders = None
-            self.decoders = decoders.ModelDecoders.open(path)
+            self.decoders = ModelDecoders.open(path)
             self.model_path = path
         return self.decoders
 

@@ -517,7 +517,7 @@ def test_a_capture_folder_deleted_while_rendering_frames_in_a_fresh_process(capt
         bpy.ops.deep4d.import_capture(directory={str(capture)!r})
         obj = bpy.context.active_object
         scene = bpy.context.scene
-        from deep4d.deep4d_addon import playback        # a second goes by while the frames render:
+        from deep4d.deep4d_addon.playback import frames as playback       # a second goes by while the frames render:
         now = [100.0]
         playback.clock = lambda: now[0]
         for f in range(1, 6):
