@@ -126,7 +126,10 @@ class DEEP4D_OT_fit_skeleton(CharacterJob, bpy.types.Operator):
                 return _fail(self, str(e))
         argv = rig_argv(capture, out, template=template, rest_frame=rest_frame)
         job = fit_job(context, "Fit Skeleton", argv, out, scratch)
-        return launch(self, job, lambda: f"Fit Skeleton: done; the fitted capture is {out}")
+        result = launch(self, job, lambda: f"Fit Skeleton: done; the fitted capture is {out}")
+        if job.proc is None and scratch:        # the job never started (another one runs): no on_done
+            shutil.rmtree(scratch, ignore_errors=True)
+        return result
 
 
 classes = (DEEP4D_OT_fit_skeleton,)
