@@ -250,15 +250,21 @@ def check_model_fits(obj, model, model_dir: str) -> None:
                           "it on this capture")
 
 
-_bakes_issued: dict = {}        # session_uid -> the highest bake_version given out this session
+_versions_issued: dict = {}     # (version property, session_uid) -> the highest number given out this session
+
+
+def next_version(obj, prop: str) -> int:
+    """A value of the character's counter ``prop`` (``bake_version``, ``mocap_version``) it has never had in
+    this session: after an undo brought back an earlier number, the next bake must not reuse one whose
+    arrays playback still holds."""
+    key = (prop, obj.session_uid)
+    n = max(getattr(obj.deep4d, prop), _versions_issued.get(key, 0)) + 1
+    _versions_issued[key] = n
+    return n
 
 
 def next_bake_version(obj) -> int:
-    """A bake_version this character has never had in this session: after an undo brought back an earlier
-    number, the next bake must not reuse one whose latents playback still holds."""
-    n = max(obj.deep4d.bake_version, _bakes_issued.get(obj.session_uid, 0)) + 1
-    _bakes_issued[obj.session_uid] = n
-    return n
+    return next_version(obj, "bake_version")
 
 
 def bake_model(obj, model_dir: str) -> str:

@@ -87,6 +87,23 @@ def _bone_order(arm) -> list:
     return max(trees, key=len)
 
 
+def armature_search(self, context, edit_text):
+    """The armatures of the file whose names hold ``edit_text`` (a StringProperty's ``search=``)."""
+    return [o.name for o in bpy.data.objects if o.type == 'ARMATURE' and edit_text.lower() in o.name.lower()]
+
+
+def default_armature(context, *known: str) -> str:
+    """The armature an operator's dialog starts with: the first of ``known`` that exists, else a selected
+    armature, else the scene's first, else ""."""
+    for name in known:
+        if armature_bones(name) is not None:
+            return name
+    picked = [o for o in context.selected_objects if o.type == 'ARMATURE']
+    if picked:
+        return picked[0].name
+    return next((o.name for o in context.scene.objects if o.type == 'ARMATURE'), "")
+
+
 def armature_template(arm, obj, depsgraph) -> dict:
     """The armature as posed now, as a skeleton template for the engine's ``rig`` (``--template FILE.json``):
     its largest bone hierarchy's names and parents, each bone's head as a joint and each leaf bone's tail as

@@ -18,6 +18,7 @@ import contextlib
 import bpy
 
 from . import playstate
+from .mocap import armature_search
 
 # Blender 4.5+ wants path properties that may hold "//" paths to say so; 4.2-4.4 lack the option.
 PATH_OPTIONS = {'PATH_SUPPORTS_BLEND_RELATIVE'} if bpy.app.version >= (4, 5, 0) else set()
@@ -95,10 +96,6 @@ def _joint_map_bone_search(self, context, edit_text):
     return [n for n in names if edit_text.lower() in n.lower()]
 
 
-def _armature_search(self, context, edit_text):
-    return [o.name for o in bpy.data.objects if o.type == 'ARMATURE' and edit_text.lower() in o.name.lower()]
-
-
 class Deep4DJointMapItem(bpy.types.PropertyGroup):
     """One row of a character's joint map: the capture's canonical joint ``target`` (also the item's ``name``)
     is driven by the armature bone ``source`` (empty: unmapped)."""
@@ -174,7 +171,7 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
     joint_map: bpy.props.CollectionProperty(type=Deep4DJointMapItem, name="Joint Map")
     joint_map_index: bpy.props.IntProperty(name="Active Joint", min=0)
     joint_map_armature: bpy.props.StringProperty(
-        name="Bones Of", description="Armature whose bones the joint map names", search=_armature_search)
+        name="Bones Of", description="Armature whose bones the joint map names", search=armature_search)
     joint_map_name: bpy.props.StringProperty(name="Preset Name", description="Name of the joint map (kept in "
                                              "its preset file)")
     # -- mocap drive (operators/drive_ops.py bakes it: the deep4d_mocap_* ID properties) ---------------------

@@ -27,22 +27,15 @@ from .. import character, idprops, sources
 from ..deep4d_addon.core.errors import Deep4DError
 from ..deep4d_addon.model.modelfile import MODEL_JSON
 from ..mocap import (MIN_BONE_LENGTH, PRESET_ITEMS as _PRESET_ITEMS, PRESETS,  # noqa: F401  (public here too)
-                     ArmatureRest, action_frames, find_armature, resolve_preset, sample_armature, scene_fps)
+                     ArmatureRest, action_frames, armature_search, default_armature, find_armature, resolve_preset,
+                     sample_armature, scene_fps)
 from .common import active_character, refresh, fail as _fail
 
 MAXFRAME = sources.MAXFRAME     # Blender's last scene frame (and -MAXFRAME its first)
-_versions_issued: dict = {}     # session_uid -> the highest mocap_version given out this session
-
-
-def _armature_search(self, context, edit_text):
-    return [o.name for o in bpy.data.objects if o.type == 'ARMATURE' and edit_text.lower() in o.name.lower()]
 
 
 def next_mocap_version(obj) -> int:
-    """A mocap_version this character has never had in this session (an undo may bring back an old one)."""
-    n = max(obj.deep4d.mocap_version, _versions_issued.get(obj.session_uid, 0)) + 1
-    _versions_issued[obj.session_uid] = n
-    return n
+    return character.next_version(obj, "mocap_version")
 
 
 def check_drivable(obj) -> str:
@@ -151,7 +144,7 @@ class DEEP4D_OT_drive_from_armature(bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
 
     armature: bpy.props.StringProperty(name="Armature", description="Armature object whose action drives the "
-                                       "character", search=_armature_search)
+                                       "character", search=armature_search)
     preset: bpy.props.EnumProperty(name="Joint Names", description="Naming convention of the armature's bones",
                                    items=_PRESET_ITEMS, default='AUTO')
     frame_offset: bpy.props.IntProperty(name="Frame Offset", description="Scene frames between the action's "
@@ -169,14 +162,7 @@ class DEEP4D_OT_drive_from_armature(bpy.types.Operator):
     def invoke(self, context, event):
         if not self.armature:
             obj = active_character(context)
-            picked = [o for o in context.selected_objects if o.type == 'ARMATURE']
-            known = obj.deep4d.mocap_armature if obj is not None else ""
-            if known and bpy.data.objects.get(known) is not None:
-                self.armature = known
-            elif picked:
-                self.armature = picked[0].name
-            else:
-                self.armature = next((o.name for o in context.scene.objects if o.type == 'ARMATURE'), "")
+            self.armature = default_armature(context, obj.deep4d.mocap_armature if obj is not None else "")
         return context.window_manager.invoke_props_dialog(self)
 
     def execute(self, context):

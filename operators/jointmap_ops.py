@@ -21,8 +21,8 @@ from .. import character
 from ..deep4d_addon.rig import jointmap
 from ..deep4d_addon.core.errors import Deep4DError
 from ..deep4d_addon.rig.retarget import CANONICAL_JOINTS
-from ..mocap import (PRESET_ITEMS as _PRESET_ITEMS, PRESETS, armature_bones, list_map,  # noqa: F401 (public here too)
-                     panel_lines, resolve_preset)
+from ..mocap import (PRESET_ITEMS as _PRESET_ITEMS, PRESETS, armature_bones, armature_search,  # noqa: F401
+                     default_armature, list_map, panel_lines, resolve_preset)
 from .common import OnCharacter, active_character, fail as _fail
 
 
@@ -38,21 +38,10 @@ def set_map(obj, joints: dict) -> None:
 
 
 def _pick_armature(context, obj) -> str:
-    s = obj.deep4d
-    for name in (s.joint_map_armature, s.mocap_armature):
-        if armature_bones(name) is not None:
-            return name
-    picked = [o for o in context.selected_objects if o.type == 'ARMATURE']
-    if picked:
-        return picked[0].name
-    return next((o.name for o in context.scene.objects if o.type == 'ARMATURE'), "")
+    return default_armature(context, obj.deep4d.joint_map_armature, obj.deep4d.mocap_armature)
 
 
 _FILL_ITEMS = [it for it in _PRESET_ITEMS if it[0] != 'CUSTOM']
-
-
-def _armature_search(self, context, edit_text):
-    return [o.name for o in bpy.data.objects if o.type == 'ARMATURE' and edit_text.lower() in o.name.lower()]
 
 
 def fill_joint_map(obj, arm_name: str, preset: str = 'AUTO') -> str:
@@ -83,7 +72,7 @@ class DEEP4D_OT_fill_joint_map(OnCharacter, bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
 
     armature: bpy.props.StringProperty(name="Armature", description="Armature whose bones the map names",
-                                       search=_armature_search)
+                                       search=armature_search)
     preset: bpy.props.EnumProperty(name="Joint Names", description="Naming convention to fill the list from",
                                    items=_FILL_ITEMS, default='AUTO')
 
