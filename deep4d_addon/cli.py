@@ -97,7 +97,6 @@ def cmd_inspect(args) -> dict:
     from .model.modelfile import MODEL_JSON
     folder = Path(args.capture)
     if (folder / MODEL_JSON).is_file() and not (folder / CAPTURE_JSON).is_file():
-        from .io import describe
         from .model.modelfile import model_summary
         return model_summary(args.capture)
     return Capture.open(args.capture).summary()

@@ -8,7 +8,8 @@ import pytest
 from _support import render_blend_in_fresh_process, run_blender_script, image_pixels
 from deep4d_addon.io import pngio
 from deep4d_addon.io.capture import Capture
-from deep4d_addon.model.decoding import AppearanceDecoder, to_rgb8
+from deep4d_addon.io.textures import to_rgb8
+from deep4d_addon.model.decoding import AppearanceDecoder
 from deep4d_addon.model.modelfile import ModelFolder
 
 

@@ -109,7 +109,7 @@ and ``baselines.<…>.parts.<part>.…`` (as the model's); a baseline that canno
 
 Textures (a model with an appearance part, a capture with textures; ``--no-textures`` skips them): each
 frame's texture is decoded at the full size by ``appearance_decoder.onnx`` from the same encoded code,
-rounded to 8 bits as Blender stores it (:func:`deep4d_addon.model.decoding.to_rgb8`) and compared with the
+rounded to 8 bits as Blender stores it (:func:`deep4d_addon.io.textures.to_rgb8`) and compared with the
 captured texture, frame by frame (nothing is held in memory but one frame): ``tex_mse``, ``tex_psnr`` and
 ``tex_ssim`` join the mesh figures under ``sequences.<name>.<group>`` and ``overall.<group>`` (definitions in
 :mod:`deep4d_addon.evaluation.metrics`: MSE of RGB values in [0, 1]; PSNR = 10 log10(1 / MSE) over the group's frames;

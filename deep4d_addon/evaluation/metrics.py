@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry.spatial import PointIndex, rmse  # noqa: F401  (eval's figure; defined with the distances)
+from ..geometry.spatial import PointIndex
 from ..geometry.surface import StretchStats
 
 def directed_hausdorff(a: np.ndarray, b: np.ndarray, table: np.ndarray | None = None, *,

@@ -19,7 +19,8 @@ from .trainingset import TrainingSet
 def texture_figures(result: dict, model: ModelFolder, capture: Capture, groups: dict, per_seq: dict,
                     baselines: bool, progress, train_set=None) -> None:
     """Adds tex_mse / tex_psnr / tex_ssim to ``result`` (and ``baselines.mean_texture``), streamed."""
-    from ..model.decoding import AppearanceDecoder, to_rgb8
+    from ..io.textures import to_rgb8
+    from ..model.decoding import AppearanceDecoder
     S = model.texture_size
     if tuple(capture.texture_size) != (S, S):
         raise Deep4DError(f"{capture.root}: textures are {capture.texture_size[0]}x{capture.texture_size[1]}, "

@@ -154,6 +154,17 @@ def _open_text(path: Path, label: str):
     return f
 
 
+def _header_line(stream, regex, expected: str, label: str):
+    """(line number, match) of the MOTION header's next non-blank line, or one line saying what was expected."""
+    n, line = stream.next()
+    while line is not None and not line.strip():
+        n, line = stream.next()
+    m = regex.match(line) if line is not None else None
+    if m is None:
+        raise Deep4DError(f"{label} line {n}: expected {expected}")
+    return n, m
+
+
 def read_bvh(path) -> tuple[Skeleton, Motion, BvhInfo]:
     """Read a BVH file as it is: the file's own units and axes (usually Y up).
 
@@ -205,12 +216,7 @@ def _read(f, path: Path, label: str):
     stream = _Lines(rest, motion_line + 1, blocks)
 
     # --- MOTION header
-    n, line = stream.next()
-    while line is not None and not line.strip():
-        n, line = stream.next()
-    m = _FRAMES_RE.match(line) if line is not None else None
-    if m is None:
-        raise Deep4DError(f"{label} line {n}: expected 'Frames: N' after MOTION")
+    n, m = _header_line(stream, _FRAMES_RE, "'Frames: N' after MOTION", label)
     try:
         num_frames = int(m.group(1))
     except ValueError:
@@ -223,12 +229,7 @@ def _read(f, path: Path, label: str):
                           f"joint poses (their rotations would take {num_frames * J * 32 / 2**30:.1f} GiB); split the "
                           "clip")
     frames_line = n
-    n, line = stream.next()
-    while line is not None and not line.strip():
-        n, line = stream.next()
-    m = _FTIME_RE.match(line) if line is not None else None
-    if m is None:
-        raise Deep4DError(f"{label} line {n}: expected 'Frame Time: seconds' after Frames")
+    n, m = _header_line(stream, _FTIME_RE, "'Frame Time: seconds' after Frames", label)
     try:
         frame_time = float(m.group(1))
     except ValueError:

@@ -15,7 +15,8 @@ array) to decode straight into memory of your own (e.g. the array handed to ``fo
 
 Textures (a model with an appearance part)::
 
-    from deep4d_addon.model.decoding import AppearanceDecoder, to_rgb8
+    from deep4d_addon.model.decoding import AppearanceDecoder
+    from deep4d_addon.io.textures import to_rgb8
 
     tex = AppearanceDecoder(model)                 # sessions opened per level of detail, on first use
     tex.lods                                       # [16, 32, 64, 128, 256]: sizes available
@@ -33,7 +34,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.textures import to_rgb8  # noqa: F401  (decoders hand it on: the texture layout is io's)
 
 from ..rig import quat
 from ..core.errors import Deep4DError

@@ -21,6 +21,16 @@ from . import quat, quatf
 from ..core.errors import Deep4DError
 
 
+def check_hierarchy(names, parents, count: int, where: str, fields: str, item: str = "joint") -> None:
+    """A joint hierarchy's rule: ``count`` joints, as many names and parents, each parent before its child
+    (-1 for a root); one line naming ``where`` and the first joint that breaks it."""
+    if not (len(names) == len(parents) == count):
+        raise Deep4DError(f"{where}: {fields} differ in length")
+    for j, p in enumerate(parents):
+        if p >= j:
+            raise Deep4DError(f"{where}: {item} {names[j]!r} comes before its parent")
+
+
 @dataclass
 class Skeleton:
     names: list[str]
@@ -30,11 +40,7 @@ class Skeleton:
 
     def __post_init__(self):
         self.offsets = np.asarray(self.offsets, dtype=np.float64).reshape(-1, 3)
-        if not (len(self.names) == len(self.parents) == len(self.offsets)):
-            raise Deep4DError("skeleton: names, parents and offsets differ in length")
-        for j, p in enumerate(self.parents):
-            if p >= j:
-                raise Deep4DError(f"skeleton: joint {self.names[j]!r} comes before its parent")
+        check_hierarchy(self.names, self.parents, len(self.offsets), "skeleton", "names, parents and offsets")
         if len(set(self.names)) != len(self.names):
             raise Deep4DError("skeleton: joint names are not unique")
 

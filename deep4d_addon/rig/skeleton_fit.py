@@ -39,6 +39,7 @@ import numpy as np
 
 from . import classic_lbs, quat
 from ..core.errors import Deep4DError
+from .skeleton import check_hierarchy
 
 __all__ = ["Template", "SkeletonFit", "fit_skeleton", "held_out_frames", "MIN_FRAMES"]
 
@@ -75,11 +76,8 @@ class Template:
 
     def __post_init__(self):
         self.joints = np.asarray(self.joints, dtype=np.float64).reshape(-1, 3)
-        if not (len(self.names) == len(self.parents) == len(self.joints)):
-            raise Deep4DError("skeleton fit: the template's names, parents and joints differ in length")
-        for j, p in enumerate(self.parents):
-            if p >= j:
-                raise Deep4DError(f"skeleton fit: template joint {self.names[j]!r} comes before its parent")
+        check_hierarchy(self.names, self.parents, len(self.joints), "skeleton fit",
+                        "the template's names, parents and joints", item="template joint")
 
 
 @dataclass
