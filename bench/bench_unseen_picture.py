@@ -23,7 +23,7 @@ seen flat on (orthographic) from 25 degrees off the truth's facing at that frame
 view and placement for its three meshes (centred on the truth's bounding box, so a model that drifts shows it).
 Stretch is eval's (:data:`deep4d_addon.geometry.surface.STRETCH`): |log(edge length / that edge's mean length over the
 training frames)|, p99.9 over the frame's edges.  Rendered by Blender's Workbench in a child process
-(``bench/render_panels.py``, run with this Python, which must have the bpy module).
+(``blender_child/render_panels.py``, through ``core.blender``: this Python's bpy module or ``$DEEP4D_BLENDER``).
 
 ``--json``: per shown frame and column the RMSE, the largest vertex error and the stretch p99.9 and max; the
 same over the whole clip; the rig's ``k`` and cross-validation; the seconds each step took.  Metres.
@@ -45,6 +45,7 @@ import numpy as np
 
 import bench_drive as bd
 from _common import ROOT
+from deep4d_addon.core import blender
 from deep4d_addon.core.errors import Deep4DError
 
 COLUMNS = ("ground_truth", "model", "lbs_classic")
@@ -59,7 +60,6 @@ RULE = (0.82, 0.82, 0.82)
 # under the studio light and not grey like the truth).
 RAMP = np.array([(0.23, 0.30, 0.75), (0.16, 0.62, 0.95), (0.30, 0.85, 0.60), (0.85, 0.90, 0.25),
                  (0.98, 0.55, 0.15), (0.80, 0.10, 0.10)])
-RENDERER = ROOT / "bench" / "render_panels.py"
 
 
 # -- figures -------------------------------------------------------------------------------------------------
@@ -257,7 +257,7 @@ def layout(rows, faces, labels, scale_m: float) -> dict:
 
 
 def render(scene: dict, png: Path, timeout: float = 300) -> float:
-    """Draw the scene of :func:`layout` with ``render_panels.py`` in a child Python (this one, with bpy)."""
+    """Draw the scene of :func:`layout` with ``blender_child/render_panels.py`` in Blender (a child process)."""
     png = Path(png).absolute()
     png.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="deep4d_picture_") as tmp:
@@ -271,13 +271,10 @@ def render(scene: dict, png: Path, timeout: float = 300) -> float:
         np.savez(npz, **arrays)
         out = png.with_name(png.stem + ".part.png")
         t0 = time.monotonic()
-        r = subprocess.run([sys.executable, str(RENDERER), str(npz), str(out)], capture_output=True, text=True,
-                           timeout=timeout, cwd=tmp)
+        blender.run_script("render_panels.py", [npz, out], timeout=timeout)
         seconds = time.monotonic() - t0
-        log = r.stdout + r.stderr
-        if r.returncode != 0 or "Traceback" in log or not out.is_file():
-            raise Deep4DError(f"rendering failed (exit {r.returncode}; {sys.executable} needs the bpy module):\n"
-                              + log[-3000:])
+        if not out.is_file():
+            raise Deep4DError(f"{out}: Blender did not write the picture")
         os.replace(out, png)
     return seconds
 

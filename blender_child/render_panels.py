@@ -1,8 +1,10 @@
 """Blender side of the bench pictures: render coloured meshes and text, flat on, into one PNG (bpy only).
 
-    .venv/bin/python bench/render_panels.py SCENE.npz OUT.png
+    .venv/bin/python blender_child/render_panels.py -- SCENE.npz OUT.png
+    blender -b --factory-startup --python blender_child/render_panels.py -- SCENE.npz OUT.png
 
-Run as a child process by a bench (the engine never imports bpy): the bench lays everything out in numpy,
+Run as a child process (``deep4d_addon.core.blender.run_script``; the engine never imports bpy) by the report
+and the unseen-motion bench: the caller lays everything out in numpy,
 already in the camera's frame (x right, y up, z towards the viewer, metres), and this script only draws it
 with Workbench (studio light, vertex colours, white background, the Standard view transform so the colours
 are those asked for) through an orthographic camera looking down -z.
@@ -98,7 +100,8 @@ def render(scene_npz: str, png: str) -> float:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 3:
+    ARGS = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    if len(ARGS) != 2:
         sys.exit(__doc__.split("\n\n")[1])
-    seconds = render(sys.argv[1], sys.argv[2])
-    print(f"RENDERED {sys.argv[2]} in {seconds:.1f} s")
+    seconds = render(ARGS[0], ARGS[1])
+    print(f"RENDERED {ARGS[1]} in {seconds:.1f} s")
