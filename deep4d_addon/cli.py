@@ -180,6 +180,9 @@ def _is_graph_file(path) -> bool:
 def cmd_graph(args) -> dict:
     from .model.modelfile import ModelFolder
     from .motiongraph import build, graph as mg
+    if args.image:              # before any work: the pictures need the training Python's matplotlib
+        from .motiongraph.picture import require_matplotlib
+        require_matplotlib("graph --image", "run without --image for the graph alone")
     images = [(f"{args.image}_graph.png", "graph picture", None), (f"{args.image}_similarity.png",
                                                                     "similarity picture", None)] \
         if args.image else []
