@@ -424,7 +424,8 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--candidates", choices=("auto", "all", "minima"), default=None,
                     help="transitions costed: every pair of frames (all), local minima of a pre-cost (minima) or "
                          "all below 160 nodes (auto, default)")
-    gr.add_argument("--image", metavar="PREFIX", help="also write PREFIX_graph.png and PREFIX_similarity.png")
+    gr.add_argument("--image", metavar="PREFIX", help="also write PREFIX_graph.png and PREFIX_similarity.png "
+                    "(needs matplotlib: the training Python has it)")
     gr.add_argument("--overwrite", action="store_true", help="replace the pictures, and OUT.json even when it is "
                     "not a motion graph, if they exist (a motion graph file is replaced without it)")
     gr.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")

@@ -13,7 +13,7 @@ Modules
 ``render``      a planned performance's codes (latent blending, eq. 5) and root motion, frame by frame.
 ``shortest``    Dijkstra, the one implementation the build's pruning and the planner share.
 ``parametric``  two cyclic motions (a walk and a run) blended by a speed parameter, aligned by DTW.
-``picture``     the graph and the similarity matrix drawn as images.
+``picture``     the graph and the similarity matrix drawn as PNG pictures (matplotlib, imported only there).
 
 Nodes, edges, timing
 --------------------

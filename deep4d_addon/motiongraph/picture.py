@@ -286,27 +286,31 @@ def _draw_strips(ax, seqs: list[dict], colours: np.ndarray) -> None:
 
 
 def _draw_transitions(ax, seqs: list[dict], tr: Transitions, max_frames: int):
-    """The arcs (one LineCollection coloured by cost, costliest first so cheap ones show, loops last and
-    thicker) and the landing dots; returns the collection (for the colour bar) or None without transitions."""
+    """The arcs coloured by cost (the costliest first so cheap ones show, translucent when there are many;
+    the loops after them, thicker and opaque) and the landing dots; returns the colour scale (for the colour
+    bar) or None without transitions."""
+    from matplotlib.cm import ScalarMappable
     from matplotlib.collections import LineCollection
     from matplotlib.colors import Normalize
     k = tr.cost.size
     if not k:
         return None
-    loops = np.isin(np.arange(k), [s["loop"] for s in seqs if s["loop"] >= 0])
-    order = np.lexsort((-tr.cost, loops))
     c = tr.cost
     lo, hi = float(c.min()), float(c.max())
     if hi <= lo:
         lo, hi = lo - 0.5 * abs(lo) - 1e-6, hi + 0.5 * abs(hi) + 1e-6
-    norm = Normalize(lo, hi)
-    lines = LineCollection(arc_points(tr, len(seqs), max_frames)[order], cmap="viridis_r", norm=norm,
-                           linewidths=np.where(loops[order], 3.2, 1.3), zorder=2, capstyle="round")
-    lines.set_array(c[order])
-    ax.add_collection(lines)
-    ax.scatter(tr.target_frame, row_y(tr.target_sequence, len(seqs)) + STRIP_HEIGHT / 2, c=c, cmap="viridis_r",
-               norm=norm, s=16, edgecolors="0.15", linewidths=0.6, zorder=4)
-    return lines
+    scale = ScalarMappable(Normalize(lo, hi), "viridis_r")
+    loops = np.isin(np.arange(k), [s["loop"] for s in seqs if s["loop"] >= 0])
+    order = np.argsort(-c, kind="stable")
+    arcs = arc_points(tr, len(seqs), max_frames)
+    for sel, width, alpha, z in ((order[~loops[order]], 1.3, float(np.clip(8 / np.sqrt(k), 0.3, 1.0)), 2.0),
+                                 (order[loops[order]], 3.2, 1.0, 2.5)):
+        if sel.size:
+            ax.add_collection(LineCollection(arcs[sel], colors=scale.to_rgba(c[sel], alpha=alpha),
+                                             linewidths=width, zorder=z, capstyle="round"))
+    ax.scatter(tr.target_frame, row_y(tr.target_sequence, len(seqs)) + STRIP_HEIGHT / 2, c=scale.to_rgba(c),
+               s=16, edgecolors="0.15", linewidths=0.6, zorder=4)
+    return scale
 
 
 def graph_plot(graph: dict):
@@ -321,7 +325,7 @@ def graph_plot(graph: dict):
     ax = fig.add_subplot()
     colours = _sequence_colours(n)
     _draw_strips(ax, seqs, colours)
-    lines = _draw_transitions(ax, seqs, tr, max_frames)
+    scale = _draw_transitions(ax, seqs, tr, max_frames)
     ax.set_xlim(-0.02 * max_frames - 1, max_frames * 1.01 + 1)
     ax.set_ylim(-0.5, n - 1 + 0.85)
     ax.set_yticks(row_y(np.arange(n), n), [_short(s["name"]) for s in seqs], fontsize=9 if n <= 20 else 7)
@@ -333,8 +337,8 @@ def graph_plot(graph: dict):
     ax.set_xlabel("frame of the sequence")
     loops = sum(s["loop"] >= 0 for s in seqs)
     ax.set_title(f"Motion graph: {n} sequences, {tr.cost.size} transitions ({loops} loop{'' if loops == 1 else 's'})")
-    if lines is not None:
-        fig.colorbar(lines, ax=ax, shrink=0.9, pad=0.01, label="transition cost (low = a smooth, short blend)")
+    if scale is not None:
+        fig.colorbar(scale, ax=ax, shrink=0.9, pad=0.01, label="transition cost (low = a smooth, short blend)")
     grey = np.array([0.35, 0.35, 0.35, 1.0])
     handles = [Patch(color=grey, label="core frames (graph nodes)"),
                Patch(color=0.4 * grey + 0.6, label="blend-only frames"),
