@@ -1,6 +1,6 @@
-"""Blender side of the bench pictures: render coloured meshes and text, flat on, into one PNG (bpy only).
+"""Blender side of the pictures of meshes: render coloured meshes and text, flat on, into PNGs (bpy only).
 
-    .venv/bin/python blender_child/render_panels.py -- SCENE.npz OUT.png
+    .venv/bin/python blender_child/render_panels.py -- SCENE.npz OUT.png [SCENE2.npz OUT2.png ...]
     blender -b --factory-startup --python blender_child/render_panels.py -- SCENE.npz OUT.png
 
 Run as a child process (``deep4d_addon.core.blender.run_script``; the engine never imports bpy) by the report
@@ -101,7 +101,8 @@ def render(scene_npz: str, png: str) -> float:
 
 if __name__ == "__main__":
     ARGS = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
-    if len(ARGS) != 2:
+    if not ARGS or len(ARGS) % 2:
         sys.exit(__doc__.split("\n\n")[1])
-    seconds = render(ARGS[0], ARGS[1])
-    print(f"RENDERED {ARGS[1]} in {seconds:.1f} s")
+    for scene_npz, png in zip(ARGS[::2], ARGS[1::2]):
+        seconds = render(scene_npz, png)
+        print(f"RENDERED {png} in {seconds:.1f} s")

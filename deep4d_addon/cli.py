@@ -278,6 +278,20 @@ def cmd_rig(args) -> dict:
                                             overwrite=args.overwrite, progress=_progress(args))
 
 
+def cmd_report(args) -> dict:
+    from .core.cancel import check_active
+    from .report import build
+    opts = build.Options(eval_json=args.eval, unseen_picture=args.unseen_picture, blender=args.blender,
+                         renders=not args.no_renders, frames_per_sequence=args.frames, overwrite=args.overwrite)
+    rep = build.build_report(args.model_dir, args.capture, args.out, opts, progress=_progress(args),
+                             cancel=check_active)
+    t2 = rep["table2"]
+    return {"report": rep["report"], "json": rep["report"][:-len("report.html")] + build.REPORT_JSON,
+            "pictures": [p["file"] for p in rep["pictures"] if p.get("file")],
+            "compression": {o["name"]: o["ratio_folder"] for o in t2["originals"]},
+            "model_bytes": t2["model"]["folder_bytes"], "seconds": rep["seconds"]}
+
+
 def _stretch_summary(st, captured) -> dict | None:
     """The drive's per-frame stretch p99.9, with the training capture's own for comparison (model.json)."""
     import numpy as np
@@ -496,6 +510,29 @@ def build_parser() -> argparse.ArgumentParser:
     rg.add_argument("--overwrite", action="store_true", help="replace OUT_CAPTURE if it is a capture")
     rg.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     rg.set_defaults(func=cmd_rig)
+    rp = sub.add_parser("report", help="write a report a user can read: Tables 1 and 2 with pictures (HTML + JSON)",
+                        description="Write OUT_DIR/report.html (self-contained), report.json and images/: Table 1 "
+                                    "(eval's figures for the model and every baseline, per sequence and split), "
+                                    "Table 2 (the capture as OBJ + PNG, Alembic + PNG and Draco + JPEG against the "
+                                    "model folder, measured), and pictures: captured | decoded | error, a latent "
+                                    "interpolation, the motion graph, the training curves.  Renders come from "
+                                    "Blender in a child process (this Python's bpy module or --blender); plots "
+                                    "need matplotlib.")
+    rp.add_argument("model_dir", metavar="MODEL_DIR")
+    rp.add_argument("capture", metavar="CAPTURE")
+    rp.add_argument("out", metavar="OUT_DIR")
+    rp.add_argument("--eval", metavar="EVAL.json", help="the eval --json report of MODEL_DIR on CAPTURE to quote "
+                                                        "(default: evaluated here)")
+    rp.add_argument("--unseen-picture", metavar="PNG", help="bench/bench_unseen_picture.py's picture to include "
+                                                            "(decoded against classic LBS on a motion never captured)")
+    rp.add_argument("--frames", type=int, default=3, metavar="N",
+                    help="frames shown per sequence in captured | decoded | error (default 3)")
+    rp.add_argument("--blender", metavar="PATH", help="a Blender binary to render with (default: $DEEP4D_BLENDER, "
+                                                      "else this Python's bpy module)")
+    rp.add_argument("--no-renders", action="store_true", help="no Blender: tables, plots and the graph only")
+    rp.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it is a Deep4D report")
+    rp.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    rp.set_defaults(func=cmd_report)
     return p
 
 

@@ -84,12 +84,13 @@ def test_merge_into_moves_new_folders_whole_merges_existing_ones_and_removes_the
         "bvh", "bvh/run.bvh", "bvh/walk.bvh", "run", "run/vertices.npy", "walk"]
 
 
-def test_the_manifests_fileio_recognises_are_the_capture_and_model_formats(tmp_path):
+def test_the_manifests_fileio_recognises_are_the_capture_model_and_report_formats(tmp_path):
     from deep4d_addon.io import capture_format
     from deep4d_addon.model import modelfile
+    from deep4d_addon.report import build
     from deep4d_addon.core.fileio import DEEP4D_MANIFESTS, deep4d_folder_kind
     assert DEEP4D_MANIFESTS == {capture_format.CAPTURE_JSON: capture_format.FORMAT, modelfile.MODEL_JSON: modelfile.FORMAT,
-                                modelfile.TRAINING_JSON: modelfile.TRAINING_FORMAT}
+                                modelfile.TRAINING_JSON: modelfile.TRAINING_FORMAT, build.REPORT_JSON: build.FORMAT}
     (tmp_path / "model.json").write_text('{"format": "deep4d-model"}')
     assert deep4d_folder_kind(tmp_path) == "deep4d-model"
     (tmp_path / "model.json").write_text('{"format": "deep4d-model"')       # unreadable: not recognised

@@ -262,13 +262,14 @@ def manifest_member(folder, name, *, manifest, field: str, kind: str, real_folde
 # modelfile.TRAINING_FORMAT: a model folder whose first training has not finished yet).  Nothing else does:
 # a folder holding a file named like a checkpoint is not a model folder.
 DEEP4D_MANIFESTS = {"capture.json": "deep4d-capture", "model.json": "deep4d-model",
-                    "training.json": "deep4d-training"}
-FOLDER_NOUNS = {"deep4d-capture": "capture", "deep4d-model": "model", "deep4d-training": "model"}
+                    "training.json": "deep4d-training", "report.json": "deep4d-report"}
+FOLDER_NOUNS = {"deep4d-capture": "capture", "deep4d-model": "model", "deep4d-training": "model",
+                "deep4d-report": "report"}
 
 
 def deep4d_folder_kind(path) -> str | None:
-    """The format of the first readable manifest ``path`` holds (``"deep4d-capture"``, ``"deep4d-model"`` or
-    ``"deep4d-training"``), else None."""
+    """The format of the first readable manifest ``path`` holds (``"deep4d-capture"``, ``"deep4d-model"``,
+    ``"deep4d-training"`` or ``"deep4d-report"``), else None."""
     for name, fmt in DEEP4D_MANIFESTS.items():
         manifest = Path(path) / name
         if manifest.is_file():

@@ -219,6 +219,15 @@ class Loop:
         if self.stopped is None and epoch % int(part.checkpoint_every) == 0:
             self.save_checkpoint()
 
+    def history_record(self) -> list[dict]:
+        """The epoch lines kept (the part's ``history_keys``), figures to 6 significant digits, for model.json's
+        ``training.history``: what the report's training curves read.  Non-finite figures become None."""
+        def short(v):
+            if isinstance(v, float):
+                return float(f"{v:.6g}") if math.isfinite(v) else None
+            return v
+        return [{k: short(v) for k, v in rec.items()} for rec in self.history]
+
     def _cancelled(self, watch: CancelWatch) -> None:
         # The epoch did not finish: the checkpoint resumes at its start with the weights reached.
         self.save_checkpoint()

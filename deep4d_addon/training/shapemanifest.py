@@ -120,7 +120,7 @@ class ShapeManifest:
                          "grad_clip": self.grad_clip or None,
                          "patience": self.patience, "seed": self.seed, "device": "cuda" if self.cuda else "cpu",
                          "world_size": self.ranks.world, "threads": int(self.torch.get_num_threads()),
-                         "seconds": round(loop.seconds, 2)},
+                         "seconds": round(loop.seconds, 2), "history": loop.history_record()},
             "metrics": {"train_rmse": train_rmse, "val_rmse": val_rmse, "test_rmse": test_rmse,
                         "best_epoch": loop.best_epoch,
                         "units": "m", "latents": "mu of the encoder on the captured poses",
