@@ -268,6 +268,15 @@ def cmd_drive(args) -> dict:
             "stretch": _stretch_summary(d.get("stretch"), d.get("capture_stretch"))}
 
 
+def cmd_export(args) -> dict:
+    from .export import export_performance, performance
+    return export_performance(args.model_dir, args.out, sequence=args.sequence, track=args.track, roots=args.roots,
+                              bvh=args.bvh, joint_map=args.map, frames=performance.parse_frames(args.frames),
+                              texture=not args.no_texture, texture_size=args.texture_size, capture=args.capture,
+                              start=args.start_frame, blender_binary=args.blender, overwrite=args.overwrite,
+                              progress=_progress(args))
+
+
 def cmd_rig(args) -> dict:
     from .io import fitted_skeleton as skeleton_fit_capture
     return skeleton_fit_capture.rig_capture(args.capture, args.out, template=args.template,
@@ -492,6 +501,29 @@ def build_parser() -> argparse.ArgumentParser:
     rg.add_argument("--overwrite", action="store_true", help="replace OUT_CAPTURE if it is a capture")
     rg.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     rg.set_defaults(func=cmd_rig)
+    ex = sub.add_parser("export", help="export a performance as Alembic (with velocities) or USD, by Blender",
+                        description="Decode a performance of the model (a captured sequence, a latent track of "
+                                    "animate or drive, or a BVH clip driven now) and write it with Blender's own "
+                                    "exporter to OUT (.abc, .usd, .usdc or .usda: world vertices, one sample a "
+                                    "frame, point velocities), the textures as OUT_texture/0001.png ... beside it. "
+                                    "Runs Blender as a child process (--blender, $DEEP4D_BLENDER, or this "
+                                    "Python's bpy module).")
+    ex.add_argument("model_dir", metavar="MODEL_DIR")
+    ex.add_argument("out", metavar="OUT")
+    ex.add_argument("--sequence", metavar="NAME", help="a captured sequence (its baked latents)")
+    ex.add_argument("--track", metavar="TRACK.npy", help="a latent track written by animate or drive")
+    ex.add_argument("--roots", metavar="ROOTS.npy", help="the track's root track (frames x 7; default: the origin)")
+    ex.add_argument("--bvh", metavar="FILE.bvh", help="a mocap clip, driven as drive does")
+    ex.add_argument("--map", default="auto", metavar="PRESET|FILE.json", help="--bvh's joint naming (see drive)")
+    ex.add_argument("--frames", metavar="A:B", help="only the performance's frames A up to, not including, B")
+    ex.add_argument("--start-frame", type=int, default=1, help="the scene frame of the first frame (default 1)")
+    ex.add_argument("--no-texture", action="store_true", help="the mesh only")
+    ex.add_argument("--texture-size", type=at_least_one, default=None, help="a level of detail (default: full)")
+    ex.add_argument("--capture", metavar="CAPTURE", help="the training capture (default: the one model.json names)")
+    ex.add_argument("--blender", metavar="PATH", help="the Blender binary to run (default $DEEP4D_BLENDER or bpy)")
+    ex.add_argument("--overwrite", action="store_true", help="replace OUT and its texture folder if they exist")
+    ex.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    ex.set_defaults(func=cmd_export)
     return p
 
 

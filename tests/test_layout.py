@@ -20,7 +20,7 @@ FLOORS = [
     {"io"},
     {"model"},
     {"evaluation", "playback", "motiongraph", "mocap", "synth"},
-    {"training"},
+    {"training", "export"},
     {"(top)"},            # cli.py, __main__.py, the package's __init__
 ]
 FLOOR = {name: i for i, names in enumerate(FLOORS) for name in names}
