@@ -64,6 +64,7 @@ class DEEP4D_PT_character(bpy.types.Panel):
                     col.label(text=line, icon='INFO' if i == 0 else 'BLANK1')
                 col.operator("deep4d.fit_skeleton", icon='ARMATURE_DATA')
         layout.prop(s, "playback")
+        layout.operator("deep4d.export_cache", icon='EXPORT')
         if s.playback not in ('NONE', 'MOCAP'):
             layout.prop(s, "sequence")
             layout.prop(s, "frame_start")

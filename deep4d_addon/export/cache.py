@@ -64,7 +64,7 @@ def check_outputs(out, *, texture: bool, input_files=(), input_folders=(), overw
     folder without ``overwrite``, a texture folder an export did not write, a folder OUT cannot be written in."""
     out = Path(os.fspath(out))
     export_format(out)
-    check_output_files([Output(out, "export")], input_files=input_files, input_folders=input_folders,
+    check_output_files([Output(out, "performance export")], input_files=input_files, input_folders=input_folders,
                        overwrite=overwrite, overwrite_hint=overwrite_hint)
     tex = None
     if texture:
