@@ -90,3 +90,11 @@ def test_the_operator_refuses_an_existing_file_and_a_path_in_the_model_folder(ch
     with pytest.raises(RuntimeError, match="may not be written inside"):
         bpy.ops.deep4d.export_cache(filepath=str(model / "x.abc"))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.abc"]
+
+
+def test_the_operator_exports_a_live_mocap_drive(char, tiny_capture, tmp_path):
+    import bpy
+    import_bvh(tiny_capture / "bvh" / "walk.bvh", "WalkMocap")
+    bpy.context.view_layer.objects.active = char
+    assert bpy.ops.deep4d.drive_from_armature(armature="WalkMocap", live=True) == {'FINISHED'}
+    _export_and_compare(char, tmp_path, "live", frames=(1, 8))
