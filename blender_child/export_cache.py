@@ -51,7 +51,6 @@ def build_mesh(bpy, name, verts0, faces, uv):
     mesh.update(calc_edges=True)
     mesh.validate(verbose=False)
     mesh.shade_smooth()
-    mesh.attributes.new("velocity", 'FLOAT_VECTOR', 'POINT')
     return mesh
 
 
@@ -94,6 +93,9 @@ def export(job_dir: str) -> float:
     scene.frame_start, scene.frame_end = start, start + frames - 1
     name = job["name"]
     mesh = build_mesh(bpy, name, points[0], faces, uv)
+    with_velocity = bool(job.get("velocities", True))
+    if with_velocity:
+        mesh.attributes.new("velocity", 'FLOAT_VECTOR', 'POINT')
     obj = bpy.data.objects.new(name, mesh)
     scene.collection.objects.link(obj)
     cache = obj.modifiers.new("Deep4D cache", 'MESH_CACHE')
@@ -119,7 +121,8 @@ def export(job_dir: str) -> float:
         except Exception as e:              # a handler's error is only printed by Blender: fail the export
             failed.append(f"frame {scene_.frame_current}: {type(e).__name__}: {e}")
 
-    bpy.app.handlers.frame_change_pre.append(set_velocity)
+    if with_velocity:
+        bpy.app.handlers.frame_change_pre.append(set_velocity)
     scene.frame_set(start)
     if job["format"] == "alembic":
         bpy.ops.wm.alembic_export(filepath=job["out"], start=start, end=start + frames - 1, as_background_job=False,
@@ -129,7 +132,8 @@ def export(job_dir: str) -> float:
         bpy.ops.wm.usd_export(filepath=job["out"], export_animation=True, export_materials=True,
                               export_textures_mode='KEEP', relative_paths=True, export_custom_properties=False,
                               evaluation_mode='RENDER')
-    bpy.app.handlers.frame_change_pre.remove(set_velocity)
+    if with_velocity:
+        bpy.app.handlers.frame_change_pre.remove(set_velocity)
     if failed:
         raise SystemExit(f"the velocities could not be set ({failed[0]})")
     if not Path(job["out"]).is_file():

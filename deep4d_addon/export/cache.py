@@ -137,13 +137,14 @@ def _write_textures(folder: Path, textures, frames: int, start: int, progress) -
 
 def write_export(vertices, faces, uv, out, *, fps: float, start: int = 1, name: str = "Deep4D", textures=None,
                  blender_binary: str | None = None, overwrite: bool = False, input_files=(), input_folders=(),
-                 progress=None, cancel=None, checked=None) -> dict:
+                 progress=None, cancel=None, checked=None, velocities: bool = True) -> dict:
     """Write ``vertices`` (F, V, 3) world, float32, of a mesh of ``faces`` (F, 3) and ``uv`` (F, 3, 2) as OUT
     (format from its suffix), scene frames ``start`` .. ``start + F - 1`` at ``fps``; ``textures`` (None, or F
     uint8 (s, s, 3) images top row first, an iterable) as the texture sequence beside it.  ``checked`` is what
     :func:`check_outputs` returned when the caller checked before its own work; else they are checked here.
     ``cancel``: a callable that raises to stop (default: the CLI's cancel request); the child is stopped and
-    nothing is left.  Returns a summary (paths, frames, seconds)."""
+    nothing is left.  ``velocities``: the point velocities (the report's size of an Alembic as pipelines
+    deliver it goes without).  Returns a summary (paths, frames, seconds)."""
     import time
     t0 = time.monotonic()
     _check_arrays(vertices, faces, uv)
@@ -164,7 +165,8 @@ def write_export(vertices, faces, uv, out, *, fps: float, start: int = 1, name: 
             tex_build = build_dir_beside(tex, "build")
             size = _write_textures(tex_build, textures, frames, start, progress)
         job = {"format": fmt, "out": str(tmp_out), "name": name, "fps": float(fps), "start": int(start),
-               "frames": frames, "texture": str(tex / texture_name(0)) if tex else None,
+               "frames": frames, "velocities": bool(velocities),
+               "texture": str(tex / texture_name(0)) if tex else None,
                "texture_now": str(tex_build / texture_name(0)) if tex else None}
         write_json_atomic(scratch / "job.json", job)
         if progress is not None:
@@ -191,3 +193,21 @@ def write_export(vertices, faces, uv, out, *, fps: float, start: int = 1, name: 
     return {"export": str(out), "format": fmt, "frames": frames, "start_frame": int(start),
             "fps": float(fps), "vertices": int(np.asarray(vertices).shape[1]), "texture": str(tex) if tex else None,
             "texture_size": size, "seconds": round(time.monotonic() - t0, 2)}
+
+
+def capture_alembic_bytes(capture, *, binary: str | None = None, cancel=None) -> tuple[int | None, str | None]:
+    """(bytes, None) of every frame of ``capture``'s sequences, one after another, as one Alembic cache by
+    Blender's exporter with its defaults for a deforming mesh (UVs and normals, no velocities): what a
+    pipeline that caches a capture holds, for the report's Table 2; or (None, why not) where Blender cannot
+    run.  Written to a temporary folder and deleted."""
+    import tempfile
+    try:
+        blender.blender_command(SCRIPT, (), binary)
+    except blender.NoBlender as e:
+        return None, f"not measured: {e}"
+    verts = np.concatenate([np.asarray(capture.vertices(s.name), np.float32) for s in capture.sequences])
+    with tempfile.TemporaryDirectory(prefix="deep4d_alembic_size_") as tmp:
+        out = Path(tmp) / "capture.abc"
+        write_export(verts, np.asarray(capture.faces), np.asarray(capture.uv), out, fps=float(capture.fps),
+                     name="capture", blender_binary=binary, cancel=cancel, velocities=False)
+        return out.stat().st_size, None

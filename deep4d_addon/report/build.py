@@ -114,16 +114,13 @@ def panels_render(jobs, opts: Options, cancel) -> float:
     return panels.render_many(jobs, blender=opts.blender, cancel=cancel)
 
 
-def _alembic_size(capture, opts: Options) -> tuple[int | None, str | None]:
+def _alembic_size(capture, opts: Options, cancel) -> tuple[int | None, str | None]:
     """Bytes of the capture's meshes as one Alembic cache written by Blender's exporter (the export command's
     writer), or (None, why not)."""
-    try:
-        from ..export import cache
-    except ImportError:
-        return None, "not measured: this build has no Alembic writer"
+    from ..export import cache
     if not opts.renders:
         return None, "not measured: --no-renders (Blender writes the Alembic cache)"
-    return cache.capture_alembic_bytes(capture, blender=opts.blender)
+    return cache.capture_alembic_bytes(capture, binary=opts.blender, cancel=cancel)
 
 
 def build_report(model_dir, capture_dir, out_dir, opts: Options | None = None, *, progress=null_progress,
@@ -160,7 +157,7 @@ def _contents(model, capture, ev, ev_source, images: Path, opts: Options, progre
     t0 = time.monotonic()
     t1 = tables.table1(ev)
     cap_sizes = sizes.capture_sizes(capture, progress)
-    abc, abc_missing = _alembic_size(capture, opts)
+    abc, abc_missing = _alembic_size(capture, opts, cancel)
     t2 = sizes.table2(cap_sizes, sizes.model_sizes(model.path), abc, abc_missing)
     seconds["sizes"] = time.monotonic() - t0
     entries, figures = [], {}
