@@ -30,17 +30,19 @@ its own playback settings (they are overridable).
 from __future__ import annotations
 
 import os
+import time
 import traceback
 
 import bpy
 from bpy.app.handlers import persistent
 from mathutils import Matrix
 
-from . import character, playstate, sources
+from . import character, overlay, playstate, sources
 from .deep4d_addon.playback import frames as playback
 from .deep4d_addon.core.errors import Deep4DError
 from .deep4d_addon.playback.decoders import MotionBuffers
 from .deep4d_addon.playback.frames import pick_lod
+from .deep4d_addon.playback.overlay import PlaybackStats
 
 _rendering = False
 _IDENTITY = Matrix.Identity(4)
@@ -63,6 +65,8 @@ class Player:
         self.shown = None               # (source, key, mesh pointer) of the vertices written last
         self.shown_texture = None       # (source, key, level of detail, image pointer) of the pixels written last
         self.printed = None             # the last message printed to the console for this character
+        self.overlay = overlay.Overlay()    # the Error Overlay's state (while the character has it on)
+        self.stats = PlaybackStats()        # the panel's statistics line: decode times, level of detail
 
     @property
     def source(self):
@@ -86,25 +90,40 @@ class Player:
             if motion is None or motion.num_vertices != V:
                 motion = self.motion = MotionBuffers(V)
             self.shown = None
+            t0 = time.perf_counter()
             motion.load(source, frame, scene.render.fps / scene.render.fps_base)
+            self.stats.shape_ms.add((time.perf_counter() - t0) * 1000.0)
+            self.stats.vertices = V
             write_shape(mesh, motion)
             self.shown = shown
         obj.matrix_basis = Matrix(frame.matrix)     # a nested sequence would be read column by column
-        image = obj.deep4d.texture
+        s = obj.deep4d
+        if s.error_overlay:                         # after the shape: its colours compare what is shown
+            self.overlay.apply(obj, source, frame, self.motion, self.sources, self.stats)
+        elif self.overlay.shown is not None:        # turned off: nothing of it is kept
+            self.overlay.forget()
+            self.stats.overlay_ms.clear()
+        image = s.texture
         if image is not None and source.textures is not None:
-            s = obj.deep4d
             lod = pick_lod(source.lods, s.render_texture if final_render() else s.viewport_texture)
             shown = (source, frame.key, lod, image.as_pointer())
             if shown != self.shown_texture:
                 self.shown_texture = None
-                write_pixels(image, source.texture(frame.key, lod))
+                t0 = time.perf_counter()
+                pixels = source.texture(frame.key, lod)
+                self.stats.texture_ms.add((time.perf_counter() - t0) * 1000.0)
+                self.stats.lod = lod
+                write_pixels(image, pixels)
                 self.shown_texture = shown
+        else:
+            self.stats.lod = None
 
     def after_error(self) -> None:
         """A frame failed: nothing written is trusted and the source is built again on the next frame."""
         self.shown = self.shown_texture = None
         if self.motion is not None:
             self.motion.forget()
+        self.overlay.forget()
         self.sources.after_error()
 
     def close_textures(self) -> None:

@@ -64,6 +64,19 @@ def _stale(self, context):
     playstate.mark_stale(self.id_data)
 
 
+def _error_overlay(self, context):
+    """The Error Overlay turned on or off: its attribute, material mix and Solid colour added or removed, then
+    the frame shown again (its colours written by the handler)."""
+    from . import overlay
+    obj = self.id_data
+    try:
+        (overlay.turn_on if self.error_overlay else overlay.turn_off)(obj)
+    except Exception as e:          # an update must not raise into Blender: the console says what failed
+        print(f"Deep4D: {obj.name}: the error overlay could not be turned {'on' if self.error_overlay else 'off'}: "
+              f"{type(e).__name__}: {e}")
+    _tag_redraw(self, context)
+
+
 def _roster_stale(self, context):
     """An object became (or stopped being) a character: the handler lists the characters again."""
     playstate.mark_all_stale()
@@ -207,6 +220,15 @@ class Deep4DObjectSettings(bpy.types.PropertyGroup):
     mocap_model_digest: bpy.props.StringProperty(
         name="Mocap Model", description="Digest of the model the mocap bake was encoded with (another model "
         "cannot play its codes)", update=_stale)
+    # -- error overlay (overlay.py; the handler writes the colour attribute deep4d_error) --------------------
+    error_overlay: bpy.props.BoolProperty(
+        name="Error Overlay", description="Colour the vertices by their distance from the captured frame "
+        "(blue: none, red: the Error Scale or more), in Solid (Attribute colour) and Material Preview; "
+        "Decoded Sequence frames only (other frames are grey)", update=_error_overlay)
+    error_overlay_mm: bpy.props.FloatProperty(
+        name="Error Scale", description="Error shown red (millimetres); smaller errors run from blue through "
+        "green and yellow", default=20.0, min=0.1, soft_min=1.0, soft_max=100.0, precision=1,
+        update=_tag_redraw)
     status: bpy.props.StringProperty(name="Status", description="Why playback is not updating (or what it "
                                      "cannot show, such as a shape-only model's textures), if anything")
 

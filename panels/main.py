@@ -5,6 +5,7 @@ import numpy as np
 
 from .. import character, sources
 from ..deep4d_addon.io import describe
+from ..deep4d_addon.playback.overlay import stats_lines
 from ..deep4d_addon.core.errors import Deep4DError
 from ..operators.graph_ops import graph_stats_text
 
@@ -71,6 +72,8 @@ class DEEP4D_PT_character(bpy.types.Panel):
             col = layout.column(align=True)
             col.prop(s, "viewport_texture")
             col.prop(s, "render_texture")
+        if s.playback != 'NONE':
+            draw_overlay_and_stats(layout, context.active_object)
         if s.status:
             layout.label(text=s.status, icon='ERROR')
 
@@ -88,6 +91,32 @@ class DEEP4D_PT_character(bpy.types.Panel):
         if s.model_dir:
             draw_motion_graph(layout.box(), context, context.active_object)
             draw_mocap(layout.box(), context, context.active_object)
+
+
+def draw_overlay_and_stats(layout, obj) -> None:
+    """The Error Overlay toggle and scale with what it shows (or why it shows nothing), then the statistics
+    line of the frames played last: decode times, texture cache hits, level of detail.  Read from the
+    character's Player (plain Python numbers), nothing decoded or measured here."""
+    from .. import handlers, overlay
+    s = obj.deep4d
+    player = handlers.existing_player(obj)
+    col = layout.column(align=True)
+    row = col.row(align=True)
+    row.prop(s, "error_overlay", toggle=True, icon='MOD_VERTEX_WEIGHT')
+    sub = row.row(align=True)
+    sub.active = s.error_overlay
+    sub.prop(s, "error_overlay_mm", text="Red")
+    if s.error_overlay:
+        text, icon = overlay.panel_line(obj, player)
+        col.label(text=text, icon=icon)
+    if player is None:
+        return
+    cache = getattr(player.source, "texture_cache", None)
+    hits, lookups = (cache.hits, cache.hits + cache.misses) if cache is not None else (None, None)
+    stats = layout.column(align=True)
+    stats.scale_y = 0.8
+    for line in stats_lines(player.stats, hits, lookups):
+        stats.label(text=line)
 
 
 def _graph_out_of_date(obj) -> bool:

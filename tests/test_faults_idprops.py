@@ -21,6 +21,7 @@ TESTS = Path(__file__).resolve().parent
 BLENDER_SIDE = sorted([*ROOT.glob("*.py"), *(ROOT / "operators").glob("*.py"), *(ROOT / "panels").glob("*.py")])
 # Subscript assignments onto plain Python containers (dicts and numpy arrays), never an ID property.
 PLAIN_CONTAINERS = {"table", "env", "_players", "_digests", "_versions_issued", "_bakes_issued", "offsets", "rel",
+                    "_saved_colours",
                     "baked", "local", "owner", "_roster", "_versions", "_attached"}
 
 
