@@ -51,7 +51,7 @@ class Overlay:
         self.captured = None            # CapturedSequence the captured frames are read from
         self.captured_key = None        # (capture folder, sequence) it was made for
         self.frame = None               # float32 (V, 3): the captured frame read last
-        self.shown = None               # what was written last: (source, key, scale, mesh pointer)
+        self.shown = None               # what was written last: (source, key, inside, scale, mesh pointer)
         self.reason = ""                # why no error colours are shown ("" while they are)
 
     def forget(self) -> None:
@@ -63,7 +63,8 @@ class Overlay:
         and the reason where there is no captured counterpart.  Raises only what writing the attribute raises."""
         mesh = obj.data
         scale = obj.deep4d.error_overlay_mm / 1000.0
-        shown = (source, frame.key, scale, mesh.as_pointer())
+        inside = 0 <= frame.frame - source.timing.start < source.frames     # held frames are outside
+        shown = (source, frame.key, inside, scale, mesh.as_pointer())
         if shown == self.shown and mesh.color_attributes.get(ATTRIBUTE) is not None:
             return
         t0 = time.perf_counter()
