@@ -364,8 +364,9 @@ def on_depsgraph_update_post(scene, depsgraph=None):
 @guarded
 def on_undo_redo(*_args):
     """An undo or redo gives back other data (the settings, the bakes, which objects there are): every
-    character is looked at again."""
+    character is looked at again, and the 3D views' Solid colour follows the Error Overlays brought back."""
     playstate.mark_all_stale()
+    overlay.sync_shading()
 
 
 @guarded

@@ -285,6 +285,15 @@ def solid_attribute(on: bool) -> None:
         _saved_shading.clear()
 
 
+def sync_shading() -> None:
+    """After an undo or redo (which gives back the property, the attribute and the material, not the 3D
+    views): Solid colour *Attribute* while some character has the overlay on, what was there before once
+    none has."""
+    on = any(o.type == 'MESH' and o.deep4d.is_character and o.deep4d.error_overlay for o in bpy.data.objects)
+    if on != bool(_saved_shading):
+        solid_attribute(on)
+
+
 def panel_line(obj, player) -> tuple:
     """(text, icon) of the overlay's line in the panel, for a character with the overlay on."""
     state = getattr(player, "overlay", None)

@@ -164,3 +164,16 @@ def test_the_statistics_line_shows_decode_times_cache_hits_and_the_level_of_deta
     assert f"texture {lod}\u00b2" in detail and f"{len(character.data.vertices):,} vertices" in detail
     hits, lookups = (int(v) for v in detail.split()[1].split("/"))
     assert 0 < hits <= lookups, "textures decoded ahead while playing forward are cache hits"
+
+
+def test_an_undo_that_brings_the_overlay_back_or_takes_it_away_sets_the_solid_colour_to_match(blender, character):
+    """An undo gives back the property (its update is not called) but not the 3D views: the handler's
+    undo_post puts the Solid colour in line."""
+    before = shadings(blender)
+    character.deep4d.error_overlay = True
+    character.deep4d.property_unset("error_overlay")       # what an undo of turning it on leaves
+    blender.handlers.on_undo_redo()
+    assert shadings(blender) == before
+    character.deep4d["error_overlay"] = True                # ... and a redo
+    blender.handlers.on_undo_redo()
+    assert shadings(blender) == ['VERTEX'] * len(before)
