@@ -1,10 +1,11 @@
 """Operators: gather settings, call the engine, report errors.  One ``classes`` tuple for the package."""
 import bpy
 
-from . import drive_ops, export_ops, graph_ops, import_ops, job_ops, jointmap_ops, model_ops, rig_ops
+from . import (drive_ops, export_ops, graph_ops, import_ops, job_ops, jointmap_ops, model_ops, report_ops,
+               rig_ops)
 
 classes = (*import_ops.classes, *model_ops.classes, *job_ops.classes, *graph_ops.classes,
-           *drive_ops.classes, *jointmap_ops.classes, *rig_ops.classes, *export_ops.classes)
+           *drive_ops.classes, *jointmap_ops.classes, *rig_ops.classes, *export_ops.classes, *report_ops.classes)
 
 
 def register():

@@ -78,7 +78,7 @@ class ExportJob:
         co = np.empty(len(mesh.vertices) * 3, np.float32)
         mesh.vertices.foreach_get("co", co)
         m = np.array(ev.matrix_world, dtype=np.float64)
-        self.vertices[self.done] = co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
+        np.copyto(self.vertices[self.done], co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3])   # a numpy array
         if self.image is not None:
             w, h = self.image.size
             px = np.empty(w * h * 4, np.float32)

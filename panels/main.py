@@ -90,6 +90,8 @@ class DEEP4D_PT_character(bpy.types.Panel):
         row.operator("deep4d.train", icon='PLAY')
         row.operator("deep4d.load_model", icon='FILE_FOLDER')
         if s.model_dir:
+            box.operator("deep4d.report", icon='TEXT')
+        if s.model_dir:
             draw_motion_graph(layout.box(), context, context.active_object)
             draw_mocap(layout.box(), context, context.active_object)
 

@@ -3,7 +3,8 @@ Pose2Appearance training -> evaluation against the strongest baseline (classic L
 clip of a captured sequence played from latents (mesh and texture decoded every frame) -> the motion-graph
 shot -> a shot driven by BVH mocap imported with Blender's own importer (``demo_mocap.blend``) -> where
 ../shared/data is there, a picture of the model against classic LBS on a clip it never saw
-(``bench/bench_unseen_picture.py`` on martial_07).
+(``bench/bench_unseen_picture.py`` on martial_07) -> the report (``report/report.html``: Tables 1 and 2 with
+pictures).
 
 Run with the project's venv Python (Blender as a module).  Each step is skipped when its result is already
 there and up to date, so re-running is quick; ``--force`` redoes everything.  Writes to ``out/demo/``.
@@ -454,6 +455,31 @@ def unseen_picture(model_dir: Path, out: Path, force: bool) -> Path | None:
     return png
 
 
+def write_report(cap: Capture, model_dir: Path, out: Path, unseen: Path | None, force: bool) -> Path | None:
+    """``python -m deep4d_addon report`` on the demo's model and capture: Tables 1 and 2 with pictures in
+    ``out/report/report.html`` (quoting step 4's eval.json; the unseen-motion picture of step 8 when made).
+    A failure is said in a line (the report is an extra, the demo is made)."""
+    import subprocess
+    rep = out / "report"
+    page = rep / "report.html"
+    sources = [model_dir / "model.json", out / "eval.json", *([unseen] if unseen else []),
+               *(ROOT / "deep4d_addon" / "report").glob("*.py")]
+    if not force and page.is_file() and page.stat().st_mtime >= max(p.stat().st_mtime for p in sources):
+        print(f"reusing {page}")
+        return page
+    argv = [sys.executable, "-m", "deep4d_addon", "report", str(model_dir), str(cap.root), str(rep),
+            "--eval", str(out / "eval.json"), "--overwrite"] + (["--unseen-picture", str(unseen)] if unseen else [])
+    t0 = time.monotonic()
+    r = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        print(f"no report: {(r.stderr.strip().splitlines() or ['(no message)'])[-1]}")
+        return None
+    result = json.loads(r.stdout)
+    ratios = ", ".join(f"{name} {ratio:.0f}x" for name, ratio in result["compression"].items() if ratio)
+    print(f"made {page} in {time.monotonic() - t0:.0f} s; the model folder against the capture as {ratios}")
+    return page
+
+
 def render_frame(blend: Path, frame: int, png: Path, force: bool):
     import bpy
     if png.is_file() and not force and png.stat().st_mtime >= blend.stat().st_mtime:
@@ -488,44 +514,47 @@ def main(argv=None) -> int:
     if args.only_mocap:
         cap = Capture.open(out / "capture")
         enable_addon()
-        step("7/8 mocap drive: a BVH imported with Blender's importer drives the character (Cycles)")
+        step("7/9 mocap drive: a BVH imported with Blender's importer drives the character (Cycles)")
         mocap_blend, mshot = render_mocap_shot(out / "demo.blend", cap, out / "model", out, True, args.mocap)
         print(f"  mocap     {mocap_blend}, {mshot[0].parent}/  ({len(mshot)} frames)")
         return 0
 
-    step(f"1/8 synthetic capture (preset {args.preset}, seed {args.seed})")
+    step(f"1/9 synthetic capture (preset {args.preset}, seed {args.seed})")
     cap = make_capture(out, args.preset, args.seed, args.force)
     summary = cap.summary()
     print(json.dumps({k: summary[k] for k in ("frames", "vertices", "joints", "texture_size", "bytes_on_disk")}))
 
-    step("2/8 .blend with the Deep4D character")
+    step("2/9 .blend with the Deep4D character")
     blend = out / "demo.blend"
     seq = build_blend(cap, blend, args.force, args.clip_frames)
 
-    step("3/8 still frame of the captured sequence (Cycles)")
+    step("3/9 still frame of the captured sequence (Cycles)")
     frame = 1 + min(cap.sequence(seq).frames, args.clip_frames) // 2
     png = out / f"frame_{frame:04d}.png"
     render_frame(blend, frame, png, args.force)
 
-    step(f"4/8 Pose2Shape + Pose2Appearance training (preset {args.preset}) and baking")
+    step(f"4/9 Pose2Shape + Pose2Appearance training (preset {args.preset}) and baking")
     model_dir = out / "model"
     train_model(cap, model_dir, args.preset, args.force)
     evaluate(cap, model_dir, out, args.force)
 
-    step("5/8 Cycles clip played from latents (decoded mesh and texture)")
+    step("5/9 Cycles clip played from latents (decoded mesh and texture)")
     clip_frames = min(cap.sequence(seq).frames, args.clip_frames)
     pngs = render_clip(blend, seq, clip_frames, out / "clip", args.force)
 
-    step("6/8 motion graph: walk, then run, then jump, planned from motion requests (Cycles)")
+    step("6/9 motion graph: walk, then run, then jump, planned from motion requests (Cycles)")
     shot = render_graph_shot(blend, model_dir, out, args.force)
 
-    step("7/8 mocap drive: a BVH imported with Blender's importer drives the character (Cycles)")
+    step("7/9 mocap drive: a BVH imported with Blender's importer drives the character (Cycles)")
     mocap_blend, mshot = render_mocap_shot(blend, cap, model_dir, out, args.force, args.mocap)
 
-    step("8/8 unseen motion: ground truth | model | classic LBS on martial_07 (bench/bench_unseen_picture.py)")
+    step("8/9 unseen motion: ground truth | model | classic LBS on martial_07 (bench/bench_unseen_picture.py)")
     unseen = None if args.no_picture else unseen_picture(model_dir, out, args.force)
     if args.no_picture:
         print("skipped (--no-picture)")
+
+    step("9/9 report: Tables 1 and 2 with pictures (python -m deep4d_addon report)")
+    report = write_report(cap, model_dir, out, unseen, args.force)
 
     print("\nDemo made:")
     print(f"  capture   {cap.root}  ({summary['frames']} frames, {summary['vertices']} vertices, "
@@ -541,6 +570,8 @@ def main(argv=None) -> int:
     if unseen is not None:
         print(f"  unseen    {unseen}  (ground truth | model | classic LBS, per-vertex error; figures in "
               f"{unseen.with_suffix('.json').name})")
+    if report is not None:
+        print(f"  report    {report}")
     print(f"  open it:  blender {blend}")
     return 0
 
