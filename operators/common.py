@@ -36,6 +36,15 @@ class CharacterJob:
         return context.window_manager.invoke_props_dialog(self)
 
 
+class ModelJob:
+    """Mixin: the operator starts a child-process job on the active character's model (one job at a time)."""
+
+    @classmethod
+    def poll(cls, context):
+        obj = active_character(context)
+        return obj is not None and bool(obj.deep4d.model_dir) and jobs.current() is None
+
+
 def capture_of(obj) -> str:
     """The character's capture folder; a Deep4DError naming it when it holds no capture."""
     capture = character.resolve_path(obj.deep4d.capture_dir, obj)

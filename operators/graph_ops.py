@@ -17,7 +17,7 @@ from ..deep4d_addon.core.errors import Deep4DError
 from ..deep4d_addon.model.modelfile import MODEL_JSON
 from ..deep4d_addon.motiongraph import ID_PROPERTY
 from ..preferences import training_python
-from .common import OnCharacter, active_character, float_problem, refresh, fail as _fail, launch
+from .common import ModelJob, OnCharacter, active_character, float_problem, refresh, fail as _fail, launch
 
 MAX_SPEED = sources.MAX_SPEED   # m/s: a request's speed above it is no motion
 
@@ -89,7 +89,7 @@ def store_graph(obj, path) -> None:
     idprops.store(obj, ID_PROPERTY, mg_graph.read_graph(path).to_dict())
 
 
-class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
+class DEEP4D_OT_build_motion_graph(ModelJob, bpy.types.Operator):
     """Build the active character's motion graph from its model (which frames can follow which) in a separate
     process, store it on the character and play the planned performance"""
     bl_idname = "deep4d.build_motion_graph"
@@ -97,11 +97,6 @@ class DEEP4D_OT_build_motion_graph(bpy.types.Operator):
 
     force: bpy.props.BoolProperty(
         name="Force", description="Build it again even when the stored graph is of the model as it is now")
-
-    @classmethod
-    def poll(cls, context):
-        obj = active_character(context)
-        return obj is not None and bool(obj.deep4d.model_dir) and jobs.current() is None
 
     def execute(self, context):
         obj = active_character(context)

@@ -14,7 +14,7 @@ import bpy
 from .. import character, jobs
 from ..deep4d_addon.core.errors import Deep4DError
 from ..preferences import training_python
-from .common import CharacterJob, active_character, capture_of, fail as _fail, launch
+from .common import CharacterJob, ModelJob, active_character, capture_of, fail as _fail, launch
 
 REPORT_SUFFIX = "_report"
 
@@ -34,7 +34,7 @@ def blender_binary() -> str:
     return path if os.path.isfile(path) and "python" not in os.path.basename(path).lower() else ""
 
 
-class DEEP4D_OT_report(CharacterJob, bpy.types.Operator):
+class DEEP4D_OT_report(ModelJob, CharacterJob, bpy.types.Operator):
     """Write a report of the active character's model: quality against every baseline (Table 1), size against
     OBJ, Alembic and Draco (Table 2), and pictures (captured | decoded | error, interpolation, motion graph,
     training curves), as one HTML page"""
@@ -49,11 +49,6 @@ class DEEP4D_OT_report(CharacterJob, bpy.types.Operator):
                                   description="Frames shown per sequence in captured | decoded | error")
     open_page: bpy.props.BoolProperty(name="Open When Done", default=True,
                                       description="Open the page in the web browser when it is written")
-
-    @classmethod
-    def poll(cls, context):
-        obj = active_character(context)
-        return obj is not None and bool(obj.deep4d.model_dir) and jobs.current() is None
 
     def execute(self, context):
         obj = active_character(context)
