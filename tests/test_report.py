@@ -176,6 +176,7 @@ def test_table2_is_measured_and_the_ratios_follow(report, tiny_capture):
 
 def test_refusals_come_first_in_one_line_and_leave_what_was_there(textured, tiny_capture, tmp_path):
     model, ev = textured
+    shutil.copytree(tiny_capture, tmp_path / "cap2")             # the same capture elsewhere: another eval's
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep me")
@@ -188,6 +189,7 @@ def test_refusals_come_first_in_one_line_and_leave_what_was_there(textured, tiny
         ((model, tiny_capture, tmp_path / "r", "--eval", ev.parent / "model" / "model.json", "--no-renders"),
          "not an eval report"),
         ((tmp_path / "no_model", tiny_capture, tmp_path / "r", "--no-renders"), "no_model"),
+        ((model, tmp_path / "cap2", tmp_path / "r", "--eval", ev, "--no-renders"), "an eval report of the capture"),
     ]
     for args, message in cases:
         r = cli("report", *args)

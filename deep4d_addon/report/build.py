@@ -18,6 +18,7 @@ built in a hidden folder beside OUT_DIR, swapped in at the end: a failure or a c
 """
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from pathlib import Path
@@ -66,9 +67,21 @@ def _eval_report(model_dir, capture_dir, opts: Options, progress) -> tuple[dict,
     if opts.eval_json is not None:
         ev = fileio.read_json(opts.eval_json, what="eval report", kind="other")
         tables.table1(ev)                                  # one line if it is not an eval report
+        for key, given, what in (("model_dir", model_dir, "model"), ("capture", capture_dir, "capture")):
+            named = ev.get(key)
+            if isinstance(named, str) and not _same_folder(named, given):
+                raise Deep4DError(f"{opts.eval_json}: an eval report of the {what} {named}, not of {given} "
+                                  "(evaluate this one, or leave --eval out)")
         return ev, str(opts.eval_json)
     from ..evaluation.evaluate import evaluate
     return evaluate(model_dir, capture_dir, progress=progress), "evaluated by the report"
+
+
+def _same_folder(a, b) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
 
 
 def _graph_pictures(model, images: Path, progress) -> tuple[list, dict]:
