@@ -10,11 +10,15 @@ or in a bench imports a test module; the tests import the Blender-side helpers f
 from __future__ import annotations
 
 import os
+import re
 import statistics
+import struct
 import sys
 import time
 from pathlib import Path
 from typing import NamedTuple
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -80,6 +84,21 @@ def peer_row(name: str, ours: float, peer: float, *, width: int = 38, scale: flo
     return f"{name:<{width}} {ours * scale:9.1f} {unit} {peer * scale:11.1f} {unit} {ours / peer:8.2f}"
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, MiB (``VmHWM`` from /proc/self/status: the process's own
+    peak, which ``ru_maxrss`` is not after a fork from a big parent)."""
+    with open("/proc/self/status") as f:
+        return int(re.search(r"VmHWM:\s*(\d+)", f.read()).group(1)) / 1024
+
+
+def write_pc2(path: Path, frames: np.ndarray, fps: float = 1.0) -> None:
+    """Point Cache 2 (what Blender's Mesh Cache modifier reads): header then float32 xyz per vertex per frame."""
+    T, V, _ = frames.shape
+    with open(path, "wb") as f:
+        f.write(struct.pack("<12siiffi", b"POINTCACHE2\0", 1, V, 0.0, 1.0, T))
+        f.write(np.ascontiguousarray(frames, dtype="<f4").tobytes())
+
+
 # -- Blender side (bpy from the venv) ---------------------------------------------------------------------------
 
 def addon_link_dir(base: Path) -> Path:
@@ -124,3 +143,62 @@ def activate(obj):
         o.select_set(False)
     bpy.context.view_layer.objects.active = obj
     obj.select_set(True)
+
+
+def mesh_object(name: str, vertices, faces):
+    """A new mesh object linked to the scene (the capture's topology, ``vertices`` V x 3)."""
+    import bpy
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(np.asarray(vertices, float).tolist(), [], np.asarray(faces).tolist())
+    me.update()
+    obj = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def mesh_cache(obj, pc2: Path, frame_start: int = 1):
+    """A Mesh Cache modifier on ``obj`` playing the PC2 file from ``frame_start`` (Blender's own peer)."""
+    mod = obj.modifiers.new("cache", 'MESH_CACHE')
+    mod.cache_format = 'PC2'
+    mod.filepath = str(pc2)
+    mod.frame_start = frame_start
+    return mod
+
+
+def export_alembic(obj, path: Path, start: int, end: int) -> int:
+    """Blender's own Alembic exporter on ``obj`` alone (its evaluated mesh, modifiers applied as in the
+    viewport) for scene frames ``start`` .. ``end``, in this process; the file's bytes.  Positions only: no
+    UVs, normals or generated coordinates (the frames' vertices, as the PC2 file holds them)."""
+    import bpy
+    activate(obj)
+    r = bpy.ops.wm.alembic_export(filepath=str(path), start=start, end=end, selected=True, uvs=False,
+                                  normals=False, orcos=False, export_custom_properties=False,
+                                  evaluation_mode='VIEWPORT', as_background_job=False,
+                                  init_scene_frame_range=False)
+    assert r == {'FINISHED'}, r
+    return Path(path).stat().st_size
+
+
+def import_alembic(path: Path):
+    """Blender's own Alembic importer, as a user plays a cache: the new object, with its MeshSequenceCache
+    modifier reading ``path`` at the scene's frame (the scene's frame range left as it is)."""
+    import bpy
+    before = set(bpy.data.objects)
+    r = bpy.ops.wm.alembic_import(filepath=str(path), set_frame_range=False, as_background_job=False)
+    assert r == {'FINISHED'}, r
+    new = [o for o in bpy.data.objects if o not in before and o.type == 'MESH']
+    assert len(new) == 1 and new[0].modifiers[0].type == 'MESH_SEQUENCE_CACHE', new
+    return new[0]
+
+
+def image_sequence_load(paths, buf):
+    """Blender's own PNG loader, one frame (``k``: the index into ``paths``): ``images.load`` and reading its
+    pixels, what an image sequence on the material costs per frame change (in background mode an Image of
+    source 'SEQUENCE' is never loaded, so the load is done here as Blender does it)."""
+    import bpy
+
+    def load(k):
+        img = bpy.data.images.load(str(paths[k]), check_existing=False)
+        img.pixels.foreach_get(buf)
+        bpy.data.images.remove(img)
+    return load
