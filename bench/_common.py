@@ -165,13 +165,13 @@ def mesh_cache(obj, pc2: Path, frame_start: int = 1):
     return mod
 
 
-def export_alembic(obj, path: Path, start: int, end: int) -> int:
+def export_alembic(obj, path: Path, start: int, end: int, *, uvs: bool = False) -> int:
     """Blender's own Alembic exporter on ``obj`` alone (its evaluated mesh, modifiers applied as in the
-    viewport) for scene frames ``start`` .. ``end``, in this process; the file's bytes.  Positions only: no
-    UVs, normals or generated coordinates (the frames' vertices, as the PC2 file holds them)."""
+    viewport) for scene frames ``start`` .. ``end``, in this process; the file's bytes.  Positions (and the UVs
+    with ``uvs``) only: no normals or generated coordinates (the frames' vertices, as the PC2 file holds them)."""
     import bpy
     activate(obj)
-    r = bpy.ops.wm.alembic_export(filepath=str(path), start=start, end=end, selected=True, uvs=False,
+    r = bpy.ops.wm.alembic_export(filepath=str(path), start=start, end=end, selected=True, uvs=uvs,
                                   normals=False, orcos=False, export_custom_properties=False,
                                   evaluation_mode='VIEWPORT', as_background_job=False,
                                   init_scene_frame_range=False)
