@@ -15,7 +15,8 @@
 
 Peak resident memory is ``VmHWM`` read in each child (its own peak, not the parent's), after the set-up and
 at the end; prints both children's figures, their frame times and the ratio Deep4D / Blender's way (target:
-below 1x at 2,000 frames, issue 26), with the load average.  The preparation (graph, decoded frames, PNGs,
+below 1x at 2,000 frames, issue 26), with the load average; then Deep4D again with its decoded-texture
+cache (``playback.frames.TEXTURE_CACHE_BYTES``, 256 MiB) at ``--cache-mb`` MiB, what most of its growth is.  The preparation (graph, decoded frames, PNGs,
 Alembic file) is not measured.  ``--frames 200`` on the tiny capture and model runs in well under a minute.
 """
 from __future__ import annotations
@@ -116,6 +117,8 @@ def child_prepare(cfg: dict) -> dict:
 
 def child_deep4d(cfg: dict) -> dict:
     scene, obj = _character(cfg)
+    if cfg.get("cache_mb") is not None:     # the decoded textures a source keeps (read when it is built)
+        sys.modules["deep4d.deep4d_addon.playback.frames"].TEXTURE_CACHE_BYTES = int(cfg["cache_mb"]) << 20
     scene.frame_set(1)
     setup = peak_rss_mb()
     per_frame = _play(scene, obj, cfg["frames"])
@@ -170,6 +173,8 @@ def main(argv=None):
     ap.add_argument("--model", default=str(ROOT / "out" / "demo" / "model"))
     ap.add_argument("--frames", type=int, default=2000)
     ap.add_argument("--graph", help="a graph file of the model (default: built here with the graph command)")
+    ap.add_argument("--cache-mb", type=int, nargs="*", default=[32],
+                    help="also play with the decoded-texture cache at these MiB (default 32; none: --cache-mb)")
     ap.add_argument("--timeout", type=float, default=900, help="seconds each child may take")
     ap.add_argument("--child", choices=sorted(CHILDREN), help=argparse.SUPPRESS)
     ap.add_argument("config", nargs="?", help=argparse.SUPPRESS)
@@ -201,10 +206,13 @@ def main(argv=None):
     cfg["texture"] = prep["texture"]
     ours = run_child("deep4d", cfg, args.timeout)
     peer = run_child("alembic", cfg, args.timeout)
-    print(f"{'way':<56} {'after set-up':>12} {'peak':>9} {'ms/frame':>9}")
+    smaller = [(mb, run_child("deep4d", {**cfg, "cache_mb": mb}, args.timeout)) for mb in args.cache_mb]
+    print(f"{'way':<60} {'after set-up':>12} {'peak':>9} {'ms/frame':>9} {'peak / peer':>12}")
     for name, r in ((f"Deep4D: motion-graph performance, shape + texture", ours),
+                    *((f"Deep4D, texture cache {mb} MiB (default 256)", r) for mb, r in smaller),
                     (f"Blender: MeshSequenceCache (Alembic) + PNG sequence", peer)):
-        print(f"{name:<56} {r['setup_mb']:9.0f} MiB {r['peak_mb']:5.0f} MiB {r['frame_s'] * 1e3:9.2f}")
+        print(f"{name:<60} {r['setup_mb']:9.0f} MiB {r['peak_mb']:5.0f} MiB {r['frame_s'] * 1e3:9.2f} "
+              f"{r['peak_mb'] / peer['peak_mb']:11.2f}x")
     print(f"peak memory at {args.frames} frames: Deep4D / Blender's way {ours['peak_mb'] / peer['peak_mb']:.2f}x "
           f"(target < 1x); growth while playing {ours['peak_mb'] - ours['setup_mb']:.0f} MiB vs "
           f"{peer['peak_mb'] - peer['setup_mb']:.0f} MiB; frame time {ours['frame_s'] / peer['frame_s']:.2f}x")
