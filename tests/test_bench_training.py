@@ -49,3 +49,8 @@ def test_the_memory_bench_requests_every_other_motion_then_the_first_again(tmp_p
     g = tmp_path / "graph.json"
     g.write_text(json.dumps({"sequences": [{"name": "walk"}, {"name": "run"}, {"name": "jump"}]}))
     assert bm.requests_for(g, 2000) == [[501, "run"], [1001, "jump"], [1501, "walk"]]
+
+
+def test_an_epoch_of_a_small_set_counts_the_passes_that_reach_the_minimum():
+    r = bt.per_epoch(training_events([30.0, 30.5, 31.0]), "shape", least=256)
+    assert r["samples"] == 300 and math.isclose(r["fps"], 600.0)
