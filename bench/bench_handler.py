@@ -292,7 +292,8 @@ def main(argv=None):
         if tex_pair:
             print(f"shape + 256², {len(tex_pair)} rounds of one pass each: handler / (MeshSequenceCache + PNG) "
                   f"median {tex_pair[len(tex_pair) // 2]:.2f}x ({tex_pair[0]:.2f}-{tex_pair[-1]:.2f}; target <= 1x)")
-        print(f"Mesh Cache (PC2) / MeshSequenceCache (Alembic), shape only: {alembic[0] / mesh_cache_fps[0]:.2f}x; "
+        print(f"shape only: handler / MeshSequenceCache {alembic[0] / shape_only[0]:.2f}x; "
+              f"Mesh Cache (PC2) / MeshSequenceCache (Alembic) {alembic[0] / mesh_cache_fps[0]:.2f}x; "
               f"Alembic file {abc_bytes / 1e6:.1f} MB, PC2 {pc2.stat().st_size / 1e6:.1f} MB, {n + 1} frames")
     print(f"{load_average()} at the end")
 
