@@ -271,11 +271,34 @@ def cmd_drive(args) -> dict:
             "stretch": _stretch_summary(d.get("stretch"), d.get("capture_stretch"))}
 
 
+def cmd_export(args) -> dict:
+    from .export import export_performance, performance
+    return export_performance(args.model_dir, args.out, sequence=args.sequence, track=args.track, roots=args.roots,
+                              bvh=args.bvh, joint_map=args.map, frames=performance.parse_frames(args.frames),
+                              texture=not args.no_texture, texture_size=args.texture_size, capture=args.capture,
+                              start=args.start_frame, blender_binary=args.blender, overwrite=args.overwrite,
+                              progress=_progress(args))
+
+
 def cmd_rig(args) -> dict:
     from .io import fitted_skeleton as skeleton_fit_capture
     return skeleton_fit_capture.rig_capture(args.capture, args.out, template=args.template,
                                             rest_frame=args.rest_frame, max_rmse=args.max_rmse,
                                             overwrite=args.overwrite, progress=_progress(args))
+
+
+def cmd_report(args) -> dict:
+    from .core.cancel import check_active
+    from .report import build
+    opts = build.Options(eval_json=args.eval, unseen_picture=args.unseen_picture, blender=args.blender,
+                         renders=not args.no_renders, frames_per_sequence=args.frames, overwrite=args.overwrite)
+    rep = build.build_report(args.model_dir, args.capture, args.out, opts, progress=_progress(args),
+                             cancel=check_active)
+    t2 = rep["table2"]
+    return {"report": rep["report"], "json": rep["report"][:-len("report.html")] + build.REPORT_JSON,
+            "pictures": [p["file"] for p in rep["pictures"] if p.get("file")],
+            "compression": {o["name"]: o["ratio_folder"] for o in t2["originals"]},
+            "model_bytes": t2["model"]["folder_bytes"], "seconds": rep["seconds"]}
 
 
 def _stretch_summary(st, captured) -> dict | None:
@@ -496,6 +519,52 @@ def build_parser() -> argparse.ArgumentParser:
     rg.add_argument("--overwrite", action="store_true", help="replace OUT_CAPTURE if it is a capture")
     rg.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
     rg.set_defaults(func=cmd_rig)
+    rp = sub.add_parser("report", help="write a report a user can read: Tables 1 and 2 with pictures (HTML + JSON)",
+                        description="Write OUT_DIR/report.html (self-contained), report.json and images/: Table 1 "
+                                    "(eval's figures for the model and every baseline, per sequence and split), "
+                                    "Table 2 (the capture as OBJ + PNG, Alembic + PNG and Draco + JPEG against the "
+                                    "model folder, measured), and pictures: captured | decoded | error, a latent "
+                                    "interpolation, the motion graph, the training curves.  Renders come from "
+                                    "Blender in a child process (this Python's bpy module or --blender); plots "
+                                    "need matplotlib.")
+    rp.add_argument("model_dir", metavar="MODEL_DIR")
+    rp.add_argument("capture", metavar="CAPTURE")
+    rp.add_argument("out", metavar="OUT_DIR")
+    rp.add_argument("--eval", metavar="EVAL.json", help="the eval --json report of MODEL_DIR on CAPTURE to quote "
+                                                        "(default: evaluated here)")
+    rp.add_argument("--unseen-picture", metavar="PNG", help="bench/bench_unseen_picture.py's picture to include "
+                                                            "(decoded against classic LBS on a motion never captured)")
+    rp.add_argument("--frames", type=int, default=3, metavar="N",
+                    help="frames shown per sequence in captured | decoded | error (default 3)")
+    rp.add_argument("--blender", metavar="PATH", help="a Blender binary to render with (default: $DEEP4D_BLENDER, "
+                                                      "else this Python's bpy module)")
+    rp.add_argument("--no-renders", action="store_true", help="no Blender: tables, plots and the graph only")
+    rp.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it is a Deep4D report")
+    rp.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    rp.set_defaults(func=cmd_report)
+    ex = sub.add_parser("export", help="export a performance as Alembic (with velocities) or USD, by Blender",
+                        description="Decode a performance of the model (a captured sequence, a latent track of "
+                                    "animate or drive, or a BVH clip driven now) and write it with Blender's own "
+                                    "exporter to OUT (.abc, .usd, .usdc or .usda: world vertices, one sample a "
+                                    "frame, point velocities), the textures as OUT_texture/0001.png ... beside it. "
+                                    "Runs Blender as a child process (--blender, $DEEP4D_BLENDER, or this "
+                                    "Python's bpy module).")
+    ex.add_argument("model_dir", metavar="MODEL_DIR")
+    ex.add_argument("out", metavar="OUT")
+    ex.add_argument("--sequence", metavar="NAME", help="a captured sequence (its baked latents)")
+    ex.add_argument("--track", metavar="TRACK.npy", help="a latent track written by animate or drive")
+    ex.add_argument("--roots", metavar="ROOTS.npy", help="the track's root track (frames x 7; default: the origin)")
+    ex.add_argument("--bvh", metavar="FILE.bvh", help="a mocap clip, driven as drive does")
+    ex.add_argument("--map", default="auto", metavar="PRESET|FILE.json", help="--bvh's joint naming (see drive)")
+    ex.add_argument("--frames", metavar="A:B", help="only the performance's frames A up to, not including, B")
+    ex.add_argument("--start-frame", type=int, default=1, help="the scene frame of the first frame (default 1)")
+    ex.add_argument("--no-texture", action="store_true", help="the mesh only")
+    ex.add_argument("--texture-size", type=at_least_one, default=None, help="a level of detail (default: full)")
+    ex.add_argument("--capture", metavar="CAPTURE", help="the training capture (default: the one model.json names)")
+    ex.add_argument("--blender", metavar="PATH", help="the Blender binary to run (default $DEEP4D_BLENDER or bpy)")
+    ex.add_argument("--overwrite", action="store_true", help="replace OUT and its texture folder if they exist")
+    ex.add_argument("--json-progress", action="store_true", help="progress as JSON lines on stdout")
+    ex.set_defaults(func=cmd_export)
     return p
 
 

@@ -5,6 +5,7 @@ import numpy as np
 
 from .. import character, sources
 from ..deep4d_addon.io import describe
+from ..deep4d_addon.playback.overlay import stats_lines
 from ..deep4d_addon.core.errors import Deep4DError
 from ..operators.graph_ops import graph_stats_text
 
@@ -64,6 +65,7 @@ class DEEP4D_PT_character(bpy.types.Panel):
                     col.label(text=line, icon='INFO' if i == 0 else 'BLANK1')
                 col.operator("deep4d.fit_skeleton", icon='ARMATURE_DATA')
         layout.prop(s, "playback")
+        layout.operator("deep4d.export_cache", icon='EXPORT')
         if s.playback not in ('NONE', 'MOCAP'):
             layout.prop(s, "sequence")
             layout.prop(s, "frame_start")
@@ -71,6 +73,8 @@ class DEEP4D_PT_character(bpy.types.Panel):
             col = layout.column(align=True)
             col.prop(s, "viewport_texture")
             col.prop(s, "render_texture")
+        if s.playback != 'NONE':
+            draw_overlay_and_stats(layout, context.active_object)
         if s.status:
             layout.label(text=s.status, icon='ERROR')
 
@@ -86,8 +90,36 @@ class DEEP4D_PT_character(bpy.types.Panel):
         row.operator("deep4d.train", icon='PLAY')
         row.operator("deep4d.load_model", icon='FILE_FOLDER')
         if s.model_dir:
+            box.operator("deep4d.report", icon='TEXT')
+        if s.model_dir:
             draw_motion_graph(layout.box(), context, context.active_object)
             draw_mocap(layout.box(), context, context.active_object)
+
+
+def draw_overlay_and_stats(layout, obj) -> None:
+    """The Error Overlay toggle and scale with what it shows (or why it shows nothing), then the statistics
+    line of the frames played last: decode times, texture cache hits, level of detail.  Read from the
+    character's Player (plain Python numbers), nothing decoded or measured here."""
+    from .. import handlers, overlay
+    s = obj.deep4d
+    player = handlers.existing_player(obj)
+    col = layout.column(align=True)
+    row = col.row(align=True)
+    row.prop(s, "error_overlay", toggle=True, icon='MOD_VERTEX_WEIGHT')
+    sub = row.row(align=True)
+    sub.active = s.error_overlay
+    sub.prop(s, "error_overlay_mm", text="Red")
+    if s.error_overlay:
+        text, icon = overlay.panel_line(obj, player)
+        col.label(text=text, icon=icon)
+    if player is None:
+        return
+    cache = getattr(player.source, "texture_cache", None)
+    hits, lookups = (cache.hits, cache.hits + cache.misses) if cache is not None else (None, None)
+    stats = layout.column(align=True)
+    stats.scale_y = 0.8
+    for line in stats_lines(player.stats, hits, lookups):
+        stats.label(text=line)
 
 
 def _graph_out_of_date(obj) -> bool:
