@@ -16,7 +16,8 @@
 Peak resident memory is ``VmHWM`` read in each child (its own peak, not the parent's), after the set-up and
 at the end; prints both children's figures, their frame times and the ratio Deep4D / Blender's way (target:
 below 1x at 2,000 frames, issue 26), with the load average; then Deep4D again with its decoded-texture
-cache (``playback.frames.TEXTURE_CACHE_BYTES``, 256 MiB) at ``--cache-mb`` MiB, what most of its growth is.  The preparation (graph, decoded frames, PNGs,
+cache (a source's ``cache_bytes``, ``playback.frames.TEXTURE_CACHE_BYTES`` = 256 MiB) at ``--cache-mb`` MiB;
+each Deep4D row says how much of its cache the textures held at the end.  The preparation (graph, decoded frames, PNGs,
 Alembic file) is not measured.  ``--frames 200`` on the tiny capture and model runs in well under a minute.
 """
 from __future__ import annotations
@@ -117,13 +118,18 @@ def child_prepare(cfg: dict) -> dict:
 
 def child_deep4d(cfg: dict) -> dict:
     scene, obj = _character(cfg)
-    if cfg.get("cache_mb") is not None:     # the decoded textures a source keeps (read when it is built)
-        sys.modules["deep4d.deep4d_addon.playback.frames"].TEXTURE_CACHE_BYTES = int(cfg["cache_mb"]) << 20
     scene.frame_set(1)
+    source = sys.modules["deep4d.handlers"].player_for(obj).source
+    if cfg.get("cache_mb") is not None:     # the decoded textures the source keeps (its cache made again)
+        source.close()
+        source.cache_bytes = int(cfg["cache_mb"]) << 20
+        scene.frame_set(1)
     setup = peak_rss_mb()
     per_frame = _play(scene, obj, cfg["frames"])
     assert obj.deep4d.status == "", obj.deep4d.status
-    return {"setup_mb": setup, "peak_mb": peak_rss_mb(), "frame_s": per_frame}
+    cache = source.texture_cache
+    return {"setup_mb": setup, "peak_mb": peak_rss_mb(), "frame_s": per_frame,
+            "cache_mb": cache.max_bytes / 2 ** 20, "cache_held_mb": cache.nbytes / 2 ** 20}
 
 
 def child_alembic(cfg: dict) -> dict:
@@ -211,8 +217,9 @@ def main(argv=None):
     for name, r in ((f"Deep4D: motion-graph performance, shape + texture", ours),
                     *((f"Deep4D, texture cache {mb} MiB (default 256)", r) for mb, r in smaller),
                     (f"Blender: MeshSequenceCache (Alembic) + PNG sequence", peer)):
+        held = f"  (texture cache: {r['cache_held_mb']:.0f} of {r['cache_mb']:.0f} MiB held)" if "cache_mb" in r else ""
         print(f"{name:<60} {r['setup_mb']:9.0f} MiB {r['peak_mb']:5.0f} MiB {r['frame_s'] * 1e3:9.2f} "
-              f"{r['peak_mb'] / peer['peak_mb']:11.2f}x")
+              f"{r['peak_mb'] / peer['peak_mb']:11.2f}x{held}")
     print(f"peak memory at {args.frames} frames: Deep4D / Blender's way {ours['peak_mb'] / peer['peak_mb']:.2f}x "
           f"(target < 1x); growth while playing {ours['peak_mb'] - ours['setup_mb']:.0f} MiB vs "
           f"{peer['peak_mb'] - peer['setup_mb']:.0f} MiB; frame time {ours['frame_s'] / peer['frame_s']:.2f}x")
