@@ -11,7 +11,8 @@ The capture, every frame of every sequence, played by a Mesh Cache modifier on t
     UVs: a lower bound of what a Draco pipeline stores), each PNG as a JPEG at quality 90 (Pillow).
 The model: the whole folder (what is delivered) and its playback part (all but the encoder, which only the
 mocap drive reads).  Prints the bytes and, for each original, original / model folder (how many times
-smaller the model is), with the load average.
+smaller the model is), with the load average; then the report's own Table 2 (``deep4d_addon.report.sizes``)
+on the same capture and model, given this Alembic file, as a second measurement of the same rows.
 """
 from __future__ import annotations
 
@@ -116,7 +117,24 @@ def main(argv=None):
         print(f"{name:<28} {b / 1e6:10.2f} {b / model_b:14.1f}x {b / playback_b:15.1f}x")
     print(f"{'model folder':<28} {model_b / 1e6:10.2f}")
     print(f"{'  playback part (no encoder)':<28} {playback_b / 1e6:10.2f}")
+    report_table(cap, model_dir, abc_b)
     print(f"measured in {time.perf_counter() - t0:.1f} s; {load_average()} at the end")
+
+
+def report_table(cap, model_dir: Path, alembic_bytes: int) -> None:
+    """Table 2 as the ``report`` command computes it (``report.sizes``: OBJ bytes as Blender's exporter writes
+    them, counted without writing; Draco with UVs; the model folder by part), this bench's Alembic file
+    given to it: the same originals measured a second way, side by side with the rows above."""
+    from deep4d_addon.report import sizes
+    t = sizes.table2(sizes.capture_sizes(cap), sizes.model_sizes(model_dir), alembic_bytes, None)
+    print("report.sizes.table2 (the report's Table 2), this Alembic file:")
+    for r in t["originals"]:
+        if r["bytes"] is None:
+            print(f"  {r['name']:<26} ({r['note']})")
+            continue
+        print(f"  {r['name']:<26} {r['bytes'] / 1e6:10.2f} {r['ratio_folder']:14.1f}x {r['ratio_playback']:15.1f}x")
+    m = t["model"]
+    print(f"  {'model folder':<26} {m['folder_bytes'] / 1e6:10.2f}; playback part {m['playback_bytes'] / 1e6:.2f}")
 
 
 if __name__ == "__main__":
