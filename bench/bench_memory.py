@@ -205,8 +205,8 @@ def main(argv=None):
            "abc": str(tmp / "performance.abc")}
     t = time.perf_counter()
     prep = run_child("prepare", cfg, args.timeout)
-    print(f"prepared {args.frames} frames in {time.perf_counter() - t:.0f} s: Alembic {prep['alembic_bytes'] / 1e6:.1f} MB "
-          f"(PC2 {prep['pc2_bytes'] / 1e6:.1f} MB), "
+    print(f"prepared {args.frames} frames in {time.perf_counter() - t:.0f} s: "
+          f"Alembic {prep['alembic_bytes'] / 1e6:.1f} MB (PC2 {prep['pc2_bytes'] / 1e6:.1f} MB), "
           f"{prep['texture'][0]}² PNGs {prep['png_bytes'] / 1e6:.1f} MB, {prep['vertices']:,} vertices; requests "
           + ", ".join(f"{f}:{m}" for f, m in cfg["requests"]))
     cfg["texture"] = prep["texture"]
@@ -214,9 +214,9 @@ def main(argv=None):
     peer = run_child("alembic", cfg, args.timeout)
     smaller = [(mb, run_child("deep4d", {**cfg, "cache_mb": mb}, args.timeout)) for mb in args.cache_mb]
     print(f"{'way':<60} {'after set-up':>12} {'peak':>9} {'ms/frame':>9} {'peak / peer':>12}")
-    for name, r in ((f"Deep4D: motion-graph performance, shape + texture", ours),
+    for name, r in (("Deep4D: motion-graph performance, shape + texture", ours),
                     *((f"Deep4D, texture cache {mb} MiB (default 256)", r) for mb, r in smaller),
-                    (f"Blender: MeshSequenceCache (Alembic) + PNG sequence", peer)):
+                    ("Blender: MeshSequenceCache (Alembic) + PNG sequence", peer)):
         held = f"  (texture cache: {r['cache_held_mb']:.0f} of {r['cache_mb']:.0f} MiB held)" if "cache_mb" in r else ""
         print(f"{name:<60} {r['setup_mb']:9.0f} MiB {r['peak_mb']:5.0f} MiB {r['frame_s'] * 1e3:9.2f} "
               f"{r['peak_mb'] / peer['peak_mb']:11.2f}x{held}")
