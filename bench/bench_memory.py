@@ -17,8 +17,10 @@ Peak resident memory is ``VmHWM`` read in each child (its own peak, not the pare
 at the end; prints both children's figures, their frame times and the ratio Deep4D / Blender's way (target:
 below 1x at 2,000 frames, issue 26), with the load average; then Deep4D again with its decoded-texture
 cache (a source's ``cache_bytes``, ``playback.frames.TEXTURE_CACHE_BYTES`` = 256 MiB) at ``--cache-mb`` MiB;
-each Deep4D row says how much of its cache the textures held at the end.  The preparation (graph, decoded frames, PNGs,
-Alembic file) is not measured.  ``--frames 200`` on the tiny capture and model runs in well under a minute.
+then with an ``--no-ahead-mb`` MiB cache and no decode-ahead (the worker's own decoding state is the rest of
+the growth); each Deep4D row says how much of its cache the textures held at the end.  The preparation
+(graph, decoded frames, PNGs, Alembic file) is not measured.  ``--frames 200`` on the tiny capture and model
+runs in well under a minute.
 """
 from __future__ import annotations
 
@@ -123,6 +125,8 @@ def child_deep4d(cfg: dict) -> dict:
     if cfg.get("cache_mb") is not None:     # the decoded textures the source keeps (its cache made again)
         source.close()
         source.cache_bytes = int(cfg["cache_mb"]) << 20
+        if cfg.get("prefetch") is not None:
+            source.prefetch = int(cfg["prefetch"])
         scene.frame_set(1)
     setup = peak_rss_mb()
     per_frame = _play(scene, obj, cfg["frames"])
@@ -181,6 +185,8 @@ def main(argv=None):
     ap.add_argument("--graph", help="a graph file of the model (default: built here with the graph command)")
     ap.add_argument("--cache-mb", type=int, nargs="*", default=[32],
                     help="also play with the decoded-texture cache at these MiB (default 32; none: --cache-mb)")
+    ap.add_argument("--no-ahead-mb", type=int, default=8,
+                    help="also play with this cache and no decode-ahead (default 8 MiB; -1: not)")
     ap.add_argument("--timeout", type=float, default=900, help="seconds each child may take")
     ap.add_argument("--child", choices=sorted(CHILDREN), help=argparse.SUPPRESS)
     ap.add_argument("config", nargs="?", help=argparse.SUPPRESS)
@@ -212,10 +218,14 @@ def main(argv=None):
     cfg["texture"] = prep["texture"]
     ours = run_child("deep4d", cfg, args.timeout)
     peer = run_child("alembic", cfg, args.timeout)
-    smaller = [(mb, run_child("deep4d", {**cfg, "cache_mb": mb}, args.timeout)) for mb in args.cache_mb]
+    smaller = [(f"Deep4D, texture cache {mb} MiB (default 256)", run_child("deep4d", {**cfg, "cache_mb": mb},
+                                                                            args.timeout)) for mb in args.cache_mb]
+    if args.no_ahead_mb >= 0:
+        smaller.append((f"Deep4D, texture cache {args.no_ahead_mb} MiB, no decode-ahead",
+                        run_child("deep4d", {**cfg, "cache_mb": args.no_ahead_mb, "prefetch": 0}, args.timeout)))
     print(f"{'way':<60} {'after set-up':>12} {'peak':>9} {'ms/frame':>9} {'peak / peer':>12}")
     for name, r in (("Deep4D: motion-graph performance, shape + texture", ours),
-                    *((f"Deep4D, texture cache {mb} MiB (default 256)", r) for mb, r in smaller),
+                    *smaller,
                     ("Blender: MeshSequenceCache (Alembic) + PNG sequence", peer)):
         held = f"  (texture cache: {r['cache_held_mb']:.0f} of {r['cache_mb']:.0f} MiB held)" if "cache_mb" in r else ""
         print(f"{name:<60} {r['setup_mb']:9.0f} MiB {r['peak_mb']:5.0f} MiB {r['frame_s'] * 1e3:9.2f} "
