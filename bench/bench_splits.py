@@ -60,7 +60,7 @@ BASELINE_ORDER = ("ridge_joints", "ridge", "nearest", "mean", "lbs", "lbs_classi
 ERROR_CHARS = 300
 
 
-# -- numbers: pure functions (tests/test_bench_splits.py) -------------------------------------------------
+# -- numbers: pure functions (tests/bench/test_bench_splits.py) -------------------------------------------------
 
 def stats(values) -> dict | None:
     """n, mean, sample sd (None for one value), min and max of the finite numbers in ``values``; None if

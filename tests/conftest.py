@@ -1,4 +1,9 @@
-"""Shared test set-up: the repository root, bench/ and tests/ on sys.path, the shared real data, Blender fixtures.
+"""Shared test set-up: the repository root, bench/, tests/ and its folders on sys.path, the shared real data,
+Blender fixtures.
+
+The tests sit in folders named after the engine's (``tests/rig/`` for ``deep4d_addon/rig/``, ...), plus
+``blender/`` (the add-on in Blender), ``bench/`` (the benches' pieces) and ``house/`` (rules over the whole code
+base).  Every folder is on sys.path, so a test module may import a helper of another by its name.
 
 Test tiers: ``make test`` runs everything; ``make test-fast`` (``pytest -m "not slow"``) skips tests marked
 ``slow``: trainings, renders, the extension build and fresh Blender processes.  A test that asks for a
@@ -10,7 +15,8 @@ from pathlib import Path
 import pytest
 
 _TESTS = Path(__file__).resolve().parent
-for p in (_TESTS.parent, _TESTS.parent / "bench", _TESTS):
+TEST_FOLDERS = sorted(d for d in _TESTS.iterdir() if d.is_dir() and not d.name.startswith(("_", ".")))
+for p in (_TESTS.parent, _TESTS.parent / "bench", _TESTS, *TEST_FOLDERS):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 

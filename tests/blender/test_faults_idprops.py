@@ -124,7 +124,7 @@ def test_drives_of_40_then_120_then_40_frames_and_a_longer_graph_in_a_fresh_proc
     assert min(sizes) < max(sizes), sizes
     out = run_blender_script(f"""
         import gc, sys
-        sys.path.insert(0, {str(TESTS)!r})
+        sys.path[:0] = [{str(TESTS)!r}, {str(TESTS.parent)!r}]
         import bpy, addon_utils
         from _support import import_bvh, activate
         bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -34,7 +34,7 @@ def _cli_error(r):
 def both(tiny_capture, tmp_path_factory):
     """Both parts trained by one command (the default for a capture with textures), on the 80/20 split without
     test frames: what is checked here is the appearance pipeline, with as many training frames as the tiny
-    capture has (the protocol is tests/test_protocol.py's)."""
+    capture has (the protocol is tests/model/test_protocol.py's)."""
     out = tmp_path_factory.mktemp("app_cli") / "model"
     r = _cli("train", tiny_capture, out, "--epochs", SHAPE_EPOCHS, "--test-fraction", "0")
     assert r.returncode == 0, r.stderr[-3000:]

@@ -410,7 +410,7 @@ def test_hostile_id_properties_in_a_fresh_process_and_in_a_saved_blend(capture, 
     """The same changes in a new Blender, each read from scratch; one of them saved and opened again."""
     out = run_blender_script(f"""
         import sys, json
-        sys.path.insert(0, {str(TESTS)!r})
+        sys.path[:0] = [{str(TESTS)!r}, {str(TESTS.parent)!r}]
         import bpy, addon_utils
         from test_faults_blender import HOSTILE, apply_hostile
         bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -541,7 +541,7 @@ def test_a_linked_character_is_not_written_into_and_an_override_with_a_local_mes
     user.parent.mkdir(parents=True)
     out = run_blender_script(f"""
         import json, sys, numpy as np
-        sys.path.insert(0, {str(TESTS)!r})
+        sys.path[:0] = [{str(TESTS)!r}, {str(TESTS.parent)!r}]
         import bpy, addon_utils
         from test_faults_blender import mesh_co, refused
         bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -145,3 +145,17 @@ def test_the_checks_catch_a_circle_and_an_uphill_import(tmp_path):
     graph = engine_imports(tmp_path)
     assert circles(graph) == [[f"{ENGINE}.core.a", f"{ENGINE}.rig.b"]]
     assert uphill(graph) == [f"{ENGINE}.core.a (floor 0, line 2) imports {ENGINE}.rig.b (floor 2)"]
+
+
+def test_tests_sit_in_folders_named_after_the_engine_s():
+    """A test module lives in ``tests/<folder>/``: an engine folder's name, or ``blender`` (the add-on in
+    Blender), ``bench`` (the benches' pieces), ``house`` (rules over the whole code base); none at the top."""
+    tests = ROOT / "tests"
+    engine = {p.name for p in (ROOT / ENGINE).iterdir() if p.is_dir() and (p / "__init__.py").is_file()}
+    allowed = engine | {"blender", "bench", "house"}
+    top = sorted(p.name for p in tests.glob("test_*.py"))
+    assert top == [], f"move these into a folder of tests/: {top}"
+    stray = sorted(str(p.relative_to(tests)) for p in tests.glob("*/test_*.py") if p.parent.name not in allowed)
+    assert stray == [], f"tests/ folders are named after the engine's (or blender, bench, house): {stray}"
+    names = [p.name for p in tests.glob("*/test_*.py")]
+    assert len(names) == len(set(names)), "test module names must be unique across folders (they import by name)"

@@ -137,7 +137,7 @@ def test_the_training_lock_uses_the_one_probe_on_windows(windows, tmp_path):
 def test_os_kill_is_called_in_one_place_only():
     """The one liveness probe: no other engine, add-on or tool module calls os.kill (training/lock had a copy)."""
     import ast
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     found = []
     for f in sorted(root.rglob("*.py")):
         if any(part in (".venv", "tests", "node_modules") or part.startswith(".") for part in f.relative_to(root).parts):

@@ -488,7 +488,7 @@ def test_other_formats_go_through_pillow_when_present(tmp_path, monkeypatch):
 
 def test_importing_imageio_does_not_load_pillow():
     code = "import sys, deep4d_addon.io.imageio; assert 'PIL' not in sys.modules"
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[2])
 
 
 # -- large images (speed is measured in bench/bench_io.py) -----------------------------------------------------
