@@ -308,11 +308,12 @@ def write_generated_bvh(cap: Capture, path: Path) -> Path:
     import numpy as np
     from deep4d_addon.io.bvh_write import write_bvh
     from deep4d_addon.rig.skeleton import Motion
+    from deep4d_addon.rig.timing import resample
     from deep4d_addon.synth import motion as mocap, rig
     skel = rig.make_skeleton()
     frames = int(np.ceil(MOCAP_FRAMES / MOCAP_SLOWER)) + 2
     clip = mocap.make_clip("walk", skel, np.random.default_rng(2024), frames, 0, cap.fps).captured()
-    slow = mocap.resample(Motion(clip.root_positions, clip.local_rotations, cap.fps / MOCAP_SLOWER), cap.fps)
+    slow = resample(Motion(clip.root_positions, clip.local_rotations, cap.fps / MOCAP_SLOWER), cap.fps)
     path.parent.mkdir(parents=True, exist_ok=True)
     fresh = path.with_name(path.stem + ".new.bvh")
     write_bvh(fresh, skel, slow)
