@@ -98,6 +98,36 @@ def test_exact_lbs_rig_is_recovered():
     assert fit.report["held_out_rmse"] < 0.002
 
 
+def test_pivots_move_a_placed_template_to_the_joints_the_motion_turns_about(monkeypatch):
+    """A template not refined by the LBS centres (the humanoid's kind), placed 2 cm off every joint and naming
+    every joint as a pivot: the pivot refinement (each joint where its two bones' free rigid motions agree)
+    brings the joints to their true centres and the bones to their true lengths; without it they stay placed."""
+    X, W, pos, rot, skel, _motion, C = stick_rig(frames=90)
+    rng = np.random.default_rng(2)
+    guess = C + rng.normal(0.0, 0.02, C.shape)
+    guess[0] = C[0]
+
+    def fit(rounds):
+        monkeypatch.setattr(skeleton_fit, "PIVOT_ROUNDS", rounds)
+        tpl = skeleton_fit.Template(skel.names, skel.parents, guess, kind="humanoid", refine=False,
+                                    pivots=tuple(range(1, len(C))))
+        return skeleton_fit.fit_skeleton(X, tpl, 0)
+
+    par = np.array(skel.parents[1:])
+    true_len = np.linalg.norm(C[1:] - C[par], axis=1)
+    for rounds in (0, 6):
+        f = fit(rounds)
+        err = np.linalg.norm(f.joints - pos, axis=-1).mean(axis=0)[1:]
+        length = np.linalg.norm(f.rest_joints[1:] - f.rest_joints[par], axis=1)
+        if rounds == 0:
+            before_err, before_len = err, np.abs(length - true_len)
+        else:
+            after_err, after_len = err, np.abs(length - true_len)
+    assert before_err.mean() > 0.02
+    assert after_err.mean() < 0.3 * before_err.mean(), (before_err.mean(), after_err.mean())
+    assert after_len.mean() < 0.3 * before_len.mean(), (before_len.mean(), after_len.mean())
+
+
 def test_held_out_blocks_are_per_sequence():
     seq = np.repeat([0, 1], [40, 100])
     held = skeleton_fit.held_out_frames(seq)

@@ -55,6 +55,12 @@ CENTRE_ITERATIONS = 8       # On the synthetic demo (seed 1) the refinement pull
                             # clothes are not its skeleton's), while it recovers an exact LBS rig from a
                             # template 2 cm off to within 2 mm: it is for user templates.
 WEIGHT_K = 4
+PIVOT_ROUNDS = 2            # rounds of the pivot refinement (the humanoid): free fits, pivots, hierarchical sweeps
+PIVOT_MIN = 0.3             # rad: a joint whose two bones turn less than this relative to each other (RMS over
+                            # frames, about their best-seen axis) is not moved: on the synthetic demo the spine,
+                            # neck, clavicles, ankles and toes (0.09-0.26), whose free fits are noise under cloth
+PIVOT_FLOOR = 0.1           # rad: a direction seen turning less than this is held near the placed position
+PIVOT_PRIOR = 0.05          # and every direction is pulled towards it by this fraction of the best-seen one
 
 
 @dataclass
@@ -64,7 +70,11 @@ class Template:
     ``root_rule``: for a humanoid, (left thigh, right thigh, offset): the root is put back at the thighs' midpoint
     plus that offset after every joint refinement (no motion can place the root: it pivots nothing).
     ``refine``: whether the motion moves the joints (a user template: yes; the humanoid, placed inside the
-    volume by the mesh's own cross-sections: no, see :data:`CENTRE_ITERATIONS`)."""
+    volume by the mesh's own cross-sections: no, see :data:`CENTRE_ITERATIONS`).
+    ``pivots``: joints whose placement the template is least sure of, moved after the solve to the point their
+    parent's and their own bone turn about (:meth:`_Solver.solve_pivots`); the humanoid's hip joints, which
+    its thigh cross-sections put 1-2 cm lateral of where the legs pivot (the femoral heads sit medial of the
+    thighs' centres)."""
     names: list
     parents: list
     joints: np.ndarray
@@ -73,6 +83,7 @@ class Template:
     root_rule: tuple | None = None
     quality: float = 0.0
     refine: bool = True             # move the joints to where the motion puts them (see the module docstring)
+    pivots: tuple = ()              # joints moved to their two bones' rotation centre (:meth:`_Solver.solve_pivots`)
 
     def __post_init__(self):
         self.joints = np.asarray(self.joints, dtype=np.float64).reshape(-1, 3)
@@ -260,6 +271,37 @@ class _Solver:
             if self.progress is not None:
                 self.progress(label, j + 1, self.J)
 
+    # -- pivots: each joint where its two bones' free rigid motions agree ------------------------------------
+    def solve_pivots(self) -> None:
+        """Each joint of :attr:`Template.pivots` moved to the point its parent's and its own free rigid transforms (a :meth:`sweep` with
+        ``pivoted=False`` before) carry alike over all frames, the rotation centre of the two bones:
+        ``min_c sum_t |(R_p(t) - R_j(t)) c + d_p(t) - d_j(t)|^2``, one 3x3 least squares per joint, independent of
+        the weights' blending (unlike :meth:`solve_centres`).  A hinge fixes no position along its axis, and a
+        joint that barely bends none at all: every direction is pulled towards the placed joint by
+        ``T`` :data:`PIVOT_FLOOR`^2 plus :data:`PIVOT_PRIOR` of the best-determined direction, a joint whose bones
+        turn less than :data:`PIVOT_MIN` is left where it is, and no joint moves farther than :data:`MAX_SHIFT`.  The root (which pivots nothing) follows :attr:`Template.root_rule`."""
+        T = self.T
+        for j in self.template.pivots:
+            p = self.parents[j]
+            if p < 0:
+                continue
+            M = self.R[:, p] - self.R[:, j]                                   # (T, 3, 3)
+            b = self.D[:, j] - self.D[:, p]
+            A = np.einsum("tki,tkl->il", M, M)
+            y = np.einsum("tki,tk->i", M, b)
+            top = float(np.linalg.eigvalsh(A)[-1])
+            if top < T * PIVOT_MIN ** 2:
+                continue
+            lam = PIVOT_PRIOR * top + T * PIVOT_FLOOR ** 2
+            c = np.linalg.solve(A + lam * np.eye(3), y + lam * self.C[j])
+            shift = c - self.C0[j]
+            n = float(np.linalg.norm(shift))
+            self.C[j] = self.C0[j] + (shift if n <= self.max_shift else shift * (self.max_shift / n))
+        rule = self.template.root_rule
+        if rule is not None:
+            left, right, offset = rule
+            self.C[self.parents.index(-1)] = 0.5 * (self.C[left] + self.C[right]) + offset
+
     # -- joint centres: linear least squares given the rotations and the weights -------------------------------
     def solve_centres(self) -> None:
         """The rest joints (and every frame's root translation) that best explain the frames given the
@@ -378,6 +420,13 @@ def fit_skeleton(frames, template: Template, rest_index: int, sequence_ids=None,
         s.fit_weights()
         if progress is not None:
             progress("fit skeleton", it + 1, iterations)
+    if template.pivots and not template.refine:
+        for k in range(PIVOT_ROUNDS):
+            s.sweep(False, f"fit skeleton: pivots {k + 1}/{PIVOT_ROUNDS}")
+            s.solve_pivots()
+            s.sweep(True, f"fit skeleton: pivots {k + 1}/{PIVOT_ROUNDS}, bones")
+            s.sweep(True, f"fit skeleton: pivots {k + 1}/{PIVOT_ROUNDS}, bones")
+            s.fit_weights()
     joints = s.joint_positions()
     rot = s.rotations_quat()
     # The final rig: k and weight smoothing chosen by cross-validation on the training frames, the rest frame

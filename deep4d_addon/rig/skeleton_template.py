@@ -307,7 +307,8 @@ def place_humanoid(X: np.ndarray, where: str = "rest frame") -> Template:
     return Template(names, list(CANONICAL_PARENTS), J, {names.index(n): e for n, e in ends.items()},
                     kind="humanoid",
                     root_rule=(names.index("LeftUpLeg"), names.index("RightUpLeg"), P["Hips"] - mid_hips),
-                    quality=quality, refine=False)
+                    quality=quality, refine=False,
+                    pivots=(names.index("LeftUpLeg"), names.index("RightUpLeg")))
 
 
 def check_on_body(template: Template, X: np.ndarray, where: str) -> None:
