@@ -23,6 +23,12 @@ The solve alternates, as skinning decompositions do (SSDR, Le & Deng 2012; with 
    joints (and each frame's root translation) that best explain the frames given those rotations and the
    weights, a linear least squares (:meth:`_Solver.solve_centres`), pulled towards the template by
    :data:`CENTRE_PRIOR` and at most :data:`MAX_SHIFT` from it;
+   **pivots** (:attr:`Template.pivots`: the humanoid's hip joints), after the alternation: free rigid fits of
+   every bone, each named joint moved to the point its parent's and its own transform carry alike over all
+   frames (:meth:`_Solver.solve_pivots`), then two pivoted sweeps and the weights again, :data:`PIVOT_ROUNDS`
+   times.  On the synthetic demo (seed 1) this moves the hip joints from 18-20 mm to 7-13 mm of the truth
+   and the retargeted feet from ~20 to ~13 mm; applied to every joint it also moved the elbows and
+   shoulders (under sleeves) away from theirs, so the humanoid names only the hips;
 3. **weights**: :func:`deep4d_addon.rig.classic_lbs.fit_classic_lbs` on the training frames, then each vertex's
    robustness ``1 / (1 + (e_i / (2 median e))^2)`` from its RMS error ``e_i``: loose cloth, which no rig
    follows, gets little say in where the bones go.
