@@ -1,4 +1,6 @@
-"""ONNX export of both parts, each checked against torch on a few inputs before the model folder is written."""
+"""ONNX export of both parts, each checked against torch on a few inputs before the model folder is written,
+then compacted (:mod:`deep4d_addon.model.onnx_compact`: float16 weights, int8 bases) and checked against the
+full-precision export on the same inputs (:func:`compaction_tolerance`)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model import modelfile as mf
+from ..model.onnx_compact import compact_file
 from ..core.errors import Deep4DError
 
 
@@ -17,6 +20,19 @@ def _onnxruntime():
     return ort
 
 
+def compaction_tolerance(name: str, extent: float) -> tuple[float, float]:
+    """(largest, RMS) difference a compacted model's output ``name`` may have from the full-precision one's:
+    textures (``lod_*``, 0-1) 8/255 and 1/255; vertices, codes and distances 2e-3 and 2e-4 of the output's
+    extent (the demo: 0.5e-3 and 0.3e-4 on the captured latents)."""
+    if name.startswith("lod_"):
+        return 8.0 / 255, 1.0 / 255
+    return 2e-3 * extent + 1e-6, 2e-4 * extent + 1e-7
+
+
+def _compact(path: Path, feeds: dict) -> None:
+    compact_file(path, None if _onnxruntime() is None else (feeds, compaction_tolerance))
+
+
 def export_shape(torch, model, folder: Path, features: np.ndarray, codes: np.ndarray | None = None) -> None:
     """shape_encoder.onnx and shape_decoder.onnx in ``folder``, checked on ``features`` (a few frames; with
     their pose ``codes`` for a corrective model)."""
@@ -24,6 +40,12 @@ def export_shape(torch, model, folder: Path, features: np.ndarray, codes: np.nda
     enc_path, dec_path = folder / mf.ENCODER_ONNX, folder / mf.DECODER_ONNX
     export_onnx(model, enc_path, dec_path)
     verify_shape(torch, model, enc_path, dec_path, features, codes)
+    x = np.ascontiguousarray(features, dtype=np.float32)
+    _compact(enc_path, {"pose": x})
+    with torch.no_grad():
+        mu = model.encode_gated(torch.as_tensor(x)).numpy()
+    z = mu if codes is None else np.concatenate([mu, np.asarray(codes, np.float32)], axis=1)
+    _compact(dec_path, {"latent": np.ascontiguousarray(z, dtype=np.float32)})
 
 
 def verify_shape(torch, model, enc_path: Path, dec_path: Path, features: np.ndarray,
@@ -59,6 +81,7 @@ def export_appearance(torch, model, folder: Path, z: np.ndarray) -> None:
     path = folder / mf.APPEARANCE_ONNX
     export_onnx(model, path)
     verify_appearance(torch, model, path, z)
+    _compact(path, {"latent": np.ascontiguousarray(z, dtype=np.float32)})
 
 
 def verify_appearance(torch, model, path: Path, z: np.ndarray) -> None:

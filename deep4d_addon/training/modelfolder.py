@@ -96,7 +96,7 @@ def write_shape_folder(torch, model_dir: Path, model, manifest: dict, data, mu_a
         build = build_dir_beside(model_dir, "build")
         try:
             export_shape(torch, model, build, data.features[:8], None if data.codes is None else data.codes[:8])
-            np.savez(build / mf.LATENTS, **_latents(data, mu_all))
+            np.savez_compressed(build / mf.LATENTS, **_latents(data, mu_all))      # np.load reads either
             if training_files:
                 _save_torch(torch, {"format": "deep4d-pose2shape-weights", "config": model.config,
                                     "state_dict": state_to_cpu(model.state_dict())}, build / mf.WEIGHTS)
@@ -145,7 +145,7 @@ def _write_appearance_part(torch, model_dir, shape_dir, model, section, z_check,
         files["appearance_decoder"] = mf.APPEARANCE_ONNX
         if space is not None:         # the captured frames' poses and latents, for poses far from them
             with open(build / mf.APPEARANCE_SPACE, "wb") as f:
-                np.savez(f, **space)
+                np.savez_compressed(f, **space)
             files["appearance_space"] = mf.APPEARANCE_SPACE
         if keep:
             _save_torch(torch, {"format": "deep4d-pose2appearance-weights", "config": model.config,
