@@ -1,9 +1,11 @@
 """A model folder against its compacted copy (issue 26): bytes per file, output differences, decode speed.
 
-    .venv/bin/python bench/bench_compact.py MODEL_DIR [--out COPY_DIR] [--frames 200] [--passes 5]
+    .venv/bin/python bench/bench_compact.py MODEL_DIR [--capture CAPTURE] [--out COPY_DIR] [--frames 200]
+        [--passes 5] [--obj-png BYTES]
 
 MODEL_DIR is read only: it is copied (to ``--out``, else a temporary folder) and the copy compacted with
-``deep4d_addon.model.onnx_compact.compact_folder``.  Printed: each file's bytes before and after, the
+``deep4d_addon.model.onnx_compact.compact_folder`` (with ``--capture``, the model's own capture, its latents
+baked again through the compacted encoder, as training does).  Printed: each file's bytes before and after, the
 folder's and the playback files' ratios to OBJ + PNG when ``--obj-png BYTES`` is given, the largest and RMS
 differences of the shape decoder's vertices (m) and the appearance decoder's full-size texture (0-1) on the
 captured latents and on random ones, and the batch-1 decode time of ``--frames`` captured latents through
@@ -45,6 +47,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("model_dir", type=Path)
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--capture", type=Path, help="the model's capture: bake the latents through the new encoder")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--passes", type=int, default=5)
     ap.add_argument("--obj-png", type=int, default=0, help="bytes of the capture as OBJ + PNG (Table 2)")
@@ -55,7 +58,11 @@ def main(argv=None) -> None:
         tmp = tempfile.TemporaryDirectory()
         out = Path(tmp.name) / "compact"
     shutil.copytree(args.model_dir, out)
-    sizes = compact_folder(out)
+    capture = None
+    if args.capture is not None:
+        from deep4d_addon.io.capture import Capture
+        capture = Capture.open(args.capture)
+    compact_folder(out, capture)
     print(f"{'file':28s} {'before':>12s} {'after':>12s}")
     for p in sorted(args.model_dir.iterdir()):
         if p.is_file():
@@ -68,12 +75,13 @@ def main(argv=None) -> None:
         for what, t in (("folder", total), ("playback", play)):
             print(f"  {what} ratio to OBJ + PNG: {args.obj_png / t[args.model_dir]:.1f}x -> "
                   f"{args.obj_png / t[out]:.1f}x")
-    del sizes
 
     (m0, s0, a0), (m1, s1, a1) = _decoders(args.model_dir), _decoders(out)
     codes = _codes(m0, args.frames)
     rng = np.random.default_rng(0)
     rand = (rng.standard_normal(codes.shape) * codes.std(axis=0) + codes.mean(axis=0)).astype(np.float32)
+    m1_codes = _codes(m1, args.frames)
+    print(f"baked latents, after - before: max {np.abs(m1_codes - codes).max():.3e}")
     for what, z in (("captured", codes), ("random", rand)):
         print(f"vertices ({what}, m): {_diff(s0.decode(z).copy(), s1.decode(z))}")
         if a0 is not None:

@@ -101,20 +101,43 @@ def test_compacting_twice_changes_nothing(appearance_bytes, trained, tmp_path):
 
 # -- a trained model -------------------------------------------------------------------------------------------
 
-def test_a_trained_shape_model_is_compact_and_close_to_its_full_precision_export(trained, tmp_path):
+def _full_precision_export(model: ModelFolder, folder):
+    """The model's shape part exported again from its kept weights, uncompacted: (encoder, decoder) paths."""
     import torch
+    ck = torch.load(model.file("weights"), map_location="cpu", weights_only=True)
+    net = ps.Pose2Shape(ck["config"])
+    net.load_state_dict(ck["state_dict"])
+    ps.export_onnx(net.eval(), folder / "enc.onnx", folder / "dec.onnx")
+    return folder / "enc.onnx", folder / "dec.onnx"
+
+
+def test_a_trained_shape_model_is_compact_and_close_to_its_full_precision_export(trained, tmp_path):
     for name in ("shape_encoder.onnx", "shape_decoder.onnx"):
         assert onnx_compact.is_compact((trained / name).read_bytes()), name
     model = ModelFolder.open(trained)
     seq = model.manifest["capture"]["sequences"][0]["name"]
     code = np.ascontiguousarray(model.latents(seq)[0][:12], np.float32)
-    ck = torch.load(model.file("weights"), map_location="cpu", weights_only=True)
-    net = ps.Pose2Shape(ck["config"])
-    net.load_state_dict(ck["state_dict"])
-    ps.export_onnx(net.eval(), tmp_path / "enc.onnx", tmp_path / "dec.onnx")
+    _full_precision_export(model, tmp_path)
     _within_tolerance((tmp_path / "dec.onnx").read_bytes(), (trained / "shape_decoder.onnx").read_bytes(),
                       {"latent": code})
     assert (trained / "shape_decoder.onnx").stat().st_size < (tmp_path / "dec.onnx").stat().st_size
+
+
+def test_an_older_folder_compacted_with_its_capture_bakes_what_its_encoder_gives(trained, tiny_capture, tmp_path):
+    from deep4d_addon.io.capture import Capture
+    old = tmp_path / "old"
+    shutil.copytree(trained, old)
+    enc, dec = _full_precision_export(ModelFolder.open(old), tmp_path)
+    shutil.copy(enc, old / "shape_encoder.onnx")          # as trained before compaction
+    shutil.copy(dec, old / "shape_decoder.onnx")
+    sizes = onnx_compact.compact_folder(old, Capture.open(tiny_capture))
+    assert sizes["shape_encoder.onnx"][1] < sizes["shape_encoder.onnx"][0]
+    model = ModelFolder.open(old)
+    capture = Capture.open(tiny_capture)
+    encoder = decoding.ShapeEncoder(model)
+    for s in capture.sequences:
+        mu = encoder.encode_motion(np.asarray(capture.joints(s.name)), np.asarray(capture.rotations(s.name)))[0]
+        np.testing.assert_allclose(mu[:, :model.latent_dim], model.mu(s.name), atol=1e-5)
 
 
 def test_the_tiny_model_is_compact_loads_and_decodes_shape_and_texture(tiny_model):
@@ -129,3 +152,15 @@ def test_the_tiny_model_is_compact_loads_and_decodes_shape_and_texture(tiny_mode
     s = model.lods[-1]
     assert tex.shape == (4, s, s, 4) and tex.dtype == np.float32 and np.isfinite(tex).all()
     assert tex[..., :3].min() >= 0.0 and tex[..., :3].max() <= 1.0 and np.all(tex[..., 3] == 1.0)
+
+
+def test_int8_may_take_every_weight_matrix_and_still_keeps_the_signature(appearance_bytes):
+    every = onnx_compact.compact_bytes(appearance_bytes, int8=("",))
+    assert len(every) < len(onnx_compact.compact_bytes(appearance_bytes))
+    assert _signature(every) == _signature(appearance_bytes)
+    matrices = {t.data_type for t in onnx.load_from_string(every).graph.initializer if len(t.dims) == 2
+                and min(t.dims) > 1}
+    assert matrices == {onnx.TensorProto.INT8}
+    z = np.random.default_rng(3).standard_normal((2, 128)).astype(np.float32)
+    diffs = onnx_compact.output_differences(appearance_bytes, every, {"latent": z})
+    assert all(big < 0.1 for big, _rms, _extent in diffs.values())      # close, not within the training tolerance

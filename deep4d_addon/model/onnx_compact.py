@@ -16,7 +16,9 @@ values as before, at the same speed.  ``DequantizeLinear`` would do the int8 ste
 the demo's shape decoder (0.1 ms a frame) would cost more than the product itself.
 
 Biases and other one-dimensional float32 initializers (mean shapes in metres, texture offsets) stay float32:
-float16 would round a vertex at 1 m by up to 0.5 mm.  Inputs, outputs (names, shapes, float32) and the order of
+float16 would round a vertex at 1 m by up to 0.5 mm; so does the pose gate's table of training poses
+(``gate*``: in float16 the demo's distances to the nearest training pose moved by up to 8 mm and its latents
+by 0.019).  Inputs, outputs (names, shapes, float32) and the order of
 the existing nodes do not change; a compacted model records ``deep4d.compact`` in its metadata and is returned
 as it is (the rewrite is idempotent).  Needs the ``onnx`` package (the training interpreter), unlike
 :mod:`.onnx_prune` which runs in Blender.
@@ -34,6 +36,7 @@ MARK = "deep4d.compact"
 VERSION = "1"
 MIN_ELEMENTS = 4096
 QUANTIZE_PREFIXES = ("basis",)
+KEEP_PREFIXES = ("gate",)     # the pose gate's table of training poses: its distances decide the gate
 ONNX_FILES = ("shape_encoder.onnx", "shape_decoder.onnx", "appearance_decoder.onnx")
 _F16_MAX = 65504.0
 
@@ -66,8 +69,9 @@ def is_compact(model_bytes: bytes) -> bool:
     return any(p.key == MARK for p in onnx.load_from_string(model_bytes).metadata_props)
 
 
-def compact_bytes(model_bytes: bytes, where: str = "model") -> bytes:
-    """The compacted model (the same bytes when it already is)."""
+def compact_bytes(model_bytes: bytes, where: str = "model", int8=QUANTIZE_PREFIXES) -> bytes:
+    """The compacted model (the same bytes when it already is).  ``int8``: the name prefixes of the
+    matrices stored as int8 (default: the bases; ``("",)``: every weight matrix, float16 or float32)."""
     onnx = _onnx()
     from onnx import TensorProto, helper, numpy_helper
     try:
@@ -90,15 +94,19 @@ def compact_bytes(model_bytes: bytes, where: str = "model") -> bytes:
     keep, nodes = [], []
     for t in g.initializer:
         a = numpy_helper.to_array(t)
-        if (a.dtype == np.float16 and a.ndim == 2 and a.size >= MIN_ELEMENTS
-                and t.name.startswith(QUANTIZE_PREFIXES) and np.isfinite(a).all()):
+        if (a.dtype in (np.float16, np.float32) and a.ndim == 2 and a.size >= MIN_ELEMENTS
+                and t.name.startswith(tuple(int8)) and np.isfinite(a).all()):
             q, scale = quantize_int8(a)
             qn, sn, fn, dn = fresh(t.name + "_q8"), fresh(t.name + "_qs"), fresh(t.name + "_qf"), fresh(t.name + "_dq")
             keep += [numpy_helper.from_array(q, qn), numpy_helper.from_array(scale, sn)]
             nodes += [helper.make_node("Cast", [qn], [fn], name=fresh("Cast_" + qn), to=TensorProto.FLOAT),
                       helper.make_node("Mul", [fn, sn], [dn], name=fresh("Mul_" + qn)),
                       helper.make_node("Cast", [dn], [t.name], name=fresh("Cast_" + dn), to=TensorProto.FLOAT16)]
+            if a.dtype == np.float32:            # read as it was: float32
+                nodes[-2].output[0] = t.name
+                nodes.pop()
         elif (a.dtype == np.float32 and a.ndim >= 2 and a.size >= MIN_ELEMENTS and np.isfinite(a).all()
+              and not t.name.startswith(KEEP_PREFIXES)
               and float(np.abs(a).max(initial=0.0)) < _F16_MAX):
             hn = fresh(t.name + "_f16")
             keep.append(numpy_helper.from_array(a.astype(np.float16), hn))
@@ -160,19 +168,51 @@ def compact_file(path, check=None) -> tuple[int, int]:
     return len(data), len(out)
 
 
-def compact_folder(model_dir) -> dict:
+def compact_folder(model_dir, capture=None) -> dict:
     """Compact the ONNX files of a model folder and store its arrays (latents.npz, appearance_space.npz)
     zip-deflated; returns {file name: (bytes before, bytes after)}.  model.json records no digest of these
-    files, so it is left as it is."""
+    files, so it is left as it is.
+
+    With ``capture`` (the one the model was trained on, a :class:`~deep4d_addon.io.capture.Capture`), the
+    baked ``<sequence>.mu`` are encoded again through the compacted encoder, as training bakes them
+    (:func:`deep4d_addon.training.export.encoded_latents`): the encoder then gives the baked latents on the
+    captured poses.  Without it they stay torch's, within ~1e-3 of what the compacted encoder gives."""
     model_dir = Path(model_dir)
     sizes = {}
     for name in ONNX_FILES:
         if (model_dir / name).is_file():
             sizes[name] = compact_file(model_dir / name)
+    enc = sizes.get("shape_encoder.onnx")
+    if capture is not None and enc is not None and enc[0] != enc[1]:        # compacted now
+        _rebake_mu(model_dir, capture)
     for name in ("latents.npz", "appearance_space.npz"):
         if (model_dir / name).is_file():
             sizes[name] = compress_npz(model_dir / name)
     return sizes
+
+
+def _rebake_mu(model_dir: Path, capture) -> None:
+    from .decoding import ShapeEncoder
+    from .modelfile import ModelFolder
+    model = ModelFolder.open(model_dir)
+    model.check_capture(capture)
+    enc = ShapeEncoder(model)
+    path = model.file("latents")
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: np.asarray(z[k]) for k in z.files}
+    for s in model.manifest["capture"]["sequences"]:
+        name = s["name"]
+        rot = capture.rotations(name)
+        feats = model.pose_input.features(np.asarray(capture.joints(name)), None if rot is None else np.asarray(rot))
+        arrays[f"{name}.mu"] = np.ascontiguousarray(enc.encode_features(feats), np.float32)
+    tmp = path.with_name(path.name + ".compact-tmp")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def compress_npz(path) -> tuple[int, int]:

@@ -48,6 +48,20 @@ def export_shape(torch, model, folder: Path, features: np.ndarray, codes: np.nda
     _compact(dec_path, {"latent": np.ascontiguousarray(z, dtype=np.float32)})
 
 
+def encoded_latents(enc_path: Path, features: np.ndarray, mu: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """Every frame's mu through the written (compacted) encoder, to bake: so ShapeEncoder on the captured poses
+    gives the baked latents, as it did before compaction (its float16 weights move mu by up to ~6e-4 from
+    torch's on the demo).  Torch's ``mu`` where onnxruntime is missing."""
+    ort = _onnxruntime()
+    if ort is None:
+        return mu
+    sess = ort.InferenceSession(str(enc_path), providers=["CPUExecutionProvider"])
+    out = np.empty((len(features), mu.shape[1]), dtype=np.float32)
+    for s in range(0, len(features), chunk):
+        out[s:s + chunk] = sess.run(["mu"], {"pose": np.ascontiguousarray(features[s:s + chunk], np.float32)})[0]
+    return out
+
+
 def verify_shape(torch, model, enc_path: Path, dec_path: Path, features: np.ndarray,
                  codes: np.ndarray | None = None) -> None:
     """The exported parts must give what torch gives (skipped where onnxruntime is not installed)."""

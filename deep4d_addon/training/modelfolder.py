@@ -26,7 +26,7 @@ from ..core.fileio import (
 )
 from .checkpoint import mark_training, state_to_cpu, write_torch
 from .config import PENDING_SHAPE
-from .export import export_appearance, export_shape
+from .export import encoded_latents, export_appearance, export_shape
 
 MODEL_KINDS = frozenset({mf.FORMAT, mf.TRAINING_FORMAT})
 
@@ -96,6 +96,7 @@ def write_shape_folder(torch, model_dir: Path, model, manifest: dict, data, mu_a
         build = build_dir_beside(model_dir, "build")
         try:
             export_shape(torch, model, build, data.features[:8], None if data.codes is None else data.codes[:8])
+            mu_all = encoded_latents(build / mf.ENCODER_ONNX, data.features, mu_all)
             np.savez_compressed(build / mf.LATENTS, **_latents(data, mu_all))      # np.load reads either
             if training_files:
                 _save_torch(torch, {"format": "deep4d-pose2shape-weights", "config": model.config,
