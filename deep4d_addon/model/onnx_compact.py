@@ -25,12 +25,13 @@ as it is (the rewrite is idempotent).  Needs the ``onnx`` package (the training 
 """
 from __future__ import annotations
 
-import os
+import io
 from pathlib import Path
 
 import numpy as np
 
 from ..core.errors import Deep4DError
+from ..core.fileio import atomic_open
 
 MARK = "deep4d.compact"
 VERSION = "1"
@@ -158,13 +159,8 @@ def compact_file(path, check=None) -> tuple[int, int]:
                 raise Deep4DError(f"{path}: the compacted model's {name!r} is {big:.2e} (RMS {rms:.2e}) from the "
                                   f"full-precision one's, more than {t_big:.2e} ({t_rms:.2e}); please report this")
     if out is not data:
-        tmp = path.with_name(path.name + ".compact-tmp")
-        try:
-            tmp.write_bytes(out)
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        with atomic_open(path) as f:
+            f.write(out)
     return len(data), len(out)
 
 
@@ -205,14 +201,8 @@ def _rebake_mu(model_dir: Path, capture) -> None:
         rot = capture.rotations(name)
         feats = model.pose_input.features(np.asarray(capture.joints(name)), None if rot is None else np.asarray(rot))
         arrays[f"{name}.mu"] = np.ascontiguousarray(enc.encode_features(feats), np.float32)
-    tmp = path.with_name(path.name + ".compact-tmp")
-    try:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_open(path) as f:
+        np.savez_compressed(f, **arrays)
 
 
 def compress_npz(path) -> tuple[int, int]:
@@ -221,16 +211,10 @@ def compress_npz(path) -> tuple[int, int]:
     before = path.stat().st_size
     with np.load(path, allow_pickle=False) as z:
         arrays = {k: np.asarray(z[k]) for k in z.files}
-    tmp = path.with_name(path.name + ".compact-tmp")
-    try:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        after = tmp.stat().st_size
-        if after < before:
-            os.replace(tmp, path)
-        else:
-            after = before
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return before, after
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    if buf.tell() >= before:
+        return before, before
+    with atomic_open(path) as f:
+        f.write(buf.getvalue())
+    return before, buf.tell()

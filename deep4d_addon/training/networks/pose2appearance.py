@@ -38,7 +38,8 @@ ONNX export (:func:`export_onnx`, straight from the weights with ``onnx.helper``
 float32; one output per level of detail ``lod_<s>`` (N, s, s, 4) float32, rows bottom to top, RGB clipped
 to [0, 1], alpha 1: exactly what ``bpy.types.Image.pixels.foreach_set`` takes.  Patterns and basis are
 stored as float16 (cast back at load by onnxruntime's constant folding, as are the per-level average-pooled
-patterns), which halves the file.
+patterns), which halves the file; training then compacts it (``deep4d_addon.model.onnx_compact``: the MLP's
+matrices float16, the basis int8).
 """
 from __future__ import annotations
 

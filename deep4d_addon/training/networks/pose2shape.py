@@ -28,7 +28,8 @@ N(0, I), trained with vertex error + omega * KL):
     the base needs).
 
 Both are exported to ONNX by :func:`export_onnx` straight from the weights (``onnx.helper``; no tracing), so
-the export does not depend on torch's exporter of the day.
+the export does not depend on torch's exporter of the day; training then compacts both files
+(``deep4d_addon.model.onnx_compact``: weight matrices float16, the PCA basis int8).
 """
 from __future__ import annotations
 
