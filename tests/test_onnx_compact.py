@@ -123,21 +123,41 @@ def test_a_trained_shape_model_is_compact_and_close_to_its_full_precision_export
     assert (trained / "shape_decoder.onnx").stat().st_size < (tmp_path / "dec.onnx").stat().st_size
 
 
+def _older_folder(trained, capture, folder):
+    """The trained folder as trainings before compaction wrote it: full-precision ONNX files, the latents
+    baked through the full-precision encoder."""
+    shutil.copytree(trained, folder)
+    enc, dec = _full_precision_export(ModelFolder.open(folder), folder.parent)
+    shutil.copy(enc, folder / "shape_encoder.onnx")
+    shutil.copy(dec, folder / "shape_decoder.onnx")
+    model = ModelFolder.open(folder)
+    with np.load(folder / "latents.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    for s in capture.sequences:
+        arrays[f"{s.name}.mu"] = _encoded(model, capture, s.name)
+    np.savez(folder / "latents.npz", **arrays)
+
+
+def _encoded(model, capture, name):
+    mu = decoding.ShapeEncoder(model).encode_motion(np.asarray(capture.joints(name)),
+                                                    np.asarray(capture.rotations(name)))[0]
+    return np.ascontiguousarray(mu[:, :model.latent_dim])
+
+
 def test_an_older_folder_compacted_with_its_capture_bakes_what_its_encoder_gives(trained, tiny_capture, tmp_path):
     from deep4d_addon.io.capture import Capture
-    old = tmp_path / "old"
-    shutil.copytree(trained, old)
-    enc, dec = _full_precision_export(ModelFolder.open(old), tmp_path)
-    shutil.copy(enc, old / "shape_encoder.onnx")          # as trained before compaction
-    shutil.copy(dec, old / "shape_decoder.onnx")
-    sizes = onnx_compact.compact_folder(old, Capture.open(tiny_capture))
-    assert sizes["shape_encoder.onnx"][1] < sizes["shape_encoder.onnx"][0]
-    model = ModelFolder.open(old)
     capture = Capture.open(tiny_capture)
-    encoder = decoding.ShapeEncoder(model)
-    for s in capture.sequences:
-        mu = encoder.encode_motion(np.asarray(capture.joints(s.name)), np.asarray(capture.rotations(s.name)))[0]
-        np.testing.assert_allclose(mu[:, :model.latent_dim], model.mu(s.name), atol=1e-5)
+    worst = {}
+    for rebake in (False, True):
+        old = tmp_path / f"rebake_{rebake}" / "model"
+        old.parent.mkdir()
+        _older_folder(trained, capture, old)
+        sizes = onnx_compact.compact_folder(old, capture if rebake else None)
+        assert sizes["shape_encoder.onnx"][1] < sizes["shape_encoder.onnx"][0]
+        model = ModelFolder.open(old)
+        worst[rebake] = max(float(np.abs(_encoded(model, capture, s.name) - model.mu(s.name)).max())
+                            for s in capture.sequences)
+    assert worst[True] <= 1e-5 < worst[False], worst        # float16 weights move mu; baking again follows them
 
 
 def test_the_tiny_model_is_compact_loads_and_decodes_shape_and_texture(tiny_model):
