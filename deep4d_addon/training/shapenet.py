@@ -105,7 +105,8 @@ def new_model(torch, cfg: dict, variant: str, pose: poseinput.PoseInput, Xtr: np
         model.out_mean.copy_(torch.as_tensor(pmean, dtype=torch.float32))
         if model.pca:
             if corrective is not None and corrective["base"].kind == "lbs":
-                # as the exported decoder stores it: unit components in float16, times their sigma
+                # as the exporter writes it: unit components in float16, times their sigma (the compaction
+                # then stores them int8, model/onnx_compact.py; training does not see that rounding)
                 basis = comps.astype(np.float16).astype(np.float64) * sigma[:, None]
             else:
                 basis = comps * sigma[:, None]
