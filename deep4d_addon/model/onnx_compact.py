@@ -13,10 +13,10 @@ Every new node reads constants only, so onnxruntime folds it into one float32 co
 created (its constant folding, on at every optimisation level): decoding runs the same arithmetic on float32
 values as before, at the same speed.  ``DequantizeLinear`` would do the int8 step in one node, but onnxruntime
 1.32 keeps it out of constant folding by default (its QDQ fusions want it) and runs it on every call, which on
-the demo's shape decoder (0.1 ms a frame) would cost more than the product itself.
+the demo's shape decoder made a 0.2 ms decode take 4.5 ms.
 
 Biases and other one-dimensional float32 initializers (mean shapes in metres, texture offsets) stay float32:
-float16 would round a vertex at 1 m by up to 0.5 mm; so does the pose gate's table of training poses
+float16 would round a vertex at 1 m by up to 0.5 mm.  So does the pose gate's table of training poses
 (``gate*``: in float16 the demo's distances to the nearest training pose moved by up to 8 mm and its latents
 by 0.019).  Inputs, outputs (names, shapes, float32) and the order of
 the existing nodes do not change; a compacted model records ``deep4d.compact`` in its metadata and is returned
