@@ -299,10 +299,17 @@ class _Solver:
             if top < T * PIVOT_MIN ** 2:
                 continue
             lam = PIVOT_PRIOR * top + T * PIVOT_FLOOR ** 2
-            c = np.linalg.solve(A + lam * np.eye(3), y + lam * self.C[j])
-            shift = c - self.C0[j]
-            n = float(np.linalg.norm(shift))
-            self.C[j] = self.C0[j] + (shift if n <= self.max_shift else shift * (self.max_shift / n))
+            self._move_joint(j, np.linalg.solve(A + lam * np.eye(3), y + lam * self.C[j]))
+        self._place_root()
+
+    def _move_joint(self, j: int, c: np.ndarray) -> None:
+        """Joint ``j`` to ``c``, at most :attr:`max_shift` from where the template placed it."""
+        shift = c - self.C0[j]
+        n = float(np.linalg.norm(shift))
+        self.C[j] = self.C0[j] + (shift if n <= self.max_shift else shift * (self.max_shift / n))
+
+    def _place_root(self) -> None:
+        """The root joint by the template's rule (between two joints, plus an offset), where it has one."""
         rule = self.template.root_rule
         if rule is not None:
             left, right, offset = rule
@@ -339,15 +346,9 @@ class _Solver:
         lam = max(CENTRE_PRIOR * float(np.trace(A)) / (3 * J), 1e-12)
         c = np.linalg.solve(A + lam * np.eye(3 * J), b + lam * self.C0.reshape(-1)).reshape(J, 3)
         for j, p in enumerate(self.parents):
-            if p < 0:
-                continue
-            shift = c[j] - self.C0[j]
-            n = float(np.linalg.norm(shift))
-            self.C[j] = self.C0[j] + (shift if n <= self.max_shift else shift * (self.max_shift / n))
-        rule = self.template.root_rule
-        if rule is not None:
-            left, right, offset = rule
-            self.C[self.parents.index(-1)] = 0.5 * (self.C[left] + self.C[right]) + offset
+            if p >= 0:
+                self._move_joint(j, c[j])
+        self._place_root()
         # The translations that go with them, root first.
         for j, p in enumerate(self.parents):
             if p < 0:
