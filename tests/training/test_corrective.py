@@ -243,7 +243,12 @@ def test_a_landmark_model_has_a_linear_base_that_its_decoder_reproduces(tiny_cap
     base = corrective_base(net).predict(code[:, 128:])
     zero = code.copy()
     zero[:, :128] = 0
-    np.testing.assert_allclose(ShapeDecoder(model).decode(zero), base, atol=2e-5)
+    # The decoder is the compacted export (float16 weights, int8 basis): the base within its tolerance.
+    from deep4d_addon.training.export import compaction_tolerance
+    decoded = ShapeDecoder(model).decode(zero)
+    largest, rms = compaction_tolerance("vertices", float(np.ptp(base)))
+    diff = np.abs(decoded - base)
+    assert diff.max() <= largest and np.sqrt(np.mean(diff ** 2)) <= rms, (diff.max(), np.sqrt(np.mean(diff ** 2)))
     tried = m["corrective"]["gate"]["tried"]
     base_alone = next(t["val_rmse"] for t in tried if t["scale"] == 0.0)
     assert m["metrics"]["val_rmse"] <= base_alone * 1.002 + 1e-9
