@@ -46,11 +46,12 @@ def test_eval_reports_every_sequence_and_split(report, model, tiny):
             # The vertex sets are never further apart than the worst corresponding vertex pair.
             assert 0 < fig["mesh_hausdorff"] < 0.5
     assert report["overall"]["val"]["frames"] == sum(len(split[n]["val"]) for n in names)
-    # ONNX (what users run) agrees with what training measured with torch.
+    # ONNX (what users run: the compacted files, float16 weights and int8 bases) agrees with what training
+    # measured with torch at full precision, within what the compaction costs (the demo: +0.03 to +0.25 %).
     m = json.loads((model / "model.json").read_text())
-    assert report["overall"]["val"]["mesh_rmse"] == pytest.approx(m["metrics"]["val_rmse"], rel=1e-3)
-    assert report["overall"]["train"]["mesh_rmse"] == pytest.approx(m["metrics"]["train_rmse"], rel=1e-3)
-    assert report["overall"]["test"]["mesh_rmse"] == pytest.approx(m["metrics"]["test_rmse"], rel=1e-3)
+    assert report["overall"]["val"]["mesh_rmse"] == pytest.approx(m["metrics"]["val_rmse"], rel=5e-3)
+    assert report["overall"]["train"]["mesh_rmse"] == pytest.approx(m["metrics"]["train_rmse"], rel=5e-3)
+    assert report["overall"]["test"]["mesh_rmse"] == pytest.approx(m["metrics"]["test_rmse"], rel=5e-3)
     for base in ("lbs", "lbs_classic", "ridge", "ridge_joints", "nearest", "mean"):
         b = report["baselines"][base]
         assert FIGURES | {"frame_rmse", "stretch"} == set(b["test"]) == set(b["val"])
