@@ -44,6 +44,8 @@ class ShapeGates:
         J = self.capture.num_joints
         table = model.gate_table.double().cpu().numpy().reshape(-1, J, 3)
         loo = shapebase.leave_one_out_distance(table)
+        if getattr(model, "local", None) and Xva is not None:
+            return self._choose_group_gates(table, Xva, Tva)
         if Xva is None:
             start = max(float(loo.max()), 1e-4)
             params, tried = {"scale": 1.0, "start": start, "width": start}, []
@@ -64,6 +66,46 @@ class ShapeGates:
                             "training_pose_spacing_m": {"median": float(np.median(loo)) if len(loo) else None,
                                                         "max": float(loo.max()) if len(loo) else None},
                             "tried": [{"val_rmse": e, **c} for e, c in tried]}
+        if hasattr(model, "vgate_params"):
+            self.gate_choice["velocity"] = self._choose_velocity_gate(Xva, Tva)
+
+    def _choose_group_gates(self, table, Xva, Tva) -> None:
+        """A local corrective's pose gates, one per vertex group on the distance over the joints it reads:
+        each group's distance is taken over its own reach (the held-out-motion quantile of that distance, as
+        :meth:`_gate_candidates` takes the whole pose's), so one fall-off, chosen on the validation frames by
+        the same rule, serves every group."""
+        torch, model = self.torch, self.model
+        motions = np.searchsorted(np.cumsum([T for _, T in self.data.sequences]), self.data.train_idx, side="right")
+        q = float(self.cfg.get("gate_held_out_quantile", shapebase.HELD_OUT_QUANTILE))
+        several = len(np.unique(motions)) >= 2
+        caps, loos, crosses = [], [], []
+        for joints in model.local["reads"]:
+            sub = table[:, joints]
+            loo = shapebase.leave_one_out_distance(sub)
+            cross = shapebase.held_out_motion_distance(sub, motions) if several else loo
+            cap = max(float(np.quantile(cross, q)) if several else float(loo.max()), 1e-4)
+            caps.append(cap)
+            loos.append(loo / cap)
+            crosses.append(cross / cap)
+        with torch.no_grad():
+            model.gate_group_inv.copy_(torch.as_tensor([1.0 / (len(j) * c * c) for j, c in
+                                                        zip(model.local["reads"], caps)]))
+        loo_n, cross_n = np.concatenate(loos), np.concatenate(crosses)
+        candidates = (shapebase.held_out_motion_candidates(loo_n, cross_n, q)[0] if several
+                      else shapebase.gate_candidates(loo_n))
+        model.eval()
+        with torch.no_grad():
+            mu_raw = model.encode(Xva)[0]
+            dist = model.group_distance(Xva).double().cpu().numpy()
+        lat = model.latent_group
+        tried = self._try_gates(lambda g: mu_raw * g[:, lat], dist, candidates, Tva)
+        params = _chosen(tried)
+        _set_gate(torch, model.gate_params, params)
+        self.gate_choice = {**params, "chosen_on": "validation", "per_group": {
+            "groups": len(caps), "reach_m": caps, "distance": "RMS over the joints each group reads, over its reach",
+            "rule": f"each group's reach is the {q:g} quantile of its training frames' distances to the other "
+                    "motions' frames" if several else "each group's reach is its largest leave-one-out distance"},
+            "tried": [{"val_rmse": e, **c} for e, c in tried]}
         if hasattr(model, "vgate_params"):
             self.gate_choice["velocity"] = self._choose_velocity_gate(Xva, Tva)
 
@@ -106,7 +148,7 @@ class ShapeGates:
         if Xva is not None:
             model.eval()
             with torch.no_grad():
-                g_pose = model.gate(Xva)[:, None]           # the second gate is still open (inv_width 0)
+                g_pose = model.gate_latent(Xva)             # the second gate is still open (inv_width 0)
                 vdist = model.velocity_distance(Xva).double().cpu().numpy()
                 mu_raw = None if model.vgate_input else model.encode(Xva)[0]
             candidates = shapebase.velocity_gate_candidates(loo)

@@ -59,7 +59,7 @@ class ShapePart(ShapeData, ShapeGates, ShapeManifest, Part):
         """A new model or the checkpoint's; under torchrun rank 0's buffers and weights on every rank."""
         torch = self.torch
         if ckpt is None:
-            corrective = None if self.base is None else {"base": self.base, "pca": self.pca}
+            corrective = None if self.base is None else {"base": self.base, "pca": self.pca, "local": self.local}
             self.model, self.config = new_model(torch, self.cfg, self.variant, self.pose, self.Xtr_np,
                                                 self.data.targets[self.data.train_idx], self.V, self.seed,
                                                 corrective)

@@ -138,6 +138,43 @@ def residual(base, data) -> np.ndarray:
     return out
 
 
+def local_groups(data, k: int) -> dict:
+    """The vertex groups of a corrective that reads only the joints near each vertex (``corrective_input:
+    "local"``, an experiment): each vertex in the group of its nearest joint at the mean training pose (root
+    frame), and each group reading the union of its vertices' ``k`` nearest joints.  {"group": (V,) int,
+    "reads": [sorted joints of group 0, 1, ...]} with groups numbered 0..G-1 in joint order."""
+    tr = data.train_idx
+    J = data.pose_dims // 3
+    mv = data.vertices[tr].reshape(len(tr), -1, 3).astype(np.float64).mean(axis=0)
+    mp = data.poses()[tr].astype(np.float64).mean(axis=0)
+    near = np.argsort(np.linalg.norm(mv[:, None] - mp[None], axis=-1), axis=1)[:, :max(1, min(k, J))]
+    joints, group = np.unique(near[:, 0], return_inverse=True)
+    return {"group": group.astype(np.int64),
+            "reads": [sorted(int(j) for j in np.unique(near[group == g])) for g in range(len(joints))]}
+
+
+def local_pca(Y: np.ndarray, group: np.ndarray, k: int):
+    """:func:`fit_pca` within each vertex group: ``k`` components in all, shared out by the groups' variance
+    (at least one each), each zero outside its group (so the set stays orthonormal).  Returns fit_pca's
+    (mean, components, sigma, total variance) and (K,) each component's group."""
+    Y = np.asarray(Y, dtype=np.float64)
+    G = int(group.max()) + 1
+    cols = [np.flatnonzero(np.repeat(group == g, 3)) for g in range(G)]
+    var = np.array([Y[:, c].var(axis=0).sum() for c in cols])
+    share = np.maximum(1, np.floor(var / max(var.sum(), 1e-30) * max(k - G, 0) + 1e-9).astype(int) + 1)
+    mean = Y.mean(axis=0)
+    comps, sigma, owner = [], [], []
+    for g, c in enumerate(cols):
+        m, C, s, _ = fit_pca(Y[:, c], int(share[g]))
+        full = np.zeros((len(C), Y.shape[1]))
+        full[:, c] = C
+        comps.append(full)
+        sigma.append(s)
+        owner += [g] * len(C)
+    total_var = float(((Y - mean) ** 2).sum() / len(Y))
+    return mean, np.concatenate(comps), np.concatenate(sigma), total_var, np.asarray(owner, dtype=np.int64)
+
+
 class ShapeData:
     """The shape part's data preparation (a part of :class:`deep4d_addon.training.shape.ShapePart`): from
     ``capture``, ``cfg``, ``seed`` and ``split_spec`` (or a checkpoint's split and input) it sets ``split``,
@@ -163,7 +200,7 @@ class ShapeData:
                 test_fraction=TEST_FRACTION if sp.get("test_fraction") is None else float(sp["test_fraction"]),
                 margin=SPLIT_MARGIN, groups=data.duplicate_groups())
         data.set_split(self.split)
-        self.base = self.pca = self.input_choice = self.gate_choice = None
+        self.base = self.pca = self.input_choice = self.gate_choice = self.local = None
         self.split_report = split_report(data, self.protocol)
         if len(data.train_idx) < 2:
             raise Deep4DError(f"{capture.root}: only {len(data.train_idx)} training frame(s); a model needs more "
@@ -196,7 +233,13 @@ class ShapeData:
                                                    skin_joints=cfg.get("skin_joints"))
             data.targets = residual(self.base, data)
             k = max(1, int(round(int(cfg["pca_k"]) * float(cfg.get("pca_scale", 1.0)))))
-            self.pca = fit_pca(data.targets[tr], k)
+            if cfg.get("corrective_input", "all") == "local":
+                self.local = local_groups(data, int(cfg.get("corrective_joints", 2)))
+                self.pca = local_pca(data.targets[tr], self.local["group"], k)
+                self.local["comp_group"] = self.pca[4]
+                self.pca = self.pca[:4]
+            else:
+                self.pca = fit_pca(data.targets[tr], k)
         else:
             self.pca = fit_pca(data.vertices[tr], int(cfg["pca_k"]))
             mean, comps = self.pca[:2]

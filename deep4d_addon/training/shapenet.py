@@ -85,6 +85,8 @@ def new_model(torch, cfg: dict, variant: str, pose: poseinput.PoseInput, Xtr: np
                 config["vgate_on"] = "input"
         if getattr(base, "support", None) is not None:
             config["base_skin_joints"] = int(base.support.shape[1])
+        if corrective.get("local"):
+            config["local"] = _local_config(corrective["local"], cfg, pose)
         if base.kind == "linear":
             config["base_lambda"] = float(base.ridge_lambda)
     torch.manual_seed(seed)
@@ -120,9 +122,58 @@ def new_model(torch, cfg: dict, variant: str, pose: poseinput.PoseInput, Xtr: np
                 table = (Xtr[:, 3 * pose.num_joints:] * inv).astype(np.float16)      # as the encoder stores it
                 model.vgate_table.copy_(torch.as_tensor(table.astype(np.float32)))
     if cfg.get("linear_init") and model.pca and model.skip is not None and model.enc_skip is not None:
-        config["linear_init"] = linear_init(torch, model, pose.normalise(Xtr),
-                                            ((Ytr.astype(np.float64) - pmean) @ comps.T) / sigma, sigma)
+        init = local_linear_init if config.get("local") else linear_init
+        config["linear_init"] = init(torch, model, pose.normalise(Xtr),
+                                     ((Ytr.astype(np.float64) - pmean) @ comps.T) / sigma, sigma)
+    if config.get("local"):
+        model.apply_masks()
     return model, config
+
+
+def _local_config(local: dict, cfg: dict, pose) -> dict:
+    """config ``local`` of a local corrective (shapedata.local_groups): which group every unit of every layer
+    belongs to, shared out by the groups' numbers of PCA components."""
+    from .networks.localmask import allocate
+    comp = [int(g) for g in local["comp_group"]]
+    weights = np.bincount(comp, minlength=len(local["reads"]))
+    return {"joints": pose.num_joints, "blocks": int(pose.dim // (3 * pose.num_joints)),
+            "reads": [list(r) for r in local["reads"]], "comp_group": comp,
+            "latent_group": allocate(LATENT_DIM, weights),
+            "enc_group": [allocate(int(h), weights) for h in cfg["enc_hidden"]],
+            "dec_group": [allocate(int(h), weights) for h in cfg["dec_hidden"]]}
+
+
+def local_linear_init(torch, model, X: np.ndarray, C: np.ndarray, sigma: np.ndarray) -> dict:
+    """:func:`linear_init` for a local corrective: per vertex group, the ridge from the features of the
+    group's joints to its components, factored through the group's latent units."""
+    from ..model.ridge import RIDGE_BIAS, RidgeCV
+    from .networks.localmask import local_masks
+    loc = model.config["local"]
+    read = local_masks(model.config)["enc_skip.weight"]                  # (L, D)
+    lat, comp = np.asarray(loc["latent_group"]), np.asarray(loc["comp_group"])
+    A_all = np.zeros((len(lat), X.shape[1]))
+    B_all = np.zeros((len(comp), len(lat)))
+    b_all = np.zeros(len(comp))
+    lams = []
+    for g in range(len(loc["reads"])):
+        cols, units, ks = np.flatnonzero(read[np.flatnonzero(lat == g)[0]]), np.flatnonzero(lat == g), \
+            np.flatnonzero(comp == g)
+        r = RidgeCV().fit(X[:, cols], C[:, ks] * sigma[ks])
+        lams.append(r.lam)
+        U, S, Vt = np.linalg.svd(r.W[:-1], full_matrices=False)
+        k = min(len(units), len(S))
+        A_all[np.ix_(units[:k], cols)] = (U[:, :k] * np.sqrt(S[:k])).T
+        B_all[np.ix_(ks, units[:k])] = (Vt[:k].T * np.sqrt(S[:k])) / sigma[ks, None]
+        b_all[ks] = r.W[-1] * RIDGE_BIAS / sigma[ks]
+    L = model.latent_dim
+    with torch.no_grad():
+        model.enc_skip.weight.copy_(torch.as_tensor(A_all, dtype=torch.float32))
+        model.skip.weight.copy_(torch.as_tensor(B_all, dtype=torch.float32))
+        model.out.bias.copy_(torch.as_tensor(b_all, dtype=torch.float32))
+        model.out.weight.mul_(0.01)
+        model.head.weight[:L].mul_(0.01)
+        model.head.bias[:L].zero_()
+    return {"ridge_lambda": float(np.median(lams)), "per_group": True}
 
 
 def _set_base(torch, model, base, gate_table: np.ndarray) -> None:

@@ -453,3 +453,72 @@ def test_velocity_dropout_trains_that_fraction_of_frames_at_the_mean_velocity(ti
         assert abs(float((allv == 0).double().mean()) - dropout) < 0.08
     else:
         assert vel["acts_on"] == "latent" and all(v is None for v in scales)
+
+
+def _local_model(seed: int = 0):
+    """A small random local corrective (``corrective_input: "local"``): 4 joints, positions and one velocity
+    lag, 4 vertices in two groups (vertices 0, 1 read joints 0, 1; vertices 2, 3 read joints 2, 3), two PCA
+    components per group, zero outside its vertices."""
+    import torch
+    from deep4d_addon.training.networks.localmask import allocate
+    from deep4d_addon.training.networks.pose2shape import random_model
+    J, M, V = 4, 20, 4
+    local = {"joints": J, "blocks": 2, "reads": [[0, 1], [2, 3]], "comp_group": [0, 0, 1, 1],
+             "latent_group": allocate(128, [2, 2]), "enc_group": [allocate(16, [2, 2])] * 2,
+             "dec_group": [allocate(16, [2, 2])]}
+    cfg = {"variant": "corrective", "in_dim": 6 * J, "latent_dim": 128, "num_vertices": V, "enc_hidden": [16, 16],
+           "dec_hidden": [16], "decoder": "pca", "skip": True, "enc_skip": True, "pca_k": 4, "corrective": True,
+           "base": "linear", "base_joints": J, "gate_frames": M, "gate_dims": 3 * J, "local": local}
+    m = random_model(cfg, seed=seed)
+    rng = np.random.default_rng(seed)
+    basis = np.zeros((4, 3 * V), np.float32)
+    basis[:2, :6] = np.linalg.qr(rng.normal(size=(6, 2)))[0].T * 0.01
+    basis[2:, 6:] = np.linalg.qr(rng.normal(size=(6, 2)))[0].T * 0.01
+    train = rng.normal(size=(M, 6 * J)).astype(np.float32)
+    with torch.no_grad():
+        for p in m.parameters():            # every weight random (the masks applied again), so a leak would show
+            p.copy_(torch.randn_like(p) * 0.3)
+        m.apply_masks()
+        m.basis.copy_(torch.as_tensor(basis))
+        m.gate_table.copy_(torch.as_tensor(train[:, :3 * J]))
+        m.gate_group_inv.copy_(torch.tensor([0.5, 2.0]))
+    return m, train
+
+
+def test_a_local_corrective_moves_no_vertex_for_a_joint_it_does_not_read():
+    """corrective_input "local": changing a far joint's features (its position, its velocity) leaves the
+    corrective of the vertices whose group does not read it unchanged, gate included (each group's gate
+    measures only its own joints), and changes the others'; masked weights stay zero through an optimiser
+    step; the exported encoder gives the same gated latent."""
+    import onnxruntime as ort
+    import torch
+    from deep4d_addon.training.networks.pose2shape import encoder_onnx
+    m, train = _local_model()
+    with torch.no_grad():
+        m.gate_params.copy_(torch.tensor([1.0, 0.2, 2.0]))
+    x = train[:5] + np.float32(0.3)
+    far = x.copy()
+    far[:, 3 * 3:3 * 4] += 0.7                     # joint 3's position
+    far[:, 12 + 3 * 3:12 + 3 * 4] -= 0.5           # joint 3's velocity
+
+    def corrective(feats):
+        with torch.no_grad():
+            o = m.outputs(m.encode_gated(torch.as_tensor(feats)))
+        return (o @ m.basis).numpy().reshape(len(feats), 4, 3)
+    a, b = corrective(x), corrective(far)
+    np.testing.assert_array_equal(a[:, :2], b[:, :2])
+    assert np.abs(a[:, 2:] - b[:, 2:]).max() > 1e-4
+    g = m.gate(torch.as_tensor(far)).numpy()
+    assert g.shape == (5, 128) and len(np.unique(np.round(g[0], 6))) == 2      # one gate per group
+    s = ort.InferenceSession(encoder_onnx(m).SerializeToString(), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        np.testing.assert_allclose(s.run(["mu"], {"pose": far})[0], m.encode_gated(torch.as_tensor(far)).numpy(),
+                                   atol=1e-5)
+    zero = {n: (p == 0) for n, p in m.named_parameters() if p.dim() == 2}
+    opt = torch.optim.Adam(m.parameters(), lr=0.1)
+    loss = (m.outputs(m(torch.as_tensor(far))[2]) ** 2).sum()
+    loss.backward()
+    opt.step()
+    for n, p in m.named_parameters():
+        if n in zero:
+            assert (p[zero[n]] == 0).all(), n

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .localmask import group_read as _group_read, local_masks
 from .onnxgraph import Graph
 
 VARIANTS = ("corrective", "deep4d+", "paper")
@@ -64,6 +65,7 @@ class Pose2Shape(nn.Module):
         # back to the base), or on the encoder's normalised velocity inputs ("input": they fall back to the
         # pose-only prediction the network was also trained to give, see training.shape velocity_dropout).
         self.vgate_input = config.get("vgate_on") == "input"
+        self.local = None       # a local corrective's config (see local_masks), corrective models only
         dims = [D] + [int(h) for h in config["enc_hidden"]]
         self.enc = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.head = nn.Linear(dims[-1], 2 * L)
@@ -92,6 +94,12 @@ class Pose2Shape(nn.Module):
                 self.register_buffer("vgate_table", torch.zeros(int(config["gate_frames"]), Dv))
                 self.register_buffer("vgate_inv_std", torch.ones(Dv))
                 self.register_buffer("vgate_params", torch.tensor([1.0, 0.0, 0.0]))
+            self.local = config.get("local")
+            if self.local:      # the local corrective (an experiment): one pose gate per vertex group
+                G = len(self.local["reads"])
+                self.register_buffer("gate_group_read", torch.as_tensor(_group_read(self.local), dtype=torch.float32))
+                self.register_buffer("gate_group_inv", torch.ones(G))
+                self.register_buffer("latent_group", torch.as_tensor(self.local["latent_group"], dtype=torch.long))
             base, J = config["base"], int(config["base_joints"])
             if base == "lbs":
                 self.register_buffer("base_coefficients", torch.zeros(4 * J, V))
@@ -103,6 +111,26 @@ class Pose2Shape(nn.Module):
             else:
                 self.register_buffer("base_W", torch.zeros(3 * J, out_dim))
                 self.register_buffer("base_b", torch.zeros(out_dim))
+            if self.local:
+                self._mask_weights()
+
+    def _mask_weights(self) -> None:
+        """A local corrective: each weight matrix's mask (:func:`local_masks`) as a buffer, the weights
+        multiplied by it and a hook on their gradients, so no step ever connects a vertex group to another's
+        joints."""
+        for name, mask in local_masks(self.config).items():
+            param = self.get_parameter(name)
+            m = torch.as_tensor(mask, dtype=param.dtype)
+            self.register_buffer("mask_" + name.replace(".", "_"), m, persistent=False)
+            with torch.no_grad():
+                param.mul_(m)
+            param.register_hook(lambda g, b="mask_" + name.replace(".", "_"): g * getattr(self, b))
+
+    def apply_masks(self) -> None:
+        """Zero again what the local masks keep at zero (after weights were set from outside)."""
+        for name in local_masks(self.config):
+            with torch.no_grad():
+                self.get_parameter(name).mul_(getattr(self, "mask_" + name.replace(".", "_")))
 
     @staticmethod
     def act(x):
@@ -129,6 +157,14 @@ class Pose2Shape(nn.Module):
         D = self.gate_table.shape[1]
         return _nearest_rms(raw_features[:, :D], self.gate_table)
 
+    def group_distance(self, raw_features: torch.Tensor) -> torch.Tensor:
+        """(N, G) a local corrective's distance per vertex group: RMS over the joints the group reads from the
+        nearest training pose in those joints, over the group's own scale (``gate_group_inv``)."""
+        D = self.gate_table.shape[1]
+        diff = raw_features[:, None, :D] - self.gate_table[None]              # (N, F, D): differences, not
+        d2 = (diff * diff) @ self.gate_group_read.T                           # |x|^2 - 2xt + |t|^2 (a group on
+        return torch.sqrt(d2.min(dim=1).values * self.gate_group_inv)        # the root reads ~0 +- rounding)
+
     def velocity_distance(self, raw_features: torch.Tensor) -> torch.Tensor | None:
         """(N,) RMS over the (joint, lag) 3-vectors of the velocity features, each over its training spread,
         from the nearest training frame's; None without the second gate."""
@@ -153,11 +189,23 @@ class Pose2Shape(nn.Module):
 
     def gate(self, raw_features: torch.Tensor) -> torch.Tensor:
         """(N,) what the latent is scaled by: the pose gate, times the velocity gate where that acts on the
-        latent."""
-        g = self._falloff(self.gate_params, lambda: self.distance(raw_features), raw_features.shape[0])
+        latent; (N, L) for a local corrective (each latent unit by its vertex group's gate)."""
+        if self.local:
+            n = raw_features.shape[0]
+            d = self.group_distance(raw_features)
+            g = self._falloff(self.gate_params, lambda: d, n)
+            g = (g if g.dim() == 2 else g[:, None].expand(n, d.shape[1]))[:, self.latent_group]
+        else:
+            g = self._falloff(self.gate_params, lambda: self.distance(raw_features), raw_features.shape[0])
         if hasattr(self, "vgate_params") and not self.vgate_input:
-            g = g * self.velocity_gate(raw_features)
+            v = self.velocity_gate(raw_features)
+            g = g * (v[:, None] if g.dim() == 2 else v)
         return g
+
+    def gate_latent(self, raw_features: torch.Tensor) -> torch.Tensor:
+        """The gate as it multiplies the latent: (N, 1) or (N, L)."""
+        g = self.gate(raw_features)
+        return g if g.dim() == 2 else g[:, None]
 
     def encode_gated(self, raw_features: torch.Tensor) -> torch.Tensor:
         """mu as the exported encoder gives it: scaled by the gate for corrective models (and, where the
@@ -165,7 +213,7 @@ class Pose2Shape(nn.Module):
         if not self.corrective:
             return self.encode(raw_features)[0]
         vs = self.velocity_gate(raw_features) if self.vgate_input else None
-        return self.encode(raw_features, vs)[0] * self.gate(raw_features)[:, None]
+        return self.encode(raw_features, vs)[0] * self.gate_latent(raw_features)
 
     def outputs(self, z: torch.Tensor) -> torch.Tensor:
         """PCA coefficients (in units of each component's sigma) or normalised coordinates; for corrective
@@ -274,12 +322,27 @@ def _gate_onnx(g: Graph, w: dict, mu: str, D3: int, velocity: bool = True) -> st
     cross = g.gemm(pos, -2.0 * table, (table.astype(np.float64) ** 2).sum(axis=1).astype(np.float32), "gate_pp")
     dist = _nearest_rms_onnx(g, pos, cross, D3, "")
     g.op("Reshape", [dist, g.const(np.array([-1], np.int64), "flat")], out="distance")
-    gate = _falloff_onnx(g, dist, scale, start, inv_width, "")
+    if "gate_group_read" in w and inv_width != 0.0:     # a local corrective: a gate per vertex group
+        gdist = _group_distance_onnx(g, w, pos)
+        gate = g.op("Gather", [_falloff_onnx(g, gdist, scale, start, inv_width, "g_"),
+                               g.const(w["latent_group"].astype(np.int64), "latent_group")], axis=1)
+    else:
+        gate = _falloff_onnx(g, dist, scale, start, inv_width, "")
     if velocity:
         vg = _velocity_gate_onnx(g, w, D3)
         if vg is not None:
             gate = g.op("Mul", [gate, vg])
     return g.op("Mul", [mu, gate], out="mu")
+
+
+def _group_distance_onnx(g: Graph, w: dict, pos: str) -> str:
+    """:meth:`Pose2Shape.group_distance` (N, G) in the graph."""
+    M = w["gate_group_read"].astype(np.float32)                              # (G, D3)
+    diff = g.op("Sub", [g.op("Unsqueeze", [pos, g.const(np.array([1], np.int64), "gg_u1")]),
+                        g.const(w["gate_table"].astype(np.float32), "gg_table")])                    # (N, F, D3)
+    d2 = g.op("MatMul", [g.op("Mul", [diff, diff]), g.const(np.ascontiguousarray(M.T), "gg_readT")])  # (N, F, G)
+    d2 = g.op("ReduceMin", [d2], axes=[1], keepdims=0)
+    return g.op("Sqrt", [g.op("Mul", [d2, g.const(w["gate_group_inv"].astype(np.float32), "gg_inv")])])
 
 
 def _velocity_gate_onnx(g: Graph, w: dict, D3: int) -> str | None:
