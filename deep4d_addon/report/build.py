@@ -28,7 +28,7 @@ from ..core import blender as blender_child
 from ..core import fileio
 from ..core.errors import Deep4DError
 from ..core.progress import null_progress
-from . import page, pictures, plots, sizes, tables
+from . import page, panels, pictures, plots, sizes, tables
 
 REPORT_JSON = "report.json"
 FORMAT = "deep4d-report"
@@ -98,10 +98,13 @@ def _graph_pictures(model, images: Path, progress) -> tuple[list, dict]:
 
 def _mesh_pictures(model, capture, ev: dict, images: Path, opts: Options, progress, cancel) -> tuple[list, dict]:
     """Fig. 10 per sequence and Fig. 6/8, laid out here and drawn in one Blender child."""
-    from ..evaluation.matching import frame_groups
+    from ..evaluation.matching import capture_match, frame_groups
     dec = pictures.Decoded(model, capture)
-    groups = frame_groups(model, capture)
-    names = [s.name for s in capture.sequences if s.name in model.sequence_names]
+    match = capture_match(model, capture)
+    groups = frame_groups(model, capture, match)
+    # Only sequences holding the very frames the model baked: its latents are of those frames.
+    names = [s.name for s in capture.sequences if s.name in model.sequence_names
+             and match["sequences"][s.name]["evaluated_as"] != "novel"]
     jobs, entries, figures = [], [], {"reconstruction": []}
     for k, name in enumerate(names):
         scene, figs = pictures.reconstruction_scene(dec, name, groups[name], opts.frames_per_sequence)
@@ -117,14 +120,9 @@ def _mesh_pictures(model, capture, ev: dict, images: Path, opts: Options, progre
         jobs.append((scene, images / "interpolation.png"))
         entries.append({"title": "latent interpolation (the paper's Fig. 6 and 8)", "file": "interpolation.png",
                         "note": "shape and texture decoded along a straight line between two distant latents"})
-    figures["render_seconds"] = panels_render(jobs, opts, cancel)
+    figures["render_seconds"] = panels.render_many(jobs, blender=opts.blender, cancel=cancel)
     progress("pictures", len(names) + 1, len(names) + 1)
     return entries, figures
-
-
-def panels_render(jobs, opts: Options, cancel) -> float:
-    from . import panels
-    return panels.render_many(jobs, blender=opts.blender, cancel=cancel)
 
 
 def _alembic_size(capture, opts: Options, cancel) -> tuple[int | None, str | None]:
@@ -145,6 +143,7 @@ def build_report(model_dir, capture_dir, out_dir, opts: Options | None = None, *
     t_all = time.monotonic()
     target = check(model_dir, capture_dir, out_dir, opts)
     model, capture = ModelFolder.open(model_dir), Capture.open(capture_dir)
+    model.check_capture(capture)            # the pictures decode onto this capture's mesh: the same character
     seconds = {}
     t0 = time.monotonic()
     ev, ev_source = _eval_report(model_dir, capture_dir, opts, progress)

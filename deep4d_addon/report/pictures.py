@@ -77,9 +77,14 @@ class Decoded:
 
 
 def _joints(capture, sequence: str, frame: int):
-    if not capture.num_joints:
+    """The frame's joints and names, which set the view (:func:`panels.row_view`); none where the capture has
+    no joints or not that frame (the view then faces the default way)."""
+    if not capture.num_joints or sequence not in capture.sequence_names:
         return (), ()
-    return np.asarray(capture.joints(sequence)[frame]), list(capture.joint_names)
+    joints = capture.joints(sequence)
+    if not 0 <= frame < len(joints):
+        return (), ()
+    return np.asarray(joints[frame]), list(capture.joint_names)
 
 
 def reconstruction_scene(dec: Decoded, sequence: str, groups: dict, count: int = 3) -> tuple[dict, dict]:
