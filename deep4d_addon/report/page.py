@@ -126,6 +126,33 @@ def _pictures_section(rep: dict, out_dir: Path) -> str:
     return "\n".join(out)
 
 
+def summary_lines(rep: dict) -> list[str]:
+    """The page's first lines, in words: the model on held-out frames of the whole capture beside the strongest
+    baseline and the classic rig, its texture beside the best texture baseline, and the size against each
+    original (the figures are Table 1's and Table 2's, nothing else)."""
+    lines = []
+    for row in rep["table1"]["rows"]:
+        if row["sequence"] is not None or row["split"] not in ("val", "test"):
+            continue
+        m = row["methods"]["model"]
+        text = f"{row['split']} ({row['frames']} held-out frames): mesh RMSE {1000 * m['mesh_rmse']:.2f} mm"
+        name, value = tables.best_baseline(row, "mesh_rmse", "low")
+        if name:
+            text += f" (strongest baseline {name} {1000 * value:.2f} mm, {m['mesh_rmse'] / value:.2f}x"
+            rig = row["methods"].get("lbs_classic", {}).get("mesh_rmse")
+            text += f"; classic LBS {1000 * rig:.2f} mm)" if rig and name != "lbs_classic" else ")"
+        if m.get("tex_psnr") is not None:
+            tname, tvalue = tables.best_baseline(row, "tex_psnr", "high")
+            text += f"; texture {m['tex_psnr']:.2f} dB" + (f" (best baseline {tname} {tvalue:.2f} dB)" if tname else "")
+        lines.append(text)
+    sized = [f"{o['ratio_folder']:.1f}x smaller than {o['name']}" if o["ratio_folder"] >= 1 else
+             f"{1 / o['ratio_folder']:.1f}x larger than {o['name']}"
+             for o in rep["table2"]["originals"] if o.get("ratio_folder")]
+    if sized:
+        lines.append(f"the model folder ({_bytes(rep['table2']['model']['folder_bytes'])}) is " + ", ".join(sized))
+    return lines
+
+
 def write_page(rep: dict, out_dir: Path, path: Path) -> None:
     """``report.html`` for the report ``rep`` whose pictures are in ``out_dir``."""
     head = rep["model"]
@@ -135,6 +162,7 @@ def write_page(rep: dict, out_dir: Path, path: Path) -> None:
              f"<p class=note>Model <code>{_e(head['path'])}</code> ({_e(head['variant'])}, parts "
              f"{_e(', '.join(head['parts']))}), capture <code>{_e(rep['capture']['path'])}</code>; made "
              f"{_e(rep['created'])} by Deep4D {_e(rep['deep4d'])} in {rep['seconds']['total']:.0f} s.</p>",
+             "<ul>" + "".join(f"<li>{_e(line)}</li>" for line in summary_lines(rep)) + "</ul>",
              _table1_section(rep), _table2_section(rep), _pictures_section(rep, out_dir), "</body></html>"]
     from ..core.fileio import atomic_open
     with atomic_open(path, "w", encoding="utf-8", newline="\n") as f:

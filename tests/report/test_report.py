@@ -60,6 +60,23 @@ def test_table1_quotes_eval_for_every_sequence_split_and_baseline_without_recomp
         tables.table1({"model_dir": "x"})
 
 
+def test_the_page_opens_with_the_held_out_figures_and_the_sizes_in_words():
+    from deep4d_addon.report import page
+    ev = {"overall": {"test": _group(0.003, 38.0), "train": _group(0.001, 45.0)}, "sequences": {},
+          "baselines": {"lbs_classic": {"test": _group(0.02)}, "ridge": {"test": _group(0.0025)},
+                        "mean_texture": {"test": {"tex_mse": 1e-3, "tex_psnr": 30.0, "tex_ssim": 0.98}}}}
+    rep = {"table1": tables.table1(ev),
+           "table2": {"model": {"folder_bytes": 10_000_000},
+                      "originals": [{"name": "OBJ + PNG", "ratio_folder": 31.8},
+                                    {"name": "Draco + JPEG", "ratio_folder": 0.5},
+                                    {"name": "Alembic + PNG", "ratio_folder": None}]}}
+    lines = page.summary_lines(rep)
+    assert len(lines) == 2                                           # test only: train is not held out
+    assert lines[0].startswith("test (5 held-out frames): mesh RMSE 3.00 mm (strongest baseline ridge 2.50 mm, "
+                               "1.20x; classic LBS 20.00 mm); texture 38.00 dB (best baseline mean_texture 30.00 dB)")
+    assert lines[1] == "the model folder (10.00 MB) is 31.8x smaller than OBJ + PNG, 2.0x larger than Draco + JPEG"
+
+
 # -- Table 2 ------------------------------------------------------------------------------------------------
 
 def test_obj_bytes_are_those_of_a_file_that_reads_back_as_the_mesh(tiny_capture, tmp_path):
