@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import re
 import statistics
-import struct
 import sys
 import time
 from pathlib import Path
@@ -91,12 +90,10 @@ def peak_rss_mb() -> float:
         return int(re.search(r"VmHWM:\s*(\d+)", f.read()).group(1)) / 1024
 
 
-def write_pc2(path: Path, frames: np.ndarray, fps: float = 1.0) -> None:
-    """Point Cache 2 (what Blender's Mesh Cache modifier reads): header then float32 xyz per vertex per frame."""
-    T, V, _ = frames.shape
-    with open(path, "wb") as f:
-        f.write(struct.pack("<12siiffi", b"POINTCACHE2\0", 1, V, 0.0, 1.0, T))
-        f.write(np.ascontiguousarray(frames, dtype="<f4").tobytes())
+def write_pc2(path: Path, frames: np.ndarray) -> None:
+    """Point Cache 2 (what Blender's Mesh Cache modifier reads), as the export writes it."""
+    from deep4d_addon.export.cache import write_pc2 as export_pc2
+    export_pc2(path, frames)
 
 
 # -- Blender side (bpy from the venv) ---------------------------------------------------------------------------

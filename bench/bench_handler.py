@@ -200,7 +200,7 @@ def main(argv=None):
 
     # Blender's own way: the same frames from a PC2 file through a Mesh Cache modifier (+ the PNG).
     pc2 = tmp / "frames.pc2"
-    write_pc2(pc2, np.asarray(cap.vertices(seq.name)), cap.fps)
+    write_pc2(pc2, np.asarray(cap.vertices(seq.name)))
     obj.deep4d.playback = 'NONE'
     obj.matrix_basis.identity()
     mod = mesh_cache(obj, pc2, 1)

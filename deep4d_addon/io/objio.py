@@ -330,12 +330,27 @@ def read_obj(path) -> MeshData:
 
 # -- writing OBJ -------------------------------------------------------------------------------------------
 
-def _fmt_rows(prefix: str, arr: np.ndarray) -> str:
+def format_rows(prefix: str, arr: np.ndarray, fmt: str = "%r") -> str:
+    """OBJ lines ``<prefix> a b c`` of each row of ``arr``, each value by ``fmt`` (``%r``: exact floats)."""
     if len(arr) == 0:
         return ""
     k = arr.shape[1]
-    line = prefix + " " + " ".join(["%r"] * k) + "\n"
+    line = prefix + " " + " ".join([fmt] * k) + "\n"
     return (line * len(arr)) % tuple(arr.reshape(-1).tolist())
+
+
+def corner_uv_table(uv: np.ndarray, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """(the distinct UVs (T, 2), each corner's 1-based index into them, ``shape`` (F, k)) of per-corner UVs."""
+    table, inv = np.unique(np.asarray(uv, dtype=np.float64).reshape(-1, 2), axis=0, return_inverse=True)
+    return table, inv.reshape(shape) + 1
+
+
+def face_uv_lines(f1: np.ndarray, tidx: np.ndarray) -> str:
+    """``f v/vt ...`` lines of 1-based vertex and UV indices (F, k) each."""
+    k = f1.shape[1]
+    pair = np.stack((f1, tidx), axis=2).reshape(len(f1), 2 * k)
+    line = "f " + " ".join(["%d/%d"] * k) + "\n"
+    return (line * len(f1)) % tuple(pair.reshape(-1).tolist())
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -371,26 +386,23 @@ def write_obj(path, vertices, faces, uv=None, *, mtl_texture=None) -> None:
         _atomic_write_text(mtl_path, f"# written by Deep4D\nnewmtl material\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\n"
                                      f"d 1\nillum 1\nmap_Kd {tex_ref}\n")
         parts.append(f"mtllib {mtl_path.name}\n")
-    parts.append(_fmt_rows("v", vertices))
+    parts.append(format_rows("v", vertices))
     k = faces.shape[1]
     f1 = faces + 1
     if uv is None:
         idx = f1
         parts.append("usemtl material\n" if mtl_texture is not None else "")
-        parts.append(_fmt_rows("f", idx))
+        parts.append(format_rows("f", idx))
     else:
         uv = np.asarray(uv, dtype=np.float64)
         if uv.shape == (len(faces), k, 2):
-            table, inv = np.unique(uv.reshape(-1, 2), axis=0, return_inverse=True)
-            tidx = inv.reshape(len(faces), k) + 1
+            table, tidx = corner_uv_table(uv, (len(faces), k))
         elif uv.shape == (len(vertices), 2):
             table, tidx = uv, f1
         else:
             raise Deep4DError(f"{path}: uv must be (F, {k}, 2) or (V, 2), got {uv.shape}")
-        parts.append(_fmt_rows("vt", table))
+        parts.append(format_rows("vt", table))
         if mtl_texture is not None:
             parts.append("usemtl material\n")
-        pair = np.stack((f1, tidx), axis=2).reshape(len(faces), 2 * k)
-        line = "f " + " ".join(["%d/%d"] * k) + "\n"
-        parts.append((line * len(faces)) % tuple(pair.reshape(-1).tolist()))
+        parts.append(face_uv_lines(f1, tidx))
     _atomic_write_text(path, "".join(parts))

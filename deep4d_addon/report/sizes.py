@@ -24,18 +24,12 @@ from pathlib import Path
 import numpy as np
 
 from ..core.progress import null_progress
+from ..io import objio
 
 DRACO_BITS, DRACO_LEVEL, JPEG_QUALITY = 14, 7, 90
 # Model folder files by part (names as model.json's "files" defaults; anything else counts in "other").
 PLAYBACK = ("shape_decoder.onnx", "latents.npz", "appearance_decoder.onnx", "appearance_space.npz", "model.json")
 ENCODER = ("shape_encoder.onnx",)
-
-
-def _rows_text(prefix: str, arr: np.ndarray, fmt: str) -> str:
-    if len(arr) == 0:
-        return ""
-    line = prefix + " " + " ".join([fmt] * arr.shape[1]) + "\n"
-    return (line * len(arr)) % tuple(arr.reshape(-1).tolist())
 
 
 class ObjSizer:
@@ -47,23 +41,20 @@ class ObjSizer:
         head = f"# Blender 5.0.1\n# www.blender.org\nmtllib {name}.mtl\no {name}\n"
         tail = ""
         if uv is not None and len(uv):
-            uv = np.asarray(uv, dtype=np.float64).reshape(len(faces), faces.shape[1], 2)
-            table, inv = np.unique(uv.reshape(-1, 2), axis=0, return_inverse=True)
-            tail += _rows_text("vt", table, "%.6f")
-            pair = np.stack((faces + 1, inv.reshape(faces.shape) + 1), axis=2).reshape(-1).tolist()
-            line = "f " + " ".join(["%d/%d"] * faces.shape[1]) + "\n"
-            tail += "s 0\nusemtl material\n" + (line * len(faces)) % tuple(pair)
+            table, tidx = objio.corner_uv_table(uv, faces.shape)
+            tail += objio.format_rows("vt", table, "%.6f")
+            tail += "s 0\nusemtl material\n" + objio.face_uv_lines(faces + 1, tidx)
         else:
-            tail += "s 0\n" + _rows_text("f", faces + 1, "%d")
+            tail += "s 0\n" + objio.format_rows("f", faces + 1, "%d")
         self.head, self.tail = head, tail
         self.fixed = len(head.encode()) + len(tail.encode())
 
     def frame_text(self, vertices) -> str:
         """The whole OBJ of one frame (what :meth:`frame_bytes` counts)."""
-        return self.head + _rows_text("v", np.asarray(vertices, np.float64), "%.6f") + self.tail
+        return self.head + objio.format_rows("v", np.asarray(vertices, np.float64), "%.6f") + self.tail
 
     def frame_bytes(self, vertices) -> int:
-        return self.fixed + len(_rows_text("v", np.asarray(vertices, np.float64), "%.6f").encode())
+        return self.fixed + len(objio.format_rows("v", np.asarray(vertices, np.float64), "%.6f").encode())
 
 
 class DracoSizer:
